@@ -1,0 +1,64 @@
+# coinbench — the commands a user runs. `make setup` once on a new machine, then
+# `make eval TASK=...`. Everything else (tests, tables, nightly, bench) builds on it.
+
+PYTHON ?= python3
+VENV   := .venv
+PY     := $(VENV)/bin/python
+BIN    := target/release/coinbench
+EGL_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0
+
+TASK     ?= metaworld-drawer-open
+MODEL    ?=
+STRATEGY ?=
+PRESET   ?= smoke
+SEEDS    ?=
+WEIGHTS  ?=
+
+.PHONY: setup egl venv build eval test tables nightly bench experts clean-venv
+
+## setup: Debian EGL packages, the venv with pinned simulators and torch, a release build (idempotent)
+setup: egl venv .cargo/config.toml build
+
+egl:
+	@if dpkg -s $(EGL_PACKAGES) >/dev/null 2>&1; then echo "EGL packages present"; else \
+	  SUDO=$$( [ "$$(id -u)" = 0 ] || echo sudo ); \
+	  $$SUDO apt-get update -q && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -q $(EGL_PACKAGES); fi
+
+venv: $(VENV)/.installed
+
+$(VENV)/.installed: python/requirements.txt python/requirements-test.txt python/constraints.txt
+	@[ -x $(PY) ] || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -c python/constraints.txt -r python/requirements.txt -r python/requirements-test.txt
+	@touch $@
+
+.cargo/config.toml: $(VENV)/.installed python/tools/cargo_config.py
+	$(PY) python/tools/cargo_config.py
+
+build: .cargo/config.toml
+	cargo build --release -p coinbench
+
+## eval: demos if missing, then train and evaluate each seed; prints each seed's best score and mean ± std
+eval: build
+	$(BIN) eval $(TASK) --preset $(PRESET) \
+	  $(if $(MODEL),--model $(MODEL)) $(if $(STRATEGY),--strategy $(STRATEGY)) \
+	  $(if $(SEEDS),--seeds $(SEEDS)) $(if $(WEIGHTS),--weights $(WEIGHTS))
+
+## test: the whole suite, on the real simulators and libtorch
+test: .cargo/config.toml
+	cargo test --release --workspace
+
+tables: build
+	$(BIN) tables
+
+nightly: build
+	$(BIN) regress --baseline results/baselines/nightly.json
+
+bench: build
+	$(BIN) bench all
+
+experts: build
+	$(BIN) experts train $(TASK)
+
+clean-venv:
+	rm -rf $(VENV) .cargo/config.toml

@@ -1,0 +1,194 @@
+//! The [`Encoder`] trait the trainer uses, and its two implementations: a ViT
+//! with an optional add-on (CoIn, adapters, ViT-Adapter) and ResNet-50.
+
+use anyhow::Result;
+use tch::nn;
+use tch::Tensor;
+
+use crate::adapters::BlockAdapters;
+use crate::coin::Coin;
+use crate::config::{AddonConfig, EncoderConfig, ModelId, Normalization, ViTConfig};
+use crate::resnet::ResNet50;
+use crate::vit::{MlpAdapter, VisionTransformer};
+use crate::vit_adapter::VitAdapter;
+
+/// An image encoder: already-normalised N×3×H×W float images → N×feature_dim.
+pub trait Encoder: Send {
+    fn forward_t(&self, images: &Tensor, train: bool) -> Tensor;
+    fn feature_dim(&self) -> i64;
+    /// The normalisation the encoder's inputs must have (applied to [0, 1] pixels).
+    fn normalization(&self) -> Normalization;
+    /// Number of transformer blocks (0 for ResNet: no layer-wise decay).
+    fn depth(&self) -> usize;
+    /// Layer-decay group of a VarStore variable: 0 embeddings, i+1 block i,
+    /// depth+1 everything else (final norm, added modules, other variables).
+    fn layer_id(&self, param_name: &str) -> usize;
+    /// Whether a VarStore variable belongs to a module added to the pretrained
+    /// backbone (trained under `peft`).
+    fn is_added(&self, param_name: &str) -> bool;
+}
+
+/// Root paths of the added modules, relative to the encoder's root.
+pub const ADDED_ROOTS: [&str; 3] = ["coin.", "adapters.", "vit_adapter."];
+
+fn prefix_of(p: &nn::Path) -> String {
+    let parts: Vec<&str> = p.components().collect();
+    if parts.is_empty() {
+        String::new()
+    } else {
+        format!("{}.", parts.join("."))
+    }
+}
+
+enum VitAddon {
+    None,
+    Coin(Coin),
+    Adapters(BlockAdapters),
+    VitAdapter(VitAdapter),
+}
+
+pub struct VitEncoder {
+    prefix: String,
+    vit: VisionTransformer,
+    addon: VitAddon,
+    /// CoIn's PEFT variant carries bottleneck MLPs next to CoIn.
+    peft_adapters: Option<BlockAdapters>,
+}
+
+impl VitEncoder {
+    pub fn new(p: &nn::Path, vit_cfg: &ViTConfig, addon: &AddonConfig) -> VitEncoder {
+        let vit = VisionTransformer::new(p, vit_cfg);
+        let (d, depth) = (vit_cfg.width, vit_cfg.depth);
+        let mut peft_adapters = None;
+        let addon = match addon {
+            AddonConfig::None => VitAddon::None,
+            AddonConfig::Coin(c) => {
+                if let Some(b) = c.peft_bottleneck {
+                    let cfg = crate::config::AdapterConfig {
+                        placement: crate::config::AdapterPlacement::ParallelMlp,
+                        bottleneck: b,
+                        scale: 0.1,
+                        blocks: (0..c.peft_blocks.min(depth)).collect(),
+                    };
+                    peft_adapters = Some(BlockAdapters::new(&(p / "adapters"), d, depth, &cfg));
+                }
+                VitAddon::Coin(Coin::new(&(p / "coin"), d, c))
+            }
+            AddonConfig::Adapters(a) => VitAddon::Adapters(BlockAdapters::new(&(p / "adapters"), d, depth, a)),
+            AddonConfig::VitAdapter(a) => VitAddon::VitAdapter(VitAdapter::new(&(p / "vit_adapter"), d, depth, a)),
+        };
+        VitEncoder { prefix: prefix_of(p), vit, addon, peft_adapters }
+    }
+
+    fn block_adapter(&self, i: usize) -> MlpAdapter<'_> {
+        match (&self.addon, &self.peft_adapters) {
+            (VitAddon::Adapters(a), _) => a.for_block(i),
+            (_, Some(a)) => a.for_block(i),
+            _ => MlpAdapter::None,
+        }
+    }
+
+    fn relative<'a>(&self, name: &'a str) -> Option<&'a str> {
+        name.strip_prefix(self.prefix.as_str())
+    }
+}
+
+impl Encoder for VitEncoder {
+    fn forward_t(&self, images: &Tensor, train: bool) -> Tensor {
+        let (tokens, grid) = self.vit.embed(images);
+        let x = match &self.addon {
+            VitAddon::VitAdapter(va) => va.forward_blocks(
+                images,
+                tokens,
+                grid,
+                train,
+                &|x| self.vit.pre_blocks(x),
+                &|i, x| self.vit.blocks[i].forward(x, MlpAdapter::None),
+            ),
+            other => {
+                let tokens = match other {
+                    VitAddon::Coin(coin) => coin.inject(images, &tokens, grid, train),
+                    _ => tokens,
+                };
+                let mut x = self.vit.pre_blocks(tokens);
+                for (i, blk) in self.vit.blocks.iter().enumerate() {
+                    x = blk.forward(&x, self.block_adapter(i));
+                }
+                x
+            }
+        };
+        self.vit.feature(&x)
+    }
+    fn feature_dim(&self) -> i64 {
+        self.vit.cfg.width
+    }
+    fn normalization(&self) -> Normalization {
+        self.vit.cfg.normalization()
+    }
+    fn depth(&self) -> usize {
+        self.vit.cfg.depth
+    }
+    fn layer_id(&self, param_name: &str) -> usize {
+        let depth = self.depth();
+        let Some(rel) = self.relative(param_name) else { return depth + 1 };
+        let f = self.vit.cfg.flavour;
+        if ADDED_ROOTS.iter().any(|r| rel.starts_with(r)) {
+            depth + 1
+        } else if VisionTransformer::is_embedding_param(f, rel) {
+            0
+        } else if let Some(b) = VisionTransformer::block_of_param(f, rel) {
+            b + 1
+        } else {
+            depth + 1
+        }
+    }
+    fn is_added(&self, param_name: &str) -> bool {
+        self.relative(param_name).is_some_and(|rel| ADDED_ROOTS.iter().any(|r| rel.starts_with(r)))
+    }
+}
+
+pub struct ResNetEncoder {
+    prefix: String,
+    net: ResNet50,
+}
+
+impl Encoder for ResNetEncoder {
+    fn forward_t(&self, images: &Tensor, train: bool) -> Tensor {
+        self.net.forward_t(images, train)
+    }
+    fn feature_dim(&self) -> i64 {
+        ResNet50::FEATURE_DIM
+    }
+    /// R3M and VIP take 0–255 images and normalise them with ImageNet's
+    /// statistics after dividing by 255, i.e. ImageNet normalisation of [0, 1] pixels.
+    fn normalization(&self) -> Normalization {
+        Normalization::IMAGENET
+    }
+    fn depth(&self) -> usize {
+        0
+    }
+    fn layer_id(&self, _param_name: &str) -> usize {
+        1
+    }
+    fn is_added(&self, param_name: &str) -> bool {
+        let _ = (&self.prefix, param_name);
+        false
+    }
+}
+
+/// Builds the encoder named by `id` under `path` (random initialisation;
+/// [`crate::load_weights`] then fills the backbone).
+pub fn build_encoder(id: &ModelId, path: nn::Path) -> Result<Box<dyn Encoder>> {
+    build_encoder_with(&id.config(), path)
+}
+
+/// Builds an encoder from an explicit configuration (tests, experiments).
+pub fn build_encoder_with(cfg: &EncoderConfig, path: nn::Path) -> Result<Box<dyn Encoder>> {
+    Ok(match cfg {
+        EncoderConfig::Vit { vit, addon } => {
+            anyhow::ensure!(vit.width % vit.heads == 0, "ViT width {} is not divisible by {} heads", vit.width, vit.heads);
+            Box::new(VitEncoder::new(&path, vit, addon))
+        }
+        EncoderConfig::ResNet50 => Box::new(ResNetEncoder { prefix: prefix_of(&path), net: ResNet50::new(&path) }),
+    })
+}

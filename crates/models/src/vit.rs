@@ -1,0 +1,216 @@
+//! The plain Vision Transformer in the two checkpoint layouts (timm/MAE and
+//! OpenAI CLIP). Parameter paths are exactly the checkpoints' keys (CLIP's
+//! without the `visual.` prefix), so loading is a rename-free copy.
+//!
+//! The forward is split into stages (`embed`, `pre_blocks`, blocks, `feature`)
+//! so that CoIn, the adapters and ViT-Adapter can act between them without
+//! changing the ViT itself.
+
+use tch::nn::{self, Init, Module};
+use tch::Tensor;
+
+use crate::adapters::Bottleneck;
+use crate::config::{Flavour, ViTConfig};
+use crate::layers::{layer_norm, linear, quick_gelu, resample_grid, VIT_INIT};
+
+/// What a block's MLP branch is combined with (the adapter baselines).
+#[derive(Clone, Copy)]
+pub enum MlpAdapter<'a> {
+    None,
+    /// AdaptFormer: `x + mlp(ln2 x) + s · adapter(x)`.
+    Parallel(&'a Bottleneck, f64),
+    /// Houlsby / RoboAdapter: `x + (h + adapter(h))`, `h = mlp(ln2 x)`.
+    Serial(&'a Bottleneck),
+}
+
+#[derive(Debug)]
+pub struct Block {
+    ln1: nn::LayerNorm,
+    qkv: nn::Linear,
+    proj: nn::Linear,
+    ln2: nn::LayerNorm,
+    fc1: nn::Linear,
+    fc2: nn::Linear,
+    heads: i64,
+    quick_gelu: bool,
+}
+
+impl Block {
+    fn new(p: nn::Path, cfg: &ViTConfig) -> Block {
+        let d = cfg.width;
+        let eps = cfg.norm_eps;
+        match cfg.flavour {
+            Flavour::Timm => Block {
+                ln1: layer_norm(&p / "norm1", d, eps),
+                qkv: linear(&p / "attn" / "qkv", d, 3 * d),
+                proj: linear(&p / "attn" / "proj", d, d),
+                ln2: layer_norm(&p / "norm2", d, eps),
+                fc1: linear(&p / "mlp" / "fc1", d, cfg.mlp_hidden),
+                fc2: linear(&p / "mlp" / "fc2", cfg.mlp_hidden, d),
+                heads: cfg.heads,
+                quick_gelu: false,
+            },
+            Flavour::Clip => {
+                // nn.MultiheadAttention keeps the fused projection as two bare tensors.
+                let attn = &p / "attn";
+                let qkv = nn::Linear {
+                    ws: attn.var("in_proj_weight", &[3 * d, d], VIT_INIT),
+                    bs: Some(attn.var("in_proj_bias", &[3 * d], Init::Const(0.0))),
+                };
+                Block {
+                    ln1: layer_norm(&p / "ln_1", d, eps),
+                    qkv,
+                    proj: linear(&attn / "out_proj", d, d),
+                    ln2: layer_norm(&p / "ln_2", d, eps),
+                    fc1: linear(&p / "mlp" / "c_fc", d, cfg.mlp_hidden),
+                    fc2: linear(&p / "mlp" / "c_proj", cfg.mlp_hidden, d),
+                    heads: cfg.heads,
+                    quick_gelu: true,
+                }
+            }
+        }
+    }
+
+    fn attention(&self, x: &Tensor) -> Tensor {
+        let (b, n, d) = x.size3().unwrap();
+        let qkv = self.qkv.forward(x).reshape([b, n, 3, self.heads, d / self.heads]).permute([2, 0, 3, 1, 4]);
+        let (q, k, v) = (qkv.get(0), qkv.get(1), qkv.get(2));
+        let y = Tensor::scaled_dot_product_attention(&q, &k, &v, None::<Tensor>, 0.0, false, None, false);
+        self.proj.forward(&y.transpose(1, 2).reshape([b, n, d]))
+    }
+
+    fn mlp(&self, x: &Tensor) -> Tensor {
+        let h = self.fc1.forward(x);
+        let h = if self.quick_gelu { quick_gelu(&h) } else { h.gelu("none") };
+        self.fc2.forward(&h)
+    }
+
+    pub fn forward(&self, x: &Tensor, adapter: MlpAdapter) -> Tensor {
+        let x = x + self.attention(&self.ln1.forward(x));
+        let h = self.mlp(&self.ln2.forward(&x));
+        match adapter {
+            MlpAdapter::None => x + h,
+            MlpAdapter::Parallel(a, scale) => {
+                let side = a.forward(&x) * scale;
+                x + h + side
+            }
+            MlpAdapter::Serial(a) => {
+                let h = &h + a.forward(&h);
+                x + h
+            }
+        }
+    }
+}
+
+#[derive(Debug)]
+pub struct VisionTransformer {
+    pub cfg: ViTConfig,
+    patch_embed: nn::Conv2D,
+    cls_token: Tensor,
+    pos_embed: Tensor,
+    ln_pre: Option<nn::LayerNorm>,
+    pub blocks: Vec<Block>,
+    norm: nn::LayerNorm,
+}
+
+impl VisionTransformer {
+    /// Builds the tree under `p` (no `visual.` level for CLIP).
+    pub fn new(p: &nn::Path, cfg: &ViTConfig) -> VisionTransformer {
+        let d = cfg.width;
+        let tokens = cfg.grid() * cfg.grid() + 1;
+        let ps = cfg.patch_size;
+        let conv_cfg = |bias| nn::ConvConfig { stride: ps, bias, ws_init: VIT_INIT, ..Default::default() };
+        match cfg.flavour {
+            Flavour::Timm => VisionTransformer {
+                cfg: cfg.clone(),
+                patch_embed: nn::conv2d(p / "patch_embed" / "proj", 3, d, ps, conv_cfg(true)),
+                cls_token: p.var("cls_token", &[1, 1, d], Init::Randn { mean: 0.0, stdev: 1e-6 }),
+                pos_embed: p.var("pos_embed", &[1, tokens, d], VIT_INIT),
+                ln_pre: None,
+                blocks: (0..cfg.depth).map(|i| Block::new(p / "blocks" / i, cfg)).collect(),
+                norm: layer_norm(p / "norm", d, cfg.norm_eps),
+            },
+            Flavour::Clip => {
+                let scale = (d as f64).powf(-0.5);
+                VisionTransformer {
+                    cfg: cfg.clone(),
+                    patch_embed: nn::conv2d(p / "conv1", 3, d, ps, conv_cfg(false)),
+                    cls_token: p.var("class_embedding", &[d], Init::Randn { mean: 0.0, stdev: scale }),
+                    pos_embed: p.var("positional_embedding", &[tokens, d], Init::Randn { mean: 0.0, stdev: scale }),
+                    ln_pre: Some(layer_norm(p / "ln_pre", d, cfg.norm_eps)),
+                    blocks: (0..cfg.depth).map(|i| Block::new(p / "transformer" / "resblocks" / i, cfg)).collect(),
+                    norm: layer_norm(p / "ln_post", d, cfg.norm_eps),
+                }
+            }
+        }
+    }
+
+    /// Positional embedding for a (gh, gw) patch grid, (1, 1+gh·gw, D),
+    /// resampled from the built grid when the image size differs.
+    fn positional(&self, gh: i64, gw: i64) -> Tensor {
+        let d = self.cfg.width;
+        let pos = self.pos_embed.reshape([1, -1, d]);
+        let g = self.cfg.grid();
+        if (gh, gw) == (g, g) {
+            return pos;
+        }
+        let cls = pos.narrow(1, 0, 1);
+        let grid = resample_grid(&pos.narrow(1, 1, g * g), (g, g), (gh, gw));
+        Tensor::cat(&[cls, grid], 1)
+    }
+
+    /// Patch embedding, [CLS] token and positional embedding: (B, 1+N, D) and the grid size.
+    pub fn embed(&self, images: &Tensor) -> (Tensor, (i64, i64)) {
+        let x = self.patch_embed.forward(images);
+        let (b, d, gh, gw) = x.size4().unwrap();
+        let x = x.flatten(2, 3).transpose(1, 2);
+        let cls = self.cls_token.reshape([1, 1, d]).expand([b, 1, d], false);
+        let x = Tensor::cat(&[cls, x], 1) + self.positional(gh, gw);
+        (x, (gh, gw))
+    }
+
+    /// CLIP's `ln_pre`; nothing for timm.
+    pub fn pre_blocks(&self, x: Tensor) -> Tensor {
+        match &self.ln_pre {
+            Some(ln) => ln.forward(&x),
+            None => x,
+        }
+    }
+
+    /// The [CLS] feature: timm `norm(x)[:, 0]`, CLIP `ln_post(x[:, 0])` (the same
+    /// numbers, since the norm acts per token).
+    pub fn feature(&self, x: &Tensor) -> Tensor {
+        self.norm.forward(&x.select(1, 0))
+    }
+
+    pub fn forward(&self, images: &Tensor) -> Tensor {
+        let (x, _) = self.embed(images);
+        let mut x = self.pre_blocks(x);
+        for blk in &self.blocks {
+            x = blk.forward(&x, MlpAdapter::None);
+        }
+        self.feature(&x)
+    }
+
+    /// Variable names (relative to the ViT root) that belong to the embedding stage.
+    pub fn is_embedding_param(flavour: Flavour, name: &str) -> bool {
+        match flavour {
+            Flavour::Timm => name.starts_with("patch_embed.") || name == "cls_token" || name == "pos_embed",
+            Flavour::Clip => {
+                name.starts_with("conv1.")
+                    || name == "class_embedding"
+                    || name == "positional_embedding"
+                    || name.starts_with("ln_pre.")
+            }
+        }
+    }
+
+    /// The block index a variable belongs to, if it is inside a block.
+    pub fn block_of_param(flavour: Flavour, name: &str) -> Option<usize> {
+        let rest = match flavour {
+            Flavour::Timm => name.strip_prefix("blocks.")?,
+            Flavour::Clip => name.strip_prefix("transformer.resblocks.")?,
+        };
+        rest.split('.').next()?.parse().ok()
+    }
+}

@@ -1,0 +1,173 @@
+//! The paper's numbers (`data/paper_results.json`, a copy of
+//! `shared/paper/paper_results.json` built into the binary), indexed by the row
+//! labels of [`crate::schema::RowKey::label`].
+//!
+//! Per-task values come from the paper's per-task table. Domain and Mean values
+//! come from the tables that print them (adapters, scaling, pyramid ablation,
+//! compute); for the other rows they are aggregated from the per-task values with
+//! the rule of DESIGN §3, which reproduces the paper's main table to 0.1.
+
+use serde_json::Value;
+use std::collections::BTreeMap;
+use std::sync::OnceLock;
+
+use crate::tables::{domain_score, overall_mean};
+use crate::tasks::{known_tasks_of, DOMAINS};
+
+/// A mean with its standard deviation where the source gives one.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MeanStd {
+    pub mean: f64,
+    pub std: Option<f64>,
+}
+
+/// Everything the paper reports for one row.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct PaperRow {
+    /// Task id → value, from the per-task table.
+    pub tasks: BTreeMap<String, MeanStd>,
+    /// Domain id → value.
+    pub domains: BTreeMap<String, MeanStd>,
+    pub mean: Option<f64>,
+}
+
+#[derive(Debug, Clone, Default)]
+pub struct Paper {
+    rows: BTreeMap<String, PaperRow>,
+}
+
+const EMBEDDED: &str = include_str!("../data/paper_results.json");
+
+impl Paper {
+    /// The paper's numbers as shipped with the crate.
+    pub fn embedded() -> &'static Paper {
+        static PAPER: OnceLock<Paper> = OnceLock::new();
+        PAPER.get_or_init(|| Paper::from_json(EMBEDDED).expect("the embedded paper_results.json parses"))
+    }
+
+    pub fn from_json(text: &str) -> anyhow::Result<Paper> {
+        let root: Value = serde_json::from_str(text)?;
+        let mut paper = Paper::default();
+
+        let per_task = root
+            .get("per_task")
+            .and_then(Value::as_object)
+            .ok_or_else(|| anyhow::anyhow!("paper results have no `per_task` table"))?;
+        for (label, tasks) in per_task {
+            let row = paper.rows.entry(label.clone()).or_default();
+            for (task, value) in tasks.as_object().into_iter().flatten() {
+                if let Some(v) = mean_std(value) {
+                    row.tasks.insert(task.clone(), v);
+                }
+            }
+        }
+
+        // Tables that print domain scores: (table, how its keys name a row).
+        let by_family = |table: &str, name: fn(&str, &str) -> Option<String>| -> Vec<(String, &Value)> {
+            let mut out = Vec::new();
+            for (family, modules) in root.get(table).and_then(Value::as_object).into_iter().flatten() {
+                for (module, entry) in modules.as_object().into_iter().flatten() {
+                    if let Some(label) = name(family, module) {
+                        out.push((label, entry));
+                    }
+                }
+            }
+            out
+        };
+        let mut printed: Vec<(String, &Value)> = Vec::new();
+        printed.extend(by_family("adapters_full_finetune", |family, module| {
+            Some(match module {
+                "none" => format!("{family} Finetuned"),
+                m => format!("{family} Finetuned + {m}"),
+            })
+        }));
+        printed.extend(by_family("adapters_peft_frozen_backbone", |family, module| {
+            Some(match module {
+                "none" => format!("{family} Frozen"),
+                m => format!("{family} PEFT + {m}"),
+            })
+        }));
+        printed.extend(by_family("feature_pyramid_ablation_finetuned", |family, module| match module {
+            "none" => Some(format!("{family} Finetuned")),
+            "F2 only" => Some(format!("{family} Finetuned + CoIn (F2 only)")),
+            "F1,F2,F3" => Some(format!("{family} Finetuned + CoIn")),
+            _ => None,
+        }));
+        for (scale, entry) in root.get("scaling_vc1_finetuned").and_then(Value::as_object).into_iter().flatten() {
+            let label = match scale.as_str() {
+                "ViT-B" => "VC-1 Finetuned",
+                "ViT-B + CoIn" => "VC-1 Finetuned + CoIn",
+                "ViT-L" => "VC-1 ViT-L Finetuned",
+                "ViT-L + CoIn" => "VC-1 ViT-L Finetuned + CoIn",
+                _ => continue,
+            };
+            printed.push((label.to_string(), entry));
+        }
+        if let Some(entry) = root
+            .get("compute_vitb16_224_batch1")
+            .and_then(|c| c.get("VC-1 + ViT-Adapter (injector and extractor)"))
+        {
+            printed.push(("VC-1 Finetuned + ViT-Adapter".to_string(), entry));
+        }
+
+        // The first table that prints a row wins; the tests check that they agree.
+        for (label, entry) in printed {
+            let row = paper.rows.entry(label).or_default();
+            for domain in DOMAINS {
+                if let Some(v) = entry.get(domain.id).and_then(mean_std) {
+                    row.domains.entry(domain.id.to_string()).or_insert(v);
+                }
+            }
+            if row.mean.is_none() {
+                row.mean = entry.get("mean").and_then(Value::as_f64);
+            }
+        }
+
+        for row in paper.rows.values_mut() {
+            row.fill_aggregates_from_tasks();
+        }
+        Ok(paper)
+    }
+
+    pub fn row(&self, label: &str) -> Option<&PaperRow> {
+        self.rows.get(label)
+    }
+
+    /// All rows, by label.
+    pub fn rows(&self) -> impl Iterator<Item = (&str, &PaperRow)> {
+        self.rows.iter().map(|(k, v)| (k.as_str(), v))
+    }
+}
+
+impl PaperRow {
+    /// The main-table values aggregated from this row's per-task values (DESIGN §3):
+    /// per domain, the mean of the task means ± the mean of the task stds (the
+    /// paper's "average standard deviation of each task"); Mean, the mean of the
+    /// three domain scores. `None` where a task is missing.
+    pub fn aggregated_from_tasks(&self) -> Option<(BTreeMap<String, MeanStd>, f64)> {
+        let mut domains = BTreeMap::new();
+        for domain in DOMAINS {
+            let cells: Option<Vec<MeanStd>> = known_tasks_of(domain.id).map(|t| self.tasks.get(t.id).copied()).collect();
+            domains.insert(domain.id.to_string(), domain_score(&cells?)?);
+        }
+        let means: Vec<f64> = DOMAINS.iter().map(|d| domains[d.id].mean).collect();
+        let mean = overall_mean(&means)?;
+        Some((domains, mean))
+    }
+
+    fn fill_aggregates_from_tasks(&mut self) {
+        if let Some((domains, mean)) = self.aggregated_from_tasks() {
+            for (domain, value) in domains {
+                self.domains.entry(domain).or_insert(value);
+            }
+            self.mean.get_or_insert(mean);
+        }
+    }
+}
+
+fn mean_std(value: &Value) -> Option<MeanStd> {
+    Some(MeanStd {
+        mean: value.get("mean")?.as_f64()?,
+        std: value.get("std").and_then(Value::as_f64),
+    })
+}

@@ -1,0 +1,336 @@
+//! Figures, each written as PNG and SVG: a learning curve per preset, task and row
+//! (every seed's evaluation scores against epoch, and their mean with a ±std band),
+//! and a bar chart per preset and domain comparing the rows (task scores and the
+//! domain score, with error bars and the paper's value as a tick).
+
+use anyhow::{anyhow, Context};
+use plotters::coord::Shift;
+use plotters::prelude::*;
+use plotters::style::text_anchor::{HPos, Pos, VPos};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use crate::schema::{write_atomic, Metric, RunResult};
+use crate::stats::{mean, sample_std};
+use crate::tables::TableSet;
+
+/// A figure that can be drawn on any plotters backend.
+trait Figure {
+    fn size(&self) -> (u32, u32);
+    fn draw<DB: DrawingBackend>(&self, area: &DrawingArea<DB, Shift>) -> anyhow::Result<()>;
+}
+
+fn plot_error<E: std::fmt::Debug>(e: E) -> anyhow::Error {
+    anyhow!("drawing failed: {e:?}")
+}
+
+/// Writes `stem.png` and `stem.svg`, each complete or not at all.
+fn save_figure(figure: &impl Figure, stem: &Path) -> anyhow::Result<Vec<PathBuf>> {
+    let dir = stem.parent().unwrap_or(Path::new("."));
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let name = stem.file_name().ok_or_else(|| anyhow!("{} has no file name", stem.display()))?.to_string_lossy();
+
+    // The PNG encoder picks its format from the extension, so the temporary
+    // name keeps `.png` at the end; it starts with a dot to stay out of listings.
+    let png = stem.with_extension("png");
+    let tmp = dir.join(format!(".tmp-{}-{name}.png", std::process::id()));
+    let drawn = (|| {
+        let area = BitMapBackend::new(&tmp, figure.size()).into_drawing_area();
+        figure.draw(&area)?;
+        area.present().map_err(plot_error)
+    })();
+    match drawn {
+        Ok(()) => std::fs::rename(&tmp, &png).with_context(|| format!("writing {}", png.display()))?,
+        Err(e) => {
+            let _ = std::fs::remove_file(&tmp);
+            return Err(e.context(format!("drawing {}", png.display())));
+        }
+    }
+
+    let svg = stem.with_extension("svg");
+    let mut text = String::new();
+    {
+        let area = SVGBackend::with_string(&mut text, figure.size()).into_drawing_area();
+        figure.draw(&area).with_context(|| format!("drawing {}", svg.display()))?;
+        area.present().map_err(plot_error)?;
+    }
+    write_atomic(&svg, text.as_bytes()).with_context(|| format!("writing {}", svg.display()))?;
+    Ok(vec![png, svg])
+}
+
+fn y_description(metric: Metric) -> &'static str {
+    match metric {
+        Metric::Success => "success rate (%)",
+        Metric::NormalizedReturn => "normalised return (x100)",
+    }
+}
+
+fn colour(i: usize) -> RGBAColor {
+    Palette99::pick(i).to_rgba()
+}
+
+struct CurveFigure {
+    title: String,
+    metric: Metric,
+    /// Per seed: (epoch, score) in epoch order.
+    seeds: Vec<(u64, Vec<(f64, f64)>)>,
+    /// Per epoch evaluated by any seed: (epoch, mean, sample std where two or more seeds have it).
+    mean: Vec<(f64, f64, Option<f64>)>,
+}
+
+impl CurveFigure {
+    fn new(title: String, runs: &[&RunResult]) -> Self {
+        let mut seeds: Vec<(u64, Vec<(f64, f64)>)> = runs
+            .iter()
+            .map(|r| {
+                let mut points: Vec<(f64, f64)> = r.evaluations.iter().map(|e| (f64::from(e.epoch), e.score)).collect();
+                points.sort_by(|a, b| a.0.total_cmp(&b.0));
+                (r.seed, points)
+            })
+            .collect();
+        seeds.sort_by_key(|s| s.0);
+        let mut by_epoch: BTreeMap<u32, Vec<f64>> = BTreeMap::new();
+        for r in runs {
+            for e in &r.evaluations {
+                by_epoch.entry(e.epoch).or_default().push(e.score);
+            }
+        }
+        let mean = by_epoch
+            .into_iter()
+            .filter_map(|(epoch, scores)| Some((f64::from(epoch), mean(&scores)?, sample_std(&scores))))
+            .collect();
+        CurveFigure { title, metric: runs[0].metric, seeds, mean }
+    }
+}
+
+impl Figure for CurveFigure {
+    fn size(&self) -> (u32, u32) {
+        (800, 500)
+    }
+
+    fn draw<DB: DrawingBackend>(&self, area: &DrawingArea<DB, Shift>) -> anyhow::Result<()> {
+        area.fill(&WHITE).map_err(plot_error)?;
+        let x_max = self.mean.iter().map(|m| m.0).fold(1.0, f64::max);
+        let y_top = self.mean.iter().map(|m| m.1 + m.2.unwrap_or(0.0)).fold(100.0, f64::max);
+        let y_max = self.seeds.iter().flat_map(|s| s.1.iter().map(|p| p.1)).fold(y_top, f64::max);
+        let mut chart = ChartBuilder::on(area)
+            .caption(&self.title, ("sans-serif", 20))
+            .margin(12)
+            .x_label_area_size(40)
+            .y_label_area_size(55)
+            .build_cartesian_2d(0f64..x_max, 0f64..y_max * 1.02)
+            .map_err(plot_error)?;
+        chart
+            .configure_mesh()
+            .x_desc("epoch")
+            .y_desc(y_description(self.metric))
+            .draw()
+            .map_err(plot_error)?;
+
+        let band: Vec<(f64, f64)> = self
+            .mean
+            .iter()
+            .filter_map(|&(x, m, s)| Some((x, m + s?)))
+            .chain(self.mean.iter().rev().filter_map(|&(x, m, s)| Some((x, m - s?))))
+            .collect();
+        let mean_colour = RGBAColor(20, 20, 120, 1.0);
+        if band.len() >= 4 {
+            chart
+                .draw_series(std::iter::once(Polygon::new(band, mean_colour.mix(0.18).filled())))
+                .map_err(plot_error)?
+                .label("mean ± std")
+                .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 20, y + 5)], mean_colour.mix(0.18).filled()));
+        }
+        for (i, (seed, points)) in self.seeds.iter().enumerate() {
+            let c = colour(i + 1);
+            chart
+                .draw_series(LineSeries::new(points.iter().copied(), c.stroke_width(1)))
+                .map_err(plot_error)?
+                .label(format!("seed {seed}"))
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)));
+            chart
+                .draw_series(points.iter().map(|&p| Circle::new(p, 3, c.filled())))
+                .map_err(plot_error)?;
+        }
+        chart
+            .draw_series(LineSeries::new(self.mean.iter().map(|m| (m.0, m.1)), mean_colour.stroke_width(3)))
+            .map_err(plot_error)?
+            .label("mean")
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], mean_colour.stroke_width(3)));
+        chart
+            .configure_series_labels()
+            .position(SeriesLabelPosition::LowerRight)
+            .background_style(WHITE.mix(0.85))
+            .border_style(BLACK)
+            .draw()
+            .map_err(plot_error)?;
+        Ok(())
+    }
+}
+
+/// One learning curve per preset, task and row, at
+/// `out/<preset>/curves/<task>/<row-slug>.{png,svg}`. Returns the files written.
+pub fn plot_learning_curves(runs: &[RunResult], out: &Path) -> anyhow::Result<Vec<PathBuf>> {
+    let mut groups: BTreeMap<(String, String, String), Vec<&RunResult>> = BTreeMap::new();
+    for r in runs {
+        groups.entry((r.preset.clone(), r.task.clone(), r.row_key().slug())).or_default().push(r);
+    }
+    let mut written = Vec::new();
+    for ((preset, task, slug), group) in groups {
+        let title = format!("{task}: {} (preset {preset})", group[0].row_label());
+        let figure = CurveFigure::new(title, &group);
+        let stem = out.join(&preset).join("curves").join(&task).join(&slug);
+        written.extend(save_figure(&figure, &stem)?);
+    }
+    Ok(written)
+}
+
+struct BarSeries {
+    label: String,
+    /// Per category: (mean, std, paper mean).
+    values: Vec<Option<(f64, Option<f64>, Option<f64>)>>,
+}
+
+struct BarsFigure {
+    title: String,
+    metric: Metric,
+    categories: Vec<String>,
+    series: Vec<BarSeries>,
+}
+
+const LEGEND_WIDTH: u32 = 260;
+
+impl Figure for BarsFigure {
+    fn size(&self) -> (u32, u32) {
+        let bars = (self.categories.len() * self.series.len().max(1)) as u32;
+        ((160 + bars * 26).clamp(700, 2600) + LEGEND_WIDTH, 520)
+    }
+
+    fn draw<DB: DrawingBackend>(&self, area: &DrawingArea<DB, Shift>) -> anyhow::Result<()> {
+        area.fill(&WHITE).map_err(plot_error)?;
+        let n = self.categories.len() as f64;
+        let y_max = self
+            .series
+            .iter()
+            .flat_map(|s| s.values.iter().flatten())
+            .map(|&(m, s, p)| (m + s.unwrap_or(0.0)).max(p.unwrap_or(0.0)))
+            .fold(100.0, f64::max);
+        let mut chart = ChartBuilder::on(area)
+            .caption(&self.title, ("sans-serif", 20))
+            .margin(12)
+            .margin_right(LEGEND_WIDTH as i32)
+            .x_label_area_size(40)
+            .y_label_area_size(55)
+            .build_cartesian_2d(0f64..n, 0f64..y_max * 1.05)
+            .map_err(plot_error)?;
+        chart
+            .configure_mesh()
+            .disable_x_mesh()
+            .x_labels(0)
+            .y_desc(y_description(self.metric))
+            .draw()
+            .map_err(plot_error)?;
+        // Category names centred under their groups: plotters places numeric ticks
+        // where it likes, so the names are drawn at the groups' own pixel positions.
+        let name_style = TextStyle::from(("sans-serif", 15).into_font()).pos(Pos::new(HPos::Center, VPos::Top));
+        for (i, name) in self.categories.iter().enumerate() {
+            let (x, y) = chart.backend_coord(&(i as f64 + 0.5, 0.0));
+            area.draw(&Text::new(name.clone(), (x, y + 8), name_style.clone())).map_err(plot_error)?;
+        }
+
+        let width = 0.8 / self.series.len().max(1) as f64;
+        for (j, series) in self.series.iter().enumerate() {
+            let c = colour(j);
+            let bars: Vec<(f64, f64, f64)> = series
+                .values
+                .iter()
+                .enumerate()
+                .filter_map(|(i, v)| v.map(|(m, _, _)| (i as f64 + 0.1 + j as f64 * width, m, 0.0)))
+                .map(|(x0, m, _)| (x0, x0 + width, m))
+                .collect();
+            chart
+                .draw_series(bars.iter().map(|&(x0, x1, m)| Rectangle::new([(x0, 0.0), (x1, m)], c.filled())))
+                .map_err(plot_error)?
+                .label(series.label.clone())
+                .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 16, y + 5)], c.filled()));
+            let error_bars = series.values.iter().enumerate().filter_map(|(i, v)| {
+                let (m, s, _) = (*v)?;
+                let s = s?;
+                let x = i as f64 + 0.1 + (j as f64 + 0.5) * width;
+                Some(PathElement::new(vec![(x, (m - s).max(0.0)), (x, m + s)], BLACK.stroke_width(1)))
+            });
+            chart.draw_series(error_bars).map_err(plot_error)?;
+        }
+        let paper_ticks: Vec<PathElement<(f64, f64)>> = self
+            .series
+            .iter()
+            .enumerate()
+            .flat_map(|(j, series)| {
+                series.values.iter().enumerate().filter_map(move |(i, v)| {
+                    let p = (*v)?.2?;
+                    let x0 = i as f64 + 0.1 + j as f64 * width;
+                    Some(PathElement::new(vec![(x0, p), (x0 + width, p)], RED.stroke_width(3)))
+                })
+            })
+            .collect();
+        if !paper_ticks.is_empty() {
+            chart
+                .draw_series(paper_ticks)
+                .map_err(plot_error)?
+                .label("paper")
+                .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], RED.stroke_width(3)));
+        }
+        let (plot_width, _) = chart.plotting_area().dim_in_pixel();
+        chart
+            .configure_series_labels()
+            .position(SeriesLabelPosition::Coordinate(plot_width as i32 + 12, 0))
+            .background_style(WHITE)
+            .border_style(BLACK)
+            .draw()
+            .map_err(plot_error)?;
+        Ok(())
+    }
+}
+
+/// One bar chart per domain of `set`, at `out/<preset>/bars/<domain>.{png,svg}`:
+/// every row's task scores and domain score. Returns the files written.
+pub fn plot_domain_bars(set: &TableSet, out: &Path) -> anyhow::Result<Vec<PathBuf>> {
+    let mut written = Vec::new();
+    for (d, domain) in set.domains.iter().enumerate() {
+        let rows: Vec<_> = set.rows.iter().filter(|r| r.domains[d].is_some()).collect();
+        if rows.is_empty() {
+            continue;
+        }
+        let mut categories: Vec<String> = domain.tasks.iter().map(|&t| set.tasks[t].title.clone()).collect();
+        categories.push(format!("{} score", domain.title));
+        let series = rows
+            .iter()
+            .map(|row| {
+                let paper = row.paper.as_ref();
+                let mut values: Vec<_> = domain
+                    .tasks
+                    .iter()
+                    .map(|&t| {
+                        let cell = row.tasks[t].as_ref()?;
+                        let p = paper.and_then(|p| p.tasks.get(&set.tasks[t].id)).map(|v| v.mean);
+                        Some((cell.value.mean, cell.value.std, p))
+                    })
+                    .collect();
+                values.push(row.domains[d].as_ref().map(|cell| {
+                    let p = paper.and_then(|p| p.domains.get(&domain.id)).map(|v| v.mean);
+                    (cell.value.mean, cell.value.std, p)
+                }));
+                BarSeries { label: row.label.clone(), values }
+            })
+            .collect();
+        let metric = set.tasks[domain.tasks[0]].metric;
+        let figure = BarsFigure {
+            title: format!("{} (preset {})", domain.title, set.preset),
+            metric,
+            categories,
+            series,
+        };
+        written.extend(save_figure(&figure, &out.join(&set.preset).join("bars").join(&domain.id))?);
+    }
+    Ok(written)
+}

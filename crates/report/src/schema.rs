@@ -1,0 +1,593 @@
+//! The result file a training run writes (`coinbench.run/1`), how it is written
+//! (atomically) and how a directory of them is read back (never crashing on a
+//! bad file: it is named in a warning and skipped).
+
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::fmt;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use crate::tasks::known_task;
+
+/// The `schema` field of every run file this version reads and writes.
+pub const RUN_SCHEMA: &str = "coinbench.run/1";
+const RUN_SCHEMA_FAMILY: &str = "coinbench.run/";
+const RUN_SCHEMA_VERSION: u32 = 1;
+
+/// What a task's score measures.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Metric {
+    /// Success rate in % over the evaluation episodes (Adroit, MetaWorld).
+    Success,
+    /// Return / 1000 × 100, averaged over the evaluation episodes (DMC).
+    NormalizedReturn,
+}
+
+impl Metric {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Metric::Success => "success",
+            Metric::NormalizedReturn => "normalized_return",
+        }
+    }
+}
+
+/// How the encoder is trained. The order (frozen, finetune, peft) is the paper's row order.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Strategy {
+    Frozen,
+    Finetune,
+    Peft,
+}
+
+impl Strategy {
+    /// The word the paper's row names use.
+    pub fn paper_word(self) -> &'static str {
+        match self {
+            Strategy::Frozen => "Frozen",
+            Strategy::Finetune => "Finetuned",
+            Strategy::Peft => "PEFT",
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Status {
+    /// Written after every evaluation while training goes on.
+    Running,
+    Complete,
+    Failed,
+}
+
+/// The pretrained weights a run started from.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Weights {
+    /// `clip`, `mvp`, `vc1`, `r3m`, `vip`, `timm`, or whatever the loader names a plain safetensors file.
+    pub kind: String,
+    pub path: String,
+    #[serde(default)]
+    pub sha256: Option<String>,
+}
+
+/// One evaluation during training (every 5 epochs and at the last epoch).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Evaluation {
+    pub epoch: u32,
+    /// Mean over the episodes, in % (success) or normalised return × 100.
+    pub score: f64,
+    pub episodes: u32,
+    /// Per-episode scores in the unit of `score` (success: 0 or 100).
+    #[serde(default)]
+    pub episode_scores: Vec<f64>,
+    #[serde(default)]
+    pub wall_s: f64,
+}
+
+/// The best evaluation so far: the run's score (DESIGN §3).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Best {
+    pub epoch: u32,
+    pub score: f64,
+}
+
+/// One training run of one task, model, strategy and seed.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RunResult {
+    pub schema: String,
+    pub task: String,
+    pub domain: String,
+    pub metric: Metric,
+    /// Model id, e.g. `vit-b16+coin` or `resnet50`.
+    pub model: String,
+    /// `None` for random initialisation.
+    pub weights: Option<Weights>,
+    pub strategy: Strategy,
+    pub preset: String,
+    pub seed: u64,
+    pub status: Status,
+    #[serde(default)]
+    pub evaluations: Vec<Evaluation>,
+    #[serde(default)]
+    pub best: Option<Best>,
+    /// The full run configuration, recorded as the trainer sees it.
+    #[serde(default)]
+    pub config: serde_json::Value,
+    #[serde(default)]
+    pub started: Option<String>,
+    #[serde(default)]
+    pub finished: Option<String>,
+    #[serde(default)]
+    pub wall_s: f64,
+}
+
+impl RunResult {
+    /// A run that has just started: status `running`, no evaluations yet.
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(
+        task: &str,
+        domain: &str,
+        metric: Metric,
+        model: &str,
+        weights: Option<Weights>,
+        strategy: Strategy,
+        preset: &str,
+        seed: u64,
+        config: serde_json::Value,
+    ) -> Self {
+        RunResult {
+            schema: RUN_SCHEMA.to_string(),
+            task: task.to_string(),
+            domain: domain.to_string(),
+            metric,
+            model: model.to_string(),
+            weights,
+            strategy,
+            preset: preset.to_string(),
+            seed,
+            status: Status::Running,
+            evaluations: Vec::new(),
+            best: None,
+            config,
+            started: Some(utc_timestamp()),
+            finished: None,
+            wall_s: 0.0,
+        }
+    }
+
+    /// Records an evaluation and keeps `best` up to date (ties keep the earlier epoch).
+    pub fn push_evaluation(&mut self, evaluation: Evaluation) {
+        let better = match self.best {
+            None => true,
+            Some(best) => evaluation.score > best.score,
+        };
+        if better {
+            self.best = Some(Best { epoch: evaluation.epoch, score: evaluation.score });
+        }
+        self.evaluations.push(evaluation);
+    }
+
+    /// Marks the run finished with `status` (`Complete` or `Failed`).
+    pub fn finish(&mut self, status: Status, wall_s: f64) {
+        self.status = status;
+        self.finished = Some(utc_timestamp());
+        self.wall_s = wall_s;
+    }
+
+    /// The run's score: its best evaluation.
+    pub fn score(&self) -> Option<f64> {
+        self.best.map(|b| b.score)
+    }
+
+    /// Which table row the run belongs to.
+    pub fn row_key(&self) -> RowKey {
+        RowKey::new(self.weights.as_ref().map(|w| w.kind.as_str()), &self.model, self.strategy)
+    }
+
+    /// The row's name, spelled as the paper's tables spell it where the paper has the row
+    /// (e.g. `MVP Finetuned + CoIn`, `CLIP PEFT + AdaptFormer-64`, `VC-1 ViT-L Finetuned`).
+    pub fn row_label(&self) -> String {
+        self.row_key().label()
+    }
+
+    /// `RUNS_ROOT/<preset>/<task>/<row-slug>/seed<S>.json`.
+    pub fn path_in(&self, runs_root: &Path) -> PathBuf {
+        runs_root
+            .join(&self.preset)
+            .join(&self.task)
+            .join(self.row_key().slug())
+            .join(format!("seed{}.json", self.seed))
+    }
+
+    /// Writes the file atomically at [`RunResult::path_in`] and returns its path.
+    pub fn save(&self, runs_root: &Path) -> anyhow::Result<PathBuf> {
+        let path = self.path_in(runs_root);
+        let mut bytes = serde_json::to_vec_pretty(self)?;
+        bytes.push(b'\n');
+        write_atomic(&path, &bytes)?;
+        Ok(path)
+    }
+
+    /// Why a complete run cannot be used in a table, if it cannot.
+    pub fn validate(&self) -> Result<(), String> {
+        for (name, value) in [("task", &self.task), ("domain", &self.domain), ("preset", &self.preset), ("model", &self.model)] {
+            if value.trim().is_empty() {
+                return Err(format!("empty `{name}`"));
+            }
+        }
+        if let Some(known) = known_task(&self.task) {
+            if known.domain != self.domain {
+                return Err(format!("task {} belongs to domain {}, the file says {}", self.task, known.domain, self.domain));
+            }
+            if known.metric != self.metric {
+                return Err(format!("task {} is scored by {}, the file says {}", self.task, known.metric.as_str(), self.metric.as_str()));
+            }
+        }
+        for e in &self.evaluations {
+            if !e.score.is_finite() {
+                return Err(format!("evaluation at epoch {} has a non-finite score", e.epoch));
+            }
+            if !e.episode_scores.is_empty() && e.episode_scores.len() != e.episodes as usize {
+                return Err(format!(
+                    "evaluation at epoch {} lists {} episode scores for {} episodes",
+                    e.epoch,
+                    e.episode_scores.len(),
+                    e.episodes
+                ));
+            }
+        }
+        let best = self.best.ok_or("no `best` evaluation")?;
+        let top = self
+            .evaluations
+            .iter()
+            .map(|e| e.score)
+            .fold(None, |acc: Option<f64>, s| Some(acc.map_or(s, |a| a.max(s))))
+            .ok_or("no evaluations")?;
+        let matches_an_evaluation = self
+            .evaluations
+            .iter()
+            .any(|e| e.epoch == best.epoch && (e.score - best.score).abs() < 1e-9);
+        if (top - best.score).abs() > 1e-9 || !matches_an_evaluation {
+            return Err(format!(
+                "`best` ({} at epoch {}) is not the best evaluation ({top})",
+                best.score, best.epoch
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// The identity of a table row: pretrained weights, backbone, strategy and added module.
+///
+/// Ordered as the paper orders its rows: model family (VIP, R3M, CLIP, MVP, VC-1,
+/// then others), backbone, strategy (frozen, finetuned, PEFT), module (none, CoIn, …).
+#[derive(Debug, Clone, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub struct RowKey {
+    family_rank: u8,
+    family: String,
+    backbone_rank: u8,
+    backbone: String,
+    strategy: Strategy,
+    module_rank: u8,
+    module: String,
+    /// False where the backbone is the one the paper uses for this family (not named in its rows).
+    show_backbone: bool,
+}
+
+impl RowKey {
+    /// `weights_kind` is `None` for random initialisation; `model` is a model id such as `vit-b16+coin`.
+    pub fn new(weights_kind: Option<&str>, model: &str, strategy: Strategy) -> Self {
+        let (family_rank, family, paper_backbone) = match weights_kind {
+            Some("vip") => (0, "VIP".to_string(), Some("resnet50")),
+            Some("r3m") => (1, "R3M".to_string(), Some("resnet50")),
+            Some("clip") => (2, "CLIP".to_string(), Some("vit-b16")),
+            Some("mvp") => (3, "MVP".to_string(), Some("vit-b16")),
+            Some("vc1") => (4, "VC-1".to_string(), Some("vit-b16")),
+            Some("timm") => (5, "timm".to_string(), None),
+            Some(other) => (6, other.to_string(), None),
+            None => (7, "Random-init".to_string(), None),
+        };
+        let (backbone_id, module_id) = match model.split_once('+') {
+            Some((b, m)) => (b, m),
+            None => (model, ""),
+        };
+        let (backbone_rank, backbone) = match backbone_id {
+            "resnet50" => (0, "ResNet-50"),
+            "vit-ti16" => (1, "ViT-Ti"),
+            "vit-s16" => (2, "ViT-S"),
+            "vit-b16" => (3, "ViT-B"),
+            "vit-l14" => (4, "ViT-L"),
+            other => (5, other),
+        };
+        let (module_rank, module) = match module_id {
+            "" => (0, ""),
+            "coin" => (1, "CoIn"),
+            "coin-f2" => (2, "CoIn (F2 only)"),
+            "adaptformer64" => (3, "AdaptFormer-64"),
+            "roboadapter64" => (4, "RoboAdapter-64"),
+            "roboadapter192" => (5, "RoboAdapter-192"),
+            "vitadapter" => (6, "ViT-Adapter"),
+            other => (7, other),
+        };
+        RowKey {
+            family_rank,
+            family,
+            backbone_rank,
+            backbone: backbone.to_string(),
+            strategy,
+            module_rank,
+            module: module.to_string(),
+            show_backbone: paper_backbone != Some(backbone_id),
+        }
+    }
+
+    /// E.g. `MVP Finetuned + CoIn`, `VC-1 ViT-L Finetuned`, `Random-init ViT-B Frozen`.
+    pub fn label(&self) -> String {
+        let mut label = self.family.clone();
+        if self.show_backbone {
+            label.push(' ');
+            label.push_str(&self.backbone);
+        }
+        label.push(' ');
+        label.push_str(self.strategy.paper_word());
+        if !self.module.is_empty() {
+            label.push_str(" + ");
+            label.push_str(&self.module);
+        }
+        label
+    }
+
+    /// The label as a directory name: lower case, runs of other characters as one `-`.
+    pub fn slug(&self) -> String {
+        slugify(&self.label())
+    }
+
+    /// The model family as the paper names it (`MVP`, `VC-1`, …).
+    pub fn family(&self) -> &str {
+        &self.family
+    }
+}
+
+/// Lower-case ASCII letters and digits, everything else collapsed to single `-`.
+pub fn slugify(text: &str) -> String {
+    let mut slug = String::new();
+    for c in text.chars() {
+        if c.is_ascii_alphanumeric() {
+            slug.push(c.to_ascii_lowercase());
+        } else if !slug.is_empty() && !slug.ends_with('-') {
+            slug.push('-');
+        }
+    }
+    while slug.ends_with('-') {
+        slug.pop();
+    }
+    slug
+}
+
+/// Writes `bytes` to `path` so that readers see either the old file or the whole
+/// new one: a temporary file in the same directory, fsync, rename, fsync of the directory.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
+    use std::sync::atomic::{AtomicU64, Ordering};
+    static COUNTER: AtomicU64 = AtomicU64::new(0);
+    let dir = match path.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
+        _ => PathBuf::from("."),
+    };
+    std::fs::create_dir_all(&dir)?;
+    let name = path
+        .file_name()
+        .ok_or_else(|| std::io::Error::new(std::io::ErrorKind::InvalidInput, format!("{} has no file name", path.display())))?;
+    // A name that ends in neither `.json` nor anything a reader looks for, so a
+    // crash mid-write leaves nothing that load_runs would pick up.
+    let tmp = dir.join(format!(
+        ".{}.tmp-{}-{}",
+        name.to_string_lossy(),
+        std::process::id(),
+        COUNTER.fetch_add(1, Ordering::Relaxed)
+    ));
+    let result = (|| {
+        let mut file = std::fs::File::create(&tmp)?;
+        file.write_all(bytes)?;
+        file.sync_all()?;
+        drop(file);
+        std::fs::rename(&tmp, path)?;
+        // The rename itself is durable only once the directory is synced; not every
+        // platform lets a directory be opened for that, so a failure here is not an error.
+        if let Ok(d) = std::fs::File::open(&dir) {
+            let _ = d.sync_all();
+        }
+        Ok(())
+    })();
+    if result.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    result
+}
+
+/// Now, as `YYYY-MM-DDTHH:MM:SSZ` (UTC).
+pub fn utc_timestamp() -> String {
+    let secs = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_secs() as i64)
+        .unwrap_or(0);
+    format_utc(secs)
+}
+
+/// Seconds since 1970 as `YYYY-MM-DDTHH:MM:SSZ` (days to civil date after Howard Hinnant).
+pub fn format_utc(secs: i64) -> String {
+    let days = secs.div_euclid(86_400);
+    let rem = secs.rem_euclid(86_400);
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z - era * 146_097;
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let day = doy - (153 * mp + 2) / 5 + 1;
+    let month = if mp < 10 { mp + 3 } else { mp - 9 };
+    let year = yoe + era * 400 + i64::from(month <= 2);
+    format!(
+        "{year:04}-{month:02}-{day:02}T{:02}:{:02}:{:02}Z",
+        rem / 3600,
+        rem / 60 % 60,
+        rem % 60
+    )
+}
+
+/// Why a file under the results directory was not used.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum Problem {
+    #[error("cannot be read: {0}")]
+    Unreadable(String),
+    #[error("is not valid JSON or not a run result: {0}")]
+    Corrupt(String),
+    #[error("has no `schema` field (older than {RUN_SCHEMA}?)")]
+    NoSchema,
+    #[error("has schema `{found}`, which is {age} than the supported {RUN_SCHEMA}")]
+    OtherSchemaVersion { found: String, age: &'static str },
+    #[error("has schema `{found}`, not a run result ({RUN_SCHEMA})")]
+    NotARun { found: String },
+    #[error("is a partial run (status {status})")]
+    Partial { status: &'static str },
+    #[error("is inconsistent: {0}")]
+    Invalid(String),
+    #[error("is superseded by {kept} (same preset, task, row and seed, finished later)")]
+    Duplicate { kept: PathBuf },
+}
+
+/// A file that was skipped, and why.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Warning {
+    pub path: PathBuf,
+    pub problem: Problem,
+}
+
+impl fmt::Display for Warning {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "skipped {}: {}", self.path.display(), self.problem)
+    }
+}
+
+/// Parses one run file; every way it can be unusable is a [`Problem`].
+pub fn parse_run(bytes: &[u8]) -> Result<RunResult, Problem> {
+    let value: serde_json::Value = serde_json::from_slice(bytes).map_err(|e| Problem::Corrupt(e.to_string()))?;
+    let schema = match value.get("schema") {
+        None => return Err(Problem::NoSchema),
+        Some(s) => s.as_str().ok_or_else(|| Problem::Corrupt("`schema` is not a string".into()))?.to_string(),
+    };
+    if schema != RUN_SCHEMA {
+        return Err(match schema.strip_prefix(RUN_SCHEMA_FAMILY).and_then(|v| v.parse::<u32>().ok()) {
+            Some(v) => Problem::OtherSchemaVersion {
+                found: schema,
+                age: if v < RUN_SCHEMA_VERSION { "older" } else { "newer" },
+            },
+            None => Problem::NotARun { found: schema },
+        });
+    }
+    let run: RunResult = serde_json::from_value(value).map_err(|e| Problem::Corrupt(e.to_string()))?;
+    match run.status {
+        Status::Complete => {}
+        Status::Running => return Err(Problem::Partial { status: "running" }),
+        Status::Failed => return Err(Problem::Partial { status: "failed" }),
+    }
+    run.validate().map_err(Problem::Invalid)?;
+    Ok(run)
+}
+
+/// Every complete run under `dir` (recursively, `*.json`, in path order), and a
+/// warning for each file that was skipped. Never fails: an unreadable directory is a warning too.
+///
+/// Where two files hold the same preset, task, row and seed, the one finished
+/// later is kept (ties: the later path) and the other is named in a warning.
+pub fn load_runs(dir: &Path) -> (Vec<RunResult>, Vec<Warning>) {
+    let mut warnings = Vec::new();
+    let mut files = Vec::new();
+    collect_json_files(dir, &mut files, &mut warnings);
+    files.sort();
+
+    let mut by_identity: BTreeMap<(String, String, String, u64), (PathBuf, RunResult)> = BTreeMap::new();
+    for path in files {
+        let parsed = std::fs::read(&path)
+            .map_err(|e| Problem::Unreadable(e.to_string()))
+            .and_then(|bytes| parse_run(&bytes));
+        let run = match parsed {
+            Ok(run) => run,
+            Err(problem) => {
+                warnings.push(Warning { path, problem });
+                continue;
+            }
+        };
+        let identity = (run.preset.clone(), run.task.clone(), run.row_label(), run.seed);
+        match by_identity.remove(&identity) {
+            None => {
+                by_identity.insert(identity, (path, run));
+            }
+            Some((old_path, old_run)) => {
+                // Paths come in sorted order, so on equal `finished` the new one is the later path.
+                let (kept, dropped) = if old_run.finished > run.finished {
+                    ((old_path, old_run), path)
+                } else {
+                    ((path, run), old_path)
+                };
+                warnings.push(Warning { path: dropped, problem: Problem::Duplicate { kept: kept.0.clone() } });
+                by_identity.insert(identity, kept);
+            }
+        }
+    }
+    let mut runs: Vec<(PathBuf, RunResult)> = by_identity.into_values().collect();
+    runs.sort_by(|a, b| a.0.cmp(&b.0));
+    (runs.into_iter().map(|(_, r)| r).collect(), warnings)
+}
+
+fn collect_json_files(dir: &Path, files: &mut Vec<PathBuf>, warnings: &mut Vec<Warning>) {
+    let entries = match std::fs::read_dir(dir) {
+        Ok(entries) => entries,
+        Err(e) => {
+            warnings.push(Warning { path: dir.to_path_buf(), problem: Problem::Unreadable(e.to_string()) });
+            return;
+        }
+    };
+    for entry in entries {
+        let entry = match entry {
+            Ok(entry) => entry,
+            Err(e) => {
+                warnings.push(Warning { path: dir.to_path_buf(), problem: Problem::Unreadable(e.to_string()) });
+                continue;
+            }
+        };
+        let path = entry.path();
+        let is_dir = entry.file_type().map(|t| t.is_dir()).unwrap_or(false) || path.is_dir();
+        if is_dir {
+            collect_json_files(&path, files, warnings);
+        } else if path.extension().is_some_and(|e| e == "json") {
+            files.push(path);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn timestamps() {
+        assert_eq!(format_utc(0), "1970-01-01T00:00:00Z");
+        assert_eq!(format_utc(951_782_400), "2000-02-29T00:00:00Z");
+        assert_eq!(format_utc(1_796_000_000), "2026-11-29T02:13:20Z");
+    }
+
+    #[test]
+    fn labels() {
+        let l = |k: Option<&str>, m: &str, s| RowKey::new(k, m, s).label();
+        assert_eq!(l(Some("mvp"), "vit-b16", Strategy::Finetune), "MVP Finetuned");
+        assert_eq!(l(Some("mvp"), "vit-b16+coin", Strategy::Finetune), "MVP Finetuned + CoIn");
+        assert_eq!(l(Some("vip"), "resnet50", Strategy::Frozen), "VIP Frozen");
+        assert_eq!(l(Some("vc1"), "vit-l14+coin", Strategy::Finetune), "VC-1 ViT-L Finetuned + CoIn");
+        assert_eq!(l(Some("clip"), "vit-b16+adaptformer64", Strategy::Peft), "CLIP PEFT + AdaptFormer-64");
+        assert_eq!(l(None, "vit-ti16", Strategy::Finetune), "Random-init ViT-Ti Finetuned");
+        assert_eq!(RowKey::new(Some("vc1"), "vit-b16+coin-f2", Strategy::Finetune).slug(), "vc-1-finetuned-coin-f2-only");
+    }
+}

@@ -1,0 +1,16 @@
+//! The simulator bridge: task specs, the embedded interpreter, single envs and
+//! vectors of worker processes. Nothing here knows about models or training.
+
+pub mod env;
+pub mod frames;
+pub mod paths;
+pub mod protocol;
+pub mod python;
+pub mod render;
+pub mod spec;
+pub mod vector;
+
+pub use env::{check_action, StepResult, TaskEnv};
+pub use render::RenderSettings;
+pub use spec::{all_tasks, Domain, Metric, SuccessRule, TaskSpec};
+pub use vector::{Placement, VecEnv};

@@ -1,0 +1,87 @@
+//! Where the checkout, its virtual environment and its Python adapters live.
+//!
+//! The binary must run from any directory with nothing set by the user, so the
+//! checkout's root is found in this order: `COINBENCH_ROOT` at run time, the
+//! directory two or three levels above the executable (`target/release/coinbench`,
+//! `target/debug/deps/test-…`), and finally the root recorded at build time by
+//! `make setup`.
+
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+
+fn looks_like_root(dir: &Path) -> bool {
+    dir.join("envs").is_dir() && dir.join("python").join("coinbench_envs").is_dir()
+}
+
+/// The checkout's root directory (the one holding `envs/`, `python/`, `results/`).
+pub fn root() -> &'static Path {
+    static ROOT: OnceLock<PathBuf> = OnceLock::new();
+    ROOT.get_or_init(|| {
+        if let Ok(dir) = std::env::var("COINBENCH_ROOT") {
+            return PathBuf::from(dir);
+        }
+        if let Ok(exe) = std::env::current_exe() {
+            for dir in exe.ancestors().skip(1).take(4) {
+                if looks_like_root(dir) {
+                    return dir.to_path_buf();
+                }
+            }
+        }
+        match option_env!("COINBENCH_ROOT") {
+            Some(dir) => PathBuf::from(dir),
+            None => std::env::current_dir().unwrap_or_else(|_| PathBuf::from(".")),
+        }
+    })
+}
+
+/// The project's virtual environment (`COINBENCH_VENV` overrides `ROOT/.venv`).
+pub fn venv() -> PathBuf {
+    match std::env::var("COINBENCH_VENV") {
+        Ok(dir) => PathBuf::from(dir),
+        Err(_) => root().join(".venv"),
+    }
+}
+
+/// The venv's interpreter: spawned workers and helper scripts must use it, not
+/// `sys.executable`, which inside an embedded interpreter is not the venv's.
+pub fn venv_python() -> PathBuf {
+    venv().join("bin").join("python")
+}
+
+/// The venv's site-packages directory, added to the embedded interpreter's path.
+pub fn site_packages() -> PathBuf {
+    if let Ok(dir) = std::env::var("COINBENCH_SITE_PACKAGES") {
+        return PathBuf::from(dir);
+    }
+    let lib = venv().join("lib");
+    if let Ok(entries) = std::fs::read_dir(&lib) {
+        for entry in entries.flatten() {
+            let name = entry.file_name();
+            if name.to_string_lossy().starts_with("python") {
+                return entry.path().join("site-packages");
+            }
+        }
+    }
+    match option_env!("COINBENCH_SITE_PACKAGES") {
+        Some(dir) => PathBuf::from(dir),
+        None => lib.join("python3.11").join("site-packages"),
+    }
+}
+
+/// `ROOT/python`: the simulator adapters (`coinbench_envs`) and tools.
+pub fn python_dir() -> PathBuf {
+    root().join("python")
+}
+
+/// `ROOT/envs`: one JSON spec per task.
+pub fn envs_dir() -> PathBuf {
+    root().join("envs")
+}
+
+/// `ROOT/results` (`COINBENCH_RESULTS` overrides it, e.g. for tests).
+pub fn results_dir() -> PathBuf {
+    match std::env::var("COINBENCH_RESULTS") {
+        Ok(dir) => PathBuf::from(dir),
+        Err(_) => root().join("results"),
+    }
+}

@@ -1,0 +1,87 @@
+//! The embedded interpreter: started once, pointed at the venv and at `python/`.
+//!
+//! `MUJOCO_GL=egl` must be in the environment before mujoco is first imported
+//! (the user's own choice wins), and the venv's site-packages must be on the path:
+//! the interpreter linked in is the base one, whose own path would find Debian's
+//! or pyenv's packages instead.
+
+use std::sync::OnceLock;
+
+use pyo3::prelude::*;
+use pyo3::types::PyTracebackMethods;
+
+use crate::paths;
+
+/// An error raised by Python code, with its traceback, or a setup problem.
+#[derive(Debug, thiserror::Error)]
+pub enum PyBridgeError {
+    #[error("{0}")]
+    Setup(String),
+    #[error("Python raised {kind}: {message}\n{traceback}")]
+    Raised { kind: String, message: String, traceback: String },
+}
+
+/// Turns a Python exception into an error that carries its type, message and traceback.
+pub fn describe(py: Python<'_>, err: PyErr) -> PyBridgeError {
+    let kind = err
+        .get_type(py)
+        .name()
+        .map(|n| n.to_string())
+        .unwrap_or_else(|_| "Exception".into());
+    let message = err.value(py).to_string();
+    let traceback = err
+        .traceback(py)
+        .and_then(|tb| tb.format().ok())
+        .unwrap_or_default();
+    PyBridgeError::Raised { kind, message, traceback }
+}
+
+fn setup_error(what: &str) -> PyBridgeError {
+    PyBridgeError::Setup(format!(
+        "{what}. The simulator environment is not set up: run `make setup` in {} \
+         (it creates .venv with the pinned simulators and torch).",
+        paths::root().display()
+    ))
+}
+
+static READY: OnceLock<Result<(), String>> = OnceLock::new();
+
+fn initialise() -> Result<(), String> {
+    if std::env::var_os("MUJOCO_GL").is_none() {
+        // SAFETY: called once, before the interpreter (or any other thread of ours) reads the environment.
+        unsafe { std::env::set_var("MUJOCO_GL", "egl") };
+    }
+    let site = paths::site_packages();
+    if !site.is_dir() {
+        return Err(setup_error(&format!("{} does not exist", site.display())).to_string());
+    }
+    Python::initialize();
+    Python::attach(|py| -> Result<(), String> {
+        let code = format!(
+            "import site, sys\nsite.addsitedir({site:?})\nsys.path.insert(0, {pydir:?})\n",
+            site = site.display().to_string(),
+            pydir = paths::python_dir().display().to_string(),
+        );
+        let code = std::ffi::CString::new(code).map_err(|e| e.to_string())?;
+        py.run(&code, None, None).map_err(|e| describe(py, e).to_string())?;
+        for module in ["numpy", "mujoco", "coinbench_envs"] {
+            if let Err(e) = py.import(module) {
+                let detail = describe(py, e);
+                return Err(setup_error(&format!("cannot import `{module}` ({detail})")).to_string());
+            }
+        }
+        Ok(())
+    })
+}
+
+/// Runs `f` with the interpreter attached, starting and configuring it on first use.
+pub fn with_python<F, R>(f: F) -> Result<R, PyBridgeError>
+where
+    F: for<'py> FnOnce(Python<'py>) -> PyResult<R>,
+{
+    READY
+        .get_or_init(initialise)
+        .clone()
+        .map_err(PyBridgeError::Setup)?;
+    Python::attach(|py| f(py).map_err(|e| describe(py, e)))
+}

@@ -1,0 +1,921 @@
+//! The demo store: expert demonstrations on disk, frames memory-mapped.
+//!
+//! # On-disk format (schema version 1)
+//!
+//! A store is one directory holding six files:
+//!
+//! | file          | content                                                                  |
+//! |---------------|--------------------------------------------------------------------------|
+//! | `meta.json`   | [`DemoMeta`]: task, frame shape, dimensions, render settings, expert, episodes, checksums |
+//! | `frames.u8`   | every frame of every episode, in episode order: `T_total × H × W × 3` bytes, RGB, row-major |
+//! | `actions.f32` | `T_total × action_dim` f32, little-endian                                |
+//! | `proprio.f32` | `T_total × proprio_dim` f32, little-endian (an empty file when the domain has none) |
+//! | `rewards.f32` | `T_total` f32, little-endian                                             |
+//! | `success.u8`  | `T_total` bytes, 0 or 1: the simulator's per-step success flag           |
+//!
+//! Row `t` of every array belongs to the same step: the frame and proprio the expert
+//! observed, the action it took on them, the reward and success flag that action earned.
+//! Episode `e` covers rows `sum(len_0..len_e) .. + len_e`, its lengths taken from
+//! `meta.json`'s `episodes` (with each episode's seed, return, success and the
+//! initial physical state the simulator was reset to).
+//!
+//! `meta.json`'s `files` records each array's byte count and sha256. [`DemoStore::open`]
+//! checks every size against the shapes and the hashes of the small arrays (read in a
+//! streaming pass, they are a few MB); `frames.u8` (gigabytes) is size-checked and mapped,
+//! its hash checked by [`DemoStore::verify`] and by [`inspect`], so opening is fast and
+//! corruption is still caught on demand.
+//!
+//! A store is written into `DIR.partial/` and renamed to `DIR` only when complete
+//! ([`DemoWriter::finish`]): an interrupted generation never looks like a store.
+
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::io::{BufWriter, Read, Write};
+use std::ops::Range;
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use memmap2::Mmap;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+use tch::{Device, Kind, Tensor};
+
+/// The version of the on-disk layout this code reads and writes.
+pub const SCHEMA_VERSION: u32 = 1;
+
+pub const META_FILE: &str = "meta.json";
+pub const FRAMES_FILE: &str = "frames.u8";
+pub const ACTIONS_FILE: &str = "actions.f32";
+pub const PROPRIO_FILE: &str = "proprio.f32";
+pub const REWARDS_FILE: &str = "rewards.f32";
+pub const SUCCESS_FILE: &str = "success.u8";
+
+/// Everything `meta.json` holds.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct DemoMeta {
+    pub schema_version: u32,
+    /// Task id, e.g. `metaworld-drawer-open`.
+    pub task: String,
+    /// `adroit`, `metaworld` or `dmc`.
+    pub domain: String,
+    /// `[H, W, 3]` of every stored frame (224×224×3 in practice: already centre-cropped).
+    pub frame_shape: [usize; 3],
+    pub action_dim: usize,
+    /// 0 where the domain has no proprio (DMC).
+    pub proprio_dim: usize,
+    /// Camera and render settings the frames were made with; evaluation must use the same
+    /// ([`DemoStore::require_render`]).
+    pub render: serde_json::Value,
+    pub expert: ExpertInfo,
+    pub source: DemoSource,
+    /// Filled by the writer, one record per episode in store order.
+    #[serde(default)]
+    pub episodes: Vec<EpisodeRecord>,
+    /// Filled by the writer: byte count and sha256 of each array file.
+    #[serde(default)]
+    pub files: BTreeMap<String, FileRecord>,
+}
+
+impl DemoMeta {
+    /// A header for a new store; episodes and checksums are added by [`DemoWriter`].
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(
+        task: &str,
+        domain: &str,
+        frame_shape: [usize; 3],
+        action_dim: usize,
+        proprio_dim: usize,
+        render: serde_json::Value,
+        expert: ExpertInfo,
+        source: DemoSource,
+    ) -> Self {
+        DemoMeta {
+            schema_version: SCHEMA_VERSION,
+            task: task.to_string(),
+            domain: domain.to_string(),
+            frame_shape,
+            action_dim,
+            proprio_dim,
+            render,
+            expert,
+            source,
+            episodes: Vec::new(),
+            files: BTreeMap::new(),
+        }
+    }
+
+    pub fn frame_bytes(&self) -> usize {
+        self.frame_shape.iter().product()
+    }
+
+    pub fn num_frames(&self) -> usize {
+        self.episodes.iter().map(|e| e.len).sum()
+    }
+
+    /// What to do about a broken or missing store, in words the user can act on.
+    fn remedy(&self, dir: &Path) -> String {
+        match &self.source {
+            DemoSource::Generated => format!(
+                "remove {} and regenerate it with `coinbench demos generate {}`",
+                dir.display(),
+                self.task
+            ),
+            DemoSource::Imported { from } => format!(
+                "remove {} and re-import it with `coinbench demos import {} {}`",
+                dir.display(),
+                self.task,
+                from
+            ),
+        }
+    }
+}
+
+/// Who made the demos and how good they are (e.g. the scripted expert's success rate
+/// over all attempts, of which only successes were kept).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ExpertInfo {
+    pub name: String,
+    pub quality: serde_json::Value,
+}
+
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "lowercase")]
+pub enum DemoSource {
+    /// Made by the harness's own experts through its own renderer.
+    Generated,
+    /// Read from an external data set; `from` is the file it came from.
+    Imported { from: String },
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeRecord {
+    /// The seed the environment was reset with.
+    pub seed: u64,
+    /// Number of steps (rows) of the episode.
+    pub len: usize,
+    /// Sum of the episode's rewards.
+    pub ret: f64,
+    /// Whether the episode counts as a success under the task's metric.
+    pub success: bool,
+    /// The physical state the episode started from (for replay and checks).
+    pub init_state: Vec<f64>,
+}
+
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct FileRecord {
+    pub bytes: u64,
+    pub sha256: String,
+}
+
+/// One episode handed to [`DemoWriter::push_episode`]; all arrays have one row per step.
+#[derive(Clone, Copy, Debug)]
+pub struct EpisodeData<'a> {
+    pub seed: u64,
+    pub init_state: &'a [f64],
+    /// `T × H × W × 3` bytes.
+    pub frames: &'a [u8],
+    /// `T × action_dim`.
+    pub actions: &'a [f32],
+    /// `T × proprio_dim` (empty when the domain has none).
+    pub proprio: &'a [f32],
+    /// `T`.
+    pub rewards: &'a [f32],
+    /// `T`: the simulator's per-step success flag.
+    pub successes: &'a [bool],
+    /// The episode's success under the task's metric (the caller knows the rule:
+    /// final step for MetaWorld, more than N steps for Adroit).
+    pub success: bool,
+}
+
+/// An array file being written, hashed as it goes.
+struct HashedFile {
+    name: &'static str,
+    out: BufWriter<File>,
+    hasher: Sha256,
+    bytes: u64,
+}
+
+impl HashedFile {
+    fn create(dir: &Path, name: &'static str) -> Result<Self> {
+        let path = dir.join(name);
+        let file = File::create(&path).with_context(|| format!("cannot create {}", path.display()))?;
+        Ok(HashedFile { name, out: BufWriter::with_capacity(1 << 20, file), hasher: Sha256::new(), bytes: 0 })
+    }
+
+    fn write(&mut self, data: &[u8]) -> Result<()> {
+        self.out.write_all(data).with_context(|| format!("cannot write {}", self.name))?;
+        self.hasher.update(data);
+        self.bytes += data.len() as u64;
+        Ok(())
+    }
+
+    fn write_f32(&mut self, values: &[f32]) -> Result<()> {
+        let bytes: Vec<u8> = values.iter().flat_map(|v| v.to_le_bytes()).collect();
+        self.write(&bytes)
+    }
+
+    fn finish(self) -> Result<(String, FileRecord)> {
+        let file = self.out.into_inner().map_err(|e| e.into_error()).with_context(|| format!("cannot write {}", self.name))?;
+        file.sync_all().with_context(|| format!("cannot sync {}", self.name))?;
+        let record = FileRecord { bytes: self.bytes, sha256: hex::encode(self.hasher.finalize()) };
+        Ok((self.name.to_string(), record))
+    }
+}
+
+/// Writes a store into `DIR.partial/`; [`DemoWriter::finish`] makes it `DIR`.
+pub struct DemoWriter {
+    final_dir: PathBuf,
+    partial_dir: PathBuf,
+    meta: DemoMeta,
+    frames: HashedFile,
+    actions: HashedFile,
+    proprio: HashedFile,
+    rewards: HashedFile,
+    success: HashedFile,
+}
+
+/// `DIR.partial`, beside `DIR`.
+pub fn partial_dir_of(dir: &Path) -> PathBuf {
+    let mut name = dir.file_name().map(|n| n.to_os_string()).unwrap_or_default();
+    name.push(".partial");
+    dir.with_file_name(name)
+}
+
+impl DemoWriter {
+    /// Starts a store at `dir`. `meta.episodes` and `meta.files` are ignored (the writer
+    /// fills them). Refuses if `dir` exists; a stale `dir.partial` from an interrupted
+    /// run is discarded.
+    pub fn create(dir: &Path, mut meta: DemoMeta) -> Result<Self> {
+        if dir.exists() {
+            bail!(
+                "{} already exists: remove it to write a new demo store there",
+                dir.display()
+            );
+        }
+        if meta.frame_shape[2] != 3 || meta.frame_bytes() == 0 {
+            bail!("frame shape {:?} is not H×W×3", meta.frame_shape);
+        }
+        meta.schema_version = SCHEMA_VERSION;
+        meta.episodes.clear();
+        meta.files.clear();
+        let partial_dir = partial_dir_of(dir);
+        if partial_dir.exists() {
+            std::fs::remove_dir_all(&partial_dir)
+                .with_context(|| format!("cannot remove the stale {}", partial_dir.display()))?;
+        }
+        std::fs::create_dir_all(&partial_dir)
+            .with_context(|| format!("cannot create {}", partial_dir.display()))?;
+        Ok(DemoWriter {
+            final_dir: dir.to_path_buf(),
+            frames: HashedFile::create(&partial_dir, FRAMES_FILE)?,
+            actions: HashedFile::create(&partial_dir, ACTIONS_FILE)?,
+            proprio: HashedFile::create(&partial_dir, PROPRIO_FILE)?,
+            rewards: HashedFile::create(&partial_dir, REWARDS_FILE)?,
+            success: HashedFile::create(&partial_dir, SUCCESS_FILE)?,
+            partial_dir,
+            meta,
+        })
+    }
+
+    pub fn meta(&self) -> &DemoMeta {
+        &self.meta
+    }
+
+    pub fn num_episodes(&self) -> usize {
+        self.meta.episodes.len()
+    }
+
+    /// Appends one episode after checking that every array has one row per step.
+    pub fn push_episode(&mut self, ep: &EpisodeData) -> Result<()> {
+        let steps = ep.rewards.len();
+        let index = self.meta.episodes.len();
+        let expect = |what: &str, got: usize, want: usize| -> Result<()> {
+            if got != want {
+                bail!("episode {index}: {what} has {got} values, expected {want} for {steps} steps");
+            }
+            Ok(())
+        };
+        if steps == 0 {
+            bail!("episode {index} has no steps");
+        }
+        expect("frames", ep.frames.len(), steps * self.meta.frame_bytes())?;
+        expect("actions", ep.actions.len(), steps * self.meta.action_dim)?;
+        expect("proprio", ep.proprio.len(), steps * self.meta.proprio_dim)?;
+        expect("successes", ep.successes.len(), steps)?;
+        self.frames.write(ep.frames)?;
+        self.actions.write_f32(ep.actions)?;
+        self.proprio.write_f32(ep.proprio)?;
+        self.rewards.write_f32(ep.rewards)?;
+        let flags: Vec<u8> = ep.successes.iter().map(|&s| s as u8).collect();
+        self.success.write(&flags)?;
+        self.meta.episodes.push(EpisodeRecord {
+            seed: ep.seed,
+            len: steps,
+            ret: ep.rewards.iter().map(|&r| r as f64).sum(),
+            success: ep.success,
+            init_state: ep.init_state.to_vec(),
+        });
+        Ok(())
+    }
+
+    /// Writes `meta.json`, syncs everything and renames `DIR.partial` to `DIR`.
+    pub fn finish(self) -> Result<DemoStore> {
+        if self.meta.episodes.is_empty() {
+            bail!("no episodes were written to {}", self.partial_dir.display());
+        }
+        let mut meta = self.meta;
+        for file in [self.frames, self.actions, self.proprio, self.rewards, self.success] {
+            let (name, record) = file.finish()?;
+            meta.files.insert(name, record);
+        }
+        let meta_path = self.partial_dir.join(META_FILE);
+        let text = serde_json::to_string_pretty(&meta)?;
+        let mut file = File::create(&meta_path).with_context(|| format!("cannot create {}", meta_path.display()))?;
+        file.write_all(text.as_bytes())?;
+        file.sync_all()?;
+        std::fs::rename(&self.partial_dir, &self.final_dir).with_context(|| {
+            format!("cannot rename {} to {}", self.partial_dir.display(), self.final_dir.display())
+        })?;
+        if let Some(parent) = self.final_dir.parent() {
+            // Persist the rename itself; failure here only weakens crash safety.
+            if let Ok(dir) = File::open(parent) {
+                let _ = dir.sync_all();
+            }
+        }
+        DemoStore::open(&self.final_dir)
+    }
+}
+
+/// An opened store: small arrays in memory, frames memory-mapped.
+pub struct DemoStore {
+    dir: PathBuf,
+    meta: DemoMeta,
+    frames: Mmap,
+    actions: Vec<f32>,
+    proprio: Vec<f32>,
+    rewards: Vec<f32>,
+    successes: Vec<bool>,
+    /// `episode_starts[e]..episode_starts[e + 1]` are episode `e`'s rows.
+    episode_starts: Vec<usize>,
+}
+
+impl std::fmt::Debug for DemoStore {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("DemoStore")
+            .field("dir", &self.dir)
+            .field("task", &self.meta.task)
+            .field("episodes", &self.meta.episodes.len())
+            .finish()
+    }
+}
+
+/// Reads a whole small file, hashing it, and checks it against its record.
+fn read_checked(dir: &Path, meta: &DemoMeta, name: &str, want_bytes: u64) -> Result<Vec<u8>> {
+    let record = check_size(dir, meta, name, want_bytes)?;
+    let path = dir.join(name);
+    let mut data = Vec::with_capacity(want_bytes as usize);
+    File::open(&path)
+        .and_then(|mut f| f.read_to_end(&mut data))
+        .with_context(|| format!("cannot read {}", path.display()))?;
+    let digest = hex::encode(Sha256::digest(&data));
+    if digest != record.sha256 {
+        bail!(
+            "{} is corrupt: its sha256 {} differs from the {} recorded in {}; {}",
+            path.display(),
+            digest,
+            record.sha256,
+            META_FILE,
+            meta.remedy(dir)
+        );
+    }
+    Ok(data)
+}
+
+/// Checks that `name` exists with the size its shape and its record demand.
+fn check_size<'m>(dir: &Path, meta: &'m DemoMeta, name: &str, want_bytes: u64) -> Result<&'m FileRecord> {
+    let path = dir.join(name);
+    let Some(record) = meta.files.get(name) else {
+        bail!("{} has no checksum record for {name}; {}", dir.join(META_FILE).display(), meta.remedy(dir));
+    };
+    let actual = std::fs::metadata(&path)
+        .with_context(|| format!("{} is missing; {}", path.display(), meta.remedy(dir)))?
+        .len();
+    if record.bytes != want_bytes || actual != want_bytes {
+        bail!(
+            "{} has {actual} bytes but {} frames of this store need {want_bytes} (recorded: {}): \
+             the store is truncated or corrupt; {}",
+            path.display(),
+            meta.num_frames(),
+            record.bytes,
+            meta.remedy(dir)
+        );
+    }
+    Ok(record)
+}
+
+fn f32s_from_le(bytes: &[u8]) -> Vec<f32> {
+    bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
+}
+
+/// sha256 of a file read in 8 MB pieces.
+fn sha256_of_file(path: &Path) -> Result<String> {
+    let mut file = File::open(path).with_context(|| format!("cannot open {}", path.display()))?;
+    let mut hasher = Sha256::new();
+    let mut buf = vec![0u8; 8 << 20];
+    loop {
+        let n = file.read(&mut buf).with_context(|| format!("cannot read {}", path.display()))?;
+        if n == 0 {
+            break;
+        }
+        hasher.update(&buf[..n]);
+    }
+    Ok(hex::encode(hasher.finalize()))
+}
+
+impl DemoStore {
+    /// Opens and checks a store: schema, sizes of all files, hashes of the small arrays.
+    pub fn open(dir: &Path) -> Result<Self> {
+        let is_partial = dir
+            .file_name()
+            .map(|n| n.to_string_lossy().ends_with(".partial"))
+            .unwrap_or(false);
+        if is_partial {
+            bail!(
+                "{} is an unfinished demo store (its generation or import was interrupted): \
+                 remove it and generate or import the demos again",
+                dir.display()
+            );
+        }
+        let meta_path = dir.join(META_FILE);
+        if !meta_path.is_file() {
+            let partial = partial_dir_of(dir);
+            if partial.exists() {
+                bail!(
+                    "no complete demo store at {}: {} is left from an interrupted generation or \
+                     import; run `coinbench demos generate` (or `demos import`) for this task again",
+                    dir.display(),
+                    partial.display()
+                );
+            }
+            bail!(
+                "no demo store at {} ({} not found): make the demos first with \
+                 `coinbench demos generate TASK` or `coinbench demos import TASK PICKLE`",
+                dir.display(),
+                META_FILE
+            );
+        }
+        let text = std::fs::read_to_string(&meta_path)
+            .with_context(|| format!("cannot read {}", meta_path.display()))?;
+        let meta: DemoMeta = serde_json::from_str(&text).with_context(|| {
+            format!(
+                "{} is not a valid demo store header (corrupt or from another program); \
+                 remove {} and generate or import the demos again",
+                meta_path.display(),
+                dir.display()
+            )
+        })?;
+        if meta.schema_version != SCHEMA_VERSION {
+            bail!(
+                "{} has schema version {}, this build reads version {SCHEMA_VERSION}; {}",
+                meta_path.display(),
+                meta.schema_version,
+                meta.remedy(dir)
+            );
+        }
+        if meta.episodes.is_empty() {
+            bail!("{} records no episodes; {}", meta_path.display(), meta.remedy(dir));
+        }
+        let rows = meta.num_frames() as u64;
+        check_size(dir, &meta, FRAMES_FILE, rows * meta.frame_bytes() as u64)?;
+        let actions = f32s_from_le(&read_checked(dir, &meta, ACTIONS_FILE, rows * 4 * meta.action_dim as u64)?);
+        let proprio = f32s_from_le(&read_checked(dir, &meta, PROPRIO_FILE, rows * 4 * meta.proprio_dim as u64)?);
+        let rewards = f32s_from_le(&read_checked(dir, &meta, REWARDS_FILE, rows * 4)?);
+        let successes = read_checked(dir, &meta, SUCCESS_FILE, rows)?.into_iter().map(|b| b != 0).collect();
+        let frames_path = dir.join(FRAMES_FILE);
+        let frames_file = File::open(&frames_path).with_context(|| format!("cannot open {}", frames_path.display()))?;
+        // SAFETY: the store is read-only once finished; nothing in this program writes to it
+        // while it is mapped (a writer only ever writes into a fresh `.partial` directory).
+        let frames = unsafe { Mmap::map(&frames_file) }
+            .with_context(|| format!("cannot memory-map {}", frames_path.display()))?;
+        let mut episode_starts = Vec::with_capacity(meta.episodes.len() + 1);
+        let mut start = 0;
+        episode_starts.push(0);
+        for ep in &meta.episodes {
+            start += ep.len;
+            episode_starts.push(start);
+        }
+        Ok(DemoStore { dir: dir.to_path_buf(), meta, frames, actions, proprio, rewards, successes, episode_starts })
+    }
+
+    pub fn dir(&self) -> &Path {
+        &self.dir
+    }
+
+    pub fn meta(&self) -> &DemoMeta {
+        &self.meta
+    }
+
+    pub fn num_episodes(&self) -> usize {
+        self.meta.episodes.len()
+    }
+
+    /// Total number of steps (= frames) over all episodes.
+    pub fn num_frames(&self) -> usize {
+        *self.episode_starts.last().unwrap()
+    }
+
+    pub fn frame_shape(&self) -> [usize; 3] {
+        self.meta.frame_shape
+    }
+
+    pub fn frame_bytes(&self) -> usize {
+        self.meta.frame_bytes()
+    }
+
+    pub fn action_dim(&self) -> usize {
+        self.meta.action_dim
+    }
+
+    pub fn proprio_dim(&self) -> usize {
+        self.meta.proprio_dim
+    }
+
+    /// The H×W×3 bytes of frame `global_index` (a view into the mapped file).
+    pub fn frame(&self, global_index: usize) -> &[u8] {
+        let n = self.frame_bytes();
+        &self.frames[global_index * n..(global_index + 1) * n]
+    }
+
+    /// The global rows of episode `ep`.
+    pub fn episode_range(&self, ep: usize) -> Range<usize> {
+        self.episode_starts[ep]..self.episode_starts[ep + 1]
+    }
+
+    /// The episode that row `global_index` belongs to.
+    pub fn episode_of(&self, global_index: usize) -> usize {
+        assert!(global_index < self.num_frames(), "row {global_index} out of range");
+        // The last start not greater than the index.
+        self.episode_starts.partition_point(|&s| s <= global_index) - 1
+    }
+
+    /// First row of the episode holding `global_index`.
+    pub fn episode_start_of(&self, global_index: usize) -> usize {
+        self.episode_starts[self.episode_of(global_index)]
+    }
+
+    /// All actions, `num_frames × action_dim`, row-major.
+    pub fn actions(&self) -> &[f32] {
+        &self.actions
+    }
+
+    pub fn action(&self, global_index: usize) -> &[f32] {
+        let a = self.meta.action_dim;
+        &self.actions[global_index * a..(global_index + 1) * a]
+    }
+
+    /// Proprio of row `global_index` (empty when the domain has none).
+    pub fn proprio(&self, global_index: usize) -> &[f32] {
+        let p = self.meta.proprio_dim;
+        &self.proprio[global_index * p..(global_index + 1) * p]
+    }
+
+    pub fn rewards(&self) -> &[f32] {
+        &self.rewards
+    }
+
+    pub fn successes(&self) -> &[bool] {
+        &self.successes
+    }
+
+    /// sha256 of `frames.u8` as recorded (the store's identity for caches).
+    pub fn frames_sha256(&self) -> &str {
+        &self.meta.files[FRAMES_FILE].sha256
+    }
+
+    /// Re-hashes every file on disk (frames included) against `meta.json`.
+    pub fn verify(&self) -> Result<()> {
+        for (name, record) in &self.meta.files {
+            let path = self.dir.join(name);
+            let digest = if name == FRAMES_FILE {
+                // The mapping is what training reads, so hash exactly that.
+                let mut hasher = Sha256::new();
+                for piece in self.frames.chunks(8 << 20) {
+                    hasher.update(piece);
+                }
+                hex::encode(hasher.finalize())
+            } else {
+                sha256_of_file(&path)?
+            };
+            if digest != record.sha256 {
+                bail!(
+                    "{} is corrupt: its sha256 {} differs from the {} recorded in {}; {}",
+                    path.display(),
+                    digest,
+                    record.sha256,
+                    META_FILE,
+                    self.meta.remedy(&self.dir)
+                );
+            }
+        }
+        Ok(())
+    }
+
+    /// Refuses render settings that differ from the ones the demos were made with,
+    /// naming each differing key.
+    pub fn require_render(&self, render: &serde_json::Value) -> Result<()> {
+        let mut differences = Vec::new();
+        diff_json(&self.meta.render, render, "", &mut differences);
+        if differences.is_empty() {
+            return Ok(());
+        }
+        bail!(
+            "the render settings differ from those the demos in {} were made with: {}. \
+             Frames seen in evaluation must match the demos': regenerate the demos under the \
+             current settings (`coinbench demos generate {}` after removing that directory) \
+             or evaluate with the preset the demos were made with",
+            self.dir.display(),
+            differences.join("; "),
+            self.meta.task
+        )
+    }
+}
+
+/// Lists the keys (dotted paths) where `demos` and `now` differ.
+fn diff_json(demos: &serde_json::Value, now: &serde_json::Value, prefix: &str, out: &mut Vec<String>) {
+    use serde_json::Value;
+    let key_of = |k: &str| if prefix.is_empty() { k.to_string() } else { format!("{prefix}.{k}") };
+    match (demos, now) {
+        (Value::Object(a), Value::Object(b)) => {
+            let keys: std::collections::BTreeSet<&String> = a.keys().chain(b.keys()).collect();
+            for k in keys {
+                match (a.get(k), b.get(k)) {
+                    (Some(x), Some(y)) => diff_json(x, y, &key_of(k), out),
+                    (Some(x), None) => out.push(format!("`{}` (demos: {x}, now: absent)", key_of(k))),
+                    (None, Some(y)) => out.push(format!("`{}` (demos: absent, now: {y})", key_of(k))),
+                    (None, None) => unreachable!(),
+                }
+            }
+        }
+        (a, b) if a == b => {}
+        // Numbers written as 1 and 1.0 are the same setting.
+        (Value::Number(a), Value::Number(b)) if a.as_f64() == b.as_f64() => {}
+        (a, b) => {
+            let key = if prefix.is_empty() { "(whole settings)".to_string() } else { prefix.to_string() };
+            out.push(format!("`{key}` (demos: {a}, now: {b})"));
+        }
+    }
+}
+
+/// Frames `indices` of the store as one `N×H×W×3` uint8 tensor on `device`: copied in
+/// parallel from the mapping straight into the tensor's buffer, never converted to float.
+pub fn gather_frames(store: &DemoStore, indices: &[usize], device: Device) -> Tensor {
+    let [h, w, c] = store.frame_shape();
+    let frame_bytes = store.frame_bytes();
+    let staging = Tensor::empty([indices.len() as i64, h as i64, w as i64, c as i64], (Kind::Uint8, Device::Cpu));
+    if !indices.is_empty() {
+        // SAFETY: `staging` is a fresh contiguous CPU uint8 tensor of exactly
+        // indices.len() * frame_bytes bytes, owned here and not aliased while we fill it.
+        let buffer = unsafe {
+            std::slice::from_raw_parts_mut(staging.data_ptr() as *mut u8, indices.len() * frame_bytes)
+        };
+        buffer
+            .par_chunks_mut(frame_bytes)
+            .zip(indices.par_iter())
+            .for_each(|(dst, &i)| dst.copy_from_slice(store.frame(i)));
+    }
+    if device == Device::Cpu {
+        staging
+    } else {
+        staging.to_device(device)
+    }
+}
+
+fn human_bytes(bytes: u64) -> String {
+    const UNITS: [&str; 5] = ["B", "KB", "MB", "GB", "TB"];
+    let mut value = bytes as f64;
+    let mut unit = 0;
+    while value >= 1000.0 && unit + 1 < UNITS.len() {
+        value /= 1000.0;
+        unit += 1;
+    }
+    if unit == 0 {
+        format!("{bytes} B")
+    } else {
+        format!("{value:.1} {}", UNITS[unit])
+    }
+}
+
+/// A human-readable summary of a store, including a full checksum verification.
+pub fn inspect(store: &DemoStore) -> String {
+    let meta = store.meta();
+    let episodes = &meta.episodes;
+    let n = episodes.len() as f64;
+    let successes = episodes.iter().filter(|e| e.success).count();
+    let mean_len = episodes.iter().map(|e| e.len as f64).sum::<f64>() / n;
+    let mean_ret = episodes.iter().map(|e| e.ret).sum::<f64>() / n;
+    let (min_len, max_len) = episodes
+        .iter()
+        .fold((usize::MAX, 0), |(lo, hi), e| (lo.min(e.len), hi.max(e.len)));
+    let source = match &meta.source {
+        DemoSource::Generated => "generated by the harness's expert".to_string(),
+        DemoSource::Imported { from } => format!("imported from {from}"),
+    };
+    let mut out = String::new();
+    let mut line = |s: String| {
+        out.push_str(&s);
+        out.push('\n');
+    };
+    line(format!("demo store   {}", store.dir().display()));
+    line(format!("task         {} ({})", meta.task, meta.domain));
+    line(format!("source       {source}"));
+    line(format!("expert       {}  quality: {}", meta.expert.name, meta.expert.quality));
+    line(format!(
+        "episodes     {}  ({} successful, {:.1}%)  length mean {:.1} (min {}, max {})  return mean {:.2}",
+        episodes.len(),
+        successes,
+        100.0 * successes as f64 / n,
+        mean_len,
+        min_len,
+        max_len,
+        mean_ret
+    ));
+    let [h, w, c] = meta.frame_shape;
+    line(format!("frames       {} of {h}×{w}×{c} uint8", store.num_frames()));
+    line(format!("action dim   {}   proprio dim {}", meta.action_dim, meta.proprio_dim));
+    line(format!("render       {}", meta.render));
+    for (name, record) in &meta.files {
+        line(format!("file         {name:<12} {:>10}  sha256 {}", human_bytes(record.bytes), record.sha256));
+    }
+    match store.verify() {
+        Ok(()) => line("checksums    ok".to_string()),
+        Err(e) => line(format!("checksums    FAILED: {e:#}")),
+    }
+    let seeds: Vec<String> = episodes.iter().take(8).map(|e| e.seed.to_string()).collect();
+    let more = if episodes.len() > 8 { ", …" } else { "" };
+    line(format!("seeds        {}{more}", seeds.join(", ")));
+    out
+}
+
+// ---------------------------------------------------------------------------
+// CortexBench import
+
+/// Where a CortexBench path keeps the domain's proprio.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum ProprioSource {
+    /// The domain has none (DMC).
+    None,
+    /// The first `proprio_dim` columns of `env_infos[key]` (Adroit: `qp`, the hand qpos).
+    EnvInfo(String),
+    /// The first `proprio_dim` columns of `observations` (MetaWorld: hand xyz + gripper).
+    Observations,
+}
+
+/// How an imported episode's success is decided from its per-step flags.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum EpisodeSuccessRule {
+    /// Success at the final step (MetaWorld).
+    FinalStep,
+    /// Success on more than this many steps (Adroit: pen 20, relocate 25).
+    MoreThanSteps(usize),
+    /// The metric is a return, not a success (DMC): recorded as not successful.
+    NotApplicable,
+}
+
+/// What the importer needs to know about the task beyond the pickle itself.
+#[derive(Clone, Debug)]
+pub struct ImportSpec {
+    pub task: String,
+    pub domain: String,
+    /// Stored frames are `frame_size × frame_size × 3`; larger images are centre-cropped.
+    pub frame_size: usize,
+    pub proprio: ProprioSource,
+    pub proprio_dim: usize,
+    /// Render settings the pickle's images correspond to (the task's evaluation settings).
+    pub render: serde_json::Value,
+    pub success_rule: EpisodeSuccessRule,
+    pub expert_name: String,
+}
+
+/// Centre crop of `T×H×W×3` frames to `size×size`, with the offsets the evaluation crop
+/// (`coinbench_models::preprocess::crop_normalize`, torchvision's rule) uses.
+fn centre_crop(frames: &[u8], steps: usize, h: usize, w: usize, size: usize) -> Vec<u8> {
+    let offset = |full: usize| ((full - size) as f64 / 2.0).round() as usize;
+    let (top, left) = (offset(h), offset(w));
+    let mut out = Vec::with_capacity(steps * size * size * 3);
+    for t in 0..steps {
+        for row in top..top + size {
+            let start = ((t * h + row) * w + left) * 3;
+            out.extend_from_slice(&frames[start..start + size * 3]);
+        }
+    }
+    out
+}
+
+/// Reads a CortexBench pickle (a list of path dicts: `images` T×H×W×3 uint8, `actions`,
+/// `rewards`, `observations`, `env_infos`) into a new store at `out`.
+///
+/// The pickles record no reset seeds: an episode's seed is its index in the pickle, and
+/// its initial state is `observations[0]` (the task's full state vector). Per-step
+/// success comes from `env_infos['success']` or `env_infos['goal_achieved']` when present.
+pub fn import_cortexbench(pickle: &Path, spec: &ImportSpec, out: &Path) -> Result<DemoStore> {
+    use numpy::{PyReadonlyArray1, PyReadonlyArray2, PyReadonlyArray4, PyUntypedArrayMethods};
+    use pyo3::prelude::*;
+
+    let pickle_text = pickle.display().to_string();
+    if !pickle.is_file() {
+        bail!("CortexBench pickle {pickle_text} not found");
+    }
+    let (proprio_kind, proprio_key) = match &spec.proprio {
+        ProprioSource::None => ("none", String::new()),
+        ProprioSource::EnvInfo(key) => ("env_info", key.clone()),
+        ProprioSource::Observations => ("observations", String::new()),
+    };
+    let size = spec.frame_size;
+    let imported = coinbench_sim::python::with_python(|py| -> PyResult<Result<DemoStore>> {
+        let module = py.import("coinbench_envs.importers")?;
+        let paths = module.call_method1("load_paths", (pickle_text.as_str(),))?;
+        let count: usize = paths.len()?;
+        let mut writer: Option<DemoWriter> = None;
+        let mut successes_kept = 0usize;
+        for index in 0..count {
+            let episode = module.call_method1(
+                "episode_arrays",
+                (paths.get_item(index)?, proprio_kind, proprio_key.as_str(), spec.proprio_dim, index),
+            )?;
+            let images: PyReadonlyArray4<u8> = episode.get_item("images")?.extract()?;
+            let actions: PyReadonlyArray2<f32> = episode.get_item("actions")?.extract()?;
+            let proprio: PyReadonlyArray2<f32> = episode.get_item("proprio")?.extract()?;
+            let rewards: PyReadonlyArray1<f32> = episode.get_item("rewards")?.extract()?;
+            let flags: PyReadonlyArray1<bool> = episode.get_item("success")?.extract()?;
+            let init_state: Vec<f64> = episode.get_item("init_state")?.extract()?;
+            let shape = images.shape().to_vec();
+            let (steps, h, w) = (shape[0], shape[1], shape[2]);
+            let action_dim = actions.shape()[1];
+            let result = (|| -> Result<()> {
+                if shape[3] != 3 {
+                    bail!("path {index} of {pickle_text}: images are {shape:?}, not T×H×W×3");
+                }
+                if h < size || w < size || (h > size) != (w > size) {
+                    bail!(
+                        "path {index} of {pickle_text}: images are {h}×{w}; the store needs \
+                         {size}×{size} (larger square images are centre-cropped)"
+                    );
+                }
+                let frames_all = images.as_slice().context("images are not contiguous")?;
+                let frames = if h == size && w == size {
+                    std::borrow::Cow::Borrowed(frames_all)
+                } else {
+                    std::borrow::Cow::Owned(centre_crop(frames_all, steps, h, w, size))
+                };
+                let successes: Vec<bool> = flags.as_slice().context("success flags")?.to_vec();
+                let success = match spec.success_rule {
+                    EpisodeSuccessRule::FinalStep => successes.last().copied().unwrap_or(false),
+                    EpisodeSuccessRule::MoreThanSteps(n) => successes.iter().filter(|&&s| s).count() > n,
+                    EpisodeSuccessRule::NotApplicable => false,
+                };
+                if writer.is_none() {
+                    let meta = DemoMeta::new(
+                        &spec.task,
+                        &spec.domain,
+                        [size, size, 3],
+                        action_dim,
+                        spec.proprio_dim,
+                        spec.render.clone(),
+                        ExpertInfo { name: spec.expert_name.clone(), quality: serde_json::Value::Null },
+                        DemoSource::Imported { from: pickle_text.clone() },
+                    );
+                    writer = Some(DemoWriter::create(out, meta)?);
+                }
+                let writer = writer.as_mut().unwrap();
+                writer.push_episode(&EpisodeData {
+                    seed: index as u64,
+                    init_state: &init_state,
+                    frames: &frames,
+                    actions: actions.as_slice().context("actions")?,
+                    proprio: proprio.as_slice().context("proprio")?,
+                    rewards: rewards.as_slice().context("rewards")?,
+                    successes: &successes,
+                    success,
+                })
+                .with_context(|| format!("path {index} of {pickle_text}"))?;
+                successes_kept += success as usize;
+                Ok(())
+            })();
+            if let Err(e) = result {
+                return Ok(Err(e));
+            }
+        }
+        let Some(mut writer) = writer else {
+            return Ok(Err(anyhow::anyhow!("{pickle_text} holds no paths")));
+        };
+        writer.meta.expert.quality = serde_json::json!({
+            "episodes": count,
+            "successful": successes_kept,
+            "success_rate": successes_kept as f64 / count as f64,
+            "seeds": "episode index in the pickle (CortexBench records none)",
+        });
+        Ok(writer.finish())
+    })?;
+    imported
+}

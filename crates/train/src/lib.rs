@@ -1,0 +1,5 @@
+
+pub mod demos;
+pub mod policy;
+pub mod optim;
+pub mod trainer;

@@ -1,0 +1,279 @@
+//! Parameter groups, layer-wise learning-rate decay, AdamW/Adam and the LR schedule.
+//!
+//! One libtorch AdamW optimiser holds every trainable parameter of the encoder and the
+//! policy, each in a group with its own learning rate and weight decay:
+//!
+//! * encoder parameter with layer id `l` (0 embeddings, `i + 1` block `i`, `depth + 1`
+//!   the rest, as the encoder reports): `lr = encoder_lr · layer_decay^(depth + 1 − l)`,
+//!   so block `i` gets `encoder_lr · layer_decay^(depth − i)`;
+//! * weight decay `weight_decay` for encoder weights, 0 for norms, biases, embeddings
+//!   (class/positional/mask tokens, level embeddings) and CoIn's γ: every tensor of
+//!   rank ≤ 1 and every tensor whose name marks it as an embedding;
+//! * policy parameters: `policy_lr`, weight decay 0. AdamW with zero weight decay is
+//!   exactly Adam, which is what the paper uses for the policy.
+//!
+//! tch's `Optimizer` takes groups from `nn::Path::set_group` at variable creation, which
+//! the encoder's builder knows nothing about, and its `set_lr` overwrites every group.
+//! So groups are assigned here from the parameter names, on a `tch::COptimizer` built
+//! directly, and learning rates are only ever set per group.
+//!
+//! The schedule ([`LrSchedule`]) is per optimiser step: linear warm-up over
+//! `warmup_epochs` epochs' worth of steps, then a cosine decay to 0 at the last step
+//! (or a constant rate when `cosine` is off). It scales the encoder groups only; the
+//! policy's Adam keeps its constant rate (the paper schedules the encoder).
+
+use std::collections::HashMap;
+
+use anyhow::{bail, Result};
+use coinbench_models::Encoder;
+use serde::{Deserialize, Serialize};
+use tch::{nn::VarStore, COptimizer, Tensor};
+
+/// Every knob of the optimiser, including the paper's finetuning ablation
+/// (`weight_decay` 0, `cosine` off, `layer_decay` 1.0 = off).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct OptimConfig {
+    pub encoder_lr: f64,
+    pub policy_lr: f64,
+    pub layer_decay: f64,
+    pub weight_decay: f64,
+    pub beta1: f64,
+    pub beta2: f64,
+    pub eps: f64,
+}
+
+impl Default for OptimConfig {
+    /// The paper's values (DESIGN §5): encoder 1e-3 (use 1e-4 for CLIP), decay 0.75, wd 0.05.
+    fn default() -> Self {
+        OptimConfig {
+            encoder_lr: 1e-3,
+            policy_lr: 1e-3,
+            layer_decay: 0.75,
+            weight_decay: 0.05,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+        }
+    }
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Owner {
+    Encoder,
+    Policy,
+}
+
+/// Name fragments of parameters that are embeddings or scales and get no weight decay
+/// whatever their rank.
+const NO_DECAY_NAMES: [&str; 8] = [
+    "pos_embed",
+    "positional_embedding",
+    "cls_token",
+    "class_embedding",
+    "mask_token",
+    "level_embed",
+    "token",
+    "gamma",
+];
+
+/// Whether a parameter is exempt from weight decay: norms, biases, γ (all rank ≤ 1) and
+/// embeddings (by name).
+pub fn is_no_decay(name: &str, rank: usize) -> bool {
+    let leaf = name.rsplit('.').next().unwrap_or(name);
+    rank <= 1 || leaf == "bias" || NO_DECAY_NAMES.iter().any(|k| name.contains(k))
+}
+
+/// The learning rate and weight decay planned for one parameter.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ParamPlan {
+    pub owner: Owner,
+    pub name: String,
+    /// `None` for policy parameters.
+    pub layer_id: Option<usize>,
+    /// Peak learning rate (before the schedule's factor).
+    pub lr: f64,
+    pub weight_decay: f64,
+}
+
+/// Plans the encoder's trainable parameters (those with `requires_grad`), named as in `vs`.
+pub fn plan_encoder(encoder: &dyn Encoder, vs: &VarStore, cfg: &OptimConfig) -> Vec<(ParamPlan, Tensor)> {
+    let depth = encoder.depth();
+    let mut params: Vec<(String, Tensor)> =
+        vs.variables().into_iter().filter(|(_, t)| t.requires_grad()).collect();
+    params.sort_by(|a, b| a.0.cmp(&b.0));
+    params
+        .into_iter()
+        .map(|(name, tensor)| {
+            let layer_id = encoder.layer_id(&name).min(depth + 1);
+            let lr = cfg.encoder_lr * cfg.layer_decay.powi((depth + 1 - layer_id) as i32);
+            let wd = if is_no_decay(&name, tensor.dim()) { 0.0 } else { cfg.weight_decay };
+            (ParamPlan { owner: Owner::Encoder, name, layer_id: Some(layer_id), lr, weight_decay: wd }, tensor)
+        })
+        .collect()
+}
+
+/// Plans the policy's trainable parameters: `policy_lr`, no weight decay (Adam).
+pub fn plan_policy(vs: &VarStore, cfg: &OptimConfig) -> Vec<(ParamPlan, Tensor)> {
+    let mut params: Vec<(String, Tensor)> =
+        vs.variables().into_iter().filter(|(_, t)| t.requires_grad()).collect();
+    params.sort_by(|a, b| a.0.cmp(&b.0));
+    params
+        .into_iter()
+        .map(|(name, tensor)| {
+            (ParamPlan { owner: Owner::Policy, name, layer_id: None, lr: cfg.policy_lr, weight_decay: 0.0 }, tensor)
+        })
+        .collect()
+}
+
+/// One libtorch parameter group.
+#[derive(Clone, Debug, PartialEq)]
+pub struct OptimGroup {
+    pub owner: Owner,
+    pub peak_lr: f64,
+    pub weight_decay: f64,
+    /// The rate in force now (peak × the owner's schedule factor).
+    pub lr: f64,
+    pub names: Vec<String>,
+}
+
+/// AdamW over parameter groups whose rates are set per group.
+pub struct GroupedOptimizer {
+    opt: COptimizer,
+    groups: Vec<OptimGroup>,
+    group_of: HashMap<(Owner, String), usize>,
+    params: Vec<Tensor>,
+}
+
+impl std::fmt::Debug for GroupedOptimizer {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("GroupedOptimizer").field("groups", &self.groups).finish()
+    }
+}
+
+impl GroupedOptimizer {
+    /// Puts each planned parameter into the group of its (owner, lr, weight decay).
+    pub fn new(plans: Vec<(ParamPlan, Tensor)>, cfg: &OptimConfig) -> Result<Self> {
+        if plans.is_empty() {
+            bail!("nothing to optimise: no trainable parameters");
+        }
+        let mut opt = COptimizer::adamw(cfg.policy_lr, cfg.beta1, cfg.beta2, 0.0, cfg.eps, false)?;
+        let mut groups: Vec<OptimGroup> = Vec::new();
+        let mut group_of = HashMap::new();
+        let mut params = Vec::with_capacity(plans.len());
+        for (plan, tensor) in plans {
+            let found = groups.iter().position(|g| {
+                g.owner == plan.owner && g.peak_lr == plan.lr && g.weight_decay == plan.weight_decay
+            });
+            let index = match found {
+                Some(i) => i,
+                None => {
+                    groups.push(OptimGroup {
+                        owner: plan.owner,
+                        peak_lr: plan.lr,
+                        weight_decay: plan.weight_decay,
+                        lr: plan.lr,
+                        names: Vec::new(),
+                    });
+                    groups.len() - 1
+                }
+            };
+            opt.add_parameters(&tensor, index)?;
+            groups[index].names.push(plan.name.clone());
+            group_of.insert((plan.owner, plan.name), index);
+            params.push(tensor);
+        }
+        for (i, g) in groups.iter().enumerate() {
+            opt.set_learning_rate_group(i, g.lr)?;
+            opt.set_weight_decay_group(i, g.weight_decay)?;
+        }
+        Ok(GroupedOptimizer { opt, groups, group_of, params })
+    }
+
+    /// The optimiser for an encoder (its trainable parameters; `None` when it is frozen)
+    /// and a policy.
+    pub fn for_encoder_and_policy(
+        encoder: Option<(&dyn Encoder, &VarStore)>,
+        policy_vs: &VarStore,
+        cfg: &OptimConfig,
+    ) -> Result<Self> {
+        let mut plans = Vec::new();
+        if let Some((encoder, vs)) = encoder {
+            plans.extend(plan_encoder(encoder, vs, cfg));
+        }
+        plans.extend(plan_policy(policy_vs, cfg));
+        Self::new(plans, cfg)
+    }
+
+    pub fn groups(&self) -> &[OptimGroup] {
+        &self.groups
+    }
+
+    /// The rate in force for a parameter, if it is optimised.
+    pub fn lr_of(&self, owner: Owner, name: &str) -> Option<f64> {
+        self.group_of.get(&(owner, name.to_string())).map(|&g| self.groups[g].lr)
+    }
+
+    pub fn weight_decay_of(&self, owner: Owner, name: &str) -> Option<f64> {
+        self.group_of.get(&(owner, name.to_string())).map(|&g| self.groups[g].weight_decay)
+    }
+
+    /// Sets every group of `owner` to its peak rate times `factor`.
+    pub fn set_lr_factor(&mut self, owner: Owner, factor: f64) -> Result<()> {
+        for (i, g) in self.groups.iter_mut().enumerate() {
+            if g.owner == owner {
+                g.lr = g.peak_lr * factor;
+                self.opt.set_learning_rate_group(i, g.lr)?;
+            }
+        }
+        Ok(())
+    }
+
+    pub fn zero_grad(&mut self) -> Result<()> {
+        self.opt.zero_grad()?;
+        Ok(())
+    }
+
+    pub fn step(&mut self) -> Result<()> {
+        self.opt.step()?;
+        Ok(())
+    }
+
+    /// Number of parameter tensors optimised.
+    pub fn num_params(&self) -> usize {
+        self.params.len()
+    }
+}
+
+/// Learning-rate factor per optimiser step: linear warm-up then cosine decay to 0
+/// (or constant when `cosine` is off).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct LrSchedule {
+    pub warmup_steps: usize,
+    pub total_steps: usize,
+    pub cosine: bool,
+}
+
+impl LrSchedule {
+    pub fn new(warmup_epochs: usize, epochs: usize, steps_per_epoch: usize, cosine: bool) -> Self {
+        let total_steps = epochs * steps_per_epoch;
+        LrSchedule { warmup_steps: (warmup_epochs * steps_per_epoch).min(total_steps), total_steps, cosine }
+    }
+
+    /// Factor for optimiser step `step` (0-based): `(step + 1) / warmup_steps` while
+    /// warming up, then `½(1 + cos(π · progress))` over the remaining steps.
+    pub fn factor(&self, step: usize) -> f64 {
+        if step < self.warmup_steps {
+            return (step + 1) as f64 / self.warmup_steps as f64;
+        }
+        if !self.cosine {
+            return 1.0;
+        }
+        let span = self.total_steps.saturating_sub(self.warmup_steps);
+        if span == 0 {
+            return 1.0;
+        }
+        let progress = (step - self.warmup_steps) as f64 / span as f64;
+        0.5 * (1.0 + (std::f64::consts::PI * progress.min(1.0)).cos())
+    }
+}

@@ -1,0 +1,657 @@
+//! The behaviour-cloning training loop: strategies `frozen`, `finetune` and `peft`.
+//!
+//! Every step of every demo episode is one sample: the frames `t−2, t−1, t` (padded at
+//! the episode's start), the proprio of step `t` → the expert's action at `t`, regressed
+//! with MSE.
+//!
+//! * `frozen`: the encoder never trains. Each demo frame's feature is computed exactly
+//!   once (batched, `no_grad`, eval mode) and cached on disk under
+//!   `results/cache/features/KEY/`, where KEY hashes the encoder's label, a fingerprint
+//!   of all its parameter values (this is the weights' identity, whatever file or random
+//!   seed they came from), the demo store's frame checksum and the crop; runs with
+//!   other seeds reuse it. Only the policy trains, on cached features.
+//! * `finetune`: every encoder parameter trains with the grouped AdamW of
+//!   [`crate::optim`] (layer-wise decay, weight decay, warm-up + cosine).
+//! * `peft`: only the encoder's added parameters (`Encoder::is_added`: CoIn, adapters)
+//!   and the policy train.
+//!
+//! Training batches are uint8 frames gathered from the store's memory map (only the
+//! distinct frames of the batch's histories, so an episode start's repeated frame is
+//! encoded once), moved to the device and cropped/normalised there.
+//!
+//! Evaluation is the caller's: `eval(epoch)` runs after epoch `epoch` (1-based) when
+//! `epoch % eval_every == 0` and after the last epoch; the best score is the run's.
+
+use std::collections::HashMap;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use coinbench_models::{preprocess, Encoder};
+use indicatif::{ProgressBar, ProgressStyle};
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+use tch::{nn::VarStore, Device, Kind, Reduction, Tensor};
+
+use crate::demos::{gather_frames, DemoStore};
+use crate::optim::{GroupedOptimizer, LrSchedule, OptimConfig, Owner};
+use crate::policy::{flare_fuse, history_indices, Policy, HISTORY};
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Strategy {
+    Frozen,
+    Finetune,
+    Peft,
+}
+
+impl Strategy {
+    pub fn name(self) -> &'static str {
+        match self {
+            Strategy::Frozen => "frozen",
+            Strategy::Finetune => "finetune",
+            Strategy::Peft => "peft",
+        }
+    }
+}
+
+impl std::fmt::Display for Strategy {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for Strategy {
+    type Err = anyhow::Error;
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "frozen" => Ok(Strategy::Frozen),
+            "finetune" => Ok(Strategy::Finetune),
+            "peft" => Ok(Strategy::Peft),
+            other => bail!("unknown strategy `{other}`: use frozen, finetune or peft"),
+        }
+    }
+}
+
+/// Devices as text in configs: `cpu`, `cuda:N`, `mps`.
+mod device_text {
+    use serde::{Deserialize, Deserializer, Serializer};
+    use tch::Device;
+
+    pub fn to_text(device: Device) -> String {
+        match device {
+            Device::Cpu => "cpu".into(),
+            Device::Cuda(i) => format!("cuda:{i}"),
+            Device::Mps => "mps".into(),
+            Device::Vulkan => "vulkan".into(),
+        }
+    }
+
+    pub fn from_text(text: &str) -> Result<Device, String> {
+        match text {
+            "cpu" => Ok(Device::Cpu),
+            "mps" => Ok(Device::Mps),
+            "vulkan" => Ok(Device::Vulkan),
+            "cuda" => Ok(Device::Cuda(0)),
+            t => t
+                .strip_prefix("cuda:")
+                .and_then(|i| i.parse().ok())
+                .map(Device::Cuda)
+                .ok_or_else(|| format!("unknown device `{t}`")),
+        }
+    }
+
+    pub fn serialize<S: Serializer>(device: &Device, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_str(&to_text(*device))
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Device, D::Error> {
+        let text = String::deserialize(d)?;
+        from_text(&text).map_err(serde::de::Error::custom)
+    }
+}
+
+pub use device_text::{from_text as parse_device, to_text as device_name};
+
+/// Every setting of a training run (serialisable: it is saved beside checkpoints).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TrainConfig {
+    pub strategy: Strategy,
+    pub epochs: usize,
+    pub batch_size: usize,
+    /// Peak encoder rate (1e-3; CLIP 1e-4).
+    pub encoder_lr: f64,
+    pub policy_lr: f64,
+    /// 1.0 switches layer-wise decay off.
+    pub layer_decay: f64,
+    pub weight_decay: f64,
+    pub warmup_epochs: usize,
+    /// Off: a constant encoder rate after warm-up.
+    pub cosine: bool,
+    pub eval_every: usize,
+    #[serde(with = "device_text")]
+    pub device: Device,
+    pub seed: u64,
+    /// Centre crop applied on the device before the encoder (224; a no-op on 224 frames).
+    pub crop: i64,
+    /// What the encoder is (model id and weights spec); part of the feature cache key.
+    pub encoder_label: String,
+    /// Where frozen features are cached; `None`: `results/cache/features`.
+    pub feature_cache_dir: Option<PathBuf>,
+    /// Frames per encoder forward when filling the feature cache.
+    pub encode_batch_size: usize,
+    /// Split each batch into pieces of this many samples for the forward/backward pass
+    /// (gradients accumulate, one optimiser step per batch) to bound activation memory.
+    pub micro_batch_size: Option<usize>,
+    pub show_progress: bool,
+}
+
+impl TrainConfig {
+    /// The paper's protocol (DESIGN §5): 100 epochs of 256, encoder AdamW 1e-3 with layer
+    /// decay 0.75 and weight decay 0.05, cosine with 5 warm-up epochs, policy Adam 1e-3.
+    pub fn paper(strategy: Strategy, device: Device, seed: u64, encoder_label: &str) -> Self {
+        TrainConfig {
+            strategy,
+            epochs: 100,
+            batch_size: 256,
+            encoder_lr: 1e-3,
+            policy_lr: 1e-3,
+            layer_decay: 0.75,
+            weight_decay: 0.05,
+            warmup_epochs: 5,
+            cosine: true,
+            eval_every: 5,
+            device,
+            seed,
+            crop: 224,
+            encoder_label: encoder_label.to_string(),
+            feature_cache_dir: None,
+            encode_batch_size: 64,
+            micro_batch_size: None,
+            show_progress: true,
+        }
+    }
+
+    pub fn optim(&self) -> OptimConfig {
+        OptimConfig {
+            encoder_lr: self.encoder_lr,
+            policy_lr: self.policy_lr,
+            layer_decay: self.layer_decay,
+            weight_decay: self.weight_decay,
+            ..OptimConfig::default()
+        }
+    }
+
+    /// Whether `eval` runs after epoch `epoch` (1-based) of `self.epochs`.
+    pub fn evaluates_after(&self, epoch: usize) -> bool {
+        epoch > 0 && ((self.eval_every > 0 && epoch % self.eval_every == 0) || epoch == self.epochs)
+    }
+
+    fn cache_root(&self) -> PathBuf {
+        self.feature_cache_dir
+            .clone()
+            .unwrap_or_else(|| coinbench_sim::paths::results_dir().join("cache").join("features"))
+    }
+}
+
+/// What one epoch did.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EpochReport {
+    /// 1-based.
+    pub epoch: usize,
+    pub mean_loss: f64,
+    /// The evaluation score after this epoch, where one ran.
+    pub score: Option<f64>,
+    /// Encoder peak-group rate at the epoch's last step (None when the encoder is frozen).
+    pub encoder_lr: Option<f64>,
+    pub seconds: f64,
+}
+
+/// What a run did.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TrainSummary {
+    pub epochs: Vec<EpochReport>,
+    pub best_score: Option<f64>,
+    pub best_epoch: Option<usize>,
+    /// Demo frames passed through the encoder to fill the feature cache in this run
+    /// (frozen: the number of demo frames on a cache miss, 0 on a hit).
+    pub frames_encoded_for_cache: usize,
+    pub feature_cache: Option<PathBuf>,
+    pub feature_cache_hit: bool,
+    pub seconds: f64,
+}
+
+/// A small seeded generator (SplitMix64) for the shuffles: deterministic per seed and
+/// epoch, independent of libtorch's generator.
+struct Shuffler(u64);
+
+impl Shuffler {
+    fn new(seed: u64, epoch: usize) -> Self {
+        Shuffler(seed ^ (epoch as u64).wrapping_mul(0xA076_1D64_78BD_642F))
+    }
+
+    fn next_u64(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    }
+
+    /// Fisher–Yates.
+    fn shuffle<T>(&mut self, items: &mut [T]) {
+        for i in (1..items.len()).rev() {
+            let j = (self.next_u64() % (i as u64 + 1)) as usize;
+            items.swap(i, j);
+        }
+    }
+}
+
+/// Sets which encoder parameters train for a strategy, restoring the previous flags when
+/// dropped (so a caller's VarStore is left as it was).
+struct TrainableFlags {
+    saved: Vec<(Tensor, bool)>,
+}
+
+impl TrainableFlags {
+    fn apply(strategy: Strategy, encoder: &dyn Encoder, vs: &VarStore) -> Self {
+        let mut saved = Vec::new();
+        for (name, tensor) in vs.variables() {
+            let was = tensor.requires_grad();
+            // Buffers (BatchNorm statistics) and parameters the caller froze stay as they are.
+            if !was {
+                continue;
+            }
+            let trains = match strategy {
+                Strategy::Frozen => false,
+                Strategy::Finetune => true,
+                Strategy::Peft => encoder.is_added(&name),
+            };
+            let _ = tensor.set_requires_grad(trains);
+            saved.push((tensor, was));
+        }
+        TrainableFlags { saved }
+    }
+}
+
+impl Drop for TrainableFlags {
+    fn drop(&mut self) {
+        for (tensor, was) in &self.saved {
+            let _ = tensor.set_requires_grad(*was);
+        }
+    }
+}
+
+fn progress_bar(show: bool, len: usize, what: &str) -> ProgressBar {
+    if !show {
+        return ProgressBar::hidden();
+    }
+    let bar = ProgressBar::new(len as u64);
+    let style = ProgressStyle::with_template("{prefix:>10} [{bar:30}] {pos}/{len} {msg} ({elapsed}<{eta})")
+        .unwrap_or_else(|_| ProgressStyle::default_bar())
+        .progress_chars("=> ");
+    bar.set_style(style);
+    bar.set_prefix(what.to_string());
+    bar
+}
+
+/// Encoder features for `N×H×W×3` uint8 frames (on any device): cropped and normalised
+/// on the frames' device, `N × feature_dim`.
+pub fn encode_frames(encoder: &dyn Encoder, frames_u8: &Tensor, crop: i64, train: bool) -> Tensor {
+    let images = preprocess::crop_normalize(frames_u8, crop, &encoder.normalization());
+    encoder.forward_t(&images, train)
+}
+
+/// Actions for a batch of frame histories: `frames_u8_hist` is `N×3×H×W×3` uint8 (oldest
+/// first), `proprio` `N×P` (the current step's). Runs in eval mode without gradients.
+pub fn act(encoder: &dyn Encoder, policy: &Policy, frames_u8_hist: &Tensor, proprio: Option<&Tensor>, crop: i64) -> Tensor {
+    tch::no_grad(|| {
+        let size = frames_u8_hist.size();
+        let n = size[0];
+        let flat = frames_u8_hist.reshape([n * HISTORY as i64, size[2], size[3], size[4]]);
+        let features = encode_frames(encoder, &flat, crop, false).view([n, HISTORY as i64, -1]);
+        act_on_features(policy, &features, proprio)
+    })
+}
+
+/// Actions from feature histories `N×3×D` (e.g. from [`crate::policy::FrameHistory`]),
+/// eval mode, no gradients.
+pub fn act_on_features(policy: &Policy, feature_hist: &Tensor, proprio: Option<&Tensor>) -> Tensor {
+    tch::no_grad(|| {
+        let proprio = proprio.map(|p| p.to_device(feature_hist.device()));
+        policy.forward_t(&flare_fuse(feature_hist, proprio.as_ref()), false)
+    })
+}
+
+/// Frozen features of every demo frame, `num_frames × D`, on the training device.
+pub struct FeatureCache {
+    pub dir: PathBuf,
+    pub features: Tensor,
+    /// Frames encoded to build it now (0 when it was read from disk).
+    pub frames_encoded: usize,
+}
+
+/// A fingerprint of every variable of the encoder (names, shapes, kinds, bytes): the
+/// identity of its weights however they were made.
+fn weights_fingerprint(vs: &VarStore) -> String {
+    let mut vars: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
+    vars.sort_by(|a, b| a.0.cmp(&b.0));
+    let mut hasher = Sha256::new();
+    tch::no_grad(|| {
+        for (name, tensor) in vars {
+            let cpu = tensor.to_device(Device::Cpu).contiguous();
+            hasher.update(name.as_bytes());
+            hasher.update(format!("{:?}{:?}", cpu.size(), cpu.kind()).as_bytes());
+            let numel = cpu.numel();
+            let mut bytes = vec![0u8; numel * cpu.kind().elt_size_in_bytes()];
+            cpu.copy_data_u8(&mut bytes, numel);
+            hasher.update(&bytes);
+        }
+    });
+    hex::encode(hasher.finalize())
+}
+
+/// The cache key's inputs, also written beside the features for people reading the cache.
+fn cache_identity(cfg: &TrainConfig, encoder: &dyn Encoder, vs: &VarStore, store: &DemoStore) -> serde_json::Value {
+    let norm = encoder.normalization();
+    serde_json::json!({
+        "cache_version": 1,
+        "encoder": cfg.encoder_label,
+        "weights_fingerprint": weights_fingerprint(vs),
+        "feature_dim": encoder.feature_dim(),
+        "normalization": { "mean": norm.mean, "std": norm.std },
+        "frames_sha256": store.frames_sha256(),
+        "frame_shape": store.frame_shape(),
+        "num_frames": store.num_frames(),
+        "crop": cfg.crop,
+    })
+}
+
+fn read_features(path: &Path, rows: usize, dim: usize) -> Option<Tensor> {
+    let bytes = std::fs::read(path).ok()?;
+    if bytes.len() != rows * dim * 4 {
+        return None;
+    }
+    let values: Vec<f32> = bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+    Some(Tensor::from_slice(&values).view([rows as i64, dim as i64]))
+}
+
+/// Loads the frozen features for (encoder, weights, store, crop) from the cache, or
+/// computes every frame's feature once and stores them (atomically: a temporary
+/// directory renamed into place).
+pub fn frozen_features(cfg: &TrainConfig, encoder: &dyn Encoder, enc_vs: &VarStore, store: &DemoStore) -> Result<FeatureCache> {
+    let identity = cache_identity(cfg, encoder, enc_vs, store);
+    let key = hex::encode(Sha256::digest(identity.to_string().as_bytes()));
+    let dir = cfg.cache_root().join(&key[..32]);
+    let features_path = dir.join("features.f32");
+    let rows = store.num_frames();
+    let dim = encoder.feature_dim() as usize;
+    if let Some(features) = read_features(&features_path, rows, dim) {
+        return Ok(FeatureCache { dir, features: features.to_device(cfg.device), frames_encoded: 0 });
+    }
+
+    let bar = progress_bar(cfg.show_progress, rows, "features");
+    let mut pieces = Vec::new();
+    let mut encoded = 0;
+    let batch = cfg.encode_batch_size.max(1);
+    tch::no_grad(|| -> Result<()> {
+        let indices: Vec<usize> = (0..rows).collect();
+        for chunk in indices.chunks(batch) {
+            let frames = gather_frames(store, chunk, cfg.device);
+            let features = encode_frames(encoder, &frames, cfg.crop, false);
+            if features.size() != [chunk.len() as i64, dim as i64] {
+                bail!("encoder returned features of shape {:?} for {} frames", features.size(), chunk.len());
+            }
+            pieces.push(features.to_device(Device::Cpu).to_kind(Kind::Float));
+            encoded += chunk.len();
+            bar.inc(chunk.len() as u64);
+        }
+        Ok(())
+    })?;
+    bar.finish_and_clear();
+    let features = Tensor::cat(&pieces, 0).contiguous();
+
+    let root = cfg.cache_root();
+    std::fs::create_dir_all(&root).with_context(|| format!("cannot create {}", root.display()))?;
+    let tmp = root.join(format!("{}.partial-{}", &key[..32], std::process::id()));
+    if tmp.exists() {
+        std::fs::remove_dir_all(&tmp)?;
+    }
+    std::fs::create_dir_all(&tmp)?;
+    let values: Vec<f32> = Vec::<f32>::try_from(&features.view([-1]))?;
+    let bytes: Vec<u8> = values.iter().flat_map(|v| v.to_le_bytes()).collect();
+    let mut file = std::fs::File::create(tmp.join("features.f32"))?;
+    file.write_all(&bytes)?;
+    file.sync_all()?;
+    std::fs::write(tmp.join("key.json"), serde_json::to_string_pretty(&identity)?)?;
+    if dir.exists() {
+        // A stale or concurrent entry: ours is complete, replace it.
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+    if let Err(e) = std::fs::rename(&tmp, &dir) {
+        // Another run may have just put the same entry in place; ours is then redundant.
+        let _ = std::fs::remove_dir_all(&tmp);
+        if !dir.join("features.f32").is_file() {
+            return Err(e).with_context(|| format!("cannot move the feature cache into {}", dir.display()));
+        }
+    }
+    Ok(FeatureCache { dir, features: features.to_device(cfg.device), frames_encoded: encoded })
+}
+
+/// Each sample's frame-history rows (3 per sample, flattened), in the order of `samples`.
+fn histories_of(store: &DemoStore, samples: &[usize]) -> Vec<usize> {
+    samples
+        .iter()
+        .flat_map(|&t| history_indices(store.episode_start_of(t), t))
+        .collect()
+}
+
+/// Actions and proprio of `samples` as tensors on `device`.
+fn targets_of(store: &DemoStore, samples: &[usize], device: Device) -> (Tensor, Option<Tensor>) {
+    let n = samples.len() as i64;
+    let actions: Vec<f32> = samples.iter().flat_map(|&t| store.action(t).iter().copied()).collect();
+    let actions = Tensor::from_slice(&actions).view([n, store.action_dim() as i64]).to_device(device);
+    let proprio = (store.proprio_dim() > 0).then(|| {
+        let values: Vec<f32> = samples.iter().flat_map(|&t| store.proprio(t).iter().copied()).collect();
+        Tensor::from_slice(&values).view([n, store.proprio_dim() as i64]).to_device(device)
+    });
+    (actions, proprio)
+}
+
+/// Feature histories `N×3×D` for samples, encoding each distinct frame once.
+fn encoded_histories(encoder: &dyn Encoder, store: &DemoStore, samples: &[usize], crop: i64, device: Device, train: bool) -> Tensor {
+    let rows = histories_of(store, samples);
+    let mut distinct = rows.clone();
+    distinct.sort_unstable();
+    distinct.dedup();
+    let position: HashMap<usize, i64> = distinct.iter().enumerate().map(|(i, &r)| (r, i as i64)).collect();
+    let inverse: Vec<i64> = rows.iter().map(|r| position[r]).collect();
+    let frames = gather_frames(store, &distinct, device);
+    let features = encode_frames(encoder, &frames, crop, train);
+    let inverse = Tensor::from_slice(&inverse).to_device(device);
+    features.index_select(0, &inverse).view([samples.len() as i64, HISTORY as i64, -1])
+}
+
+/// Feature histories `N×3×D` for samples from cached features.
+fn cached_histories(store: &DemoStore, cache: &Tensor, samples: &[usize]) -> Tensor {
+    let rows: Vec<i64> = histories_of(store, samples).into_iter().map(|r| r as i64).collect();
+    let index = Tensor::from_slice(&rows).to_device(cache.device());
+    cache.index_select(0, &index).view([samples.len() as i64, HISTORY as i64, -1])
+}
+
+/// Mean MSE of the policy on every sample of the store, eval mode (a check of the fit).
+pub fn bc_loss(encoder: &dyn Encoder, policy: &Policy, store: &DemoStore, crop: i64, device: Device, batch_size: usize) -> Result<f64> {
+    let samples: Vec<usize> = (0..store.num_frames()).collect();
+    let mut total = 0.0;
+    tch::no_grad(|| -> Result<()> {
+        for chunk in samples.chunks(batch_size.max(1)) {
+            let features = encoded_histories(encoder, store, chunk, crop, device, false);
+            let (actions, proprio) = targets_of(store, chunk, device);
+            let predicted = policy.forward_t(&flare_fuse(&features, proprio.as_ref()), false);
+            let loss = predicted.mse_loss(&actions, Reduction::Sum).double_value(&[]);
+            total += loss / store.action_dim() as f64;
+        }
+        Ok(())
+    })?;
+    Ok(total / samples.len() as f64)
+}
+
+fn check_shapes(encoder: &dyn Encoder, policy: &Policy, store: &DemoStore) -> Result<()> {
+    let pc = policy.config();
+    if pc.feature_dim != encoder.feature_dim() {
+        bail!("the policy expects {}-d features, the encoder gives {}", pc.feature_dim, encoder.feature_dim());
+    }
+    if pc.action_dim as usize != store.action_dim() {
+        bail!(
+            "the policy outputs {} actions, the demos of {} have {}",
+            pc.action_dim,
+            store.meta().task,
+            store.action_dim()
+        );
+    }
+    if pc.proprio_dim as usize != store.proprio_dim() {
+        bail!(
+            "the policy takes {} proprio values, the demos of {} have {}",
+            pc.proprio_dim,
+            store.meta().task,
+            store.proprio_dim()
+        );
+    }
+    Ok(())
+}
+
+/// Trains `policy` (and, for finetune/peft, `encoder`) on `store`, calling `eval(epoch)`
+/// after the epochs [`TrainConfig::evaluates_after`] names and `on_epoch` after every
+/// epoch. The variables live in `enc_vs` and `pol_vs` on `cfg.device`.
+#[allow(clippy::too_many_arguments)]
+pub fn train(
+    cfg: &TrainConfig,
+    encoder: &dyn Encoder,
+    enc_vs: &VarStore,
+    policy: &Policy,
+    pol_vs: &VarStore,
+    store: &DemoStore,
+    eval: &mut dyn FnMut(usize) -> Result<f64>,
+    on_epoch: &mut dyn FnMut(&EpochReport),
+) -> Result<TrainSummary> {
+    let started = Instant::now();
+    check_shapes(encoder, policy, store)?;
+    if cfg.epochs == 0 || cfg.batch_size < 2 {
+        bail!("need at least one epoch and batches of at least 2 (BatchNorm), got {} and {}", cfg.epochs, cfg.batch_size);
+    }
+    tch::manual_seed(cfg.seed as i64);
+
+    let flags = TrainableFlags::apply(cfg.strategy, encoder, enc_vs);
+    let cache = match cfg.strategy {
+        Strategy::Frozen => Some(frozen_features(cfg, encoder, enc_vs, store)?),
+        Strategy::Finetune | Strategy::Peft => None,
+    };
+    let optim_cfg = cfg.optim();
+    let encoder_trains = cfg.strategy != Strategy::Frozen;
+    let mut optimizer = GroupedOptimizer::for_encoder_and_policy(
+        encoder_trains.then_some((encoder, enc_vs)),
+        pol_vs,
+        &optim_cfg,
+    )?;
+    if encoder_trains && !optimizer.groups().iter().any(|g| g.owner == Owner::Encoder) {
+        bail!(
+            "strategy {} trains encoder parameters, but the encoder has none to train{}",
+            cfg.strategy,
+            if cfg.strategy == Strategy::Peft { " (no added module: use a model id with +coin or an adapter)" } else { "" }
+        );
+    }
+
+    let num_samples = store.num_frames();
+    // A last batch of one sample cannot be batch-normalised: it is dropped.
+    let steps_per_epoch = num_samples / cfg.batch_size + usize::from(num_samples % cfg.batch_size >= 2);
+    let schedule = LrSchedule::new(cfg.warmup_epochs, cfg.epochs, steps_per_epoch, cfg.cosine);
+    let peak_encoder_lr = optimizer
+        .groups()
+        .iter()
+        .filter(|g| g.owner == Owner::Encoder)
+        .map(|g| g.peak_lr)
+        .fold(f64::NAN, f64::max);
+
+    let epochs_bar = progress_bar(cfg.show_progress, cfg.epochs, "epochs");
+    let mut reports = Vec::with_capacity(cfg.epochs);
+    let mut best: Option<(f64, usize)> = None;
+    let mut step = 0;
+    for epoch in 1..=cfg.epochs {
+        let epoch_started = Instant::now();
+        let mut order: Vec<usize> = (0..num_samples).collect();
+        Shuffler::new(cfg.seed, epoch).shuffle(&mut order);
+        let batches_bar = progress_bar(cfg.show_progress, steps_per_epoch, "batches");
+        let mut loss_sum = 0.0;
+        let mut batches = 0;
+        for batch in order.chunks(cfg.batch_size).filter(|b| b.len() >= 2) {
+            if encoder_trains {
+                optimizer.set_lr_factor(Owner::Encoder, schedule.factor(step))?;
+            }
+            optimizer.zero_grad()?;
+            let pieces: Vec<&[usize]> = match cfg.micro_batch_size {
+                Some(m) if m >= 2 && m < batch.len() => batch.chunks(m).filter(|p| p.len() >= 2).collect(),
+                _ => vec![batch],
+            };
+            let used: usize = pieces.iter().map(|p| p.len()).sum();
+            let mut batch_loss = 0.0;
+            for piece in pieces {
+                let features = match &cache {
+                    Some(cache) => cached_histories(store, &cache.features, piece),
+                    None => encoded_histories(encoder, store, piece, cfg.crop, cfg.device, true),
+                };
+                let (actions, proprio) = targets_of(store, piece, cfg.device);
+                let predicted = policy.forward_t(&flare_fuse(&features, proprio.as_ref()), true);
+                let weight = piece.len() as f64 / used as f64;
+                let loss = predicted.mse_loss(&actions, Reduction::Mean) * weight;
+                loss.backward();
+                batch_loss += loss.double_value(&[]);
+            }
+            if !batch_loss.is_finite() {
+                bail!("the training loss became {batch_loss} at epoch {epoch}: lower the learning rates");
+            }
+            optimizer.step()?;
+            step += 1;
+            loss_sum += batch_loss;
+            batches += 1;
+            batches_bar.inc(1);
+            batches_bar.set_message(format!("loss {batch_loss:.4}"));
+        }
+        batches_bar.finish_and_clear();
+        let mean_loss = loss_sum / batches.max(1) as f64;
+        let score = if cfg.evaluates_after(epoch) {
+            let score = eval(epoch).with_context(|| format!("evaluation after epoch {epoch}"))?;
+            if best.is_none_or(|(b, _)| score > b) {
+                best = Some((score, epoch));
+            }
+            Some(score)
+        } else {
+            None
+        };
+        let report = EpochReport {
+            epoch,
+            mean_loss,
+            score,
+            encoder_lr: encoder_trains.then(|| peak_encoder_lr * schedule.factor(step.saturating_sub(1))),
+            seconds: epoch_started.elapsed().as_secs_f64(),
+        };
+        epochs_bar.inc(1);
+        epochs_bar.set_message(match score {
+            Some(s) => format!("loss {mean_loss:.4} score {s:.1}"),
+            None => format!("loss {mean_loss:.4}"),
+        });
+        on_epoch(&report);
+        reports.push(report);
+    }
+    epochs_bar.finish_and_clear();
+    drop(flags);
+    Ok(TrainSummary {
+        epochs: reports,
+        best_score: best.map(|b| b.0),
+        best_epoch: best.map(|b| b.1),
+        frames_encoded_for_cache: cache.as_ref().map_or(0, |c| c.frames_encoded),
+        feature_cache_hit: cache.as_ref().is_some_and(|c| c.frames_encoded == 0),
+        feature_cache: cache.map(|c| c.dir),
+        seconds: started.elapsed().as_secs_f64(),
+    })
+}

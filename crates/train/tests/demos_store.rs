@@ -1,0 +1,233 @@
+//! The demo store: round trip, integrity errors, render checks, interrupted writes.
+
+use std::path::Path;
+
+use coinbench_train::demos::{
+    gather_frames, inspect, partial_dir_of, DemoMeta, DemoSource, DemoStore, DemoWriter, EpisodeData, ExpertInfo,
+};
+use serde_json::json;
+use tch::Device;
+
+const H: usize = 8;
+const W: usize = 8;
+const ACTION_DIM: usize = 2;
+const PROPRIO_DIM: usize = 3;
+
+fn meta() -> DemoMeta {
+    DemoMeta::new(
+        "metaworld-drawer-open",
+        "metaworld",
+        [H, W, 3],
+        ACTION_DIM,
+        PROPRIO_DIM,
+        json!({"camera": "corner", "width": 256, "shadowsize": 1024, "offsamples": 0}),
+        ExpertInfo { name: "scripted".into(), quality: json!({"success_rate": 0.9}) },
+        DemoSource::Generated,
+    )
+}
+
+/// Pixel value of frame `t` (global row) at byte `i`: distinct per frame and position.
+fn pixel(t: usize, i: usize) -> u8 {
+    ((t * 31 + i * 7) % 251) as u8
+}
+
+/// Writes episodes of the given lengths; row values encode the global row index.
+fn write_store(dir: &Path, lengths: &[usize]) -> DemoStore {
+    let mut writer = DemoWriter::create(dir, meta()).unwrap();
+    let mut row = 0;
+    for (e, &len) in lengths.iter().enumerate() {
+        let rows: Vec<usize> = (row..row + len).collect();
+        let frames: Vec<u8> = rows.iter().flat_map(|&t| (0..H * W * 3).map(move |i| pixel(t, i))).collect();
+        let actions: Vec<f32> = rows.iter().flat_map(|&t| [t as f32, -(t as f32)]).collect();
+        let proprio: Vec<f32> = rows.iter().flat_map(|&t| [t as f32 + 0.5; PROPRIO_DIM]).collect();
+        let rewards: Vec<f32> = rows.iter().map(|&t| t as f32 * 0.25).collect();
+        let successes: Vec<bool> = rows.iter().map(|&t| t == row + len - 1).collect();
+        writer
+            .push_episode(&EpisodeData {
+                seed: 100 + e as u64,
+                init_state: &[e as f64, 1.5, -2.0],
+                frames: &frames,
+                actions: &actions,
+                proprio: &proprio,
+                rewards: &rewards,
+                successes: &successes,
+                success: true,
+            })
+            .unwrap();
+        row += len;
+    }
+    writer.finish().unwrap()
+}
+
+#[test]
+fn round_trip_keeps_every_array_and_record() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("demos");
+    let written = write_store(&dir, &[3, 5, 2]);
+    assert!(!partial_dir_of(&dir).exists(), "the partial directory is renamed away");
+    let store = DemoStore::open(&dir).unwrap();
+    assert_eq!(store.meta(), written.meta());
+    assert_eq!(store.num_episodes(), 3);
+    assert_eq!(store.num_frames(), 10);
+    assert_eq!(store.episode_range(0), 0..3);
+    assert_eq!(store.episode_range(1), 3..8);
+    assert_eq!(store.episode_range(2), 8..10);
+    assert_eq!(store.episode_of(7), 1);
+    assert_eq!(store.episode_of(8), 2);
+    assert_eq!(store.episode_start_of(5), 3);
+    for t in 0..10 {
+        let expected: Vec<u8> = (0..H * W * 3).map(|i| pixel(t, i)).collect();
+        assert_eq!(store.frame(t), &expected[..], "frame {t}");
+        assert_eq!(store.action(t), &[t as f32, -(t as f32)]);
+        assert_eq!(store.proprio(t), &[t as f32 + 0.5; PROPRIO_DIM]);
+        assert_eq!(store.rewards()[t], t as f32 * 0.25);
+    }
+    assert_eq!(store.successes()[2], true);
+    assert_eq!(store.successes()[1], false);
+    let episodes = &store.meta().episodes;
+    assert_eq!(episodes[1].seed, 101);
+    assert_eq!(episodes[1].len, 5);
+    assert_eq!(episodes[1].init_state, vec![1.0, 1.5, -2.0]);
+    assert!((episodes[0].ret - (0.0 + 0.25 + 0.5)).abs() < 1e-9);
+    store.verify().unwrap();
+
+    let gathered = gather_frames(&store, &[9, 0, 4], Device::Cpu);
+    assert_eq!(gathered.size(), [3, H as i64, W as i64, 3]);
+    assert_eq!(gathered.kind(), tch::Kind::Uint8);
+    let bytes = Vec::<u8>::try_from(&gathered.view([-1])).unwrap();
+    let expected: Vec<u8> = [9usize, 0, 4].iter().flat_map(|&t| store.frame(t).to_vec()).collect();
+    assert_eq!(bytes, expected);
+
+    let summary = inspect(&store);
+    assert!(summary.contains("episodes     3"), "{summary}");
+    assert!(summary.contains("checksums    ok"), "{summary}");
+    assert!(summary.contains("scripted"), "{summary}");
+    assert!(summary.contains("shadowsize"), "{summary}");
+}
+
+#[test]
+fn truncated_frames_are_refused_with_the_file_and_the_fix() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("demos");
+    write_store(&dir, &[3, 2]);
+    let frames = dir.join("frames.u8");
+    let len = std::fs::metadata(&frames).unwrap().len();
+    std::fs::OpenOptions::new().write(true).open(&frames).unwrap().set_len(len - 10).unwrap();
+    let err = format!("{:#}", DemoStore::open(&dir).unwrap_err());
+    assert!(err.contains("frames.u8"), "{err}");
+    assert!(err.contains("truncated"), "{err}");
+    assert!(err.contains("coinbench demos generate metaworld-drawer-open"), "{err}");
+}
+
+#[test]
+fn corrupt_small_array_is_caught_on_open() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("demos");
+    write_store(&dir, &[4]);
+    let path = dir.join("actions.f32");
+    let mut bytes = std::fs::read(&path).unwrap();
+    bytes[5] ^= 0xff;
+    std::fs::write(&path, bytes).unwrap();
+    let err = format!("{:#}", DemoStore::open(&dir).unwrap_err());
+    assert!(err.contains("actions.f32") && err.contains("corrupt") && err.contains("sha256"), "{err}");
+}
+
+#[test]
+fn corrupt_frames_are_caught_by_verify_and_inspect() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("demos");
+    write_store(&dir, &[4]);
+    let path = dir.join("frames.u8");
+    let mut bytes = std::fs::read(&path).unwrap();
+    bytes[17] ^= 0x01;
+    std::fs::write(&path, bytes).unwrap();
+    // Same size: opening stays fast and succeeds, the hash check finds it.
+    let store = DemoStore::open(&dir).unwrap();
+    let err = format!("{:#}", store.verify().unwrap_err());
+    assert!(err.contains("frames.u8") && err.contains("corrupt"), "{err}");
+    assert!(inspect(&store).contains("checksums    FAILED"));
+}
+
+#[test]
+fn missing_or_broken_meta_gives_a_clear_error() {
+    let tmp = tempfile::tempdir().unwrap();
+    let err = format!("{:#}", DemoStore::open(&tmp.path().join("nothing")).unwrap_err());
+    assert!(err.contains("no demo store") && err.contains("coinbench demos generate"), "{err}");
+
+    let dir = tmp.path().join("demos");
+    write_store(&dir, &[2]);
+    std::fs::write(dir.join("meta.json"), "{ not json").unwrap();
+    let err = format!("{:#}", DemoStore::open(&dir).unwrap_err());
+    assert!(err.contains("meta.json"), "{err}");
+}
+
+#[test]
+fn render_mismatch_is_refused_naming_the_keys() {
+    let tmp = tempfile::tempdir().unwrap();
+    let store = write_store(&tmp.path().join("demos"), &[2]);
+    store
+        .require_render(&json!({"camera": "corner", "width": 256.0, "shadowsize": 1024, "offsamples": 0}))
+        .unwrap();
+    let err = format!(
+        "{:#}",
+        store
+            .require_render(&json!({"camera": "corner", "width": 256, "shadowsize": 4096, "shadows": false}))
+            .unwrap_err()
+    );
+    assert!(err.contains("`shadowsize` (demos: 1024, now: 4096)"), "{err}");
+    assert!(err.contains("`offsamples`"), "{err}");
+    assert!(err.contains("`shadows`"), "{err}");
+    assert!(!err.contains("`camera`"), "{err}");
+    assert!(err.contains("regenerate the demos") && err.contains("preset"), "{err}");
+}
+
+#[test]
+fn an_unfinished_store_never_opens() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("demos");
+    let mut writer = DemoWriter::create(&dir, meta()).unwrap();
+    let frames = vec![0u8; 2 * H * W * 3];
+    writer
+        .push_episode(&EpisodeData {
+            seed: 1,
+            init_state: &[],
+            frames: &frames,
+            actions: &[0.0; 4],
+            proprio: &[0.0; 6],
+            rewards: &[0.0; 2],
+            successes: &[false; 2],
+            success: false,
+        })
+        .unwrap();
+    drop(writer); // interrupted before finish()
+    assert!(!dir.exists());
+    let err = format!("{:#}", DemoStore::open(&dir).unwrap_err());
+    assert!(err.contains("interrupted"), "{err}");
+    let err = format!("{:#}", DemoStore::open(&partial_dir_of(&dir)).unwrap_err());
+    assert!(err.contains("unfinished"), "{err}");
+
+    // A new writer discards the stale partial directory and completes.
+    write_store(&dir, &[2]);
+    assert!(DemoStore::open(&dir).is_ok());
+    assert!(DemoWriter::create(&dir, meta()).is_err(), "an existing store is never overwritten");
+}
+
+#[test]
+fn episodes_with_inconsistent_arrays_are_refused() {
+    let tmp = tempfile::tempdir().unwrap();
+    let mut writer = DemoWriter::create(&tmp.path().join("demos"), meta()).unwrap();
+    let frames = vec![0u8; 2 * H * W * 3];
+    let err = writer
+        .push_episode(&EpisodeData {
+            seed: 1,
+            init_state: &[],
+            frames: &frames,
+            actions: &[0.0; 3],
+            proprio: &[0.0; 6],
+            rewards: &[0.0; 2],
+            successes: &[false; 2],
+            success: false,
+        })
+        .unwrap_err();
+    assert!(err.to_string().contains("actions has 3 values, expected 4"), "{err}");
+}

@@ -1,0 +1,112 @@
+"""What the three domains share: the renderer, observation assembly, dispatch."""
+
+import importlib
+
+import numpy as np
+
+DOMAINS = {
+    "adroit": "coinbench_envs.adroit",
+    "metaworld": "coinbench_envs.metaworld_tasks",
+    "dmc": "coinbench_envs.dmc",
+}
+
+
+class FrameRenderer:
+    """One `mujoco.Renderer` per env, drawing into a fixed uint8 buffer.
+
+    Render quality settings change the picture, so they are applied here, once, and
+    reported back (`applied`) so that demos and evaluation can be checked against
+    each other. Shadow map size and multisampling live on the model and must be set
+    before the GL context exists; shadows and reflections are scene flags.
+    """
+
+    def __init__(self, model, render, camera, rotate_180):
+        import mujoco
+
+        self._mujoco = mujoco
+        width, height = int(render["width"]), int(render["height"])
+        if render.get("shadow_size") is not None:
+            model.vis.quality.shadowsize = int(render["shadow_size"])
+        if render.get("offsamples") is not None:
+            model.vis.quality.offsamples = int(render["offsamples"])
+        self.renderer = mujoco.Renderer(model, height, width)
+        flags = self.renderer.scene.flags
+        flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 1 if render.get("shadows", True) else 0
+        flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 1 if render.get("reflections", True) else 0
+        self.camera = camera
+        self.rotate_180 = bool(rotate_180)
+        self.pixels = np.zeros((height, width, 3), dtype=np.uint8)
+        self._scratch = np.zeros_like(self.pixels)
+
+    def render(self, data):
+        self.renderer.update_scene(data, camera=self.camera)
+        if self.rotate_180:
+            # Corner cameras of MetaWorld look at the table upside down.
+            self.renderer.render(out=self._scratch)
+            np.copyto(self.pixels, self._scratch[::-1, ::-1])
+        else:
+            self.renderer.render(out=self.pixels)
+        return self.pixels
+
+    def close(self):
+        if self.renderer is not None:
+            self.renderer.close()
+            self.renderer = None
+
+
+class TaskEnv:
+    """Base class of the domain adapters: horizon, action checks, observation dict.
+
+    Subclasses implement `_reset(seed)`, `_step(action) -> (reward, success, terminated)`,
+    `_proprio()`, `_state()`, `physics_state()`, and set `self.model`/`self.data`
+    before calling `_init_renderer`.
+    """
+
+    def __init__(self, spec, render):
+        self.spec = spec
+        self.task_id = spec["id"]
+        self.horizon = int(spec["horizon"])
+        self.action_dim = int(spec["action_dim"])
+        self.proprio_dim = int(spec["proprio"]["dim"])
+        self.render_settings = dict(render)
+        self.t = 0
+        self.frames = None
+
+    def _init_renderer(self, model):
+        self.frames = FrameRenderer(model, self.render_settings, self.spec["camera"], self.spec["rotate_180"])
+
+    def _obs(self):
+        return {
+            "pixels": self.frames.render(self.data),
+            "proprio": np.asarray(self._proprio(), dtype=np.float32),
+            "state": np.asarray(self._state(), dtype=np.float64),
+        }
+
+    def reset(self, seed):
+        self.t = 0
+        self._reset(int(seed))
+        return self._obs()
+
+    def step(self, action):
+        action = np.asarray(action, dtype=np.float64).reshape(-1)
+        if action.shape[0] != self.action_dim:
+            raise ValueError(f"{self.task_id}: action has {action.shape[0]} values, the task takes {self.action_dim}")
+        if not np.all(np.isfinite(action)):
+            raise ValueError(f"{self.task_id}: action contains NaN or infinity: {action.tolist()}")
+        reward, success, terminated = self._step(action)
+        self.t += 1
+        done = bool(terminated) or self.t >= self.horizon
+        return self._obs(), float(reward), done, {"success": bool(success)}
+
+    def close(self):
+        if self.frames is not None:
+            self.frames.close()
+
+
+def make(spec, render):
+    """The adapter for `spec` (a parsed envs/TASK.json) rendering with `render`."""
+    domain = spec["domain"]
+    if domain not in DOMAINS:
+        raise ValueError(f"unknown domain {domain!r}; known: {sorted(DOMAINS)}")
+    module = importlib.import_module(DOMAINS[domain])
+    return module.Env(spec, render)

@@ -1,0 +1,252 @@
+"""A vector of task envs stepping in lockstep, one spawned worker process each.
+
+Threads are ruled out (the GIL, and one GL context per thread that renders), and
+so is fork (a child forked after a GL context exists hangs), so workers are
+*spawned*, with the venv's interpreter set explicitly: inside an embedded
+interpreter `sys.executable` is not the venv's python.
+
+Frames travel through one shared-memory block of N×H×W×3 bytes: worker i renders
+straight into slot i, and the parent hands the whole block to Rust as one numpy
+array that is never reallocated. Everything else (proprio, state, reward, done,
+success) is small and goes through the worker's pipe.
+
+`workers=0` runs the envs in this process, in the same buffer, for N=1 runs and
+for the sequential baseline.
+"""
+
+import multiprocessing as mp
+import traceback
+from multiprocessing import connection, shared_memory
+
+import numpy as np
+
+from .common import make
+
+
+class WorkerCrashed(RuntimeError):
+    """A worker process died without answering (segfault, OOM kill, os._exit)."""
+
+
+class SimulatorError(RuntimeError):
+    """An exception inside a worker's simulator; the message carries its traceback."""
+
+
+def _worker_main(index, spec, render, shm_name, conn):
+    shm = shared_memory.SharedMemory(name=shm_name)
+    env = frames = slot = None
+    try:
+        env = make(spec, render)
+        height, width = int(render["height"]), int(render["width"])
+        frames = np.ndarray((index + 1, height, width, 3), dtype=np.uint8, buffer=shm.buf)
+        slot = frames[index]
+        conn.send(("ready", env.proprio_dim, env.action_dim))
+        while True:
+            command, payload = conn.recv()
+            try:
+                if command == "reset":
+                    obs = env.reset(payload)
+                    np.copyto(slot, obs["pixels"])
+                    conn.send(("ok", obs["proprio"], obs["state"], 0.0, False, False))
+                elif command == "step":
+                    obs, reward, done, info = env.step(payload)
+                    np.copyto(slot, obs["pixels"])
+                    conn.send(("ok", obs["proprio"], obs["state"], reward, done, info["success"]))
+                elif command == "physics_state":
+                    conn.send(("ok", env.physics_state()))
+                elif command == "crash":
+                    # Test hook: die the way a segfaulting simulator does, without a word.
+                    import os
+
+                    os._exit(11)
+                elif command == "close":
+                    conn.send(("ok",))
+                    return
+                else:
+                    conn.send(("error", f"unknown command {command!r}"))
+            except Exception:
+                conn.send(("error", traceback.format_exc()))
+    except Exception:
+        try:
+            conn.send(("error", traceback.format_exc()))
+        except Exception:
+            pass
+    finally:
+        if env is not None:
+            env.close()
+        slot = frames = None
+        shm.close()
+
+
+class VectorEnv:
+    """N envs of one task, reset with one seed each and stepped together."""
+
+    def __init__(self, spec, render, num_envs, workers, python=None, start_timeout=300.0):
+        self.num_envs = int(num_envs)
+        height, width = int(render["height"]), int(render["width"])
+        self.frame_shape = (height, width, 3)
+        self.proprio = None
+        self.state = [None] * self.num_envs
+        self.rewards = np.zeros(self.num_envs, dtype=np.float64)
+        self.dones = np.zeros(self.num_envs, dtype=bool)
+        self.successes = np.zeros(self.num_envs, dtype=bool)
+        self._procs, self._conns, self._envs = [], [], []
+        self._shm = None
+        self._pending = None
+        if workers:
+            if workers != self.num_envs:
+                raise ValueError(f"one worker per env: got {workers} workers for {self.num_envs} envs")
+            size = self.num_envs * height * width * 3
+            self._shm = shared_memory.SharedMemory(create=True, size=size)
+            self.frames = np.ndarray((self.num_envs, height, width, 3), dtype=np.uint8, buffer=self._shm.buf)
+            ctx = mp.get_context("spawn")
+            if python:
+                ctx.set_executable(python)
+            try:
+                for i in range(self.num_envs):
+                    parent, child = ctx.Pipe()
+                    proc = ctx.Process(
+                        target=_worker_main,
+                        args=(i, spec, render, self._shm.name, child),
+                        daemon=True,
+                        name=f"coinbench-worker-{i}",
+                    )
+                    proc.start()
+                    child.close()
+                    self._procs.append(proc)
+                    self._conns.append(parent)
+                for i in range(self.num_envs):
+                    reply = self._recv(i, timeout=start_timeout)
+                    self.proprio_dim, self.action_dim = reply[1], reply[2]
+            except BaseException:
+                self.close()
+                raise
+        else:
+            self.frames = np.zeros((self.num_envs, height, width, 3), dtype=np.uint8)
+            self._envs = [make(spec, render) for _ in range(self.num_envs)]
+            self.proprio_dim, self.action_dim = self._envs[0].proprio_dim, self._envs[0].action_dim
+        self.proprio = np.zeros((self.num_envs, self.proprio_dim), dtype=np.float32)
+
+    # -- worker plumbing -------------------------------------------------------------
+    def _recv(self, i, timeout=None):
+        conn, proc = self._conns[i], self._procs[i]
+        ready = connection.wait([conn, proc.sentinel], timeout=timeout)
+        if not ready:
+            self.close()
+            raise WorkerCrashed(f"worker {i} did not answer within {timeout} s")
+        if conn in ready:
+            try:
+                reply = conn.recv()
+            except (EOFError, OSError):
+                reply = None  # the worker died mid-message
+            if reply is not None:
+                if reply[0] == "error":
+                    raise SimulatorError(f"worker {i} raised:\n{reply[1]}")
+                return reply
+        proc.join(timeout=1.0)
+        code = proc.exitcode
+        self.close()
+        raise WorkerCrashed(f"worker {i} (pid {proc.pid}) died with exit code {code}; the other workers were shut down")
+
+    def _store(self, i, reply):
+        _, proprio, state, reward, done, success = reply
+        self.proprio[i] = proprio
+        self.state[i] = state
+        self.rewards[i] = reward
+        self.dones[i] = done
+        self.successes[i] = success
+
+    # -- the interface used from Rust ---------------------------------------------
+    def reset(self, seeds):
+        """Resets env i with seeds[i]; a seed of None leaves env i as it is."""
+        seeds = list(seeds)
+        if len(seeds) != self.num_envs:
+            raise ValueError(f"reset needs {self.num_envs} seeds, got {len(seeds)}")
+        if self._envs:
+            for i, (env, seed) in enumerate(zip(self._envs, seeds)):
+                if seed is None:
+                    continue
+                obs = env.reset(seed)
+                np.copyto(self.frames[i], obs["pixels"])
+                self._store(i, ("ok", obs["proprio"], obs["state"], 0.0, False, False))
+            return
+        for i, seed in enumerate(seeds):
+            if seed is not None:
+                self._conns[i].send(("reset", int(seed)))
+        for i, seed in enumerate(seeds):
+            if seed is not None:
+                self._store(i, self._recv(i))
+
+    def step_async(self, actions, active=None):
+        """Sends actions[i] to env i (for the envs in `active`, all by default)."""
+        actions = np.asarray(actions, dtype=np.float64).reshape(self.num_envs, -1)
+        active = list(range(self.num_envs)) if active is None else list(active)
+        if self._envs:
+            self._pending = (actions, active)
+            return
+        for i in active:
+            self._conns[i].send(("step", actions[i]))
+        self._pending = (None, active)
+
+    def step_wait(self):
+        actions, active = self._pending
+        self._pending = None
+        if self._envs:
+            for i in active:
+                obs, reward, done, info = self._envs[i].step(actions[i])
+                np.copyto(self.frames[i], obs["pixels"])
+                self._store(i, ("ok", obs["proprio"], obs["state"], reward, done, info["success"]))
+            return
+        for i in active:
+            self._store(i, self._recv(i))
+
+    def step(self, actions, active=None):
+        self.step_async(actions, active)
+        self.step_wait()
+
+    def physics_state(self, i):
+        if self._envs:
+            return self._envs[i].physics_state()
+        self._conns[i].send(("physics_state", None))
+        return self._recv(i)[1]
+
+    def crash_worker(self, i):
+        """Test hook: makes worker i die abruptly."""
+        self._conns[i].send(("crash", None))
+
+    def worker_pids(self):
+        return [p.pid for p in self._procs]
+
+    def close(self):
+        for conn, proc in zip(self._conns, self._procs):
+            if proc.is_alive():
+                try:
+                    conn.send(("close", None))
+                except (BrokenPipeError, OSError):
+                    pass
+        for proc in self._procs:
+            proc.join(timeout=5.0)
+            if proc.is_alive():
+                proc.terminate()
+                proc.join(timeout=2.0)
+            if proc.is_alive():
+                proc.kill()
+                proc.join()
+        for conn in self._conns:
+            conn.close()
+        self._procs, self._conns = [], []
+        for env in self._envs:
+            env.close()
+        self._envs = []
+        if self._shm is not None:
+            self.frames = np.zeros((0,) + self.frame_shape, dtype=np.uint8)
+            # Unlink first: closing fails while Rust still holds a view of the block,
+            # and the block must not outlive the vector in /dev/shm either way.
+            try:
+                self._shm.unlink()
+            except FileNotFoundError:
+                pass
+            try:
+                self._shm.close()
+            except BufferError:
+                pass
+            self._shm = None
