@@ -15,6 +15,7 @@ for the sequential baseline.
 """
 
 import multiprocessing as mp
+import os
 import traceback
 from multiprocessing import connection, shared_memory
 
@@ -31,7 +32,11 @@ class SimulatorError(RuntimeError):
     """An exception inside a worker's simulator; the message carries its traceback."""
 
 
-def _worker_main(index, spec, render, shm_name, conn):
+def _worker_main(index, spec, render, shm_name, conn, render_threads):
+    # Mesa's CPU rasteriser (llvmpipe) starts one thread per core in every process;
+    # N workers share the cores instead of each claiming all of them. The user's own
+    # setting wins, and GPU drivers ignore it.
+    os.environ.setdefault("LP_NUM_THREADS", str(render_threads))
     shm = shared_memory.SharedMemory(name=shm_name)
     env = frames = slot = None
     try:
@@ -55,8 +60,6 @@ def _worker_main(index, spec, render, shm_name, conn):
                     conn.send(("ok", env.physics_state()))
                 elif command == "crash":
                     # Test hook: die the way a segfaulting simulator does, without a word.
-                    import os
-
                     os._exit(11)
                 elif command == "close":
                     conn.send(("ok",))
@@ -99,6 +102,7 @@ class VectorEnv:
             self._shm = shared_memory.SharedMemory(create=True, size=size)
             self.frames = np.ndarray((self.num_envs, height, width, 3), dtype=np.uint8, buffer=self._shm.buf)
             ctx = mp.get_context("spawn")
+            render_threads = max(1, (os.cpu_count() or 1) // self.num_envs)
             if python:
                 ctx.set_executable(python)
             try:
@@ -106,7 +110,7 @@ class VectorEnv:
                     parent, child = ctx.Pipe()
                     proc = ctx.Process(
                         target=_worker_main,
-                        args=(i, spec, render, self._shm.name, child),
+                        args=(i, spec, render, self._shm.name, child, render_threads),
                         daemon=True,
                         name=f"coinbench-worker-{i}",
                     )

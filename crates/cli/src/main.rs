@@ -3,6 +3,8 @@
 
 use clap::{Parser, Subcommand};
 
+mod cmd_bench;
+mod cmd_run;
 mod cmd_sim;
 
 #[derive(Parser)]
@@ -18,6 +20,18 @@ enum Command {
     Tasks(cmd_sim::TasksArgs),
     /// Render a task's first observation after reset(seed), as the policy sees it.
     Render(cmd_sim::RenderArgs),
+    /// The whole job: demos if missing, train and evaluate each seed, print the scores.
+    Eval(cmd_run::EvalArgs),
+    /// Train one seed with evaluation every 5 epochs.
+    Train(cmd_run::TrainArgs),
+    /// Evaluate a saved checkpoint.
+    Evaluate(cmd_run::EvaluateArgs),
+    /// Expert demonstrations: generate, import, inspect.
+    #[command(subcommand)]
+    Demos(cmd_run::DemosCommand),
+    /// Benchmarks (ratios against a baseline measured in the same run).
+    #[command(subcommand)]
+    Bench(cmd_bench::BenchCommand),
 }
 
 fn main() {
@@ -25,6 +39,11 @@ fn main() {
     let result = match cli.command {
         Command::Tasks(a) => a.run(),
         Command::Render(a) => a.run(),
+        Command::Eval(a) => a.run(),
+        Command::Train(a) => a.run(),
+        Command::Evaluate(a) => a.run(),
+        Command::Demos(c) => c.run(),
+        Command::Bench(c) => c.run(),
     };
     if let Err(err) = result {
         eprintln!("error: {err:#}");

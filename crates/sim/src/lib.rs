@@ -1,6 +1,7 @@
 //! The simulator bridge: task specs, the embedded interpreter, single envs and
 //! vectors of worker processes. Nothing here knows about models or training.
 
+pub mod bench;
 pub mod env;
 pub mod frames;
 pub mod paths;

@@ -1,0 +1,213 @@
+//! `coinbench eval | train | evaluate | demos`: the harness's main job from the command line.
+
+use std::path::PathBuf;
+
+use anyhow::{Context, Result};
+use clap::{Args, Subcommand};
+use coinbench_sim::TaskSpec;
+use coinbench_train::demos::{inspect, DemoStore};
+use coinbench_train::preset::Preset;
+use coinbench_train::run::{default_device, demos_dir, ensure_demos, evaluate_checkpoint, run_seed, RunRequest};
+use coinbench_train::trainer::Strategy;
+
+/// What a training run is: shared by `eval` and `train`.
+#[derive(Args, Clone)]
+pub struct RunArgs {
+    /// Task id (see `coinbench tasks`).
+    pub task: String,
+    /// Preset: paper (the full protocol), smoke (minutes on a CPU), tiny (tests).
+    #[arg(long, default_value = "smoke")]
+    pub preset: String,
+    /// Model id, e.g. vit-b16, vit-b16+coin, resnet50 (default: the preset's).
+    #[arg(long)]
+    pub model: Option<String>,
+    /// frozen, finetune or peft (default: the preset's).
+    #[arg(long)]
+    pub strategy: Option<Strategy>,
+    /// clip:PATH, mvp:PATH, vc1:PATH, r3m:PATH, vip:PATH, PATH.safetensors, or none.
+    #[arg(long, default_value = "none")]
+    pub weights: String,
+    /// Rerun seeds whose result is already complete.
+    #[arg(long)]
+    pub force: bool,
+    /// No progress bars.
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+impl RunArgs {
+    fn request(&self, seed: u64) -> Result<RunRequest> {
+        let preset = Preset::named(&self.preset)?;
+        Ok(RunRequest {
+            task: self.task.clone(),
+            model: self.model.clone().unwrap_or_else(|| preset.model.clone()),
+            strategy: self.strategy.unwrap_or(preset.strategy),
+            preset,
+            weights: self.weights.clone(),
+            seed,
+            device: default_device(),
+            force: self.force,
+            show_progress: !self.quiet,
+        })
+    }
+}
+
+/// The whole job: demos if missing, train and evaluate each seed, then the scores.
+#[derive(Args)]
+pub struct EvalArgs {
+    #[command(flatten)]
+    run: RunArgs,
+    /// Comma-separated seeds (default: the preset's, 100,200,300).
+    #[arg(long, value_delimiter = ',')]
+    seeds: Option<Vec<u64>>,
+}
+
+impl EvalArgs {
+    pub fn run(self) -> Result<()> {
+        let started = std::time::Instant::now();
+        let preset = Preset::named(&self.run.preset)?;
+        let spec = TaskSpec::load(&self.run.task)?;
+        let seeds = self.seeds.clone().unwrap_or_else(|| preset.seeds.clone());
+        let mut scores = Vec::new();
+        for &seed in &seeds {
+            let req = self.run.request(seed)?;
+            let result = run_seed(&req)?;
+            let best = result.best.context("the run finished without an evaluation")?;
+            println!(
+                "{} {} {} seed {seed}: best {} {:.1} at epoch {}",
+                spec.id,
+                req.model,
+                req.strategy,
+                spec.metric.name(),
+                best.score,
+                best.epoch
+            );
+            scores.push(best.score);
+        }
+        let mean = scores.iter().sum::<f64>() / scores.len() as f64;
+        let std = if scores.len() > 1 {
+            (scores.iter().map(|s| (s - mean).powi(2)).sum::<f64>() / (scores.len() - 1) as f64).sqrt()
+        } else {
+            0.0
+        };
+        println!(
+            "{} [{} preset]: {} {mean:.1} ± {std:.1} over seeds {:?} ({:.0} s)",
+            spec.id,
+            preset.name,
+            spec.metric.name(),
+            seeds,
+            started.elapsed().as_secs_f64()
+        );
+        Ok(())
+    }
+}
+
+/// Train one seed (BC with evaluation every 5 epochs).
+#[derive(Args)]
+pub struct TrainArgs {
+    #[command(flatten)]
+    run: RunArgs,
+    #[arg(long, default_value_t = 100)]
+    seed: u64,
+}
+
+impl TrainArgs {
+    pub fn run(self) -> Result<()> {
+        let result = run_seed(&self.run.request(self.seed)?)?;
+        println!("{}", serde_json::to_string_pretty(&result)?);
+        Ok(())
+    }
+}
+
+/// Evaluate a saved checkpoint (a directory under results/checkpoints/).
+#[derive(Args)]
+pub struct EvaluateArgs {
+    checkpoint: PathBuf,
+    /// Evaluation episodes (default: the run's).
+    #[arg(long)]
+    episodes: Option<usize>,
+    /// Evaluate on another task (its action and proprio sizes must fit the checkpoint).
+    #[arg(long)]
+    task: Option<String>,
+    /// Seed of the evaluation episodes (default: the run's; episode k uses seed + k).
+    #[arg(long)]
+    seed: Option<u64>,
+    #[arg(long)]
+    quiet: bool,
+}
+
+impl EvaluateArgs {
+    pub fn run(self) -> Result<()> {
+        let (config, outcome) =
+            evaluate_checkpoint(&self.checkpoint, self.task.as_deref(), self.episodes, self.seed, default_device(), !self.quiet)?;
+        let recorded = config.best_score.map(|s| format!("{s:.1}")).unwrap_or_else(|| "-".into());
+        println!(
+            "{}: {} {:.1} over {} episodes (recorded at training: {recorded})",
+            self.checkpoint.display(),
+            config.task.metric.name(),
+            outcome.score,
+            outcome.episode_scores.len()
+        );
+        Ok(())
+    }
+}
+
+#[derive(Subcommand)]
+pub enum DemosCommand {
+    /// Make demos with the task's expert (only successful episodes are kept).
+    Generate {
+        task: String,
+        #[arg(long, default_value = "smoke")]
+        preset: String,
+        #[arg(long)]
+        quiet: bool,
+    },
+    /// Import a CortexBench pickle (a list of path dicts).
+    Import {
+        task: String,
+        pickle: PathBuf,
+        #[arg(long, default_value = "smoke")]
+        preset: String,
+    },
+    /// Show what a store holds; --verify checks every checksum.
+    Inspect {
+        task: String,
+        #[arg(long, default_value = "smoke")]
+        preset: String,
+        #[arg(long)]
+        verify: bool,
+    },
+}
+
+impl DemosCommand {
+    pub fn run(self) -> Result<()> {
+        match self {
+            DemosCommand::Generate { task, preset, quiet } => {
+                let preset = Preset::named(&preset)?;
+                let spec = TaskSpec::load(&task)?;
+                let dir = demos_dir(&preset, &spec.id);
+                if dir.exists() {
+                    anyhow::bail!("{} already exists; remove it to regenerate", dir.display());
+                }
+                let store = ensure_demos(&preset, &spec, !quiet)?;
+                println!("{}", inspect(&store));
+            }
+            DemosCommand::Import { task, pickle, preset } => {
+                let preset = Preset::named(&preset)?;
+                let spec = TaskSpec::load(&task)?;
+                let store = coinbench_train::run::import_demos(&preset, &spec, &pickle)?;
+                println!("{}", inspect(&store));
+            }
+            DemosCommand::Inspect { task, preset, verify } => {
+                let preset = Preset::named(&preset)?;
+                let dir = if std::path::Path::new(&task).is_dir() { PathBuf::from(&task) } else { demos_dir(&preset, &task) };
+                let store = DemoStore::open(&dir)?;
+                if verify {
+                    store.verify()?;
+                }
+                println!("{}", inspect(&store));
+            }
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,103 @@
+//! `coinbench bench sim`: what the bridge costs over calling the adapter from
+//! Python, and what a vector of workers buys, per task.
+
+use std::time::Instant;
+
+use anyhow::Result;
+use pyo3::prelude::*;
+use serde::Serialize;
+
+use crate::python::with_python;
+use crate::render::RenderSettings;
+use crate::spec::TaskSpec;
+use crate::vector::{Placement, VecEnv};
+use crate::TaskEnv;
+
+/// The fixed action sequence both sides step with (`coinbench_envs.bench.wave`).
+pub fn wave(action_dim: usize, t: usize) -> Vec<f32> {
+    (0..action_dim).map(|j| ((t as f64) * 0.3 + j as f64).sin() as f32 * 0.8).collect()
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    let m = v.len() / 2;
+    if v.len() % 2 == 1 { v[m] } else { 0.5 * (v[m - 1] + v[m]) }
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct SimBench {
+    pub task: String,
+    /// Median ms per full step (physics + render) through the Rust bridge.
+    pub bridge_step_ms: f64,
+    /// The same with the adapter called directly from Python.
+    pub python_step_ms: f64,
+    pub python_physics_ms: f64,
+    pub python_render_ms: f64,
+    /// bridge / python − 1.
+    pub bridge_overhead: f64,
+    /// env-steps per second of a vector of 1 and of 2 worker processes.
+    pub vector1_steps_per_s: f64,
+    pub vector2_steps_per_s: f64,
+    pub vector2_vs_vector1: f64,
+}
+
+/// Benchmarks one task over `steps` steps per measurement (medians).
+pub fn bench_task(spec: &TaskSpec, render: &RenderSettings, steps: usize) -> Result<SimBench> {
+    let direct = with_python(|py| {
+        let json = py.import("json")?;
+        let s = json.call_method1("loads", (spec.to_json(),))?;
+        let r = json.call_method1("loads", (render.to_json(),))?;
+        let out = py.import("coinbench_envs.bench")?.call_method1("time_adapter", (s, r, steps))?;
+        let get = |k: &str| -> PyResult<f64> { out.get_item(k)?.extract() };
+        Ok((get("step_s")?, get("physics_s")?, get("render_s")?))
+    })?;
+
+    let mut env = TaskEnv::new(spec, render)?;
+    env.reset(1)?;
+    let mut times = Vec::with_capacity(steps);
+    for t in 0..steps {
+        let action = wave(spec.action_dim, t);
+        let start = Instant::now();
+        let r = env.step(&action)?;
+        times.push(start.elapsed().as_secs_f64());
+        if r.done {
+            env.reset(1)?;
+        }
+    }
+    drop(env);
+    let bridge = median(times);
+
+    let vector_rate = |n: usize| -> Result<f64> {
+        let mut v = VecEnv::new(spec, render, n, Placement::Workers)?;
+        v.reset(&(0..n).map(|i| Some(i as u64 + 1)).collect::<Vec<_>>())?;
+        let warm = 3;
+        let mut start = Instant::now();
+        for t in 0..steps + warm {
+            if t == warm {
+                start = Instant::now();
+            }
+            let actions: Vec<f32> = (0..n).flat_map(|_| wave(spec.action_dim, t)).collect();
+            v.step(&actions, None)?;
+            if v.result(0).done {
+                v.reset(&(0..n).map(|i| Some(i as u64 + 1)).collect::<Vec<_>>())?;
+            }
+        }
+        Ok((steps * n) as f64 / start.elapsed().as_secs_f64())
+    };
+    let v1 = vector_rate(1)?;
+    let v2 = vector_rate(2)?;
+    Ok(SimBench {
+        task: spec.id.clone(),
+        bridge_step_ms: bridge * 1e3,
+        python_step_ms: direct.0 * 1e3,
+        python_physics_ms: direct.1 * 1e3,
+        python_render_ms: direct.2 * 1e3,
+        bridge_overhead: bridge / direct.0 - 1.0,
+        vector1_steps_per_s: v1,
+        vector2_steps_per_s: v2,
+        vector2_vs_vector1: v2 / v1,
+    })
+}

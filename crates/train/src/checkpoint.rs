@@ -1,0 +1,123 @@
+//! The best checkpoint of a run: encoder and policy as safetensors, with the run's
+//! full config as JSON beside them, written into a temporary directory and renamed
+//! into place so that a crash never leaves a half-written checkpoint.
+//!
+//! ```text
+//! results/checkpoints/<preset>/<task>/<row-slug>/seed<S>/
+//!     config.json           RunConfig (+ the best epoch and score)
+//!     encoder.safetensors   every encoder variable (also the frozen / random-init ones)
+//!     policy.safetensors    the BC policy, BatchNorm statistics included
+//! ```
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result};
+use coinbench_models::{build_encoder, Encoder, ModelId, Weights};
+use coinbench_report::schema::write_atomic;
+use coinbench_sim::{RenderSettings, TaskSpec};
+use serde::{Deserialize, Serialize};
+use tch::{nn::VarStore, Device};
+
+use crate::policy::{Policy, PolicyConfig};
+use crate::preset::Preset;
+use crate::trainer::Strategy;
+
+pub const CHECKPOINT_SCHEMA: &str = "coinbench.checkpoint/1";
+
+/// Everything that defines a run: saved beside its checkpoint and in its result file.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct RunConfig {
+    pub schema: String,
+    /// The task as run (horizon already capped by the preset).
+    pub task: TaskSpec,
+    pub preset: Preset,
+    pub model: String,
+    /// The weights argument as given (`mvp:PATH`, `none`, ...).
+    pub weights: String,
+    pub strategy: Strategy,
+    pub seed: u64,
+    pub render: RenderSettings,
+    pub eval_episodes: usize,
+    pub demos: usize,
+    pub demo_store: PathBuf,
+    pub demo_frames_sha256: String,
+    pub policy: PolicyConfig,
+    #[serde(default)]
+    pub best_epoch: Option<usize>,
+    #[serde(default)]
+    pub best_score: Option<f64>,
+}
+
+impl RunConfig {
+    pub fn model_id(&self) -> Result<ModelId> {
+        Ok(ModelId::parse(&self.model)?.with_weights(&Weights::parse(&self.weights)?))
+    }
+}
+
+/// A loaded checkpoint, ready to evaluate.
+pub struct Checkpoint {
+    pub config: RunConfig,
+    pub encoder: Box<dyn Encoder>,
+    pub encoder_vs: VarStore,
+    pub policy: Policy,
+    pub policy_vs: VarStore,
+}
+
+/// Saves the encoder, the policy and `config` into `dir`, replacing what was there.
+pub fn save(dir: &Path, config: &RunConfig, encoder_vs: &VarStore, policy_vs: &VarStore) -> Result<()> {
+    let parent = dir.parent().context("checkpoint dir has no parent")?;
+    std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
+    let tmp = parent.join(format!(".{}.partial", dir.file_name().unwrap_or_default().to_string_lossy()));
+    if tmp.exists() {
+        std::fs::remove_dir_all(&tmp)?;
+    }
+    std::fs::create_dir_all(&tmp)?;
+    encoder_vs.save(tmp.join("encoder.safetensors")).context("saving the encoder")?;
+    policy_vs.save(tmp.join("policy.safetensors")).context("saving the policy")?;
+    write_atomic(&tmp.join("config.json"), serde_json::to_string_pretty(config)?.as_bytes())?;
+    if dir.exists() {
+        let old = parent.join(format!(".{}.old", dir.file_name().unwrap_or_default().to_string_lossy()));
+        if old.exists() {
+            std::fs::remove_dir_all(&old)?;
+        }
+        std::fs::rename(dir, &old)?;
+        std::fs::rename(&tmp, dir)?;
+        std::fs::remove_dir_all(&old)?;
+    } else {
+        std::fs::rename(&tmp, dir)?;
+    }
+    Ok(())
+}
+
+/// Loads a checkpoint directory saved by [`save`] onto `device`.
+pub fn load(dir: &Path, device: Device) -> Result<Checkpoint> {
+    let config_path = dir.join("config.json");
+    let text = std::fs::read_to_string(&config_path).with_context(|| {
+        format!("{} is not a checkpoint (no config.json); checkpoints are saved under results/checkpoints/", dir.display())
+    })?;
+    let config: RunConfig =
+        serde_json::from_str(&text).with_context(|| format!("{} is not a valid checkpoint config", config_path.display()))?;
+    anyhow::ensure!(
+        config.schema == CHECKPOINT_SCHEMA,
+        "{}: checkpoint schema `{}`, this coinbench reads `{CHECKPOINT_SCHEMA}`",
+        config_path.display(),
+        config.schema
+    );
+    let id = config.model_id()?;
+    let mut encoder_vs = VarStore::new(device);
+    let encoder = build_encoder(&id, encoder_vs.root() / "encoder")?;
+    let mut policy_vs = VarStore::new(device);
+    let policy = Policy::new(&(policy_vs.root() / "policy"), config.policy.clone());
+    tch::no_grad(|| -> Result<()> {
+        encoder_vs
+            .load(dir.join("encoder.safetensors"))
+            .with_context(|| format!("loading {}/encoder.safetensors", dir.display()))?;
+        policy_vs
+            .load(dir.join("policy.safetensors"))
+            .with_context(|| format!("loading {}/policy.safetensors", dir.display()))?;
+        Ok(())
+    })?;
+    encoder_vs.freeze();
+    policy_vs.freeze();
+    Ok(Checkpoint { config, encoder, encoder_vs, policy, policy_vs })
+}

@@ -1,0 +1,265 @@
+//! Evaluation in the simulator: E episodes in flight over a vector of worker
+//! processes, the policy's forward pass batched across envs, and simulation
+//! overlapped with inference.
+//!
+//! The envs are split into two groups. While group A's workers simulate and render
+//! the step just sent, this process runs the encoder and policy on group B's newest
+//! frames; then the roles swap. With one group (one env, or envs in process) the
+//! loop degenerates to the plain sequential step-act-step.
+
+use std::time::Instant;
+
+use anyhow::Result;
+use coinbench_models::Encoder;
+use coinbench_sim::protocol::episode_seed;
+use coinbench_sim::{Placement, RenderSettings, TaskSpec, VecEnv};
+use tch::{Device, Kind, Tensor};
+
+use crate::policy::{FrameHistory, Policy};
+use crate::trainer::{act_on_features, encode_frames};
+
+/// Chooses actions for some envs of a vector from their newest frames.
+pub trait Actor {
+    /// Env `env` starts a new episode (forget its frame history).
+    fn reset(&mut self, env: usize);
+    /// Actions for `envs`: `frames` is `len×H×W×3` uint8 (row j for `envs[j]`),
+    /// `proprio` `len×P`. Returns `len×A` float actions.
+    fn act(&mut self, envs: &[usize], frames: &Tensor, proprio: &Tensor) -> Result<Tensor>;
+}
+
+/// The trained encoder and BC policy as an [`Actor`], with per-env feature histories.
+pub struct PolicyActor<'a> {
+    encoder: &'a dyn Encoder,
+    policy: &'a Policy,
+    history: FrameHistory,
+    crop: i64,
+    device: Device,
+    uses_proprio: bool,
+}
+
+impl<'a> PolicyActor<'a> {
+    pub fn new(encoder: &'a dyn Encoder, policy: &'a Policy, num_envs: usize, crop: i64, device: Device) -> Self {
+        let uses_proprio = policy.config().proprio_dim > 0;
+        PolicyActor { encoder, policy, history: FrameHistory::new(num_envs), crop, device, uses_proprio }
+    }
+}
+
+impl Actor for PolicyActor<'_> {
+    fn reset(&mut self, env: usize) {
+        self.history.reset(env);
+    }
+
+    fn act(&mut self, envs: &[usize], frames: &Tensor, proprio: &Tensor) -> Result<Tensor> {
+        tch::no_grad(|| {
+            let features = encode_frames(self.encoder, &frames.to_device(self.device), self.crop, false);
+            let histories: Vec<Tensor> =
+                envs.iter().enumerate().map(|(j, &env)| self.history.push(env, &features.get(j as i64))).collect();
+            let histories = Tensor::stack(&histories, 0);
+            let proprio = self.uses_proprio.then(|| proprio.to_device(self.device));
+            Ok(act_on_features(self.policy, &histories, proprio.as_ref()).to_device(Device::Cpu).to_kind(Kind::Float))
+        })
+    }
+}
+
+/// How an evaluation runs (the task and its scoring come from the spec).
+#[derive(Debug, Clone)]
+pub struct EvalSetup {
+    /// The task as evaluated (a preset may have capped its horizon).
+    pub spec: TaskSpec,
+    pub render: RenderSettings,
+    pub episodes: usize,
+    /// Episodes in flight at once (one env each).
+    pub envs: usize,
+    pub placement: Placement,
+    /// libtorch threads during evaluation: fewer than the cores, so that the
+    /// render workers are not starved (libtorch degrades badly on a busy core).
+    pub torch_threads: Option<i32>,
+    pub show_progress: bool,
+}
+
+/// One evaluation's scores.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct EvalOutcome {
+    /// Mean episode score in % (success rate or normalised return).
+    pub score: f64,
+    pub episode_scores: Vec<f64>,
+    pub episode_returns: Vec<f64>,
+    pub episode_seeds: Vec<u64>,
+    pub env_steps: usize,
+    pub wall_s: f64,
+}
+
+/// Per-env bookkeeping of the episode in flight.
+#[derive(Clone)]
+struct Slot {
+    episode: Option<usize>,
+    ret: f64,
+    successes: Vec<bool>,
+}
+
+/// A vector of envs kept for a whole run: workers are spawned once, not per evaluation.
+pub struct Evaluator {
+    setup: EvalSetup,
+    vector: VecEnv,
+}
+
+impl Evaluator {
+    pub fn new(setup: EvalSetup) -> Result<Self> {
+        let envs = setup.envs.clamp(1, setup.episodes.max(1));
+        let vector = VecEnv::new(&setup.spec, &setup.render, envs, setup.placement)?;
+        Ok(Evaluator { setup, vector })
+    }
+
+    pub fn setup(&self) -> &EvalSetup {
+        &self.setup
+    }
+
+    /// Runs the setup's episodes; episode k uses env seed `seed + k`.
+    pub fn run(&mut self, seed: u64, actor: &mut dyn Actor) -> Result<EvalOutcome> {
+        let previous_threads = tch::get_num_threads();
+        if let Some(n) = self.setup.torch_threads {
+            tch::set_num_threads(n);
+        }
+        let result = self.run_episodes(seed, actor);
+        tch::set_num_threads(previous_threads);
+        result
+    }
+
+    fn run_episodes(&mut self, seed: u64, actor: &mut dyn Actor) -> Result<EvalOutcome> {
+        let started = Instant::now();
+        let spec = self.setup.spec.clone();
+        let episodes = self.setup.episodes;
+        let n = self.vector.num_envs();
+        let bar = crate::progress::bar(self.setup.show_progress, episodes, "eval episodes");
+
+        let mut slots = vec![Slot { episode: None, ret: 0.0, successes: Vec::new() }; n];
+        let mut scores = vec![f64::NAN; episodes];
+        let mut returns = vec![f64::NAN; episodes];
+        let mut next_episode = 0;
+        let mut seeds = vec![None; n];
+        for (i, slot) in slots.iter_mut().enumerate() {
+            if next_episode < episodes {
+                slot.episode = Some(next_episode);
+                seeds[i] = Some(episode_seed(seed, next_episode));
+                actor.reset(i);
+                next_episode += 1;
+            }
+        }
+        self.vector.reset(&seeds)?;
+
+        // Two contiguous groups when workers can overlap with inference.
+        let groups: Vec<Vec<usize>> = if n >= 2 && self.setup.placement == Placement::Workers {
+            vec![(0..n / 2).collect(), (n / 2..n).collect()]
+        } else {
+            vec![(0..n).collect()]
+        };
+        let mut pending: Option<usize> = None;
+        let mut env_steps = 0;
+        let action_dim = spec.action_dim;
+        let mut actions = vec![0.0f32; n * action_dim];
+
+        'outer: loop {
+            for g in 0..groups.len() {
+                if pending == Some(g) {
+                    env_steps += self.finish_step(&mut slots, &mut scores, &mut returns, &mut next_episode, seed, actor, &bar)?;
+                    pending = None;
+                }
+                let active: Vec<usize> = groups[g].iter().copied().filter(|&i| slots[i].episode.is_some()).collect();
+                if active.is_empty() {
+                    continue;
+                }
+                let chosen = self.act(actor, &active)?;
+                if let Some(_other) = pending.take() {
+                    env_steps += self.finish_step(&mut slots, &mut scores, &mut returns, &mut next_episode, seed, actor, &bar)?;
+                }
+                for (j, &i) in active.iter().enumerate() {
+                    actions[i * action_dim..(i + 1) * action_dim].copy_from_slice(&chosen[j * action_dim..(j + 1) * action_dim]);
+                }
+                self.vector.step_async(&actions, Some(&active))?;
+                pending = Some(g);
+            }
+            if pending.is_none() && slots.iter().all(|s| s.episode.is_none()) {
+                break 'outer;
+            }
+        }
+        bar.finish_and_clear();
+        let score = scores.iter().sum::<f64>() / episodes.max(1) as f64;
+        Ok(EvalOutcome {
+            score,
+            episode_scores: scores,
+            episode_returns: returns,
+            episode_seeds: (0..episodes).map(|k| episode_seed(seed, k)).collect(),
+            env_steps,
+            wall_s: started.elapsed().as_secs_f64(),
+        })
+    }
+
+    /// Actions for `active` envs from their current frames and proprio.
+    fn act(&self, actor: &mut dyn Actor, active: &[usize]) -> Result<Vec<f32>> {
+        let [h, w] = [self.setup.render.height as i64, self.setup.render.width as i64];
+        let n = self.vector.num_envs() as i64;
+        let all = self.vector.frames();
+        // SAFETY: `all` is the vector's frame buffer, alive and unchanged while `self`
+        // is borrowed; `index_select` copies the rows out before this function returns.
+        let frames = unsafe { Tensor::from_blob(all.as_ptr(), &[n, h, w, 3], &[], Kind::Uint8, Device::Cpu) };
+        let index = Tensor::from_slice(&active.iter().map(|&i| i as i64).collect::<Vec<_>>());
+        let frames = frames.index_select(0, &index);
+        let p = self.setup.spec.proprio.dim;
+        let proprio: Vec<f32> = active.iter().flat_map(|&i| self.vector.proprio(i).to_vec()).collect();
+        let proprio = Tensor::from_slice(&proprio).view([active.len() as i64, p as i64]);
+        let out = actor.act(active, &frames, &proprio)?;
+        let out: Vec<f32> = out.contiguous().view([-1]).try_into()?;
+        anyhow::ensure!(
+            out.len() == active.len() * self.setup.spec.action_dim,
+            "the policy returned {} values for {} envs; {} takes {} actions: the checkpoint does not fit this task",
+            out.len(),
+            active.len(),
+            self.setup.spec.id,
+            self.setup.spec.action_dim
+        );
+        Ok(out)
+    }
+
+    /// Collects the step in flight, books rewards and successes, ends finished
+    /// episodes and hands their envs the next episode. Returns the envs stepped.
+    #[allow(clippy::too_many_arguments)]
+    fn finish_step(
+        &mut self,
+        slots: &mut [Slot],
+        scores: &mut [f64],
+        returns: &mut [f64],
+        next_episode: &mut usize,
+        seed: u64,
+        actor: &mut dyn Actor,
+        bar: &indicatif::ProgressBar,
+    ) -> Result<usize> {
+        let stepped = self.vector.step_wait()?;
+        let mut resets = vec![None; self.vector.num_envs()];
+        let mut any_reset = false;
+        for &i in &stepped {
+            let r = self.vector.result(i);
+            let slot = &mut slots[i];
+            slot.ret += r.reward;
+            slot.successes.push(r.success);
+            if r.done {
+                let k = slot.episode.take().expect("a stepped env has an episode");
+                scores[k] = self.setup.spec.episode_score(slot.ret, &slot.successes);
+                returns[k] = slot.ret;
+                slot.ret = 0.0;
+                slot.successes.clear();
+                bar.inc(1);
+                if *next_episode < scores.len() {
+                    slot.episode = Some(*next_episode);
+                    resets[i] = Some(episode_seed(seed, *next_episode));
+                    actor.reset(i);
+                    *next_episode += 1;
+                    any_reset = true;
+                }
+            }
+        }
+        if any_reset {
+            self.vector.reset(&resets)?;
+        }
+        Ok(stepped.len())
+    }
+}

@@ -1,0 +1,226 @@
+//! Demo generation: the task's expert drives a vector of worker envs, every frame
+//! goes through the same renderer and centre crop as evaluation, and (for tasks
+//! scored by success) only successful episodes are kept.
+
+use std::path::Path;
+
+use anyhow::{Context, Result};
+use coinbench_sim::protocol::{center_crop, CROP};
+use coinbench_sim::python::with_python;
+use coinbench_sim::{Metric, Placement, RenderSettings, TaskSpec, VecEnv};
+use pyo3::prelude::*;
+use serde::Serialize;
+
+use crate::demos::{DemoMeta, DemoSource, DemoStore, DemoWriter, EpisodeData, ExpertInfo};
+
+/// Demo episodes use seeds from here on, far from the evaluation seeds (100–324).
+pub const DEMO_SEED_BASE: u64 = 10_000;
+
+#[derive(Debug, Clone)]
+pub struct GenerateConfig {
+    /// The task as the preset runs it (horizon already capped).
+    pub spec: TaskSpec,
+    pub render: RenderSettings,
+    /// Episodes to keep.
+    pub episodes: usize,
+    /// Give up after this many attempts (an expert that rarely succeeds).
+    pub max_attempts: usize,
+    pub workers: usize,
+    pub show_progress: bool,
+}
+
+/// The expert's quality over the kept episodes and over all attempts.
+#[derive(Debug, Clone, Serialize)]
+pub struct ExpertQuality {
+    pub metric: String,
+    pub attempts: usize,
+    pub kept: usize,
+    /// Success rate (%) or mean normalised return over all attempts.
+    pub score_all: f64,
+    /// The same over the kept episodes.
+    pub score_kept: f64,
+    pub wall_s: f64,
+}
+
+/// An episode being recorded in one env of the vector.
+#[derive(Default)]
+struct Recording {
+    seed: u64,
+    init_state: Vec<f64>,
+    frames: Vec<u8>,
+    actions: Vec<f32>,
+    proprio: Vec<f32>,
+    rewards: Vec<f32>,
+    successes: Vec<bool>,
+}
+
+fn make_experts(spec: &TaskSpec, n: usize) -> Result<Py<PyAny>> {
+    let experts = with_python(|py| {
+        let json = py.import("json")?;
+        let spec_obj = json.call_method1("loads", (spec.to_json(),))?;
+        let module = py.import("coinbench_envs.experts")?;
+        let mut list = Vec::new();
+        for _ in 0..n {
+            let expert = module.call_method1("make", (&spec_obj,))?;
+            if expert.is_none() {
+                return Ok(None);
+            }
+            list.push(expert);
+        }
+        Ok(Some(pyo3::types::PyList::new(py, list)?.into_any().unbind()))
+    })?;
+    experts.ok_or_else(|| {
+        anyhow::anyhow!(
+            "{}: the harness has no expert for this task yet (spec expert `{}`); import demos instead: \
+             `coinbench demos import {} PICKLE`",
+            spec.id,
+            spec.expert,
+            spec.id
+        )
+    })
+}
+
+/// Generates `cfg.episodes` demos into a new store at `out` (written atomically).
+pub fn generate(cfg: &GenerateConfig, out: &Path) -> Result<(DemoStore, ExpertQuality)> {
+    let started = std::time::Instant::now();
+    let spec = &cfg.spec;
+    let n = cfg.workers.clamp(1, cfg.episodes.max(1));
+    let placement = if n > 1 { Placement::Workers } else { Placement::InProcess };
+    let experts = make_experts(spec, n)?;
+    let mut vector = VecEnv::new(spec, &cfg.render, n, placement)?;
+    let (h, w) = (cfg.render.height, cfg.render.width);
+    let crop = CROP.min(h).min(w);
+
+    let expert_name = spec.expert.clone();
+    let meta = DemoMeta::new(
+        &spec.id,
+        spec.domain.name(),
+        [crop, crop, 3],
+        spec.action_dim,
+        spec.proprio.dim,
+        cfg.render.describe(spec),
+        ExpertInfo { name: expert_name.clone(), quality: serde_json::Value::Null },
+        DemoSource::Generated,
+    );
+    let mut writer = DemoWriter::create(out, meta)?;
+    let bar = crate::progress::bar(cfg.show_progress, cfg.episodes, &format!("demos {}", spec.id));
+
+    let mut attempts = 0usize;
+    let mut scores_all = Vec::new();
+    let mut scores_kept = Vec::new();
+    let mut recordings: Vec<Recording> = (0..n).map(|_| Recording::default()).collect();
+    let mut active = vec![false; n];
+
+    // Hands env i its next episode seed; returns false when no attempts are left.
+    let mut next_seed = DEMO_SEED_BASE;
+    let mut start = |i: usize, seeds: &mut Vec<Option<u64>>, active: &mut Vec<bool>, attempts: &mut usize| {
+        if *attempts >= cfg.max_attempts {
+            active[i] = false;
+            return;
+        }
+        seeds[i] = Some(next_seed);
+        next_seed += 1;
+        *attempts += 1;
+        active[i] = true;
+    };
+    let mut seeds = vec![None; n];
+    for i in 0..n {
+        start(i, &mut seeds, &mut active, &mut attempts);
+    }
+    vector.reset(&seeds)?;
+    for i in 0..n {
+        if let Some(seed) = seeds[i] {
+            recordings[i] = Recording { seed, init_state: vector.physics_state(i)?, ..Default::default() };
+        }
+    }
+
+    while writer.num_episodes() < cfg.episodes && active.iter().any(|&a| a) {
+        // Record the observations the actions are taken from, then act.
+        let idx: Vec<usize> = (0..n).filter(|&i| active[i]).collect();
+        let mut states = Vec::with_capacity(idx.len());
+        for &i in &idx {
+            let rec = &mut recordings[i];
+            rec.frames.extend_from_slice(&center_crop(vector.frame(i), h, w, crop));
+            rec.proprio.extend_from_slice(vector.proprio(i));
+            states.push(vector.state(i)?);
+        }
+        let chosen: Vec<Vec<f32>> = with_python(|py| {
+            let module = py.import("coinbench_envs.experts")?;
+            let experts = experts.bind(py);
+            let subset = pyo3::types::PyList::new(py, idx.iter().map(|&i| experts.get_item(i)).collect::<PyResult<Vec<_>>>()?)?;
+            module.call_method1("act_all", (subset, states))?.extract()
+        })?;
+        let mut actions = vec![0.0f32; n * spec.action_dim];
+        for (j, &i) in idx.iter().enumerate() {
+            actions[i * spec.action_dim..(i + 1) * spec.action_dim].copy_from_slice(&chosen[j]);
+            recordings[i].actions.extend_from_slice(&chosen[j]);
+        }
+        vector.step(&actions, Some(&idx))?;
+
+        let mut seeds = vec![None; n];
+        let mut any_reset = false;
+        for &i in &idx {
+            let r = vector.result(i);
+            let rec = &mut recordings[i];
+            rec.rewards.push(r.reward as f32);
+            rec.successes.push(r.success);
+            if !r.done {
+                continue;
+            }
+            let ret: f64 = rec.rewards.iter().map(|&x| x as f64).sum();
+            let score = spec.episode_score(ret, &rec.successes);
+            let success = spec.episode_succeeded(&rec.successes);
+            scores_all.push(score);
+            let keep = spec.metric == Metric::NormalizedReturn || success;
+            if keep && writer.num_episodes() < cfg.episodes {
+                writer
+                    .push_episode(&EpisodeData {
+                        seed: rec.seed,
+                        init_state: &rec.init_state,
+                        frames: &rec.frames,
+                        actions: &rec.actions,
+                        proprio: &rec.proprio,
+                        rewards: &rec.rewards,
+                        successes: &rec.successes,
+                        success,
+                    })
+                    .with_context(|| format!("writing demo episode (seed {})", rec.seed))?;
+                scores_kept.push(score);
+                bar.inc(1);
+            }
+            start(i, &mut seeds, &mut active, &mut attempts);
+            any_reset |= seeds[i].is_some();
+        }
+        if any_reset {
+            vector.reset(&seeds)?;
+            for i in 0..n {
+                if let Some(seed) = seeds[i] {
+                    recordings[i] = Recording { seed, init_state: vector.physics_state(i)?, ..Default::default() };
+                }
+            }
+        }
+    }
+    bar.finish_and_clear();
+    let mean = |v: &[f64]| if v.is_empty() { 0.0 } else { v.iter().sum::<f64>() / v.len() as f64 };
+    let quality = ExpertQuality {
+        metric: spec.metric.name().into(),
+        attempts: scores_all.len(),
+        kept: scores_kept.len(),
+        score_all: mean(&scores_all),
+        score_kept: mean(&scores_kept),
+        wall_s: started.elapsed().as_secs_f64(),
+    };
+    if writer.num_episodes() < cfg.episodes {
+        anyhow::bail!(
+            "{}: the expert `{expert_name}` kept only {} of {} demos in {} attempts ({:.1}% over all attempts); nothing was written",
+            spec.id,
+            writer.num_episodes(),
+            cfg.episodes,
+            quality.attempts,
+            quality.score_all
+        );
+    }
+    writer.set_expert_quality(serde_json::to_value(&quality)?);
+    let store = writer.finish()?;
+    Ok((store, quality))
+}

@@ -1,0 +1,130 @@
+//! Presets: the protocol's knobs sized for a machine. `paper` is the full protocol
+//! of DESIGN §3 and §5; `smoke` (the default) fits one task's train-and-evaluate in
+//! minutes on a 2-core CPU; `tiny` is for tests and sweep checks.
+//!
+//! A preset that lowers render quality, horizon or demo count changes what is
+//! measured, so its name goes into every result, and tables never mix presets.
+
+use anyhow::Result;
+use coinbench_sim::protocol::{FRAME_SIZE, SEEDS};
+use coinbench_sim::{Placement, RenderSettings, TaskSpec};
+use serde::{Deserialize, Serialize};
+
+use crate::trainer::Strategy;
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Preset {
+    pub name: String,
+    /// Model used when the command line names none.
+    pub model: String,
+    pub strategy: Strategy,
+    pub seeds: Vec<u64>,
+    pub epochs: usize,
+    pub batch_size: usize,
+    pub warmup_epochs: usize,
+    pub encoder_lr: f64,
+    /// CLIP's encoder is finetuned at a tenth of the others' rate (paper appendix).
+    pub clip_encoder_lr: f64,
+    pub policy_lr: f64,
+    pub layer_decay: f64,
+    pub weight_decay: f64,
+    pub cosine: bool,
+    /// Demos per task; None keeps the task's own count (100 or 25).
+    pub demos: Option<usize>,
+    /// Evaluation episodes; None keeps the task's own count (25 or 10).
+    pub eval_episodes: Option<usize>,
+    /// Caps every task's horizon (policy steps), for demos and evaluation alike.
+    pub horizon_cap: Option<usize>,
+    pub render: RenderSettings,
+    /// Episodes in flight during evaluation; None = all of them at once.
+    pub eval_envs: Option<usize>,
+}
+
+impl Preset {
+    pub fn paper() -> Self {
+        Preset {
+            name: "paper".into(),
+            model: "vit-b16".into(),
+            strategy: Strategy::Finetune,
+            seeds: SEEDS.to_vec(),
+            epochs: 100,
+            batch_size: 256,
+            warmup_epochs: 5,
+            encoder_lr: 1e-3,
+            clip_encoder_lr: 1e-4,
+            policy_lr: 1e-3,
+            layer_decay: 0.75,
+            weight_decay: 0.05,
+            cosine: true,
+            demos: None,
+            eval_episodes: None,
+            horizon_cap: None,
+            render: RenderSettings::full(FRAME_SIZE),
+            eval_envs: None,
+        }
+    }
+
+    pub fn smoke() -> Self {
+        Preset {
+            name: "smoke".into(),
+            model: "vit-ti16".into(),
+            strategy: Strategy::Frozen,
+            epochs: 10,
+            batch_size: 64,
+            warmup_epochs: 1,
+            demos: Some(10),
+            eval_episodes: Some(10),
+            horizon_cap: Some(200),
+            render: RenderSettings::fast(FRAME_SIZE),
+            ..Preset::paper()
+        }
+    }
+
+    pub fn tiny() -> Self {
+        Preset {
+            name: "tiny".into(),
+            seeds: vec![100, 200],
+            epochs: 2,
+            batch_size: 16,
+            demos: Some(2),
+            eval_episodes: Some(2),
+            horizon_cap: Some(24),
+            ..Preset::smoke()
+        }
+    }
+
+    pub const NAMES: [&'static str; 3] = ["paper", "smoke", "tiny"];
+
+    pub fn named(name: &str) -> Result<Self> {
+        match name {
+            "paper" => Ok(Preset::paper()),
+            "smoke" => Ok(Preset::smoke()),
+            "tiny" => Ok(Preset::tiny()),
+            other => anyhow::bail!("unknown preset `{other}`; presets: {}", Preset::NAMES.join(", ")),
+        }
+    }
+
+    /// The task as this preset runs it (horizon capped where the preset says so).
+    pub fn task(&self, spec: &TaskSpec) -> TaskSpec {
+        let mut spec = spec.clone();
+        if let Some(cap) = self.horizon_cap {
+            spec.horizon = spec.horizon.min(cap);
+        }
+        spec
+    }
+
+    pub fn demos_for(&self, spec: &TaskSpec) -> usize {
+        self.demos.unwrap_or(spec.demos)
+    }
+
+    pub fn eval_episodes_for(&self, spec: &TaskSpec) -> usize {
+        self.eval_episodes.unwrap_or(spec.eval_episodes)
+    }
+
+    /// Episodes in flight: all of them by default, one worker process each.
+    pub fn eval_envs_for(&self, spec: &TaskSpec) -> (usize, Placement) {
+        let envs = self.eval_envs.unwrap_or_else(|| self.eval_episodes_for(spec)).max(1);
+        let placement = if envs > 1 { Placement::Workers } else { Placement::InProcess };
+        (envs, placement)
+    }
+}

@@ -1,0 +1,326 @@
+//! One training run (task × model × strategy × seed under a preset), end to end:
+//! demos (made if missing), encoder and policy, BC training with evaluation every
+//! 5 epochs, the result file after every evaluation, the best checkpoint.
+//!
+//! Result files are written atomically with `status: running` after each
+//! evaluation and `complete` at the end, so an interrupted run never reads as
+//! complete; running the same seed again skips a complete run (unless forced) and
+//! redoes an incomplete one.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use coinbench_models::{build_encoder, load_weights, ModelId, Weights};
+use coinbench_report::schema::{Evaluation, Metric as ResultMetric, RunResult, Status, Strategy as ResultStrategy};
+use coinbench_sim::{paths, Metric, TaskSpec};
+use tch::{nn::VarStore, Device};
+
+use crate::checkpoint::{self, RunConfig, CHECKPOINT_SCHEMA};
+use crate::demos::DemoStore;
+use crate::evaluate::{EvalOutcome, EvalSetup, Evaluator, PolicyActor};
+use crate::generate::{generate, GenerateConfig};
+use crate::policy::{Policy, PolicyConfig};
+use crate::preset::Preset;
+use crate::trainer::{train, Strategy, TrainConfig};
+
+/// What the command line asks for.
+#[derive(Debug, Clone)]
+pub struct RunRequest {
+    pub task: String,
+    pub preset: Preset,
+    pub model: String,
+    pub weights: String,
+    pub strategy: Strategy,
+    pub seed: u64,
+    pub device: Device,
+    /// Rerun even if a complete result exists.
+    pub force: bool,
+    pub show_progress: bool,
+}
+
+/// The device training and evaluation run on: CUDA when present.
+pub fn default_device() -> Device {
+    Device::cuda_if_available()
+}
+
+pub fn demos_dir(preset: &Preset, task: &str) -> PathBuf {
+    paths::results_dir().join("demos").join(&preset.name).join(task)
+}
+
+pub fn runs_dir() -> PathBuf {
+    paths::results_dir().join("runs")
+}
+
+pub fn checkpoints_dir() -> PathBuf {
+    paths::results_dir().join("checkpoints")
+}
+
+/// The task's demo store under `preset`, generated with the task's expert if missing.
+pub fn ensure_demos(preset: &Preset, spec: &TaskSpec, show_progress: bool) -> Result<DemoStore> {
+    let task = preset.task(spec);
+    let dir = demos_dir(preset, &spec.id);
+    if !dir.exists() {
+        let cfg = GenerateConfig {
+            spec: task.clone(),
+            render: preset.render.clone(),
+            episodes: preset.demos_for(spec),
+            max_attempts: 4 * preset.demos_for(spec) + 8,
+            workers: 2,
+            show_progress,
+        };
+        let (_, quality) = generate(&cfg, &dir)?;
+        eprintln!(
+            "{}: {} demos kept of {} attempts; expert {} {:.1} over all, {:.1} over kept ({:.0} s)",
+            spec.id, quality.kept, quality.attempts, quality.metric, quality.score_all, quality.score_kept, quality.wall_s
+        );
+    }
+    let store = DemoStore::open(&dir)?;
+    store.require_render(&preset.render.describe(&task))?;
+    Ok(store)
+}
+
+fn result_metric(metric: Metric) -> ResultMetric {
+    match metric {
+        Metric::Success => ResultMetric::Success,
+        Metric::NormalizedReturn => ResultMetric::NormalizedReturn,
+    }
+}
+
+fn result_strategy(strategy: Strategy) -> ResultStrategy {
+    match strategy {
+        Strategy::Frozen => ResultStrategy::Frozen,
+        Strategy::Finetune => ResultStrategy::Finetune,
+        Strategy::Peft => ResultStrategy::Peft,
+    }
+}
+
+fn result_weights(weights: &Weights, given: &str) -> Option<coinbench_report::schema::Weights> {
+    let path = weights.path()?;
+    let kind = given.split_once(':').map(|(k, _)| k.to_ascii_lowercase()).unwrap_or_else(|| "safetensors".into());
+    Some(coinbench_report::schema::Weights { kind, path: path.display().to_string(), sha256: None })
+}
+
+/// The evaluation setup of `task` under `preset`.
+pub fn eval_setup(preset: &Preset, task: &TaskSpec, spec: &TaskSpec, show_progress: bool) -> EvalSetup {
+    let (envs, placement) = preset.eval_envs_for(spec);
+    EvalSetup {
+        spec: task.clone(),
+        render: preset.render.clone(),
+        episodes: preset.eval_episodes_for(spec),
+        envs,
+        placement,
+        torch_threads: Some(1),
+        show_progress,
+    }
+}
+
+/// Trains and evaluates one seed; returns its result (also written under results/runs).
+pub fn run_seed(req: &RunRequest) -> Result<RunResult> {
+    let started = Instant::now();
+    let spec = TaskSpec::load(&req.task)?;
+    let task = req.preset.task(&spec);
+    let weights = Weights::parse(&req.weights)?;
+    let id = ModelId::parse(&req.model)?.with_weights(&weights);
+
+    let mut result = RunResult::new(
+        &spec.id,
+        spec.domain.name(),
+        result_metric(spec.metric),
+        &req.model,
+        result_weights(&weights, &req.weights),
+        result_strategy(req.strategy),
+        &req.preset.name,
+        req.seed,
+        serde_json::Value::Null,
+    );
+    let result_path = result.path_in(&runs_dir());
+    if let Some(previous) = read_result(&result_path) {
+        if previous.status == Status::Complete && !req.force {
+            eprintln!("{}: seed {} already complete ({}); pass --force to rerun", spec.id, req.seed, result_path.display());
+            return Ok(previous);
+        }
+    }
+
+    let store = ensure_demos(&req.preset, &spec, req.show_progress)?;
+
+    tch::manual_seed(req.seed as i64);
+    let mut encoder_vs = VarStore::new(req.device);
+    let encoder = build_encoder(&id, encoder_vs.root() / "encoder")?;
+    load_weights(&mut encoder_vs, &id, &weights)?;
+    let policy_vs = VarStore::new(req.device);
+    let policy_cfg = PolicyConfig::new(encoder.feature_dim(), spec.proprio.dim as i64, spec.action_dim as i64);
+    let policy = Policy::new(&(policy_vs.root() / "policy"), policy_cfg.clone());
+
+    let mut config = RunConfig {
+        schema: CHECKPOINT_SCHEMA.into(),
+        task: task.clone(),
+        preset: req.preset.clone(),
+        model: req.model.clone(),
+        weights: req.weights.clone(),
+        strategy: req.strategy,
+        seed: req.seed,
+        render: req.preset.render.clone(),
+        eval_episodes: req.preset.eval_episodes_for(&spec),
+        demos: store.num_episodes(),
+        demo_store: store.dir().to_path_buf(),
+        demo_frames_sha256: store.frames_sha256().to_string(),
+        policy: policy_cfg,
+        best_epoch: None,
+        best_score: None,
+    };
+    result.config = serde_json::to_value(&config)?;
+    result.save(&runs_dir())?;
+
+    let train_cfg = train_config(&req.preset, req.strategy, &id, req.device, req.seed, req.show_progress);
+    let checkpoint_dir = checkpoint_dir_of(&result);
+    let mut evaluator = Evaluator::new(eval_setup(&req.preset, &task, &spec, req.show_progress))?;
+
+    let mut on_eval = |epoch: usize| -> Result<f64> {
+        let mut actor = PolicyActor::new(encoder.as_ref(), &policy, evaluator.setup().envs, train_cfg.crop, req.device);
+        let outcome: EvalOutcome = evaluator.run(req.seed, &mut actor)?;
+        let improved = result.best.is_none_or(|b| outcome.score > b.score);
+        result.push_evaluation(Evaluation {
+            epoch: epoch as u32,
+            score: outcome.score,
+            episodes: outcome.episode_scores.len() as u32,
+            episode_scores: outcome.episode_scores.clone(),
+            wall_s: outcome.wall_s,
+        });
+        if improved {
+            config.best_epoch = Some(epoch);
+            config.best_score = Some(outcome.score);
+            checkpoint::save(&checkpoint_dir, &config, &encoder_vs, &policy_vs)?;
+        }
+        result.config = serde_json::to_value(&config)?;
+        result.save(&runs_dir())?;
+        if req.show_progress {
+            eprintln!(
+                "{} seed {} epoch {epoch}: {} {:.1} ({:.0} s, {} env steps)",
+                spec.id,
+                req.seed,
+                spec.metric.name(),
+                outcome.score,
+                outcome.wall_s,
+                outcome.env_steps
+            );
+        }
+        Ok(outcome.score)
+    };
+    let outcome = train(&train_cfg, encoder.as_ref(), &encoder_vs, &policy, &policy_vs, &store, &mut on_eval, &mut |_| {});
+    drop(evaluator);
+    match outcome {
+        Ok(_) => {
+            result.finish(Status::Complete, started.elapsed().as_secs_f64());
+            result.save(&runs_dir())?;
+            Ok(result)
+        }
+        Err(err) => {
+            result.finish(Status::Failed, started.elapsed().as_secs_f64());
+            let _ = result.save(&runs_dir());
+            Err(err)
+        }
+    }
+}
+
+/// `results/checkpoints/<preset>/<task>/<row-slug>/seed<S>`.
+pub fn checkpoint_dir_of(result: &RunResult) -> PathBuf {
+    checkpoints_dir()
+        .join(&result.preset)
+        .join(&result.task)
+        .join(result.row_key().slug())
+        .join(format!("seed{}", result.seed))
+}
+
+fn read_result(path: &Path) -> Option<RunResult> {
+    let text = std::fs::read_to_string(path).ok()?;
+    serde_json::from_str(&text).ok()
+}
+
+/// The trainer's settings under `preset`.
+pub fn train_config(preset: &Preset, strategy: Strategy, id: &ModelId, device: Device, seed: u64, show: bool) -> TrainConfig {
+    let mut cfg = TrainConfig::paper(strategy, device, seed, &id.to_string());
+    cfg.epochs = preset.epochs;
+    cfg.batch_size = preset.batch_size;
+    cfg.warmup_epochs = preset.warmup_epochs;
+    cfg.encoder_lr = if id.flavour == coinbench_models::Flavour::Clip { preset.clip_encoder_lr } else { preset.encoder_lr };
+    cfg.policy_lr = preset.policy_lr;
+    cfg.layer_decay = preset.layer_decay;
+    cfg.weight_decay = preset.weight_decay;
+    cfg.cosine = preset.cosine;
+    cfg.feature_cache_dir = Some(paths::results_dir().join("cache").join("features"));
+    cfg.show_progress = show;
+    cfg
+}
+
+/// Evaluates a saved checkpoint on its own task (or `task`, which must fit it) with
+/// the run's seed, the way training evaluated it.
+pub fn evaluate_checkpoint(dir: &Path, task: Option<&str>, episodes: Option<usize>, seed: Option<u64>, device: Device, show: bool) -> Result<(RunConfig, EvalOutcome)> {
+    let ckpt = checkpoint::load(dir, device)?;
+    let config = ckpt.config.clone();
+    let spec = match task {
+        Some(t) => TaskSpec::load(t)?,
+        None => TaskSpec::load(&config.task.id)?,
+    };
+    anyhow::ensure!(
+        config.policy.action_dim as usize == spec.action_dim,
+        "checkpoint {} outputs {} actions but {} takes {}: it was trained on {}",
+        dir.display(),
+        config.policy.action_dim,
+        spec.id,
+        spec.action_dim,
+        config.task.id
+    );
+    anyhow::ensure!(
+        config.policy.proprio_dim as usize == spec.proprio.dim,
+        "checkpoint {} expects {} proprio values but {} gives {}",
+        dir.display(),
+        config.policy.proprio_dim,
+        spec.id,
+        spec.proprio.dim
+    );
+    let preset = &config.preset;
+    let task_run = preset.task(&spec);
+    let mut setup = eval_setup(preset, &task_run, &spec, show);
+    if let Some(n) = episodes {
+        setup.episodes = n;
+        setup.envs = setup.envs.min(n);
+    }
+    let mut evaluator = Evaluator::new(setup)?;
+    let crop = coinbench_sim::protocol::CROP as i64;
+    let mut actor = PolicyActor::new(ckpt.encoder.as_ref(), &ckpt.policy, evaluator.setup().envs, crop, device);
+    let outcome = evaluator.run(seed.unwrap_or(config.seed), &mut actor).context("evaluating the checkpoint")?;
+    Ok((config, outcome))
+}
+
+/// Imports a CortexBench pickle as the task's demo store under `preset`. The pickle's
+/// images must have been rendered the way the preset evaluates (camera, 256×256).
+pub fn import_demos(preset: &Preset, spec: &TaskSpec, pickle: &Path) -> Result<DemoStore> {
+    use crate::demos::{import_cortexbench, EpisodeSuccessRule, ImportSpec, ProprioSource};
+    use coinbench_sim::SuccessRule;
+    let dir = demos_dir(preset, &spec.id);
+    anyhow::ensure!(!dir.exists(), "{} already exists; remove it to import again", dir.display());
+    let task = preset.task(spec);
+    let proprio = match spec.proprio.source.as_str() {
+        "hand_qpos" => ProprioSource::EnvInfo("qp".into()),
+        "obs_prefix" => ProprioSource::Observations,
+        _ => ProprioSource::None,
+    };
+    let success_rule = match spec.success_rule {
+        SuccessRule::GoalSteps { more_than } => EpisodeSuccessRule::MoreThanSteps(more_than),
+        SuccessRule::FinalStep => EpisodeSuccessRule::FinalStep,
+        SuccessRule::None => EpisodeSuccessRule::NotApplicable,
+    };
+    let import = ImportSpec {
+        task: spec.id.clone(),
+        domain: spec.domain.name().into(),
+        frame_size: coinbench_sim::protocol::CROP,
+        proprio,
+        proprio_dim: spec.proprio.dim,
+        render: preset.render.describe(&task),
+        success_rule,
+        expert_name: "cortexbench".into(),
+    };
+    std::fs::create_dir_all(dir.parent().context("demo dir has a parent")?)?;
+    import_cortexbench(pickle, &import, &dir)
+}
