@@ -5,7 +5,8 @@ PYTHON ?= python3
 VENV   := .venv
 PY     := $(VENV)/bin/python
 BIN    := target/release/coinbench
-EGL_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0
+# EGL for off-screen MuJoCo rendering; fontconfig and a font for the plots.
+EGL_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0 libfontconfig1-dev fonts-dejavu-core pkg-config
 
 TASK     ?= metaworld-drawer-open
 MODEL    ?=

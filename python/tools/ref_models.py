@@ -78,9 +78,11 @@ def build_clip(args, out):
     model = CLIP(embed_dim=32, vision_cfg=vision, text_cfg=text, quick_gelu=True)
     perturb(model)
     model.eval()
-    scripted = torch.jit.script(model)
+    # OpenAI's archives are traced modules; tracing keeps the whole module tree.
+    example = (torch.zeros(1, 3, 224, 224), torch.zeros(1, text["context_length"], dtype=torch.long))
+    traced = torch.jit.trace(model, example, check_trace=False, strict=False)
     path = os.path.join(out, "checkpoint.pt")
-    torch.jit.save(scripted, path)
+    torch.jit.save(traced, path)
     _ = open_clip  # the package provides the reference layout
 
     visual = copy.deepcopy(model.visual)
@@ -117,7 +119,8 @@ def build_resnet(args, out):
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("kind", choices=["mae", "clip", "resnet"])
+    ap.add_argument("kind", choices=["mae", "clip", "resnet", "all"],
+                    help="'all' writes OUT/mae, OUT/clip, OUT/resnet in one process (imports are slow)")
     ap.add_argument("out")
     ap.add_argument("--width", type=int, default=64)
     ap.add_argument("--depth", type=int, default=2)
@@ -128,16 +131,28 @@ def main():
     args = ap.parse_args()
     torch.manual_seed(0)
     torch.set_num_threads(max(1, min(2, torch.get_num_threads())))
-    os.makedirs(args.out, exist_ok=True)
-    feature = {"mae": build_mae, "clip": build_clip, "resnet": build_resnet}[args.kind](args, args.out)
+    if args.kind == "all":
+        for kind in ("mae", "clip", "resnet"):
+            sizes = "64,224" if kind == "resnet" else args.sizes
+            write(kind, args, os.path.join(args.out, kind), sizes)
+    else:
+        write(args.kind, args, args.out, args.sizes)
+
+
+def write(kind, args, out, sizes):
+    os.makedirs(out, exist_ok=True)
+    feature = {"mae": build_mae, "clip": build_clip, "resnet": build_resnet}[kind](args, out)
     tensors = {}
     with torch.no_grad():
-        for i, size in enumerate(int(s) for s in args.sizes.split(",")):
-            batch = args.batch if i == 0 or args.kind != "resnet" else 1
+        for i, size in enumerate(int(s) for s in sizes.split(",")):
+            # ResNet-50 is full size: the second size runs on one image.
+            batch = args.batch if i == 0 or kind != "resnet" else 1
             x = images(batch, size, seed=100 + i)
             tensors[f"images_{size}"] = x.contiguous()
             tensors[f"features_{size}"] = feature(x).contiguous()
-    save_file(tensors, os.path.join(args.out, "reference.safetensors"))
+    tmp = os.path.join(out, "reference.safetensors.tmp")
+    save_file(tensors, tmp)
+    os.replace(tmp, os.path.join(out, "reference.safetensors"))
 
 
 if __name__ == "__main__":

@@ -12,13 +12,83 @@ use coinbench_sim::{all_tasks, paths, RenderSettings, TaskSpec};
 pub enum BenchCommand {
     /// The simulator bridge: overhead over direct Python, and 1 vs 2 worker processes.
     Sim(SimBenchArgs),
+    /// Evaluation and training throughput against the sequential and Python ways.
+    Perf(PerfBenchArgs),
+    /// Every benchmark, with quick settings.
+    All,
 }
 
 impl BenchCommand {
     pub fn run(self) -> Result<()> {
         match self {
             BenchCommand::Sim(a) => a.run(),
+            BenchCommand::Perf(a) => a.run(),
+            BenchCommand::All => {
+                SimBenchArgs { tasks: None, steps: 40, full_quality: false }.run()?;
+                PerfBenchArgs::default().run()
+            }
         }
+    }
+}
+
+/// Issue-7 benchmarks: evaluation env-steps/s of the pipelined vector against the
+/// sequential batch-1 loop and a plain Python loop, the ideal bound, training
+/// images/s against PyTorch eager, and the training run's peak memory.
+#[derive(Args)]
+pub struct PerfBenchArgs {
+    #[arg(long, default_value = "metaworld-drawer-open")]
+    task: String,
+    #[arg(long, default_value = "vit-ti16")]
+    model: String,
+    /// Episodes in flight (one worker each).
+    #[arg(long, default_value_t = 4)]
+    episodes: usize,
+    /// Policy steps per episode (caps the task's horizon).
+    #[arg(long, default_value_t = 40)]
+    horizon: usize,
+    /// Repeats of each measurement (medians are reported).
+    #[arg(long, default_value_t = 3)]
+    repeats: usize,
+    /// Training batch (samples of 3 frames).
+    #[arg(long, default_value_t = 16)]
+    train_batch: usize,
+}
+
+impl Default for PerfBenchArgs {
+    fn default() -> Self {
+        PerfBenchArgs { task: "metaworld-drawer-open".into(), model: "vit-ti16".into(), episodes: 4, horizon: 40, repeats: 3, train_batch: 16 }
+    }
+}
+
+impl PerfBenchArgs {
+    pub fn run(self) -> Result<()> {
+        use coinbench_train::bench::{bench_eval, bench_train};
+        let mut spec = TaskSpec::load(&self.task)?;
+        spec.horizon = spec.horizon.min(self.horizon);
+        let render = RenderSettings::fast(FRAME_SIZE);
+        let eval = bench_eval(&spec, &render, &self.model, self.episodes, self.repeats)?;
+        println!("evaluation, {} × {} steps of {} with {} ({} repeats, medians):", eval.episodes, eval.horizon, eval.task, eval.model, eval.repeats);
+        println!("  sequential batch-1 loop   {:8.2} env-steps/s", eval.sequential_steps_per_s);
+        println!("  Python loop (PyTorch)     {:8.2} env-steps/s", eval.python_steps_per_s);
+        println!("  pipelined vector          {:8.2} env-steps/s", eval.vector_steps_per_s);
+        println!("  ideal bound               {:8.2} env-steps/s (sim {:.1} ms/step, model {:.1} ms/batch)", eval.ideal_steps_per_s, eval.sim_step_s * 1e3, eval.model_batch_s * 1e3);
+        println!("  vector / sequential {:.2}× (target ≥ 1.8), vector / python {:.2}× (target ≥ 2), fraction of bound {:.2} (target ≥ 0.85)", eval.eval_vector_vs_sequential, eval.eval_vector_vs_python, eval.eval_fraction_of_bound);
+        let train = bench_train(&self.model, self.train_batch, self.repeats.max(3), spec.action_dim, spec.proprio.dim)?;
+        println!("training (finetune step, batch {} × 3 frames): tch {:.1} images/s, PyTorch {:.1} images/s, ratio {:.2} (target ≥ 1.0)", train.batch, train.rust_images_per_s, train.pytorch_images_per_s, train.train_vs_pytorch);
+        let out = paths::results_dir().join("bench").join("perf.json");
+        let json = serde_json::json!({
+            "eval_vector_vs_sequential": eval.eval_vector_vs_sequential,
+            "eval_vector_vs_python": eval.eval_vector_vs_python,
+            "eval_fraction_of_bound": eval.eval_fraction_of_bound,
+            "train_vs_pytorch": train.train_vs_pytorch,
+            "train_peak_rss_gb": serde_json::Value::Null,
+            "demo_store_gb": serde_json::Value::Null,
+            "eval": eval,
+            "train": train,
+        });
+        write_atomic(&out, serde_json::to_string_pretty(&json)?.as_bytes())?;
+        println!("wrote {}", out.display());
+        Ok(())
     }
 }
 

@@ -4,6 +4,8 @@
 use clap::{Parser, Subcommand};
 
 mod cmd_bench;
+mod cmd_regress;
+mod cmd_report;
 mod cmd_run;
 mod cmd_sim;
 
@@ -29,6 +31,10 @@ enum Command {
     /// Expert demonstrations: generate, import, inspect.
     #[command(subcommand)]
     Demos(cmd_run::DemosCommand),
+    /// The paper's tables and plots from results/runs.
+    Tables(cmd_report::TablesArgs),
+    /// Nightly regression of checkpoint scores against a baseline.
+    Regress(cmd_regress::RegressArgs),
     /// Benchmarks (ratios against a baseline measured in the same run).
     #[command(subcommand)]
     Bench(cmd_bench::BenchCommand),
@@ -44,6 +50,8 @@ fn main() {
         Command::Evaluate(a) => a.run(),
         Command::Demos(c) => c.run(),
         Command::Bench(c) => c.run(),
+        Command::Tables(a) => a.run(),
+        Command::Regress(a) => a.run(),
     };
     if let Err(err) = result {
         eprintln!("error: {err:#}");

@@ -23,8 +23,9 @@ use crate::layers::{conv, layer_norm, linear_init, xavier_uniform, ConvBnRelu};
 pub struct SpatialPriorCnn {
     stem: [ConvBnRelu; 3],
     f1: ConvBnRelu,
-    f2: ConvBnRelu,
-    f3: ConvBnRelu,
+    /// F2 and F3 are built only when a used level needs them.
+    f2: Option<ConvBnRelu>,
+    f3: Option<ConvBnRelu>,
     /// 1×1 projections of the levels that are used (F1, F2, F3 order).
     projections: Vec<(PyramidLevel, nn::Conv2D)>,
     /// ViT-Adapter also projects the 1/4 stem map (its `c1`).
@@ -39,7 +40,7 @@ pub struct LevelMap {
 
 impl SpatialPriorCnn {
     pub fn new(p: &nn::Path, c: i64, width: i64, levels: &[PyramidLevel], with_stem_projection: bool) -> Self {
-        let stem = &p / "stem";
+        let stem = p / "stem";
         // nn.Sequential numbering: conv 0, BN 1, ReLU 2, conv 3, BN 4, …, max-pool 9.
         let stem = [
             ConvBnRelu::new(stem.clone(), "0", "1", 3, c, 2),
@@ -55,11 +56,12 @@ impl SpatialPriorCnn {
             PyramidLevel::F2 => "proj_f2",
             PyramidLevel::F3 => "proj_f3",
         };
+        let deepest = levels.iter().map(|l| l.stride()).max().unwrap_or(8);
         SpatialPriorCnn {
             stem,
             f1: ConvBnRelu::new(p / "f1", "0", "1", c, 2 * c, 2),
-            f2: ConvBnRelu::new(p / "f2", "0", "1", 2 * c, 4 * c, 2),
-            f3: ConvBnRelu::new(p / "f3", "0", "1", 4 * c, 4 * c, 2),
+            f2: (deepest >= 16).then(|| ConvBnRelu::new(p / "f2", "0", "1", 2 * c, 4 * c, 2)),
+            f3: (deepest >= 32).then(|| ConvBnRelu::new(p / "f3", "0", "1", 4 * c, 4 * c, 2)),
             projections: levels.iter().map(|&l| (l, conv(p / name(l), proj_in(l), width, 1, 1, 0, true))).collect(),
             stem_projection: with_stem_projection.then(|| conv(p / "proj_stem", c, width, 1, 1, 0, true)),
         }
@@ -73,9 +75,8 @@ impl SpatialPriorCnn {
         }
         let s = s.max_pool2d([3, 3], [2, 2], [1, 1], [1, 1], false);
         let f1 = self.f1.forward_t(&s, train);
-        let deepest = self.projections.iter().map(|(l, _)| l.stride()).max().unwrap_or(8);
-        let f2 = (deepest >= 16).then(|| self.f2.forward_t(&f1, train));
-        let f3 = (deepest >= 32).then(|| self.f3.forward_t(f2.as_ref().unwrap(), train));
+        let f2 = self.f2.as_ref().map(|u| u.forward_t(&f1, train));
+        let f3 = self.f3.as_ref().map(|u| u.forward_t(f2.as_ref().unwrap(), train));
         let maps = self
             .projections
             .iter()

@@ -85,7 +85,7 @@ fn count_vit(t: &mut Tally, cfg: &ViTConfig, image: i64) {
 /// The CNN of CoIn and ViT-Adapter; returns the (h, w) of F1, F2, F3.
 fn count_cnn(t: &mut Tally, c: i64, width: i64, levels: &[PyramidLevel], image: i64) -> [(i64, i64); 3] {
     let s1 = conv_out(image, 3, 2, 1);
-    let mut unit = |t: &mut Tally, hw: i64, cin: i64, cout: i64| {
+    let unit = |t: &mut Tally, hw: i64, cin: i64, cout: i64| {
         t.conv((hw, hw), cin, cout, 3, 1, false);
         t.norm(hw * hw * cout, cout);
         t.elementwise(hw * hw * cout);

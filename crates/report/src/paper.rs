@@ -42,7 +42,9 @@ impl Paper {
     /// The paper's numbers as shipped with the crate.
     pub fn embedded() -> &'static Paper {
         static PAPER: OnceLock<Paper> = OnceLock::new();
-        PAPER.get_or_init(|| Paper::from_json(EMBEDDED).expect("the embedded paper_results.json parses"))
+        PAPER.get_or_init(|| {
+            Paper::from_json(EMBEDDED).expect("the embedded paper_results.json parses")
+        })
     }
 
     pub fn from_json(text: &str) -> anyhow::Result<Paper> {
@@ -63,17 +65,23 @@ impl Paper {
         }
 
         // Tables that print domain scores: (table, how its keys name a row).
-        let by_family = |table: &str, name: fn(&str, &str) -> Option<String>| -> Vec<(String, &Value)> {
-            let mut out = Vec::new();
-            for (family, modules) in root.get(table).and_then(Value::as_object).into_iter().flatten() {
-                for (module, entry) in modules.as_object().into_iter().flatten() {
-                    if let Some(label) = name(family, module) {
-                        out.push((label, entry));
+        let by_family =
+            |table: &str, name: fn(&str, &str) -> Option<String>| -> Vec<(String, &Value)> {
+                let mut out = Vec::new();
+                for (family, modules) in root
+                    .get(table)
+                    .and_then(Value::as_object)
+                    .into_iter()
+                    .flatten()
+                {
+                    for (module, entry) in modules.as_object().into_iter().flatten() {
+                        if let Some(label) = name(family, module) {
+                            out.push((label, entry));
+                        }
                     }
                 }
-            }
-            out
-        };
+                out
+            };
         let mut printed: Vec<(String, &Value)> = Vec::new();
         printed.extend(by_family("adapters_full_finetune", |family, module| {
             Some(match module {
@@ -81,19 +89,30 @@ impl Paper {
                 m => format!("{family} Finetuned + {m}"),
             })
         }));
-        printed.extend(by_family("adapters_peft_frozen_backbone", |family, module| {
-            Some(match module {
-                "none" => format!("{family} Frozen"),
-                m => format!("{family} PEFT + {m}"),
-            })
-        }));
-        printed.extend(by_family("feature_pyramid_ablation_finetuned", |family, module| match module {
-            "none" => Some(format!("{family} Finetuned")),
-            "F2 only" => Some(format!("{family} Finetuned + CoIn (F2 only)")),
-            "F1,F2,F3" => Some(format!("{family} Finetuned + CoIn")),
-            _ => None,
-        }));
-        for (scale, entry) in root.get("scaling_vc1_finetuned").and_then(Value::as_object).into_iter().flatten() {
+        printed.extend(by_family(
+            "adapters_peft_frozen_backbone",
+            |family, module| {
+                Some(match module {
+                    "none" => format!("{family} Frozen"),
+                    m => format!("{family} PEFT + {m}"),
+                })
+            },
+        ));
+        printed.extend(by_family(
+            "feature_pyramid_ablation_finetuned",
+            |family, module| match module {
+                "none" => Some(format!("{family} Finetuned")),
+                "F2 only" => Some(format!("{family} Finetuned + CoIn (F2 only)")),
+                "F1,F2,F3" => Some(format!("{family} Finetuned + CoIn")),
+                _ => None,
+            },
+        ));
+        for (scale, entry) in root
+            .get("scaling_vc1_finetuned")
+            .and_then(Value::as_object)
+            .into_iter()
+            .flatten()
+        {
             let label = match scale.as_str() {
                 "ViT-B" => "VC-1 Finetuned",
                 "ViT-B + CoIn" => "VC-1 Finetuned + CoIn",
@@ -147,7 +166,9 @@ impl PaperRow {
     pub fn aggregated_from_tasks(&self) -> Option<(BTreeMap<String, MeanStd>, f64)> {
         let mut domains = BTreeMap::new();
         for domain in DOMAINS {
-            let cells: Option<Vec<MeanStd>> = known_tasks_of(domain.id).map(|t| self.tasks.get(t.id).copied()).collect();
+            let cells: Option<Vec<MeanStd>> = known_tasks_of(domain.id)
+                .map(|t| self.tasks.get(t.id).copied())
+                .collect();
             domains.insert(domain.id.to_string(), domain_score(&cells?)?);
         }
         let means: Vec<f64> = DOMAINS.iter().map(|d| domains[d.id].mean).collect();

@@ -28,7 +28,10 @@ fn plot_error<E: std::fmt::Debug>(e: E) -> anyhow::Error {
 fn save_figure(figure: &impl Figure, stem: &Path) -> anyhow::Result<Vec<PathBuf>> {
     let dir = stem.parent().unwrap_or(Path::new("."));
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    let name = stem.file_name().ok_or_else(|| anyhow!("{} has no file name", stem.display()))?.to_string_lossy();
+    let name = stem
+        .file_name()
+        .ok_or_else(|| anyhow!("{} has no file name", stem.display()))?
+        .to_string_lossy();
 
     // The PNG encoder picks its format from the extension, so the temporary
     // name keeps `.png` at the end; it starts with a dot to stay out of listings.
@@ -40,7 +43,9 @@ fn save_figure(figure: &impl Figure, stem: &Path) -> anyhow::Result<Vec<PathBuf>
         area.present().map_err(plot_error)
     })();
     match drawn {
-        Ok(()) => std::fs::rename(&tmp, &png).with_context(|| format!("writing {}", png.display()))?,
+        Ok(()) => {
+            std::fs::rename(&tmp, &png).with_context(|| format!("writing {}", png.display()))?
+        }
         Err(e) => {
             let _ = std::fs::remove_file(&tmp);
             return Err(e.context(format!("drawing {}", png.display())));
@@ -51,7 +56,9 @@ fn save_figure(figure: &impl Figure, stem: &Path) -> anyhow::Result<Vec<PathBuf>
     let mut text = String::new();
     {
         let area = SVGBackend::with_string(&mut text, figure.size()).into_drawing_area();
-        figure.draw(&area).with_context(|| format!("drawing {}", svg.display()))?;
+        figure
+            .draw(&area)
+            .with_context(|| format!("drawing {}", svg.display()))?;
         area.present().map_err(plot_error)?;
     }
     write_atomic(&svg, text.as_bytes()).with_context(|| format!("writing {}", svg.display()))?;
@@ -83,7 +90,11 @@ impl CurveFigure {
         let mut seeds: Vec<(u64, Vec<(f64, f64)>)> = runs
             .iter()
             .map(|r| {
-                let mut points: Vec<(f64, f64)> = r.evaluations.iter().map(|e| (f64::from(e.epoch), e.score)).collect();
+                let mut points: Vec<(f64, f64)> = r
+                    .evaluations
+                    .iter()
+                    .map(|e| (f64::from(e.epoch), e.score))
+                    .collect();
                 points.sort_by(|a, b| a.0.total_cmp(&b.0));
                 (r.seed, points)
             })
@@ -97,9 +108,16 @@ impl CurveFigure {
         }
         let mean = by_epoch
             .into_iter()
-            .filter_map(|(epoch, scores)| Some((f64::from(epoch), mean(&scores)?, sample_std(&scores))))
+            .filter_map(|(epoch, scores)| {
+                Some((f64::from(epoch), mean(&scores)?, sample_std(&scores)))
+            })
             .collect();
-        CurveFigure { title, metric: runs[0].metric, seeds, mean }
+        CurveFigure {
+            title,
+            metric: runs[0].metric,
+            seeds,
+            mean,
+        }
     }
 }
 
@@ -111,8 +129,16 @@ impl Figure for CurveFigure {
     fn draw<DB: DrawingBackend>(&self, area: &DrawingArea<DB, Shift>) -> anyhow::Result<()> {
         area.fill(&WHITE).map_err(plot_error)?;
         let x_max = self.mean.iter().map(|m| m.0).fold(1.0, f64::max);
-        let y_top = self.mean.iter().map(|m| m.1 + m.2.unwrap_or(0.0)).fold(100.0, f64::max);
-        let y_max = self.seeds.iter().flat_map(|s| s.1.iter().map(|p| p.1)).fold(y_top, f64::max);
+        let y_top = self
+            .mean
+            .iter()
+            .map(|m| m.1 + m.2.unwrap_or(0.0))
+            .fold(100.0, f64::max);
+        let y_max = self
+            .seeds
+            .iter()
+            .flat_map(|s| s.1.iter().map(|p| p.1))
+            .fold(y_top, f64::max);
         let mut chart = ChartBuilder::on(area)
             .caption(&self.title, ("sans-serif", 20))
             .margin(12)
@@ -131,15 +157,28 @@ impl Figure for CurveFigure {
             .mean
             .iter()
             .filter_map(|&(x, m, s)| Some((x, m + s?)))
-            .chain(self.mean.iter().rev().filter_map(|&(x, m, s)| Some((x, m - s?))))
+            .chain(
+                self.mean
+                    .iter()
+                    .rev()
+                    .filter_map(|&(x, m, s)| Some((x, m - s?))),
+            )
             .collect();
         let mean_colour = RGBAColor(20, 20, 120, 1.0);
         if band.len() >= 4 {
             chart
-                .draw_series(std::iter::once(Polygon::new(band, mean_colour.mix(0.18).filled())))
+                .draw_series(std::iter::once(Polygon::new(
+                    band,
+                    mean_colour.mix(0.18).filled(),
+                )))
                 .map_err(plot_error)?
                 .label("mean ± std")
-                .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 20, y + 5)], mean_colour.mix(0.18).filled()));
+                .legend(move |(x, y)| {
+                    Rectangle::new(
+                        [(x, y - 5), (x + 20, y + 5)],
+                        mean_colour.mix(0.18).filled(),
+                    )
+                });
         }
         for (i, (seed, points)) in self.seeds.iter().enumerate() {
             let c = colour(i + 1);
@@ -147,16 +186,23 @@ impl Figure for CurveFigure {
                 .draw_series(LineSeries::new(points.iter().copied(), c.stroke_width(1)))
                 .map_err(plot_error)?
                 .label(format!("seed {seed}"))
-                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)));
+                .legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2))
+                });
             chart
                 .draw_series(points.iter().map(|&p| Circle::new(p, 3, c.filled())))
                 .map_err(plot_error)?;
         }
         chart
-            .draw_series(LineSeries::new(self.mean.iter().map(|m| (m.0, m.1)), mean_colour.stroke_width(3)))
+            .draw_series(LineSeries::new(
+                self.mean.iter().map(|m| (m.0, m.1)),
+                mean_colour.stroke_width(3),
+            ))
             .map_err(plot_error)?
             .label("mean")
-            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], mean_colour.stroke_width(3)));
+            .legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 20, y)], mean_colour.stroke_width(3))
+            });
         chart
             .configure_series_labels()
             .position(SeriesLabelPosition::LowerRight)
@@ -173,7 +219,10 @@ impl Figure for CurveFigure {
 pub fn plot_learning_curves(runs: &[RunResult], out: &Path) -> anyhow::Result<Vec<PathBuf>> {
     let mut groups: BTreeMap<(String, String, String), Vec<&RunResult>> = BTreeMap::new();
     for r in runs {
-        groups.entry((r.preset.clone(), r.task.clone(), r.row_key().slug())).or_default().push(r);
+        groups
+            .entry((r.preset.clone(), r.task.clone(), r.row_key().slug()))
+            .or_default()
+            .push(r);
     }
     let mut written = Vec::new();
     for ((preset, task, slug), group) in groups {
@@ -185,10 +234,18 @@ pub fn plot_learning_curves(runs: &[RunResult], out: &Path) -> anyhow::Result<Ve
     Ok(written)
 }
 
+/// One bar: our mean and std, and the paper's mean where it has one.
+#[derive(Clone, Copy)]
+struct BarValue {
+    mean: f64,
+    std: Option<f64>,
+    paper: Option<f64>,
+}
+
 struct BarSeries {
     label: String,
-    /// Per category: (mean, std, paper mean).
-    values: Vec<Option<(f64, Option<f64>, Option<f64>)>>,
+    /// Per category; `None` where the row has no result.
+    values: Vec<Option<BarValue>>,
 }
 
 struct BarsFigure {
@@ -198,7 +255,8 @@ struct BarsFigure {
     series: Vec<BarSeries>,
 }
 
-const LEGEND_WIDTH: u32 = 260;
+const LEGEND_WIDTH: u32 = 300;
+const ERROR_BAR: RGBColor = RGBColor(80, 80, 80);
 
 impl Figure for BarsFigure {
     fn size(&self) -> (u32, u32) {
@@ -213,7 +271,7 @@ impl Figure for BarsFigure {
             .series
             .iter()
             .flat_map(|s| s.values.iter().flatten())
-            .map(|&(m, s, p)| (m + s.unwrap_or(0.0)).max(p.unwrap_or(0.0)))
+            .map(|v| (v.mean + v.std.unwrap_or(0.0)).max(v.paper.unwrap_or(0.0)))
             .fold(100.0, f64::max);
         let mut chart = ChartBuilder::on(area)
             .caption(&self.title, ("sans-serif", 20))
@@ -232,10 +290,12 @@ impl Figure for BarsFigure {
             .map_err(plot_error)?;
         // Category names centred under their groups: plotters places numeric ticks
         // where it likes, so the names are drawn at the groups' own pixel positions.
-        let name_style = TextStyle::from(("sans-serif", 15).into_font()).pos(Pos::new(HPos::Center, VPos::Top));
+        let name_style =
+            TextStyle::from(("sans-serif", 15).into_font()).pos(Pos::new(HPos::Center, VPos::Top));
         for (i, name) in self.categories.iter().enumerate() {
             let (x, y) = chart.backend_coord(&(i as f64 + 0.5, 0.0));
-            area.draw(&Text::new(name.clone(), (x, y + 8), name_style.clone())).map_err(plot_error)?;
+            area.draw(&Text::new(name.clone(), (x, y + 8), name_style.clone()))
+                .map_err(plot_error)?;
         }
 
         let width = 0.8 / self.series.len().max(1) as f64;
@@ -245,19 +305,24 @@ impl Figure for BarsFigure {
                 .values
                 .iter()
                 .enumerate()
-                .filter_map(|(i, v)| v.map(|(m, _, _)| (i as f64 + 0.1 + j as f64 * width, m, 0.0)))
-                .map(|(x0, m, _)| (x0, x0 + width, m))
+                .filter_map(|(i, v)| {
+                    let x0 = i as f64 + 0.1 + j as f64 * width;
+                    v.map(|v| (x0, x0 + width, v.mean))
+                })
                 .collect();
             chart
-                .draw_series(bars.iter().map(|&(x0, x1, m)| Rectangle::new([(x0, 0.0), (x1, m)], c.filled())))
-                .map_err(plot_error)?
-                .label(series.label.clone())
-                .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 16, y + 5)], c.filled()));
+                .draw_series(
+                    bars.iter()
+                        .map(|&(x0, x1, m)| Rectangle::new([(x0, 0.0), (x1, m)], c.filled())),
+                )
+                .map_err(plot_error)?;
             let error_bars = series.values.iter().enumerate().filter_map(|(i, v)| {
-                let (m, s, _) = (*v)?;
-                let s = s?;
+                let (m, s) = ((*v)?.mean, (*v)?.std?);
                 let x = i as f64 + 0.1 + (j as f64 + 0.5) * width;
-                Some(PathElement::new(vec![(x, (m - s).max(0.0)), (x, m + s)], BLACK.stroke_width(1)))
+                Some(PathElement::new(
+                    vec![(x, (m - s).max(0.0)), (x, m + s)],
+                    ERROR_BAR.stroke_width(1),
+                ))
             });
             chart.draw_series(error_bars).map_err(plot_error)?;
         }
@@ -267,26 +332,55 @@ impl Figure for BarsFigure {
             .enumerate()
             .flat_map(|(j, series)| {
                 series.values.iter().enumerate().filter_map(move |(i, v)| {
-                    let p = (*v)?.2?;
+                    let p = (*v)?.paper?;
                     let x0 = i as f64 + 0.1 + j as f64 * width;
-                    Some(PathElement::new(vec![(x0, p), (x0 + width, p)], RED.stroke_width(3)))
+                    Some(PathElement::new(
+                        vec![(x0, p), (x0 + width, p)],
+                        BLACK.stroke_width(3),
+                    ))
                 })
             })
             .collect();
-        if !paper_ticks.is_empty() {
-            chart
-                .draw_series(paper_ticks)
-                .map_err(plot_error)?
-                .label("paper")
-                .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], RED.stroke_width(3)));
+        let has_paper = !paper_ticks.is_empty();
+        chart.draw_series(paper_ticks).map_err(plot_error)?;
+
+        // The legend sits in the margin right of the plot; plotters' own series
+        // labels are clipped there, so it is drawn on the whole area.
+        let (area_width, _) = area.dim_in_pixel();
+        let x = area_width as i32 - LEGEND_WIDTH as i32 + 16;
+        let label_style =
+            TextStyle::from(("sans-serif", 14).into_font()).pos(Pos::new(HPos::Left, VPos::Center));
+        let mut y = 60;
+        for (j, series) in self.series.iter().enumerate() {
+            area.draw(&Rectangle::new(
+                [(x, y - 6), (x + 16, y + 6)],
+                colour(j).filled(),
+            ))
+            .map_err(plot_error)?;
+            area.draw(&Text::new(
+                series.label.clone(),
+                (x + 24, y),
+                label_style.clone(),
+            ))
+            .map_err(plot_error)?;
+            y += 22;
         }
-        let (plot_width, _) = chart.plotting_area().dim_in_pixel();
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::Coordinate(plot_width as i32 + 12, 0))
-            .background_style(WHITE)
-            .border_style(BLACK)
-            .draw()
+        if has_paper {
+            area.draw(&PathElement::new(
+                vec![(x, y), (x + 16, y)],
+                BLACK.stroke_width(3),
+            ))
+            .map_err(plot_error)?;
+            area.draw(&Text::new("paper", (x + 24, y), label_style.clone()))
+                .map_err(plot_error)?;
+            y += 22;
+        }
+        area.draw(&PathElement::new(
+            vec![(x, y), (x + 16, y)],
+            ERROR_BAR.stroke_width(1),
+        ))
+        .map_err(plot_error)?;
+        area.draw(&Text::new("± std over seeds", (x + 24, y), label_style))
             .map_err(plot_error)?;
         Ok(())
     }
@@ -301,7 +395,11 @@ pub fn plot_domain_bars(set: &TableSet, out: &Path) -> anyhow::Result<Vec<PathBu
         if rows.is_empty() {
             continue;
         }
-        let mut categories: Vec<String> = domain.tasks.iter().map(|&t| set.tasks[t].title.clone()).collect();
+        let mut categories: Vec<String> = domain
+            .tasks
+            .iter()
+            .map(|&t| set.tasks[t].title.clone())
+            .collect();
         categories.push(format!("{} score", domain.title));
         let series = rows
             .iter()
@@ -312,15 +410,30 @@ pub fn plot_domain_bars(set: &TableSet, out: &Path) -> anyhow::Result<Vec<PathBu
                     .iter()
                     .map(|&t| {
                         let cell = row.tasks[t].as_ref()?;
-                        let p = paper.and_then(|p| p.tasks.get(&set.tasks[t].id)).map(|v| v.mean);
-                        Some((cell.value.mean, cell.value.std, p))
+                        let p = paper
+                            .and_then(|p| p.tasks.get(&set.tasks[t].id))
+                            .map(|v| v.mean);
+                        Some(BarValue {
+                            mean: cell.value.mean,
+                            std: cell.value.std,
+                            paper: p,
+                        })
                     })
                     .collect();
                 values.push(row.domains[d].as_ref().map(|cell| {
-                    let p = paper.and_then(|p| p.domains.get(&domain.id)).map(|v| v.mean);
-                    (cell.value.mean, cell.value.std, p)
+                    let p = paper
+                        .and_then(|p| p.domains.get(&domain.id))
+                        .map(|v| v.mean);
+                    BarValue {
+                        mean: cell.value.mean,
+                        std: cell.value.std,
+                        paper: p,
+                    }
                 }));
-                BarSeries { label: row.label.clone(), values }
+                BarSeries {
+                    label: row.label.clone(),
+                    values,
+                }
             })
             .collect();
         let metric = set.tasks[domain.tasks[0]].metric;
@@ -330,7 +443,10 @@ pub fn plot_domain_bars(set: &TableSet, out: &Path) -> anyhow::Result<Vec<PathBu
             categories,
             series,
         };
-        written.extend(save_figure(&figure, &out.join(&set.preset).join("bars").join(&domain.id))?);
+        written.extend(save_figure(
+            &figure,
+            &out.join(&set.preset).join("bars").join(&domain.id),
+        )?);
     }
     Ok(written)
 }

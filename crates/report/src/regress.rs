@@ -90,7 +90,11 @@ impl BaselineEntry {
     }
 
     pub fn validate(&self) -> anyhow::Result<()> {
-        let what = format!("baseline entry {} ({})", self.checkpoint.display(), self.task);
+        let what = format!(
+            "baseline entry {} ({})",
+            self.checkpoint.display(),
+            self.task
+        );
         if self.seeds.is_empty() || self.episodes == 0 {
             bail!("{what}: no seeds or no episodes");
         }
@@ -105,7 +109,10 @@ impl BaselineEntry {
         check_scores(self.metric, &self.episode_scores).with_context(|| what.clone())?;
         let m = mean(&self.episode_scores).unwrap_or(f64::NAN);
         if (m - self.score).abs() > 1e-6 {
-            bail!("{what}: score {} is not the mean of its episode scores ({m})", self.score);
+            bail!(
+                "{what}: score {} is not the mean of its episode scores ({m})",
+                self.score
+            );
         }
         Ok(())
     }
@@ -136,23 +143,36 @@ pub struct Baseline {
 
 impl Baseline {
     pub fn new(entries: Vec<BaselineEntry>) -> Self {
-        Baseline { schema: BASELINE_SCHEMA.to_string(), created: utc_timestamp(), entries }
+        Baseline {
+            schema: BASELINE_SCHEMA.to_string(),
+            created: utc_timestamp(),
+            entries,
+        }
     }
 
     /// Reads and checks a baseline; every problem is an error that names the file.
     pub fn load(path: &Path) -> anyhow::Result<Self> {
-        let bytes = std::fs::read(path).with_context(|| format!("reading baseline {}", path.display()))?;
-        let value: serde_json::Value =
-            serde_json::from_slice(&bytes).with_context(|| format!("baseline {} is not valid JSON", path.display()))?;
+        let bytes =
+            std::fs::read(path).with_context(|| format!("reading baseline {}", path.display()))?;
+        let value: serde_json::Value = serde_json::from_slice(&bytes)
+            .with_context(|| format!("baseline {} is not valid JSON", path.display()))?;
         match value.get("schema").and_then(|s| s.as_str()) {
             Some(BASELINE_SCHEMA) => {}
-            Some(other) => bail!("baseline {} has schema `{other}`; this version reads {BASELINE_SCHEMA}", path.display()),
-            None => bail!("baseline {} has no `schema` field; this version reads {BASELINE_SCHEMA}", path.display()),
+            Some(other) => bail!(
+                "baseline {} has schema `{other}`; this version reads {BASELINE_SCHEMA}",
+                path.display()
+            ),
+            None => bail!(
+                "baseline {} has no `schema` field; this version reads {BASELINE_SCHEMA}",
+                path.display()
+            ),
         }
-        let baseline: Baseline =
-            serde_json::from_value(value).with_context(|| format!("baseline {} is malformed", path.display()))?;
+        let baseline: Baseline = serde_json::from_value(value)
+            .with_context(|| format!("baseline {} is malformed", path.display()))?;
         for entry in &baseline.entries {
-            entry.validate().with_context(|| format!("in {}", path.display()))?;
+            entry
+                .validate()
+                .with_context(|| format!("in {}", path.display()))?;
         }
         Ok(baseline)
     }
@@ -167,7 +187,11 @@ impl Baseline {
     /// A new baseline with each entry's scores replaced by `current[i]` (`--update`).
     pub fn updated(&self, current: &[Vec<f64>]) -> anyhow::Result<Baseline> {
         if current.len() != self.entries.len() {
-            bail!("{} evaluations for {} baseline entries", current.len(), self.entries.len());
+            bail!(
+                "{} evaluations for {} baseline entries",
+                current.len(),
+                self.entries.len()
+            );
         }
         let entries = self
             .entries
@@ -190,7 +214,10 @@ pub struct Thresholds {
 
 impl Default for Thresholds {
     fn default() -> Self {
-        Thresholds { confidence: 0.95, min_return_band: 1.0 }
+        Thresholds {
+            confidence: 0.95,
+            min_return_band: 1.0,
+        }
     }
 }
 
@@ -239,10 +266,17 @@ pub struct Verdict {
 
 /// Compares a new evaluation (`current`: per-episode scores, same unit as the
 /// baseline's) with `baseline`. Errors on scores that cannot be compared.
-pub fn compare(baseline: &BaselineEntry, current: &[f64], thresholds: &Thresholds) -> anyhow::Result<Verdict> {
+pub fn compare(
+    baseline: &BaselineEntry,
+    current: &[f64],
+    thresholds: &Thresholds,
+) -> anyhow::Result<Verdict> {
     check_scores(baseline.metric, current).context("current evaluation")?;
     if !(thresholds.confidence > 0.5 && thresholds.confidence < 1.0) {
-        bail!("confidence must lie in (0.5, 1), got {}", thresholds.confidence);
+        bail!(
+            "confidence must lie in (0.5, 1), got {}",
+            thresholds.confidence
+        );
     }
     let z = normal_quantile(thresholds.confidence);
     let old = &baseline.episode_scores;
@@ -256,7 +290,13 @@ pub fn compare(baseline: &BaselineEntry, current: &[f64], thresholds: &Threshold
         Metric::Success => {
             let k_old = old.iter().filter(|&&s| s == 100.0).count();
             let k_new = current.iter().filter(|&&s| s == 100.0).count();
-            let (low, high) = newcombe_difference_interval(k_new as u64, n_new as u64, k_old as u64, n_old as u64, z);
+            let (low, high) = newcombe_difference_interval(
+                k_new as u64,
+                n_new as u64,
+                k_old as u64,
+                n_old as u64,
+                z,
+            );
             (
                 low * 100.0,
                 high * 100.0,
@@ -371,7 +411,11 @@ impl Report {
         thresholds: Thresholds,
     ) -> anyhow::Result<Report> {
         if current.len() != baseline.entries.len() {
-            bail!("{} evaluations for {} baseline entries", current.len(), baseline.entries.len());
+            bail!(
+                "{} evaluations for {} baseline entries",
+                current.len(),
+                baseline.entries.len()
+            );
         }
         let mut report = Report::new(baseline_path, thresholds);
         for (entry, result) in baseline.entries.iter().zip(current) {
@@ -385,7 +429,9 @@ impl Report {
 
     /// Whether the nightly must fail: a regression, or a checkpoint that could not be checked.
     pub fn failed(&self) -> bool {
-        self.rows.iter().any(|r| matches!(r.outcome(), Outcome::Regressed | Outcome::Error))
+        self.rows
+            .iter()
+            .any(|r| matches!(r.outcome(), Outcome::Regressed | Outcome::Error))
     }
 
     pub fn count(&self, outcome: Outcome) -> usize {
@@ -400,7 +446,8 @@ impl Report {
     pub fn save_json(&self, path: &Path) -> anyhow::Result<()> {
         let mut text = self.to_json();
         text.push('\n');
-        write_atomic(path, text.as_bytes()).with_context(|| format!("writing report {}", path.display()))
+        write_atomic(path, text.as_bytes())
+            .with_context(|| format!("writing report {}", path.display()))
     }
 }
 
@@ -420,7 +467,7 @@ fn signed1(x: f64) -> String {
     }
 }
 
-/// A readable, column-aligned table, then a summary line.
+/// A readable, column-aligned table, then a summary line; ends with a newline.
 impl fmt::Display for Report {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         let percent = self.thresholds.confidence * 100.0;
@@ -432,10 +479,23 @@ impl fmt::Display for Report {
             self.rows.len(),
             self.thresholds.min_return_band
         )?;
-        let header = ["checkpoint", "task", "metric", "baseline", "current", "Δ", "bounds of Δ", "verdict"];
+        let header = [
+            "checkpoint",
+            "task",
+            "metric",
+            "baseline",
+            "current",
+            "Δ",
+            "bounds of Δ",
+            "verdict",
+        ];
         let mut lines: Vec<Vec<String>> = vec![header.iter().map(|s| s.to_string()).collect()];
         for row in &self.rows {
-            let mut cells = vec![row.checkpoint.display().to_string(), row.task.clone(), row.metric.as_str().to_string()];
+            let mut cells = vec![
+                row.checkpoint.display().to_string(),
+                row.task.clone(),
+                row.metric.as_str().to_string(),
+            ];
             match (&row.verdict, &row.error) {
                 (Some(v), _) => cells.extend([
                     score_text(v.baseline_score, v.baseline_successes, v.baseline_episodes),
@@ -455,7 +515,13 @@ impl fmt::Display for Report {
             lines.push(cells);
         }
         let widths: Vec<usize> = (0..header.len())
-            .map(|c| lines.iter().map(|l| l[c].chars().count()).max().unwrap_or(0))
+            .map(|c| {
+                lines
+                    .iter()
+                    .map(|l| l[c].chars().count())
+                    .max()
+                    .unwrap_or(0)
+            })
             .collect();
         for line in &lines {
             let mut text = String::new();
@@ -469,7 +535,7 @@ impl fmt::Display for Report {
             }
             writeln!(f, "{}", text.trim_end())?;
         }
-        write!(
+        writeln!(
             f,
             "{} passed, {} improved, {} regressed, {} errors",
             self.count(Outcome::Pass),

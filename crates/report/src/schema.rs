@@ -165,7 +165,10 @@ impl RunResult {
             Some(best) => evaluation.score > best.score,
         };
         if better {
-            self.best = Some(Best { epoch: evaluation.epoch, score: evaluation.score });
+            self.best = Some(Best {
+                epoch: evaluation.epoch,
+                score: evaluation.score,
+            });
         }
         self.evaluations.push(evaluation);
     }
@@ -184,7 +187,11 @@ impl RunResult {
 
     /// Which table row the run belongs to.
     pub fn row_key(&self) -> RowKey {
-        RowKey::new(self.weights.as_ref().map(|w| w.kind.as_str()), &self.model, self.strategy)
+        RowKey::new(
+            self.weights.as_ref().map(|w| w.kind.as_str()),
+            &self.model,
+            self.strategy,
+        )
     }
 
     /// The row's name, spelled as the paper's tables spell it where the paper has the row
@@ -213,22 +220,38 @@ impl RunResult {
 
     /// Why a complete run cannot be used in a table, if it cannot.
     pub fn validate(&self) -> Result<(), String> {
-        for (name, value) in [("task", &self.task), ("domain", &self.domain), ("preset", &self.preset), ("model", &self.model)] {
+        for (name, value) in [
+            ("task", &self.task),
+            ("domain", &self.domain),
+            ("preset", &self.preset),
+            ("model", &self.model),
+        ] {
             if value.trim().is_empty() {
                 return Err(format!("empty `{name}`"));
             }
         }
         if let Some(known) = known_task(&self.task) {
             if known.domain != self.domain {
-                return Err(format!("task {} belongs to domain {}, the file says {}", self.task, known.domain, self.domain));
+                return Err(format!(
+                    "task {} belongs to domain {}, the file says {}",
+                    self.task, known.domain, self.domain
+                ));
             }
             if known.metric != self.metric {
-                return Err(format!("task {} is scored by {}, the file says {}", self.task, known.metric.as_str(), self.metric.as_str()));
+                return Err(format!(
+                    "task {} is scored by {}, the file says {}",
+                    self.task,
+                    known.metric.as_str(),
+                    self.metric.as_str()
+                ));
             }
         }
         for e in &self.evaluations {
             if !e.score.is_finite() {
-                return Err(format!("evaluation at epoch {} has a non-finite score", e.epoch));
+                return Err(format!(
+                    "evaluation at epoch {} has a non-finite score",
+                    e.epoch
+                ));
             }
             if !e.episode_scores.is_empty() && e.episode_scores.len() != e.episodes as usize {
                 return Err(format!(
@@ -244,7 +267,9 @@ impl RunResult {
             .evaluations
             .iter()
             .map(|e| e.score)
-            .fold(None, |acc: Option<f64>, s| Some(acc.map_or(s, |a| a.max(s))))
+            .fold(None, |acc: Option<f64>, s| {
+                Some(acc.map_or(s, |a| a.max(s)))
+            })
             .ok_or("no evaluations")?;
         let matches_an_evaluation = self
             .evaluations
@@ -377,9 +402,12 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
         _ => PathBuf::from("."),
     };
     std::fs::create_dir_all(&dir)?;
-    let name = path
-        .file_name()
-        .ok_or_else(|| std::io::Error::new(std::io::ErrorKind::InvalidInput, format!("{} has no file name", path.display())))?;
+    let name = path.file_name().ok_or_else(|| {
+        std::io::Error::new(
+            std::io::ErrorKind::InvalidInput,
+            format!("{} has no file name", path.display()),
+        )
+    })?;
     // A name that ends in neither `.json` nor anything a reader looks for, so a
     // crash mid-write leaves nothing that load_runs would pick up.
     let tmp = dir.join(format!(
@@ -473,21 +501,35 @@ impl fmt::Display for Warning {
 
 /// Parses one run file; every way it can be unusable is a [`Problem`].
 pub fn parse_run(bytes: &[u8]) -> Result<RunResult, Problem> {
-    let value: serde_json::Value = serde_json::from_slice(bytes).map_err(|e| Problem::Corrupt(e.to_string()))?;
+    let value: serde_json::Value =
+        serde_json::from_slice(bytes).map_err(|e| Problem::Corrupt(e.to_string()))?;
     let schema = match value.get("schema") {
         None => return Err(Problem::NoSchema),
-        Some(s) => s.as_str().ok_or_else(|| Problem::Corrupt("`schema` is not a string".into()))?.to_string(),
+        Some(s) => s
+            .as_str()
+            .ok_or_else(|| Problem::Corrupt("`schema` is not a string".into()))?
+            .to_string(),
     };
     if schema != RUN_SCHEMA {
-        return Err(match schema.strip_prefix(RUN_SCHEMA_FAMILY).and_then(|v| v.parse::<u32>().ok()) {
-            Some(v) => Problem::OtherSchemaVersion {
-                found: schema,
-                age: if v < RUN_SCHEMA_VERSION { "older" } else { "newer" },
+        return Err(
+            match schema
+                .strip_prefix(RUN_SCHEMA_FAMILY)
+                .and_then(|v| v.parse::<u32>().ok())
+            {
+                Some(v) => Problem::OtherSchemaVersion {
+                    found: schema,
+                    age: if v < RUN_SCHEMA_VERSION {
+                        "older"
+                    } else {
+                        "newer"
+                    },
+                },
+                None => Problem::NotARun { found: schema },
             },
-            None => Problem::NotARun { found: schema },
-        });
+        );
     }
-    let run: RunResult = serde_json::from_value(value).map_err(|e| Problem::Corrupt(e.to_string()))?;
+    let run: RunResult =
+        serde_json::from_value(value).map_err(|e| Problem::Corrupt(e.to_string()))?;
     match run.status {
         Status::Complete => {}
         Status::Running => return Err(Problem::Partial { status: "running" }),
@@ -508,7 +550,8 @@ pub fn load_runs(dir: &Path) -> (Vec<RunResult>, Vec<Warning>) {
     collect_json_files(dir, &mut files, &mut warnings);
     files.sort();
 
-    let mut by_identity: BTreeMap<(String, String, String, u64), (PathBuf, RunResult)> = BTreeMap::new();
+    let mut by_identity: BTreeMap<(String, String, String, u64), (PathBuf, RunResult)> =
+        BTreeMap::new();
     for path in files {
         let parsed = std::fs::read(&path)
             .map_err(|e| Problem::Unreadable(e.to_string()))
@@ -520,7 +563,12 @@ pub fn load_runs(dir: &Path) -> (Vec<RunResult>, Vec<Warning>) {
                 continue;
             }
         };
-        let identity = (run.preset.clone(), run.task.clone(), run.row_label(), run.seed);
+        let identity = (
+            run.preset.clone(),
+            run.task.clone(),
+            run.row_label(),
+            run.seed,
+        );
         match by_identity.remove(&identity) {
             None => {
                 by_identity.insert(identity, (path, run));
@@ -532,7 +580,12 @@ pub fn load_runs(dir: &Path) -> (Vec<RunResult>, Vec<Warning>) {
                 } else {
                     ((path, run), old_path)
                 };
-                warnings.push(Warning { path: dropped, problem: Problem::Duplicate { kept: kept.0.clone() } });
+                warnings.push(Warning {
+                    path: dropped,
+                    problem: Problem::Duplicate {
+                        kept: kept.0.clone(),
+                    },
+                });
                 by_identity.insert(identity, kept);
             }
         }
@@ -546,7 +599,10 @@ fn collect_json_files(dir: &Path, files: &mut Vec<PathBuf>, warnings: &mut Vec<W
     let entries = match std::fs::read_dir(dir) {
         Ok(entries) => entries,
         Err(e) => {
-            warnings.push(Warning { path: dir.to_path_buf(), problem: Problem::Unreadable(e.to_string()) });
+            warnings.push(Warning {
+                path: dir.to_path_buf(),
+                problem: Problem::Unreadable(e.to_string()),
+            });
             return;
         }
     };
@@ -554,7 +610,10 @@ fn collect_json_files(dir: &Path, files: &mut Vec<PathBuf>, warnings: &mut Vec<W
         let entry = match entry {
             Ok(entry) => entry,
             Err(e) => {
-                warnings.push(Warning { path: dir.to_path_buf(), problem: Problem::Unreadable(e.to_string()) });
+                warnings.push(Warning {
+                    path: dir.to_path_buf(),
+                    problem: Problem::Unreadable(e.to_string()),
+                });
                 continue;
             }
         };
@@ -576,18 +635,36 @@ mod tests {
     fn timestamps() {
         assert_eq!(format_utc(0), "1970-01-01T00:00:00Z");
         assert_eq!(format_utc(951_782_400), "2000-02-29T00:00:00Z");
-        assert_eq!(format_utc(1_796_000_000), "2026-11-29T02:13:20Z");
+        assert_eq!(format_utc(1_796_000_000), "2026-11-30T00:53:20Z"); // `date -u -d @1796000000`
     }
 
     #[test]
     fn labels() {
         let l = |k: Option<&str>, m: &str, s| RowKey::new(k, m, s).label();
-        assert_eq!(l(Some("mvp"), "vit-b16", Strategy::Finetune), "MVP Finetuned");
-        assert_eq!(l(Some("mvp"), "vit-b16+coin", Strategy::Finetune), "MVP Finetuned + CoIn");
+        assert_eq!(
+            l(Some("mvp"), "vit-b16", Strategy::Finetune),
+            "MVP Finetuned"
+        );
+        assert_eq!(
+            l(Some("mvp"), "vit-b16+coin", Strategy::Finetune),
+            "MVP Finetuned + CoIn"
+        );
         assert_eq!(l(Some("vip"), "resnet50", Strategy::Frozen), "VIP Frozen");
-        assert_eq!(l(Some("vc1"), "vit-l14+coin", Strategy::Finetune), "VC-1 ViT-L Finetuned + CoIn");
-        assert_eq!(l(Some("clip"), "vit-b16+adaptformer64", Strategy::Peft), "CLIP PEFT + AdaptFormer-64");
-        assert_eq!(l(None, "vit-ti16", Strategy::Finetune), "Random-init ViT-Ti Finetuned");
-        assert_eq!(RowKey::new(Some("vc1"), "vit-b16+coin-f2", Strategy::Finetune).slug(), "vc-1-finetuned-coin-f2-only");
+        assert_eq!(
+            l(Some("vc1"), "vit-l14+coin", Strategy::Finetune),
+            "VC-1 ViT-L Finetuned + CoIn"
+        );
+        assert_eq!(
+            l(Some("clip"), "vit-b16+adaptformer64", Strategy::Peft),
+            "CLIP PEFT + AdaptFormer-64"
+        );
+        assert_eq!(
+            l(None, "vit-ti16", Strategy::Finetune),
+            "Random-init ViT-Ti Finetuned"
+        );
+        assert_eq!(
+            RowKey::new(Some("vc1"), "vit-b16+coin-f2", Strategy::Finetune).slug(),
+            "vc-1-finetuned-coin-f2-only"
+        );
     }
 }

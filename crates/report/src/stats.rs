@@ -27,12 +27,15 @@ pub fn sample_std(xs: &[f64]) -> Option<f64> {
 /// Acklam's rational approximation (relative error below 1.2e-9), ample for
 /// choosing a z for a confidence level.
 pub fn normal_quantile(p: f64) -> f64 {
-    assert!(p > 0.0 && p < 1.0, "normal_quantile needs 0 < p < 1, got {p}");
+    assert!(
+        p > 0.0 && p < 1.0,
+        "normal_quantile needs 0 < p < 1, got {p}"
+    );
     const A: [f64; 6] = [
         -3.969683028665376e+01,
         2.209460984245205e+02,
         -2.759285104469687e+02,
-        1.383577518672690e+02,
+        1.38357751867269e+02,
         -3.066479806614716e+01,
         2.506628277459239e+00,
     ];

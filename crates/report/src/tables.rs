@@ -21,7 +21,10 @@ use crate::tasks::{known_domain, known_task, DOMAINS, TASKS};
 pub fn domain_score(tasks: &[MeanStd]) -> Option<MeanStd> {
     let means: Vec<f64> = tasks.iter().map(|t| t.mean).collect();
     let stds: Vec<f64> = tasks.iter().filter_map(|t| t.std).collect();
-    Some(MeanStd { mean: mean(&means)?, std: mean(&stds) })
+    Some(MeanStd {
+        mean: mean(&means)?,
+        std: mean(&stds),
+    })
 }
 
 /// The Mean column: the mean of the domain scores.
@@ -121,23 +124,44 @@ pub fn build_tables(runs: &[RunResult], paper: &Paper, options: TableOptions) ->
 }
 
 fn domain_rank(domain: &str) -> usize {
-    DOMAINS.iter().position(|d| d.id == domain).unwrap_or(DOMAINS.len())
+    DOMAINS
+        .iter()
+        .position(|d| d.id == domain)
+        .unwrap_or(DOMAINS.len())
 }
 
-fn build_table_set(preset: &str, runs: &[&RunResult], paper: &Paper, options: TableOptions) -> TableSet {
+fn build_table_set(
+    preset: &str,
+    runs: &[&RunResult],
+    paper: &Paper,
+    options: TableOptions,
+) -> TableSet {
     // Columns: the protocol's 12 tasks always (the paper's layout), then any other task found.
     let mut tasks: Vec<TaskColumn> = TASKS
         .iter()
-        .map(|t| TaskColumn { id: t.id.into(), domain: t.domain.into(), title: t.paper_name.into(), metric: t.metric })
+        .map(|t| TaskColumn {
+            id: t.id.into(),
+            domain: t.domain.into(),
+            title: t.paper_name.into(),
+            metric: t.metric,
+        })
         .collect();
     let mut extra: BTreeMap<(usize, String, String), Metric> = BTreeMap::new();
     for r in runs {
         if known_task(&r.task).is_none() {
-            extra.insert((domain_rank(&r.domain), r.domain.clone(), r.task.clone()), r.metric);
+            extra.insert(
+                (domain_rank(&r.domain), r.domain.clone(), r.task.clone()),
+                r.metric,
+            );
         }
     }
     for ((_, domain, id), metric) in extra {
-        tasks.push(TaskColumn { title: id.clone(), id, domain, metric });
+        tasks.push(TaskColumn {
+            title: id.clone(),
+            id,
+            domain,
+            metric,
+        });
     }
     tasks.sort_by_key(|t| domain_rank(&t.domain)); // stable: keeps the order within a domain
 
@@ -154,10 +178,17 @@ fn build_table_set(preset: &str, runs: &[&RunResult], paper: &Paper, options: Ta
         }
     }
 
-    let mut by_row: BTreeMap<RowKey, BTreeMap<&str, Vec<(u64, f64)>>> = BTreeMap::new();
+    // Row → task → (seed, score) of each run.
+    type SeedScores = Vec<(u64, f64)>;
+    let mut by_row: BTreeMap<RowKey, BTreeMap<&str, SeedScores>> = BTreeMap::new();
     for r in runs {
         let Some(score) = r.score() else { continue };
-        by_row.entry(r.row_key()).or_default().entry(r.task.as_str()).or_default().push((r.seed, score));
+        by_row
+            .entry(r.row_key())
+            .or_default()
+            .entry(r.task.as_str())
+            .or_default()
+            .push((r.seed, score));
     }
 
     let expected = options.expected_seeds;
@@ -168,11 +199,14 @@ fn build_table_set(preset: &str, runs: &[&RunResult], paper: &Paper, options: Ta
                 .iter()
                 .map(|t| {
                     let mut seeded = by_task.get(t.id.as_str())?.clone();
-                    seeded.sort_by(|a, b| a.0.cmp(&b.0));
+                    seeded.sort_by_key(|s| s.0);
                     let scores: Vec<f64> = seeded.iter().map(|s| s.1).collect();
                     Some(TaskCell {
                         seeds: seeded.iter().map(|s| s.0).collect(),
-                        value: MeanStd { mean: mean(&scores)?, std: sample_std(&scores) },
+                        value: MeanStd {
+                            mean: mean(&scores)?,
+                            std: sample_std(&scores),
+                        },
                         scores,
                     })
                 })
@@ -180,7 +214,11 @@ fn build_table_set(preset: &str, runs: &[&RunResult], paper: &Paper, options: Ta
             let domain_cells: Vec<Option<AggregateCell>> = domains
                 .iter()
                 .map(|d| {
-                    let present: Vec<&TaskCell> = d.tasks.iter().filter_map(|&i| task_cells[i].as_ref()).collect();
+                    let present: Vec<&TaskCell> = d
+                        .tasks
+                        .iter()
+                        .filter_map(|&i| task_cells[i].as_ref())
+                        .collect();
                     let values: Vec<MeanStd> = present.iter().map(|c| c.value).collect();
                     Some(AggregateCell {
                         value: domain_score(&values)?,
@@ -190,9 +228,13 @@ fn build_table_set(preset: &str, runs: &[&RunResult], paper: &Paper, options: Ta
                 })
                 .collect();
             let mean_cell = {
-                let counted: Vec<(&DomainColumn, &Option<AggregateCell>)> =
-                    domains.iter().zip(&domain_cells).filter(|(d, _)| d.in_mean).collect();
-                let present: Vec<&AggregateCell> = counted.iter().filter_map(|(_, c)| c.as_ref()).collect();
+                let counted: Vec<(&DomainColumn, &Option<AggregateCell>)> = domains
+                    .iter()
+                    .zip(&domain_cells)
+                    .filter(|(d, _)| d.in_mean)
+                    .collect();
+                let present: Vec<&AggregateCell> =
+                    counted.iter().filter_map(|(_, c)| c.as_ref()).collect();
                 let means: Vec<f64> = present.iter().map(|c| c.value.mean).collect();
                 overall_mean(&means).map(|m| AggregateCell {
                     value: MeanStd { mean: m, std: None },
@@ -263,7 +305,11 @@ impl Format {
         match (v.std, self) {
             (None, _) => one_decimal(v.mean),
             (Some(s), Format::Markdown) => format!("{} ± {}", one_decimal(v.mean), one_decimal(s)),
-            (Some(s), Format::Latex) => format!("{} \\small{{$\\pm$ {}}}", one_decimal(v.mean), one_decimal(s)),
+            (Some(s), Format::Latex) => format!(
+                "{} \\small{{$\\pm$ {}}}",
+                one_decimal(v.mean),
+                one_decimal(s)
+            ),
         }
     }
 
@@ -272,12 +318,18 @@ impl Format {
         let delta = signed(ours - p.mean);
         match self {
             Format::Markdown => format!(" (paper {}, Δ {delta})", self.value(p)),
-            Format::Latex => format!(" (paper {}, $\\Delta$ {})", self.value(p), delta.replace('-', "$-$")),
+            Format::Latex => format!(
+                " (paper {}, $\\Delta$ {})",
+                self.value(p),
+                delta.replace('-', "$-$")
+            ),
         }
     }
 
     fn task_cell(self, cell: Option<&TaskCell>, paper: Option<MeanStd>, expected: usize) -> String {
-        let Some(cell) = cell else { return self.missing().to_string() };
+        let Some(cell) = cell else {
+            return self.missing().to_string();
+        };
         let n = cell.scores.len();
         let note = if n < expected {
             format!(" [{n}/{expected} seeds]")
@@ -286,17 +338,27 @@ impl Format {
         } else {
             String::new()
         };
-        format!("{}{note}{}", self.value(cell.value), self.versus_paper(cell.value.mean, paper))
+        format!(
+            "{}{note}{}",
+            self.value(cell.value),
+            self.versus_paper(cell.value.mean, paper)
+        )
     }
 
     fn aggregate_cell(self, cell: Option<&AggregateCell>, paper: Option<MeanStd>) -> String {
-        let Some(cell) = cell else { return self.missing().to_string() };
+        let Some(cell) = cell else {
+            return self.missing().to_string();
+        };
         let note = if cell.complete() {
             String::new()
         } else {
             format!(" [incomplete: {}/{} runs]", cell.runs, cell.expected_runs)
         };
-        format!("{}{note}{}", self.value(cell.value), self.versus_paper(cell.value.mean, paper))
+        format!(
+            "{}{note}{}",
+            self.value(cell.value),
+            self.versus_paper(cell.value.mean, paper)
+        )
     }
 }
 
@@ -322,7 +384,11 @@ impl TableSet {
         self.tasks
             .iter()
             .map(|t| {
-                let domain = self.domains.iter().find(|d| d.id == t.domain).map_or(t.domain.as_str(), |d| d.title.as_str());
+                let domain = self
+                    .domains
+                    .iter()
+                    .find(|d| d.id == t.domain)
+                    .map_or(t.domain.as_str(), |d| d.title.as_str());
                 format!("{domain} {}", t.title)
             })
             .collect()
@@ -337,7 +403,17 @@ impl TableSet {
     }
 
     fn paper_mean(row: &Row) -> Option<MeanStd> {
-        Some(MeanStd { mean: row.paper.as_ref()?.mean?, std: None })
+        Some(MeanStd {
+            mean: row.paper.as_ref()?.mean?,
+            std: None,
+        })
+    }
+
+    fn runs_text(&self) -> String {
+        match self.runs {
+            1 => "1 run".to_string(),
+            n => format!("{n} runs"),
+        }
     }
 
     fn legend(&self) -> String {
@@ -377,9 +453,9 @@ impl TableSet {
             })
             .collect();
         format!(
-            "## Main table — preset `{}` ({} runs)\n\n{}\n\n{}",
+            "## Main table — preset `{}` ({})\n\n{}\n\n{}",
             self.preset,
-            self.runs,
+            self.runs_text(),
             self.legend(),
             Self::markdown_table(&header, &rows)
         )
@@ -395,21 +471,32 @@ impl TableSet {
             .map(|row| {
                 let mut cells = vec![row.label.clone()];
                 for (t, cell) in self.tasks.iter().zip(&row.tasks) {
-                    cells.push(MARKDOWN.task_cell(cell.as_ref(), Self::paper_task(row, t), self.expected_seeds));
+                    cells.push(MARKDOWN.task_cell(
+                        cell.as_ref(),
+                        Self::paper_task(row, t),
+                        self.expected_seeds,
+                    ));
                 }
                 cells
             })
             .collect();
         format!(
-            "## Per-task table — preset `{}` ({} runs)\n\n{}\n\n{}",
+            "## Per-task table — preset `{}` ({})\n\n{}\n\n{}",
             self.preset,
-            self.runs,
+            self.runs_text(),
             self.legend(),
             Self::markdown_table(&header, &rows)
         )
     }
 
-    fn latex_table(&self, caption: &str, spec: &str, group_header: Option<String>, header: &[String], rows: &[Vec<String>]) -> String {
+    fn latex_table(
+        &self,
+        caption: &str,
+        spec: &str,
+        group_header: Option<String>,
+        header: &[String],
+        rows: &[Vec<String>],
+    ) -> String {
         let mut out = String::new();
         let _ = writeln!(out, "% {}", self.legend().replace('%', "\\%"));
         let _ = writeln!(out, "\\begin{{table}}[h]");
@@ -420,7 +507,15 @@ impl TableSet {
         if let Some(g) = group_header {
             let _ = writeln!(out, "{g} \\\\");
         }
-        let _ = writeln!(out, "{} \\\\", header.iter().map(|h| latex_escape(h)).collect::<Vec<_>>().join(" & "));
+        let _ = writeln!(
+            out,
+            "{} \\\\",
+            header
+                .iter()
+                .map(|h| latex_escape(h))
+                .collect::<Vec<_>>()
+                .join(" & ")
+        );
         let _ = writeln!(out, "\\midrule");
         for r in rows {
             let _ = writeln!(out, "{} \\\\", r.join(" & "));
@@ -449,7 +544,13 @@ impl TableSet {
             })
             .collect();
         let spec = format!("l{}", "c".repeat(self.domains.len() + 1));
-        self.latex_table(&format!("Main results, preset {}", self.preset), &spec, None, &header, &rows)
+        self.latex_table(
+            &format!("Main results, preset {}", self.preset),
+            &spec,
+            None,
+            &header,
+            &rows,
+        )
     }
 
     /// The per-task table as a LaTeX `tabular`, tasks grouped under their domains.
@@ -462,24 +563,42 @@ impl TableSet {
             .map(|row| {
                 let mut cells = vec![latex_escape(&row.label)];
                 for (t, cell) in self.tasks.iter().zip(&row.tasks) {
-                    cells.push(LATEX.task_cell(cell.as_ref(), Self::paper_task(row, t), self.expected_seeds));
+                    cells.push(LATEX.task_cell(
+                        cell.as_ref(),
+                        Self::paper_task(row, t),
+                        self.expected_seeds,
+                    ));
                 }
                 cells
             })
             .collect();
         let spec = format!(
             "l|{}",
-            self.domains.iter().map(|d| "c".repeat(d.tasks.len())).collect::<Vec<_>>().join("|")
+            self.domains
+                .iter()
+                .map(|d| "c".repeat(d.tasks.len()))
+                .collect::<Vec<_>>()
+                .join("|")
         );
         let last = self.domains.len().saturating_sub(1);
         let group = std::iter::once(String::new())
             .chain(self.domains.iter().enumerate().map(|(i, d)| {
                 let rule = if i == last { "c" } else { "c|" };
-                format!("\\multicolumn{{{}}}{{{rule}}}{{{}}}", d.tasks.len(), latex_escape(&d.title))
+                format!(
+                    "\\multicolumn{{{}}}{{{rule}}}{{{}}}",
+                    d.tasks.len(),
+                    latex_escape(&d.title)
+                )
             }))
             .collect::<Vec<_>>()
             .join(" & ");
-        self.latex_table(&format!("Per-task results, preset {}", self.preset), &spec, Some(group), &header, &rows)
+        self.latex_table(
+            &format!("Per-task results, preset {}", self.preset),
+            &spec,
+            Some(group),
+            &header,
+            &rows,
+        )
     }
 
     /// Writes `main.md`, `per_task.md`, `main.tex`, `per_task.tex` under `out/<preset>/`

@@ -62,10 +62,8 @@ pub fn site_packages() -> PathBuf {
             }
         }
     }
-    match option_env!("COINBENCH_SITE_PACKAGES") {
-        Some(dir) => PathBuf::from(dir),
-        None => lib.join("python3.11").join("site-packages"),
-    }
+    // Not there: `python::with_python` reports it and says to run `make setup`.
+    lib.join("python3").join("site-packages")
 }
 
 /// `ROOT/python`: the simulator adapters (`coinbench_envs`) and tools.

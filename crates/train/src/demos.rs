@@ -282,6 +282,11 @@ impl DemoWriter {
         &self.meta
     }
 
+    /// Records the expert's measured quality (known only once generation is over).
+    pub fn set_expert_quality(&mut self, quality: serde_json::Value) {
+        self.meta.expert.quality = quality;
+    }
+
     pub fn num_episodes(&self) -> usize {
         self.meta.episodes.len()
     }
@@ -909,12 +914,12 @@ pub fn import_cortexbench(pickle: &Path, spec: &ImportSpec, out: &Path) -> Resul
         let Some(mut writer) = writer else {
             return Ok(Err(anyhow::anyhow!("{pickle_text} holds no paths")));
         };
-        writer.meta.expert.quality = serde_json::json!({
+        writer.set_expert_quality(serde_json::json!({
             "episodes": count,
             "successful": successes_kept,
             "success_rate": successes_kept as f64 / count as f64,
             "seeds": "episode index in the pickle (CortexBench records none)",
-        });
+        }));
         Ok(writer.finish())
     })?;
     imported

@@ -2,6 +2,7 @@
 //! training loop, evaluation in the simulator, presets, and whole runs.
 //! Depends on the models and the simulator bridge; nothing depends on it but the CLI.
 
+pub mod bench;
 pub mod checkpoint;
 pub mod demos;
 pub mod evaluate;

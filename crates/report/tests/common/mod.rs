@@ -36,7 +36,13 @@ pub fn run(spec: &Spec, seed: u64, best: f64) -> RunResult {
     );
     // A rising curve that peaks at epoch 10 with `best`, to check that the best and not the last counts.
     for (epoch, score) in [(5, best * 0.5), (10, best), (15, best * 0.9)] {
-        r.push_evaluation(Evaluation { epoch, score, episodes: 25, episode_scores: vec![], wall_s: 1.0 });
+        r.push_evaluation(Evaluation {
+            epoch,
+            score,
+            episodes: 25,
+            episode_scores: vec![],
+            wall_s: 1.0,
+        });
     }
     r.finish(Status::Complete, 3.0);
     r
@@ -53,7 +59,12 @@ pub const MVP_FT: Spec = Spec {
 };
 
 pub fn with_task<'a>(spec: &Spec<'a>, task: &'a str, domain: &'a str, metric: Metric) -> Spec<'a> {
-    Spec { task, domain, metric, ..*spec }
+    Spec {
+        task,
+        domain,
+        metric,
+        ..*spec
+    }
 }
 
 /// Writes the fixture under `root` and returns the paths of the files that must be skipped.
@@ -68,23 +79,45 @@ pub fn write_fixture(root: &Path) -> Vec<PathBuf> {
         save(run(&relocate, seed, s));
     }
     // MVP Finetuned + CoIn: pen, relocate and walker stand complete.
-    let coin = Spec { model: "vit-b16+coin", ..MVP_FT };
+    let coin = Spec {
+        model: "vit-b16+coin",
+        ..MVP_FT
+    };
     for (seed, s) in [(100, 80.0), (200, 80.0), (300, 76.0)] {
         save(run(&coin, seed, s));
     }
     for (seed, s) in [(100, 88.0), (200, 92.0), (300, 84.0)] {
-        save(run(&with_task(&coin, "adroit-relocate", "adroit", Metric::Success), seed, s));
+        save(run(
+            &with_task(&coin, "adroit-relocate", "adroit", Metric::Success),
+            seed,
+            s,
+        ));
     }
     for (seed, s) in [(100, 96.1), (200, 96.5), (300, 96.3)] {
-        save(run(&with_task(&coin, "dmc-walker-stand", "dmc", Metric::NormalizedReturn), seed, s));
+        save(run(
+            &with_task(&coin, "dmc-walker-stand", "dmc", Metric::NormalizedReturn),
+            seed,
+            s,
+        ));
     }
     // A row the paper does not have.
-    let random = Spec { model: "vit-ti16", weights: None, ..MVP_FT };
+    let random = Spec {
+        model: "vit-ti16",
+        weights: None,
+        ..MVP_FT
+    };
     for (seed, s) in [(100, 0.0), (200, 4.0), (300, 8.0)] {
         save(run(&random, seed, s));
     }
     // Another preset: never in the same cell as the paper preset's pen runs.
-    save(run(&Spec { preset: "smoke", ..MVP_FT }, 100, 40.0));
+    save(run(
+        &Spec {
+            preset: "smoke",
+            ..MVP_FT
+        },
+        100,
+        40.0,
+    ));
 
     let row_dir = root.join("paper").join("adroit-pen").join("mvp-finetuned");
     let corrupt = row_dir.join("seed400.json");

@@ -1,0 +1,80 @@
+//! Features of the Rust encoders against the reference implementations (timm,
+//! open_clip, torchvision) with random weights, saved in the official formats
+//! and loaded through the converter.
+
+mod common;
+
+use std::path::PathBuf;
+use std::sync::OnceLock;
+
+use coinbench_models::*;
+use common::*;
+use tch::{nn, Device};
+
+/// The three reference models, written once per test binary by one Python process.
+fn references() -> &'static PathBuf {
+    static DIR: OnceLock<PathBuf> = OnceLock::new();
+    DIR.get_or_init(|| {
+        let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("coinbench-parity");
+        let _ = std::fs::remove_dir_all(&dir);
+        run_tool("ref_models.py", &["all", dir.to_str().unwrap(), "--width", "64", "--depth", "2", "--heads", "2"]);
+        dir
+    })
+}
+
+fn tiny_vit(flavour: Flavour) -> EncoderConfig {
+    EncoderConfig::Vit { vit: ViTConfig::custom(flavour, 64, 2, 2, 16), addon: AddonConfig::None }
+}
+
+fn check(cfg: &EncoderConfig, weights: Weights, reference: &std::path::Path, sizes: &[i64]) {
+    isolate_cache();
+    tch::set_num_threads(1);
+    let mut vs = nn::VarStore::new(Device::Cpu);
+    let enc = build_encoder_with(cfg, vs.root() / "encoder").unwrap();
+    load_weights_with(&mut vs, cfg, &weights).unwrap();
+    let r = tensor_map(reference);
+    for s in sizes {
+        let x = &r[&format!("images_{s}")];
+        let want = &r[&format!("features_{s}")];
+        let got = tch::no_grad(|| enc.forward_t(x, false));
+        assert_eq!(got.size(), want.size(), "feature shape at {s}px");
+        let e = rel_err(&got, want);
+        println!("{cfg:?} at {s}px: relative error {e:.2e}");
+        assert!(e <= 1e-4, "relative error {e} at {s}px");
+    }
+}
+
+#[test]
+fn mae_layout_matches_timm() {
+    let dir = references().join("mae");
+    check(&tiny_vit(Flavour::Timm), Weights::Mvp(dir.join("checkpoint.pth")), &dir.join("reference.safetensors"), &[224, 160]);
+}
+
+#[test]
+fn clip_layout_matches_open_clip() {
+    let dir = references().join("clip");
+    check(&tiny_vit(Flavour::Clip), Weights::Clip(dir.join("checkpoint.pt")), &dir.join("reference.safetensors"), &[224, 160]);
+}
+
+#[test]
+fn resnet50_matches_torchvision() {
+    let dir = references().join("resnet");
+    check(&EncoderConfig::ResNet50, Weights::R3m(dir.join("checkpoint.pth")), &dir.join("reference.safetensors"), &[64, 224]);
+}
+
+#[test]
+fn converted_file_loads_as_safetensors_and_records_its_layout() {
+    isolate_cache();
+    let dir = references().join("clip");
+    let out = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("clip-converted.safetensors");
+    coinbench_models::weights::convert_checkpoint(
+        coinbench_models::weights::SourceFormat::Clip,
+        &dir.join("checkpoint.pt"),
+        &out,
+    )
+    .unwrap();
+    let w = Weights::Safetensors(out);
+    let id = ModelId::parse("vit-b16").unwrap().with_weights(&w);
+    assert_eq!(id.flavour, Flavour::Clip, "the layout comes from the file's metadata");
+    check(&tiny_vit(Flavour::Clip), w, &dir.join("reference.safetensors"), &[224]);
+}

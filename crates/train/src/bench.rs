@@ -1,0 +1,216 @@
+//! `coinbench bench eval` and `bench train`: evaluation throughput of the pipelined
+//! vector against the sequential batch-1 loop (in this binary) and against a plain
+//! Python loop, the ideal bound measured from the parts, and training throughput
+//! against PyTorch eager on the same model.
+
+use std::process::Command;
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use coinbench_models::{build_encoder, ModelId};
+use coinbench_sim::python::with_python;
+use coinbench_sim::{paths, Placement, RenderSettings, TaskSpec};
+use pyo3::prelude::*;
+use serde::Serialize;
+use tch::{nn::VarStore, Device, Kind, Tensor};
+
+use crate::evaluate::{EvalSetup, Evaluator, PolicyActor};
+use crate::optim::{GroupedOptimizer, OptimConfig};
+use crate::policy::{flare_fuse, Policy, PolicyConfig};
+use crate::trainer::encode_frames;
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    v[v.len() / 2]
+}
+
+/// The timm name of a ViT preset, for the PyTorch references.
+fn timm_name(model: &str) -> Result<&'static str> {
+    Ok(match model {
+        "vit-ti16" => "vit_tiny_patch16_224",
+        "vit-s16" => "vit_small_patch16_224",
+        "vit-b16" => "vit_base_patch16_224",
+        "vit-l14" => "vit_large_patch14_224",
+        other => anyhow::bail!("the PyTorch reference knows plain ViT presets only, not `{other}`"),
+    })
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct EvalBench {
+    pub task: String,
+    pub model: String,
+    pub episodes: usize,
+    pub horizon: usize,
+    pub workers: usize,
+    pub sequential_steps_per_s: f64,
+    pub vector_steps_per_s: f64,
+    pub python_steps_per_s: f64,
+    /// Seconds per env step of simulation + render, one env in this process.
+    pub sim_step_s: f64,
+    /// Seconds per batched encoder + policy forward over all envs.
+    pub model_batch_s: f64,
+    pub ideal_steps_per_s: f64,
+    pub eval_vector_vs_sequential: f64,
+    pub eval_vector_vs_python: f64,
+    pub eval_fraction_of_bound: f64,
+    pub repeats: usize,
+}
+
+/// Env-steps per second of `setup` (median of `repeats` evaluations).
+fn eval_rate(setup: EvalSetup, encoder: &dyn coinbench_models::Encoder, policy: &Policy, repeats: usize) -> Result<f64> {
+    let mut evaluator = Evaluator::new(setup)?;
+    let mut rates = Vec::new();
+    for r in 0..repeats {
+        let mut actor = PolicyActor::new(encoder, policy, evaluator.setup().envs, 224, Device::Cpu);
+        let out = evaluator.run(100 + r as u64 * 1000, &mut actor)?;
+        rates.push(out.env_steps as f64 / out.wall_s);
+    }
+    Ok(median(rates))
+}
+
+pub fn bench_eval(spec: &TaskSpec, render: &RenderSettings, model: &str, episodes: usize, repeats: usize) -> Result<EvalBench> {
+    let id = ModelId::parse(model)?;
+    tch::manual_seed(0);
+    let vs = VarStore::new(Device::Cpu);
+    let encoder = build_encoder(&id, vs.root() / "encoder")?;
+    let pvs = VarStore::new(Device::Cpu);
+    let policy = Policy::new(
+        &(pvs.root() / "policy"),
+        PolicyConfig::new(encoder.feature_dim(), spec.proprio.dim as i64, spec.action_dim as i64),
+    );
+    let setup = |envs: usize, placement: Placement, threads: Option<i32>| EvalSetup {
+        spec: spec.clone(),
+        render: render.clone(),
+        episodes,
+        envs,
+        placement,
+        torch_threads: threads,
+        show_progress: false,
+    };
+    let sequential = eval_rate(setup(1, Placement::InProcess, None), encoder.as_ref(), &policy, repeats)?;
+    let vector = eval_rate(setup(episodes, Placement::Workers, Some(1)), encoder.as_ref(), &policy, repeats)?;
+
+    // The Python loop, in its own process like a user's script.
+    let script = paths::python_dir().join("tools").join("bench_python_eval.py");
+    let mut python = Vec::new();
+    for r in 0..repeats {
+        let out = Command::new(paths::venv_python())
+            .arg(&script)
+            .arg(spec.to_json())
+            .arg(render.to_json())
+            .args(["--episodes", &episodes.to_string(), "--model", timm_name(model)?, "--seed", &(100 + r * 1000).to_string()])
+            .output()
+            .context("running the Python reference loop")?;
+        anyhow::ensure!(out.status.success(), "the Python reference failed:\n{}", String::from_utf8_lossy(&out.stderr));
+        let json: serde_json::Value = serde_json::from_slice(out.stdout.split(|&b| b == b'\n').rfind(|l| !l.is_empty()).unwrap_or(&[]))?;
+        python.push(json["steps_per_s"].as_f64().context("steps_per_s")?);
+    }
+    let python = median(python);
+
+    // The parts: simulation + render per step, and the model per batch of all envs.
+    let sim_step_s = with_python(|py| {
+        let json = py.import("json")?;
+        let s = json.call_method1("loads", (spec.to_json(),))?;
+        let r = json.call_method1("loads", (render.to_json(),))?;
+        py.import("coinbench_envs.bench")?.call_method1("time_adapter", (s, r, 40))?.get_item("step_s")?.extract::<f64>()
+    })?;
+    let frames = Tensor::randint(256, [episodes as i64, render.height as i64, render.width as i64, 3], (Kind::Uint8, Device::Cpu));
+    let proprio = Tensor::zeros([episodes as i64, spec.proprio.dim as i64], (Kind::Float, Device::Cpu));
+    let previous = tch::get_num_threads();
+    tch::set_num_threads(1);
+    let mut model_times = Vec::new();
+    for _ in 0..repeats.max(3) {
+        let start = Instant::now();
+        tch::no_grad(|| {
+            let f = encode_frames(encoder.as_ref(), &frames, 224, false);
+            let hist = Tensor::stack(&[&f, &f, &f], 1);
+            let p = (spec.proprio.dim > 0).then(|| proprio.shallow_clone());
+            let _ = policy.forward_t(&flare_fuse(&hist, p.as_ref()), false);
+        });
+        model_times.push(start.elapsed().as_secs_f64());
+    }
+    tch::set_num_threads(previous);
+    let model_batch_s = median(model_times);
+    let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1).min(episodes);
+    let round = (episodes as f64 * sim_step_s / cores as f64).max(model_batch_s);
+    let ideal = episodes as f64 / round;
+
+    Ok(EvalBench {
+        task: spec.id.clone(),
+        model: model.into(),
+        episodes,
+        horizon: spec.horizon,
+        workers: episodes,
+        sequential_steps_per_s: sequential,
+        vector_steps_per_s: vector,
+        python_steps_per_s: python,
+        sim_step_s,
+        model_batch_s,
+        ideal_steps_per_s: ideal,
+        eval_vector_vs_sequential: vector / sequential,
+        eval_vector_vs_python: vector / python,
+        eval_fraction_of_bound: vector / ideal,
+        repeats,
+    })
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct TrainBench {
+    pub model: String,
+    pub batch: usize,
+    pub rust_images_per_s: f64,
+    pub pytorch_images_per_s: f64,
+    pub train_vs_pytorch: f64,
+}
+
+/// Finetuning steps (encoder + policy, AdamW) on random frame histories, against the
+/// same steps in PyTorch eager.
+pub fn bench_train(model: &str, batch: usize, steps: usize, action_dim: usize, proprio_dim: usize) -> Result<TrainBench> {
+    let id = ModelId::parse(model)?;
+    tch::manual_seed(0);
+    let vs = VarStore::new(Device::Cpu);
+    let encoder = build_encoder(&id, vs.root() / "encoder")?;
+    let pvs = VarStore::new(Device::Cpu);
+    let policy = Policy::new(&(pvs.root() / "policy"), PolicyConfig::new(encoder.feature_dim(), proprio_dim as i64, action_dim as i64));
+    // The optimiser training uses: AdamW with layer-wise decay groups.
+    let mut opt = GroupedOptimizer::for_encoder_and_policy(Some((encoder.as_ref(), &vs)), &pvs, &OptimConfig::default())?;
+    let b = batch as i64;
+    let frames = Tensor::randint(256, [3 * b, 256, 256, 3], (Kind::Uint8, Device::Cpu));
+    let proprio = Tensor::randn([b, proprio_dim as i64], (Kind::Float, Device::Cpu));
+    let target = Tensor::randn([b, action_dim as i64], (Kind::Float, Device::Cpu));
+    let warmup = 2;
+    let mut times = Vec::new();
+    for step in 0..warmup + steps {
+        let start = Instant::now();
+        let f = encode_frames(encoder.as_ref(), &frames, 224, true).view([b, 3, -1]);
+        let p = (proprio_dim > 0).then(|| proprio.shallow_clone());
+        let loss = policy.forward_t(&flare_fuse(&f, p.as_ref()), true).mse_loss(&target, tch::Reduction::Mean);
+        opt.zero_grad()?;
+        loss.backward();
+        opt.step()?;
+        if step >= warmup {
+            times.push(start.elapsed().as_secs_f64());
+        }
+    }
+    let rust = 3.0 * batch as f64 / median(times);
+
+    let script = paths::python_dir().join("tools").join("bench_python_train.py");
+    let out = Command::new(paths::venv_python())
+        .arg(&script)
+        .args(["--model", timm_name(model)?, "--batch", &batch.to_string(), "--steps", &steps.to_string()])
+        .args(["--action-dim", &action_dim.to_string(), "--proprio-dim", &proprio_dim.to_string()])
+        .output()
+        .context("running the PyTorch training reference")?;
+    anyhow::ensure!(out.status.success(), "the PyTorch reference failed:\n{}", String::from_utf8_lossy(&out.stderr));
+    let json: serde_json::Value = serde_json::from_slice(out.stdout.split(|&b| b == b'\n').rfind(|l| !l.is_empty()).unwrap_or(&[]))?;
+    let pytorch = json["images_per_s"].as_f64().context("images_per_s")?;
+    Ok(TrainBench { model: model.into(), batch, rust_images_per_s: rust, pytorch_images_per_s: pytorch, train_vs_pytorch: rust / pytorch })
+}
+
+/// Peak resident memory of this process so far, in bytes (VmHWM).
+pub fn peak_rss_bytes() -> Option<u64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb * 1024)
+}
