@@ -32,7 +32,22 @@ class SimulatorError(RuntimeError):
     """An exception inside a worker's simulator; the message carries its traceback."""
 
 
+def _die_with_parent():
+    """Linux: have the kernel kill this worker when its parent dies, however it dies
+    (a Ctrl-C'd or killed harness never finalises its embedded interpreter, so
+    multiprocessing's own clean-up of daemon children does not run)."""
+    try:
+        import ctypes
+        import signal
+
+        PR_SET_PDEATHSIG = 1
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, int(signal.SIGKILL))
+    except (OSError, AttributeError):
+        pass
+
+
 def _worker_main(index, spec, render, shm_name, conn, render_threads):
+    _die_with_parent()
     # Mesa's CPU rasteriser (llvmpipe) starts one thread per core in every process;
     # N workers share the cores instead of each claiming all of them. The user's own
     # setting wins, and GPU drivers ignore it.

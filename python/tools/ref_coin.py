@@ -164,9 +164,9 @@ class VitWithAddon(nn.Module):
 
     def forward(self, images):
         v = self.vit
-        x = v.patch_embed(images)
-        gh, gw = x.shape[1], x.shape[2]
-        x = v._pos_embed(x)
+        p = v.patch_embed.patch_size[0]
+        gh, gw = images.shape[-2] // p, images.shape[-1] // p
+        x = v._pos_embed(v.patch_embed(images))
         n = gh * gw
         if self.addon in ("coin", "coin-f2"):
             feat, shapes = flatten_levels(self.cnn(images), self.level_embed)

@@ -373,9 +373,6 @@ pub fn load_weights(vs: &mut nn::VarStore, id: &ModelId, weights: &Weights) -> R
 /// [`load_weights`] for an explicit configuration.
 pub fn load_weights_with(vs: &mut nn::VarStore, cfg: &EncoderConfig, weights: &Weights) -> Result<()> {
     let Some(path) = weights.path() else { return Ok(()) };
-    if !path.is_file() {
-        bail!("weights file {} does not exist", path.display());
-    }
     let model_layout = Layout::of_config(cfg);
     if let Some(fmt) = weights.source_format() {
         if fmt.is_resnet() != (model_layout == Layout::ResNet50) {
@@ -392,6 +389,9 @@ pub fn load_weights_with(vs: &mut nn::VarStore, cfg: &EncoderConfig, weights: &W
         if matches!(fmt, SourceFormat::Mvp | SourceFormat::Vc1) && model_layout == Layout::VitClip {
             bail!("{} weights are in the timm/MAE layout, but the model was built in the CLIP layout", fmt.name());
         }
+    }
+    if !path.is_file() {
+        bail!("weights file {} does not exist", path.display());
     }
     let file = match weights.source_format() {
         Some(fmt) => converted(fmt, path)?,

@@ -39,6 +39,9 @@ fn check(cfg: &EncoderConfig, weights: Weights, reference: &std::path::Path, siz
         let got = tch::no_grad(|| enc.forward_t(x, false));
         assert_eq!(got.size(), want.size(), "feature shape at {s}px");
         let e = rel_err(&got, want);
+        // Guard against a vacuous comparison: the features are non-trivial and differ per image.
+        assert!(want.norm().double_value(&[]) > 1e-3, "reference features are zero");
+        assert!(rel_err(&want.get(0), &want.get(-1)) > 1e-3 || want.size()[0] == 1, "identical features for different images");
         println!("{cfg:?} at {s}px: relative error {e:.2e}");
         assert!(e <= 1e-4, "relative error {e} at {s}px");
     }

@@ -44,12 +44,39 @@ pub enum Strategy {
 }
 
 impl Strategy {
+    /// The name users type and files store: `frozen`, `finetune`, `peft`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Strategy::Frozen => "frozen",
+            Strategy::Finetune => "finetune",
+            Strategy::Peft => "peft",
+        }
+    }
+
     /// The word the paper's row names use.
     pub fn paper_word(self) -> &'static str {
         match self {
             Strategy::Frozen => "Frozen",
             Strategy::Finetune => "Finetuned",
             Strategy::Peft => "PEFT",
+        }
+    }
+}
+
+impl fmt::Display for Strategy {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for Strategy {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "frozen" => Ok(Strategy::Frozen),
+            "finetune" => Ok(Strategy::Finetune),
+            "peft" => Ok(Strategy::Peft),
+            other => Err(format!("unknown strategy `{other}`: use frozen, finetune or peft")),
         }
     }
 }

@@ -802,21 +802,6 @@ pub struct ImportSpec {
     pub expert_name: String,
 }
 
-/// Centre crop of `T×H×W×3` frames to `size×size`, with the offsets the evaluation crop
-/// (`coinbench_models::preprocess::crop_normalize`, torchvision's rule) uses.
-fn centre_crop(frames: &[u8], steps: usize, h: usize, w: usize, size: usize) -> Vec<u8> {
-    let offset = |full: usize| ((full - size) as f64 / 2.0).round() as usize;
-    let (top, left) = (offset(h), offset(w));
-    let mut out = Vec::with_capacity(steps * size * size * 3);
-    for t in 0..steps {
-        for row in top..top + size {
-            let start = ((t * h + row) * w + left) * 3;
-            out.extend_from_slice(&frames[start..start + size * 3]);
-        }
-    }
-    out
-}
-
 /// Reads a CortexBench pickle (a list of path dicts: `images` T×H×W×3 uint8, `actions`,
 /// `rewards`, `observations`, `env_infos`) into a new store at `out`.
 ///
@@ -855,7 +840,7 @@ pub fn import_cortexbench(pickle: &Path, spec: &ImportSpec, out: &Path) -> Resul
             let flags: PyReadonlyArray1<bool> = episode.get_item("success")?.extract()?;
             let init_state: Vec<f64> = episode.get_item("init_state")?.extract()?;
             let shape = images.shape().to_vec();
-            let (steps, h, w) = (shape[0], shape[1], shape[2]);
+            let (h, w) = (shape[1], shape[2]);
             let action_dim = actions.shape()[1];
             let result = (|| -> Result<()> {
                 if shape[3] != 3 {
@@ -871,7 +856,14 @@ pub fn import_cortexbench(pickle: &Path, spec: &ImportSpec, out: &Path) -> Resul
                 let frames = if h == size && w == size {
                     std::borrow::Cow::Borrowed(frames_all)
                 } else {
-                    std::borrow::Cow::Owned(centre_crop(frames_all, steps, h, w, size))
+                    // The same crop as generated demos and evaluation frames get.
+                    let frame_bytes = h * w * 3;
+                    std::borrow::Cow::Owned(
+                        frames_all
+                            .chunks_exact(frame_bytes)
+                            .flat_map(|frame| coinbench_sim::protocol::center_crop(frame, h, w, size))
+                            .collect::<Vec<u8>>(),
+                    )
                 };
                 let successes: Vec<bool> = flags.as_slice().context("success flags")?.to_vec();
                 let success = match spec.success_rule {

@@ -14,7 +14,7 @@ use serde::{Deserialize, Serialize};
 use tch::{nn, nn::Module, nn::ModuleT, Tensor};
 
 /// Frames per history.
-pub const HISTORY: usize = 3;
+pub const HISTORY: usize = coinbench_sim::protocol::HISTORY;
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct PolicyConfig {

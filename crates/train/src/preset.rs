@@ -6,7 +6,7 @@
 //! measured, so its name goes into every result, and tables never mix presets.
 
 use anyhow::Result;
-use coinbench_sim::protocol::{FRAME_SIZE, SEEDS};
+use coinbench_sim::protocol::{EVAL_EVERY, FRAME_SIZE, SEEDS};
 use coinbench_sim::{Placement, RenderSettings, TaskSpec};
 use serde::{Deserialize, Serialize};
 
@@ -20,6 +20,8 @@ pub struct Preset {
     pub strategy: Strategy,
     pub seeds: Vec<u64>,
     pub epochs: usize,
+    /// Evaluate every this many epochs (and after the last): 5 in the protocol.
+    pub eval_every: usize,
     pub batch_size: usize,
     pub warmup_epochs: usize,
     pub encoder_lr: f64,
@@ -48,6 +50,7 @@ impl Preset {
             strategy: Strategy::Finetune,
             seeds: SEEDS.to_vec(),
             epochs: 100,
+            eval_every: EVAL_EVERY,
             batch_size: 256,
             warmup_epochs: 5,
             encoder_lr: 1e-3,
@@ -70,7 +73,7 @@ impl Preset {
             model: "vit-ti16".into(),
             strategy: Strategy::Frozen,
             epochs: 10,
-            batch_size: 64,
+            batch_size: 32,
             warmup_epochs: 1,
             demos: Some(10),
             eval_episodes: Some(10),

@@ -12,7 +12,7 @@ use std::time::Instant;
 
 use anyhow::{Context, Result};
 use coinbench_models::{build_encoder, load_weights, ModelId, Weights};
-use coinbench_report::schema::{Evaluation, Metric as ResultMetric, RunResult, Status, Strategy as ResultStrategy};
+use coinbench_report::schema::{Evaluation, Metric as ResultMetric, RunResult, Status};
 use coinbench_sim::{paths, Metric, TaskSpec};
 use tch::{nn::VarStore, Device};
 
@@ -80,18 +80,11 @@ pub fn ensure_demos(preset: &Preset, spec: &TaskSpec, show_progress: bool) -> Re
     Ok(store)
 }
 
-fn result_metric(metric: Metric) -> ResultMetric {
+/// A task's metric as result files name it.
+pub fn result_metric(metric: Metric) -> ResultMetric {
     match metric {
         Metric::Success => ResultMetric::Success,
         Metric::NormalizedReturn => ResultMetric::NormalizedReturn,
-    }
-}
-
-fn result_strategy(strategy: Strategy) -> ResultStrategy {
-    match strategy {
-        Strategy::Frozen => ResultStrategy::Frozen,
-        Strategy::Finetune => ResultStrategy::Finetune,
-        Strategy::Peft => ResultStrategy::Peft,
     }
 }
 
@@ -129,7 +122,7 @@ pub fn run_seed(req: &RunRequest) -> Result<RunResult> {
         result_metric(spec.metric),
         &req.model,
         result_weights(&weights, &req.weights),
-        result_strategy(req.strategy),
+        req.strategy,
         &req.preset.name,
         req.seed,
         serde_json::Value::Null,
@@ -241,6 +234,7 @@ fn read_result(path: &Path) -> Option<RunResult> {
 pub fn train_config(preset: &Preset, strategy: Strategy, id: &ModelId, device: Device, seed: u64, show: bool) -> TrainConfig {
     let mut cfg = TrainConfig::paper(strategy, device, seed, &id.to_string());
     cfg.epochs = preset.epochs;
+    cfg.eval_every = preset.eval_every;
     cfg.batch_size = preset.batch_size;
     cfg.warmup_epochs = preset.warmup_epochs;
     cfg.encoder_lr = if id.flavour == coinbench_models::Flavour::Clip { preset.clip_encoder_lr } else { preset.encoder_lr };

@@ -29,7 +29,6 @@ use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use coinbench_models::{preprocess, Encoder};
-use indicatif::{ProgressBar, ProgressStyle};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 use tch::{nn::VarStore, Device, Kind, Reduction, Tensor};
@@ -38,41 +37,8 @@ use crate::demos::{gather_frames, DemoStore};
 use crate::optim::{GroupedOptimizer, LrSchedule, OptimConfig, Owner};
 use crate::policy::{flare_fuse, history_indices, Policy, HISTORY};
 
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Strategy {
-    Frozen,
-    Finetune,
-    Peft,
-}
-
-impl Strategy {
-    pub fn name(self) -> &'static str {
-        match self {
-            Strategy::Frozen => "frozen",
-            Strategy::Finetune => "finetune",
-            Strategy::Peft => "peft",
-        }
-    }
-}
-
-impl std::fmt::Display for Strategy {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(self.name())
-    }
-}
-
-impl std::str::FromStr for Strategy {
-    type Err = anyhow::Error;
-    fn from_str(s: &str) -> Result<Self> {
-        match s {
-            "frozen" => Ok(Strategy::Frozen),
-            "finetune" => Ok(Strategy::Finetune),
-            "peft" => Ok(Strategy::Peft),
-            other => bail!("unknown strategy `{other}`: use frozen, finetune or peft"),
-        }
-    }
-}
+/// How the encoder is trained (one enum for the trainer and the result files).
+pub use coinbench_report::schema::Strategy;
 
 /// Devices as text in configs: `cpu`, `cuda:N`, `mps`.
 mod device_text {
@@ -161,10 +127,10 @@ impl TrainConfig {
             weight_decay: 0.05,
             warmup_epochs: 5,
             cosine: true,
-            eval_every: 5,
+            eval_every: coinbench_sim::protocol::EVAL_EVERY,
             device,
             seed,
-            crop: 224,
+            crop: coinbench_sim::protocol::CROP as i64,
             encoder_label: encoder_label.to_string(),
             feature_cache_dir: None,
             encode_batch_size: 64,
@@ -283,19 +249,6 @@ impl Drop for TrainableFlags {
     }
 }
 
-fn progress_bar(show: bool, len: usize, what: &str) -> ProgressBar {
-    if !show {
-        return ProgressBar::hidden();
-    }
-    let bar = ProgressBar::new(len as u64);
-    let style = ProgressStyle::with_template("{prefix:>10} [{bar:30}] {pos}/{len} {msg} ({elapsed}<{eta})")
-        .unwrap_or_else(|_| ProgressStyle::default_bar())
-        .progress_chars("=> ");
-    bar.set_style(style);
-    bar.set_prefix(what.to_string());
-    bar
-}
-
 /// Encoder features for `N×H×W×3` uint8 frames (on any device): cropped and normalised
 /// on the frames' device, `N × feature_dim`.
 pub fn encode_frames(encoder: &dyn Encoder, frames_u8: &Tensor, crop: i64, train: bool) -> Tensor {
@@ -391,7 +344,7 @@ pub fn frozen_features(cfg: &TrainConfig, encoder: &dyn Encoder, enc_vs: &VarSto
         return Ok(FeatureCache { dir, features: features.to_device(cfg.device), frames_encoded: 0 });
     }
 
-    let bar = progress_bar(cfg.show_progress, rows, "features");
+    let bar = crate::progress::bar(cfg.show_progress, rows, "features");
     let mut pieces = Vec::new();
     let mut encoded = 0;
     let batch = cfg.encode_batch_size.max(1);
@@ -414,7 +367,10 @@ pub fn frozen_features(cfg: &TrainConfig, encoder: &dyn Encoder, enc_vs: &VarSto
 
     let root = cfg.cache_root();
     std::fs::create_dir_all(&root).with_context(|| format!("cannot create {}", root.display()))?;
-    let tmp = root.join(format!("{}.partial-{}", &key[..32], std::process::id()));
+    // Unique per process and call, so concurrent runs never write into one directory.
+    static WRITES: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+    let write_id = WRITES.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    let tmp = root.join(format!("{}.partial-{}-{write_id}", &key[..32], std::process::id()));
     if tmp.exists() {
         std::fs::remove_dir_all(&tmp)?;
     }
@@ -573,7 +529,10 @@ pub fn train(
         .map(|g| g.peak_lr)
         .fold(f64::NAN, f64::max);
 
-    let epochs_bar = progress_bar(cfg.show_progress, cfg.epochs, "epochs");
+    // The epoch and batch bars are drawn together, one above the other.
+    let bars = indicatif::MultiProgress::new();
+    let shown = |bar: indicatif::ProgressBar| if cfg.show_progress { bars.add(bar) } else { bar };
+    let epochs_bar = shown(crate::progress::bar(cfg.show_progress, cfg.epochs, "epochs"));
     let mut reports = Vec::with_capacity(cfg.epochs);
     let mut best: Option<(f64, usize)> = None;
     let mut step = 0;
@@ -581,7 +540,7 @@ pub fn train(
         let epoch_started = Instant::now();
         let mut order: Vec<usize> = (0..num_samples).collect();
         Shuffler::new(cfg.seed, epoch).shuffle(&mut order);
-        let batches_bar = progress_bar(cfg.show_progress, steps_per_epoch, "batches");
+        let batches_bar = shown(crate::progress::bar(cfg.show_progress, steps_per_epoch, "batches"));
         let mut loss_sum = 0.0;
         let mut batches = 0;
         for batch in order.chunks(cfg.batch_size).filter(|b| b.len() >= 2) {

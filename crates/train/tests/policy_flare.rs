@@ -48,7 +48,7 @@ fn frame_history_pads_with_the_first_feature_and_resets_per_episode() {
     let mut history = FrameHistory::new(2);
     let first = Tensor::from_slice(&[1.0f32, 10.0]).view([2, 1]);
     let second = Tensor::from_slice(&[2.0f32, 20.0]).view([2, 1]);
-    history.push_all(&first);
+    let _ = history.push_all(&first);
     let stacked = history.push_all(&second);
     assert_eq!(stacked.size(), [2, 3, 1]);
     assert_eq!(values(&stacked), [1.0, 1.0, 2.0, 10.0, 10.0, 20.0]);

@@ -62,7 +62,7 @@ fn synthetic_store(dir: &Path) -> DemoStore {
     writer.finish().unwrap()
 }
 
-fn encoder(id: &str, seed: i64) -> (nn::VarStore, Box<dyn Encoder>) {
+fn build_vit(id: &str, seed: i64) -> (nn::VarStore, Box<dyn Encoder>) {
     tch::manual_seed(seed);
     let vs = nn::VarStore::new(Device::Cpu);
     let encoder = build_encoder(&ModelId::parse(id).unwrap(), vs.root()).unwrap();
@@ -113,7 +113,7 @@ fn frozen_encodes_each_frame_exactly_once_and_keeps_the_encoder() {
     let tmp = tempfile::tempdir().unwrap();
     let store = synthetic_store(&tmp.path().join("demos"));
     let cache = tmp.path().join("cache");
-    let (enc_vs, encoder) = encoder("vit-ti16", 1);
+    let (enc_vs, encoder) = build_vit("vit-ti16", 1);
     let before = snapshot(&enc_vs);
 
     let (pol_vs, policy) = policy_for(encoder.as_ref(), 2);
@@ -135,7 +135,7 @@ fn frozen_encodes_each_frame_exactly_once_and_keeps_the_encoder() {
     assert_eq!(second.feature_cache, first.feature_cache);
 
     // Other weights are another cache entry.
-    let (other_vs, other) = encoder("vit-ti16", 7);
+    let (other_vs, other) = build_vit("vit-ti16", 7);
     let third = train(&cfg, other.as_ref(), &other_vs, &policy2, &pol_vs2, &store, &mut no_eval, &mut |_| {}).unwrap();
     assert_eq!(third.frames_encoded_for_cache, EPISODES * STEPS);
     assert_ne!(third.feature_cache, first.feature_cache);
@@ -145,7 +145,7 @@ fn frozen_encodes_each_frame_exactly_once_and_keeps_the_encoder() {
 fn same_seed_same_result() {
     let tmp = tempfile::tempdir().unwrap();
     let store = synthetic_store(&tmp.path().join("demos"));
-    let (enc_vs, encoder) = encoder("vit-ti16", 1);
+    let (enc_vs, encoder) = build_vit("vit-ti16", 1);
     let cfg = config(Strategy::Frozen, &tmp.path().join("cache"), 3);
     // Both runs start from the same initial policy (copied: other tests draw from
     // libtorch's global generator in parallel threads).
@@ -168,7 +168,7 @@ fn same_seed_same_result() {
 fn finetune_changes_the_encoder() {
     let tmp = tempfile::tempdir().unwrap();
     let store = synthetic_store(&tmp.path().join("demos"));
-    let (enc_vs, encoder) = encoder("vit-ti16", 1);
+    let (enc_vs, encoder) = build_vit("vit-ti16", 1);
     let before = snapshot(&enc_vs);
     let (pol_vs, policy) = policy_for(encoder.as_ref(), 2);
     let cfg = config(Strategy::Finetune, &tmp.path().join("cache"), 1);
@@ -180,13 +180,19 @@ fn finetune_changes_the_encoder() {
     assert!(moved.iter().any(|n| n.contains("blocks.0.") || n.contains("resblocks.0.")), "{moved:?}");
     assert!(moved.len() * 2 > enc_vs.trainable_variables().len(), "most encoder tensors move: {moved:?}");
     assert!(summary.epochs[0].encoder_lr.is_some());
+
+    // Micro-batches accumulate gradients into one step per batch.
+    let before = snapshot(&enc_vs);
+    let cfg = TrainConfig { micro_batch_size: Some(4), ..cfg };
+    train(&cfg, encoder.as_ref(), &enc_vs, &policy, &pol_vs, &store, &mut no_eval, &mut |_| {}).unwrap();
+    assert!(!changed(&before, &enc_vs).is_empty());
 }
 
 #[test]
 fn peft_changes_only_the_added_parameters() {
     let tmp = tempfile::tempdir().unwrap();
     let store = synthetic_store(&tmp.path().join("demos"));
-    let (enc_vs, encoder) = encoder("vit-ti16+adaptformer64", 1);
+    let (enc_vs, encoder) = build_vit("vit-ti16+adaptformer64", 1);
     assert!(enc_vs.variables().keys().any(|n| encoder.is_added(n)), "the model has added parameters");
     let before = snapshot(&enc_vs);
     let (pol_vs, policy) = policy_for(encoder.as_ref(), 2);
@@ -201,7 +207,7 @@ fn peft_changes_only_the_added_parameters() {
     assert!(enc_vs.variables().iter().filter(|(n, _)| !encoder.is_added(n)).any(|(_, t)| t.requires_grad()));
 
     // Without added parameters peft has nothing to train in the encoder: a clear error.
-    let (plain_vs, plain) = encoder("vit-ti16", 1);
+    let (plain_vs, plain) = build_vit("vit-ti16", 1);
     let (pol_vs, policy) = policy_for(plain.as_ref(), 2);
     let err = train(&cfg, plain.as_ref(), &plain_vs, &policy, &pol_vs, &store, &mut no_eval, &mut |_| {}).unwrap_err();
     assert!(err.to_string().contains("peft"), "{err}");
@@ -211,7 +217,7 @@ fn peft_changes_only_the_added_parameters() {
 fn evaluation_runs_every_five_epochs_and_at_the_last() {
     let tmp = tempfile::tempdir().unwrap();
     let store = synthetic_store(&tmp.path().join("demos"));
-    let (enc_vs, encoder) = encoder("vit-ti16", 1);
+    let (enc_vs, encoder) = build_vit("vit-ti16", 1);
     let (pol_vs, policy) = policy_for(encoder.as_ref(), 2);
     let cfg = config(Strategy::Frozen, &tmp.path().join("cache"), 12);
     let mut calls = Vec::new();
@@ -236,12 +242,13 @@ fn evaluation_runs_every_five_epochs_and_at_the_last() {
 fn behaviour_cloning_fits_the_demos() {
     let tmp = tempfile::tempdir().unwrap();
     let store = synthetic_store(&tmp.path().join("demos"));
-    let (enc_vs, encoder) = encoder("vit-ti16", 1);
+    let (enc_vs, encoder) = build_vit("vit-ti16", 1);
     let (pol_vs, policy) = policy_for(encoder.as_ref(), 2);
     let initial = bc_loss(encoder.as_ref(), &policy, &store, SIZE as i64, Device::Cpu, 16).unwrap();
     let cfg = config(Strategy::Frozen, &tmp.path().join("cache"), 80);
     let summary = train(&cfg, encoder.as_ref(), &enc_vs, &policy, &pol_vs, &store, &mut no_eval, &mut |_| {}).unwrap();
     let fitted = bc_loss(encoder.as_ref(), &policy, &store, SIZE as i64, Device::Cpu, 16).unwrap();
+    eprintln!("BC loss on the demos: {initial:.4} before, {fitted:.4} after training");
     assert!(fitted < 0.1 * initial, "loss {initial} → {fitted}");
     assert!(summary.epochs.last().unwrap().mean_loss < 0.2 * summary.epochs[0].mean_loss);
 }
@@ -250,7 +257,7 @@ fn behaviour_cloning_fits_the_demos() {
 fn act_runs_encoder_and_policy_on_frame_histories() {
     let tmp = tempfile::tempdir().unwrap();
     let store = synthetic_store(&tmp.path().join("demos"));
-    let (_enc_vs, encoder) = encoder("vit-ti16", 1);
+    let (_enc_vs, encoder) = build_vit("vit-ti16", 1);
     let (_pol_vs, policy) = policy_for(encoder.as_ref(), 2);
     let rows = [0usize, 0, 1, 3, 4, 5];
     let frames = coinbench_train::demos::gather_frames(&store, &rows, Device::Cpu).view([2, 3, SIZE as i64, SIZE as i64, 3]);
@@ -269,7 +276,7 @@ fn act_runs_encoder_and_policy_on_frame_histories() {
 fn a_policy_that_does_not_fit_the_demos_is_refused() {
     let tmp = tempfile::tempdir().unwrap();
     let store = synthetic_store(&tmp.path().join("demos"));
-    let (enc_vs, encoder) = encoder("vit-ti16", 1);
+    let (enc_vs, encoder) = build_vit("vit-ti16", 1);
     let pol_vs = nn::VarStore::new(Device::Cpu);
     let policy = Policy::new(&pol_vs.root(), PolicyConfig::new(encoder.feature_dim(), PROPRIO_DIM as i64, 5));
     let cfg = config(Strategy::Frozen, &tmp.path().join("cache"), 1);

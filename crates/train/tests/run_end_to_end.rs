@@ -1,0 +1,136 @@
+//! Whole runs on the real simulator and libtorch: demo generation through the
+//! evaluation renderer, BC training with evaluation, checkpoints that reproduce
+//! their score, and the errors a user meets.
+
+use std::path::PathBuf;
+use std::sync::OnceLock;
+
+use coinbench_sim::protocol::{center_crop, CROP};
+use coinbench_sim::{RenderSettings, TaskEnv, TaskSpec};
+use coinbench_train::demos::DemoStore;
+use coinbench_train::evaluate::{Actor, Evaluator};
+use coinbench_train::preset::Preset;
+use coinbench_train::run::{demos_dir, ensure_demos, eval_setup, evaluate_checkpoint, run_seed, RunRequest};
+use coinbench_train::trainer::Strategy;
+use tch::{Device, Kind, Tensor};
+
+/// All tests of this binary write under one temporary results directory.
+fn results_root() -> &'static PathBuf {
+    static ROOT: OnceLock<PathBuf> = OnceLock::new();
+    ROOT.get_or_init(|| {
+        let dir = tempfile::tempdir().unwrap().keep();
+        // SAFETY: set once, before any test reads it (every test calls this first).
+        unsafe { std::env::set_var("COINBENCH_RESULTS", &dir) };
+        dir
+    })
+}
+
+/// A preset for drawer-open small enough for CI: the scripted expert opens the
+/// drawer within ~100 steps, so 120-step episodes can succeed.
+fn learning_preset() -> Preset {
+    Preset {
+        name: "test-learning".into(),
+        seeds: vec![100],
+        epochs: 60,
+        eval_every: 60,
+        batch_size: 32,
+        demos: Some(8),
+        eval_episodes: Some(8),
+        horizon_cap: Some(120),
+        ..Preset::smoke()
+    }
+}
+
+fn request(preset: &Preset, strategy: Strategy) -> RunRequest {
+    RunRequest {
+        task: "metaworld-drawer-open".into(),
+        preset: preset.clone(),
+        model: "vit-ti16".into(),
+        weights: "none".into(),
+        strategy,
+        seed: 100,
+        device: Device::Cpu,
+        force: true,
+        show_progress: false,
+    }
+}
+
+/// Uniform random actions: the baseline a learned policy must beat.
+struct RandomActor(usize);
+impl Actor for RandomActor {
+    fn reset(&mut self, _env: usize) {}
+    fn act(&mut self, envs: &[usize], _frames: &Tensor, _proprio: &Tensor) -> anyhow::Result<Tensor> {
+        Ok(Tensor::rand([envs.len() as i64, self.0 as i64], (Kind::Float, Device::Cpu)) * 2.0 - 1.0)
+    }
+}
+
+#[test]
+fn bc_learns_drawer_open_well_above_random_and_the_checkpoint_reproduces_its_score() {
+    results_root();
+    let preset = learning_preset();
+    let spec = TaskSpec::load("metaworld-drawer-open").unwrap();
+    let result = run_seed(&request(&preset, Strategy::Frozen)).unwrap();
+    let best = result.best.unwrap();
+
+    // The same episodes under uniform random actions.
+    let task = preset.task(&spec);
+    let mut evaluator = Evaluator::new(eval_setup(&preset, &task, &spec, false)).unwrap();
+    let random = evaluator.run(100, &mut RandomActor(spec.action_dim)).unwrap();
+    drop(evaluator);
+    eprintln!("BC success {:.1}% vs random {:.1}%", best.score, random.score);
+    // With a random-init encoder (no pretrained weights can be had here) the margin is
+    // modest; what must hold is that behaviour cloning beats chance.
+    assert!(best.score >= random.score + 10.0, "BC {:.1}% is not above random {:.1}%", best.score, random.score);
+
+    // The saved checkpoint gives the recorded score on the same seeds.
+    let dir = coinbench_train::run::checkpoint_dir_of(&result);
+    let (config, outcome) = evaluate_checkpoint(&dir, None, None, None, Device::Cpu, false).unwrap();
+    assert_eq!(config.best_score, Some(best.score));
+    assert_eq!(outcome.score, best.score, "re-evaluation {:?}", outcome.episode_scores);
+
+    // A checkpoint whose action size does not fit the task is refused by name.
+    let err = evaluate_checkpoint(&dir, Some("dmc-cheetah-run"), Some(1), None, Device::Cpu, false).err().unwrap().to_string();
+    assert!(err.contains("outputs 4 actions but dmc-cheetah-run takes 6"), "{err}");
+}
+
+#[test]
+fn demo_frames_are_exactly_what_evaluation_sees() {
+    results_root();
+    let preset = Preset { name: "test-replay".into(), demos: Some(2), horizon_cap: Some(110), ..Preset::smoke() };
+    let spec = TaskSpec::load("metaworld-drawer-open").unwrap();
+    let store = ensure_demos(&preset, &spec, false).unwrap();
+    assert_eq!(store.num_episodes(), 2);
+    let quality = &store.meta().expert.quality;
+    assert_eq!(quality["kept"], 2, "{quality}");
+    for ep in 0..store.num_episodes() {
+        let record = &store.meta().episodes[ep];
+        assert!(record.success, "only successful episodes are kept");
+        let mut env = TaskEnv::new(&preset.task(&spec), &preset.render).unwrap();
+        env.reset(record.seed).unwrap();
+        let [h, w, _] = env.frame_shape();
+        let first = store.frame(store.episode_range(ep).start);
+        assert_eq!(center_crop(env.pixels(), h, w, CROP), first, "episode {ep}: replayed first frame differs");
+        // Bit-identical frames; the physical state agrees to the last few ulps (a
+        // worker process and this one may take different SIMD paths).
+        let state = env.physics_state().unwrap();
+        assert_eq!(state.len(), record.init_state.len());
+        for (a, b) in state.iter().zip(&record.init_state) {
+            assert!((a - b).abs() <= 1e-12 * (1.0 + b.abs()), "initial state differs: {a} vs {b}");
+        }
+    }
+}
+
+#[test]
+fn missing_demos_and_other_render_settings_are_refused() {
+    results_root();
+    let err = DemoStore::open(&results_root().join("no-such-store")).err().unwrap().to_string();
+    assert!(err.contains("no-such-store"), "{err}");
+
+    let preset = Preset { name: "test-render".into(), demos: Some(1), horizon_cap: Some(110), ..Preset::smoke() };
+    let spec = TaskSpec::load("metaworld-drawer-open").unwrap();
+    ensure_demos(&preset, &spec, false).unwrap();
+    let full = Preset { render: RenderSettings::full(256), ..preset.clone() };
+    let err = ensure_demos(&full, &spec, false).err().unwrap().to_string();
+    assert!(err.contains("shadows"), "the mismatch names the differing setting: {err}");
+    assert!(demos_dir(&preset, &spec.id).exists(), "the existing store is untouched");
+}
