@@ -4,7 +4,7 @@
 use anyhow::Result;
 use clap::{Args, Subcommand};
 use coinbench_report::schema::write_atomic;
-use coinbench_sim::bench::bench_task;
+use coinbench_sim::bench::{bench_task, median};
 use coinbench_sim::protocol::FRAME_SIZE;
 use coinbench_sim::{all_tasks, paths, RenderSettings, TaskSpec};
 
@@ -133,10 +133,6 @@ impl SimBenchArgs {
             );
             rows.push(b);
         }
-        let median = |mut v: Vec<f64>| {
-            v.sort_by(|a, b| a.total_cmp(b));
-            v[v.len() / 2]
-        };
         let overhead = median(rows.iter().map(|r| r.bridge_overhead).collect());
         let speedup = median(rows.iter().map(|r| r.vector2_vs_vector1).collect());
         println!("median bridge overhead {:.1}% (target ≤ 5%), median 2-worker speed-up {speedup:.2}× (target ≥ 1.6×)", overhead * 100.0);

@@ -18,7 +18,8 @@ pub fn wave(action_dim: usize, t: usize) -> Vec<f32> {
     (0..action_dim).map(|j| ((t as f64) * 0.3 + j as f64).sin() as f32 * 0.8).collect()
 }
 
-fn median(mut v: Vec<f64>) -> f64 {
+/// The median of `v` (NaN when empty): benchmarks report medians of repeats.
+pub fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(|a, b| a.total_cmp(b));
     if v.is_empty() {
         return f64::NAN;

@@ -17,9 +17,10 @@ pub fn episode_seed(seed: u64, k: usize) -> u64 {
     seed + k as u64
 }
 
-/// Whether training evaluates after `epoch` (1-based) of `epochs`.
-pub fn evaluates_after(epoch: usize, epochs: usize) -> bool {
-    (epoch % EVAL_EVERY == 0 && epoch > 0) || epoch == epochs
+/// Whether training evaluates after `epoch` (1-based) of `epochs`, evaluating every
+/// `every` epochs (EVAL_EVERY in the protocol; 0 = only after the last).
+pub fn evaluates_after(epoch: usize, epochs: usize, every: usize) -> bool {
+    epoch > 0 && ((every > 0 && epoch % every == 0) || epoch == epochs)
 }
 
 /// Top-left corner of the centre crop of `crop` out of `size` (both axes).

@@ -8,6 +8,7 @@ use std::time::Instant;
 
 use anyhow::{Context, Result};
 use coinbench_models::{build_encoder, ModelId};
+use coinbench_sim::bench::median;
 use coinbench_sim::python::with_python;
 use coinbench_sim::{paths, Placement, RenderSettings, TaskSpec};
 use pyo3::prelude::*;
@@ -18,11 +19,6 @@ use crate::evaluate::{EvalSetup, Evaluator, PolicyActor};
 use crate::optim::{GroupedOptimizer, OptimConfig};
 use crate::policy::{flare_fuse, Policy, PolicyConfig};
 use crate::trainer::encode_frames;
-
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(|a, b| a.total_cmp(b));
-    v[v.len() / 2]
-}
 
 /// The timm name of a ViT preset, for the PyTorch references.
 fn timm_name(model: &str) -> Result<&'static str> {

@@ -151,7 +151,7 @@ impl TrainConfig {
 
     /// Whether `eval` runs after epoch `epoch` (1-based) of `self.epochs`.
     pub fn evaluates_after(&self, epoch: usize) -> bool {
-        epoch > 0 && ((self.eval_every > 0 && epoch % self.eval_every == 0) || epoch == self.epochs)
+        coinbench_sim::protocol::evaluates_after(epoch, self.epochs, self.eval_every)
     }
 
     fn cache_root(&self) -> PathBuf {
