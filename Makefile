@@ -55,8 +55,11 @@ tables: build
 nightly: build
 	$(BIN) regress --baseline results/baselines/nightly.json
 
+## bench: each prints ratios against a baseline measured in the same run (results/bench/*.json)
 bench: build
-	$(BIN) bench all
+	$(BIN) bench sim
+	$(BIN) bench perf
+	$(BIN) bench model
 
 experts: build
 	$(BIN) experts train $(TASK)

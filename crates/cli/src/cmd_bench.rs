@@ -12,10 +12,10 @@ use coinbench_sim::{all_tasks, paths, RenderSettings, TaskSpec};
 pub enum BenchCommand {
     /// The simulator bridge: overhead over direct Python, and 1 vs 2 worker processes.
     Sim(SimBenchArgs),
+    /// Encoders: latency, throughput and training speed against PyTorch eager.
+    Model(crate::cmd_models::BenchModelArgs),
     /// Evaluation and training throughput against the sequential and Python ways.
     Perf(PerfBenchArgs),
-    /// Every benchmark, with quick settings.
-    All,
 }
 
 impl BenchCommand {
@@ -23,10 +23,7 @@ impl BenchCommand {
         match self {
             BenchCommand::Sim(a) => a.run(),
             BenchCommand::Perf(a) => a.run(),
-            BenchCommand::All => {
-                SimBenchArgs { tasks: None, steps: 40, full_quality: false }.run()?;
-                PerfBenchArgs::default().run()
-            }
+            BenchCommand::Model(a) => a.run(),
         }
     }
 }
@@ -52,12 +49,6 @@ pub struct PerfBenchArgs {
     /// Training batch (samples of 3 frames).
     #[arg(long, default_value_t = 16)]
     train_batch: usize,
-}
-
-impl Default for PerfBenchArgs {
-    fn default() -> Self {
-        PerfBenchArgs { task: "metaworld-drawer-open".into(), model: "vit-ti16".into(), episodes: 4, horizon: 40, repeats: 3, train_batch: 16 }
-    }
 }
 
 impl PerfBenchArgs {

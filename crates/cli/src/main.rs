@@ -4,6 +4,7 @@
 use clap::{Parser, Subcommand};
 
 mod cmd_bench;
+mod cmd_models;
 mod cmd_regress;
 mod cmd_report;
 mod cmd_run;
@@ -22,6 +23,12 @@ enum Command {
     Tasks(cmd_sim::TasksArgs),
     /// Render a task's first observation after reset(seed), as the policy sees it.
     Render(cmd_sim::RenderArgs),
+    /// Parameter and MAC counts of a model, as JSON.
+    Info(cmd_models::InfoArgs),
+    /// Convert an official checkpoint (CLIP, MVP, VC-1, R3M, VIP, timm) to the harness's safetensors.
+    Convert(cmd_models::ConvertArgs),
+    /// Encoder features for images.
+    Embed(cmd_models::EmbedArgs),
     /// The whole job: demos if missing, train and evaluate each seed, print the scores.
     Eval(cmd_run::EvalArgs),
     /// Train one seed with evaluation every 5 epochs.
@@ -45,6 +52,9 @@ fn main() {
     let result = match cli.command {
         Command::Tasks(a) => a.run(),
         Command::Render(a) => a.run(),
+        Command::Info(a) => a.run(),
+        Command::Convert(a) => a.run(),
+        Command::Embed(a) => a.run(),
         Command::Eval(a) => a.run(),
         Command::Train(a) => a.run(),
         Command::Evaluate(a) => a.run(),

@@ -114,7 +114,11 @@ pub fn run_seed(req: &RunRequest) -> Result<RunResult> {
     let spec = TaskSpec::load(&req.task)?;
     let task = req.preset.task(&spec);
     let weights = Weights::parse(&req.weights)?;
-    let id = ModelId::parse(&req.model)?.with_weights(&weights);
+    let mut id = ModelId::parse(&req.model)?.with_weights(&weights);
+    if req.strategy == Strategy::Peft {
+        // PEFT freezes the backbone; CoIn's PEFT variant adds its bottlenecks.
+        id = id.peft_variant();
+    }
 
     let mut result = RunResult::new(
         &spec.id,
