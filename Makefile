@@ -15,7 +15,7 @@ PRESET   ?= smoke
 SEEDS    ?=
 WEIGHTS  ?=
 
-.PHONY: setup egl venv build eval test tables nightly bench experts clean-venv
+.PHONY: setup egl venv build eval test tables nightly bench clean-venv
 
 ## setup: Debian EGL packages, the venv with pinned simulators and torch, a release build (idempotent)
 setup: egl venv .cargo/config.toml build
@@ -60,9 +60,6 @@ bench: build
 	$(BIN) bench sim
 	$(BIN) bench perf
 	$(BIN) bench model
-
-experts: build
-	$(BIN) experts train $(TASK)
 
 clean-venv:
 	rm -rf $(VENV) .cargo/config.toml
