@@ -4,6 +4,7 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use clap::{Args, Subcommand};
+use coinbench_report::stats::{mean, sample_std};
 use coinbench_sim::TaskSpec;
 use coinbench_train::demos::{inspect, DemoStore};
 use coinbench_train::preset::Preset;
@@ -84,12 +85,9 @@ impl EvalArgs {
             );
             scores.push(best.score);
         }
-        let mean = scores.iter().sum::<f64>() / scores.len() as f64;
-        let std = if scores.len() > 1 {
-            (scores.iter().map(|s| (s - mean).powi(2)).sum::<f64>() / (scores.len() - 1) as f64).sqrt()
-        } else {
-            0.0
-        };
+        // The tables' own statistics: mean and sample std over seeds.
+        let mean = mean(&scores).unwrap_or(f64::NAN);
+        let std = sample_std(&scores).unwrap_or(0.0);
         println!(
             "{} [{} preset]: {} {mean:.1} ± {std:.1} over seeds {:?} ({:.0} s)",
             spec.id,

@@ -66,7 +66,8 @@ pub fn ensure_demos(preset: &Preset, spec: &TaskSpec, show_progress: bool) -> Re
             render: preset.render.clone(),
             episodes: preset.demos_for(spec),
             max_attempts: 4 * preset.demos_for(spec) + 8,
-            workers: 2,
+            // One worker per core: generation is simulation and rendering only.
+            workers: std::thread::available_parallelism().map(|n| n.get()).unwrap_or(2),
             show_progress,
         };
         let (_, quality) = generate(&cfg, &dir)?;
