@@ -15,7 +15,7 @@ PRESET   ?= smoke
 SEEDS    ?=
 WEIGHTS  ?=
 
-.PHONY: setup egl venv build eval test tables nightly bench clean-venv
+.PHONY: setup egl venv build eval experts test tables nightly bench clean-venv
 
 ## setup: Debian EGL packages, the venv with pinned simulators and torch, a release build (idempotent)
 setup: egl venv .cargo/config.toml build
@@ -44,6 +44,11 @@ eval: build
 	$(BIN) eval $(TASK) --preset $(PRESET) \
 	  $(if $(MODEL),--model $(MODEL)) $(if $(STRATEGY),--strategy $(STRATEGY)) \
 	  $(if $(SEEDS),--seeds $(SEEDS)) $(if $(WEIGHTS),--weights $(WEIGHTS))
+
+## experts: train TASK's SAC expert from its spec's seed (envs/experts/), then score it (results/experts.json)
+experts: build
+	$(BIN) experts train $(TASK)
+	$(BIN) experts eval $(TASK) --episodes 20
 
 ## test: the whole suite, on the real simulators and libtorch
 test: .cargo/config.toml

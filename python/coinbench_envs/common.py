@@ -68,16 +68,18 @@ class TaskEnv:
         self.horizon = int(spec["horizon"])
         self.action_dim = int(spec["action_dim"])
         self.proprio_dim = int(spec["proprio"]["dim"])
-        self.render_settings = dict(render)
+        self.render_settings = None if render is None else dict(render)
         self.t = 0
         self.frames = None
 
     def _init_renderer(self, model):
-        self.frames = FrameRenderer(model, self.render_settings, self.spec["camera"], self.spec["rotate_180"])
+        # `render=None` makes a state-only env (expert training): no GL context at all.
+        if self.render_settings is not None:
+            self.frames = FrameRenderer(model, self.render_settings, self.spec["camera"], self.spec["rotate_180"])
 
     def _obs(self):
         return {
-            "pixels": self.frames.render(self.data),
+            "pixels": None if self.frames is None else self.frames.render(self.data),
             "proprio": np.asarray(self._proprio(), dtype=np.float32),
             "state": np.asarray(self._state(), dtype=np.float64),
         }
@@ -96,7 +98,9 @@ class TaskEnv:
         reward, success, terminated = self._step(action)
         self.t += 1
         done = bool(terminated) or self.t >= self.horizon
-        return self._obs(), float(reward), done, {"success": bool(success)}
+        # `terminated` (a true end of the task) differs from reaching the horizon for
+        # value bootstrapping in expert training.
+        return self._obs(), float(reward), done, {"success": bool(success), "terminated": bool(terminated)}
 
     def close(self):
         if self.frames is not None:
@@ -104,7 +108,7 @@ class TaskEnv:
 
 
 def make(spec, render):
-    """The adapter for `spec` (a parsed envs/TASK.json) rendering with `render`."""
+    """The adapter for `spec` (a parsed envs/TASK.json) rendering with `render` (None: state only)."""
     domain = spec["domain"]
     if domain not in DOMAINS:
         raise ValueError(f"unknown domain {domain!r}; known: {sorted(DOMAINS)}")

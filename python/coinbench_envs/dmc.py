@@ -31,7 +31,10 @@ class Env(TaskEnv):
             total += float(self._last_ts.reward or 0.0)
             if self._last_ts.last():
                 break
-        return total, False, self._last_ts.last()
+        # The suite's tasks end only by their time limit, where the discount stays 1:
+        # that is the horizon, not a termination (the value after it is not zero).
+        terminated = self._last_ts.last() and self._last_ts.discount == 0.0
+        return total, False, terminated
 
     def _proprio(self):
         return np.zeros(0, dtype=np.float32)

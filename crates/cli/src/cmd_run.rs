@@ -31,6 +31,10 @@ pub struct RunArgs {
     /// Rerun seeds whose result is already complete.
     #[arg(long)]
     pub force: bool,
+    /// Continue an interrupted run from its last evaluation (the weights then, the
+    /// evaluations so far, the same data order and schedule; the optimiser restarts).
+    #[arg(long)]
+    pub resume: bool,
     /// No progress bars.
     #[arg(long)]
     pub quiet: bool,
@@ -48,6 +52,7 @@ impl RunArgs {
             seed,
             device: default_device(),
             force: self.force,
+            resume: self.resume,
             show_progress: !self.quiet,
         })
     }
@@ -157,6 +162,9 @@ pub enum DemosCommand {
         task: String,
         #[arg(long, default_value = "smoke")]
         preset: String,
+        /// Replace an existing store (kept until the new one is complete).
+        #[arg(long)]
+        force: bool,
         #[arg(long)]
         quiet: bool,
     },
@@ -180,15 +188,33 @@ pub enum DemosCommand {
 impl DemosCommand {
     pub fn run(self) -> Result<()> {
         match self {
-            DemosCommand::Generate { task, preset, quiet } => {
+            DemosCommand::Generate { task, preset, force, quiet } => {
                 let preset = Preset::named(&preset)?;
                 let spec = TaskSpec::load(&task)?;
                 let dir = demos_dir(&preset, &spec.id);
-                if dir.exists() {
-                    anyhow::bail!("{} already exists; remove it to regenerate", dir.display());
+                if dir.exists() && !force {
+                    anyhow::bail!("{} already exists; pass --force to regenerate it", dir.display());
                 }
-                let store = ensure_demos(&preset, &spec, !quiet)?;
-                println!("{}", inspect(&store));
+                // The old store steps aside and comes back if generation fails.
+                let aside = dir.with_extension(format!("replaced-{}", std::process::id()));
+                if dir.exists() {
+                    std::fs::rename(&dir, &aside)?;
+                }
+                match ensure_demos(&preset, &spec, !quiet) {
+                    Ok(store) => {
+                        if aside.exists() {
+                            std::fs::remove_dir_all(&aside)?;
+                        }
+                        println!("{}", inspect(&store));
+                    }
+                    Err(err) => {
+                        if aside.exists() {
+                            let _ = std::fs::remove_dir_all(&dir);
+                            std::fs::rename(&aside, &dir)?;
+                        }
+                        return Err(err);
+                    }
+                }
             }
             DemosCommand::Import { task, pickle, preset } => {
                 let preset = Preset::named(&preset)?;

@@ -4,6 +4,7 @@
 use clap::{Parser, Subcommand};
 
 mod cmd_bench;
+mod cmd_experts;
 mod cmd_models;
 mod cmd_regress;
 mod cmd_report;
@@ -38,6 +39,9 @@ enum Command {
     /// Expert demonstrations: generate, import, inspect.
     #[command(subcommand)]
     Demos(cmd_run::DemosCommand),
+    /// The experts behind demo generation: train (SAC) and score them.
+    #[command(subcommand)]
+    Experts(cmd_experts::ExpertsCommand),
     /// The paper's tables and plots from results/runs.
     Tables(cmd_report::TablesArgs),
     /// Nightly regression of checkpoint scores against a baseline.
@@ -59,6 +63,7 @@ fn main() {
         Command::Train(a) => a.run(),
         Command::Evaluate(a) => a.run(),
         Command::Demos(c) => c.run(),
+        Command::Experts(c) => c.run(),
         Command::Bench(c) => c.run(),
         Command::Tables(a) => a.run(),
         Command::Regress(a) => a.run(),

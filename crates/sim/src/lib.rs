@@ -6,12 +6,15 @@ pub mod env;
 pub mod frames;
 pub mod paths;
 pub mod protocol;
+pub mod progress;
 pub mod python;
 pub mod render;
 pub mod spec;
+pub mod state_env;
 pub mod vector;
 
 pub use env::{check_action, StepResult, TaskEnv};
 pub use render::RenderSettings;
 pub use spec::{all_tasks, Domain, Metric, SuccessRule, TaskSpec};
+pub use state_env::{StateEnv, StateStep};
 pub use vector::{Placement, VecEnv};

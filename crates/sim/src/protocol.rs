@@ -12,6 +12,17 @@ pub const EVAL_EVERY: usize = 5;
 /// Frames of history fused by the policy (Flare), padded by repeating the first.
 pub const HISTORY: usize = 3;
 
+/// Env seeds are split into disjoint ranges, so that no expert is scored, and no policy
+/// evaluated, on an episode it was trained on. Evaluation uses `SEEDS[i] + k` (100–324).
+/// Demo episode `k` uses `DEMO_SEED_BASE + k`.
+pub const DEMO_SEED_BASE: u64 = 10_000;
+/// An expert's recorded quality is measured on `EXPERT_QUALITY_SEED_BASE + k`.
+pub const EXPERT_QUALITY_SEED_BASE: u64 = 20_000;
+/// A learned expert picks its best snapshot on `EXPERT_SELECT_SEED_BASE + k`.
+pub const EXPERT_SELECT_SEED_BASE: u64 = 30_000;
+/// A learned expert's training episodes use `EXPERT_TRAIN_SEED_BASE + k`.
+pub const EXPERT_TRAIN_SEED_BASE: u64 = 1_000_000;
+
 /// Evaluation episode `k` of a run with seed `seed` uses this env seed.
 pub fn episode_seed(seed: u64, k: usize) -> u64 {
     seed + k as u64

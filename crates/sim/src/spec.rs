@@ -105,8 +105,21 @@ pub struct TaskSpec {
     pub return_scale: Option<f64>,
     pub eval_episodes: usize,
     pub demos: usize,
-    /// Which expert makes this task's demonstrations.
+    /// Which expert makes this task's demonstrations: a scripted one (`metaworld-scripted`,
+    /// `reacher-scripted`, ...) or `sac`, a state-based policy trained by `coinbench experts train`.
     pub expert: String,
+    /// How a learned expert is trained (only for `expert: "sac"`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub expert_training: Option<ExpertTraining>,
+}
+
+/// The recipe of a learned expert: enough to retrain it reproducibly.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ExpertTraining {
+    /// Environment steps (policy steps, after action repeat).
+    pub steps: usize,
+    pub seed: u64,
 }
 
 pub const SPEC_SCHEMA: &str = "coinbench.task/1";

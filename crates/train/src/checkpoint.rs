@@ -46,6 +46,9 @@ pub struct RunConfig {
     pub best_epoch: Option<usize>,
     #[serde(default)]
     pub best_score: Option<f64>,
+    /// The epoch after which these weights were saved.
+    #[serde(default)]
+    pub saved_epoch: Option<usize>,
 }
 
 impl RunConfig {
@@ -87,6 +90,18 @@ pub fn save(dir: &Path, config: &RunConfig, encoder_vs: &VarStore, policy_vs: &V
         std::fs::rename(&tmp, dir)?;
     }
     Ok(())
+}
+
+/// Loads the weights of a checkpoint saved by [`save`] into existing variable stores
+/// (an interrupted run's snapshot, into the run being resumed). Returns its config.
+pub fn restore(dir: &Path, encoder_vs: &mut VarStore, policy_vs: &mut VarStore) -> Result<RunConfig> {
+    let config_path = dir.join("config.json");
+    let text = std::fs::read_to_string(&config_path).with_context(|| format!("reading {}", config_path.display()))?;
+    let config: RunConfig =
+        serde_json::from_str(&text).with_context(|| format!("{} is not a valid checkpoint config", config_path.display()))?;
+    encoder_vs.load(dir.join("encoder.safetensors")).with_context(|| format!("restoring the encoder from {}", dir.display()))?;
+    policy_vs.load(dir.join("policy.safetensors")).with_context(|| format!("restoring the policy from {}", dir.display()))?;
+    Ok(config)
 }
 
 /// Loads a checkpoint directory saved by [`save`] onto `device`.

@@ -69,6 +69,10 @@ pub struct DemoMeta {
     pub render: serde_json::Value,
     pub expert: ExpertInfo,
     pub source: DemoSource,
+    /// The episode horizon generated demos were cut at (the preset's cap of the task's);
+    /// absent in imported stores.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub horizon: Option<usize>,
     /// Filled by the writer, one record per episode in store order.
     #[serde(default)]
     pub episodes: Vec<EpisodeRecord>,
@@ -100,6 +104,7 @@ impl DemoMeta {
             render,
             expert,
             source,
+            horizon: None,
             episodes: Vec::new(),
             files: BTreeMap::new(),
         }
@@ -628,6 +633,36 @@ impl DemoStore {
 
     /// Refuses render settings that differ from the ones the demos were made with,
     /// naming each differing key.
+    /// Checks that a generated store is the one a run asks for: as many episodes, the
+    /// same horizon and the same expert. A store left by another preset or an older
+    /// spec is named, never silently reused. Imported stores are taken as they are.
+    pub fn require_generated_like(&self, episodes: usize, horizon: usize, expert: &str, preset: &str) -> Result<()> {
+        if self.meta.source != DemoSource::Generated {
+            return Ok(());
+        }
+        let mut differences = Vec::new();
+        if self.num_episodes() != episodes {
+            differences.push(format!("it holds {} demos, the run wants {episodes}", self.num_episodes()));
+        }
+        if self.meta.horizon != Some(horizon) {
+            let had = self.meta.horizon.map_or("an unrecorded horizon".to_string(), |h| format!("horizon {h}"));
+            differences.push(format!("it was cut at {had}, the run uses horizon {horizon}"));
+        }
+        if self.meta.expert.name != expert {
+            differences.push(format!("its expert is `{}`, the task's is `{expert}`", self.meta.expert.name));
+        }
+        if differences.is_empty() {
+            return Ok(());
+        }
+        bail!(
+            "the demo store {} does not match this run: {}. Regenerate it with `coinbench demos generate {} \
+             --preset {preset} --force` (the old store is kept until the new one is complete)",
+            self.dir.display(),
+            differences.join("; "),
+            self.meta.task
+        )
+    }
+
     pub fn require_render(&self, render: &serde_json::Value) -> Result<()> {
         let mut differences = Vec::new();
         diff_json(&self.meta.render, render, "", &mut differences);

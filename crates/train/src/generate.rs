@@ -6,15 +6,13 @@ use std::path::Path;
 
 use anyhow::{Context, Result};
 use coinbench_sim::protocol::{center_crop, CROP};
-use coinbench_sim::python::with_python;
 use coinbench_sim::{Metric, Placement, RenderSettings, TaskSpec, VecEnv};
-use pyo3::prelude::*;
+use coinbench_experts::Expert;
 use serde::Serialize;
 
 use crate::demos::{DemoMeta, DemoSource, DemoStore, DemoWriter, EpisodeData, ExpertInfo};
 
-/// Demo episodes use seeds from here on, far from the evaluation seeds (100–324).
-pub const DEMO_SEED_BASE: u64 = 10_000;
+use coinbench_sim::protocol::DEMO_SEED_BASE;
 
 #[derive(Debug, Clone)]
 pub struct GenerateConfig {
@@ -54,44 +52,18 @@ struct Recording {
     successes: Vec<bool>,
 }
 
-fn make_experts(spec: &TaskSpec, n: usize) -> Result<Py<PyAny>> {
-    let experts = with_python(|py| {
-        let json = py.import("json")?;
-        let spec_obj = json.call_method1("loads", (spec.to_json(),))?;
-        let module = py.import("coinbench_envs.experts")?;
-        let mut list = Vec::new();
-        for _ in 0..n {
-            let expert = module.call_method1("make", (&spec_obj,))?;
-            if expert.is_none() {
-                return Ok(None);
-            }
-            list.push(expert);
-        }
-        Ok(Some(pyo3::types::PyList::new(py, list)?.into_any().unbind()))
-    })?;
-    experts.ok_or_else(|| {
-        anyhow::anyhow!(
-            "{}: the harness has no expert for this task yet (spec expert `{}`); import demos instead: \
-             `coinbench demos import {} PICKLE`",
-            spec.id,
-            spec.expert,
-            spec.id
-        )
-    })
-}
-
 /// Generates `cfg.episodes` demos into a new store at `out` (written atomically).
 pub fn generate(cfg: &GenerateConfig, out: &Path) -> Result<(DemoStore, ExpertQuality)> {
     let started = std::time::Instant::now();
     let spec = &cfg.spec;
     let n = cfg.workers.clamp(1, cfg.episodes.max(1));
     let placement = if n > 1 { Placement::Workers } else { Placement::InProcess };
-    let experts = make_experts(spec, n)?;
+    let expert = Expert::for_task(spec, n)?;
     let mut vector = VecEnv::new(spec, &cfg.render, n, placement)?;
     let (h, w) = (cfg.render.height, cfg.render.width);
     let crop = CROP.min(h).min(w);
 
-    let expert_name = spec.expert.clone();
+    let expert_name = expert.name().to_string();
     let meta = DemoMeta::new(
         &spec.id,
         spec.domain.name(),
@@ -102,6 +74,7 @@ pub fn generate(cfg: &GenerateConfig, out: &Path) -> Result<(DemoStore, ExpertQu
         ExpertInfo { name: expert_name.clone(), quality: serde_json::Value::Null },
         DemoSource::Generated,
     );
+    let meta = DemoMeta { horizon: Some(spec.horizon), ..meta };
     let mut writer = DemoWriter::create(out, meta)?;
     let bar = crate::progress::bar(cfg.show_progress, cfg.episodes, &format!("demos {}", spec.id));
 
@@ -144,12 +117,7 @@ pub fn generate(cfg: &GenerateConfig, out: &Path) -> Result<(DemoStore, ExpertQu
             rec.proprio.extend_from_slice(vector.proprio(i));
             states.push(vector.state(i)?);
         }
-        let chosen: Vec<Vec<f32>> = with_python(|py| {
-            let module = py.import("coinbench_envs.experts")?;
-            let experts = experts.bind(py);
-            let subset = pyo3::types::PyList::new(py, idx.iter().map(|&i| experts.get_item(i)).collect::<PyResult<Vec<_>>>()?)?;
-            module.call_method1("act_all", (subset, states))?.extract()
-        })?;
+        let chosen = expert.act(&idx, &states)?;
         let mut actions = vec![0.0f32; n * spec.action_dim];
         for (j, &i) in idx.iter().enumerate() {
             actions[i * spec.action_dim..(i + 1) * spec.action_dim].copy_from_slice(&chosen[j]);
@@ -195,6 +163,7 @@ pub fn generate(cfg: &GenerateConfig, out: &Path) -> Result<(DemoStore, ExpertQu
             vector.reset(&seeds)?;
             for i in 0..n {
                 if let Some(seed) = seeds[i] {
+                    expert.reset(i)?;
                     recordings[i] = Recording { seed, init_state: vector.physics_state(i)?, ..Default::default() };
                 }
             }

@@ -10,6 +10,6 @@ pub mod generate;
 pub mod optim;
 pub mod policy;
 pub mod preset;
-pub mod progress;
+pub use coinbench_sim::progress;
 pub mod run;
 pub mod trainer;

@@ -90,6 +90,8 @@ impl Preset {
             name: "tiny".into(),
             seeds: vec![100, 200],
             epochs: 2,
+            // Two evaluations, so that an interrupted run has something to resume from.
+            eval_every: 1,
             batch_size: 16,
             demos: Some(2),
             eval_episodes: Some(2),

@@ -36,6 +36,8 @@ pub struct RunRequest {
     pub device: Device,
     /// Rerun even if a complete result exists.
     pub force: bool,
+    /// Continue an interrupted run from its last evaluation instead of starting over.
+    pub resume: bool,
     pub show_progress: bool,
 }
 
@@ -78,6 +80,7 @@ pub fn ensure_demos(preset: &Preset, spec: &TaskSpec, show_progress: bool) -> Re
     }
     let store = DemoStore::open(&dir)?;
     store.require_render(&preset.render.describe(&task))?;
+    store.require_generated_like(preset.demos_for(spec), task.horizon, &spec.expert, &preset.name)?;
     Ok(store)
 }
 
@@ -133,10 +136,26 @@ pub fn run_seed(req: &RunRequest) -> Result<RunResult> {
         serde_json::Value::Null,
     );
     let result_path = result.path_in(&runs_dir());
+    let resume_dir = resume_dir_of(&result);
+    let mut interrupted = None;
     if let Some(previous) = read_result(&result_path) {
         if previous.status == Status::Complete && !req.force {
             eprintln!("{}: seed {} already complete ({}); pass --force to rerun", spec.id, req.seed, result_path.display());
             return Ok(previous);
+        }
+        if previous.status != Status::Complete {
+            if req.resume && resume_dir.join("config.json").is_file() {
+                interrupted = Some(previous);
+            } else if req.resume {
+                eprintln!("{}: seed {}: nothing to resume (no snapshot in {}); starting over", spec.id, req.seed, resume_dir.display());
+            } else {
+                eprintln!(
+                    "{}: seed {}: an unfinished run ({}) is started over; pass --resume to continue it instead",
+                    spec.id,
+                    req.seed,
+                    result_path.display()
+                );
+            }
         }
     }
 
@@ -146,9 +165,27 @@ pub fn run_seed(req: &RunRequest) -> Result<RunResult> {
     let mut encoder_vs = VarStore::new(req.device);
     let encoder = build_encoder(&id, encoder_vs.root() / "encoder")?;
     load_weights(&mut encoder_vs, &id, &weights)?;
-    let policy_vs = VarStore::new(req.device);
+    let mut policy_vs = VarStore::new(req.device);
     let policy_cfg = PolicyConfig::new(encoder.feature_dim(), spec.proprio.dim as i64, spec.action_dim as i64);
     let policy = Policy::new(&(policy_vs.root() / "policy"), policy_cfg.clone());
+
+    // Resuming: the snapshot's weights, and the evaluations up to its epoch (a kill
+    // between an evaluation and its snapshot loses that evaluation, which is redone).
+    let mut resume_after_epoch = 0;
+    if let Some(previous) = interrupted {
+        let saved = checkpoint::restore(&resume_dir, &mut encoder_vs, &mut policy_vs)?;
+        resume_after_epoch = saved.saved_epoch.unwrap_or(0);
+        for evaluation in previous.evaluations.into_iter().filter(|e| e.epoch as usize <= resume_after_epoch) {
+            result.push_evaluation(evaluation);
+        }
+        eprintln!(
+            "{}: seed {}: resuming after epoch {resume_after_epoch} of {} ({} evaluations kept)",
+            spec.id,
+            req.seed,
+            req.preset.epochs,
+            result.evaluations.len()
+        );
+    }
 
     let mut config = RunConfig {
         schema: CHECKPOINT_SCHEMA.into(),
@@ -164,13 +201,15 @@ pub fn run_seed(req: &RunRequest) -> Result<RunResult> {
         demo_store: store.dir().to_path_buf(),
         demo_frames_sha256: store.frames_sha256().to_string(),
         policy: policy_cfg,
-        best_epoch: None,
-        best_score: None,
+        best_epoch: result.best.map(|b| b.epoch as usize),
+        best_score: result.best.map(|b| b.score),
+        saved_epoch: None,
     };
     result.config = serde_json::to_value(&config)?;
     result.save(&runs_dir())?;
 
-    let train_cfg = train_config(&req.preset, req.strategy, &id, req.device, req.seed, req.show_progress);
+    let mut train_cfg = train_config(&req.preset, req.strategy, &id, req.device, req.seed, req.show_progress);
+    train_cfg.resume_after_epoch = resume_after_epoch;
     let checkpoint_dir = checkpoint_dir_of(&result);
     let mut evaluator = Evaluator::new(eval_setup(&req.preset, &task, &spec, req.show_progress))?;
 
@@ -185,11 +224,14 @@ pub fn run_seed(req: &RunRequest) -> Result<RunResult> {
             episode_scores: outcome.episode_scores.clone(),
             wall_s: outcome.wall_s,
         });
+        config.saved_epoch = Some(epoch);
         if improved {
             config.best_epoch = Some(epoch);
             config.best_score = Some(outcome.score);
             checkpoint::save(&checkpoint_dir, &config, &encoder_vs, &policy_vs)?;
         }
+        // The snapshot `--resume` continues from, saved before the result that refers to it.
+        checkpoint::save(&resume_dir, &config, &encoder_vs, &policy_vs)?;
         result.config = serde_json::to_value(&config)?;
         result.save(&runs_dir())?;
         if req.show_progress {
@@ -211,6 +253,9 @@ pub fn run_seed(req: &RunRequest) -> Result<RunResult> {
         Ok(_) => {
             result.finish(Status::Complete, started.elapsed().as_secs_f64());
             result.save(&runs_dir())?;
+            if resume_dir.exists() {
+                std::fs::remove_dir_all(&resume_dir)?;
+            }
             Ok(result)
         }
         Err(err) => {
@@ -228,6 +273,11 @@ pub fn checkpoint_dir_of(result: &RunResult) -> PathBuf {
         .join(&result.task)
         .join(result.row_key().slug())
         .join(format!("seed{}", result.seed))
+}
+
+/// The snapshot of an unfinished run, beside its best checkpoint: `.../seed<S>-resume`.
+pub fn resume_dir_of(result: &RunResult) -> PathBuf {
+    checkpoint_dir_of(result).with_file_name(format!("seed{}-resume", result.seed))
 }
 
 fn read_result(path: &Path) -> Option<RunResult> {

@@ -110,6 +110,11 @@ pub struct TrainConfig {
     /// Split each batch into pieces of this many samples for the forward/backward pass
     /// (gradients accumulate, one optimiser step per batch) to bound activation memory.
     pub micro_batch_size: Option<usize>,
+    /// Epochs already done by an interrupted run whose weights were restored: training
+    /// goes on from the next one, with the same data order and learning-rate schedule
+    /// (the optimiser's moments start afresh).
+    #[serde(default)]
+    pub resume_after_epoch: usize,
     pub show_progress: bool,
 }
 
@@ -135,6 +140,7 @@ impl TrainConfig {
             feature_cache_dir: None,
             encode_batch_size: 64,
             micro_batch_size: None,
+            resume_after_epoch: 0,
             show_progress: true,
         }
     }
@@ -535,8 +541,9 @@ pub fn train(
     let epochs_bar = shown(crate::progress::bar(cfg.show_progress, cfg.epochs, "epochs"));
     let mut reports = Vec::with_capacity(cfg.epochs);
     let mut best: Option<(f64, usize)> = None;
-    let mut step = 0;
-    for epoch in 1..=cfg.epochs {
+    let mut step = cfg.resume_after_epoch * steps_per_epoch;
+    epochs_bar.set_position(cfg.resume_after_epoch as u64);
+    for epoch in cfg.resume_after_epoch + 1..=cfg.epochs {
         let epoch_started = Instant::now();
         let mut order: Vec<usize> = (0..num_samples).collect();
         Shuffler::new(cfg.seed, epoch).shuffle(&mut order);

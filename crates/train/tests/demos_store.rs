@@ -14,7 +14,7 @@ const ACTION_DIM: usize = 2;
 const PROPRIO_DIM: usize = 3;
 
 fn meta() -> DemoMeta {
-    DemoMeta::new(
+    let meta = DemoMeta::new(
         "metaworld-drawer-open",
         "metaworld",
         [H, W, 3],
@@ -23,7 +23,8 @@ fn meta() -> DemoMeta {
         json!({"camera": "corner", "width": 256, "shadowsize": 1024, "offsamples": 0}),
         ExpertInfo { name: "scripted".into(), quality: json!({"success_rate": 0.9}) },
         DemoSource::Generated,
-    )
+    );
+    DemoMeta { horizon: Some(150), ..meta }
 }
 
 /// Pixel value of frame `t` (global row) at byte `i`: distinct per frame and position.
@@ -159,6 +160,18 @@ fn missing_or_broken_meta_gives_a_clear_error() {
     std::fs::write(dir.join("meta.json"), "{ not json").unwrap();
     let err = format!("{:#}", DemoStore::open(&dir).unwrap_err());
     assert!(err.contains("meta.json"), "{err}");
+}
+
+#[test]
+fn a_store_of_another_size_horizon_or_expert_is_refused_not_reused() {
+    let tmp = tempfile::tempdir().unwrap();
+    let store = write_store(&tmp.path().join("demos"), &[2, 3]);
+    store.require_generated_like(2, 150, "scripted", "smoke").unwrap();
+    let err = format!("{:#}", store.require_generated_like(25, 500, "sac", "paper").unwrap_err());
+    assert!(err.contains("holds 2 demos, the run wants 25"), "{err}");
+    assert!(err.contains("cut at horizon 150, the run uses horizon 500"), "{err}");
+    assert!(err.contains("expert is `scripted`, the task's is `sac`"), "{err}");
+    assert!(err.contains("--preset paper --force"), "{err}");
 }
 
 #[test]

@@ -52,6 +52,7 @@ fn request(preset: &Preset, strategy: Strategy) -> RunRequest {
         seed: 100,
         device: Device::Cpu,
         force: true,
+        resume: false,
         show_progress: false,
     }
 }
@@ -104,6 +105,49 @@ fn bc_fits_the_demos_evaluates_and_the_checkpoint_reproduces_its_score() {
     // A checkpoint whose action size does not fit the task is refused by name.
     let err = evaluate_checkpoint(&dir, Some("dmc-cheetah-run"), Some(1), None, Device::Cpu, false).err().unwrap().to_string();
     assert!(err.contains("outputs 4 actions but dmc-cheetah-run takes 6"), "{err}");
+
+    nightly_regression_flags_a_degraded_checkpoint_and_passes_the_unchanged_one(&dir);
+}
+
+/// The nightly regression's comparison on a real checkpoint. Evaluated on its own
+/// demos' seeds, where BC replays its expert, the checkpoint succeeds often enough for
+/// a drop to be significant over a handful of episodes.
+fn nightly_regression_flags_a_degraded_checkpoint_and_passes_the_unchanged_one(dir: &std::path::Path) {
+    use coinbench_report::regress::{compare, BaselineEntry, Outcome, Thresholds};
+    use coinbench_report::schema::Metric;
+    let episodes = 8;
+    let seed = coinbench_sim::protocol::DEMO_SEED_BASE;
+    let scores = |d: &std::path::Path| evaluate_checkpoint(d, None, Some(episodes), Some(seed), Device::Cpu, false).unwrap().1.episode_scores;
+    let recorded = scores(dir);
+    let entry = BaselineEntry::new(dir.to_path_buf(), "metaworld-drawer-open", Metric::Success, vec![seed], episodes as u32, recorded.clone()).unwrap();
+    eprintln!("baseline on the demo seeds: {:.1}% over {episodes} episodes", entry.score);
+    assert!(entry.score >= 75.0, "BC should replay its demos' successes: {recorded:?}");
+
+    let unchanged = compare(&entry, &scores(dir), &Thresholds::default()).unwrap();
+    assert_eq!(unchanged.outcome, Outcome::Pass, "{unchanged:?}");
+
+    // The same checkpoint with noise on every policy weight.
+    let degraded = dir.with_file_name("degraded");
+    std::fs::create_dir_all(&degraded).unwrap();
+    for file in ["config.json", "encoder.safetensors"] {
+        std::fs::copy(dir.join(file), degraded.join(file)).unwrap();
+    }
+    tch::manual_seed(7);
+    let noisy: Vec<(String, Tensor)> = Tensor::read_safetensors(dir.join("policy.safetensors"))
+        .unwrap()
+        .into_iter()
+        .map(|(name, t)| {
+            // BatchNorm's running statistics stay: a negative variance is not a degraded policy but a broken file.
+            if name.contains("running_") || name.contains("num_batches") {
+                return (name, t);
+            }
+            let noise = t.randn_like() * (t.std(true).double_value(&[]) + 1e-3) * 2.0;
+            (name, t + noise)
+        })
+        .collect();
+    Tensor::write_safetensors(&noisy, degraded.join("policy.safetensors")).unwrap();
+    let flagged = compare(&entry, &scores(&degraded), &Thresholds::default()).unwrap();
+    assert_eq!(flagged.outcome, Outcome::Regressed, "{flagged:?}");
 }
 
 #[test]

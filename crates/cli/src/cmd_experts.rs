@@ -1,0 +1,93 @@
+//! `coinbench experts train|eval TASK`: the learned experts behind demo generation.
+
+use std::path::PathBuf;
+
+use anyhow::Result;
+use clap::{Args, Subcommand};
+use coinbench_experts::{learn, measure, record, ExpertFiles, LearnConfig};
+use coinbench_sim::{paths, TaskSpec};
+
+#[derive(Subcommand)]
+pub enum ExpertsCommand {
+    /// Train a task's SAC expert from the recipe in its spec (reproducible from the seed).
+    Train(TrainExpertArgs),
+    /// Score a task's expert on held-out seeds and record it in results/experts.json.
+    Eval(EvalExpertArgs),
+}
+
+#[derive(Args)]
+pub struct TrainExpertArgs {
+    task: String,
+    /// Policy steps instead of the spec's.
+    #[arg(long)]
+    steps: Option<usize>,
+    /// Seed instead of the spec's.
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Directory of the weights and card (default: envs/experts, where demo generation looks).
+    #[arg(long)]
+    out_dir: Option<PathBuf>,
+    #[arg(long)]
+    quiet: bool,
+}
+
+#[derive(Args)]
+pub struct EvalExpertArgs {
+    task: String,
+    #[arg(long, default_value_t = 20)]
+    episodes: usize,
+    /// The experts file to add this task's entry to.
+    #[arg(long)]
+    out: Option<PathBuf>,
+}
+
+impl ExpertsCommand {
+    pub fn run(self) -> Result<()> {
+        match self {
+            ExpertsCommand::Train(a) => {
+                let spec = TaskSpec::load(&a.task)?;
+                if spec.expert != "sac" {
+                    println!("{}: its expert `{}` is scripted; there is nothing to train", spec.id, spec.expert);
+                    return Ok(());
+                }
+                let mut cfg = LearnConfig::of_spec(&spec)?;
+                cfg.steps = a.steps.unwrap_or(cfg.steps);
+                cfg.seed = a.seed.unwrap_or(cfg.seed);
+                cfg.show_progress = !a.quiet;
+                let files = match &a.out_dir {
+                    Some(dir) => ExpertFiles::in_dir(dir, &spec.id),
+                    None => ExpertFiles::of(&spec.id),
+                };
+                let card = learn(&spec, &cfg, &files)?;
+                println!(
+                    "{}: kept the snapshot of step {} (selection score {:.1}); trained {} steps in {:.0} s -> {}",
+                    spec.id,
+                    card.best_step,
+                    card.best_select_score,
+                    card.steps,
+                    card.wall_s,
+                    files.weights.display()
+                );
+            }
+            ExpertsCommand::Eval(a) => {
+                let spec = TaskSpec::load(&a.task)?;
+                let q = measure(&spec, a.episodes)?;
+                let out = a.out.unwrap_or_else(|| paths::results_dir().join("experts.json"));
+                record(&out, &q)?;
+                println!(
+                    "{}: expert `{}` scores {:.1} ± {:.1} ({}) over {} episodes from seed {} in {:.0} s -> {}",
+                    spec.id,
+                    q.expert,
+                    q.mean,
+                    q.std,
+                    q.metric,
+                    q.episodes,
+                    q.first_seed,
+                    q.wall_s,
+                    out.display()
+                );
+            }
+        }
+        Ok(())
+    }
+}

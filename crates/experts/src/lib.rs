@@ -1,0 +1,14 @@
+//! Experts that make the demonstrations where no public demo set can be had: the
+//! scripted controllers of `python/coinbench_envs/experts.py` and state-based SAC
+//! policies trained here. All act on the task's full state vector, never on pixels.
+//! Depends on the simulator bridge only; demo generation (train) uses it.
+
+pub mod expert;
+pub mod learn;
+pub mod quality;
+pub mod replay;
+pub mod sac;
+
+pub use expert::{Expert, ExpertCard, ExpertFiles, LearnedExpert};
+pub use learn::{learn, LearnConfig};
+pub use quality::{measure, record, ExpertQuality};

@@ -1,0 +1,223 @@
+//! Soft Actor-Critic (Haarnoja et al. 2018, with the learned temperature of the
+//! second paper) on state vectors: a tanh-Gaussian actor, two Q critics with
+//! Polyak-averaged targets, and a temperature tuned to an entropy of −|A|.
+
+use serde::{Deserialize, Serialize};
+use tch::nn::{self, Module, OptimizerConfig};
+use tch::{Device, Kind, Tensor};
+
+use crate::replay::Batch;
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SacConfig {
+    pub hidden: i64,
+    pub batch: i64,
+    pub lr: f64,
+    pub gamma: f64,
+    /// Polyak rate of the target critics.
+    pub tau: f64,
+    pub init_temperature: f64,
+    /// Uniformly random actions before learning starts.
+    pub seed_steps: usize,
+    pub log_std_min: f64,
+    pub log_std_max: f64,
+    /// Deterministic evaluation (to keep the best snapshot) every this many steps ...
+    pub select_every: usize,
+    /// ... over this many episodes.
+    pub select_episodes: usize,
+}
+
+impl Default for SacConfig {
+    fn default() -> Self {
+        SacConfig {
+            hidden: 256,
+            batch: 128,
+            lr: 3e-4,
+            gamma: 0.99,
+            tau: 0.005,
+            init_temperature: 0.1,
+            seed_steps: 5_000,
+            log_std_min: -5.0,
+            log_std_max: 2.0,
+            select_every: 5_000,
+            select_episodes: 5,
+        }
+    }
+}
+
+fn mlp(p: nn::Path, input: i64, hidden: i64, output: i64) -> nn::Sequential {
+    nn::seq()
+        .add(nn::linear(&p / "l0", input, hidden, Default::default()))
+        .add_fn(|x| x.relu())
+        .add(nn::linear(&p / "l1", hidden, hidden, Default::default()))
+        .add_fn(|x| x.relu())
+        .add(nn::linear(&p / "l2", hidden, output, Default::default()))
+}
+
+/// The policy: state → tanh-squashed Gaussian over actions in [−1, 1].
+/// Its variables (`actor.l0..l2`) are what an expert's weights file holds.
+pub struct Actor {
+    pub vs: nn::VarStore,
+    net: nn::Sequential,
+    action_dim: i64,
+    log_std_range: (f64, f64),
+}
+
+impl Actor {
+    pub fn new(state_dim: i64, action_dim: i64, hidden: i64, log_std_range: (f64, f64)) -> Actor {
+        let vs = nn::VarStore::new(Device::Cpu);
+        let net = mlp(vs.root() / "actor", state_dim, hidden, 2 * action_dim);
+        Actor { vs, net, action_dim, log_std_range }
+    }
+
+    fn mean_log_std(&self, state: &Tensor) -> (Tensor, Tensor) {
+        let out = self.net.forward(state);
+        let mean = out.narrow(1, 0, self.action_dim);
+        // A smooth squash of the raw log-std into its range (no hard clipping of gradients).
+        let (lo, hi) = self.log_std_range;
+        let log_std = (out.narrow(1, self.action_dim, self.action_dim).tanh() + 1.0) * (0.5 * (hi - lo)) + lo;
+        (mean, log_std)
+    }
+
+    /// The action the expert takes: the mode of the policy.
+    pub fn act(&self, state: &Tensor) -> Tensor {
+        self.mean_log_std(state).0.tanh()
+    }
+
+    /// `act` for one state vector.
+    pub fn act_one(&self, state: &[f64]) -> anyhow::Result<Vec<f32>> {
+        let x = Tensor::from_slice(&state.iter().map(|&v| v as f32).collect::<Vec<_>>()).unsqueeze(0);
+        Ok(Vec::<f32>::try_from(tch::no_grad(|| self.act(&x)).flatten(0, -1))?)
+    }
+
+    /// A reparameterised sample and its log-probability (with the tanh correction).
+    pub fn sample(&self, state: &Tensor) -> (Tensor, Tensor) {
+        let (mean, log_std) = self.mean_log_std(state);
+        let eps = mean.randn_like();
+        let u = &mean + log_std.exp() * &eps;
+        let action = u.tanh();
+        let gaussian = (eps.square() * -0.5 - &log_std - 0.5 * (2.0 * std::f64::consts::PI).ln()).sum_dim_intlist(1, true, Kind::Float);
+        // log(1 − tanh(u)²) = 2·(log 2 − u − softplus(−2u)), stable for large |u|.
+        let correction = ((-&u * 2.0).softplus() + &u - std::f64::consts::LN_2) * -2.0;
+        let log_prob = gaussian - correction.sum_dim_intlist(1, true, Kind::Float);
+        (action, log_prob)
+    }
+}
+
+/// Two Q functions of (state, action).
+struct Critic {
+    vs: nn::VarStore,
+    q1: nn::Sequential,
+    q2: nn::Sequential,
+}
+
+impl Critic {
+    fn new(state_dim: i64, action_dim: i64, hidden: i64) -> Critic {
+        let vs = nn::VarStore::new(Device::Cpu);
+        let q1 = mlp(vs.root() / "q1", state_dim + action_dim, hidden, 1);
+        let q2 = mlp(vs.root() / "q2", state_dim + action_dim, hidden, 1);
+        Critic { vs, q1, q2 }
+    }
+
+    fn q(&self, state: &Tensor, action: &Tensor) -> (Tensor, Tensor) {
+        let x = Tensor::cat(&[state, action], 1);
+        (self.q1.forward(&x), self.q2.forward(&x))
+    }
+}
+
+/// Losses and temperature of one update, for the progress line.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct UpdateStats {
+    pub critic_loss: f64,
+    pub actor_loss: f64,
+    pub temperature: f64,
+    pub mean_q: f64,
+    /// Mean −log π of the actor's sampled actions.
+    pub entropy: f64,
+}
+
+pub struct Sac {
+    pub actor: Actor,
+    critic: Critic,
+    critic_target: Critic,
+    /// (target, online) variable pairs of the critics, for the Polyak update.
+    target_pairs: Vec<(Tensor, Tensor)>,
+    log_alpha: Tensor,
+    _alpha_vs: nn::VarStore,
+    actor_opt: nn::Optimizer,
+    critic_opt: nn::Optimizer,
+    alpha_opt: nn::Optimizer,
+    target_entropy: f64,
+    cfg: SacConfig,
+}
+
+impl Sac {
+    pub fn new(state_dim: i64, action_dim: i64, cfg: &SacConfig) -> anyhow::Result<Sac> {
+        let actor = Actor::new(state_dim, action_dim, cfg.hidden, (cfg.log_std_min, cfg.log_std_max));
+        let critic = Critic::new(state_dim, action_dim, cfg.hidden);
+        let mut critic_target = Critic::new(state_dim, action_dim, cfg.hidden);
+        critic_target.vs.copy(&critic.vs)?;
+        critic_target.vs.freeze();
+        let online = critic.vs.variables();
+        let mut target_pairs: Vec<(Tensor, Tensor)> = critic_target
+            .vs
+            .variables()
+            .into_iter()
+            .map(|(name, t)| (t, online[&name].shallow_clone()))
+            .collect();
+        target_pairs.shrink_to_fit();
+        let alpha_vs = nn::VarStore::new(Device::Cpu);
+        let log_alpha = alpha_vs.root().var("log_alpha", &[1], nn::Init::Const(cfg.init_temperature.ln()));
+        let adam = || nn::Adam::default();
+        Ok(Sac {
+            actor_opt: adam().build(&actor.vs, cfg.lr)?,
+            critic_opt: adam().build(&critic.vs, cfg.lr)?,
+            alpha_opt: adam().build(&alpha_vs, cfg.lr)?,
+            actor,
+            critic,
+            critic_target,
+            target_pairs,
+            log_alpha,
+            _alpha_vs: alpha_vs,
+            target_entropy: -(action_dim as f64),
+            cfg: cfg.clone(),
+        })
+    }
+
+    pub fn update(&mut self, b: &Batch) -> UpdateStats {
+        let alpha = self.log_alpha.exp().detach();
+        let target = tch::no_grad(|| {
+            let (next_action, next_log_prob) = self.actor.sample(&b.next_state);
+            let (q1, q2) = self.critic_target.q(&b.next_state, &next_action);
+            let value = q1.minimum(&q2) - &alpha * next_log_prob;
+            &b.reward + &b.not_done * self.cfg.gamma * value
+        });
+        let (q1, q2) = self.critic.q(&b.state, &b.action);
+        let critic_loss = q1.mse_loss(&target, tch::Reduction::Mean) + q2.mse_loss(&target, tch::Reduction::Mean);
+        self.critic_opt.backward_step(&critic_loss);
+
+        // The actor's loss must not leave gradients in the critic.
+        self.critic.vs.freeze();
+        let (action, log_prob) = self.actor.sample(&b.state);
+        let (q1, q2) = self.critic.q(&b.state, &action);
+        let actor_loss = (&alpha * &log_prob - q1.minimum(&q2)).mean(Kind::Float);
+        self.actor_opt.backward_step(&actor_loss);
+        self.critic.vs.unfreeze();
+
+        let alpha_loss = (self.log_alpha.exp() * (-log_prob.detach() - self.target_entropy)).mean(Kind::Float);
+        self.alpha_opt.backward_step(&alpha_loss);
+
+        tch::no_grad(|| {
+            for (target, online) in &mut self.target_pairs {
+                let _ = target.lerp_(&*online, self.cfg.tau);
+            }
+        });
+        UpdateStats {
+            critic_loss: critic_loss.double_value(&[]),
+            actor_loss: actor_loss.double_value(&[]),
+            temperature: alpha.double_value(&[0]),
+            mean_q: q1.mean(Kind::Float).double_value(&[]),
+            entropy: -log_prob.mean(Kind::Float).double_value(&[]),
+        }
+    }
+}

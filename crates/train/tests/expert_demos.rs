@@ -1,0 +1,52 @@
+//! Demo generation by the harness's own experts (Adroit and DMC), on the real
+//! simulators and EGL: 2 demos per task, rendered and cropped as evaluation sees them,
+//! with the expert's actions replayed bit for bit from the episode's seed.
+
+use coinbench_sim::{all_tasks, Metric, RenderSettings, TaskEnv};
+use coinbench_train::generate::{generate, GenerateConfig};
+
+#[test]
+fn each_expert_task_generates_two_demos() {
+    // Learned experts count once their weights are committed (envs/experts/TASK.safetensors).
+    let tasks: Vec<_> = all_tasks()
+        .unwrap()
+        .into_iter()
+        .filter(|t| t.expert != "metaworld-scripted" && t.expert != "none")
+        .filter(|t| t.expert != "sac" || coinbench_experts::ExpertFiles::of(&t.id).weights.is_file())
+        .collect();
+    assert!(!tasks.is_empty());
+    for spec in tasks {
+        let dir = tempfile::tempdir().unwrap();
+        let cfg = GenerateConfig {
+            spec: spec.clone(),
+            render: RenderSettings::fast(256),
+            episodes: 2,
+            max_attempts: 6,
+            workers: 2,
+            show_progress: false,
+        };
+        let (store, quality) = generate(&cfg, &dir.path().join("store")).unwrap_or_else(|e| panic!("{}: {e:#}", spec.id));
+        assert_eq!(store.num_episodes(), 2, "{}", spec.id);
+        assert_eq!(store.meta().frame_shape, [224, 224, 3], "{}", spec.id);
+        assert_eq!(store.meta().action_dim, spec.action_dim, "{}", spec.id);
+        assert_eq!(quality.kept, 2);
+        if spec.metric == Metric::Success {
+            assert_eq!(quality.score_kept, 100.0, "{}: only successful episodes are kept", spec.id);
+        }
+        assert!(quality.score_kept.is_finite() && quality.score_all.is_finite());
+
+        // Replaying the first episode's actions from its seed reproduces its stored frames
+        // and rewards: the demos are what the simulator does with those actions.
+        let ep = &store.meta().episodes[0];
+        let range = store.episode_range(0);
+        let mut env = TaskEnv::new(&spec, &cfg.render).unwrap();
+        env.reset(ep.seed).unwrap();
+        let dim = spec.action_dim;
+        for (t, g) in range.clone().enumerate().take(20) {
+            let crop = coinbench_sim::protocol::center_crop(env.pixels(), 256, 256, 224);
+            assert_eq!(crop.as_slice(), store.frame(g), "{}: frame {t} of the replay differs", spec.id);
+            let r = env.step(&store.actions()[g * dim..(g + 1) * dim]).unwrap();
+            assert_eq!(r.reward as f32, store.rewards()[g], "{}: reward {t}", spec.id);
+        }
+    }
+}
