@@ -14,7 +14,9 @@ Writes OUTDIR/checkpoint.{pth,pt} and OUTDIR/reference.safetensors holding, for
 each size S, `images_S` (already normalised N×3×S×S) and `features_S` (the
 feature the harness defines: timm norm(x)[:, 0]; CLIP ln_post(x[:, 0]) without
 the projection, the positional embedding resampled like timm for other sizes;
-ResNet-50 pooled 2048-d, eval-mode BatchNorm).
+ResNet-50 pooled 2048-d, eval-mode BatchNorm); for mae also `blocks_S` and
+`attentions_S` at the first size: every block's output tokens (L×N×T×D) and
+attention probabilities (L×N×heads×T×T).
 """
 
 import argparse
@@ -64,6 +66,21 @@ def build_mae(args, out):
     def feature(x):
         return model.forward_features(x)[:, 0]
 
+    def trace(x):
+        """Every block's output tokens and attention probabilities (the softmax
+        timm feeds to attn_drop on its unfused path), stacked over blocks."""
+        probs, outputs = [], []
+        hooks = []
+        for blk in model.blocks:
+            blk.attn.fused_attn = False
+            hooks.append(blk.attn.attn_drop.register_forward_hook(lambda m, i, o: probs.append(o)))
+            hooks.append(blk.register_forward_hook(lambda m, i, o: outputs.append(o)))
+        model.forward_features(x)
+        for h in hooks:
+            h.remove()
+        return torch.stack(outputs), torch.stack(probs)
+
+    feature.trace = trace
     return feature
 
 
@@ -150,6 +167,10 @@ def write(kind, args, out, sizes):
             x = images(batch, size, seed=100 + i)
             tensors[f"images_{size}"] = x.contiguous()
             tensors[f"features_{size}"] = feature(x).contiguous()
+            if hasattr(feature, "trace") and i == 0:
+                blocks, attentions = feature.trace(x)
+                tensors[f"blocks_{size}"] = blocks.contiguous()
+                tensors[f"attentions_{size}"] = attentions.contiguous()
     tmp = os.path.join(out, "reference.safetensors.tmp")
     save_file(tensors, tmp)
     os.replace(tmp, os.path.join(out, "reference.safetensors"))

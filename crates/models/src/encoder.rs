@@ -26,6 +26,37 @@ pub trait Encoder: Send {
     /// Whether a VarStore variable belongs to a module added to the pretrained
     /// backbone (trained under `peft`).
     fn is_added(&self, param_name: &str) -> bool;
+    /// The tokens and attention of every block in evaluation mode, for the
+    /// analyses of `coinbench analyze`; `None` for encoders without blocks (ResNet).
+    fn trace(&self, _images: &Tensor) -> Option<BlockTrace> {
+        None
+    }
+}
+
+/// What a ViT computes on the way to its feature, block by block.
+pub struct BlockTrace {
+    /// The patch grid (gh, gw); token 0 is [CLS], tokens 1.. the patches in row-major order.
+    pub grid: (i64, i64),
+    /// Tokens entering the first block, after the embedding and whatever the add-on
+    /// injects there (CoIn, ViT-Adapter's first Injector) and CLIP's `ln_pre`: (B, 1+N, D).
+    pub embedded: Tensor,
+    /// Each block's output tokens, (B, 1+N, D).
+    pub blocks: Vec<Tensor>,
+    /// Each block's attention probabilities, (B, heads, 1+N, 1+N).
+    pub attentions: Vec<Tensor>,
+}
+
+impl BlockTrace {
+    /// Layers in order: 0 the embedded tokens, i the output of block i.
+    pub fn layers(&self) -> impl Iterator<Item = &Tensor> {
+        std::iter::once(&self.embedded).chain(self.blocks.iter())
+    }
+
+    /// A layer's patch tokens as a feature map, (B, D, gh, gw).
+    pub fn patch_grid(tokens: &Tensor, grid: (i64, i64)) -> Tensor {
+        let (b, _, d) = tokens.size3().unwrap();
+        tokens.narrow(1, 1, grid.0 * grid.1).transpose(1, 2).reshape([b, d, grid.0, grid.1])
+    }
 }
 
 /// Root paths of the added modules, relative to the encoder's root.
@@ -91,10 +122,10 @@ impl VitEncoder {
     fn relative<'a>(&self, name: &'a str) -> Option<&'a str> {
         name.strip_prefix(self.prefix.as_str())
     }
-}
 
-impl Encoder for VitEncoder {
-    fn forward_t(&self, images: &Tensor, train: bool) -> Tensor {
+    /// Tokens after the last block and the patch grid; `observe(i, input, output)`
+    /// sees every block as it runs (the hook [`Encoder::trace`] records through).
+    fn run_blocks(&self, images: &Tensor, train: bool, observe: &dyn Fn(usize, &Tensor, &Tensor)) -> (Tensor, (i64, i64)) {
         let (tokens, grid) = self.vit.embed(images);
         let x = match &self.addon {
             VitAddon::VitAdapter(va) => va.forward_blocks(
@@ -103,7 +134,11 @@ impl Encoder for VitEncoder {
                 grid,
                 train,
                 &|x| self.vit.pre_blocks(x),
-                &|i, x| self.vit.blocks[i].forward(x, MlpAdapter::None),
+                &|i, x| {
+                    let y = self.vit.blocks[i].forward(x, MlpAdapter::None);
+                    observe(i, x, &y);
+                    y
+                },
             ),
             other => {
                 let tokens = match other {
@@ -112,12 +147,31 @@ impl Encoder for VitEncoder {
                 };
                 let mut x = self.vit.pre_blocks(tokens);
                 for (i, blk) in self.vit.blocks.iter().enumerate() {
-                    x = blk.forward(&x, self.block_adapter(i));
+                    let y = blk.forward(&x, self.block_adapter(i));
+                    observe(i, &x, &y);
+                    x = y;
                 }
                 x
             }
         };
+        (x, grid)
+    }
+}
+
+impl Encoder for VitEncoder {
+    fn forward_t(&self, images: &Tensor, train: bool) -> Tensor {
+        let (x, _) = self.run_blocks(images, train, &|_, _, _| {});
         self.vit.feature(&x)
+    }
+    fn trace(&self, images: &Tensor) -> Option<BlockTrace> {
+        let seen = std::cell::RefCell::new(Vec::with_capacity(self.vit.blocks.len()));
+        let (_, grid) = self.run_blocks(images, false, &|i, x, y| {
+            seen.borrow_mut().push((self.vit.blocks[i].attention_probs(x), x.shallow_clone(), y.shallow_clone()));
+        });
+        let seen = seen.into_inner();
+        let embedded = seen.first().map(|s| s.1.shallow_clone())?;
+        let (attentions, blocks) = seen.into_iter().map(|(a, _, y)| (a, y)).unzip();
+        Some(BlockTrace { grid, embedded, blocks, attentions })
     }
     fn feature_dim(&self) -> i64 {
         self.vit.cfg.width

@@ -31,5 +31,5 @@ pub use config::{
     Normalization, PyramidLevel, ViTConfig, VitAdapterConfig,
 };
 pub use counts::{count, count_config, ModelCounts};
-pub use encoder::{build_encoder, build_encoder_with, Encoder};
+pub use encoder::{build_encoder, build_encoder_with, BlockTrace, Encoder};
 pub use weights::{load_weights, load_weights_with, Weights};

@@ -79,6 +79,17 @@ impl Block {
         self.proj.forward(&y.transpose(1, 2).reshape([b, n, d]))
     }
 
+    /// The attention probabilities this block computes on its input `x`
+    /// (B, 1+N, D): softmax(q·kᵀ/√d_head) per head, (B, heads, 1+N, 1+N).
+    /// `forward` gets the same numbers from the fused kernel without forming them.
+    pub fn attention_probs(&self, x: &Tensor) -> Tensor {
+        let (b, n, d) = x.size3().unwrap();
+        let dh = d / self.heads;
+        let qkv = self.qkv.forward(&self.ln1.forward(x)).reshape([b, n, 3, self.heads, dh]).permute([2, 0, 3, 1, 4]);
+        let (q, k) = (qkv.get(0), qkv.get(1));
+        (q.matmul(&k.transpose(-2, -1)) / (dh as f64).sqrt()).softmax(-1, q.kind())
+    }
+
     fn mlp(&self, x: &Tensor) -> Tensor {
         let h = self.fc1.forward(x);
         let h = if self.quick_gelu { quick_gelu(&h) } else { h.gelu("none") };

@@ -219,3 +219,35 @@ fn every_coin_parameter_gets_a_gradient() {
         }
     }
 }
+
+/// The block trace of ViT+CoIn starts after the injection: with γ ≠ 0 its
+/// embedded patch tokens (not [CLS]) differ from the plain ViT's, and every
+/// block's attention rows are probabilities.
+#[test]
+fn trace_of_coin_starts_after_the_injection() {
+    tch::set_num_threads(1);
+    let vs_coin = nn::VarStore::new(Device::Cpu);
+    let enc_coin = build_encoder_with(&tiny(Flavour::Timm, Addon::Coin), vs_coin.root()).unwrap();
+    randomize_backbone(&vs_coin);
+    let mut vs_plain = nn::VarStore::new(Device::Cpu);
+    let enc_plain = build_encoder_with(&tiny(Flavour::Timm, Addon::None), vs_plain.root()).unwrap();
+    vs_plain.copy(&vs_coin).unwrap();
+    tch::no_grad(|| {
+        let _ = vs_coin.variables()["coin.injector.gamma"].shallow_clone().fill_(0.5);
+    });
+    let x = images(2, 64);
+    let (coin, plain) = tch::no_grad(|| (enc_coin.trace(&x).unwrap(), enc_plain.trace(&x).unwrap()));
+    assert_eq!(coin.grid, (4, 4));
+    assert_eq!((coin.blocks.len(), coin.attentions.len()), (2, 2));
+    let cls = |t: &Tensor| t.narrow(1, 0, 1);
+    let patches = |t: &Tensor| t.narrow(1, 1, 16);
+    assert!(cls(&coin.embedded).equal(&cls(&plain.embedded)), "the injection leaves [CLS] alone");
+    assert!(rel_err(&patches(&coin.embedded), &patches(&plain.embedded)) > 1e-3, "the injection changes the patch tokens");
+    assert!(rel_err(&coin.blocks[1], &plain.blocks[1]) > 1e-3);
+    for a in &coin.attentions {
+        assert_eq!(a.size(), [2, 4, 17, 17]);
+        let row_sums = a.sum_dim_intlist(-1, false, Kind::Float);
+        assert!((row_sums - 1.0).abs().max().double_value(&[]) < 1e-5);
+    }
+    assert_eq!(BlockTrace::patch_grid(&coin.blocks[0], coin.grid).size(), [2, 64, 4, 4]);
+}

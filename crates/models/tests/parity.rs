@@ -81,3 +81,25 @@ fn converted_file_loads_as_safetensors_and_records_its_layout() {
     assert_eq!(id.flavour, Flavour::Clip, "the layout comes from the file's metadata");
     check(&tiny_vit(Flavour::Clip), w, &dir.join("reference.safetensors"), &[224]);
 }
+
+#[test]
+fn block_trace_matches_timm() {
+    isolate_cache();
+    tch::set_num_threads(1);
+    let dir = references().join("mae");
+    let cfg = tiny_vit(Flavour::Timm);
+    let mut vs = nn::VarStore::new(Device::Cpu);
+    let enc = build_encoder_with(&cfg, vs.root() / "encoder").unwrap();
+    load_weights_with(&mut vs, &cfg, &Weights::Mvp(dir.join("checkpoint.pth"))).unwrap();
+    let r = tensor_map(&dir.join("reference.safetensors"));
+    let trace = tch::no_grad(|| enc.trace(&r["images_224"])).expect("a ViT has a block trace");
+    assert_eq!(trace.grid, (14, 14));
+    assert_eq!(trace.blocks.len(), 2);
+    for (i, (blk, attn)) in trace.blocks.iter().zip(&trace.attentions).enumerate() {
+        let (want_blk, want_attn) = (r["blocks_224"].get(i as i64), r["attentions_224"].get(i as i64));
+        assert_eq!(attn.size(), want_attn.size(), "block {i} attention shape");
+        let (eb, ea) = (rel_err(blk, &want_blk), rel_err(attn, &want_attn));
+        println!("block {i}: tokens relative error {eb:.2e}, attention {ea:.2e}");
+        assert!(eb <= 1e-4 && ea <= 1e-4, "block {i}: tokens {eb}, attention {ea}");
+    }
+}
