@@ -3,6 +3,7 @@
 
 use clap::{Parser, Subcommand};
 
+mod cmd_analyze;
 mod cmd_bench;
 mod cmd_models;
 mod cmd_regress;
@@ -42,6 +43,9 @@ enum Command {
     Tables(cmd_report::TablesArgs),
     /// Nightly regression of checkpoint scores against a baseline.
     Regress(cmd_regress::RegressArgs),
+    /// What CoIn changes inside a ViT: Fourier amplitude, equivariance, attention rollout, compute.
+    #[command(subcommand)]
+    Analyze(cmd_analyze::AnalyzeCommand),
     /// Benchmarks (ratios against a baseline measured in the same run).
     #[command(subcommand)]
     Bench(cmd_bench::BenchCommand),
@@ -59,6 +63,7 @@ fn main() {
         Command::Train(a) => a.run(),
         Command::Evaluate(a) => a.run(),
         Command::Demos(c) => c.run(),
+        Command::Analyze(c) => c.run(),
         Command::Bench(c) => c.run(),
         Command::Tables(a) => a.run(),
         Command::Regress(a) => a.run(),

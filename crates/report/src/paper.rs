@@ -192,3 +192,36 @@ fn mean_std(value: &Value) -> Option<MeanStd> {
         std: value.get("std").and_then(Value::as_f64),
     })
 }
+
+/// One row of the paper's ViT-Adapter comparison table (ViT-B/16 at 224×224,
+/// MACs by ptflops, batch-1 latency on one RTX 3090).
+#[derive(Debug, Clone, PartialEq)]
+pub struct PaperCompute {
+    /// The paper's row name, e.g. `VC-1 + CoIn (injector only)`.
+    pub label: String,
+    /// As printed: `88.9M`, `19.06G`.
+    pub params: String,
+    pub macs: String,
+    pub latency_ms: f64,
+    pub mean: f64,
+}
+
+/// The compute table's rows, by label.
+pub fn compute_table() -> Vec<PaperCompute> {
+    let root: Value = serde_json::from_str(EMBEDDED).expect("the embedded paper_results.json parses");
+    let Some(table) = root.get("compute_vitb16_224_batch1").and_then(Value::as_object) else {
+        return Vec::new();
+    };
+    table
+        .iter()
+        .filter_map(|(label, row)| {
+            Some(PaperCompute {
+                label: label.clone(),
+                params: row.get("params")?.as_str()?.to_string(),
+                macs: row.get("macs")?.as_str()?.to_string(),
+                latency_ms: row.get("latency_ms")?.as_f64()?,
+                mean: row.get("mean")?.as_f64()?,
+            })
+        })
+        .collect()
+}

@@ -15,17 +15,34 @@ use crate::stats::{mean, sample_std};
 use crate::tables::TableSet;
 
 /// A figure that can be drawn on any plotters backend.
-trait Figure {
+pub trait Figure {
     fn size(&self) -> (u32, u32);
     fn draw<DB: DrawingBackend>(&self, area: &DrawingArea<DB, Shift>) -> anyhow::Result<()>;
 }
 
-fn plot_error<E: std::fmt::Debug>(e: E) -> anyhow::Error {
+pub fn plot_error<E: std::fmt::Debug>(e: E) -> anyhow::Error {
     anyhow!("drawing failed: {e:?}")
 }
 
 /// Writes `stem.png` and `stem.svg`, each complete or not at all.
-fn save_figure(figure: &impl Figure, stem: &Path) -> anyhow::Result<Vec<PathBuf>> {
+pub fn save_figure(figure: &impl Figure, stem: &Path) -> anyhow::Result<Vec<PathBuf>> {
+    let png = save_png(figure, stem)?;
+    let svg = stem.with_extension("svg");
+    let mut text = String::new();
+    {
+        let area = SVGBackend::with_string(&mut text, figure.size()).into_drawing_area();
+        figure
+            .draw(&area)
+            .with_context(|| format!("drawing {}", svg.display()))?;
+        area.present().map_err(plot_error)?;
+    }
+    write_atomic(&svg, text.as_bytes()).with_context(|| format!("writing {}", svg.display()))?;
+    Ok(vec![png, svg])
+}
+
+/// Writes `stem.png` alone, complete or not at all (pictures, whose SVG would
+/// hold one element per pixel).
+pub fn save_png(figure: &impl Figure, stem: &Path) -> anyhow::Result<PathBuf> {
     let dir = stem.parent().unwrap_or(Path::new("."));
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     let name = stem
@@ -51,18 +68,7 @@ fn save_figure(figure: &impl Figure, stem: &Path) -> anyhow::Result<Vec<PathBuf>
             return Err(e.context(format!("drawing {}", png.display())));
         }
     }
-
-    let svg = stem.with_extension("svg");
-    let mut text = String::new();
-    {
-        let area = SVGBackend::with_string(&mut text, figure.size()).into_drawing_area();
-        figure
-            .draw(&area)
-            .with_context(|| format!("drawing {}", svg.display()))?;
-        area.present().map_err(plot_error)?;
-    }
-    write_atomic(&svg, text.as_bytes()).with_context(|| format!("writing {}", svg.display()))?;
-    Ok(vec![png, svg])
+    Ok(png)
 }
 
 fn y_description(metric: Metric) -> &'static str {
@@ -72,7 +78,8 @@ fn y_description(metric: Metric) -> &'static str {
     }
 }
 
-fn colour(i: usize) -> RGBAColor {
+/// The i-th colour of the palette every figure uses.
+pub fn colour(i: usize) -> RGBAColor {
     Palette99::pick(i).to_rgba()
 }
 

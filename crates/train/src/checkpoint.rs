@@ -49,8 +49,11 @@ pub struct RunConfig {
 }
 
 impl RunConfig {
+    /// The model as trained: PEFT runs train CoIn's PEFT variant (its bottlenecks
+    /// are in the checkpoint), as `run::run_seed` builds it.
     pub fn model_id(&self) -> Result<ModelId> {
-        Ok(ModelId::parse(&self.model)?.with_weights(&Weights::parse(&self.weights)?))
+        let id = ModelId::parse(&self.model)?.with_weights(&Weights::parse(&self.weights)?);
+        Ok(if self.strategy == Strategy::Peft { id.peft_variant() } else { id })
     }
 }
 
@@ -91,6 +94,22 @@ pub fn save(dir: &Path, config: &RunConfig, encoder_vs: &VarStore, policy_vs: &V
 
 /// Loads a checkpoint directory saved by [`save`] onto `device`.
 pub fn load(dir: &Path, device: Device) -> Result<Checkpoint> {
+    let (config, encoder, encoder_vs) = load_encoder(dir, device)?;
+    let mut policy_vs = VarStore::new(device);
+    let policy = Policy::new(&(policy_vs.root() / "policy"), config.policy.clone());
+    tch::no_grad(|| policy_vs.load(dir.join("policy.safetensors")))
+        .with_context(|| format!("loading {}/policy.safetensors", dir.display()))?;
+    policy_vs.freeze();
+    Ok(Checkpoint { config, encoder, encoder_vs, policy, policy_vs })
+}
+
+/// Whether `dir` looks like a checkpoint directory (it holds a `config.json`).
+pub fn is_checkpoint(dir: &Path) -> bool {
+    dir.join("config.json").is_file()
+}
+
+/// The run config and the trained encoder of a checkpoint (no policy), frozen.
+pub fn load_encoder(dir: &Path, device: Device) -> Result<(RunConfig, Box<dyn Encoder>, VarStore)> {
     let config_path = dir.join("config.json");
     let text = std::fs::read_to_string(&config_path).with_context(|| {
         format!("{} is not a checkpoint (no config.json); checkpoints are saved under results/checkpoints/", dir.display())
@@ -106,18 +125,8 @@ pub fn load(dir: &Path, device: Device) -> Result<Checkpoint> {
     let id = config.model_id()?;
     let mut encoder_vs = VarStore::new(device);
     let encoder = build_encoder(&id, encoder_vs.root() / "encoder")?;
-    let mut policy_vs = VarStore::new(device);
-    let policy = Policy::new(&(policy_vs.root() / "policy"), config.policy.clone());
-    tch::no_grad(|| -> Result<()> {
-        encoder_vs
-            .load(dir.join("encoder.safetensors"))
-            .with_context(|| format!("loading {}/encoder.safetensors", dir.display()))?;
-        policy_vs
-            .load(dir.join("policy.safetensors"))
-            .with_context(|| format!("loading {}/policy.safetensors", dir.display()))?;
-        Ok(())
-    })?;
+    tch::no_grad(|| encoder_vs.load(dir.join("encoder.safetensors")))
+        .with_context(|| format!("loading {}/encoder.safetensors", dir.display()))?;
     encoder_vs.freeze();
-    policy_vs.freeze();
-    Ok(Checkpoint { config, encoder, encoder_vs, policy, policy_vs })
+    Ok((config, encoder, encoder_vs))
 }
