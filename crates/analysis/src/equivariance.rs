@@ -103,12 +103,14 @@ pub struct ShiftCurve {
     pub correlation: Vec<f64>,
 }
 
+/// Every layer's patch tokens as a B×D×gh×gw grid.
+pub fn layer_grids(trace: &BlockTrace) -> Vec<Tensor> {
+    trace.layers().map(|t| BlockTrace::patch_grid(t, trace.grid)).collect()
+}
+
 /// The token grids of every layer of a ViT, for [`correlations`].
 pub fn vit_layers(model: &AnalysedModel) -> impl Fn(&Tensor) -> Result<Vec<Tensor>> + '_ {
-    move |images| {
-        let trace = model.trace(images)?;
-        Ok(trace.layers().map(|t| BlockTrace::patch_grid(t, trace.grid)).collect())
-    }
+    move |images| Ok(layer_grids(&model.trace(images)?))
 }
 
 pub fn model_curves(model: &AnalysedModel, frames: &[Frames], shifts: &[i64], mode: ShiftMode) -> Result<Vec<ShiftCurve>> {

@@ -8,12 +8,12 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{ensure, Result};
-use coinbench_models::BlockTrace;
 use coinbench_report::plots::save_figure;
 use serde::Serialize;
 use serde_json::json;
 use tch::{Kind, Tensor};
 
+use crate::equivariance::layer_grids;
 use crate::figure::{LayersChart, Series};
 use crate::inputs::{batches, header, stem, write_json, AnalysedModel, Frames};
 
@@ -61,8 +61,7 @@ pub fn model_spectra(model: &AnalysedModel, frames: &[Frames]) -> Result<(Vec<f6
             let trace = model.trace(&images)?;
             grid = trace.grid;
             ensure!(grid.0 == grid.1, "{}: the patch grid is {}×{}, the frequency axis needs a square one", model.label, grid.0, grid.1);
-            let layer_sums: Vec<Tensor> =
-                trace.layers().map(|t| log_amplitude_sum(&BlockTrace::patch_grid(t, grid))).collect();
+            let layer_sums: Vec<Tensor> = layer_grids(&trace).iter().map(log_amplitude_sum).collect();
             count += images.size()[0] * trace.embedded.size()[2];
             sums = if sums.is_empty() { layer_sums } else { sums.iter().zip(&layer_sums).map(|(a, b)| a + b).collect() };
         }
