@@ -14,8 +14,10 @@ STRATEGY ?=
 PRESET   ?= smoke
 SEEDS    ?=
 WEIGHTS  ?=
+# analyze: model ids or checkpoint directories (results/checkpoints/…), compared side by side
+MODELS   ?= vit-ti16 vit-ti16+coin
 
-.PHONY: setup egl venv build eval test tables nightly bench clean-venv
+.PHONY: setup egl venv build eval test tables nightly bench analyze clean-venv
 
 ## setup: Debian EGL packages, the venv with pinned simulators and torch, a release build (idempotent)
 setup: egl venv .cargo/config.toml build
@@ -60,6 +62,12 @@ bench: build
 	$(BIN) bench sim
 	$(BIN) bench perf
 	$(BIN) bench model
+
+## analyze: Fourier amplitude, equivariance and attention rollout on TASK's demo frames, and the compute table (results/analysis/)
+analyze: build
+	@for a in fourier equivariance rollout; do \
+	  $(BIN) analyze $$a $(MODELS) --task $(TASK) --preset $(PRESET) $(if $(WEIGHTS),--weights $(WEIGHTS)) || exit 1; done
+	$(BIN) analyze compute $(MODELS) $(if $(WEIGHTS),--weights $(WEIGHTS))
 
 clean-venv:
 	rm -rf $(VENV) .cargo/config.toml

@@ -3,9 +3,9 @@
 use std::io::BufReader;
 use std::path::{Path, PathBuf};
 use std::process::Command;
-use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
+use coinbench_analysis::compute::{sync, timed};
 use coinbench_models::preprocess::crop_normalize;
 use coinbench_models::weights::{convert_checkpoint, SourceFormat};
 use coinbench_models::{build_encoder, count, load_weights, Encoder, ModelId, Weights};
@@ -179,37 +179,6 @@ struct Plan {
     throughput_runs: usize,
     train_runs: usize,
     throughput_batch: i64,
-}
-
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(|a, b| a.partial_cmp(b).unwrap());
-    let n = v.len();
-    if n % 2 == 1 {
-        v[n / 2]
-    } else {
-        (v[n / 2 - 1] + v[n / 2]) / 2.0
-    }
-}
-
-fn timed(runs: usize, warmup: usize, mut f: impl FnMut()) -> f64 {
-    for _ in 0..warmup {
-        f();
-    }
-    median(
-        (0..runs)
-            .map(|_| {
-                let t = Instant::now();
-                f();
-                t.elapsed().as_secs_f64()
-            })
-            .collect(),
-    )
-}
-
-fn sync(device: Device) {
-    if let Device::Cuda(i) = device {
-        tch::Cuda::synchronize(i as i64);
-    }
 }
 
 fn bench_tch(id: &ModelId, plan: &Plan, train_batch: i64, device: Device) -> Result<serde_json::Value> {
