@@ -15,7 +15,7 @@ use serde_json::json;
 use tch::{Kind, Tensor};
 
 use crate::figure::{LayersChart, Series};
-use crate::inputs::{batches, header, stem, write_json, AnalysedModel, Frames};
+use crate::inputs::{for_each_batch, header, stem, write_json, AnalysedModel, Frames};
 
 /// How the shifted image is made, and which region is compared.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -117,20 +117,19 @@ pub fn model_curves(model: &AnalysedModel, frames: &[Frames], shifts: &[i64], mo
     let layers = vit_layers(model);
     // [shift][layer] → every image's correlation.
     let mut all: Vec<Vec<Vec<f64>>> = Vec::new();
-    for f in frames {
-        for images in batches(&model.policy_view(&f.pixels)) {
-            let batch = correlations(&layers, &images, shifts, mode)?;
-            if all.is_empty() {
-                all = batch;
-            } else {
-                for (acc, new) in all.iter_mut().zip(batch) {
-                    for (a, n) in acc.iter_mut().zip(new) {
-                        a.extend(n);
-                    }
+    for_each_batch("equivariance", model, frames, |images| {
+        let batch = correlations(&layers, images, shifts, mode)?;
+        if all.is_empty() {
+            all = batch;
+        } else {
+            for (acc, new) in all.iter_mut().zip(batch) {
+                for (a, n) in acc.iter_mut().zip(new) {
+                    a.extend(n);
                 }
             }
         }
-    }
+        Ok(())
+    })?;
     Ok(shifts
         .iter()
         .zip(all)

@@ -15,7 +15,7 @@ use tch::{Kind, Tensor};
 
 use crate::equivariance::layer_grids;
 use crate::figure::{LayersChart, Series};
-use crate::inputs::{batches, header, stem, write_json, AnalysedModel, Frames};
+use crate::inputs::{for_each_batch, header, stem, write_json, AnalysedModel, Frames};
 
 /// Keeps log() finite where a component is exactly zero.
 const EPS: f64 = 1e-6;
@@ -56,16 +56,15 @@ pub fn model_spectra(model: &AnalysedModel, frames: &[Frames]) -> Result<(Vec<f6
     let mut sums: Vec<Tensor> = Vec::new();
     let mut count = 0i64;
     let mut grid = (0, 0);
-    for f in frames {
-        for images in batches(&model.policy_view(&f.pixels)) {
-            let trace = model.trace(&images)?;
-            grid = trace.grid;
-            ensure!(grid.0 == grid.1, "{}: the patch grid is {}×{}, the frequency axis needs a square one", model.label, grid.0, grid.1);
-            let layer_sums: Vec<Tensor> = layer_grids(&trace).iter().map(log_amplitude_sum).collect();
-            count += images.size()[0] * trace.embedded.size()[2];
-            sums = if sums.is_empty() { layer_sums } else { sums.iter().zip(&layer_sums).map(|(a, b)| a + b).collect() };
-        }
-    }
+    for_each_batch("fourier", model, frames, |images| {
+        let trace = model.trace(images)?;
+        grid = trace.grid;
+        ensure!(grid.0 == grid.1, "{}: the patch grid is {}×{}, the frequency axis needs a square one", model.label, grid.0, grid.1);
+        let layer_sums: Vec<Tensor> = layer_grids(&trace).iter().map(log_amplitude_sum).collect();
+        count += images.size()[0] * trace.embedded.size()[2];
+        sums = if sums.is_empty() { layer_sums } else { sums.iter().zip(&layer_sums).map(|(a, b)| a + b).collect() };
+        Ok(())
+    })?;
     let layers = sums
         .iter()
         .enumerate()

@@ -176,9 +176,19 @@ pub fn frames_from_store(dir: &Path, count: usize) -> Result<Frames> {
     })
 }
 
-/// Splits normalised images into forward-pass batches.
-pub fn batches(images: &Tensor) -> Vec<Tensor> {
-    images.split(BATCH, 0)
+/// Runs `f` on every forward-pass batch of `frames` as `model` sees them
+/// (normalised, on its device), with a progress bar labelled `what`.
+pub fn for_each_batch(what: &str, model: &AnalysedModel, frames: &[Frames], mut f: impl FnMut(&Tensor) -> Result<()>) -> Result<()> {
+    let total: usize = frames.iter().map(|fr| fr.indices.len().div_ceil(BATCH as usize)).sum();
+    let bar = coinbench_train::progress::bar(true, total, &format!("{what} {}", model.label));
+    for fr in frames {
+        for images in model.policy_view(&fr.pixels).split(BATCH, 0) {
+            f(&images)?;
+            bar.inc(1);
+        }
+    }
+    bar.finish_and_clear();
+    Ok(())
 }
 
 /// The JSON every analysis starts with: what was analysed, on which frames, and the caveats.

@@ -15,7 +15,7 @@ use serde_json::json;
 use tch::{Kind, Tensor};
 
 use crate::figure::PictureGrid;
-use crate::inputs::{batches, header, write_json, AnalysedModel, Frames};
+use crate::inputs::{for_each_batch, header, write_json, AnalysedModel, Frames};
 
 /// How the heads of a block are fused into one attention matrix.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -93,16 +93,15 @@ pub fn overlay(frame: &[u8], map: &[f32]) -> Vec<u8> {
     out
 }
 
-/// Per frame of `pixels`, the model's [CLS] rollout map on the patch grid (B×gh×gw).
-pub fn model_maps(model: &AnalysedModel, pixels: &Tensor, fusion: Fusion) -> Result<Tensor> {
-    let maps: Result<Vec<Tensor>> = batches(&model.policy_view(pixels))
-        .iter()
-        .map(|images| {
-            let trace = model.trace(images)?;
-            Ok(cls_map(&rollout(&trace.attentions, fusion), trace.grid).to_device(tch::Device::Cpu))
-        })
-        .collect();
-    Ok(Tensor::cat(&maps?, 0))
+/// Per frame of `frames`, the model's [CLS] rollout map on the patch grid (N×gh×gw).
+pub fn model_maps(model: &AnalysedModel, frames: &Frames, fusion: Fusion) -> Result<Tensor> {
+    let mut maps = Vec::new();
+    for_each_batch("rollout", model, std::slice::from_ref(frames), |images| {
+        let trace = model.trace(images)?;
+        maps.push(cls_map(&rollout(&trace.attentions, fusion), trace.grid).to_device(tch::Device::Cpu));
+        Ok(())
+    })?;
+    Ok(Tensor::cat(&maps, 0))
 }
 
 /// Writes `rollout_<task>.png` (rows: frames; columns: the frame, then each
@@ -123,7 +122,7 @@ pub fn run(models: &[AnalysedModel], frames: &[Frames], fusion: Option<Fusion>, 
         let mut per_model = Vec::new();
         let mut kept_maps = Vec::new();
         for m in models {
-            let maps = model_maps(m, &f.pixels, fusion)?;
+            let maps = model_maps(m, f, fusion)?;
             let kept = keep_top(&maps.to_kind(Kind::Float), h, keep);
             kept_maps.push(Vec::<f32>::try_from(kept.flatten(0, -1))?);
             let grid = maps.size();
