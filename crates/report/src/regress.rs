@@ -152,6 +152,15 @@ impl Baseline {
 
     /// Reads and checks a baseline; every problem is an error that names the file.
     pub fn load(path: &Path) -> anyhow::Result<Self> {
+        if !path.exists() {
+            bail!(
+                "there is no baseline {}: record one from your checkpoints with \
+                 `coinbench regress --baseline {} --add results/checkpoints/<preset>/<task>/<row>/seed<S> --seeds 100 --episodes 25` \
+                 (once per checkpoint)",
+                path.display(),
+                path.display()
+            );
+        }
         let bytes =
             std::fs::read(path).with_context(|| format!("reading baseline {}", path.display()))?;
         let value: serde_json::Value = serde_json::from_slice(&bytes)

@@ -207,3 +207,11 @@ fn the_shipped_example_baseline_loads() {
     assert_eq!(baseline.entries.len(), 2);
     assert_eq!(baseline.entries[0].total_episodes(), 25);
 }
+
+#[test]
+fn a_missing_baseline_says_how_to_record_one() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("nightly.json");
+    let err = format!("{:#}", Baseline::load(&path).unwrap_err());
+    assert!(err.contains("there is no baseline") && err.contains("--add results/checkpoints/"), "{err}");
+}

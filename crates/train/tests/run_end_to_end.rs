@@ -26,20 +26,10 @@ fn results_root() -> &'static PathBuf {
     })
 }
 
-/// A preset for drawer-open small enough for CI: the scripted expert opens the
-/// drawer within ~100 steps, so 120-step episodes can succeed.
+/// The smoke preset on drawer-open (20 demos, 150-step episodes, 10 epochs, evaluated
+/// after epochs 5 and 10), seed 100.
 fn learning_preset() -> Preset {
-    Preset {
-        name: "test-learning".into(),
-        seeds: vec![100],
-        epochs: 20,
-        eval_every: 20,
-        batch_size: 32,
-        demos: Some(8),
-        eval_episodes: Some(8),
-        horizon_cap: Some(120),
-        ..Preset::smoke()
-    }
+    Preset { name: "test-learning".into(), seeds: vec![100], ..Preset::smoke() }
 }
 
 fn request(preset: &Preset, strategy: Strategy) -> RunRequest {
@@ -73,17 +63,18 @@ fn bc_fits_the_demos_evaluates_and_the_checkpoint_reproduces_its_score() {
     let spec = TaskSpec::load("metaworld-drawer-open").unwrap();
     let result = run_seed(&request(&preset, Strategy::Frozen)).unwrap();
     assert_eq!(result.status, coinbench_report::schema::Status::Complete);
-    assert_eq!(result.evaluations.len(), 1, "one evaluation, after the last epoch");
+    let epochs: Vec<u32> = result.evaluations.iter().map(|e| e.epoch).collect();
+    assert_eq!(epochs, [5, 10], "evaluations every 5 epochs");
     let best = result.best.unwrap();
 
-    // The same episodes under uniform random actions, for the record: with a
-    // random-init encoder (no pretrained weights can be had here) BC is not
-    // expected to beat chance by much on pixels, so only the fit is asserted.
+    // The same episodes under uniform random actions: BC must do clearly better, even
+    // with a random-init encoder (no pretrained weights can be had here).
     let task = preset.task(&spec);
     let mut evaluator = Evaluator::new(eval_setup(&preset, &task, &spec, false)).unwrap();
     let random = evaluator.run(100, &mut RandomActor(spec.action_dim)).unwrap();
     drop(evaluator);
     eprintln!("BC success {:.1}% vs random {:.1}% over {} episodes", best.score, random.score, random.episode_scores.len());
+    assert!(best.score >= 30.0 && best.score >= random.score + 20.0, "BC {:.1}% vs random {:.1}%", best.score, random.score);
 
     // The saved policy fits the demos far better than an untrained one.
     let dir = coinbench_train::run::checkpoint_dir_of(&result);
@@ -105,4 +96,43 @@ fn bc_fits_the_demos_evaluates_and_the_checkpoint_reproduces_its_score() {
     // A checkpoint whose action size does not fit the task is refused by name.
     let err = evaluate_checkpoint(&dir, Some("dmc-cheetah-run"), Some(1), None, Device::Cpu, false).err().unwrap().to_string();
     assert!(err.contains("outputs 4 actions but dmc-cheetah-run takes 6"), "{err}");
+
+    // The nightly regression's comparison on this real checkpoint: its re-evaluation
+    // passes against the recorded scores, a copy with noise on every policy weight is flagged.
+    use coinbench_report::regress::{compare, BaselineEntry, Outcome, Thresholds};
+    let recorded = result.evaluations.iter().find(|e| e.epoch == best.epoch).unwrap().episode_scores.clone();
+    let entry = BaselineEntry::new(dir.clone(), &spec.id, coinbench_report::schema::Metric::Success, vec![100], recorded.len() as u32, recorded)
+        .unwrap();
+    let unchanged = compare(&entry, &outcome.episode_scores, &Thresholds::default()).unwrap();
+    assert_eq!(unchanged.outcome, Outcome::Pass, "{unchanged:?}");
+    let degraded = degraded_copy(&dir);
+    let (_, worse) = evaluate_checkpoint(&degraded, None, None, None, Device::Cpu, false).unwrap();
+    let flagged = compare(&entry, &worse.episode_scores, &Thresholds::default()).unwrap();
+    eprintln!("regression check: unchanged {unchanged:?}; degraded {flagged:?}");
+    assert_eq!(flagged.outcome, Outcome::Regressed, "{flagged:?}");
+}
+
+/// A copy of the checkpoint at `dir` with Gaussian noise (twice each tensor's std) on
+/// every policy weight; BatchNorm's running statistics stay (a negative variance would
+/// make a broken file, not a degraded policy).
+fn degraded_copy(dir: &std::path::Path) -> PathBuf {
+    let degraded = dir.with_file_name("degraded");
+    std::fs::create_dir_all(&degraded).unwrap();
+    for file in ["config.json", "encoder.safetensors"] {
+        std::fs::copy(dir.join(file), degraded.join(file)).unwrap();
+    }
+    tch::manual_seed(7);
+    let noisy: Vec<(String, Tensor)> = Tensor::read_safetensors(dir.join("policy.safetensors"))
+        .unwrap()
+        .into_iter()
+        .map(|(name, t)| {
+            if name.contains("running_") || name.contains("num_batches") {
+                return (name, t);
+            }
+            let noise = t.randn_like() * (t.std(true).double_value(&[]) + 1e-3) * 2.0;
+            (name, t + noise)
+        })
+        .collect();
+    Tensor::write_safetensors(&noisy, degraded.join("policy.safetensors")).unwrap();
+    degraded
 }
