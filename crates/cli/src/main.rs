@@ -9,6 +9,7 @@ mod cmd_regress;
 mod cmd_report;
 mod cmd_run;
 mod cmd_sim;
+mod cmd_sweep;
 
 #[derive(Parser)]
 #[command(name = "coinbench", version, about = "Visuo-motor BC on pretrained ViTs, with and without the Convolution Injector")]
@@ -40,6 +41,8 @@ enum Command {
     Demos(cmd_run::DemosCommand),
     /// The paper's tables and plots from results/runs.
     Tables(cmd_report::TablesArgs),
+    /// A grid of runs from a sweep file, locally or as a Slurm job array; `status`, `resume`.
+    Sweep(cmd_sweep::SweepArgs),
     /// Nightly regression of checkpoint scores against a baseline.
     Regress(cmd_regress::RegressArgs),
     /// Benchmarks (ratios against a baseline measured in the same run).
@@ -62,6 +65,7 @@ fn main() {
         Command::Bench(c) => c.run(),
         Command::Tables(a) => a.run(),
         Command::Regress(a) => a.run(),
+        Command::Sweep(a) => a.run(),
     };
     if let Err(err) = result {
         eprintln!("error: {err:#}");

@@ -4,8 +4,13 @@
 //!
 //! A preset that lowers render quality, horizon or demo count changes what is
 //! measured, so its name goes into every result, and tables never mix presets.
+//!
+//! Besides the built-in presets, `envs/presets/NAME.json` defines a preset as a
+//! built-in one with some settings changed (`{"base": "paper", "set": {"cosine": false}}`):
+//! the finetuning-strategy ablation and the sweep tests are such files.
 
-use anyhow::Result;
+use anyhow::{Context, Result};
+use coinbench_sim::paths;
 use coinbench_sim::protocol::{EVAL_EVERY, FRAME_SIZE, SEEDS};
 use coinbench_sim::{Placement, RenderSettings, TaskSpec};
 use serde::{Deserialize, Serialize};
@@ -40,7 +45,25 @@ pub struct Preset {
     pub render: RenderSettings,
     /// Episodes in flight during evaluation; None = all of them at once.
     pub eval_envs: Option<usize>,
+    /// The preset whose demo store this one uses: a preset file that changes
+    /// nothing the demos depend on shares its base's demos.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub demos_from: Option<String>,
 }
+
+/// `envs/presets/NAME.json`: a built-in preset with some of its settings changed.
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct PresetFile {
+    #[allow(dead_code)]
+    #[serde(default)]
+    about: String,
+    base: String,
+    set: serde_json::Map<String, serde_json::Value>,
+}
+
+/// Settings the demo store is made with: changing one gives a preset its own demos.
+const DEMO_SETTINGS: [&str; 3] = ["demos", "horizon_cap", "render"];
 
 impl Preset {
     pub fn paper() -> Self {
@@ -64,6 +87,7 @@ impl Preset {
             horizon_cap: None,
             render: RenderSettings::full(FRAME_SIZE),
             eval_envs: None,
+            demos_from: None,
         }
     }
 
@@ -100,13 +124,61 @@ impl Preset {
 
     pub const NAMES: [&'static str; 3] = ["paper", "smoke", "tiny"];
 
+    /// A built-in preset, or the preset file `envs/presets/NAME.json`.
     pub fn named(name: &str) -> Result<Self> {
         match name {
             "paper" => Ok(Preset::paper()),
             "smoke" => Ok(Preset::smoke()),
             "tiny" => Ok(Preset::tiny()),
-            other => anyhow::bail!("unknown preset `{other}`; presets: {}", Preset::NAMES.join(", ")),
+            other => {
+                let path = paths::envs_dir().join("presets").join(format!("{other}.json"));
+                if !path.is_file() {
+                    anyhow::bail!(
+                        "unknown preset `{other}`; presets: {}, or a file {}",
+                        Preset::NAMES.join(", "),
+                        path.display()
+                    );
+                }
+                Preset::from_file(other, &path)
+            }
         }
+    }
+
+    fn from_file(name: &str, path: &std::path::Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        let file: PresetFile = serde_json::from_str(&text)
+            .with_context(|| format!("{}: expected {{\"base\": PRESET, \"set\": {{SETTING: VALUE, ...}}}}", path.display()))?;
+        anyhow::ensure!(
+            Preset::NAMES.contains(&file.base.as_str()),
+            "{}: base `{}` is not a built-in preset ({})",
+            path.display(),
+            file.base,
+            Preset::NAMES.join(", ")
+        );
+        let base = Preset::named(&file.base)?;
+        let mut value = serde_json::to_value(&base)?;
+        let fields = value.as_object_mut().context("a preset serialises to an object")?;
+        for (key, setting) in &file.set {
+            anyhow::ensure!(
+                key != "name" && key != "demos_from" && fields.contains_key(key),
+                "{}: `{key}` is not a preset setting; settings: {}",
+                path.display(),
+                fields.keys().filter(|k| *k != "name").cloned().collect::<Vec<_>>().join(", ")
+            );
+            fields.insert(key.clone(), setting.clone());
+        }
+        fields.insert("name".into(), name.into());
+        let mut preset: Preset =
+            serde_json::from_value(value).with_context(|| format!("{}: a setting has the wrong type", path.display()))?;
+        if !file.set.keys().any(|k| DEMO_SETTINGS.contains(&k.as_str())) {
+            preset.demos_from = Some(base.name);
+        }
+        Ok(preset)
+    }
+
+    /// The name of the demo store this preset trains and evaluates with.
+    pub fn demos_name(&self) -> &str {
+        self.demos_from.as_deref().unwrap_or(&self.name)
     }
 
     /// The task as this preset runs it (horizon capped where the preset says so).

@@ -45,7 +45,7 @@ pub fn default_device() -> Device {
 }
 
 pub fn demos_dir(preset: &Preset, task: &str) -> PathBuf {
-    paths::results_dir().join("demos").join(&preset.name).join(task)
+    paths::results_dir().join("demos").join(preset.demos_name()).join(task)
 }
 
 pub fn runs_dir() -> PathBuf {
@@ -60,6 +60,9 @@ pub fn checkpoints_dir() -> PathBuf {
 pub fn ensure_demos(preset: &Preset, spec: &TaskSpec, show_progress: bool) -> Result<DemoStore> {
     let task = preset.task(spec);
     let dir = demos_dir(preset, &spec.id);
+    // Runs of one task started together (a sweep's array tasks) would otherwise all
+    // generate the same store: the first makes it under the lock, the others wait and open it.
+    let _generating = lock_beside(&dir)?;
     if !dir.exists() {
         let cfg = GenerateConfig {
             spec: task.clone(),
@@ -79,6 +82,18 @@ pub fn ensure_demos(preset: &Preset, spec: &TaskSpec, show_progress: bool) -> Re
     let store = DemoStore::open(&dir)?;
     store.require_render(&preset.render.describe(&task))?;
     Ok(store)
+}
+
+/// An exclusive lock on `DIR.lock`, held until the file is dropped (the kernel
+/// releases it if the process dies).
+fn lock_beside(dir: &Path) -> Result<std::fs::File> {
+    let mut name = dir.file_name().context("demo dir has a name")?.to_os_string();
+    name.push(".lock");
+    let path = dir.with_file_name(name);
+    std::fs::create_dir_all(path.parent().context("demo dir has a parent")?)?;
+    let file = std::fs::File::create(&path).with_context(|| format!("creating {}", path.display()))?;
+    file.lock().with_context(|| format!("locking {}", path.display()))?;
+    Ok(file)
 }
 
 /// A task's metric as result files name it.

@@ -1,0 +1,178 @@
+//! `coinbench sweep SPEC | status SPEC | resume SPEC`: a grid of training runs,
+//! locally or as a Slurm job array (crates/sweep). This file only wires the sweep
+//! crate to the harness's presets, models and tasks.
+
+use std::path::PathBuf;
+
+use anyhow::{Context, Result};
+use clap::{Args, Subcommand, ValueEnum};
+use coinbench_sweep::{run_submission_index, Catalogue, LaunchOptions, LauncherKind, Registry, RunState, Sweep};
+use coinbench_train::preset::Preset;
+use coinbench_train::run::runs_dir;
+
+/// The harness as the sweep sees it.
+struct Harness;
+
+impl Catalogue for Harness {
+    fn preset(&self, name: &str) -> Result<serde_json::Value> {
+        Ok(serde_json::to_value(Preset::named(name)?)?)
+    }
+
+    fn check_model(&self, model: &str, weights: &str) -> Result<()> {
+        coinbench_models::ModelId::parse(model)?;
+        coinbench_models::Weights::parse(weights)?;
+        Ok(())
+    }
+
+    fn check_task(&self, task: &str) -> Result<()> {
+        coinbench_sim::TaskSpec::load(task)?;
+        Ok(())
+    }
+
+    fn all_tasks(&self) -> Result<Vec<String>> {
+        Ok(coinbench_sim::all_tasks()?.into_iter().map(|t| t.id).collect())
+    }
+}
+
+fn registry() -> Registry {
+    Registry::new(&coinbench_sim::paths::results_dir(), &runs_dir())
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum Launcher {
+    /// A pool of concurrent runs on this machine.
+    Local,
+    /// One sbatch array task per run.
+    Slurm,
+}
+
+impl From<Launcher> for LauncherKind {
+    fn from(l: Launcher) -> Self {
+        match l {
+            Launcher::Local => LauncherKind::Local,
+            Launcher::Slurm => LauncherKind::Slurm,
+        }
+    }
+}
+
+#[derive(Args)]
+struct LaunchArgs {
+    /// Where the runs go.
+    #[arg(long, value_enum)]
+    launcher: Option<Launcher>,
+    /// Print the runs (and the sbatch script) and start nothing.
+    #[arg(long)]
+    dry_run: bool,
+    /// Runs at once with the local launcher [default: from the cores, or GPUs where runs need them].
+    #[arg(long)]
+    jobs: Option<usize>,
+    /// Tries after a failure, instead of the sweep file's `retries`.
+    #[arg(long)]
+    retries: Option<u32>,
+}
+
+/// Runs a sweep file's grid (envs/sweeps/*.json): every run not yet complete.
+#[derive(Args)]
+#[command(args_conflicts_with_subcommands = true)]
+pub struct SweepArgs {
+    #[command(subcommand)]
+    command: Option<SweepCommand>,
+    /// The sweep file.
+    spec: Option<PathBuf>,
+    #[command(flatten)]
+    launch: LaunchArgs,
+}
+
+#[derive(Subcommand)]
+enum SweepCommand {
+    /// Progress of each run, from the results and from squeue/sacct.
+    Status {
+        spec: PathBuf,
+        /// Every run as JSON.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Launch again only the runs that are missing, interrupted or failed (launcher: the last one used).
+    Resume {
+        spec: PathBuf,
+        #[command(flatten)]
+        launch: LaunchArgs,
+    },
+    /// One run of a submission: what each Slurm array task and local pool slot runs.
+    #[command(hide = true)]
+    RunOne {
+        submission: PathBuf,
+        #[arg(long)]
+        index: usize,
+    },
+}
+
+impl SweepArgs {
+    pub fn run(self) -> Result<()> {
+        let exe = std::env::current_exe().context("locating the coinbench binary")?;
+        match self.command {
+            Some(SweepCommand::Status { spec, json }) => status(&spec, json),
+            Some(SweepCommand::Resume { spec, launch }) => {
+                let sweep = Sweep::load(&spec, &Harness, registry())?;
+                let last = sweep.last_launcher().with_context(|| {
+                    format!("{} was never launched; start it with `coinbench sweep {}`", spec.display(), spec.display())
+                })?;
+                let launcher = launch.launcher.map(LauncherKind::from).unwrap_or(last);
+                sweep.launch(&options(&launch, launcher, exe))
+            }
+            Some(SweepCommand::RunOne { submission, index }) => {
+                run_submission_index(&submission, index, &Harness, &registry(), &exe)
+            }
+            None => {
+                let spec = self.spec.context("name a sweep file, e.g. `coinbench sweep envs/sweeps/main.json`")?;
+                let launcher = self.launch.launcher.map_or(LauncherKind::Local, LauncherKind::from);
+                Sweep::load(&spec, &Harness, registry())?.launch(&options(&self.launch, launcher, exe))
+            }
+        }
+    }
+}
+
+fn options(args: &LaunchArgs, launcher: LauncherKind, exe: PathBuf) -> LaunchOptions {
+    LaunchOptions {
+        launcher,
+        dry_run: args.dry_run,
+        jobs: args.jobs,
+        retries: args.retries,
+        exe,
+        results_dir: std::path::absolute(coinbench_sim::paths::results_dir()).unwrap_or_else(|_| coinbench_sim::paths::results_dir()),
+    }
+}
+
+fn status(spec: &std::path::Path, json: bool) -> Result<()> {
+    let sweep = Sweep::load(spec, &Harness, registry())?;
+    let status = sweep.status();
+    if json {
+        println!("{}", serde_json::to_string_pretty(&status)?);
+        return Ok(());
+    }
+    let words = ["complete", "queued", "running", "interrupted", "failed", "failed (retries used up)", "not started"];
+    let counts: Vec<String> = words
+        .iter()
+        .map(|w| (w, status.count(w)))
+        .filter(|(_, n)| *n > 0)
+        .map(|(w, n)| format!("{n} {w}"))
+        .collect();
+    println!("sweep {} ({} runs): {}", sweep.spec.name, status.runs.len(), counts.join(", "));
+    if !status.slurm_jobs.is_empty() {
+        println!("slurm jobs: {}", status.slurm_jobs.join(", "));
+    }
+    for note in &status.scheduler_notes {
+        println!("note: {note}");
+    }
+    for run in status.runs.iter().filter(|r| r.state.word() != "complete") {
+        let log = run.log.as_ref().map(|l| format!("  log {}", l.display())).unwrap_or_default();
+        let state = match &run.state {
+            RunState::Queued { slurm_state } | RunState::Interrupted { slurm_state: Some(slurm_state) } => {
+                format!("{} ({})", run.state.word(), slurm_state.to_lowercase())
+            }
+            other => other.word().to_string(),
+        };
+        println!("{:>4} {} {state:<20} attempts {}  {}{log}", run.index, run.id, run.attempts, run.run);
+    }
+    Ok(())
+}

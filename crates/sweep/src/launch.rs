@@ -1,0 +1,183 @@
+//! Launching a sweep: which runs still need doing, a submission that freezes the
+//! spec, and either the local pool or an sbatch array over exactly those runs.
+//! Launching again (`resume`) is the same operation: finished runs, and runs still
+//! in Slurm's queue, are left alone.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+
+use crate::local::{default_width, run_pool, visible_gpus};
+use crate::registry::{read_json, LauncherKind, Registry, Submission};
+use crate::run_one::{run_one, RunOneOutcome};
+use crate::slurm::{array_script, submit, ScriptInput};
+use crate::spec::{Catalogue, Run, SweepSpec};
+use crate::status::{sweep_status, SweepStatus};
+
+/// How to launch.
+#[derive(Debug, Clone)]
+pub struct LaunchOptions {
+    pub launcher: LauncherKind,
+    /// Print the runs (and the sbatch script) without writing or starting anything.
+    pub dry_run: bool,
+    /// Local pool width; default from the cores or GPUs.
+    pub jobs: Option<usize>,
+    /// Overrides the sweep file's `retries`.
+    pub retries: Option<u32>,
+    /// This coinbench binary: what runs are started with.
+    pub exe: PathBuf,
+    /// `COINBENCH_RESULTS` as the runs will see it.
+    pub results_dir: PathBuf,
+}
+
+/// A sweep file expanded against the harness's presets, models and tasks.
+pub struct Sweep {
+    pub spec: SweepSpec,
+    pub runs: Vec<Run>,
+    pub registry: Registry,
+}
+
+impl Sweep {
+    pub fn load(path: &Path, catalogue: &dyn Catalogue, registry: Registry) -> Result<Self> {
+        let spec = SweepSpec::load(path)?;
+        let runs = spec.expand(catalogue).with_context(|| format!("expanding {}", path.display()))?;
+        Ok(Sweep { spec, runs, registry })
+    }
+
+    pub fn status(&self) -> SweepStatus {
+        sweep_status(&self.registry, &self.spec, &self.runs)
+    }
+
+    /// The launcher of the sweep's latest submission (what `resume` uses by default).
+    pub fn last_launcher(&self) -> Option<LauncherKind> {
+        self.registry.submissions(&self.spec.name).last().map(|(_, s)| s.launcher)
+    }
+
+    /// Launches every run that is not complete, queued or running, and not out of retries.
+    pub fn launch(mut self, options: &LaunchOptions) -> Result<()> {
+        if let Some(retries) = options.retries {
+            self.spec.retries = retries;
+        }
+        let status = self.status();
+        for note in &status.scheduler_notes {
+            eprintln!("note: {note}");
+        }
+        let pending: Vec<&Run> =
+            status.runs.iter().filter(|s| s.state.wants_launch()).map(|s| &self.runs[s.index]).collect();
+        let exhausted = status.count("failed (retries used up)");
+        eprintln!(
+            "sweep {}: {} runs; {} complete, {} queued or running, {} out of retries{}; {} to launch",
+            self.spec.name,
+            self.runs.len(),
+            status.count("complete"),
+            status.count("queued") + status.count("running"),
+            exhausted,
+            if exhausted > 0 { " (raise --retries to try them again)" } else { "" },
+            pending.len()
+        );
+        if options.dry_run {
+            for run in &pending {
+                println!("{:>4} {} {}", run.index, run.id, run.describe());
+            }
+        }
+        if pending.is_empty() {
+            return Ok(());
+        }
+        let frozen = self.spec.with_env_expanded()?;
+        match options.launcher {
+            LauncherKind::Local => {
+                let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+                let gpus = visible_gpus().len();
+                let width = options.jobs.unwrap_or_else(|| default_width(&frozen.resources, cores, gpus));
+                if frozen.resources.gpus > 0 && gpus < frozen.resources.gpus as usize {
+                    eprintln!(
+                        "warning: each run asks for {} GPU(s) and this machine shows {gpus}: the runs go on the CPU",
+                        frozen.resources.gpus
+                    );
+                }
+                if options.dry_run {
+                    println!("local launcher: {width} runs at a time ({cores} cores, {gpus} GPUs)");
+                    return Ok(());
+                }
+                let (dir, _) = self.registry.new_submission(&frozen, LauncherKind::Local, &pending)?;
+                let summary = run_pool(&self.registry, &pending, width, &frozen.resources, &options.exe, &dir)?;
+                if !summary.failed.is_empty() {
+                    bail!(
+                        "{} of {} runs did not complete (indices {:?}); see `coinbench sweep status`",
+                        summary.failed.len(),
+                        pending.len(),
+                        summary.failed
+                    );
+                }
+                eprintln!("sweep {}: {} runs complete", self.spec.name, summary.complete);
+                Ok(())
+            }
+            LauncherKind::Slurm => {
+                let indices: Vec<usize> = pending.iter().map(|r| r.index).collect();
+                let next = self.registry.submissions(&self.spec.name).last().map_or(1, |(_, s)| s.number + 1);
+                let planned_dir = self.registry.sweep_dir(&self.spec.name).join("submissions").join(format!("{next:03}"));
+                let script_for = |dir: &Path| {
+                    array_script(&ScriptInput {
+                        job_name: &format!("coinbench-{}", self.spec.name),
+                        indices: &indices,
+                        resources: &frozen.resources,
+                        exe: &options.exe,
+                        submission_dir: dir,
+                        results_dir: &options.results_dir,
+                    })
+                };
+                if options.dry_run {
+                    println!("{}", script_for(&absolute(&planned_dir)));
+                    return Ok(());
+                }
+                let (dir, mut submission) = self.registry.new_submission(&frozen, LauncherKind::Slurm, &pending)?;
+                let script_path = dir.join("array.sbatch");
+                std::fs::write(&script_path, script_for(&absolute(&dir)))?;
+                let job = match submit(&script_path) {
+                    Ok(job) => job,
+                    Err(err) => {
+                        // Nothing was queued: leave no submission that status would wait on.
+                        let _ = std::fs::remove_dir_all(&dir);
+                        return Err(err);
+                    }
+                };
+                submission.slurm_job = Some(job.clone());
+                self.registry.save_submission(&dir, &submission)?;
+                println!(
+                    "submitted job {job}: {} array tasks ({}); follow with `coinbench sweep status`",
+                    indices.len(),
+                    dir.display()
+                );
+                Ok(())
+            }
+        }
+    }
+}
+
+/// Performs run `index` of the submission in `dir` (what an array task or pool slot runs).
+pub fn run_submission_index(dir: &Path, index: usize, catalogue: &dyn Catalogue, registry: &Registry, exe: &Path) -> Result<()> {
+    let spec = SweepSpec::load(&dir.join("spec.json"))?;
+    let submission: Submission = read_json(&dir.join("submission.json"))?;
+    let expected = submission
+        .runs
+        .get(&index)
+        .with_context(|| format!("submission {} has no run at index {index}", dir.display()))?;
+    let runs = spec.expand(catalogue)?;
+    let run = runs.get(index).with_context(|| format!("{} expands to {} runs, not {}", dir.display(), runs.len(), index + 1))?;
+    if &run.id != expected {
+        bail!(
+            "run {index} of {} is now {} but was {expected} when submitted: its config changed since \
+             (a preset file or the harness's presets?); launch the sweep again with `coinbench sweep resume`",
+            dir.display(),
+            run.id
+        );
+    }
+    match run_one(registry, &spec, run, exe)? {
+        RunOneOutcome::Failed { failures } => bail!("run {} failed {failures} times; retries used up", run.id),
+        _ => Ok(()),
+    }
+}
+
+fn absolute(path: &Path) -> PathBuf {
+    std::path::absolute(path).unwrap_or_else(|_| path.to_path_buf())
+}

@@ -1,0 +1,185 @@
+//! The Slurm launcher: an sbatch array script (one array task per run, resources
+//! from the sweep file), submission with `sbatch`, and what `squeue` and `sacct`
+//! say about a submission's tasks.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::process::Command;
+
+use anyhow::{bail, Result};
+
+use crate::spec::Resources;
+
+/// What the array script needs to know.
+pub struct ScriptInput<'a> {
+    pub job_name: &'a str,
+    /// Array indices to run (places in the expansion of the frozen spec).
+    pub indices: &'a [usize],
+    pub resources: &'a Resources,
+    /// This coinbench binary, by absolute path: array tasks run it on the nodes.
+    pub exe: &'a Path,
+    /// The submission directory (frozen spec, run map, logs).
+    pub submission_dir: &'a Path,
+    /// `COINBENCH_RESULTS` for the tasks, so they write where the submitter reads.
+    pub results_dir: &'a Path,
+}
+
+/// The sbatch script of a submission.
+pub fn array_script(input: &ScriptInput) -> String {
+    let r = input.resources;
+    let mut array = compress_ranges(input.indices);
+    if let Some(n) = r.max_parallel {
+        array.push_str(&format!("%{n}"));
+    }
+    let mut lines = vec![
+        "#!/bin/bash".to_string(),
+        format!("#SBATCH --job-name={}", input.job_name),
+        format!("#SBATCH --array={array}"),
+        format!("#SBATCH --cpus-per-task={}", r.cpus_per_task),
+        format!("#SBATCH --mem={}", r.mem),
+        format!("#SBATCH --time={}", r.time),
+    ];
+    match (&r.gres, r.gpus) {
+        (Some(gres), _) => lines.push(format!("#SBATCH --gres={gres}")),
+        (None, 0) => {}
+        (None, n) => lines.push(format!("#SBATCH --gres=gpu:{n}")),
+    }
+    if let Some(partition) = &r.partition {
+        lines.push(format!("#SBATCH --partition={partition}"));
+    }
+    for option in &r.sbatch {
+        lines.push(format!("#SBATCH {option}"));
+    }
+    lines.push(format!("#SBATCH --output={}/logs/%A_%a.out", input.submission_dir.display()));
+    lines.push(String::new());
+    lines.push("# One array task = one run of the sweep: the index is the run's place in spec.json.".into());
+    lines.push("set -euo pipefail".into());
+    lines.push(format!("export COINBENCH_RESULTS={}", shell_quote(&input.results_dir.display().to_string())));
+    lines.push(format!(
+        "exec {} sweep run-one {} --index \"$SLURM_ARRAY_TASK_ID\"",
+        shell_quote(&input.exe.display().to_string()),
+        shell_quote(&input.submission_dir.display().to_string())
+    ));
+    lines.push(String::new());
+    lines.join("\n")
+}
+
+/// `0-3,7,9-10` for [0, 1, 2, 3, 7, 9, 10] (sorted, no repeats).
+pub fn compress_ranges(indices: &[usize]) -> String {
+    let mut sorted = indices.to_vec();
+    sorted.sort_unstable();
+    sorted.dedup();
+    let mut parts = Vec::new();
+    let mut i = 0;
+    while i < sorted.len() {
+        let start = sorted[i];
+        let mut end = start;
+        while i + 1 < sorted.len() && sorted[i + 1] == end + 1 {
+            i += 1;
+            end = sorted[i];
+        }
+        parts.push(if start == end { start.to_string() } else { format!("{start}-{end}") });
+        i += 1;
+    }
+    parts.join(",")
+}
+
+fn shell_quote(text: &str) -> String {
+    if text.chars().all(|c| c.is_ascii_alphanumeric() || "/._-+=:,".contains(c)) {
+        text.to_string()
+    } else {
+        format!("'{}'", text.replace('\'', "'\\''"))
+    }
+}
+
+/// Runs a Slurm client command; a missing one is named with what to do.
+fn slurm_command(program: &str, args: &[&str]) -> Result<std::process::Output> {
+    Command::new(program).args(args).output().map_err(|e| {
+        anyhow::anyhow!(
+            "cannot run `{program}` ({e}): the Slurm launcher needs the Slurm client commands on PATH \
+             (on Debian: apt-get install slurm-wlm; for a single-node test cluster see crates/sweep/slurm/cluster.sh), \
+             or use --launcher local"
+        )
+    })
+}
+
+/// Submits `script` with `sbatch --parsable`; returns the job id.
+pub fn submit(script: &Path) -> Result<String> {
+    let out = slurm_command("sbatch", &["--parsable", &script.display().to_string()])?;
+    if !out.status.success() {
+        bail!("sbatch {} failed: {}", script.display(), String::from_utf8_lossy(&out.stderr).trim());
+    }
+    // `--parsable` prints `JOBID` or `JOBID;CLUSTER`.
+    let text = String::from_utf8_lossy(&out.stdout);
+    let id = text.trim().split(';').next().unwrap_or_default().to_string();
+    anyhow::ensure!(!id.is_empty() && id.chars().all(|c| c.is_ascii_digit()), "sbatch printed no job id: `{}`", text.trim());
+    Ok(id)
+}
+
+/// `squeue`'s view of some array jobs: (job id, array index) -> state, for tasks still queued or running.
+pub fn queued_tasks(job_ids: &[String]) -> Result<BTreeMap<(String, usize), String>> {
+    let mut tasks = BTreeMap::new();
+    if job_ids.is_empty() {
+        return Ok(tasks);
+    }
+    // One job at a time: squeue rejects the whole list when one id has left its memory.
+    for job in job_ids {
+        let out = slurm_command("squeue", &["-h", "-r", "-j", job, "-o", "%i|%T"])?;
+        if !out.status.success() {
+            let err = String::from_utf8_lossy(&out.stderr);
+            if err.contains("Invalid job id") {
+                continue;
+            }
+            bail!("squeue -j {job} failed: {}", err.trim());
+        }
+        for line in String::from_utf8_lossy(&out.stdout).lines() {
+            let Some((id, state)) = line.trim().split_once('|') else { continue };
+            let Some((job_id, index)) = id.split_once('_') else { continue };
+            if let Ok(index) = index.parse::<usize>() {
+                tasks.insert((job_id.to_string(), index), state.to_string());
+            }
+        }
+    }
+    Ok(tasks)
+}
+
+/// `sacct`'s final states of some array jobs' tasks, or why sacct cannot say
+/// (a cluster without accounting storage answers so).
+pub fn accounted_tasks(job_ids: &[String]) -> Result<BTreeMap<(String, usize), String>, String> {
+    let mut tasks = BTreeMap::new();
+    if job_ids.is_empty() {
+        return Ok(tasks);
+    }
+    let list = job_ids.join(",");
+    let out = slurm_command("sacct", &["-n", "-P", "-X", "-j", &list, "-o", "JobID,State"]).map_err(|e| e.to_string())?;
+    let stderr = String::from_utf8_lossy(&out.stderr).trim().to_string();
+    if !out.status.success() || stderr.contains("disabled") {
+        return Err(format!("sacct: {}", if stderr.is_empty() { "failed".into() } else { stderr }));
+    }
+    for line in String::from_utf8_lossy(&out.stdout).lines() {
+        let Some((id, state)) = line.trim().split_once('|') else { continue };
+        let Some((job_id, index)) = id.split_once('_') else { continue };
+        if let Ok(index) = index.parse::<usize>() {
+            tasks.insert((job_id.to_string(), index), state.to_string());
+        }
+    }
+    Ok(tasks)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn ranges_compress() {
+        assert_eq!(compress_ranges(&[0, 1, 2, 3, 7, 9, 10]), "0-3,7,9-10");
+        assert_eq!(compress_ranges(&[5]), "5");
+        assert_eq!(compress_ranges(&[3, 1, 2, 2]), "1-3");
+    }
+
+    #[test]
+    fn quoting() {
+        assert_eq!(shell_quote("/a/b-c.json"), "/a/b-c.json");
+        assert_eq!(shell_quote("/a b/it's"), "'/a b/it'\\''s'");
+    }
+}
