@@ -14,8 +14,12 @@ STRATEGY ?=
 PRESET   ?= smoke
 SEEDS    ?=
 WEIGHTS  ?=
+SPEC     ?=
+LAUNCHER ?= local
+# A single-node Slurm cluster on this machine, for the sweep tests.
+CLUSTER  := crates/sweep/slurm/cluster.sh
 
-.PHONY: setup egl venv build eval test tables nightly bench clean-venv
+.PHONY: setup egl venv build eval test tables nightly bench sweep slurm-up slurm-down clean-venv
 
 ## setup: Debian EGL packages, the venv with pinned simulators and torch, a release build (idempotent)
 setup: egl venv .cargo/config.toml build
@@ -45,9 +49,26 @@ eval: build
 	  $(if $(MODEL),--model $(MODEL)) $(if $(STRATEGY),--strategy $(STRATEGY)) \
 	  $(if $(SEEDS),--seeds $(SEEDS)) $(if $(WEIGHTS),--weights $(WEIGHTS))
 
-## test: the whole suite, on the real simulators and libtorch
+## test: the whole suite, on the real simulators, libtorch and Slurm. The sweep tests
+## submit to a real cluster: where none answers, a single-node one is started for the
+## tests and stopped after (root; see crates/sweep/slurm/cluster.sh).
 test: .cargo/config.toml
-	cargo test --release --workspace
+	@if sinfo -h >/dev/null 2>&1; then cargo test --release --workspace; else \
+	  echo "make test: no Slurm cluster answers; starting a single-node one for the sweep tests ($(CLUSTER))"; \
+	  $(CLUSTER) install && $(CLUSTER) up || exit 1; \
+	  status=0; cargo test --release --workspace || status=$$?; $(CLUSTER) down; exit $$status; fi
+
+## sweep: a grid of runs, e.g. make sweep SPEC=envs/sweeps/main.json LAUNCHER=slurm
+sweep: build
+	@[ -n "$(SPEC)" ] || { echo "make sweep: name a sweep file, e.g. SPEC=envs/sweeps/main.json (LAUNCHER=local|slurm)"; exit 2; }
+	$(BIN) sweep $(SPEC) --launcher $(LAUNCHER)
+
+slurm-up:
+	$(CLUSTER) install
+	$(CLUSTER) up
+
+slurm-down:
+	$(CLUSTER) down
 
 tables: build
 	$(BIN) tables

@@ -312,6 +312,15 @@ impl RunResult {
     }
 }
 
+/// The weights `kind` a result records for a `--weights` argument given with a
+/// file: its prefix (`mvp:PATH` -> `mvp`), or `safetensors` for a bare path.
+pub fn weights_kind(weights_arg: &str) -> String {
+    weights_arg
+        .split_once(':')
+        .map(|(k, _)| k.to_ascii_lowercase())
+        .unwrap_or_else(|| "safetensors".into())
+}
+
 /// The identity of a table row: pretrained weights, backbone, strategy and added module.
 ///
 /// Ordered as the paper orders its rows: model family (VIP, R3M, CLIP, MVP, VC-1,

@@ -122,3 +122,31 @@ pub fn run_pool(
     }
     Ok(summary)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn resources(gpus: u32, cpus_per_task: u32) -> Resources {
+        Resources {
+            gpus,
+            cpus_per_task,
+            mem: "1G".into(),
+            time: "1:00:00".into(),
+            partition: None,
+            gres: None,
+            max_parallel: None,
+            sbatch: Vec::new(),
+        }
+    }
+
+    #[test]
+    fn the_pool_is_as_wide_as_cores_or_gpus_allow() {
+        assert_eq!(default_width(&resources(0, 1), 2, 0), 2);
+        assert_eq!(default_width(&resources(0, 8), 2, 0), 1, "at least one run");
+        assert_eq!(default_width(&resources(1, 8), 64, 4), 4, "one run per GPU");
+        assert_eq!(default_width(&resources(2, 4), 64, 4), 2);
+        assert_eq!(default_width(&resources(1, 8), 16, 4), 2, "cores still bound it");
+        assert_eq!(default_width(&resources(1, 1), 2, 0), 2, "no GPUs: runs go on the CPUs");
+    }
+}

@@ -132,13 +132,7 @@ pub fn queued_tasks(job_ids: &[String]) -> Result<BTreeMap<(String, usize), Stri
             }
             bail!("squeue -j {job} failed: {}", err.trim());
         }
-        for line in String::from_utf8_lossy(&out.stdout).lines() {
-            let Some((id, state)) = line.trim().split_once('|') else { continue };
-            let Some((job_id, index)) = id.split_once('_') else { continue };
-            if let Ok(index) = index.parse::<usize>() {
-                tasks.insert((job_id.to_string(), index), state.to_string());
-            }
-        }
+        tasks.extend(array_task_lines(&String::from_utf8_lossy(&out.stdout)));
     }
     Ok(tasks)
 }
@@ -146,9 +140,8 @@ pub fn queued_tasks(job_ids: &[String]) -> Result<BTreeMap<(String, usize), Stri
 /// `sacct`'s final states of some array jobs' tasks, or why sacct cannot say
 /// (a cluster without accounting storage answers so).
 pub fn accounted_tasks(job_ids: &[String]) -> Result<BTreeMap<(String, usize), String>, String> {
-    let mut tasks = BTreeMap::new();
     if job_ids.is_empty() {
-        return Ok(tasks);
+        return Ok(BTreeMap::new());
     }
     let list = job_ids.join(",");
     let out = slurm_command("sacct", &["-n", "-P", "-X", "-j", &list, "-o", "JobID,State"]).map_err(|e| e.to_string())?;
@@ -156,14 +149,19 @@ pub fn accounted_tasks(job_ids: &[String]) -> Result<BTreeMap<(String, usize), S
     if !out.status.success() || stderr.contains("disabled") {
         return Err(format!("sacct: {}", if stderr.is_empty() { "failed".into() } else { stderr }));
     }
-    for line in String::from_utf8_lossy(&out.stdout).lines() {
-        let Some((id, state)) = line.trim().split_once('|') else { continue };
-        let Some((job_id, index)) = id.split_once('_') else { continue };
-        if let Ok(index) = index.parse::<usize>() {
-            tasks.insert((job_id.to_string(), index), state.to_string());
-        }
-    }
-    Ok(tasks)
+    Ok(array_task_lines(&String::from_utf8_lossy(&out.stdout)))
+}
+
+/// `JOBID_INDEX|STATE` lines (squeue `-o %i|%T`, sacct `-P -o JobID,State`) as
+/// (job id, array index) -> state; other lines (steps, collapsed ranges) are skipped.
+fn array_task_lines(text: &str) -> BTreeMap<(String, usize), String> {
+    text.lines()
+        .filter_map(|line| {
+            let (id, state) = line.trim().split_once('|')?;
+            let (job, index) = id.split_once('_')?;
+            Some(((job.to_string(), index.parse().ok()?), state.to_string()))
+        })
+        .collect()
 }
 
 #[cfg(test)]
@@ -175,6 +173,14 @@ mod tests {
         assert_eq!(compress_ranges(&[0, 1, 2, 3, 7, 9, 10]), "0-3,7,9-10");
         assert_eq!(compress_ranges(&[5]), "5");
         assert_eq!(compress_ranges(&[3, 1, 2, 2]), "1-3");
+    }
+
+    #[test]
+    fn array_task_lines_are_read() {
+        let tasks = array_task_lines("12_0|RUNNING\n12_[1-3%2]|PENDING\n12_4.batch|CANCELLED\n13_7|COMPLETED\n");
+        let expected: BTreeMap<(String, usize), String> =
+            [(("12".into(), 0), "RUNNING".into()), (("13".into(), 7), "COMPLETED".into())].into_iter().collect();
+        assert_eq!(tasks, expected);
     }
 
     #[test]

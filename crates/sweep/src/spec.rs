@@ -7,7 +7,8 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::path::Path;
 
 use anyhow::{bail, Context, Result};
-use coinbench_report::Strategy;
+use coinbench_report::schema::weights_kind;
+use coinbench_report::{RowKey, Strategy};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
@@ -121,6 +122,14 @@ impl RunConfig {
         let value = serde_json::to_value(self).expect("a run config serialises");
         let digest = Sha256::digest(canonical_json(&value).as_bytes());
         hex::encode(digest)[..16].to_string()
+    }
+
+    /// Where the trainer writes this run's result, relative to `results/runs/`
+    /// (`RunResult::path_in`): preset, task, table row and seed.
+    pub fn result_slot(&self) -> String {
+        let kind = (self.weights != "none").then(|| weights_kind(&self.weights));
+        let row = RowKey::new(kind.as_deref(), &self.model, self.strategy);
+        format!("{}/{}/{}/seed{}.json", self.preset, self.task, row.slug(), self.seed)
     }
 
     /// The `coinbench train` arguments that perform this run.
@@ -241,6 +250,7 @@ impl SweepSpec {
         let mut presets: BTreeMap<String, serde_json::Value> = BTreeMap::new();
         let mut runs = Vec::new();
         let mut seen = BTreeSet::new();
+        let mut slots: BTreeMap<String, usize> = BTreeMap::new();
         for (i, row) in spec.rows.iter().enumerate() {
             let preset = row.preset.clone().unwrap_or_else(|| spec.preset.clone());
             if !presets.contains_key(&preset) {
@@ -275,6 +285,15 @@ impl SweepSpec {
                         let id = config.id();
                         if !seen.insert(id.clone()) {
                             bail!("row {i} repeats a run of an earlier row: {task} {} {strategy} seed {seed}", row.model);
+                        }
+                        // Two runs with one result file would overwrite each other's results.
+                        let slot = config.result_slot();
+                        if let Some(other) = slots.insert(slot.clone(), i) {
+                            bail!(
+                                "rows {other} and {i} both write {slot}: weights of one kind ({}) for one model \
+                                 and strategy make one table row; run them under different presets or sweeps",
+                                weights_kind(&weights)
+                            );
                         }
                         runs.push(Run { index: runs.len(), id, weights_name: row.weights.clone(), config });
                     }
@@ -322,5 +341,147 @@ pub fn canonical_json(value: &serde_json::Value) -> String {
         }
         Value::Array(items) => format!("[{}]", items.iter().map(canonical_json).collect::<Vec<_>>().join(",")),
         other => other.to_string(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use coinbench_report::tasks::{known_task, TASKS};
+
+    /// The protocol's tasks and presets that are plain JSON, for checking the grid logic.
+    struct Known;
+    impl Catalogue for Known {
+        fn preset(&self, name: &str) -> Result<serde_json::Value> {
+            Ok(serde_json::json!({ "name": name, "seeds": [100, 200, 300], "epochs": 100 }))
+        }
+        fn check_model(&self, _model: &str, _weights: &str) -> Result<()> {
+            Ok(())
+        }
+        fn check_task(&self, task: &str) -> Result<()> {
+            known_task(task).map(|_| ()).with_context(|| format!("unknown task `{task}`"))
+        }
+        fn all_tasks(&self) -> Result<Vec<String>> {
+            Ok(TASKS.iter().map(|t| t.id.to_string()).collect())
+        }
+    }
+
+    fn spec(text: &str) -> SweepSpec {
+        let spec: SweepSpec = serde_json::from_str(text).unwrap();
+        spec.check().unwrap();
+        spec
+    }
+
+    const GRID: &str = r#"{
+        "schema": "coinbench.sweep/1", "name": "grid", "preset": "paper", "tasks": ["all"],
+        "weights": {"mvp": "mvp:/w/mvp.pth"},
+        "rows": [
+            {"model": "vit-b16", "weights": "mvp", "strategies": ["frozen", "finetune"]},
+            {"model": "vit-b16+coin", "weights": "mvp", "strategies": ["finetune"], "preset": "paper-ft-wd"}
+        ],
+        "resources": {"gpus": 1, "cpus_per_task": 8, "mem": "64G", "time": "24:00:00"}
+    }"#;
+
+    #[test]
+    fn the_grid_expands_rows_strategies_tasks_seeds_in_order() {
+        let runs = spec(GRID).expand(&Known).unwrap();
+        assert_eq!(runs.len(), 3 * 12 * 3, "seeds default to the preset's");
+        assert_eq!(runs.iter().map(|r| r.index).collect::<Vec<_>>(), (0..runs.len()).collect::<Vec<_>>());
+        let first = &runs[0].config;
+        assert_eq!((first.task.as_str(), first.strategy, first.seed), ("adroit-pen", Strategy::Frozen, 100));
+        assert_eq!(runs[1].config.seed, 200);
+        assert_eq!(runs[3].config.task, "adroit-relocate");
+        assert_eq!(runs[36].config.strategy, Strategy::Finetune);
+        assert_eq!(runs[72].config.preset, "paper-ft-wd");
+        assert_eq!(first.weights, "mvp:/w/mvp.pth");
+        let ids: BTreeSet<&str> = runs.iter().map(|r| r.id.as_str()).collect();
+        assert_eq!(ids.len(), runs.len(), "every run has its own id");
+    }
+
+    #[test]
+    fn a_run_id_is_the_hash_of_its_config_and_nothing_else() {
+        let runs = spec(GRID).expand(&Known).unwrap();
+        let config = runs[0].config.clone();
+        assert_eq!(config.id(), runs[0].id);
+        assert_eq!(config.id().len(), 16);
+        // The same config written in another key order hashes the same.
+        let value = serde_json::to_value(&config).unwrap();
+        let mut reversed = serde_json::Map::new();
+        for (k, v) in value.as_object().unwrap().iter().rev() {
+            reversed.insert(k.clone(), v.clone());
+        }
+        assert_eq!(canonical_json(&value), canonical_json(&serde_json::Value::Object(reversed)));
+        // Any field, the preset's settings included, changes it.
+        let mut other = config.clone();
+        other.seed = 101;
+        assert_ne!(other.id(), config.id());
+        let mut other = config.clone();
+        other.preset_settings["epochs"] = 99.into();
+        assert_ne!(other.id(), config.id());
+        let mut other = config.clone();
+        other.weights = "mvp:/elsewhere/mvp.pth".into();
+        assert_ne!(other.id(), config.id());
+    }
+
+    #[test]
+    fn the_result_slot_is_where_the_trainer_writes_the_result() {
+        use coinbench_report::{Metric, RunResult, Weights};
+        for (model, weights, strategy) in [
+            ("vit-b16+coin", "mvp:/w/mvp.pth", Strategy::Finetune),
+            ("resnet50", "vip:/w/vip.pt", Strategy::Frozen),
+            ("vit-ti16", "none", Strategy::Frozen),
+            ("vit-b16", "/w/own.safetensors", Strategy::Peft),
+        ] {
+            let config = RunConfig {
+                task: "adroit-pen".into(),
+                model: model.into(),
+                weights: weights.into(),
+                strategy,
+                seed: 200,
+                preset: "paper".into(),
+                preset_settings: serde_json::Value::Null,
+            };
+            let recorded = (weights != "none").then(|| Weights { kind: weights_kind(weights), path: "p".into(), sha256: None });
+            let result = RunResult::new("adroit-pen", "adroit", Metric::Success, model, recorded, strategy, "paper", 200, serde_json::Value::Null);
+            assert_eq!(Path::new(&config.result_slot()), result.path_in(Path::new("")), "{model} {weights}");
+        }
+    }
+
+    #[test]
+    fn bad_grids_name_the_problem() {
+        let err = |text: &str| {
+            let spec: SweepSpec = serde_json::from_str(text).unwrap();
+            format!("{:#}", spec.check().and_then(|_| spec.expand(&Known).map(|_| ())).unwrap_err())
+        };
+        let repeated = GRID.replace(r#""preset": "paper-ft-wd""#, r#""preset": "paper""#).replace("vit-b16+coin", "vit-b16");
+        assert!(err(&repeated).contains("repeats a run of an earlier row"), "{}", err(&repeated));
+        let unnamed = GRID.replace(r#""weights": "mvp", "strategies": ["finetune"]"#, r#""weights": "vc1", "strategies": ["finetune"]"#);
+        assert!(err(&unnamed).contains("uses weights `vc1`, which `weights` does not name"), "{}", err(&unnamed));
+        let task = GRID.replace(r#"["all"]"#, r#"["adroit-door"]"#);
+        assert!(err(&task).contains("unknown task `adroit-door`"), "{}", err(&task));
+        // Two files of one kind (mvp) for one model and strategy: one table row, one result file.
+        let same_row = r#"{
+            "schema": "coinbench.sweep/1", "name": "grid", "preset": "paper", "tasks": ["adroit-pen"], "seeds": [100],
+            "weights": {"mvp": "mvp:/w/mvp.pth", "mvp-other": "mvp:/v/mvp.pth"},
+            "rows": [
+                {"model": "vit-b16", "weights": "mvp", "strategies": ["finetune"]},
+                {"model": "vit-b16", "weights": "mvp-other", "strategies": ["finetune"]}
+            ],
+            "resources": {"gpus": 0, "cpus_per_task": 1, "mem": "1G", "time": "1:00:00"}
+        }"#;
+        assert!(err(&same_row).contains("rows 0 and 1 both write paper/adroit-pen/mvp-finetuned/seed100.json"), "{}", err(&same_row));
+        let name = GRID.replace(r#""name": "grid""#, r#""name": "a/b""#);
+        assert!(err(&name).contains("names a directory"), "{}", err(&name));
+    }
+
+    #[test]
+    fn environment_variables_expand_and_an_unset_one_is_named() {
+        // SAFETY: only this test reads or writes these variables.
+        unsafe { std::env::set_var("COINBENCH_SWEEP_TEST_DIR", "/ckpt") };
+        assert_eq!(expand_env("mvp:${COINBENCH_SWEEP_TEST_DIR}/mvp.pth").unwrap(), "mvp:/ckpt/mvp.pth");
+        assert_eq!(expand_env("none").unwrap(), "none");
+        let err = expand_env("vc1:${COINBENCH_SWEEP_TEST_UNSET}/vc1.pth").unwrap_err().to_string();
+        assert!(err.contains("${COINBENCH_SWEEP_TEST_UNSET}, which is not set"), "{err}");
+        assert!(expand_env("${OPEN").is_err());
     }
 }

@@ -205,3 +205,34 @@ impl Preset {
         (envs, placement)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn preset_files_change_a_built_in_preset_and_share_its_demos_where_they_can() {
+        let plain = Preset::named("paper-ft-plain").unwrap();
+        let paper = Preset::paper();
+        assert_eq!((plain.weight_decay, plain.cosine, plain.layer_decay), (0.0, false, 1.0));
+        assert_eq!(plain.name, "paper-ft-plain");
+        assert_eq!(Preset { name: "paper".into(), weight_decay: 0.05, cosine: true, layer_decay: 0.75, demos_from: None, ..plain.clone() }, paper);
+        assert_eq!(plain.demos_name(), "paper", "optimiser settings leave the demos as they are");
+        let sweep = Preset::named("tiny-sweep").unwrap();
+        assert_eq!(sweep.horizon_cap, Some(110));
+        assert_eq!(sweep.demos_name(), "tiny-sweep", "a longer horizon needs its own demos");
+    }
+
+    #[test]
+    fn a_bad_preset_file_is_named_with_the_settings_there_are() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("typo.json");
+        std::fs::write(&path, r#"{"base": "paper", "set": {"weigth_decay": 0}}"#).unwrap();
+        let err = format!("{:#}", Preset::from_file("typo", &path).unwrap_err());
+        assert!(err.contains("`weigth_decay` is not a preset setting") && err.contains("weight_decay"), "{err}");
+        std::fs::write(&path, r#"{"base": "paper", "set": {"cosine": 3}}"#).unwrap();
+        assert!(format!("{:#}", Preset::from_file("typo", &path).unwrap_err()).contains("wrong type"));
+        let err = Preset::named("no-such-preset").unwrap_err().to_string();
+        assert!(err.contains("unknown preset `no-such-preset`") && err.contains("paper, smoke, tiny"), "{err}");
+    }
+}

@@ -106,7 +106,7 @@ pub fn result_metric(metric: Metric) -> ResultMetric {
 
 fn result_weights(weights: &Weights, given: &str) -> Option<coinbench_report::schema::Weights> {
     let path = weights.path()?;
-    let kind = given.split_once(':').map(|(k, _)| k.to_ascii_lowercase()).unwrap_or_else(|| "safetensors".into());
+    let kind = coinbench_report::schema::weights_kind(given);
     Some(coinbench_report::schema::Weights { kind, path: path.display().to_string(), sha256: None })
 }
 
