@@ -238,15 +238,27 @@ fn sha256_file(path: &Path) -> String {
     hex::encode(Sha256::digest(std::fs::read(path).unwrap()))
 }
 
+/// The same tiny sweep with the local launcher, after the Slurm one (not beside it: 2 cores).
+fn local_sweep() -> &'static PathBuf {
+    static LOCAL: OnceLock<PathBuf> = OnceLock::new();
+    LOCAL.get_or_init(|| {
+        slurm_sweep();
+        let local = fresh_dir("sweep-local");
+        let started = Instant::now();
+        let out = coinbench(&local).arg("sweep").arg(spec()).args(["--launcher", "local"]).output().unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr).to_string();
+        ok(out, "sweep --launcher local");
+        assert!(stderr.contains("local launcher: 4 runs, 2 at a time"), "2 cores, 1 CPU a run:\n{stderr}");
+        eprintln!("local sweep: {:.0} s", started.elapsed().as_secs_f64());
+        local
+    })
+}
+
 #[test]
 fn the_local_launcher_gives_the_same_results_as_slurm() {
     let sweep = slurm_sweep();
-    let local = fresh_dir("sweep-local");
-    let started = Instant::now();
-    let out = coinbench(&local).arg("sweep").arg(spec()).args(["--launcher", "local"]).output().unwrap();
-    ok(out, "sweep --launcher local");
-    eprintln!("local sweep: {:.0} s", started.elapsed().as_secs_f64());
-    assert_eq!(states(&status(&local)), ["complete"; 4]);
+    let local = local_sweep();
+    assert_eq!(states(&status(local)), ["complete"; 4]);
 
     let (slurm_runs, _) = load_runs(&sweep.results.join("runs"));
     let (local_runs, warnings) = load_runs(&local.join("runs"));
@@ -263,11 +275,11 @@ fn the_local_launcher_gives_the_same_results_as_slurm() {
         let policy = |root: &Path| {
             root.join("checkpoints/tiny-sweep").join(&s.task).join("random-init-vit-ti-frozen").join(format!("seed{}", s.seed)).join("policy.safetensors")
         };
-        assert_eq!(sha256_file(&policy(&sweep.results)), sha256_file(&policy(&local)), "{} seed {}", s.task, s.seed);
+        assert_eq!(sha256_file(&policy(&sweep.results)), sha256_file(&policy(local)), "{} seed {}", s.task, s.seed);
     }
 
     // Launching again finds nothing to do.
-    let out = coinbench(&local).arg("sweep").arg(spec()).output().unwrap();
+    let out = coinbench(local).arg("sweep").arg(spec()).output().unwrap();
     assert!(out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("4 complete, 0 queued or running, 0 out of retries; 0 to launch"));
 }
@@ -335,4 +347,44 @@ fn bad_sweep_files_are_refused_with_the_reason_and_nothing_is_written() {
         assert!(!out.status.success() && stderr.contains(message), "expected `{message}`:\n{stderr}");
     }
     assert!(!results.join("sweeps").exists() && !results.join("runs").exists());
+}
+
+#[test]
+fn a_failing_run_is_tried_retries_plus_one_times_and_then_left_alone() {
+    // The local sweep's results hold the task's demos, so each attempt fails fast, at the weights.
+    let results = local_sweep();
+    let mut failing: Value = serde_json::from_str(&std::fs::read_to_string(spec()).unwrap()).unwrap();
+    failing["name"] = "test-tiny-failing".into();
+    failing["tasks"] = serde_json::json!(["metaworld-drawer-open"]);
+    failing["seeds"] = serde_json::json!([100]);
+    failing["weights"] = serde_json::json!({"missing": "/nonexistent/vit-ti16.safetensors"});
+    failing["rows"][0]["weights"] = "missing".into();
+    failing["retries"] = 1.into();
+    let path = results.join("failing.json");
+    std::fs::write(&path, serde_json::to_string(&failing).unwrap()).unwrap();
+    let status_of = || {
+        let out = coinbench(results).args(["sweep", "status"]).arg(&path).arg("--json").output().unwrap();
+        let status: Value = serde_json::from_str(&ok(out, "sweep status")).unwrap();
+        status["runs"][0].clone()
+    };
+
+    let out = coinbench(results).arg("sweep").arg(&path).output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && stderr.contains("1 of 1 runs did not complete"), "{stderr}");
+    let run = status_of();
+    assert_eq!((run["state"].as_str(), run["failures"].as_u64(), run["exhausted"].as_bool()), (Some("failed"), Some(2), Some(true)));
+    let id = run["id"].as_str().unwrap();
+    let tries = attempts(results, id);
+    assert_eq!(tries.len(), 2, "one try and one retry: {tries:?}");
+    assert!(tries.iter().all(|a| a["outcome"] == "failed" && a["exit_code"] == 1));
+    let log = std::fs::read_to_string(results.join("sweeps/runs").join(id).join("attempts/002.log")).unwrap();
+    assert!(log.contains("/nonexistent/vit-ti16.safetensors"), "the trainer's error is in the log:\n{log}");
+
+    // Out of retries: launching again leaves it; more retries give it one more try.
+    let out = coinbench(results).arg("sweep").arg(&path).output().unwrap();
+    assert!(out.status.success() && String::from_utf8_lossy(&out.stderr).contains("1 out of retries"));
+    assert_eq!(attempts(results, id).len(), 2);
+    let out = coinbench(results).arg("sweep").arg(&path).args(["--retries", "2"]).output().unwrap();
+    assert!(!out.status.success());
+    assert_eq!(attempts(results, id).len(), 3);
 }
