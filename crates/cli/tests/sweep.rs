@@ -182,7 +182,8 @@ fn a_tiny_sweep_through_sbatch_produces_every_result_and_the_tables_include_them
             ("metaworld-drawer-open".to_string(), 200)
         ]
     );
-    assert!(runs.iter().all(|r| r.preset == "tiny-sweep" && r.evaluations.len() == 1 && r.best.is_some()));
+    // tiny (and so tiny-sweep) evaluates after each of its 2 epochs.
+    assert!(runs.iter().all(|r| r.preset == "tiny-sweep" && r.evaluations.len() == 2 && r.best.is_some()));
     assert_eq!(states(&status(&sweep.results)), ["complete"; 4]);
 
     let tables = sweep.results.join("tables");
