@@ -357,11 +357,13 @@ impl DemoWriter {
     }
 }
 
-/// An opened store: small arrays in memory, frames memory-mapped.
+/// An opened store: small arrays in memory, frames memory-mapped for random access
+/// (`frame`) and read with `pread` for training batches (`gather_frames`).
 pub struct DemoStore {
     dir: PathBuf,
     meta: DemoMeta,
     frames: Mmap,
+    frames_file: File,
     actions: Vec<f32>,
     proprio: Vec<f32>,
     rewards: Vec<f32>,
@@ -515,7 +517,17 @@ impl DemoStore {
             start += ep.len;
             episode_starts.push(start);
         }
-        Ok(DemoStore { dir: dir.to_path_buf(), meta, frames, actions, proprio, rewards, successes, episode_starts })
+        Ok(DemoStore {
+            dir: dir.to_path_buf(),
+            meta,
+            frames,
+            frames_file,
+            actions,
+            proprio,
+            rewards,
+            successes,
+            episode_starts,
+        })
     }
 
     pub fn dir(&self) -> &Path {
@@ -719,10 +731,17 @@ pub fn gather_frames(store: &DemoStore, indices: &[usize], device: Device) -> Te
         let buffer = unsafe {
             std::slice::from_raw_parts_mut(staging.data_ptr() as *mut u8, indices.len() * frame_bytes)
         };
-        buffer
-            .par_chunks_mut(frame_bytes)
-            .zip(indices.par_iter())
-            .for_each(|(dst, &i)| dst.copy_from_slice(store.frame(i)));
+        // `pread`, not the mapping: mapped pages a process has touched count as its
+        // resident memory, so an epoch over the mapping would grow the trainer's RSS to
+        // the size of the store. Read pages stay in the page cache, which the kernel reclaims.
+        use std::os::unix::fs::FileExt;
+        buffer.par_chunks_mut(frame_bytes).zip(indices.par_iter()).for_each(|(dst, &i)| {
+            assert!(i < store.num_frames(), "frame {i} of a store with {} frames", store.num_frames());
+            store
+                .frames_file
+                .read_exact_at(dst, (i * frame_bytes) as u64)
+                .unwrap_or_else(|e| panic!("reading frame {i} of {}: {e}", store.dir.display()));
+        });
     }
     if device == Device::Cpu {
         staging
