@@ -136,3 +136,45 @@ fn degraded_copy(dir: &std::path::Path) -> PathBuf {
     Tensor::write_safetensors(&noisy, degraded.join("policy.safetensors")).unwrap();
     degraded
 }
+
+#[test]
+fn demo_frames_are_exactly_what_evaluation_sees() {
+    results_root();
+    let preset = Preset { name: "test-replay".into(), demos: Some(2), horizon_cap: Some(110), ..Preset::smoke() };
+    let spec = TaskSpec::load("metaworld-drawer-open").unwrap();
+    let store = ensure_demos(&preset, &spec, false).unwrap();
+    assert_eq!(store.num_episodes(), 2);
+    let quality = &store.meta().expert.quality;
+    assert_eq!(quality["kept"], 2, "{quality}");
+    for ep in 0..store.num_episodes() {
+        let record = &store.meta().episodes[ep];
+        assert!(record.success, "only successful episodes are kept");
+        let mut env = TaskEnv::new(&preset.task(&spec), &preset.render).unwrap();
+        env.reset(record.seed).unwrap();
+        let [h, w, _] = env.frame_shape();
+        let first = store.frame(store.episode_range(ep).start);
+        assert_eq!(center_crop(env.pixels(), h, w, CROP), first, "episode {ep}: replayed first frame differs");
+        // Bit-identical frames; the physical state agrees to the last few ulps (a
+        // worker process and this one may take different SIMD paths).
+        let state = env.physics_state().unwrap();
+        assert_eq!(state.len(), record.init_state.len());
+        for (a, b) in state.iter().zip(&record.init_state) {
+            assert!((a - b).abs() <= 1e-12 * (1.0 + b.abs()), "initial state differs: {a} vs {b}");
+        }
+    }
+}
+
+#[test]
+fn missing_demos_and_other_render_settings_are_refused() {
+    results_root();
+    let err = DemoStore::open(&results_root().join("no-such-store")).err().unwrap().to_string();
+    assert!(err.contains("no-such-store"), "{err}");
+
+    let preset = Preset { name: "test-render".into(), demos: Some(1), horizon_cap: Some(110), ..Preset::smoke() };
+    let spec = TaskSpec::load("metaworld-drawer-open").unwrap();
+    ensure_demos(&preset, &spec, false).unwrap();
+    let full = Preset { render: RenderSettings::full(256), ..preset.clone() };
+    let err = ensure_demos(&full, &spec, false).err().unwrap().to_string();
+    assert!(err.contains("shadows"), "the mismatch names the differing setting: {err}");
+    assert!(demos_dir(&preset, &spec.id).exists(), "the existing store is untouched");
+}
