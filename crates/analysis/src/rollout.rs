@@ -73,9 +73,12 @@ pub fn keep_top(maps: &Tensor, size: i64, keep: f64) -> Tensor {
     let b = up.size()[0];
     let n = size * size;
     let kept = ((keep * n as f64).ceil() as i64).clamp(1, n);
-    let (top, _) = up.reshape([b, n]).topk(kept, 1, true, false);
-    let threshold = top.amin([1], true).reshape([b, 1, 1]);
-    up.where_self(&up.ge_tensor(&threshold), &up.zeros_like())
+    // Exactly `kept` pixels, by index: a threshold would keep every pixel tied with
+    // the last one, and bilinear upsampling makes ties.
+    let flat = up.reshape([b, n]);
+    let (_, index) = flat.topk(kept, 1, true, false);
+    let mask = flat.zeros_like().scatter_value(1, &index, 1.0);
+    (flat * mask).reshape([b, size, size])
 }
 
 /// A frame (H×W×3 uint8) with a kept map (H×W in [0, 1], 0 = dropped) over it:
