@@ -288,34 +288,14 @@ fn describe_model(cfg: &EncoderConfig) -> String {
     }
 }
 
-/// The checkout's root, for the Python converter (run time, build time, source tree).
-fn checkout_root() -> PathBuf {
-    if let Ok(dir) = std::env::var("COINBENCH_ROOT") {
-        return PathBuf::from(dir);
-    }
-    match option_env!("COINBENCH_ROOT") {
-        Some(dir) => PathBuf::from(dir),
-        None => Path::new(env!("CARGO_MANIFEST_DIR")).join("../.."),
-    }
-}
-
-/// The venv interpreter (`COINBENCH_VENV` at run time, then at build time, then `ROOT/.venv`).
-pub fn venv_python() -> PathBuf {
-    let venv = std::env::var("COINBENCH_VENV")
-        .map(PathBuf::from)
-        .ok()
-        .or_else(|| option_env!("COINBENCH_VENV").map(PathBuf::from))
-        .unwrap_or_else(|| checkout_root().join(".venv"));
-    venv.join("bin").join("python")
-}
-
 /// Runs `python/tools/checkpoints.py convert` (official checkpoint → harness safetensors).
 pub fn convert_checkpoint(format: SourceFormat, input: &Path, output: &Path) -> Result<String> {
     if !input.is_file() {
         bail!("checkpoint {} does not exist", input.display());
     }
-    let script = checkout_root().join("python").join("tools").join("checkpoints.py");
-    let python = venv_python();
+    // The checkout and the venv are resolved in one place, the simulator bridge's paths.
+    let script = coinbench_sim::paths::python_dir().join("tools").join("checkpoints.py");
+    let python = coinbench_sim::paths::venv_python();
     let out = Command::new(&python)
         .arg(&script)
         .args(["convert", "--from", format.name()])
