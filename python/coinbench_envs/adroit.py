@@ -10,9 +10,16 @@ from .common import TaskEnv
 class Env(TaskEnv):
     def __init__(self, spec, render):
         super().__init__(spec, render)
-        # gymnasium-robotics warns on import about reward changes of the *Dense* variants,
-        # which this harness does not use.
+        # gymnasium-robotics prints (to stderr, in every worker) a notice about reward
+        # changes of the *Dense* variants, which this harness does not use; the notice
+        # comes from farama_notifications' table, so its entry is dropped before import.
         warnings.filterwarnings("ignore", message=".*reward functions were updated.*")
+        try:
+            import farama_notifications
+
+            farama_notifications.notifications.pop("gymnasium_robotics", None)
+        except ImportError:
+            pass
         import gymnasium as gym
         import gymnasium_robotics
 

@@ -16,6 +16,32 @@ pub enum BenchCommand {
     Model(crate::cmd_models::BenchModelArgs),
     /// Evaluation and training throughput against the sequential and Python ways.
     Perf(PerfBenchArgs),
+    /// The child process of `bench perf`'s memory measurement: a few finetuning steps
+    /// on a store, then one JSON line with this process's peak RSS.
+    #[command(hide = true)]
+    TrainMemory(TrainMemoryArgs),
+}
+
+#[derive(Args)]
+pub struct TrainMemoryArgs {
+    #[arg(long)]
+    store: std::path::PathBuf,
+    #[arg(long)]
+    model: String,
+    #[arg(long)]
+    batch: usize,
+    #[arg(long)]
+    micro_batch: Option<usize>,
+    #[arg(long)]
+    steps: usize,
+}
+
+impl TrainMemoryArgs {
+    fn run(self) -> Result<()> {
+        let point = coinbench_train::bench::train_memory_run(&self.store, &self.model, self.batch, self.micro_batch, self.steps)?;
+        println!("{}", serde_json::to_string(&point)?);
+        Ok(())
+    }
 }
 
 impl BenchCommand {
@@ -24,6 +50,7 @@ impl BenchCommand {
             BenchCommand::Sim(a) => a.run(),
             BenchCommand::Perf(a) => a.run(),
             BenchCommand::Model(a) => a.run(),
+            BenchCommand::TrainMemory(a) => a.run(),
         }
     }
 }
@@ -49,11 +76,21 @@ pub struct PerfBenchArgs {
     /// Training batch (samples of 3 frames).
     #[arg(long, default_value_t = 16)]
     train_batch: usize,
+    /// Store sizes (frames) of the memory measurement: one training child per size.
+    /// The default spans 0.3 to 3 GB of frames.
+    #[arg(long, value_delimiter = ',', default_value = "2000,20000")]
+    memory_frames: Vec<usize>,
+    /// Finetuning steps per memory run (batches of the smoke preset's size).
+    #[arg(long, default_value_t = 4)]
+    memory_steps: usize,
+    /// Samples per forward/backward piece in the micro-batched memory run.
+    #[arg(long, default_value_t = 8)]
+    memory_micro_batch: usize,
 }
 
 impl PerfBenchArgs {
     pub fn run(self) -> Result<()> {
-        use coinbench_train::bench::{bench_eval, bench_train};
+        use coinbench_train::bench::{bench_eval, bench_train, bench_train_memory};
         let mut spec = TaskSpec::load(&self.task)?;
         spec.horizon = spec.horizon.min(self.horizon);
         let render = RenderSettings::fast(FRAME_SIZE);
@@ -66,16 +103,33 @@ impl PerfBenchArgs {
         println!("  vector / sequential {:.2}× (target ≥ 1.8), vector / python {:.2}× (target ≥ 2), fraction of bound {:.2} (target ≥ 0.85)", eval.eval_vector_vs_sequential, eval.eval_vector_vs_python, eval.eval_fraction_of_bound);
         let train = bench_train(&self.model, self.train_batch, self.repeats.max(3), spec.action_dim, spec.proprio.dim)?;
         println!("training (finetune step, batch {} × 3 frames): tch {:.1} images/s, PyTorch {:.1} images/s, ratio {:.2} (target ≥ 1.0)", train.batch, train.rust_images_per_s, train.pytorch_images_per_s, train.train_vs_pytorch);
+        let batch = coinbench_train::preset::Preset::smoke().batch_size;
+        let scratch = paths::results_dir().join("cache");
+        let memory = bench_train_memory(&spec, &self.model, batch, self.memory_micro_batch, self.memory_steps, &self.memory_frames, &scratch)?;
+        println!("training memory (finetune {}, batch {} × 3 frames, {} steps per run, one process per store):", memory.model, memory.batch, self.memory_steps);
+        for p in &memory.points {
+            let pieces = p.micro_batch.map_or("whole batches".to_string(), |m| format!("pieces of {m} samples"));
+            println!("  store {:6} frames {:6.2} GB, {pieces:<20} peak RSS {:5.2} GB", p.store_frames, p.store_gb, p.peak_rss_gb);
+        }
+        println!(
+            "  model (weights, gradients, AdamW moments) {:.2} GB; limit 1.5 GB + model = {:.2} GB; peak {:.2} GB whole, {:.2} GB in pieces; {:+.3} GB of RSS per GB of store",
+            memory.model_gb,
+            1.5 + memory.model_gb,
+            memory.train_peak_rss_gb,
+            memory.train_peak_rss_gb_micro,
+            memory.rss_gb_per_store_gb
+        );
         let out = paths::results_dir().join("bench").join("perf.json");
         let json = serde_json::json!({
             "eval_vector_vs_sequential": eval.eval_vector_vs_sequential,
             "eval_vector_vs_python": eval.eval_vector_vs_python,
             "eval_fraction_of_bound": eval.eval_fraction_of_bound,
             "train_vs_pytorch": train.train_vs_pytorch,
-            "train_peak_rss_gb": serde_json::Value::Null,
-            "demo_store_gb": serde_json::Value::Null,
+            "train_peak_rss_gb": memory.train_peak_rss_gb,
+            "demo_store_gb": memory.demo_store_gb,
             "eval": eval,
             "train": train,
+            "memory": memory,
         });
         write_atomic(&out, serde_json::to_string_pretty(&json)?.as_bytes())?;
         println!("wrote {}", out.display());
@@ -104,14 +158,14 @@ impl SimBenchArgs {
         };
         let render = if self.full_quality { RenderSettings::full(FRAME_SIZE) } else { RenderSettings::fast(FRAME_SIZE) };
         println!(
-            "{:<32} {:>10} {:>10} {:>9} {:>9} {:>9} {:>10} {:>10} {:>7}",
-            "task", "bridge ms", "python ms", "physics", "render", "overhead", "1 worker/s", "2 workers/s", "2 vs 1"
+            "{:<32} {:>10} {:>10} {:>9} {:>9} {:>9} {:>10} {:>10} {:>7} {:>11} {:>8}",
+            "task", "bridge ms", "python ms", "physics", "render", "overhead", "1 worker/s", "2 workers/s", "2 vs 1", "1w 1thr/s", "2 vs it"
         );
         let mut rows = Vec::new();
         for spec in &specs {
             let b = bench_task(spec, &render, self.steps)?;
             println!(
-                "{:<32} {:>10.2} {:>10.2} {:>9.2} {:>9.2} {:>8.1}% {:>10.1} {:>10.1} {:>6.2}×",
+                "{:<32} {:>10.2} {:>10.2} {:>9.2} {:>9.2} {:>8.1}% {:>10.1} {:>10.1} {:>6.2}× {:>11.1} {:>7.2}×",
                 b.task,
                 b.bridge_step_ms,
                 b.python_step_ms,
@@ -120,19 +174,24 @@ impl SimBenchArgs {
                 b.bridge_overhead * 100.0,
                 b.vector1_steps_per_s,
                 b.vector2_steps_per_s,
-                b.vector2_vs_vector1
+                b.vector2_vs_vector1,
+                b.vector1_one_render_thread_steps_per_s,
+                b.vector2_vs_vector1_one_render_thread
             );
             rows.push(b);
         }
         let overhead = median(rows.iter().map(|r| r.bridge_overhead).collect());
         let speedup = median(rows.iter().map(|r| r.vector2_vs_vector1).collect());
+        let speedup_one_thread = median(rows.iter().map(|r| r.vector2_vs_vector1_one_render_thread).collect());
         println!("median bridge overhead {:.1}% (target ≤ 5%), median 2-worker speed-up {speedup:.2}× (target ≥ 1.6×)", overhead * 100.0);
+        println!("median 2-worker speed-up over one worker with one render thread: {speedup_one_thread:.2}× (one worker alone rasterises on every core)");
         let out = paths::results_dir().join("bench").join("sim.json");
         let json = serde_json::json!({
             "render": render,
             "steps": self.steps,
             "median_bridge_overhead": overhead,
             "median_vector2_vs_vector1": speedup,
+            "median_vector2_vs_vector1_one_render_thread": speedup_one_thread,
             "tasks": rows,
         });
         write_atomic(&out, serde_json::to_string_pretty(&json)?.as_bytes())?;

@@ -43,6 +43,10 @@ pub struct SimBench {
     pub vector1_steps_per_s: f64,
     pub vector2_steps_per_s: f64,
     pub vector2_vs_vector1: f64,
+    /// One worker rasterising with one llvmpipe thread, as each of 2 workers does on
+    /// 2 cores: the baseline at equal resources per worker.
+    pub vector1_one_render_thread_steps_per_s: f64,
+    pub vector2_vs_vector1_one_render_thread: f64,
 }
 
 /// Benchmarks one task over `steps` steps per measurement (medians).
@@ -90,6 +94,11 @@ pub fn bench_task(spec: &TaskSpec, render: &RenderSettings, steps: usize) -> Res
     };
     let v1 = vector_rate(1)?;
     let v2 = vector_rate(2)?;
+    // A lone worker gets every core's llvmpipe thread (vector.py), so part of what 2
+    // workers could add is already used by one. The same worker with one thread
+    // separates that from what the vector itself costs. The user's setting wins in
+    // the workers, so it is set here around the measurement and restored after.
+    let v1_one_thread = with_lp_threads("1", || vector_rate(1))?;
     Ok(SimBench {
         task: spec.id.clone(),
         bridge_step_ms: bridge * 1e3,
@@ -100,5 +109,27 @@ pub fn bench_task(spec: &TaskSpec, render: &RenderSettings, steps: usize) -> Res
         vector1_steps_per_s: v1,
         vector2_steps_per_s: v2,
         vector2_vs_vector1: v2 / v1,
+        vector1_one_render_thread_steps_per_s: v1_one_thread,
+        vector2_vs_vector1_one_render_thread: v2 / v1_one_thread,
     })
+}
+
+/// Runs `f` with `LP_NUM_THREADS` set in the embedded interpreter's environment (which
+/// spawned workers inherit), then restores what was there.
+fn with_lp_threads<T>(threads: &str, f: impl FnOnce() -> Result<T>) -> Result<T> {
+    let previous: Option<String> = with_python(|py| {
+        let environ = py.import("os")?.getattr("environ")?;
+        let previous = environ.call_method1("get", ("LP_NUM_THREADS",))?.extract()?;
+        environ.set_item("LP_NUM_THREADS", threads)?;
+        Ok(previous)
+    })?;
+    let out = f();
+    with_python(|py| {
+        let environ = py.import("os")?.getattr("environ")?;
+        match &previous {
+            Some(v) => environ.set_item("LP_NUM_THREADS", v),
+            None => environ.call_method1("pop", ("LP_NUM_THREADS", py.None())).map(|_| ()),
+        }
+    })?;
+    out
 }

@@ -210,3 +210,179 @@ pub fn peak_rss_bytes() -> Option<u64> {
     let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
     Some(kb * 1024)
 }
+
+/// One training run of the memory benchmark.
+#[derive(Debug, Clone, Serialize, serde::Deserialize)]
+pub struct MemoryPoint {
+    pub store_frames: usize,
+    /// Samples per forward/backward piece (None: the whole batch at once).
+    pub micro_batch: Option<usize>,
+    pub store_gb: f64,
+    pub peak_rss_gb: f64,
+    pub steps: usize,
+    pub seconds: f64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct MemoryBench {
+    pub model: String,
+    pub strategy: String,
+    pub batch: usize,
+    /// Weights, gradients and AdamW's two moments: 16 bytes per parameter.
+    pub model_gb: f64,
+    /// Every store size with whole batches, then the largest with micro-batches.
+    pub points: Vec<MemoryPoint>,
+    /// Whole batches, at the largest store.
+    pub train_peak_rss_gb: f64,
+    /// Micro-batches, at the largest store.
+    pub train_peak_rss_gb_micro: f64,
+    pub demo_store_gb: f64,
+    /// Peak RSS growth per GB of store between the smallest and the largest store.
+    pub rss_gb_per_store_gb: f64,
+}
+
+const GB: f64 = 1e9;
+
+/// Writes a store of `frames` frames of `spec`'s shapes, in episodes of `episode_len`,
+/// with seeded random pixels: memory does not depend on what the pixels show, and
+/// rendering gigabytes of real frames would take the benchmark an hour.
+pub fn write_synthetic_store(dir: &std::path::Path, spec: &TaskSpec, frames: usize, episode_len: usize) -> Result<crate::demos::DemoStore> {
+    use crate::demos::{DemoMeta, DemoSource, DemoWriter, EpisodeData, ExpertInfo};
+    let crop = coinbench_sim::protocol::CROP;
+    let meta = DemoMeta::new(
+        &spec.id,
+        spec.domain.name(),
+        [crop, crop, 3],
+        spec.action_dim,
+        spec.proprio.dim,
+        serde_json::json!({"synthetic": true}),
+        ExpertInfo { name: "none (random pixels, memory benchmark)".into(), quality: serde_json::Value::Null },
+        DemoSource::Imported { from: "synthetic".into() },
+    );
+    let mut writer = DemoWriter::create(dir, meta)?;
+    tch::manual_seed(0);
+    let mut written = 0;
+    let mut seed = 0;
+    while written < frames {
+        let len = episode_len.min(frames - written);
+        let pixels = Vec::<u8>::try_from(Tensor::randint(256, [(len * crop * crop * 3) as i64], (Kind::Uint8, Device::Cpu)))?;
+        let actions = Vec::<f32>::try_from(Tensor::rand([(len * spec.action_dim) as i64], (Kind::Float, Device::Cpu)) * 2.0 - 1.0)?;
+        let proprio = vec![0.0f32; len * spec.proprio.dim];
+        writer.push_episode(&EpisodeData {
+            seed,
+            init_state: &[],
+            frames: &pixels,
+            actions: &actions,
+            proprio: &proprio,
+            rewards: &vec![0.0; len],
+            successes: &vec![false; len],
+            success: false,
+        })?;
+        written += len;
+        seed += 1;
+    }
+    writer.finish()
+}
+
+/// The child side of the memory benchmark: `steps` finetuning steps of `model` on the
+/// store at `store_dir` through the real training loop, then this process's peak RSS.
+pub fn train_memory_run(store_dir: &std::path::Path, model: &str, batch: usize, micro_batch: Option<usize>, steps: usize) -> Result<MemoryPoint> {
+    use crate::trainer::{train, Strategy, TrainConfig};
+    let started = Instant::now();
+    let store = crate::demos::DemoStore::open(store_dir)?;
+    let id = ModelId::parse(model)?;
+    tch::manual_seed(0);
+    let vs = VarStore::new(Device::Cpu);
+    let encoder = build_encoder(&id, vs.root() / "encoder")?;
+    let pvs = VarStore::new(Device::Cpu);
+    let policy = Policy::new(
+        &(pvs.root() / "policy"),
+        PolicyConfig::new(encoder.feature_dim(), store.proprio_dim() as i64, store.action_dim() as i64),
+    );
+    let cfg = TrainConfig {
+        epochs: 1,
+        batch_size: batch,
+        warmup_epochs: 0,
+        micro_batch_size: micro_batch,
+        max_steps: Some(steps),
+        show_progress: false,
+        ..TrainConfig::paper(Strategy::Finetune, Device::Cpu, 0, model)
+    };
+    train(&cfg, encoder.as_ref(), &vs, &policy, &pvs, &store, &mut |_| Ok(0.0), &mut |_| {})?;
+    let peak = peak_rss_bytes().context("reading VmHWM from /proc/self/status")?;
+    let store_bytes = std::fs::metadata(store_dir.join(crate::demos::FRAMES_FILE))?.len();
+    Ok(MemoryPoint {
+        store_frames: store.num_frames(),
+        micro_batch,
+        store_gb: store_bytes as f64 / GB,
+        peak_rss_gb: peak as f64 / GB,
+        steps,
+        seconds: started.elapsed().as_secs_f64(),
+    })
+}
+
+/// Peak resident memory of finetuning `model` on stores of each size in `store_frames`
+/// with whole batches, and on the largest with pieces of `micro_batch` samples. Each
+/// run is a fresh child process (`coinbench bench train-memory`), so that one run's
+/// peak cannot hide another's. The stores live in a temporary directory under `scratch`.
+pub fn bench_train_memory(
+    spec: &TaskSpec,
+    model: &str,
+    batch: usize,
+    micro_batch: usize,
+    steps: usize,
+    store_frames: &[usize],
+    scratch: &std::path::Path,
+) -> Result<MemoryBench> {
+    anyhow::ensure!(!store_frames.is_empty(), "the memory benchmark needs at least one store size");
+    let id = ModelId::parse(model)?;
+    let params: i64 = {
+        let vs = VarStore::new(Device::Cpu);
+        let encoder = build_encoder(&id, vs.root() / "encoder")?;
+        let pvs = VarStore::new(Device::Cpu);
+        let _policy = Policy::new(&(pvs.root() / "policy"), PolicyConfig::new(encoder.feature_dim(), spec.proprio.dim as i64, spec.action_dim as i64));
+        vs.variables().values().chain(pvs.variables().values()).map(|t| t.numel() as i64).sum()
+    };
+    std::fs::create_dir_all(scratch)?;
+    // Removed on drop, also when a run fails.
+    let tmp = tempfile::Builder::new().prefix("bench-memory-").tempdir_in(scratch)?;
+    let exe = std::env::current_exe().context("locating this binary to run the training child")?;
+    let child = |dir: &std::path::Path, micro: Option<usize>| -> Result<MemoryPoint> {
+        let mut cmd = Command::new(&exe);
+        cmd.args(["bench", "train-memory", "--store"]).arg(dir);
+        cmd.args(["--model", model, "--batch", &batch.to_string(), "--steps", &steps.to_string()]);
+        if let Some(m) = micro {
+            cmd.args(["--micro-batch", &m.to_string()]);
+        }
+        let out = cmd.output().context("running the training child of the memory benchmark")?;
+        anyhow::ensure!(out.status.success(), "the training child failed:\n{}", String::from_utf8_lossy(&out.stderr));
+        let line = out.stdout.split(|&b| b == b'\n').rfind(|l| !l.is_empty()).unwrap_or(&[]);
+        serde_json::from_slice(line).context("the training child's JSON line")
+    };
+    let mut sizes = store_frames.to_vec();
+    sizes.sort_unstable();
+    let mut points = Vec::new();
+    for (i, &frames) in sizes.iter().enumerate() {
+        let dir = tmp.path().join(format!("store-{frames}"));
+        write_synthetic_store(&dir, spec, frames, 500)?;
+        points.push(child(&dir, None)?);
+        if i + 1 == sizes.len() {
+            points.push(child(&dir, Some(micro_batch))?);
+        }
+        std::fs::remove_dir_all(&dir)?;
+    }
+    let whole: Vec<&MemoryPoint> = points.iter().filter(|p| p.micro_batch.is_none()).collect();
+    let (first, last) = (whole[0], whole[whole.len() - 1]);
+    let growth = if last.store_gb > first.store_gb { (last.peak_rss_gb - first.peak_rss_gb) / (last.store_gb - first.store_gb) } else { 0.0 };
+    Ok(MemoryBench {
+        model: model.into(),
+        strategy: "finetune".into(),
+        batch,
+        model_gb: 16.0 * params as f64 / GB,
+        train_peak_rss_gb: last.peak_rss_gb,
+        train_peak_rss_gb_micro: points[points.len() - 1].peak_rss_gb,
+        demo_store_gb: last.store_gb,
+        rss_gb_per_store_gb: growth,
+        points,
+    })
+}

@@ -28,6 +28,11 @@ pub struct Preset {
     /// Evaluate every this many epochs (and after the last): 5 in the protocol.
     pub eval_every: usize,
     pub batch_size: usize,
+    /// Forward/backward each batch in pieces of this many samples, accumulating the
+    /// gradients (one optimiser step per batch): activation memory then scales with
+    /// the piece, not the batch. BatchNorm sees each piece's statistics. None: whole batches.
+    #[serde(default)]
+    pub micro_batch: Option<usize>,
     pub warmup_epochs: usize,
     pub encoder_lr: f64,
     /// CLIP's encoder is finetuned at a tenth of the others' rate (paper appendix).
@@ -75,6 +80,7 @@ impl Preset {
             epochs: 100,
             eval_every: EVAL_EVERY,
             batch_size: 256,
+            micro_batch: None,
             warmup_epochs: 5,
             encoder_lr: 1e-3,
             clip_encoder_lr: 1e-4,

@@ -306,6 +306,7 @@ pub fn train_config(preset: &Preset, strategy: Strategy, id: &ModelId, device: D
     cfg.epochs = preset.epochs;
     cfg.eval_every = preset.eval_every;
     cfg.batch_size = preset.batch_size;
+    cfg.micro_batch_size = preset.micro_batch;
     cfg.warmup_epochs = preset.warmup_epochs;
     cfg.encoder_lr = if id.flavour == coinbench_models::Flavour::Clip { preset.clip_encoder_lr } else { preset.encoder_lr };
     cfg.policy_lr = preset.policy_lr;

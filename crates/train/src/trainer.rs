@@ -115,6 +115,10 @@ pub struct TrainConfig {
     /// (the optimiser's moments start afresh).
     #[serde(default)]
     pub resume_after_epoch: usize,
+    /// Stop after this many optimiser steps in all (the memory benchmark trains a few
+    /// steps on stores of several sizes); `None`: every batch of every epoch.
+    #[serde(default)]
+    pub max_steps: Option<usize>,
     pub show_progress: bool,
 }
 
@@ -141,6 +145,7 @@ impl TrainConfig {
             encode_batch_size: 64,
             micro_batch_size: None,
             resume_after_epoch: 0,
+            max_steps: None,
             show_progress: true,
         }
     }
@@ -551,6 +556,9 @@ pub fn train(
         let mut loss_sum = 0.0;
         let mut batches = 0;
         for batch in order.chunks(cfg.batch_size).filter(|b| b.len() >= 2) {
+            if cfg.max_steps.is_some_and(|m| step >= m) {
+                break;
+            }
             if encoder_trains {
                 optimizer.set_lr_factor(Owner::Encoder, schedule.factor(step))?;
             }
