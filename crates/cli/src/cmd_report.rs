@@ -11,16 +11,16 @@ use coinbench_report::{
 /// beside the paper's numbers, and the learning curves and bar charts.
 #[derive(clap::Args, Debug, Clone)]
 pub struct TablesArgs {
-    /// Directory of run results, searched recursively [default: ROOT/results/runs].
+    /// Directory of run results, searched recursively [default: RESULTS/runs, RESULTS = $COINBENCH_RESULTS or ROOT/results].
     #[arg(long)]
     pub results: Option<PathBuf>,
     /// Only this preset [default: one table set per preset found].
     #[arg(long)]
     pub preset: Option<String>,
-    /// Where the tables go, under one folder per preset [default: ROOT/results/tables].
+    /// Where the tables go, under one folder per preset [default: RESULTS/tables].
     #[arg(long)]
     pub out: Option<PathBuf>,
-    /// Where the plots go, under one folder per preset [default: ROOT/results/plots].
+    /// Where the plots go, under one folder per preset [default: RESULTS/plots].
     #[arg(long)]
     pub plots_out: Option<PathBuf>,
     /// Skip the plots.
@@ -33,16 +33,11 @@ pub struct TablesArgs {
 
 impl TablesArgs {
     pub fn run(self) -> anyhow::Result<()> {
-        let root = coinbench_sim::paths::root();
-        let results = self
-            .results
-            .unwrap_or_else(|| root.join("results").join("runs"));
-        let out = self
-            .out
-            .unwrap_or_else(|| root.join("results").join("tables"));
-        let plots_out = self
-            .plots_out
-            .unwrap_or_else(|| root.join("results").join("plots"));
+        // The results directory of every other command (COINBENCH_RESULTS or ROOT/results).
+        let root = coinbench_sim::paths::results_dir();
+        let results = self.results.unwrap_or_else(|| root.join("runs"));
+        let out = self.out.unwrap_or_else(|| root.join("tables"));
+        let plots_out = self.plots_out.unwrap_or_else(|| root.join("plots"));
         if self.expected_seeds == 0 {
             bail!("--expected-seeds must be at least 1");
         }

@@ -48,6 +48,14 @@ fn a_killed_run_reads_as_unfinished_and_resume_completes_it() {
     let path = result_file(results.path()).unwrap();
     let killed = read(&path);
     assert_eq!(killed["status"], "running", "a killed run must not read as complete: {killed}");
+    // The first evaluation is the best so far: the snapshot holds the best checkpoint's
+    // weight files as hard links, not second copies.
+    let best = walk(&results.path().join("checkpoints")).into_iter().find(|p| p.ends_with("seed100")).expect("a best checkpoint");
+    let snapshot = best.with_file_name("seed100-resume");
+    for file in ["encoder.safetensors", "policy.safetensors"] {
+        let inode = |dir: &Path| std::os::unix::fs::MetadataExt::ino(&std::fs::metadata(dir.join(file)).unwrap());
+        assert_eq!(inode(&best), inode(&snapshot), "{file} of the snapshot is not the best checkpoint's");
+    }
 
     let out = coinbench(results.path()).args(TRAIN).arg("--resume").output().unwrap();
     let stderr = String::from_utf8_lossy(&out.stderr);

@@ -186,13 +186,10 @@ fn a_tiny_sweep_through_sbatch_produces_every_result_and_the_tables_include_them
     assert!(runs.iter().all(|r| r.preset == "tiny-sweep" && r.evaluations.len() == 2 && r.best.is_some()));
     assert_eq!(states(&status(&sweep.results)), ["complete"; 4]);
 
+    // Without --results/--out, tables read and write under COINBENCH_RESULTS like every command.
     let tables = sweep.results.join("tables");
     let out = coinbench(&sweep.results)
         .arg("tables")
-        .arg("--results")
-        .arg(sweep.results.join("runs"))
-        .arg("--out")
-        .arg(&tables)
         .args(["--no-plots", "--expected-seeds", "2"])
         .output()
         .unwrap();

@@ -69,8 +69,37 @@ pub struct Checkpoint {
     pub policy_vs: VarStore,
 }
 
+/// Where one weights file of a checkpoint comes from.
+pub enum WeightsFile<'a> {
+    /// Serialised from the variables.
+    Save(&'a VarStore),
+    /// Hard-linked from another checkpoint's file holding the same weights: a frozen
+    /// encoder, or the run's best checkpoint that the resume snapshot repeats, is then
+    /// not written again at every evaluation (hundreds of MB for a ViT-B).
+    Link(PathBuf),
+}
+
+impl WeightsFile<'_> {
+    fn write(&self, to: &Path) -> Result<()> {
+        match self {
+            WeightsFile::Save(vs) => vs.save(to).with_context(|| format!("saving {}", to.display())),
+            WeightsFile::Link(from) => std::fs::hard_link(from, to)
+                .or_else(|_| std::fs::copy(from, to).map(|_| ()))
+                .with_context(|| format!("linking {} to {}", from.display(), to.display())),
+        }
+    }
+}
+
+pub const ENCODER_FILE: &str = "encoder.safetensors";
+pub const POLICY_FILE: &str = "policy.safetensors";
+
 /// Saves the encoder, the policy and `config` into `dir`, replacing what was there.
 pub fn save(dir: &Path, config: &RunConfig, encoder_vs: &VarStore, policy_vs: &VarStore) -> Result<()> {
+    save_files(dir, config, WeightsFile::Save(encoder_vs), WeightsFile::Save(policy_vs))
+}
+
+/// [`save`] with each weights file either serialised or linked from elsewhere.
+pub fn save_files(dir: &Path, config: &RunConfig, encoder: WeightsFile, policy: WeightsFile) -> Result<()> {
     let parent = dir.parent().context("checkpoint dir has no parent")?;
     std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
     let tmp = parent.join(format!(".{}.partial", dir.file_name().unwrap_or_default().to_string_lossy()));
@@ -78,8 +107,8 @@ pub fn save(dir: &Path, config: &RunConfig, encoder_vs: &VarStore, policy_vs: &V
         std::fs::remove_dir_all(&tmp)?;
     }
     std::fs::create_dir_all(&tmp)?;
-    encoder_vs.save(tmp.join("encoder.safetensors")).context("saving the encoder")?;
-    policy_vs.save(tmp.join("policy.safetensors")).context("saving the policy")?;
+    encoder.write(&tmp.join(ENCODER_FILE)).context("writing the encoder")?;
+    policy.write(&tmp.join(POLICY_FILE)).context("writing the policy")?;
     write_atomic(&tmp.join("config.json"), serde_json::to_string_pretty(config)?.as_bytes())?;
     if dir.exists() {
         let old = parent.join(format!(".{}.old", dir.file_name().unwrap_or_default().to_string_lossy()));

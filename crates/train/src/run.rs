@@ -16,7 +16,7 @@ use coinbench_report::schema::{Evaluation, Metric as ResultMetric, RunResult, St
 use coinbench_sim::{paths, Metric, TaskSpec};
 use tch::{nn::VarStore, Device};
 
-use crate::checkpoint::{self, RunConfig, CHECKPOINT_SCHEMA};
+use crate::checkpoint::{self, RunConfig, WeightsFile, CHECKPOINT_SCHEMA, ENCODER_FILE, POLICY_FILE};
 use crate::demos::DemoStore;
 use crate::evaluate::{EvalOutcome, EvalSetup, Evaluator, PolicyActor};
 use crate::generate::{generate, GenerateConfig};
@@ -228,6 +228,10 @@ pub fn run_seed(req: &RunRequest) -> Result<RunResult> {
     let checkpoint_dir = checkpoint_dir_of(&result);
     let mut evaluator = Evaluator::new(eval_setup(&req.preset, &task, &spec, req.show_progress))?;
 
+    // A frozen encoder's weights never change: once this run has written them, later
+    // saves link that file. (Only this run's file: an older checkpoint at the same
+    // place may hold other weights.)
+    let mut frozen_encoder: Option<PathBuf> = None;
     let mut on_eval = |epoch: usize| -> Result<f64> {
         let mut actor = PolicyActor::new(encoder.as_ref(), &policy, evaluator.setup().envs, train_cfg.crop, req.device);
         let outcome: EvalOutcome = evaluator.run(req.seed, &mut actor)?;
@@ -240,13 +244,30 @@ pub fn run_seed(req: &RunRequest) -> Result<RunResult> {
             wall_s: outcome.wall_s,
         });
         config.saved_epoch = Some(epoch);
+        let frozen = req.strategy == Strategy::Frozen;
+        let encoder_file = |written: &Option<PathBuf>| match written {
+            Some(file) => WeightsFile::Link(file.clone()),
+            None => WeightsFile::Save(&encoder_vs),
+        };
         if improved {
             config.best_epoch = Some(epoch);
             config.best_score = Some(outcome.score);
-            checkpoint::save(&checkpoint_dir, &config, &encoder_vs, &policy_vs)?;
+            checkpoint::save_files(&checkpoint_dir, &config, encoder_file(&frozen_encoder), WeightsFile::Save(&policy_vs))?;
+            if frozen {
+                frozen_encoder = Some(checkpoint_dir.join(ENCODER_FILE));
+            }
         }
-        // The snapshot `--resume` continues from, saved before the result that refers to it.
-        checkpoint::save(&resume_dir, &config, &encoder_vs, &policy_vs)?;
+        // The snapshot `--resume` continues from, saved before the result that refers to it;
+        // after an improvement it holds the best checkpoint's weights, linked, not rewritten.
+        let (encoder, policy) = if improved {
+            (WeightsFile::Link(checkpoint_dir.join(ENCODER_FILE)), WeightsFile::Link(checkpoint_dir.join(POLICY_FILE)))
+        } else {
+            (encoder_file(&frozen_encoder), WeightsFile::Save(&policy_vs))
+        };
+        checkpoint::save_files(&resume_dir, &config, encoder, policy)?;
+        if frozen && frozen_encoder.is_none() {
+            frozen_encoder = Some(resume_dir.join(ENCODER_FILE));
+        }
         result.config = serde_json::to_value(&config)?;
         result.save(&runs_dir())?;
         if req.show_progress {
