@@ -68,7 +68,7 @@ pub struct PerfBenchArgs {
     #[arg(long, default_value_t = 4)]
     episodes: usize,
     /// Policy steps per episode (caps the task's horizon).
-    #[arg(long, default_value_t = 40)]
+    #[arg(long, default_value_t = 80)]
     horizon: usize,
     /// Repeats of each measurement (medians are reported).
     #[arg(long, default_value_t = 3)]
@@ -145,6 +145,9 @@ pub struct SimBenchArgs {
     /// Steps per measurement.
     #[arg(long, default_value_t = 60)]
     steps: usize,
+    /// Runs of each vector measurement (their median is reported).
+    #[arg(long, default_value_t = 3)]
+    repeats: usize,
     /// Measure with the simulators' full render quality instead of the smoke preset's.
     #[arg(long)]
     full_quality: bool,
@@ -163,7 +166,7 @@ impl SimBenchArgs {
         );
         let mut rows = Vec::new();
         for spec in &specs {
-            let b = bench_task(spec, &render, self.steps)?;
+            let b = bench_task(spec, &render, self.steps, self.repeats)?;
             println!(
                 "{:<32} {:>10.2} {:>10.2} {:>9.2} {:>9.2} {:>8.1}% {:>10.1} {:>10.1} {:>6.2}× {:>11.1} {:>7.2}×",
                 b.task,
@@ -189,6 +192,7 @@ impl SimBenchArgs {
         let json = serde_json::json!({
             "render": render,
             "steps": self.steps,
+            "repeats": self.repeats,
             "median_bridge_overhead": overhead,
             "median_vector2_vs_vector1": speedup,
             "median_vector2_vs_vector1_one_render_thread": speedup_one_thread,

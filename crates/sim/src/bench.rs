@@ -50,7 +50,7 @@ pub struct SimBench {
 }
 
 /// Benchmarks one task over `steps` steps per measurement (medians).
-pub fn bench_task(spec: &TaskSpec, render: &RenderSettings, steps: usize) -> Result<SimBench> {
+pub fn bench_task(spec: &TaskSpec, render: &RenderSettings, steps: usize, repeats: usize) -> Result<SimBench> {
     let direct = with_python(|py| {
         let json = py.import("json")?;
         let s = json.call_method1("loads", (spec.to_json(),))?;
@@ -75,22 +75,27 @@ pub fn bench_task(spec: &TaskSpec, render: &RenderSettings, steps: usize) -> Res
     drop(env);
     let bridge = median(times);
 
+    // Each rate is the median of `repeats` runs of `steps` lockstep steps, in one vector.
     let vector_rate = |n: usize| -> Result<f64> {
         let mut v = VecEnv::new(spec, render, n, Placement::Workers)?;
         v.reset(&(0..n).map(|i| Some(i as u64 + 1)).collect::<Vec<_>>())?;
-        let warm = 3;
-        let mut start = Instant::now();
-        for t in 0..steps + warm {
-            if t == warm {
-                start = Instant::now();
+        let mut rates = Vec::with_capacity(repeats);
+        for _ in 0..repeats.max(1) {
+            let warm = 3;
+            let mut start = Instant::now();
+            for t in 0..steps + warm {
+                if t == warm {
+                    start = Instant::now();
+                }
+                let actions: Vec<f32> = (0..n).flat_map(|_| wave(spec.action_dim, t)).collect();
+                v.step(&actions, None)?;
+                if v.result(0).done {
+                    v.reset(&(0..n).map(|i| Some(i as u64 + 1)).collect::<Vec<_>>())?;
+                }
             }
-            let actions: Vec<f32> = (0..n).flat_map(|_| wave(spec.action_dim, t)).collect();
-            v.step(&actions, None)?;
-            if v.result(0).done {
-                v.reset(&(0..n).map(|i| Some(i as u64 + 1)).collect::<Vec<_>>())?;
-            }
+            rates.push((steps * n) as f64 / start.elapsed().as_secs_f64());
         }
-        Ok((steps * n) as f64 / start.elapsed().as_secs_f64())
+        Ok(median(rates))
     };
     let v1 = vector_rate(1)?;
     let v2 = vector_rate(2)?;
