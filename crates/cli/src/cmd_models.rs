@@ -166,9 +166,9 @@ pub struct BenchModelArgs {
     /// Batch of the forward+backward measurement.
     #[arg(long, default_value_t = 8)]
     pub train_batch: i64,
-    /// Output file.
-    #[arg(long, default_value = "results/bench/model.json")]
-    pub out: PathBuf,
+    /// Output file [default: RESULTS/bench/model.json, like the other benchmarks].
+    #[arg(long)]
+    pub out: Option<PathBuf>,
     /// Skip the PyTorch side (no ratios).
     #[arg(long)]
     pub no_torch: bool,
@@ -290,11 +290,8 @@ impl BenchModelArgs {
             "models": results,
             "coin_latency_overhead": match (plain, coin) { (Some(p), Some(c)) => json!(c / p - 1.0), _ => serde_json::Value::Null },
         });
-        let out = if self.out.is_absolute() { self.out.clone() } else { coinbench_sim::paths::root().join(&self.out) };
-        std::fs::create_dir_all(out.parent().unwrap())?;
-        let tmp = out.with_extension("json.tmp");
-        std::fs::write(&tmp, serde_json::to_string_pretty(&report)?)?;
-        std::fs::rename(&tmp, &out)?;
+        let out = self.out.clone().unwrap_or_else(|| coinbench_sim::paths::results_dir().join("bench").join("model.json"));
+        coinbench_report::schema::write_atomic(&out, serde_json::to_string_pretty(&report)?.as_bytes())?;
         println!("{}", serde_json::to_string_pretty(&report)?);
         eprintln!("wrote {}", out.display());
         Ok(())
