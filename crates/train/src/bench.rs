@@ -31,6 +31,32 @@ fn timm_name(model: &str) -> Result<&'static str> {
     })
 }
 
+/// A randomly initialised encoder and BC policy for `model` (seed 0), on the CPU: what
+/// the benchmarks time (speed and memory do not depend on the weights' values).
+struct BenchModel {
+    encoder_vs: VarStore,
+    encoder: Box<dyn coinbench_models::Encoder>,
+    policy_vs: VarStore,
+    policy: Policy,
+}
+
+impl BenchModel {
+    fn new(model: &str, proprio_dim: usize, action_dim: usize) -> Result<BenchModel> {
+        let id = ModelId::parse(model)?;
+        tch::manual_seed(0);
+        let encoder_vs = VarStore::new(Device::Cpu);
+        let encoder = build_encoder(&id, encoder_vs.root() / "encoder")?;
+        let policy_vs = VarStore::new(Device::Cpu);
+        let config = PolicyConfig::new(encoder.feature_dim(), proprio_dim as i64, action_dim as i64);
+        let policy = Policy::new(&(policy_vs.root() / "policy"), config);
+        Ok(BenchModel { encoder_vs, encoder, policy_vs, policy })
+    }
+
+    fn parameters(&self) -> i64 {
+        self.encoder_vs.variables().values().chain(self.policy_vs.variables().values()).map(|t| t.numel() as i64).sum()
+    }
+}
+
 #[derive(Debug, Clone, Serialize)]
 pub struct EvalBench {
     pub task: String,
@@ -65,15 +91,7 @@ fn eval_rate(setup: EvalSetup, encoder: &dyn coinbench_models::Encoder, policy: 
 }
 
 pub fn bench_eval(spec: &TaskSpec, render: &RenderSettings, model: &str, episodes: usize, repeats: usize) -> Result<EvalBench> {
-    let id = ModelId::parse(model)?;
-    tch::manual_seed(0);
-    let vs = VarStore::new(Device::Cpu);
-    let encoder = build_encoder(&id, vs.root() / "encoder")?;
-    let pvs = VarStore::new(Device::Cpu);
-    let policy = Policy::new(
-        &(pvs.root() / "policy"),
-        PolicyConfig::new(encoder.feature_dim(), spec.proprio.dim as i64, spec.action_dim as i64),
-    );
+    let BenchModel { encoder, policy, .. } = BenchModel::new(model, spec.proprio.dim, spec.action_dim)?;
     let setup = |envs: usize, placement: Placement, threads: Option<i32>| EvalSetup {
         spec: spec.clone(),
         render: render.clone(),
@@ -162,12 +180,7 @@ pub struct TrainBench {
 /// Finetuning steps (encoder + policy, AdamW) on random frame histories, against the
 /// same steps in PyTorch eager.
 pub fn bench_train(model: &str, batch: usize, steps: usize, action_dim: usize, proprio_dim: usize) -> Result<TrainBench> {
-    let id = ModelId::parse(model)?;
-    tch::manual_seed(0);
-    let vs = VarStore::new(Device::Cpu);
-    let encoder = build_encoder(&id, vs.root() / "encoder")?;
-    let pvs = VarStore::new(Device::Cpu);
-    let policy = Policy::new(&(pvs.root() / "policy"), PolicyConfig::new(encoder.feature_dim(), proprio_dim as i64, action_dim as i64));
+    let BenchModel { encoder_vs: vs, encoder, policy_vs: pvs, policy } = BenchModel::new(model, proprio_dim, action_dim)?;
     // The optimiser training uses: AdamW with layer-wise decay groups.
     let mut opt = GroupedOptimizer::for_encoder_and_policy(Some((encoder.as_ref(), &vs)), &pvs, &OptimConfig::default())?;
     let b = batch as i64;
@@ -290,15 +303,7 @@ pub fn train_memory_run(store_dir: &std::path::Path, model: &str, batch: usize, 
     use crate::trainer::{train, Strategy, TrainConfig};
     let started = Instant::now();
     let store = crate::demos::DemoStore::open(store_dir)?;
-    let id = ModelId::parse(model)?;
-    tch::manual_seed(0);
-    let vs = VarStore::new(Device::Cpu);
-    let encoder = build_encoder(&id, vs.root() / "encoder")?;
-    let pvs = VarStore::new(Device::Cpu);
-    let policy = Policy::new(
-        &(pvs.root() / "policy"),
-        PolicyConfig::new(encoder.feature_dim(), store.proprio_dim() as i64, store.action_dim() as i64),
-    );
+    let BenchModel { encoder_vs: vs, encoder, policy_vs: pvs, policy } = BenchModel::new(model, store.proprio_dim(), store.action_dim())?;
     let cfg = TrainConfig {
         epochs: 1,
         batch_size: batch,
@@ -335,14 +340,7 @@ pub fn bench_train_memory(
     scratch: &std::path::Path,
 ) -> Result<MemoryBench> {
     anyhow::ensure!(!store_frames.is_empty(), "the memory benchmark needs at least one store size");
-    let id = ModelId::parse(model)?;
-    let params: i64 = {
-        let vs = VarStore::new(Device::Cpu);
-        let encoder = build_encoder(&id, vs.root() / "encoder")?;
-        let pvs = VarStore::new(Device::Cpu);
-        let _policy = Policy::new(&(pvs.root() / "policy"), PolicyConfig::new(encoder.feature_dim(), spec.proprio.dim as i64, spec.action_dim as i64));
-        vs.variables().values().chain(pvs.variables().values()).map(|t| t.numel() as i64).sum()
-    };
+    let params = BenchModel::new(model, spec.proprio.dim, spec.action_dim)?.parameters();
     std::fs::create_dir_all(scratch)?;
     // Removed on drop, also when a run fails.
     let tmp = tempfile::Builder::new().prefix("bench-memory-").tempdir_in(scratch)?;
