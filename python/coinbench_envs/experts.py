@@ -59,11 +59,116 @@ class ReacherScripted:
         return np.clip(self.KP * error - self.KD * dq, -1.0, 1.0).astype(np.float32)
 
 
+class RelocateScripted:
+    """Adroit relocate: a palm-down grasp of the ball, lifted and carried to the target.
+
+    State (gymnasium's observation): hand qpos (30: arm slides ARTx, ARTy, ARTz, arm
+    rotations ARRx, ARRy, ARRz, wrist WRJ1, WRJ0, 22 finger joints), then palm − ball,
+    palm − target and ball − target (world frame, 3 each). The palm point is the hand's
+    grasp site, 4 cm below the palm. Actions map linearly onto the actuators' ctrl ranges.
+
+    Phases, switched on the observation: reach (the palm comes down over the ball only as
+    far as it is centred on it: touching it off-centre rolls it away), grasp (the fingers
+    curl around its far side, the thumb swings under its near side), lift (straight up,
+    so that it leaves the table before moving sideways), carry (ball − target servoed to
+    zero and held). A ball that slips out of the hand sends it back to reach.
+    The ball sits 2 cm ahead of the grasp site in the grasp: the thumb reaches no further
+    back, and centred balls slip out backwards when the hand decelerates.
+    """
+
+    name = "relocate-scripted"
+    GRASP_OFFSET = np.array([0.0, -0.02, 0.0])  # palm − ball held in the grasp
+    KP, KD = 2.0, 15.0  # palm servo: joint target = q + KP·error − KD·(q − q_prev)
+    KP_PITCH, KD_PITCH = 2.0, 10.0
+    HOVER, FUNNEL, CENTRED = 0.08, 2.0, 0.015  # reach: height allowed per m off-centre
+    DESCEND, LIFT, CLOSE_STEPS = 0.03, 0.1, 12
+    PITCH_DROP = 0.43  # the palm falls 0.43 m per radian of forearm pitch
+    OPEN = np.zeros(22)
+    # Finger joints FF, MF, RF (J3..J0), LF (J4..J0), thumb (J4..J0). Curl targets past
+    # contact make the squeeze: the finger actuators are 1 N·m/rad position servos.
+    FINGER = [0.0, 1.6, 1.6, 1.6]
+    GRASP = np.array(FINGER * 3 + [0.0] + FINGER + [0.5, 1.3, 0.2, 0.5, -0.5])
+
+    def __init__(self, spec):
+        import importlib.util
+        import os
+
+        import mujoco
+
+        # The env maps actions onto ctrl ranges (centre ± half range); read them from its
+        # model file (found without importing gymnasium_robotics, which prints a notice).
+        package = os.path.dirname(importlib.util.find_spec("gymnasium_robotics").origin)
+        model = mujoco.MjModel.from_xml_path(os.path.join(package, "envs/assets/adroit_hand/adroit_relocate.xml"))
+        low, high = model.actuator_ctrlrange[:, 0], model.actuator_ctrlrange[:, 1]
+        self.ctrl_mid, self.ctrl_half = (low + high) / 2, (high - low) / 2
+        self.reset()
+
+    def reset(self):
+        self.phase, self.phase_steps, self.q_prev = "reach", 0, None
+
+    def _set(self, phase):
+        self.phase, self.phase_steps = phase, 0
+
+    def act(self, state):
+        q, palm_ball, ball_target = state[0:30], state[30:33], state[36:39]
+        self.phase_steps += 1
+        hand = self.GRASP
+        if self.phase in ("lift", "carry") and np.linalg.norm(palm_ball - self.GRASP_OFFSET) > 0.06:
+            self._set("reach")
+        if self.phase == "reach":
+            hand = self.OPEN
+            error = self.GRASP_OFFSET - palm_ball
+            off_centre = np.linalg.norm(error[:2])
+            error[2] += min(self.HOVER, self.FUNNEL * max(off_centre - self.CENTRED, 0.0))
+            error[2] = max(error[2], -self.DESCEND)
+            if abs(error[2]) < 0.008 and off_centre < self.CENTRED:
+                self._set("grasp")
+        elif self.phase == "grasp":
+            hand = min(1.0, self.phase_steps / self.CLOSE_STEPS) * self.GRASP
+            error = self.GRASP_OFFSET - palm_ball
+            if self.phase_steps > self.CLOSE_STEPS + 5:
+                self._set("lift")
+        elif self.phase == "lift":
+            error = np.array([0.0, 0.0, self.LIFT])
+            if ball_target[2] > -0.05:
+                self._set("carry")
+        else:
+            error = -ball_target
+        ctrl = np.concatenate([self._arm(q, error), hand])
+        return np.clip((ctrl - self.ctrl_mid) / self.ctrl_half, -1.0, 1.0).astype(np.float32)
+
+    def _arm(self, q, error):
+        """Ctrl of the 6 arm and 2 wrist actuators that moves the palm by `error`."""
+        dq = np.zeros(6) if self.q_prev is None else q[:6] - self.q_prev
+        self.q_prev = np.array(q[:6])
+        target = np.zeros(8)
+        target[0] = q[0] - self.KP * error[0] - self.KD * dq[0]  # ARTx moves the palm along −x
+        # The vertical slide only rises from the hand's rest height, above the ball: it
+        # stays at its lower end, and the forearm pitch sets the height.
+        target[1] = -0.02
+        target[2] = q[2] + self.KP * error[1] - self.KD * dq[2]  # ARTz moves it along +y
+        target[3] = q[3] - self.KP_PITCH * error[2] / self.PITCH_DROP - self.KD_PITCH * dq[3]
+        target[7] = -q[3]  # the wrist cancels the pitch: the palm stays level
+        # The arm actuators are servos of force 500·ctrl − 200·q: ctrl = 0.4·target holds
+        # the target, plus the arm's weight (48.2 N on the slide, 15.5 N·m on the pitch,
+        # 0.42 N·m on the wrist of gain 10).
+        ctrl = target
+        ctrl[:6] *= 0.4
+        ctrl[1] += 48.2 / 500
+        ctrl[3] -= 15.5 / 500
+        ctrl[7] -= 0.042
+        return ctrl
+
+
 def _wrap(angle):
     return (angle + np.pi) % (2 * np.pi) - np.pi
 
 
-EXPERTS = {"metaworld-scripted": MetaWorldScripted, "reacher-scripted": ReacherScripted}
+EXPERTS = {
+    "metaworld-scripted": MetaWorldScripted,
+    "reacher-scripted": ReacherScripted,
+    "relocate-scripted": RelocateScripted,
+}
 
 
 def make(spec):
