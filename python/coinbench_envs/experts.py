@@ -143,20 +143,17 @@ class RelocateScripted:
         self.q_prev = np.array(q[:6])
         target = np.zeros(8)
         target[0] = q[0] - self.KP * error[0] - self.KD * dq[0]  # ARTx moves the palm along −x
-        # The vertical slide only rises from the hand's rest height, above the ball: it
-        # stays at its lower end, and the forearm pitch sets the height.
+        # The vertical slide only rises from the hand's rest height, above the ball: a
+        # target below its lower end pins it there, and the forearm pitch sets the height.
         target[1] = -0.02
         target[2] = q[2] + self.KP * error[1] - self.KD * dq[2]  # ARTz moves it along +y
         target[3] = q[3] - self.KP_PITCH * error[2] / self.PITCH_DROP - self.KD_PITCH * dq[3]
         target[7] = -q[3]  # the wrist cancels the pitch: the palm stays level
-        # The arm actuators are servos of force 500·ctrl − 200·q: ctrl = 0.4·target holds
-        # the target, plus the arm's weight (48.2 N on the slide, 15.5 N·m on the pitch,
-        # 0.42 N·m on the wrist of gain 10).
-        ctrl = target
-        ctrl[:6] *= 0.4
-        ctrl[1] += 48.2 / 500
-        ctrl[3] -= 15.5 / 500
-        ctrl[7] -= 0.042
+        # The arm actuators are servos of force 500·ctrl − 200·q (ctrl = 0.4·target holds
+        # the target), the wrist's of gain 10; each also carries the arm's weight: 48.2 N
+        # on the vertical slide, 15.5 N·m on the pitch, 0.42 N·m on the wrist.
+        ctrl = np.concatenate([0.4 * target[:6], target[6:]])
+        ctrl += [0.0, 48.2 / 500, 0.0, -15.5 / 500, 0.0, 0.0, 0.0, -0.42 / 10]
         return ctrl
 
 
