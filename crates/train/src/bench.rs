@@ -262,12 +262,9 @@ const GB: f64 = 1e9;
 pub fn write_synthetic_store(dir: &std::path::Path, spec: &TaskSpec, frames: usize, episode_len: usize) -> Result<crate::demos::DemoStore> {
     use crate::demos::{DemoMeta, DemoSource, DemoWriter, EpisodeData, ExpertInfo};
     let crop = coinbench_sim::protocol::CROP;
-    let meta = DemoMeta::new(
-        &spec.id,
-        spec.domain.name(),
-        [crop, crop, 3],
-        spec.action_dim,
-        spec.proprio.dim,
+    let meta = DemoMeta::for_task(
+        spec,
+        crop,
         serde_json::json!({"synthetic": true}),
         ExpertInfo { name: "none (random pixels, memory benchmark)".into(), quality: serde_json::Value::Null },
         DemoSource::Imported { from: "synthetic".into() },

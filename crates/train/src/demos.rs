@@ -110,6 +110,17 @@ impl DemoMeta {
         }
     }
 
+    /// A header for a new store of `spec`'s task with `crop`×`crop` frames.
+    pub fn for_task(
+        spec: &coinbench_sim::TaskSpec,
+        crop: usize,
+        render: serde_json::Value,
+        expert: ExpertInfo,
+        source: DemoSource,
+    ) -> Self {
+        DemoMeta::new(&spec.id, spec.domain.name(), [crop, crop, 3], spec.action_dim, spec.proprio.dim, render, expert, source)
+    }
+
     pub fn frame_bytes(&self) -> usize {
         self.frame_shape.iter().product()
     }

@@ -64,12 +64,9 @@ pub fn generate(cfg: &GenerateConfig, out: &Path) -> Result<(DemoStore, ExpertQu
     let crop = CROP.min(h).min(w);
 
     let expert_name = expert.name().to_string();
-    let meta = DemoMeta::new(
-        &spec.id,
-        spec.domain.name(),
-        [crop, crop, 3],
-        spec.action_dim,
-        spec.proprio.dim,
+    let meta = DemoMeta::for_task(
+        spec,
+        crop,
         cfg.render.describe(spec),
         ExpertInfo { name: expert_name.clone(), quality: serde_json::Value::Null },
         DemoSource::Generated,
