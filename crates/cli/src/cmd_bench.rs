@@ -99,7 +99,14 @@ impl PerfBenchArgs {
         println!("  sequential batch-1 loop   {:8.2} env-steps/s", eval.sequential_steps_per_s);
         println!("  Python loop (PyTorch)     {:8.2} env-steps/s", eval.python_steps_per_s);
         println!("  pipelined vector          {:8.2} env-steps/s", eval.vector_steps_per_s);
-        println!("  ideal bound               {:8.2} env-steps/s (sim {:.1} ms/step, model {:.1} ms/batch)", eval.ideal_steps_per_s, eval.sim_step_s * 1e3, eval.model_batch_s * 1e3);
+        println!(
+            "  ideal bound               {:8.2} env-steps/s (sim {:.1} ms/step; model {:.1} ms/batch on 1 thread, {:.1} on all cores)",
+            eval.ideal_steps_per_s,
+            eval.sim_step_s * 1e3,
+            eval.model_batch_s * 1e3,
+            eval.model_batch_all_cores_s * 1e3
+        );
+        println!("  vector schedule: {} group(s), {} libtorch thread(s)", eval.vector_groups, eval.vector_torch_threads);
         println!("  vector / sequential {:.2}× (target ≥ 1.8), vector / python {:.2}× (target ≥ 2), fraction of bound {:.2} (target ≥ 0.85)", eval.eval_vector_vs_sequential, eval.eval_vector_vs_python, eval.eval_fraction_of_bound);
         let train = bench_train(&self.model, self.train_batch, self.repeats.max(3), spec.action_dim, spec.proprio.dim)?;
         println!("training (finetune step, batch {} × 3 frames): tch {:.1} images/s, PyTorch {:.1} images/s, ratio {:.2} (target ≥ 1.0)", train.batch, train.rust_images_per_s, train.pytorch_images_per_s, train.train_vs_pytorch);
@@ -145,7 +152,7 @@ pub struct SimBenchArgs {
     /// Steps per measurement.
     #[arg(long, default_value_t = 60)]
     steps: usize,
-    /// Runs of each vector measurement (their median is reported).
+    /// Runs of each measurement (their median is reported).
     #[arg(long, default_value_t = 3)]
     repeats: usize,
     /// Measure with the simulators' full render quality instead of the smoke preset's.

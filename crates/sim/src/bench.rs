@@ -49,31 +49,48 @@ pub struct SimBench {
     pub vector2_vs_vector1_one_render_thread: f64,
 }
 
-/// Benchmarks one task over `steps` steps per measurement (medians).
+/// Benchmarks one task over `steps` steps per measurement, each repeated `repeats`
+/// times (medians).
 pub fn bench_task(spec: &TaskSpec, render: &RenderSettings, steps: usize, repeats: usize) -> Result<SimBench> {
-    let direct = with_python(|py| {
-        let json = py.import("json")?;
-        let s = json.call_method1("loads", (spec.to_json(),))?;
-        let r = json.call_method1("loads", (render.to_json(),))?;
-        let out = py.import("coinbench_envs.bench")?.call_method1("time_adapter", (s, r, steps))?;
-        let get = |k: &str| -> PyResult<f64> { out.get_item(k)?.extract() };
-        Ok((get("step_s")?, get("physics_s")?, get("render_s")?))
-    })?;
-
+    // Direct Python and the bridge take turns, `repeats` times: a single run of each
+    // gave per-task overheads from −36% to +17% on this noisy machine.
+    let time_direct = || {
+        with_python(|py| {
+            let json = py.import("json")?;
+            let s = json.call_method1("loads", (spec.to_json(),))?;
+            let r = json.call_method1("loads", (render.to_json(),))?;
+            let out = py.import("coinbench_envs.bench")?.call_method1("time_adapter", (s, r, steps))?;
+            let get = |k: &str| -> PyResult<f64> { out.get_item(k)?.extract() };
+            Ok((get("step_s")?, get("physics_s")?, get("render_s")?))
+        })
+    };
     let mut env = TaskEnv::new(spec, render)?;
-    env.reset(1)?;
-    let mut times = Vec::with_capacity(steps);
-    for t in 0..steps {
-        let action = wave(spec.action_dim, t);
-        let start = Instant::now();
-        let r = env.step(&action)?;
-        times.push(start.elapsed().as_secs_f64());
-        if r.done {
-            env.reset(1)?;
+    let mut time_bridge = || -> Result<f64> {
+        env.reset(1)?;
+        let mut times = Vec::with_capacity(steps);
+        for t in 0..steps {
+            let action = wave(spec.action_dim, t);
+            let start = Instant::now();
+            let r = env.step(&action)?;
+            times.push(start.elapsed().as_secs_f64());
+            if r.done {
+                env.reset(1)?;
+            }
         }
+        Ok(median(times))
+    };
+    let (mut direct_runs, mut bridge_runs) = (Vec::new(), Vec::new());
+    for _ in 0..repeats.max(1) {
+        direct_runs.push(time_direct()?);
+        bridge_runs.push(time_bridge()?);
     }
     drop(env);
-    let bridge = median(times);
+    let direct = (
+        median(direct_runs.iter().map(|d| d.0).collect()),
+        median(direct_runs.iter().map(|d| d.1).collect()),
+        median(direct_runs.iter().map(|d| d.2).collect()),
+    );
+    let bridge = median(bridge_runs);
 
     // Each rate is the median of `repeats` runs of `steps` lockstep steps, in one vector.
     let vector_rate = |n: usize| -> Result<f64> {

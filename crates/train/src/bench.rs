@@ -64,13 +64,18 @@ pub struct EvalBench {
     pub episodes: usize,
     pub horizon: usize,
     pub workers: usize,
+    /// The vector's schedule: 2 groups overlap simulation with inference, 1 batches all.
+    pub vector_groups: usize,
+    pub vector_torch_threads: i32,
     pub sequential_steps_per_s: f64,
     pub vector_steps_per_s: f64,
     pub python_steps_per_s: f64,
     /// Seconds per env step of simulation + render, one env in this process.
     pub sim_step_s: f64,
-    /// Seconds per batched encoder + policy forward over all envs.
+    /// Seconds per batched encoder + policy forward over all envs, on 1 thread ...
     pub model_batch_s: f64,
+    /// ... and on every core.
+    pub model_batch_all_cores_s: f64,
     pub ideal_steps_per_s: f64,
     pub eval_vector_vs_sequential: f64,
     pub eval_vector_vs_python: f64,
@@ -102,7 +107,10 @@ pub fn bench_eval(spec: &TaskSpec, render: &RenderSettings, model: &str, episode
         show_progress: false,
     };
     let sequential = eval_rate(setup(1, Placement::InProcess, None), encoder.as_ref(), &policy, repeats)?;
-    let vector = eval_rate(setup(episodes, Placement::Workers, Some(1)), encoder.as_ref(), &policy, repeats)?;
+    // The vector schedules itself as runs do (`pipeline_plan`).
+    let vector = eval_rate(setup(episodes, Placement::Workers, None), encoder.as_ref(), &policy, repeats)?;
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let (vector_groups, vector_torch_threads) = crate::evaluate::pipeline_plan(episodes, Placement::Workers, cores);
 
     // The Python loop, in its own process like a user's script.
     let script = paths::python_dir().join("tools").join("bench_python_eval.py");
@@ -131,22 +139,29 @@ pub fn bench_eval(spec: &TaskSpec, render: &RenderSettings, model: &str, episode
     let frames = Tensor::randint(256, [episodes as i64, render.height as i64, render.width as i64, 3], (Kind::Uint8, Device::Cpu));
     let proprio = Tensor::zeros([episodes as i64, spec.proprio.dim as i64], (Kind::Float, Device::Cpu));
     let previous = tch::get_num_threads();
-    tch::set_num_threads(1);
-    let mut model_times = Vec::new();
-    for _ in 0..repeats.max(3) {
-        let start = Instant::now();
-        tch::no_grad(|| {
-            let f = encode_frames(encoder.as_ref(), &frames, 224, false);
-            let hist = Tensor::stack(&[&f, &f, &f], 1);
-            let p = (spec.proprio.dim > 0).then(|| proprio.shallow_clone());
-            let _ = policy.forward_t(&flare_fuse(&hist, p.as_ref()), false);
-        });
-        model_times.push(start.elapsed().as_secs_f64());
-    }
+    let model_time = |threads: usize| {
+        tch::set_num_threads(threads as i32);
+        let mut times = Vec::new();
+        for _ in 0..repeats.max(3) {
+            let start = Instant::now();
+            tch::no_grad(|| {
+                let f = encode_frames(encoder.as_ref(), &frames, 224, false);
+                let hist = Tensor::stack(&[&f, &f, &f], 1);
+                let p = (spec.proprio.dim > 0).then(|| proprio.shallow_clone());
+                let _ = policy.forward_t(&flare_fuse(&hist, p.as_ref()), false);
+            });
+            times.push(start.elapsed().as_secs_f64());
+        }
+        median(times)
+    };
+    let model_batch_s = model_time(1);
+    let model_batch_all_cores_s = model_time(cores);
     tch::set_num_threads(previous);
-    let model_batch_s = median(model_times);
-    let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1).min(episodes);
-    let round = (episodes as f64 * sim_step_s / cores as f64).max(model_batch_s);
+    // The better of the two schedules, each perfect: a pipeline, where the envs' sim
+    // spread over the cores hides behind (or hides) a 1-thread policy forward over all
+    // envs; or sim on every core, then the policy on every core.
+    let sim_round = episodes as f64 * sim_step_s / cores.min(episodes) as f64;
+    let round = sim_round.max(model_batch_s).min(sim_round + model_batch_all_cores_s);
     let ideal = episodes as f64 / round;
 
     Ok(EvalBench {
@@ -155,11 +170,14 @@ pub fn bench_eval(spec: &TaskSpec, render: &RenderSettings, model: &str, episode
         episodes,
         horizon: spec.horizon,
         workers: episodes,
+        vector_groups,
+        vector_torch_threads,
         sequential_steps_per_s: sequential,
         vector_steps_per_s: vector,
         python_steps_per_s: python,
         sim_step_s,
         model_batch_s,
+        model_batch_all_cores_s,
         ideal_steps_per_s: ideal,
         eval_vector_vs_sequential: vector / sequential,
         eval_vector_vs_python: vector / python,

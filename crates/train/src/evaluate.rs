@@ -71,8 +71,7 @@ pub struct EvalSetup {
     /// Episodes in flight at once (one env each).
     pub envs: usize,
     pub placement: Placement,
-    /// libtorch threads during evaluation: fewer than the cores, so that the
-    /// render workers are not starved (libtorch degrades badly on a busy core).
+    /// libtorch threads during evaluation; None: as [`pipeline_plan`] chooses.
     pub torch_threads: Option<i32>,
     pub show_progress: bool,
 }
@@ -87,6 +86,25 @@ pub struct EvalOutcome {
     pub episode_seeds: Vec<u64>,
     pub env_steps: usize,
     pub wall_s: f64,
+}
+
+/// How evaluation schedules `envs` envs on `cores` cores: the number of groups and the
+/// libtorch threads of the policy.
+///
+/// Two groups take turns, one simulating while the policy runs on the other's frames,
+/// only when a group's workers leave cores free for the policy; its threads are then
+/// the cores left (libtorch degrades badly on a busy core). Otherwise the sim and the
+/// policy would time-share the same cores, and one batch over all envs with every core
+/// for the policy is faster: on 2 cores with 4 envs, 45.4 env-steps/s against 36.6 for
+/// two groups with a 1-thread policy (`bench perf`, drawer-open, vit-ti16).
+pub fn pipeline_plan(envs: usize, placement: Placement, cores: usize) -> (usize, i32) {
+    let cores = cores.max(1);
+    let group = envs.div_ceil(2);
+    if placement == Placement::Workers && envs >= 2 && cores > group {
+        (2, (cores - group) as i32)
+    } else {
+        (1, cores as i32)
+    }
 }
 
 /// Per-env bookkeeping of the episode in flight.
@@ -117,15 +135,15 @@ impl Evaluator {
     /// Runs the setup's episodes; episode k uses env seed `seed + k`.
     pub fn run(&mut self, seed: u64, actor: &mut dyn Actor) -> Result<EvalOutcome> {
         let previous_threads = tch::get_num_threads();
-        if let Some(n) = self.setup.torch_threads {
-            tch::set_num_threads(n);
-        }
-        let result = self.run_episodes(seed, actor);
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        let (groups, threads) = pipeline_plan(self.vector.num_envs(), self.setup.placement, cores);
+        tch::set_num_threads(self.setup.torch_threads.unwrap_or(threads));
+        let result = self.run_episodes(seed, actor, groups);
         tch::set_num_threads(previous_threads);
         result
     }
 
-    fn run_episodes(&mut self, seed: u64, actor: &mut dyn Actor) -> Result<EvalOutcome> {
+    fn run_episodes(&mut self, seed: u64, actor: &mut dyn Actor, groups: usize) -> Result<EvalOutcome> {
         let started = Instant::now();
         let spec = self.setup.spec.clone();
         let episodes = self.setup.episodes;
@@ -147,8 +165,8 @@ impl Evaluator {
         }
         self.vector.reset(&seeds)?;
 
-        // Two contiguous groups when workers can overlap with inference.
-        let groups: Vec<Vec<usize>> = if n >= 2 && self.setup.placement == Placement::Workers {
+        // Two contiguous groups when the plan overlaps simulation with inference.
+        let groups: Vec<Vec<usize>> = if groups == 2 && n >= 2 {
             vec![(0..n / 2).collect(), (n / 2..n).collect()]
         } else {
             vec![(0..n).collect()]

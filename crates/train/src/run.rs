@@ -122,7 +122,7 @@ pub fn eval_setup(preset: &Preset, task: &TaskSpec, spec: &TaskSpec, show_progre
         episodes: preset.eval_episodes_for(spec),
         envs,
         placement,
-        torch_threads: Some(1),
+        torch_threads: None,
         show_progress,
     }
 }
