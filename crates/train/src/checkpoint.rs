@@ -93,13 +93,9 @@ impl WeightsFile<'_> {
 pub const ENCODER_FILE: &str = "encoder.safetensors";
 pub const POLICY_FILE: &str = "policy.safetensors";
 
-/// Saves the encoder, the policy and `config` into `dir`, replacing what was there.
-pub fn save(dir: &Path, config: &RunConfig, encoder_vs: &VarStore, policy_vs: &VarStore) -> Result<()> {
-    save_files(dir, config, WeightsFile::Save(encoder_vs), WeightsFile::Save(policy_vs))
-}
-
-/// [`save`] with each weights file either serialised or linked from elsewhere.
-pub fn save_files(dir: &Path, config: &RunConfig, encoder: WeightsFile, policy: WeightsFile) -> Result<()> {
+/// Saves the encoder, the policy and `config` into `dir`, replacing what was there;
+/// each weights file is either serialised or linked from another checkpoint.
+pub fn save(dir: &Path, config: &RunConfig, encoder: WeightsFile, policy: WeightsFile) -> Result<()> {
     let parent = dir.parent().context("checkpoint dir has no parent")?;
     std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
     let tmp = parent.join(format!(".{}.partial", dir.file_name().unwrap_or_default().to_string_lossy()));

@@ -244,28 +244,21 @@ pub fn run_seed(req: &RunRequest) -> Result<RunResult> {
             wall_s: outcome.wall_s,
         });
         config.saved_epoch = Some(epoch);
-        let frozen = req.strategy == Strategy::Frozen;
-        let encoder_file = |written: &Option<PathBuf>| match written {
-            Some(file) => WeightsFile::Link(file.clone()),
-            None => WeightsFile::Save(&encoder_vs),
-        };
+        let encoder_file = || frozen_encoder.clone().map_or(WeightsFile::Save(&encoder_vs), WeightsFile::Link);
         if improved {
             config.best_epoch = Some(epoch);
             config.best_score = Some(outcome.score);
-            checkpoint::save_files(&checkpoint_dir, &config, encoder_file(&frozen_encoder), WeightsFile::Save(&policy_vs))?;
-            if frozen {
-                frozen_encoder = Some(checkpoint_dir.join(ENCODER_FILE));
-            }
+            checkpoint::save(&checkpoint_dir, &config, encoder_file(), WeightsFile::Save(&policy_vs))?;
         }
         // The snapshot `--resume` continues from, saved before the result that refers to it;
         // after an improvement it holds the best checkpoint's weights, linked, not rewritten.
         let (encoder, policy) = if improved {
             (WeightsFile::Link(checkpoint_dir.join(ENCODER_FILE)), WeightsFile::Link(checkpoint_dir.join(POLICY_FILE)))
         } else {
-            (encoder_file(&frozen_encoder), WeightsFile::Save(&policy_vs))
+            (encoder_file(), WeightsFile::Save(&policy_vs))
         };
-        checkpoint::save_files(&resume_dir, &config, encoder, policy)?;
-        if frozen && frozen_encoder.is_none() {
+        checkpoint::save(&resume_dir, &config, encoder, policy)?;
+        if req.strategy == Strategy::Frozen {
             frozen_encoder = Some(resume_dir.join(ENCODER_FILE));
         }
         result.config = serde_json::to_value(&config)?;
