@@ -1,9 +1,13 @@
 """PyTorch-eager side of `coinbench bench model`: the same measurements as the
-Rust side, on the same models (timm ViT + ref_coin.py add-ons), printed as one
-JSON object {model: {latency_ms, throughput_ips, train_ips}}.
+Rust side, on the same models (timm ViT + ref_coin.py add-ons).
 
-  python ref_bench.py --models vit-b16,vit-b16+coin --threads 2 --latency-runs 10 \
-      --throughput-runs 3 --train-runs 3 --throughput-batch 32 --train-batch 8 [--device cpu]
+It stays up for the whole benchmark so that the two sides can take turns: its first
+line is {"version", "threads"}; then each request line
+  {"model": "vit-b16+coin", "round": {"latency_runs": 3, "throughput_batch": 32, "train_batch": 8}}
+is answered by one line {"latency_ms", "throughput_ips", "train_ips"}: the median
+of `latency_runs` batch-1 forwards, one batch forward, one forward+backward.
+
+  python ref_bench.py [--threads 2] [--device cpu]
 """
 
 import argparse
@@ -24,9 +28,7 @@ def sync(device):
         torch.cuda.synchronize()
 
 
-def timed(fn, runs, device, warmup=1):
-    for _ in range(warmup):
-        fn()
+def timed(fn, runs, device):
     sync(device)
     out = []
     for _ in range(runs):
@@ -37,44 +39,54 @@ def timed(fn, runs, device, warmup=1):
     return statistics.median(out)
 
 
-def measure(model_id, args, device):
-    torch.manual_seed(0)
-    model = ref_coin.build(model_id).to(device)
-    res = {}
-    model.eval()
-    with torch.no_grad():
-        x1 = torch.randn(1, 3, 224, 224, device=device)
-        res["latency_ms"] = 1000 * timed(lambda: model(x1), args.latency_runs, device, warmup=2)
-        xb = torch.randn(args.throughput_batch, 3, 224, 224, device=device)
-        res["throughput_ips"] = args.throughput_batch / timed(lambda: model(xb), args.throughput_runs, device)
-    model.train()
-    xt = torch.randn(args.train_batch, 3, 224, 224, device=device)
+class Bench:
+    """One model and its inputs, built on first request."""
 
-    def step():
-        model.zero_grad(set_to_none=True)
-        model(xt).square().mean().backward()
+    def __init__(self, model_id, round_, device):
+        torch.manual_seed(0)
+        self.device = device
+        self.model = ref_coin.build(model_id).to(device)
+        self.single = torch.randn(1, 3, 224, 224, device=device)
+        self.batch = torch.randn(round_["throughput_batch"], 3, 224, 224, device=device)
+        self.train_batch = torch.randn(round_["train_batch"], 3, 224, 224, device=device)
 
-    res["train_ips"] = args.train_batch / timed(step, args.train_runs, device)
-    return res
+    def round(self, round_):
+        model, device = self.model, self.device
+        model.eval()
+        with torch.no_grad():
+            latency = timed(lambda: model(self.single), round_["latency_runs"], device)
+            batch_time = timed(lambda: model(self.batch), 1, device)
+        model.train()
+
+        def step():
+            model.zero_grad(set_to_none=True)
+            model(self.train_batch).square().mean().backward()
+
+        train_time = timed(step, 1, device)
+        return {
+            "latency_ms": 1000 * latency,
+            "throughput_ips": len(self.batch) / batch_time,
+            "train_ips": len(self.train_batch) / train_time,
+        }
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--models", required=True)
     ap.add_argument("--threads", type=int, default=0)
-    ap.add_argument("--latency-runs", type=int, default=10)
-    ap.add_argument("--throughput-runs", type=int, default=3)
-    ap.add_argument("--train-runs", type=int, default=3)
-    ap.add_argument("--throughput-batch", type=int, default=32)
-    ap.add_argument("--train-batch", type=int, default=8)
     ap.add_argument("--device", default="cpu")
     args = ap.parse_args()
     if args.threads > 0:
         torch.set_num_threads(args.threads)
     device = torch.device(args.device)
-    out = {m: measure(m, args, device) for m in args.models.split(",")}
-    out["_torch"] = {"version": torch.__version__, "threads": torch.get_num_threads()}
-    print(json.dumps(out))
+    print(json.dumps({"version": torch.__version__, "threads": torch.get_num_threads()}), flush=True)
+    benches = {}
+    for line in sys.stdin:
+        request = json.loads(line)
+        model_id, round_ = request["model"], request["round"]
+        if model_id not in benches:
+            # One model at a time in memory: the benchmark finishes a model before the next.
+            benches = {model_id: Bench(model_id, round_, device)}
+        print(json.dumps(benches[model_id].round(round_)), flush=True)
 
 
 if __name__ == "__main__":

@@ -13,7 +13,7 @@ pub enum BenchCommand {
     /// The simulator bridge: overhead over direct Python, and 1 vs 2 worker processes.
     Sim(SimBenchArgs),
     /// Encoders: latency, throughput and training speed against PyTorch eager.
-    Model(crate::cmd_models::BenchModelArgs),
+    Model(crate::cmd_bench_model::BenchModelArgs),
     /// Evaluation and training throughput against the sequential and Python ways.
     Perf(PerfBenchArgs),
     /// The child process of `bench perf`'s memory measurement: a few finetuning steps

@@ -2,13 +2,11 @@
 
 use std::io::BufReader;
 use std::path::{Path, PathBuf};
-use std::process::Command;
 
 use anyhow::{bail, Context, Result};
-use coinbench_analysis::compute::{sync, timed};
 use coinbench_models::preprocess::crop_normalize;
 use coinbench_models::weights::{convert_checkpoint, SourceFormat};
-use coinbench_models::{build_encoder, count, load_weights, Encoder, ModelId, Weights};
+use coinbench_models::{build_encoder, count, load_weights, ModelId, Weights};
 use serde_json::json;
 use tch::{nn, Device, Kind, Tensor};
 
@@ -145,155 +143,6 @@ impl EmbedArgs {
                 }
             }
         }
-        Ok(())
-    }
-}
-
-/// Latency (batch 1), throughput (batch 32) and forward+backward speed of
-/// vit-b16, vit-b16+coin and vit-b16+vitadapter at 224, in tch and in PyTorch
-/// eager measured in the same run; writes results/bench/model.json.
-#[derive(clap::Args, Debug)]
-pub struct BenchModelArgs {
-    /// Fewer repetitions (a smoke check of the benchmark itself).
-    #[arg(long)]
-    pub quick: bool,
-    /// Comma-separated model ids.
-    #[arg(long, default_value = "vit-b16,vit-b16+coin,vit-b16+vitadapter")]
-    pub models: String,
-    /// Intra-op threads for both tch and PyTorch (0: libtorch's default).
-    #[arg(long, default_value_t = 0)]
-    pub threads: i32,
-    /// Batch of the forward+backward measurement.
-    #[arg(long, default_value_t = 8)]
-    pub train_batch: i64,
-    /// Output file [default: RESULTS/bench/model.json, like the other benchmarks].
-    #[arg(long)]
-    pub out: Option<PathBuf>,
-    /// Skip the PyTorch side (no ratios).
-    #[arg(long)]
-    pub no_torch: bool,
-}
-
-struct Plan {
-    latency_runs: usize,
-    throughput_runs: usize,
-    train_runs: usize,
-    throughput_batch: i64,
-}
-
-fn bench_tch(id: &ModelId, plan: &Plan, train_batch: i64, device: Device) -> Result<serde_json::Value> {
-    tch::manual_seed(0);
-    let vs = nn::VarStore::new(device);
-    let enc: Box<dyn Encoder> = build_encoder(id, vs.root())?;
-    let opts = (Kind::Float, device);
-    let x1 = Tensor::randn([1, 3, 224, 224], opts);
-    let latency = tch::no_grad(|| {
-        timed(plan.latency_runs, 2, || {
-            let _ = enc.forward_t(&x1, false);
-            sync(device);
-        })
-    });
-    let xb = Tensor::randn([plan.throughput_batch, 3, 224, 224], opts);
-    let batch_time = tch::no_grad(|| {
-        timed(plan.throughput_runs, 1, || {
-            let _ = enc.forward_t(&xb, false);
-            sync(device);
-        })
-    });
-    let xt = Tensor::randn([train_batch, 3, 224, 224], opts);
-    let train_time = timed(plan.train_runs, 1, || {
-        for v in vs.trainable_variables() {
-            let mut g = v.grad();
-            if g.defined() {
-                let _ = g.zero_();
-            }
-        }
-        enc.forward_t(&xt, true).square().mean(Kind::Float).backward();
-        sync(device);
-    });
-    Ok(json!({
-        "latency_ms": latency * 1000.0,
-        "throughput_ips": plan.throughput_batch as f64 / batch_time,
-        "train_ips": train_batch as f64 / train_time,
-    }))
-}
-
-fn bench_torch(models: &[ModelId], plan: &Plan, args: &BenchModelArgs, device: Device) -> Result<serde_json::Value> {
-    let script = coinbench_sim::paths::python_dir().join("tools").join("ref_bench.py");
-    let ids: Vec<String> = models.iter().map(|m| m.to_string()).collect();
-    let out = Command::new(coinbench_sim::paths::venv_python())
-        .arg(&script)
-        .args(["--models", &ids.join(",")])
-        .args(["--threads", &args.threads.max(0).to_string()])
-        .args(["--latency-runs", &plan.latency_runs.to_string()])
-        .args(["--throughput-runs", &plan.throughput_runs.to_string()])
-        .args(["--train-runs", &plan.train_runs.to_string()])
-        .args(["--throughput-batch", &plan.throughput_batch.to_string()])
-        .args(["--train-batch", &args.train_batch.to_string()])
-        .args(["--device", if device.is_cuda() { "cuda" } else { "cpu" }])
-        .output()
-        .with_context(|| format!("cannot run {}", script.display()))?;
-    if !out.status.success() {
-        bail!("{} failed:\n{}", script.display(), String::from_utf8_lossy(&out.stderr));
-    }
-    Ok(serde_json::from_slice(&out.stdout).context("ref_bench.py printed no JSON")?)
-}
-
-impl BenchModelArgs {
-    pub fn run(self) -> Result<()> {
-        let plan = if self.quick {
-            Plan { latency_runs: 3, throughput_runs: 1, train_runs: 1, throughput_batch: 32 }
-        } else {
-            Plan { latency_runs: 15, throughput_runs: 3, train_runs: 3, throughput_batch: 32 }
-        };
-        if self.threads > 0 {
-            tch::set_num_threads(self.threads);
-        }
-        let device = Device::cuda_if_available();
-        let models: Vec<ModelId> = self.models.split(',').map(ModelId::parse).collect::<Result<_>>()?;
-        for m in &models {
-            if m.flavour != coinbench_models::Flavour::Timm || !m.is_vit() {
-                bail!("bench model compares timm-layout ViTs with PyTorch; {m} is not one");
-            }
-        }
-        // PyTorch first, then tch, both in this process's lifetime on the same idle machine.
-        let torch = if self.no_torch { serde_json::Value::Null } else { bench_torch(&models, &plan, &self, device)? };
-        let mut results = serde_json::Map::new();
-        for m in &models {
-            let r = bench_tch(m, &plan, self.train_batch, device)?;
-            let mut entry = json!({ "tch": r });
-            if let Some(t) = torch.get(m.to_string()) {
-                let f = |k: &str| (r[k].as_f64().unwrap(), t[k].as_f64().unwrap());
-                let (lr, lt) = f("latency_ms");
-                let (br, bt) = f("throughput_ips");
-                let (tr, tt) = f("train_ips");
-                // All ratios in time: tch time / PyTorch time (≤ 1.0 means tch is no slower).
-                entry["torch"] = t.clone();
-                entry["time_ratio"] =
-                    json!({ "latency": lr / lt, "throughput": bt / br, "train": tt / tr });
-            }
-            println!("{m}: {}", serde_json::to_string(&entry)?);
-            results.insert(m.to_string(), entry);
-        }
-        let plain = results.get("vit-b16").and_then(|v| v["tch"]["latency_ms"].as_f64());
-        let coin = results.get("vit-b16+coin").and_then(|v| v["tch"]["latency_ms"].as_f64());
-        let report = json!({
-            "device": if device.is_cuda() { "cuda" } else { "cpu" },
-            "threads": tch::get_num_threads(),
-            "quick": self.quick,
-            "image_size": 224,
-            "throughput_batch": plan.throughput_batch,
-            "train_batch": self.train_batch,
-            "statistic": "median",
-            "runs": { "latency": plan.latency_runs, "throughput": plan.throughput_runs, "train": plan.train_runs },
-            "torch": torch.get("_torch").cloned().unwrap_or(serde_json::Value::Null),
-            "models": results,
-            "coin_latency_overhead": match (plain, coin) { (Some(p), Some(c)) => json!(c / p - 1.0), _ => serde_json::Value::Null },
-        });
-        let out = self.out.clone().unwrap_or_else(|| coinbench_sim::paths::results_dir().join("bench").join("model.json"));
-        coinbench_report::schema::write_atomic(&out, serde_json::to_string_pretty(&report)?.as_bytes())?;
-        println!("{}", serde_json::to_string_pretty(&report)?);
-        eprintln!("wrote {}", out.display());
         Ok(())
     }
 }

@@ -5,6 +5,7 @@ use clap::{Parser, Subcommand};
 
 mod cmd_analyze;
 mod cmd_bench;
+mod cmd_bench_model;
 mod cmd_experts;
 mod cmd_models;
 mod cmd_regress;
