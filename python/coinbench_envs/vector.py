@@ -16,6 +16,7 @@ for the sequential baseline.
 
 import multiprocessing as mp
 import os
+import time
 import traceback
 from multiprocessing import connection, shared_memory
 
@@ -46,6 +47,20 @@ def _die_with_parent():
         pass
 
 
+def _recv_soon(conn, spin_s=0.001):
+    """`conn.recv()`, polling for up to `spin_s` first (yielding the core to anything
+    runnable). A worker that blocks on the pipe between lockstep steps pays the wake-up
+    of an idle core on every step: on these 2-core VMs, 2 DMC workers gave 250 env
+    steps/s blocking and 380-420 polling (`bench sim`). Only workers poll: the parent
+    polling too took the cores the workers render on (310)."""
+    deadline = time.perf_counter() + spin_s
+    while not conn.poll(0):
+        if time.perf_counter() > deadline:
+            break
+        os.sched_yield()
+    return conn.recv()
+
+
 def _worker_main(index, spec, render, shm_name, conn, render_threads):
     _die_with_parent()
     # Mesa's CPU rasteriser (llvmpipe) starts one thread per core in every process;
@@ -61,7 +76,7 @@ def _worker_main(index, spec, render, shm_name, conn, render_threads):
         slot = frames[index]
         conn.send(("ready", env.proprio_dim, env.action_dim))
         while True:
-            command, payload = conn.recv()
+            command, payload = _recv_soon(conn)
             try:
                 if command == "reset":
                     obs = env.reset(payload)
