@@ -100,9 +100,9 @@ impl PerfBenchArgs {
         println!("  Python loop (PyTorch)     {:8.2} env-steps/s", eval.python_steps_per_s);
         println!("  pipelined vector          {:8.2} env-steps/s", eval.vector_steps_per_s);
         println!(
-            "  ideal bound               {:8.2} env-steps/s (sim {:.1} ms/step; model {:.1} ms/batch on 1 thread, {:.1} on all cores)",
+            "  ideal bound               {:8.2} env-steps/s (sim {:.1} ms per lockstep of the vector; model {:.1} ms/batch on 1 thread, {:.1} on all cores)",
             eval.ideal_steps_per_s,
-            eval.sim_step_s * 1e3,
+            eval.sim_round_s * 1e3,
             eval.model_batch_s * 1e3,
             eval.model_batch_all_cores_s * 1e3
         );

@@ -8,10 +8,8 @@ use std::time::Instant;
 
 use anyhow::{Context, Result};
 use coinbench_models::{build_encoder, ModelId};
-use coinbench_sim::bench::median;
-use coinbench_sim::python::with_python;
-use coinbench_sim::{paths, Placement, RenderSettings, TaskSpec};
-use pyo3::prelude::*;
+use coinbench_sim::bench::{median, wave};
+use coinbench_sim::{paths, Placement, RenderSettings, TaskSpec, VecEnv};
 use serde::Serialize;
 use tch::{nn::VarStore, Device, Kind, Tensor};
 
@@ -70,8 +68,8 @@ pub struct EvalBench {
     pub sequential_steps_per_s: f64,
     pub vector_steps_per_s: f64,
     pub python_steps_per_s: f64,
-    /// Seconds per env step of simulation + render, one env in this process.
-    pub sim_step_s: f64,
+    /// Seconds per lockstep of all envs' simulation + render in the vector, no policy.
+    pub sim_round_s: f64,
     /// Seconds per batched encoder + policy forward over all envs, on 1 thread ...
     pub model_batch_s: f64,
     /// ... and on every core.
@@ -81,68 +79,92 @@ pub struct EvalBench {
     pub eval_vector_vs_python: f64,
     pub eval_fraction_of_bound: f64,
     pub repeats: usize,
+    /// Each repeat's measurements, in the order taken.
+    pub rounds: Vec<EvalRound>,
 }
 
-/// Env-steps per second of `setup` (median of `repeats` evaluations).
-fn eval_rate(setup: EvalSetup, encoder: &dyn coinbench_models::Encoder, policy: &Policy, repeats: usize) -> Result<f64> {
-    let mut evaluator = Evaluator::new(setup)?;
-    let mut rates = Vec::new();
-    for r in 0..repeats {
-        let mut actor = PolicyActor::new(encoder, policy, evaluator.setup().envs, 224, Device::Cpu);
-        let out = evaluator.run(100 + r as u64 * 1000, &mut actor)?;
-        rates.push(out.env_steps as f64 / out.wall_s);
+/// One repeat of the evaluation benchmark (env-steps/s, seconds).
+#[derive(Debug, Clone, Serialize)]
+pub struct EvalRound {
+    pub sequential: f64,
+    pub vector: f64,
+    pub python: f64,
+    pub sim_round: f64,
+    pub model_one: f64,
+    pub model_all: f64,
+    pub ideal: f64,
+}
+
+/// Env-steps per second of one evaluation of `evaluator`'s setup.
+fn eval_rate(evaluator: &mut Evaluator, encoder: &dyn coinbench_models::Encoder, policy: &Policy, seed: u64) -> Result<f64> {
+    let mut actor = PolicyActor::new(encoder, policy, evaluator.setup().envs, 224, Device::Cpu);
+    let out = evaluator.run(seed, &mut actor)?;
+    Ok(out.env_steps as f64 / out.wall_s)
+}
+
+/// Env-steps per second of the plain Python loop, in its own process like a user's script.
+fn python_rate(spec: &TaskSpec, render: &RenderSettings, model: &str, episodes: usize, seed: u64) -> Result<f64> {
+    let script = paths::python_dir().join("tools").join("bench_python_eval.py");
+    let out = Command::new(paths::venv_python())
+        .arg(&script)
+        .arg(spec.to_json())
+        .arg(render.to_json())
+        .args(["--episodes", &episodes.to_string(), "--model", timm_name(model)?, "--seed", &seed.to_string()])
+        .output()
+        .context("running the Python reference loop")?;
+    anyhow::ensure!(out.status.success(), "the Python reference failed:\n{}", String::from_utf8_lossy(&out.stderr));
+    let json: serde_json::Value = serde_json::from_slice(out.stdout.split(|&b| b == b'\n').rfind(|l| !l.is_empty()).unwrap_or(&[]))?;
+    json["steps_per_s"].as_f64().context("steps_per_s")
+}
+
+/// Seconds per lockstep of the vector's simulation and rendering alone (no policy):
+/// the envs' part of the bound, as the workers really share the cores.
+fn sim_round_s(vector: &mut VecEnv, steps: usize) -> Result<f64> {
+    let n = vector.num_envs();
+    let dim = vector.spec().action_dim;
+    vector.reset(&(0..n).map(|i| Some(i as u64 + 1)).collect::<Vec<_>>())?;
+    let mut times = Vec::with_capacity(steps);
+    for t in 0..steps {
+        let actions: Vec<f32> = (0..n).flat_map(|_| wave(dim, t)).collect();
+        let start = Instant::now();
+        vector.step(&actions, None)?;
+        times.push(start.elapsed().as_secs_f64());
+        if (0..n).any(|i| vector.result(i).done) {
+            vector.reset(&(0..n).map(|i| Some(i as u64 + 1)).collect::<Vec<_>>())?;
+        }
     }
-    Ok(median(rates))
+    Ok(median(times))
 }
 
+/// Evaluation throughput of the three loops and the bound from the parts. Each repeat
+/// measures every loop and part once, in turn, and every ratio is the median of the
+/// repeats' ratios: measured as blocks, one loop after another, the machine's drift
+/// (±40% within minutes here) lands on one loop only.
 pub fn bench_eval(spec: &TaskSpec, render: &RenderSettings, model: &str, episodes: usize, repeats: usize) -> Result<EvalBench> {
     let BenchModel { encoder, policy, .. } = BenchModel::new(model, spec.proprio.dim, spec.action_dim)?;
-    let setup = |envs: usize, placement: Placement, threads: Option<i32>| EvalSetup {
+    let setup = |envs: usize, placement: Placement| EvalSetup {
         spec: spec.clone(),
         render: render.clone(),
         episodes,
         envs,
         placement,
-        torch_threads: threads,
+        // The vector schedules itself as runs do (`pipeline_plan`).
+        torch_threads: None,
         show_progress: false,
     };
-    let sequential = eval_rate(setup(1, Placement::InProcess, None), encoder.as_ref(), &policy, repeats)?;
-    // The vector schedules itself as runs do (`pipeline_plan`).
-    let vector = eval_rate(setup(episodes, Placement::Workers, None), encoder.as_ref(), &policy, repeats)?;
+    let mut sequential_eval = Evaluator::new(setup(1, Placement::InProcess))?;
+    let mut vector_eval = Evaluator::new(setup(episodes, Placement::Workers))?;
+    let mut sim_vector = VecEnv::new(spec, render, episodes, Placement::Workers)?;
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
     let (vector_groups, vector_torch_threads) = crate::evaluate::pipeline_plan(episodes, Placement::Workers, cores);
 
-    // The Python loop, in its own process like a user's script.
-    let script = paths::python_dir().join("tools").join("bench_python_eval.py");
-    let mut python = Vec::new();
-    for r in 0..repeats {
-        let out = Command::new(paths::venv_python())
-            .arg(&script)
-            .arg(spec.to_json())
-            .arg(render.to_json())
-            .args(["--episodes", &episodes.to_string(), "--model", timm_name(model)?, "--seed", &(100 + r * 1000).to_string()])
-            .output()
-            .context("running the Python reference loop")?;
-        anyhow::ensure!(out.status.success(), "the Python reference failed:\n{}", String::from_utf8_lossy(&out.stderr));
-        let json: serde_json::Value = serde_json::from_slice(out.stdout.split(|&b| b == b'\n').rfind(|l| !l.is_empty()).unwrap_or(&[]))?;
-        python.push(json["steps_per_s"].as_f64().context("steps_per_s")?);
-    }
-    let python = median(python);
-
-    // The parts: simulation + render per step, and the model per batch of all envs.
-    let sim_step_s = with_python(|py| {
-        let json = py.import("json")?;
-        let s = json.call_method1("loads", (spec.to_json(),))?;
-        let r = json.call_method1("loads", (render.to_json(),))?;
-        py.import("coinbench_envs.bench")?.call_method1("time_adapter", (s, r, 40))?.get_item("step_s")?.extract::<f64>()
-    })?;
     let frames = Tensor::randint(256, [episodes as i64, render.height as i64, render.width as i64, 3], (Kind::Uint8, Device::Cpu));
     let proprio = Tensor::zeros([episodes as i64, spec.proprio.dim as i64], (Kind::Float, Device::Cpu));
-    let previous = tch::get_num_threads();
     let model_time = |threads: usize| {
+        let previous = tch::get_num_threads();
         tch::set_num_threads(threads as i32);
         let mut times = Vec::new();
-        for _ in 0..repeats.max(3) {
+        for _ in 0..3 {
             let start = Instant::now();
             tch::no_grad(|| {
                 let f = encode_frames(encoder.as_ref(), &frames, 224, false);
@@ -152,18 +174,25 @@ pub fn bench_eval(spec: &TaskSpec, render: &RenderSettings, model: &str, episode
             });
             times.push(start.elapsed().as_secs_f64());
         }
+        tch::set_num_threads(previous);
         median(times)
     };
-    let model_batch_s = model_time(1);
-    let model_batch_all_cores_s = model_time(cores);
-    tch::set_num_threads(previous);
-    // The better of the two schedules, each perfect: a pipeline, where the envs' sim
-    // spread over the cores hides behind (or hides) a 1-thread policy forward over all
-    // envs; or sim on every core, then the policy on every core.
-    let sim_round = episodes as f64 * sim_step_s / cores.min(episodes) as f64;
-    let round = sim_round.max(model_batch_s).min(sim_round + model_batch_all_cores_s);
-    let ideal = episodes as f64 / round;
 
+    let mut rounds: Vec<EvalRound> = Vec::with_capacity(repeats);
+    for r in 0..repeats.max(1) {
+        let seed = 100 + r as u64 * 1000;
+        let sequential = eval_rate(&mut sequential_eval, encoder.as_ref(), &policy, seed)?;
+        let vector = eval_rate(&mut vector_eval, encoder.as_ref(), &policy, seed)?;
+        let python = python_rate(spec, render, model, episodes, seed)?;
+        let sim_round = sim_round_s(&mut sim_vector, spec.horizon.min(40))?;
+        let (model_one, model_all) = (model_time(1), model_time(cores));
+        // The better of the two schedules, each perfect: a pipeline, where the envs'
+        // simulation hides behind (or hides) a 1-thread policy forward over all envs;
+        // or the simulation, then the policy on every core.
+        let round = sim_round.max(model_one).min(sim_round + model_all);
+        rounds.push(EvalRound { sequential, vector, python, sim_round, model_one, model_all, ideal: episodes as f64 / round });
+    }
+    let m = |f: fn(&EvalRound) -> f64| median(rounds.iter().map(f).collect());
     Ok(EvalBench {
         task: spec.id.clone(),
         model: model.into(),
@@ -172,17 +201,18 @@ pub fn bench_eval(spec: &TaskSpec, render: &RenderSettings, model: &str, episode
         workers: episodes,
         vector_groups,
         vector_torch_threads,
-        sequential_steps_per_s: sequential,
-        vector_steps_per_s: vector,
-        python_steps_per_s: python,
-        sim_step_s,
-        model_batch_s,
-        model_batch_all_cores_s,
-        ideal_steps_per_s: ideal,
-        eval_vector_vs_sequential: vector / sequential,
-        eval_vector_vs_python: vector / python,
-        eval_fraction_of_bound: vector / ideal,
+        sequential_steps_per_s: m(|r| r.sequential),
+        vector_steps_per_s: m(|r| r.vector),
+        python_steps_per_s: m(|r| r.python),
+        sim_round_s: m(|r| r.sim_round),
+        model_batch_s: m(|r| r.model_one),
+        model_batch_all_cores_s: m(|r| r.model_all),
+        ideal_steps_per_s: m(|r| r.ideal),
+        eval_vector_vs_sequential: m(|r| r.vector / r.sequential),
+        eval_vector_vs_python: m(|r| r.vector / r.python),
+        eval_fraction_of_bound: m(|r| r.vector / r.ideal),
         repeats,
+        rounds,
     })
 }
 
