@@ -24,11 +24,19 @@ pub struct TrainExpertArgs {
     /// Seed instead of the spec's.
     #[arg(long)]
     seed: Option<u64>,
+    /// SAC settings over the spec's, as JSON, e.g. '{"n_step": 3}' (for trying a recipe;
+    /// a recipe that is kept goes into the spec's `expert_training.sac`).
+    #[arg(long, value_parser = parse_settings)]
+    sac: Option<serde_json::Map<String, serde_json::Value>>,
     /// Directory of the weights and card (default: envs/experts, where demo generation looks).
     #[arg(long)]
     out_dir: Option<PathBuf>,
     #[arg(long)]
     quiet: bool,
+}
+
+fn parse_settings(text: &str) -> Result<serde_json::Map<String, serde_json::Value>, String> {
+    serde_json::from_str(text).map_err(|e| format!("not a JSON object of settings: {e}"))
 }
 
 #[derive(Args)]
@@ -53,6 +61,9 @@ impl ExpertsCommand {
                 let mut cfg = LearnConfig::of_spec(&spec)?;
                 cfg.steps = a.steps.unwrap_or(cfg.steps);
                 cfg.seed = a.seed.unwrap_or(cfg.seed);
+                if let Some(settings) = &a.sac {
+                    cfg.sac = cfg.sac.with(settings)?;
+                }
                 cfg.show_progress = !a.quiet;
                 let files = match &a.out_dir {
                     Some(dir) => ExpertFiles::in_dir(dir, &spec.id),

@@ -23,12 +23,16 @@ pub struct LearnConfig {
 }
 
 impl LearnConfig {
-    /// The recipe of the task's spec (`expert_training`), with SAC's defaults.
+    /// The recipe of the task's spec (`expert_training`): SAC's defaults with the
+    /// spec's `sac` settings over them.
     pub fn of_spec(spec: &TaskSpec) -> Result<LearnConfig> {
         let t = spec.expert_training.as_ref().with_context(|| {
             format!("{}: its spec has no `expert_training` (steps, seed); only `sac` experts are trained", spec.id)
         })?;
-        Ok(LearnConfig { sac: SacConfig::default(), steps: t.steps, seed: t.seed, show_progress: true })
+        let sac = SacConfig::default()
+            .with(&t.sac)
+            .with_context(|| format!("{}: the `sac` settings of its spec's `expert_training`", spec.id))?;
+        Ok(LearnConfig { sac, steps: t.steps, seed: t.seed, show_progress: true })
     }
 }
 
@@ -42,7 +46,7 @@ pub fn learn(spec: &TaskSpec, cfg: &LearnConfig, files: &ExpertFiles) -> Result<
     let mut select_env = StateEnv::new(spec)?;
     let (state_dim, action_dim) = (env.state_dim(), spec.action_dim);
     let mut agent = Sac::new(state_dim as i64, action_dim as i64, &cfg.sac)?;
-    let mut buffer = ReplayBuffer::new(cfg.steps, state_dim, action_dim);
+    let mut buffer = ReplayBuffer::new(cfg.steps, state_dim, action_dim, cfg.sac.n_step, cfg.sac.gamma);
 
     let mut card = ExpertCard {
         schema: CARD_SCHEMA.into(),
@@ -79,7 +83,7 @@ pub fn learn(spec: &TaskSpec, cfg: &LearnConfig, files: &ExpertFiles) -> Result<
             Vec::<f32>::try_from(tch::no_grad(|| agent.actor.sample(&x).0).flatten(0, -1))?
         };
         let out = env.step(&action)?;
-        buffer.push(&state, &action, out.reward, &out.state, out.terminated);
+        buffer.push(&state, &action, out.reward, &out.state, out.terminated, out.done);
         episode_return += out.reward;
         state = out.state;
         if out.done {

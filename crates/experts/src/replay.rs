@@ -1,15 +1,26 @@
-//! The replay buffer of expert training: a ring of transitions in preallocated
-//! tensors, sampled uniformly with libtorch's seeded generator.
+//! The replay buffer of expert training: a ring of n-step transitions in
+//! preallocated tensors, sampled uniformly with libtorch's seeded generator.
+
+use std::collections::VecDeque;
 
 use tch::{Device, Kind, Tensor};
 
 pub struct Batch {
     pub state: Tensor,
     pub action: Tensor,
+    /// The discounted sum of the rewards up to `next_state`.
     pub reward: Tensor,
     pub next_state: Tensor,
-    /// 0 after a true end of the task, 1 otherwise (the horizon is not an end).
-    pub not_done: Tensor,
+    /// What the value of `next_state` is worth here: γ^k after k steps, 0 after a true
+    /// end of the task (the horizon is not an end).
+    pub discount: Tensor,
+}
+
+/// A step of the current episode that has not yet made its n-step transition.
+struct Open {
+    state: Vec<f64>,
+    action: Vec<f32>,
+    reward: f64,
 }
 
 pub struct ReplayBuffer {
@@ -17,10 +28,13 @@ pub struct ReplayBuffer {
     action: Tensor,
     reward: Tensor,
     next_state: Tensor,
-    not_done: Tensor,
+    discount: Tensor,
     capacity: i64,
     len: i64,
     next: i64,
+    n_step: usize,
+    gamma: f64,
+    open: VecDeque<Open>,
 }
 
 fn row(values: &[f64]) -> Tensor {
@@ -28,7 +42,9 @@ fn row(values: &[f64]) -> Tensor {
 }
 
 impl ReplayBuffer {
-    pub fn new(capacity: usize, state_dim: usize, action_dim: usize) -> ReplayBuffer {
+    /// Transitions of `n_step` steps (fewer at the end of an episode), discounted by `gamma`.
+    pub fn new(capacity: usize, state_dim: usize, action_dim: usize, n_step: usize, gamma: f64) -> ReplayBuffer {
+        assert!(n_step >= 1, "n-step returns need n ≥ 1");
         let cap = capacity as i64;
         let zeros = |d: usize| Tensor::zeros([cap, d as i64], (Kind::Float, Device::Cpu));
         ReplayBuffer {
@@ -36,10 +52,13 @@ impl ReplayBuffer {
             action: zeros(action_dim),
             reward: zeros(1),
             next_state: zeros(state_dim),
-            not_done: zeros(1),
+            discount: zeros(1),
             capacity: cap,
             len: 0,
             next: 0,
+            n_step,
+            gamma,
+            open: VecDeque::with_capacity(n_step),
         }
     }
 
@@ -51,13 +70,31 @@ impl ReplayBuffer {
         self.len == 0
     }
 
-    pub fn push(&mut self, state: &[f64], action: &[f32], reward: f64, next_state: &[f64], terminated: bool) {
+    /// Adds one env step. Its n-step transition is stored once n steps have followed it,
+    /// or when the episode ends (`done`: a true end, `terminated`, or the horizon).
+    pub fn push(&mut self, state: &[f64], action: &[f32], reward: f64, next_state: &[f64], terminated: bool, done: bool) {
+        self.open.push_back(Open { state: state.to_vec(), action: action.to_vec(), reward });
+        if done || terminated {
+            while !self.open.is_empty() {
+                self.close_oldest(next_state, terminated);
+            }
+        } else if self.open.len() == self.n_step {
+            self.close_oldest(next_state, false);
+        }
+    }
+
+    /// Stores the oldest open step's transition to `next_state`, k = open steps later.
+    fn close_oldest(&mut self, next_state: &[f64], terminated: bool) {
+        let k = self.open.len() as i32;
+        let reward = self.open.iter().rev().fold(0.0, |sum, step| step.reward + self.gamma * sum);
+        let first = self.open.pop_front().expect("an open step");
+        let discount = if terminated { 0.0 } else { self.gamma.powi(k) };
         let i = self.next;
-        self.state.get(i).copy_(&row(state));
-        self.action.get(i).copy_(&Tensor::from_slice(action));
+        self.state.get(i).copy_(&row(&first.state));
+        self.action.get(i).copy_(&Tensor::from_slice(&first.action));
         let _ = self.reward.get(i).fill_(reward);
         self.next_state.get(i).copy_(&row(next_state));
-        let _ = self.not_done.get(i).fill_(if terminated { 0.0 } else { 1.0 });
+        let _ = self.discount.get(i).fill_(discount);
         self.next = (self.next + 1) % self.capacity;
         self.len = (self.len + 1).min(self.capacity);
     }
@@ -69,7 +106,53 @@ impl ReplayBuffer {
             action: self.action.index_select(0, &idx),
             reward: self.reward.index_select(0, &idx),
             next_state: self.next_state.index_select(0, &idx),
-            not_done: self.not_done.index_select(0, &idx),
+            discount: self.discount.index_select(0, &idx),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn stored(buffer: &ReplayBuffer) -> Vec<(f64, f64, f64, f64)> {
+        let col = |t: &Tensor, j: i64| (0..buffer.len() as i64).map(|i| t.double_value(&[i, j])).collect::<Vec<_>>();
+        let (s, r, n, d) = (col(&buffer.state, 0), col(&buffer.reward, 0), col(&buffer.next_state, 0), col(&buffer.discount, 0));
+        (0..buffer.len()).map(|i| (s[i], r[i], n[i], d[i])).collect()
+    }
+
+    /// Steps t = 0..len of one episode: state t, reward 10^t, next state t+1.
+    fn episode(buffer: &mut ReplayBuffer, len: usize, terminated: bool) {
+        for t in 0..len {
+            let last = t + 1 == len;
+            buffer.push(&[t as f64], &[0.0], 10f64.powi(t as i32), &[(t + 1) as f64], terminated && last, last);
+        }
+    }
+
+    #[test]
+    fn one_step_transitions_bootstrap_by_gamma_unless_terminated() {
+        let mut buffer = ReplayBuffer::new(10, 1, 1, 1, 0.5);
+        episode(&mut buffer, 2, true);
+        assert_eq!(stored(&buffer), vec![(0.0, 1.0, 1.0, 0.5), (1.0, 10.0, 2.0, 0.0)]);
+    }
+
+    #[test]
+    fn n_step_transitions_sum_discounted_rewards_and_shorten_at_the_end() {
+        let mut buffer = ReplayBuffer::new(10, 1, 1, 3, 0.5);
+        // A horizon end (not terminated): the last steps bootstrap from the final state.
+        episode(&mut buffer, 4, false);
+        assert_eq!(
+            stored(&buffer),
+            vec![
+                (0.0, 1.0 + 0.5 * 10.0 + 0.25 * 100.0, 3.0, 0.125),
+                (1.0, 10.0 + 0.5 * 100.0 + 0.25 * 1000.0, 4.0, 0.125),
+                (2.0, 100.0 + 0.5 * 1000.0, 4.0, 0.25),
+                (3.0, 1000.0, 4.0, 0.5),
+            ]
+        );
+        // A true end: nothing after it counts.
+        let mut buffer = ReplayBuffer::new(10, 1, 1, 3, 0.5);
+        episode(&mut buffer, 2, true);
+        assert_eq!(stored(&buffer), vec![(0.0, 1.0 + 0.5 * 10.0, 2.0, 0.0), (1.0, 10.0, 2.0, 0.0)]);
     }
 }

@@ -9,6 +9,7 @@ use tch::{Device, Kind, Tensor};
 use crate::replay::Batch;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct SacConfig {
     pub hidden: i64,
     pub batch: i64,
@@ -25,6 +26,26 @@ pub struct SacConfig {
     pub select_every: usize,
     /// ... over this many episodes.
     pub select_episodes: usize,
+    /// Rewards summed over this many steps before bootstrapping from the target critics
+    /// (1: plain SAC; cards written before this setting existed trained with 1).
+    #[serde(default = "one")]
+    pub n_step: usize,
+}
+
+fn one() -> usize {
+    1
+}
+
+impl SacConfig {
+    /// These settings with some replaced, e.g. `{"n_step": 3, "batch": 256}`; a key that
+    /// is not a setting is an error that names it.
+    pub fn with(&self, settings: &serde_json::Map<String, serde_json::Value>) -> anyhow::Result<SacConfig> {
+        let mut merged = serde_json::to_value(self)?;
+        for (key, value) in settings {
+            merged[key] = value.clone();
+        }
+        serde_json::from_value(merged).map_err(|e| anyhow::anyhow!("{e} (the SAC settings are those of SacConfig in crates/experts/src/sac.rs)"))
+    }
 }
 
 impl Default for SacConfig {
@@ -41,6 +62,7 @@ impl Default for SacConfig {
             log_std_max: 2.0,
             select_every: 5_000,
             select_episodes: 5,
+            n_step: 1,
         }
     }
 }
@@ -190,7 +212,7 @@ impl Sac {
             let (next_action, next_log_prob) = self.actor.sample(&b.next_state);
             let (q1, q2) = self.critic_target.q(&b.next_state, &next_action);
             let value = q1.minimum(&q2) - &alpha * next_log_prob;
-            &b.reward + &b.not_done * self.cfg.gamma * value
+            &b.reward + &b.discount * value
         });
         let (q1, q2) = self.critic.q(&b.state, &b.action);
         let critic_loss = q1.mse_loss(&target, tch::Reduction::Mean) + q2.mse_loss(&target, tch::Reduction::Mean);
@@ -219,5 +241,19 @@ impl Sac {
             mean_q: q1.mean(Kind::Float).double_value(&[]),
             entropy: -log_prob.mean(Kind::Float).double_value(&[]),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn settings_replace_defaults_and_a_misspelt_one_is_named() {
+        let settings = |text: &str| serde_json::from_str::<serde_json::Map<String, serde_json::Value>>(text).unwrap();
+        let cfg = SacConfig::default().with(&settings(r#"{"n_step": 3, "batch": 256}"#)).unwrap();
+        assert_eq!((cfg.n_step, cfg.batch, cfg.hidden), (3, 256, SacConfig::default().hidden));
+        let err = SacConfig::default().with(&settings(r#"{"n_stpe": 3}"#)).unwrap_err().to_string();
+        assert!(err.contains("n_stpe"), "{err}");
     }
 }

@@ -120,6 +120,9 @@ pub struct ExpertTraining {
     /// Environment steps (policy steps, after action repeat).
     pub steps: usize,
     pub seed: u64,
+    /// The learner's settings that differ from its defaults (`SacConfig`), e.g. `{"n_step": 3}`.
+    #[serde(default, skip_serializing_if = "serde_json::Map::is_empty")]
+    pub sac: serde_json::Map<String, serde_json::Value>,
 }
 
 pub const SPEC_SCHEMA: &str = "coinbench.task/1";
