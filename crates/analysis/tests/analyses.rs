@@ -126,7 +126,7 @@ fn write_store(dir: &Path) {
         4,
         4,
         serde_json::json!({"test": true}),
-        ExpertInfo { name: "test".into(), quality: serde_json::Value::Null },
+        ExpertInfo { name: "test".into(), quality: serde_json::Value::Null, weights_sha256: None },
         DemoSource::Generated,
     );
     let mut writer = DemoWriter::create(dir, meta).unwrap();

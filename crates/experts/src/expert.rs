@@ -49,11 +49,20 @@ impl ExpertFiles {
     pub fn in_dir(dir: &Path, task: &str) -> ExpertFiles {
         ExpertFiles { weights: dir.join(format!("{task}.safetensors")), card: dir.join(format!("{task}.json")) }
     }
+
+    /// sha256 of the weights file: which training of the expert made a demo store.
+    pub fn weights_sha256(&self) -> Result<String> {
+        use sha2::Digest;
+        let bytes = std::fs::read(&self.weights).with_context(|| format!("cannot read {}", self.weights.display()))?;
+        Ok(hex::encode(sha2::Sha256::digest(&bytes)))
+    }
 }
 
 /// A trained SAC actor, acting with the mode of its policy.
 pub struct LearnedExpert {
     pub card: ExpertCard,
+    /// sha256 of the weights file the actor was loaded from.
+    pub weights_sha256: String,
     actor: Actor,
 }
 
@@ -98,7 +107,7 @@ impl LearnedExpert {
             .vs
             .load(&files.weights)
             .with_context(|| format!("{}: cannot load the expert weights {}", spec.id, files.weights.display()))?;
-        Ok(LearnedExpert { card, actor })
+        Ok(LearnedExpert { card, weights_sha256: files.weights_sha256()?, actor })
     }
 
     pub fn act(&self, states: &[Vec<f64>]) -> Result<Vec<Vec<f32>>> {
@@ -162,6 +171,14 @@ impl Expert {
         match self {
             Expert::Scripted { name, .. } => name,
             Expert::Learned(l) => &l.card.algorithm,
+        }
+    }
+
+    /// sha256 of a learned expert's weights; None for a scripted one (its code is the checkout's).
+    pub fn weights_sha256(&self) -> Option<&str> {
+        match self {
+            Expert::Scripted { .. } => None,
+            Expert::Learned(l) => Some(&l.weights_sha256),
         }
     }
 

@@ -314,7 +314,7 @@ pub fn write_synthetic_store(dir: &std::path::Path, spec: &TaskSpec, frames: usi
         spec,
         crop,
         serde_json::json!({"synthetic": true}),
-        ExpertInfo { name: "none (random pixels, memory benchmark)".into(), quality: serde_json::Value::Null },
+        ExpertInfo { name: "none (random pixels, memory benchmark)".into(), quality: serde_json::Value::Null, weights_sha256: None },
         DemoSource::Imported { from: "synthetic".into() },
     );
     let mut writer = DemoWriter::create(dir, meta)?;

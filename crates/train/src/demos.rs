@@ -153,6 +153,10 @@ impl DemoMeta {
 pub struct ExpertInfo {
     pub name: String,
     pub quality: serde_json::Value,
+    /// A learned expert's weights file (sha256): a store made before the expert was
+    /// retrained is not silently reused. None for scripted experts and imports.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub weights_sha256: Option<String>,
 }
 
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -659,7 +663,15 @@ impl DemoStore {
     /// Checks that a generated store is the one a run asks for: as many episodes, the
     /// same horizon and the same expert. A store left by another preset or an older
     /// spec is named, never silently reused. Imported stores are taken as they are.
-    pub fn require_generated_like(&self, episodes: usize, horizon: usize, expert: &str, preset: &str) -> Result<()> {
+    /// `expert_weights`: sha256 of the task's learned expert's weights now (None: scripted).
+    pub fn require_generated_like(
+        &self,
+        episodes: usize,
+        horizon: usize,
+        expert: &str,
+        expert_weights: Option<&str>,
+        preset: &str,
+    ) -> Result<()> {
         if self.meta.source != DemoSource::Generated {
             return Ok(());
         }
@@ -673,6 +685,9 @@ impl DemoStore {
         }
         if self.meta.expert.name != expert {
             differences.push(format!("its expert is `{}`, the task's is `{expert}`", self.meta.expert.name));
+        } else if let Some(now) = expert_weights.filter(|&now| self.meta.expert.weights_sha256.as_deref() != Some(now)) {
+            let had = self.meta.expert.weights_sha256.as_deref().map_or("unrecorded".to_string(), |h| format!("sha256 {h}"));
+            differences.push(format!("its expert's weights ({had}) are not the task's expert's now (sha256 {now}): the expert was retrained"));
         }
         if differences.is_empty() {
             return Ok(());
@@ -944,7 +959,7 @@ pub fn import_cortexbench(pickle: &Path, spec: &ImportSpec, out: &Path) -> Resul
                         action_dim,
                         spec.proprio_dim,
                         spec.render.clone(),
-                        ExpertInfo { name: spec.expert_name.clone(), quality: serde_json::Value::Null },
+                        ExpertInfo { name: spec.expert_name.clone(), quality: serde_json::Value::Null, weights_sha256: None },
                         DemoSource::Imported { from: pickle_text.clone() },
                     );
                     writer = Some(DemoWriter::create(out, meta)?);

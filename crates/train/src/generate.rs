@@ -68,7 +68,11 @@ pub fn generate(cfg: &GenerateConfig, out: &Path) -> Result<(DemoStore, ExpertQu
         spec,
         crop,
         cfg.render.describe(spec),
-        ExpertInfo { name: expert_name.clone(), quality: serde_json::Value::Null },
+        ExpertInfo {
+            name: expert_name.clone(),
+            quality: serde_json::Value::Null,
+            weights_sha256: expert.weights_sha256().map(String::from),
+        },
         DemoSource::Generated,
     );
     let meta = DemoMeta { horizon: Some(spec.horizon), ..meta };

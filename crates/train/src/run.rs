@@ -83,7 +83,11 @@ pub fn ensure_demos(preset: &Preset, spec: &TaskSpec, show_progress: bool) -> Re
     }
     let store = DemoStore::open(&dir)?;
     store.require_render(&preset.render.describe(&task))?;
-    store.require_generated_like(preset.demos_for(spec), task.horizon, &spec.expert, &preset.name)?;
+    let expert_weights = match spec.expert_training {
+        Some(_) => Some(coinbench_experts::ExpertFiles::of(&spec.id).weights_sha256()?),
+        None => None,
+    };
+    store.require_generated_like(preset.demos_for(spec), task.horizon, &spec.expert, expert_weights.as_deref(), &preset.name)?;
     Ok(store)
 }
 

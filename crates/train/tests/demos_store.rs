@@ -21,7 +21,7 @@ fn meta() -> DemoMeta {
         ACTION_DIM,
         PROPRIO_DIM,
         json!({"camera": "corner", "width": 256, "shadowsize": 1024, "offsamples": 0}),
-        ExpertInfo { name: "scripted".into(), quality: json!({"success_rate": 0.9}) },
+        ExpertInfo { name: "scripted".into(), quality: json!({"success_rate": 0.9}), weights_sha256: None },
         DemoSource::Generated,
     );
     DemoMeta { horizon: Some(150), ..meta }
@@ -34,7 +34,11 @@ fn pixel(t: usize, i: usize) -> u8 {
 
 /// Writes episodes of the given lengths; row values encode the global row index.
 fn write_store(dir: &Path, lengths: &[usize]) -> DemoStore {
-    let mut writer = DemoWriter::create(dir, meta()).unwrap();
+    write_store_with(dir, lengths, meta())
+}
+
+fn write_store_with(dir: &Path, lengths: &[usize], meta: DemoMeta) -> DemoStore {
+    let mut writer = DemoWriter::create(dir, meta).unwrap();
     let mut row = 0;
     for (e, &len) in lengths.iter().enumerate() {
         let rows: Vec<usize> = (row..row + len).collect();
@@ -166,12 +170,30 @@ fn missing_or_broken_meta_gives_a_clear_error() {
 fn a_store_of_another_size_horizon_or_expert_is_refused_not_reused() {
     let tmp = tempfile::tempdir().unwrap();
     let store = write_store(&tmp.path().join("demos"), &[2, 3]);
-    store.require_generated_like(2, 150, "scripted", "smoke").unwrap();
-    let err = format!("{:#}", store.require_generated_like(25, 500, "sac", "paper").unwrap_err());
+    store.require_generated_like(2, 150, "scripted", None, "smoke").unwrap();
+    let err = format!("{:#}", store.require_generated_like(25, 500, "sac", Some("b0b0"), "paper").unwrap_err());
     assert!(err.contains("holds 2 demos, the run wants 25"), "{err}");
     assert!(err.contains("cut at horizon 150, the run uses horizon 500"), "{err}");
     assert!(err.contains("expert is `scripted`, the task's is `sac`"), "{err}");
     assert!(err.contains("--preset paper --force"), "{err}");
+}
+
+#[test]
+fn a_store_made_before_its_learned_expert_was_retrained_is_refused() {
+    let tmp = tempfile::tempdir().unwrap();
+    let sac = |weights: Option<&str>| DemoMeta {
+        expert: ExpertInfo { name: "sac".into(), quality: json!(null), weights_sha256: weights.map(String::from) },
+        ..meta()
+    };
+    let store = write_store_with(&tmp.path().join("demos"), &[2], sac(Some("a1a1")));
+    store.require_generated_like(1, 150, "sac", Some("a1a1"), "smoke").unwrap();
+    let err = format!("{:#}", store.require_generated_like(1, 150, "sac", Some("c2c2"), "smoke").unwrap_err());
+    assert!(err.contains("sha256 a1a1") && err.contains("sha256 c2c2") && err.contains("retrained"), "{err}");
+    assert!(err.contains("--force"), "the message says how to regenerate: {err}");
+    // A store from before weights were recorded cannot show it was made by these weights.
+    let old = write_store_with(&tmp.path().join("old"), &[2], sac(None));
+    let err = format!("{:#}", old.require_generated_like(1, 150, "sac", Some("c2c2"), "smoke").unwrap_err());
+    assert!(err.contains("(unrecorded)"), "{err}");
 }
 
 #[test]

@@ -27,7 +27,7 @@ fn synthetic_store(dir: &Path) -> DemoStore {
         ACTION_DIM,
         PROPRIO_DIM,
         serde_json::json!({"camera": "corner"}),
-        ExpertInfo { name: "synthetic".into(), quality: serde_json::Value::Null },
+        ExpertInfo { name: "synthetic".into(), quality: serde_json::Value::Null, weights_sha256: None },
         DemoSource::Generated,
     );
     let mut writer = DemoWriter::create(dir, meta).unwrap();
