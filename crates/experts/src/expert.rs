@@ -52,9 +52,7 @@ impl ExpertFiles {
 
     /// sha256 of the weights file: which training of the expert made a demo store.
     pub fn weights_sha256(&self) -> Result<String> {
-        use sha2::Digest;
-        let bytes = std::fs::read(&self.weights).with_context(|| format!("cannot read {}", self.weights.display()))?;
-        Ok(hex::encode(sha2::Sha256::digest(&bytes)))
+        coinbench_report::schema::sha256_of_file(&self.weights)
     }
 }
 

@@ -704,3 +704,21 @@ mod tests {
         );
     }
 }
+
+/// sha256 of a file read in 8 MB pieces.
+pub fn sha256_of_file(path: &Path) -> anyhow::Result<String> {
+    use anyhow::Context;
+    use sha2::Digest;
+    use std::io::Read;
+    let mut file = std::fs::File::open(path).with_context(|| format!("cannot open {}", path.display()))?;
+    let mut hasher = sha2::Sha256::new();
+    let mut buf = vec![0u8; 8 << 20];
+    loop {
+        let n = file.read(&mut buf).with_context(|| format!("cannot read {}", path.display()))?;
+        if n == 0 {
+            break;
+        }
+        hasher.update(&buf[..n]);
+    }
+    Ok(hex::encode(hasher.finalize()))
+}

@@ -445,21 +445,6 @@ fn f32s_from_le(bytes: &[u8]) -> Vec<f32> {
     bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
 }
 
-/// sha256 of a file read in 8 MB pieces.
-fn sha256_of_file(path: &Path) -> Result<String> {
-    let mut file = File::open(path).with_context(|| format!("cannot open {}", path.display()))?;
-    let mut hasher = Sha256::new();
-    let mut buf = vec![0u8; 8 << 20];
-    loop {
-        let n = file.read(&mut buf).with_context(|| format!("cannot read {}", path.display()))?;
-        if n == 0 {
-            break;
-        }
-        hasher.update(&buf[..n]);
-    }
-    Ok(hex::encode(hasher.finalize()))
-}
-
 impl DemoStore {
     /// Opens and checks a store: schema, sizes of all files, hashes of the small arrays.
     pub fn open(dir: &Path) -> Result<Self> {
@@ -642,7 +627,7 @@ impl DemoStore {
                 }
                 hex::encode(hasher.finalize())
             } else {
-                sha256_of_file(&path)?
+                coinbench_report::schema::sha256_of_file(&path)?
             };
             if digest != record.sha256 {
                 bail!(

@@ -83,9 +83,11 @@ pub fn ensure_demos(preset: &Preset, spec: &TaskSpec, show_progress: bool) -> Re
     }
     let store = DemoStore::open(&dir)?;
     store.require_render(&preset.render.describe(&task))?;
-    let expert_weights = match spec.expert_training {
-        Some(_) => Some(coinbench_experts::ExpertFiles::of(&spec.id).weights_sha256()?),
-        None => None,
+    // Only a generated store names an expert to compare with: an imported one (pen's
+    // CortexBench demos) is used without the task's expert ever being trained here.
+    let expert_weights = match (&spec.expert_training, &store.meta().source) {
+        (Some(_), crate::demos::DemoSource::Generated) => Some(coinbench_experts::ExpertFiles::of(&spec.id).weights_sha256()?),
+        _ => None,
     };
     store.require_generated_like(preset.demos_for(spec), task.horizon, &spec.expert, expert_weights.as_deref(), &preset.name)?;
     Ok(store)
