@@ -3,9 +3,10 @@ Rust side, on the same models (timm ViT + ref_coin.py add-ons).
 
 It stays up for the whole benchmark so that the two sides can take turns: its first
 line is {"version", "threads"}; then each request line
-  {"model": "vit-b16+coin", "round": {"latency_runs": 3, "throughput_batch": 32, "train_batch": 8}}
-is answered by one line {"latency_ms", "throughput_ips", "train_ips"}: the median
-of `latency_runs` batch-1 forwards, one batch forward, one forward+backward.
+  {"model": "vit-b16+coin", "round": {"latency_runs": 3, "throughput_batch": 32, "train_batch": 8},
+   "measure": "latency" | "throughput" | "train"}
+is answered by one line {"seconds"}: the median of `latency_runs` batch-1 forwards
+(after one untimed), one batch forward, or one forward+backward.
 
   python ref_bench.py [--threads 2] [--device cpu]
 """
@@ -50,24 +51,26 @@ class Bench:
         self.batch = torch.randn(round_["throughput_batch"], 3, 224, 224, device=device)
         self.train_batch = torch.randn(round_["train_batch"], 3, 224, 224, device=device)
 
-    def round(self, round_):
+    def measure(self, round_, what):
+        """Seconds of one measurement: 'latency' (median batch-1 forward after one
+        untimed), 'throughput' (one batch forward) or 'train' (one forward+backward)."""
         model, device = self.model, self.device
+        if what == "train":
+            model.train()
+
+            def step():
+                model.zero_grad(set_to_none=True)
+                model(self.train_batch).square().mean().backward()
+
+            return timed(step, 1, device)
         model.eval()
         with torch.no_grad():
-            latency = timed(lambda: model(self.single), round_["latency_runs"], device)
-            batch_time = timed(lambda: model(self.batch), 1, device)
-        model.train()
-
-        def step():
-            model.zero_grad(set_to_none=True)
-            model(self.train_batch).square().mean().backward()
-
-        train_time = timed(step, 1, device)
-        return {
-            "latency_ms": 1000 * latency,
-            "throughput_ips": len(self.batch) / batch_time,
-            "train_ips": len(self.train_batch) / train_time,
-        }
+            if what == "latency":
+                model(self.single)
+                return timed(lambda: model(self.single), round_["latency_runs"], device)
+            if what == "throughput":
+                return timed(lambda: model(self.batch), 1, device)
+        raise ValueError(f"unknown measurement {what!r}: latency, throughput or train")
 
 
 def main():
@@ -86,7 +89,7 @@ def main():
         if model_id not in benches:
             # One model at a time in memory: the benchmark finishes a model before the next.
             benches = {model_id: Bench(model_id, round_, device)}
-        print(json.dumps(benches[model_id].round(round_)), flush=True)
+        print(json.dumps({"seconds": benches[model_id].measure(round_, request["measure"])}), flush=True)
 
 
 if __name__ == "__main__":

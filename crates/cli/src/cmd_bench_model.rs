@@ -15,7 +15,7 @@ use anyhow::{bail, Context, Result};
 use coinbench_analysis::compute::{sync, timed};
 use coinbench_models::{build_encoder, Encoder, ModelId};
 use coinbench_sim::bench::median;
-use serde::{Deserialize, Serialize};
+use serde::Serialize;
 use serde_json::json;
 use tch::nn::OptimizerConfig;
 use tch::{nn, Device, Kind, Tensor};
@@ -46,6 +46,19 @@ pub struct BenchModelArgs {
     /// Skip the PyTorch side (no ratios).
     #[arg(long)]
     pub no_torch: bool,
+    /// The C allocator settings of the PyTorch process.
+    #[arg(long, value_enum, default_value_t = TorchMalloc::Default)]
+    pub torch_malloc: TorchMalloc,
+}
+
+/// How the PyTorch side's glibc allocator is set up.
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq)]
+pub enum TorchMalloc {
+    /// glibc's defaults: PyTorch eager as a user runs it.
+    Default,
+    /// The harness's own settings (`malloc.rs`): a like-for-like comparison of the
+    /// two sides' kernels and graphs, without the allocator's page faults.
+    Harness,
 }
 
 /// What one side measures in one round (the protocol with ref_bench.py).
@@ -57,8 +70,26 @@ struct Round {
     train_batch: i64,
 }
 
-/// One round's figures of one side.
-#[derive(Debug, Clone, Copy, Serialize, Deserialize)]
+/// One measurement; in each round the two sides take turns at each of them, so that
+/// the two figures a ratio compares are taken seconds apart.
+#[derive(Debug, Clone, Copy, Serialize)]
+#[serde(rename_all = "snake_case")]
+enum Measure {
+    /// Median batch-1 forward (after one untimed).
+    Latency,
+    /// One forward of `throughput_batch` images.
+    Throughput,
+    /// One forward+backward of `train_batch` images.
+    Train,
+}
+
+const MEASURES: [Measure; 3] = [Measure::Latency, Measure::Throughput, Measure::Train];
+
+/// One round's figures of one side: seconds of each measurement, in `MEASURES` order.
+type Times = [f64; 3];
+
+/// The figures printed and written, from one side's median times.
+#[derive(Debug, Clone, Copy, Serialize)]
 struct Speeds {
     latency_ms: f64,
     throughput_ips: f64,
@@ -66,15 +97,13 @@ struct Speeds {
 }
 
 impl Speeds {
-    /// Per-figure medians over rounds.
-    fn median_of(rounds: &[Speeds]) -> Speeds {
-        let m = |f: fn(&Speeds) -> f64| median(rounds.iter().map(f).collect());
-        Speeds { latency_ms: m(|s| s.latency_ms), throughput_ips: m(|s| s.throughput_ips), train_ips: m(|s| s.train_ips) }
-    }
-
-    /// Time ratios of `self` (tch) to `torch`, the same round's: ≤ 1 means tch is no slower.
-    fn time_ratio(&self, torch: &Speeds) -> [f64; 3] {
-        [self.latency_ms / torch.latency_ms, torch.throughput_ips / self.throughput_ips, torch.train_ips / self.train_ips]
+    fn from_median_times(rounds: &[Times], round: &Round) -> Speeds {
+        let m = |i: usize| median(rounds.iter().map(|t| t[i]).collect());
+        Speeds {
+            latency_ms: m(0) * 1000.0,
+            throughput_ips: round.throughput_batch as f64 / m(1),
+            train_ips: round.train_batch as f64 / m(2),
+        }
     }
 }
 
@@ -107,29 +136,30 @@ impl TchModel {
         })
     }
 
-    fn round(&mut self, round: &Round) -> Speeds {
+    fn measure(&mut self, round: &Round, what: Measure) -> f64 {
         let device = self.device;
-        let latency = tch::no_grad(|| {
-            timed(round.latency_runs, 1, || {
-                let _ = self.encoder.forward_t(&self.single, false);
+        match what {
+            Measure::Train => timed(1, 0, || {
+                self.grads.zero_grad();
+                self.encoder
+                    .forward_t(&self.train_batch, true)
+                    .square()
+                    .mean(Kind::Float)
+                    .backward();
                 sync(device);
-            })
-        });
-        let batch_time = tch::no_grad(|| {
-            timed(1, 0, || {
-                let _ = self.encoder.forward_t(&self.batch, false);
-                sync(device);
-            })
-        });
-        let train_time = timed(1, 0, || {
-            self.grads.zero_grad();
-            self.encoder.forward_t(&self.train_batch, true).square().mean(Kind::Float).backward();
-            sync(device);
-        });
-        Speeds {
-            latency_ms: latency * 1000.0,
-            throughput_ips: round.throughput_batch as f64 / batch_time,
-            train_ips: round.train_batch as f64 / train_time,
+            }),
+            Measure::Latency => tch::no_grad(|| {
+                timed(round.latency_runs, 1, || {
+                    let _ = self.encoder.forward_t(&self.single, false);
+                    sync(device);
+                })
+            }),
+            Measure::Throughput => tch::no_grad(|| {
+                timed(1, 0, || {
+                    let _ = self.encoder.forward_t(&self.batch, false);
+                    sync(device);
+                })
+            }),
         }
     }
 }
@@ -144,9 +174,18 @@ struct TorchServer {
 }
 
 impl TorchServer {
-    fn start(threads: i32, device: Device) -> Result<TorchServer> {
-        let script = coinbench_sim::paths::python_dir().join("tools").join("ref_bench.py");
-        let mut child = Command::new(coinbench_sim::paths::venv_python())
+    fn start(threads: i32, device: Device, malloc: TorchMalloc) -> Result<TorchServer> {
+        let script = coinbench_sim::paths::python_dir()
+            .join("tools")
+            .join("ref_bench.py");
+        let mut command = Command::new(coinbench_sim::paths::venv_python());
+        for (key, value) in crate::malloc::ENV {
+            match malloc {
+                TorchMalloc::Default => command.env_remove(key),
+                TorchMalloc::Harness => command.env(key, value.to_string()),
+            };
+        }
+        let mut child = command
             .arg(&script)
             .args(["--threads", &threads.max(0).to_string()])
             .args(["--device", if device.is_cuda() { "cuda" } else { "cpu" }])
@@ -156,7 +195,12 @@ impl TorchServer {
             .with_context(|| format!("cannot run {}", script.display()))?;
         let requests = child.stdin.take().context("ref_bench.py's stdin")?;
         let replies = BufReader::new(child.stdout.take().context("ref_bench.py's stdout")?);
-        let mut server = TorchServer { child, requests, replies, about: serde_json::Value::Null };
+        let mut server = TorchServer {
+            child,
+            requests,
+            replies,
+            about: serde_json::Value::Null,
+        };
         server.about = server.reply()?;
         Ok(server)
     }
@@ -170,11 +214,14 @@ impl TorchServer {
         serde_json::from_str(&line).with_context(|| format!("ref_bench.py answered {line:?}"))
     }
 
-    fn round(&mut self, id: &ModelId, round: &Round) -> Result<Speeds> {
-        let request = json!({ "model": id.to_string(), "round": round });
+    fn measure(&mut self, id: &ModelId, round: &Round, what: Measure) -> Result<f64> {
+        let request = json!({ "model": id.to_string(), "round": round, "measure": what });
         writeln!(self.requests, "{request}")?;
         self.requests.flush()?;
-        Ok(serde_json::from_value(self.reply()?)?)
+        let reply = self.reply()?;
+        reply["seconds"]
+            .as_f64()
+            .with_context(|| format!("ref_bench.py answered {reply} (no \"seconds\")"))
     }
 }
 
@@ -188,53 +235,93 @@ impl Drop for TorchServer {
 impl BenchModelArgs {
     pub fn run(self) -> Result<()> {
         let rounds = if self.quick { 1 } else { self.rounds.max(1) };
-        let round = Round { latency_runs: if self.quick { 2 } else { 3 }, throughput_batch: 32, train_batch: self.train_batch };
+        let round = Round {
+            latency_runs: if self.quick { 2 } else { 3 },
+            throughput_batch: 32,
+            train_batch: self.train_batch,
+        };
         if self.threads > 0 {
             tch::set_num_threads(self.threads);
         }
         let device = Device::cuda_if_available();
-        let models: Vec<ModelId> = self.models.split(',').map(ModelId::parse).collect::<Result<_>>()?;
+        let models: Vec<ModelId> = self
+            .models
+            .split(',')
+            .map(ModelId::parse)
+            .collect::<Result<_>>()?;
         for m in &models {
             if m.flavour != coinbench_models::Flavour::Timm || !m.is_vit() {
                 bail!("bench model compares timm-layout ViTs with PyTorch; {m} is not one");
             }
         }
-        let mut torch = if self.no_torch { None } else { Some(TorchServer::start(self.threads, device)?) };
+        let mut torch = if self.no_torch {
+            None
+        } else {
+            Some(TorchServer::start(self.threads, device, self.torch_malloc)?)
+        };
         let mut results = serde_json::Map::new();
         for m in &models {
             let mut model = TchModel::new(m, &round, device)?;
-            // A warm-up round on each side (allocator, lazy inits), then measured rounds
-            // in alternating order, so that a drift within a round favours neither side.
-            model.round(&round);
-            if let Some(t) = torch.as_mut() {
-                t.round(m, &round)?;
+            // A warm-up round on each side (allocator, lazy inits), then measured rounds.
+            // The sides take turns at each measurement, the first alternating from one
+            // measurement to the next, so that a drift favours neither side.
+            let mut torch_measure = |what| {
+                torch
+                    .as_mut()
+                    .map(|t| t.measure(m, &round, what))
+                    .transpose()
+            };
+            for what in MEASURES {
+                model.measure(&round, what);
+                torch_measure(what)?;
             }
-            let (mut tch_rounds, mut torch_rounds, mut ratios) = (Vec::new(), Vec::new(), Vec::new());
+            let (mut tch_rounds, mut torch_rounds) = (Vec::<Times>::new(), Vec::<Times>::new());
             for r in 0..rounds {
-                let mut torch_round = || torch.as_mut().map(|t| t.round(m, &round)).transpose();
-                let ours_first = r % 2 == 0;
-                let early = if ours_first { None } else { torch_round()? };
-                let ours = model.round(&round);
-                let theirs = if ours_first { torch_round()? } else { early };
-                tch_rounds.push(ours);
-                if let Some(theirs) = theirs {
-                    ratios.push(ours.time_ratio(&theirs));
-                    torch_rounds.push(theirs);
+                let (mut ours, mut theirs) = ([0.0; 3], [0.0; 3]);
+                for (i, what) in MEASURES.into_iter().enumerate() {
+                    let ours_first = (r + i) % 2 == 0;
+                    let early = if ours_first {
+                        None
+                    } else {
+                        torch_measure(what)?
+                    };
+                    ours[i] = model.measure(&round, what);
+                    if let Some(t) = if ours_first {
+                        torch_measure(what)?
+                    } else {
+                        early
+                    } {
+                        theirs[i] = t;
+                    }
                 }
+                tch_rounds.push(ours);
+                torch_rounds.push(theirs);
             }
-            let mut entry = json!({ "tch": Speeds::median_of(&tch_rounds) });
-            if !ratios.is_empty() {
+            if self.no_torch {
+                torch_rounds.clear();
+            }
+            let mut entry = json!({ "tch": Speeds::from_median_times(&tch_rounds, &round) });
+            if !torch_rounds.is_empty() {
+                let ratios: Vec<Times> = tch_rounds
+                    .iter()
+                    .zip(&torch_rounds)
+                    .map(|(o, t)| [o[0] / t[0], o[1] / t[1], o[2] / t[2]])
+                    .collect();
                 let r = |i: usize| median(ratios.iter().map(|x| x[i]).collect());
-                entry["torch"] = json!(Speeds::median_of(&torch_rounds));
-                // tch time / PyTorch time, the median of the rounds' ratios.
+                entry["torch"] = json!(Speeds::from_median_times(&torch_rounds, &round));
+                // tch time / PyTorch time, the median of the rounds' ratios: ≤ 1 means tch is no slower.
                 entry["time_ratio"] = json!({ "latency": r(0), "throughput": r(1), "train": r(2) });
-                entry["train_ratio_by_round"] = json!(ratios.iter().map(|x| x[2]).collect::<Vec<_>>());
+                entry["time_ratio_by_round"] = json!(ratios);
             }
             println!("{m}: {}", serde_json::to_string(&entry)?);
             results.insert(m.to_string(), entry);
         }
-        let plain = results.get("vit-b16").and_then(|v| v["tch"]["latency_ms"].as_f64());
-        let coin = results.get("vit-b16+coin").and_then(|v| v["tch"]["latency_ms"].as_f64());
+        let plain = results
+            .get("vit-b16")
+            .and_then(|v| v["tch"]["latency_ms"].as_f64());
+        let coin = results
+            .get("vit-b16+coin")
+            .and_then(|v| v["tch"]["latency_ms"].as_f64());
         let report = json!({
             "device": if device.is_cuda() { "cuda" } else { "cpu" },
             "threads": tch::get_num_threads(),
@@ -246,11 +333,23 @@ impl BenchModelArgs {
             "rounds": rounds,
             "latency_runs_per_round": round.latency_runs,
             "torch": torch.as_ref().map_or(serde_json::Value::Null, |t| t.about.clone()),
+            // Which glibc allocator settings each side ran with (see malloc.rs).
+            "malloc": {
+                "tch": if crate::malloc::harness_settings() { "harness" } else { "default" },
+                "torch": format!("{:?}", self.torch_malloc).to_lowercase(),
+            },
             "models": results,
             "coin_latency_overhead": match (plain, coin) { (Some(p), Some(c)) => json!(c / p - 1.0), _ => serde_json::Value::Null },
         });
-        let out = self.out.clone().unwrap_or_else(|| coinbench_sim::paths::results_dir().join("bench").join("model.json"));
-        coinbench_report::schema::write_atomic(&out, serde_json::to_string_pretty(&report)?.as_bytes())?;
+        let out = self.out.clone().unwrap_or_else(|| {
+            coinbench_sim::paths::results_dir()
+                .join("bench")
+                .join("model.json")
+        });
+        coinbench_report::schema::write_atomic(
+            &out,
+            serde_json::to_string_pretty(&report)?.as_bytes(),
+        )?;
         println!("{}", serde_json::to_string_pretty(&report)?);
         eprintln!("wrote {}", out.display());
         Ok(())

@@ -13,9 +13,14 @@ mod cmd_report;
 mod cmd_run;
 mod cmd_sim;
 mod cmd_sweep;
+mod malloc;
 
 #[derive(Parser)]
-#[command(name = "coinbench", version, about = "Visuo-motor BC on pretrained ViTs, with and without the Convolution Injector")]
+#[command(
+    name = "coinbench",
+    version,
+    about = "Visuo-motor BC on pretrained ViTs, with and without the Convolution Injector"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -60,6 +65,7 @@ enum Command {
 }
 
 fn main() {
+    malloc::keep_freed_memory();
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Tasks(a) => a.run(),
