@@ -27,7 +27,7 @@ pub const ENV: [(&str, i32); 2] = [
 
 /// Whether this process uses the settings (unless `COINBENCH_SYSTEM_MALLOC` says otherwise).
 pub fn harness_settings() -> bool {
-    !std::env::var_os("COINBENCH_SYSTEM_MALLOC").is_some_and(|v| v != "0")
+    std::env::var_os("COINBENCH_SYSTEM_MALLOC").is_none_or(|v| v == "0")
 }
 
 pub fn keep_freed_memory() {
