@@ -1,12 +1,16 @@
-"""The PyTorch-eager reference for `coinbench bench train`: finetuning steps of the
-same encoder size plus the BC policy on random uint8 frame histories.
+"""The PyTorch-eager reference for the training figure of `coinbench bench perf`:
+finetuning steps of the same encoder size plus the BC policy on random uint8 frame
+histories.
 
-    python bench_python_train.py --model vit_tiny_patch16_224 --batch 16 --steps 6 --action-dim 4 --proprio-dim 4
-Prints one JSON object with images (frames) per second.
+    python bench_python_train.py --model vit_tiny_patch16_224 --batch 16 --action-dim 4 --proprio-dim 4
+It stays up so that the Rust side can take turns with it: its first line is
+{"torch_threads"}; then each request line {"step": true} is answered by one line
+{"seconds"}, the time of one training step.
 """
 
 import argparse
 import json
+import sys
 import time
 
 import torch
@@ -16,8 +20,6 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--model", default="vit_tiny_patch16_224")
     ap.add_argument("--batch", type=int, default=16)
-    ap.add_argument("--steps", type=int, default=6)
-    ap.add_argument("--warmup", type=int, default=2)
     ap.add_argument("--action-dim", type=int, default=4)
     ap.add_argument("--proprio-dim", type=int, default=4)
     ap.add_argument("--crop", type=int, default=224)
@@ -43,10 +45,10 @@ def main():
     frames = torch.randint(0, 256, (b * 3, 256, 256, 3), dtype=torch.uint8)
     proprio = torch.randn(b, args.proprio_dim)
     target = torch.randn(b, args.action_dim)
-    times = []
-    for step in range(args.warmup + args.steps):
+    top = (256 - c) // 2
+
+    def step():
         start = time.perf_counter()
-        top = (256 - c) // 2
         x = frames[:, top : top + c, top : top + c].permute(0, 3, 1, 2).float() / 255.0
         feats = encoder((x - mean) / std).view(b, 3, dim)
         fused = torch.cat([feats[:, 1] - feats[:, 0], feats[:, 2] - feats[:, 1], feats[:, 2], proprio], 1)
@@ -54,11 +56,12 @@ def main():
         optim.zero_grad()
         loss.backward()
         optim.step()
-        if step >= args.warmup:
-            times.append(time.perf_counter() - start)
-    times.sort()
-    median = times[len(times) // 2]
-    print(json.dumps({"images_per_s": 3 * b / median, "step_s": median, "torch_threads": torch.get_num_threads()}))
+        return time.perf_counter() - start
+
+    print(json.dumps({"torch_threads": torch.get_num_threads()}), flush=True)
+    for line in sys.stdin:
+        json.loads(line)
+        print(json.dumps({"seconds": step()}), flush=True)
 
 
 if __name__ == "__main__":

@@ -1,20 +1,19 @@
 //! `coinbench bench model`: encoder latency, throughput and forward+backward speed in
 //! tch against the same models in PyTorch eager.
 //!
-//! The two sides take turns, round by round, on one machine: PyTorch runs in a child
-//! process that stays up for the whole benchmark (`python/tools/ref_bench.py`) and
-//! measures one round whenever asked. Measured as two blocks, one after the other,
-//! the machine's drift (±40% here) landed on one side only and flipped ratios from
-//! 0.85 to 1.15 between runs; each ratio is now the median of per-round ratios.
+//! The two sides take turns at each measurement on one machine: PyTorch runs in a
+//! child process that stays up for the whole benchmark (`python/tools/ref_bench.py`)
+//! and measures whenever asked. Measured as two blocks, one after the other, the
+//! machine's drift (±40% here) landed on one side only and flipped ratios from 0.85 to
+//! 1.15 between runs; each ratio is now the median of per-round ratios.
 
-use std::io::{BufRead, BufReader, Write};
 use std::path::PathBuf;
-use std::process::{Child, ChildStdin, ChildStdout, Command, Stdio};
 
-use anyhow::{bail, Context, Result};
+use anyhow::{bail, Result};
 use coinbench_analysis::compute::{sync, timed};
 use coinbench_models::{build_encoder, Encoder, ModelId};
 use coinbench_sim::bench::median;
+use coinbench_sim::reference::ReferenceProcess;
 use serde::Serialize;
 use serde_json::json;
 use tch::nn::OptimizerConfig;
@@ -165,71 +164,26 @@ impl TchModel {
 }
 
 /// The PyTorch side: `ref_bench.py`, answering one JSON line per request.
-struct TorchServer {
-    child: Child,
-    requests: ChildStdin,
-    replies: BufReader<ChildStdout>,
-    /// PyTorch's version and thread count, from its first line.
-    about: serde_json::Value,
-}
-
-impl TorchServer {
-    fn start(threads: i32, device: Device, malloc: TorchMalloc) -> Result<TorchServer> {
-        let script = coinbench_sim::paths::python_dir()
-            .join("tools")
-            .join("ref_bench.py");
-        let mut command = Command::new(coinbench_sim::paths::venv_python());
-        for (key, value) in crate::malloc::ENV {
-            match malloc {
-                TorchMalloc::Default => command.env_remove(key),
-                TorchMalloc::Harness => command.env(key, value.to_string()),
-            };
-        }
-        let mut child = command
-            .arg(&script)
-            .args(["--threads", &threads.max(0).to_string()])
-            .args(["--device", if device.is_cuda() { "cuda" } else { "cpu" }])
-            .stdin(Stdio::piped())
-            .stdout(Stdio::piped())
-            .spawn()
-            .with_context(|| format!("cannot run {}", script.display()))?;
-        let requests = child.stdin.take().context("ref_bench.py's stdin")?;
-        let replies = BufReader::new(child.stdout.take().context("ref_bench.py's stdout")?);
-        let mut server = TorchServer {
-            child,
-            requests,
-            replies,
-            about: serde_json::Value::Null,
-        };
-        server.about = server.reply()?;
-        Ok(server)
-    }
-
-    fn reply(&mut self) -> Result<serde_json::Value> {
-        let mut line = String::new();
-        if self.replies.read_line(&mut line)? == 0 {
-            let status = self.child.wait()?;
-            bail!("ref_bench.py exited ({status}) without answering; its error is above");
-        }
-        serde_json::from_str(&line).with_context(|| format!("ref_bench.py answered {line:?}"))
-    }
-
-    fn measure(&mut self, id: &ModelId, round: &Round, what: Measure) -> Result<f64> {
-        let request = json!({ "model": id.to_string(), "round": round, "measure": what });
-        writeln!(self.requests, "{request}")?;
-        self.requests.flush()?;
-        let reply = self.reply()?;
-        reply["seconds"]
-            .as_f64()
-            .with_context(|| format!("ref_bench.py answered {reply} (no \"seconds\")"))
-    }
-}
-
-impl Drop for TorchServer {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
+fn start_torch(threads: i32, device: Device, malloc: TorchMalloc) -> Result<ReferenceProcess> {
+    let script = coinbench_sim::paths::python_dir()
+        .join("tools")
+        .join("ref_bench.py");
+    let args = [
+        "--threads".to_string(),
+        threads.max(0).to_string(),
+        "--device".into(),
+        if device.is_cuda() { "cuda" } else { "cpu" }.into(),
+    ];
+    let env: Vec<(&str, Option<String>)> = crate::malloc::ENV
+        .iter()
+        .map(|&(key, value)| {
+            (
+                key,
+                (malloc == TorchMalloc::Harness).then(|| value.to_string()),
+            )
+        })
+        .collect();
+    ReferenceProcess::start(&script, &args, &env)
 }
 
 impl BenchModelArgs {
@@ -257,7 +211,7 @@ impl BenchModelArgs {
         let mut torch = if self.no_torch {
             None
         } else {
-            Some(TorchServer::start(self.threads, device, self.torch_malloc)?)
+            Some(start_torch(self.threads, device, self.torch_malloc)?)
         };
         let mut results = serde_json::Map::new();
         for m in &models {
@@ -265,11 +219,9 @@ impl BenchModelArgs {
             // A warm-up round on each side (allocator, lazy inits), then measured rounds.
             // The sides take turns at each measurement, the first alternating from one
             // measurement to the next, so that a drift favours neither side.
-            let mut torch_measure = |what| {
-                torch
-                    .as_mut()
-                    .map(|t| t.measure(m, &round, what))
-                    .transpose()
+            let mut torch_measure = |what: Measure| {
+                let request = json!({ "model": m.to_string(), "round": round, "measure": what });
+                torch.as_mut().map(|t| t.seconds(&request)).transpose()
             };
             for what in MEASURES {
                 model.measure(&round, what);

@@ -8,6 +8,7 @@ pub mod paths;
 pub mod progress;
 pub mod protocol;
 pub mod python;
+pub mod reference;
 pub mod render;
 pub mod spec;
 pub mod state_env;

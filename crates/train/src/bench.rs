@@ -9,6 +9,7 @@ use std::time::Instant;
 use anyhow::{Context, Result};
 use coinbench_models::{build_encoder, ModelId};
 use coinbench_sim::bench::{median, wave};
+use coinbench_sim::reference::ReferenceProcess;
 use coinbench_sim::{paths, Placement, RenderSettings, TaskSpec, VecEnv};
 use serde::Serialize;
 use tch::{nn::VarStore, Device, Kind, Tensor};
@@ -295,7 +296,7 @@ pub struct TrainBench {
 }
 
 /// Finetuning steps (encoder + policy, AdamW) on random frame histories, against the
-/// same steps in PyTorch eager.
+/// same steps in PyTorch eager, the two sides taking turns step by step.
 pub fn bench_train(
     model: &str,
     batch: usize,
@@ -319,9 +320,7 @@ pub fn bench_train(
     let frames = Tensor::randint(256, [3 * b, 256, 256, 3], (Kind::Uint8, Device::Cpu));
     let proprio = Tensor::randn([b, proprio_dim as i64], (Kind::Float, Device::Cpu));
     let target = Tensor::randn([b, action_dim as i64], (Kind::Float, Device::Cpu));
-    let warmup = 2;
-    let mut times = Vec::new();
-    for step in 0..warmup + steps {
+    let mut rust_step = || -> Result<f64> {
         let start = Instant::now();
         let f = encode_frames(encoder.as_ref(), &frames, 224, true).view([b, 3, -1]);
         let p = (proprio_dim > 0).then(|| proprio.shallow_clone());
@@ -331,51 +330,47 @@ pub fn bench_train(
         opt.zero_grad()?;
         loss.backward();
         opt.step()?;
-        if step >= warmup {
-            times.push(start.elapsed().as_secs_f64());
-        }
-    }
-    let rust = 3.0 * batch as f64 / median(times);
-
+        Ok(start.elapsed().as_secs_f64())
+    };
     let script = paths::python_dir()
         .join("tools")
         .join("bench_python_train.py");
-    let out = Command::new(paths::venv_python())
-        .arg(&script)
-        .args([
-            "--model",
-            timm_name(model)?,
-            "--batch",
-            &batch.to_string(),
-            "--steps",
-            &steps.to_string(),
-        ])
-        .args([
-            "--action-dim",
-            &action_dim.to_string(),
-            "--proprio-dim",
-            &proprio_dim.to_string(),
-        ])
-        .output()
-        .context("running the PyTorch training reference")?;
-    anyhow::ensure!(
-        out.status.success(),
-        "the PyTorch reference failed:\n{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let json: serde_json::Value = serde_json::from_slice(
-        out.stdout
-            .split(|&b| b == b'\n')
-            .rfind(|l| !l.is_empty())
-            .unwrap_or(&[]),
-    )?;
-    let pytorch = json["images_per_s"].as_f64().context("images_per_s")?;
+    let args: Vec<String> = [
+        ("--model", timm_name(model)?.to_string()),
+        ("--batch", batch.to_string()),
+        ("--action-dim", action_dim.to_string()),
+        ("--proprio-dim", proprio_dim.to_string()),
+    ]
+    .into_iter()
+    .flat_map(|(k, v)| [k.to_string(), v])
+    .collect();
+    let mut pytorch = ReferenceProcess::start(&script, &args, &[])
+        .context("starting the PyTorch training reference")?;
+    let mut pytorch_step = || pytorch.seconds(&serde_json::json!({ "step": true }));
+    // Two warm-up steps each, then the sides take turns step by step, the first
+    // alternating, so that a drift favours neither.
+    for _ in 0..2 {
+        rust_step()?;
+        pytorch_step()?;
+    }
+    let (mut rust, mut torch) = (Vec::new(), Vec::new());
+    for i in 0..steps {
+        if i % 2 == 0 {
+            rust.push(rust_step()?);
+            torch.push(pytorch_step()?);
+        } else {
+            torch.push(pytorch_step()?);
+            rust.push(rust_step()?);
+        }
+    }
+    let images = 3.0 * batch as f64;
     Ok(TrainBench {
         model: model.into(),
         batch,
-        rust_images_per_s: rust,
-        pytorch_images_per_s: pytorch,
-        train_vs_pytorch: rust / pytorch,
+        rust_images_per_s: images / median(rust.clone()),
+        pytorch_images_per_s: images / median(torch.clone()),
+        // Images/s ratio: the median of the steps' PyTorch-time / tch-time.
+        train_vs_pytorch: median(rust.iter().zip(&torch).map(|(r, t)| t / r).collect()),
     })
 }
 
