@@ -111,7 +111,10 @@ impl ConvBnRelu {
         }
     }
     pub fn forward_t(&self, x: &Tensor, train: bool) -> Tensor {
-        self.bn.forward_t(&self.conv.forward(x), train).relu()
+        // In place, as the references' `nn.ReLU(inplace=True)`: batch norm's backward
+        // needs its input, not its output, so the activation can overwrite it.
+        let mut y = self.bn.forward_t(&self.conv.forward(x), train);
+        y.relu_()
     }
 }
 
