@@ -124,10 +124,7 @@ pub fn markdown(rows: &[ComputeRow], timing: Timing, device: Device) -> String {
     );
     for r in rows {
         let paper = match &r.paper {
-            Some(p) => format!(
-                "{} / {} / {:.2} ms / {:.1} ({})",
-                p.params, p.macs, p.latency_ms, p.mean, p.label
-            ),
+            Some(p) => format!("{} / {} / {:.2} ms / {:.1} ({})", p.params, p.macs, p.latency_ms, p.mean, p.label),
             None => "—".into(),
         };
         s += &format!(
@@ -156,13 +153,7 @@ pub fn run(models: &[AnalysedModel], timing: Timing, out: &Path) -> Result<Vec<P
         .iter()
         .map(|m| {
             let row = measure(m, timing);
-            eprintln!(
-                "{}: {:.1}M params, {:.2}G MACs, {:.2} ms",
-                row.label,
-                row.params as f64 / 1e6,
-                row.macs as f64 / 1e9,
-                row.latency_ms
-            );
+            eprintln!("{}: {:.1}M params, {:.2}G MACs, {:.2} ms", row.label, row.params as f64 / 1e6, row.macs as f64 / 1e9, row.latency_ms);
             row
         })
         .collect();

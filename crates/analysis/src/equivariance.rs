@@ -42,10 +42,7 @@ pub fn shift_images(images: &Tensor, pixels: i64, mode: ShiftMode) -> Tensor {
     let (_, _, h, w) = images.size4().unwrap();
     match mode {
         ShiftMode::Circular => images.roll([pixels, pixels], [2, 3]),
-        ShiftMode::Crop => images
-            .narrow(2, 0, h - pixels)
-            .narrow(3, 0, w - pixels)
-            .constant_pad_nd([pixels, 0, pixels, 0]),
+        ShiftMode::Crop => images.narrow(2, 0, h - pixels).narrow(3, 0, w - pixels).constant_pad_nd([pixels, 0, pixels, 0]),
     }
 }
 
@@ -71,9 +68,7 @@ pub fn pearson(a: &Tensor, b: &Tensor) -> Vec<f64> {
     };
     let (a, b) = (centre(a), centre(b));
     let r = (&a * &b).sum_dim_intlist(1, false, Kind::Double)
-        / (a.square().sum_dim_intlist(1, false, Kind::Double)
-            * b.square().sum_dim_intlist(1, false, Kind::Double))
-        .sqrt();
+        / (a.square().sum_dim_intlist(1, false, Kind::Double) * b.square().sum_dim_intlist(1, false, Kind::Double)).sqrt();
     Vec::<f64>::try_from(r.to_device(tch::Device::Cpu)).expect("a vector of correlations")
 }
 
@@ -92,17 +87,9 @@ pub fn correlations(
     shifts
         .iter()
         .map(|&k| {
-            ensure!(
-                k >= 1 && k < g,
-                "a shift of {k} patches does not fit a {g}×{g} grid: use 1 to {}",
-                g - 1
-            );
+            ensure!(k >= 1 && k < g, "a shift of {k} patches does not fit a {g}×{g} grid: use 1 to {}", g - 1);
             let shifted = layers(&shift_images(images, k * patch, mode))?;
-            Ok(shifted
-                .iter()
-                .zip(&plain)
-                .map(|(s, p)| shifted_correlation(s, p, k, mode))
-                .collect())
+            Ok(shifted.iter().zip(&plain).map(|(s, p)| shifted_correlation(s, p, k, mode)).collect())
         })
         .collect()
 }
@@ -118,10 +105,7 @@ pub struct ShiftCurve {
 
 /// Every layer's patch tokens as a B×D×gh×gw grid.
 pub fn layer_grids(trace: &BlockTrace) -> Vec<Tensor> {
-    trace
-        .layers()
-        .map(|t| BlockTrace::patch_grid(t, trace.grid))
-        .collect()
+    trace.layers().map(|t| BlockTrace::patch_grid(t, trace.grid)).collect()
 }
 
 /// The token grids of every layer of a ViT, for [`correlations`].
@@ -129,12 +113,7 @@ pub fn vit_layers(model: &AnalysedModel) -> impl Fn(&Tensor) -> Result<Vec<Tenso
     move |images| Ok(layer_grids(&model.trace(images)?))
 }
 
-pub fn model_curves(
-    model: &AnalysedModel,
-    frames: &[Frames],
-    shifts: &[i64],
-    mode: ShiftMode,
-) -> Result<Vec<ShiftCurve>> {
+pub fn model_curves(model: &AnalysedModel, frames: &[Frames], shifts: &[i64], mode: ShiftMode) -> Result<Vec<ShiftCurve>> {
     let layers = vit_layers(model);
     // [shift][layer] → every image's correlation.
     let mut all: Vec<Vec<Vec<f64>>> = Vec::new();
@@ -156,22 +135,13 @@ pub fn model_curves(
         .zip(all)
         .map(|(&shift, per_layer)| ShiftCurve {
             shift,
-            correlation: per_layer
-                .iter()
-                .map(|v| mean(v).unwrap_or(f64::NAN))
-                .collect(),
+            correlation: per_layer.iter().map(|v| mean(v).unwrap_or(f64::NAN)).collect(),
         })
         .collect())
 }
 
 /// Runs the analysis and writes `equivariance_<task>.{json,png,svg}` under `out`.
-pub fn run(
-    models: &[AnalysedModel],
-    frames: &[Frames],
-    shifts: &[i64],
-    mode: ShiftMode,
-    out: &Path,
-) -> Result<Vec<PathBuf>> {
+pub fn run(models: &[AnalysedModel], frames: &[Frames], shifts: &[i64], mode: ShiftMode, out: &Path) -> Result<Vec<PathBuf>> {
     let mut report = header("equivariance", models, frames);
     report.insert("shift_mode".into(), json!(mode));
     report.insert("shifts_in_patches".into(), json!(shifts));
@@ -182,12 +152,7 @@ pub fn run(
         for c in &curves {
             series.push(Series {
                 label: format!("{}, shift {}", m.label, c.shift),
-                points: c
-                    .correlation
-                    .iter()
-                    .enumerate()
-                    .map(|(i, &r)| (i as f64, r))
-                    .collect(),
+                points: c.correlation.iter().enumerate().map(|(i, &r)| (i as f64, r)).collect(),
             });
         }
         entries.push(json!({"label": m.label, "shifts": curves}));
@@ -196,11 +161,7 @@ pub fn run(
     let stem = stem(out, "equivariance", frames);
     let mut written = vec![write_json(&stem, &report.into())?];
     let chart = LayersChart {
-        title: format!(
-            "Translation equivariance ({} diagonal shifts), {}",
-            mode.describe(),
-            crate::inputs::tasks_title(frames)
-        ),
+        title: format!("Translation equivariance ({} diagonal shifts), {}", mode.describe(), crate::inputs::tasks_title(frames)),
         y_desc: "Pearson r of f(T(X)) and T(f(X))".into(),
         series,
     };

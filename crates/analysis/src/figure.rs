@@ -29,9 +29,7 @@ impl Figure for LayersChart {
         area.fill(&WHITE).map_err(plot_error)?;
         let points = || self.series.iter().flat_map(|s| s.points.iter());
         let x_max = points().map(|p| p.0).fold(1.0, f64::max);
-        let (lo, hi) = points().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), p| {
-            (lo.min(p.1), hi.max(p.1))
-        });
+        let (lo, hi) = points().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), p| (lo.min(p.1), hi.max(p.1)));
         let (lo, hi) = if lo.is_finite() { (lo, hi) } else { (0.0, 1.0) };
         let pad = ((hi - lo) * 0.08).max(1e-3);
         let mut chart = ChartBuilder::on(area)
@@ -55,12 +53,8 @@ impl Figure for LayersChart {
                 .draw_series(LineSeries::new(s.points.iter().copied(), c.stroke_width(2)))
                 .map_err(plot_error)?
                 .label(s.label.clone())
-                .legend(move |(x, y)| {
-                    PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2))
-                });
-            chart
-                .draw_series(s.points.iter().map(|&p| Circle::new(p, 3, c.filled())))
-                .map_err(plot_error)?;
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)));
+            chart.draw_series(s.points.iter().map(|&p| Circle::new(p, 3, c.filled()))).map_err(plot_error)?;
         }
         chart
             .configure_series_labels()
@@ -89,42 +83,25 @@ impl Figure for PictureGrid {
     fn size(&self) -> (u32, u32) {
         let cols = self.columns.len().max(1) as u32;
         let rows = self.cells.len().div_ceil(self.columns.len().max(1)) as u32;
-        (
-            cols * (self.cell + GAP) + GAP,
-            HEADER + rows * (self.cell + GAP) + GAP,
-        )
+        (cols * (self.cell + GAP) + GAP, HEADER + rows * (self.cell + GAP) + GAP)
     }
 
     fn draw<DB: DrawingBackend>(&self, area: &DrawingArea<DB, Shift>) -> anyhow::Result<()> {
         area.fill(&WHITE).map_err(plot_error)?;
-        let centred = |size| {
-            TextStyle::from(("sans-serif", size).into_font())
-                .pos(Pos::new(HPos::Center, VPos::Center))
-        };
+        let centred = |size| TextStyle::from(("sans-serif", size).into_font()).pos(Pos::new(HPos::Center, VPos::Center));
         let (width, _) = self.size();
-        area.draw(&Text::new(
-            self.title.clone(),
-            (width as i32 / 2, 14),
-            centred(16),
-        ))
-        .map_err(plot_error)?;
+        area.draw(&Text::new(self.title.clone(), (width as i32 / 2, 14), centred(16))).map_err(plot_error)?;
         let step = (self.cell + GAP) as i32;
         for (j, name) in self.columns.iter().enumerate() {
             let x = GAP as i32 + j as i32 * step + self.cell as i32 / 2;
-            area.draw(&Text::new(
-                name.clone(),
-                (x, HEADER as i32 - 14),
-                centred(13),
-            ))
-            .map_err(plot_error)?;
+            area.draw(&Text::new(name.clone(), (x, HEADER as i32 - 14), centred(13))).map_err(plot_error)?;
         }
         let cols = self.columns.len().max(1);
         for (k, cell) in self.cells.iter().enumerate() {
             let (r, c) = ((k / cols) as i32, (k % cols) as i32);
             let pos = (GAP as i32 + c * step, HEADER as i32 + r * step);
-            let picture =
-                BitMapElement::with_owned_buffer(pos, (self.cell, self.cell), cell.clone())
-                    .ok_or_else(|| anyhow::anyhow!("picture {k} is not {0}×{0}×3", self.cell))?;
+            let picture = BitMapElement::with_owned_buffer(pos, (self.cell, self.cell), cell.clone())
+                .ok_or_else(|| anyhow::anyhow!("picture {k} is not {0}×{0}×3", self.cell))?;
             area.draw(&picture).map_err(plot_error)?;
         }
         Ok(())

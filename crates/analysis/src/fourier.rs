@@ -22,12 +22,8 @@ const EPS: f64 = 1e-6;
 
 /// log |FFT2(maps)| of B×C×h×w maps, summed over images and channels: h×w, f64.
 pub fn log_amplitude_sum(maps: &Tensor) -> Tensor {
-    let spectrum = maps
-        .to_kind(Kind::Double)
-        .fft_fft2(None::<&[i64]>, [-2, -1], "backward");
-    (spectrum.abs() + EPS)
-        .log()
-        .sum_dim_intlist(&[0i64, 1][..], false, Kind::Double)
+    let spectrum = maps.to_kind(Kind::Double).fft_fft2(None::<&[i64]>, [-2, -1], "backward");
+    (spectrum.abs() + EPS).log().sum_dim_intlist(&[0i64, 1][..], false, Kind::Double)
 }
 
 /// The frequencies of [`relative_diagonal`], in units of π: 2k/h for k = 0..=h/2.
@@ -39,13 +35,8 @@ pub fn frequencies(h: i64) -> Vec<f64> {
 /// 2πk/h) for k = 0..=h/2 (π at k = h/2 for even h), minus its value at 0.
 pub fn relative_diagonal(mean_log_amplitude: &Tensor) -> Vec<f64> {
     let (h, w) = mean_log_amplitude.size2().unwrap();
-    assert_eq!(
-        h, w,
-        "the frequency axis needs a square patch grid, got {h}×{w}"
-    );
-    let values: Vec<f64> = (0..=h / 2)
-        .map(|k| mean_log_amplitude.double_value(&[k, k]))
-        .collect();
+    assert_eq!(h, w, "the frequency axis needs a square patch grid, got {h}×{w}");
+    let values: Vec<f64> = (0..=h / 2).map(|k| mean_log_amplitude.double_value(&[k, k])).collect();
     values.iter().map(|v| v - values[0]).collect()
 }
 
@@ -61,30 +52,17 @@ pub struct LayerSpectrum {
 }
 
 /// Every layer's curve for one model, averaged over the images of all `frames`.
-pub fn model_spectra(
-    model: &AnalysedModel,
-    frames: &[Frames],
-) -> Result<(Vec<f64>, Vec<LayerSpectrum>)> {
+pub fn model_spectra(model: &AnalysedModel, frames: &[Frames]) -> Result<(Vec<f64>, Vec<LayerSpectrum>)> {
     let mut sums: Vec<Tensor> = Vec::new();
     let mut count = 0i64;
     let mut grid = (0, 0);
     for_each_batch("fourier", model, frames, |images| {
         let trace = model.trace(images)?;
         grid = trace.grid;
-        ensure!(
-            grid.0 == grid.1,
-            "{}: the patch grid is {}×{}, the frequency axis needs a square one",
-            model.label,
-            grid.0,
-            grid.1
-        );
+        ensure!(grid.0 == grid.1, "{}: the patch grid is {}×{}, the frequency axis needs a square one", model.label, grid.0, grid.1);
         let layer_sums: Vec<Tensor> = layer_grids(&trace).iter().map(log_amplitude_sum).collect();
         count += images.size()[0] * trace.embedded.size()[2];
-        sums = if sums.is_empty() {
-            layer_sums
-        } else {
-            sums.iter().zip(&layer_sums).map(|(a, b)| a + b).collect()
-        };
+        sums = if sums.is_empty() { layer_sums } else { sums.iter().zip(&layer_sums).map(|(a, b)| a + b).collect() };
         Ok(())
     })?;
     let layers = sums
@@ -92,11 +70,7 @@ pub fn model_spectra(
         .enumerate()
         .map(|(layer, sum)| {
             let curve = relative_diagonal(&(sum.to_device(tch::Device::Cpu) / count as f64));
-            LayerSpectrum {
-                layer,
-                high_frequency: *curve.last().unwrap(),
-                relative_log_amplitude: curve,
-            }
+            LayerSpectrum { layer, high_frequency: *curve.last().unwrap(), relative_log_amplitude: curve }
         })
         .collect();
     Ok((frequencies(grid.0), layers))
@@ -112,10 +86,7 @@ pub fn run(models: &[AnalysedModel], frames: &[Frames], out: &Path) -> Result<Ve
         let (freqs, layers) = model_spectra(m, frames)?;
         series.push(Series {
             label: m.label.clone(),
-            points: layers
-                .iter()
-                .map(|l| (l.layer as f64, l.high_frequency))
-                .collect(),
+            points: layers.iter().map(|l| (l.layer as f64, l.high_frequency)).collect(),
         });
         entries.push(json!({"label": m.label, "layers": layers}));
         axis = freqs;
@@ -125,10 +96,7 @@ pub fn run(models: &[AnalysedModel], frames: &[Frames], out: &Path) -> Result<Ve
     let stem = stem(out, "fourier", frames);
     let mut written = vec![write_json(&stem, &report.into())?];
     let chart = LayersChart {
-        title: format!(
-            "Relative log amplitude at frequency π, {}",
-            crate::inputs::tasks_title(frames)
-        ),
+        title: format!("Relative log amplitude at frequency π, {}", crate::inputs::tasks_title(frames)),
         y_desc: "Δ log amplitude (π vs 0)".into(),
         series,
     };

@@ -88,25 +88,12 @@ pub fn load_model(model: &str, weights: &str, device: Device) -> Result<Analysed
     let encoder = build_encoder(&id, vs.root() / "encoder")?;
     load_weights(&mut vs, &id, &parsed)?;
     vs.freeze();
-    Ok(AnalysedModel {
-        label: id.to_string(),
-        id,
-        weights: weights.to_string(),
-        checkpoint: None,
-        encoder,
-        device,
-        _vs: vs,
-    })
+    Ok(AnalysedModel { label: id.to_string(), id, weights: weights.to_string(), checkpoint: None, encoder, device, _vs: vs })
 }
 
 /// `…/<task>/<row>/seed100` → `<task>/<row>/seed100`: enough to tell checkpoints apart.
 fn checkpoint_name(dir: &Path) -> String {
-    let parts: Vec<String> = dir
-        .components()
-        .rev()
-        .take(3)
-        .map(|c| c.as_os_str().to_string_lossy().into_owned())
-        .collect();
+    let parts: Vec<String> = dir.components().rev().take(3).map(|c| c.as_os_str().to_string_lossy().into_owned()).collect();
     parts.into_iter().rev().collect::<Vec<_>>().join("/")
 }
 
@@ -117,10 +104,7 @@ pub fn caveats(models: &[AnalysedModel]) -> Vec<String> {
         if m.checkpoint.is_some() {
             continue;
         }
-        if Weights::parse(&m.weights)
-            .map(|w| w == Weights::Random)
-            .unwrap_or(false)
-        {
+        if Weights::parse(&m.weights).map(|w| w == Weights::Random).unwrap_or(false) {
             notes.push(format!(
                 "{}: random initialisation (--weights none): the results say nothing about pretrained or trained models",
                 m.label
@@ -180,9 +164,7 @@ pub fn frames_from_store(dir: &Path, count: usize) -> Result<Frames> {
         bail!("asked for 0 images: give --images 1 or more");
     }
     let count = count.min(total);
-    let indices: Vec<usize> = (0..count)
-        .map(|i| (2 * i + 1) * total / (2 * count))
-        .collect();
+    let indices: Vec<usize> = (0..count).map(|i| (2 * i + 1) * total / (2 * count)).collect();
     let meta = store.meta();
     Ok(Frames {
         task: meta.task.clone(),
@@ -196,16 +178,8 @@ pub fn frames_from_store(dir: &Path, count: usize) -> Result<Frames> {
 
 /// Runs `f` on every forward-pass batch of `frames` as `model` sees them
 /// (normalised, on its device), with a progress bar labelled `what`.
-pub fn for_each_batch(
-    what: &str,
-    model: &AnalysedModel,
-    frames: &[Frames],
-    mut f: impl FnMut(&Tensor) -> Result<()>,
-) -> Result<()> {
-    let total: usize = frames
-        .iter()
-        .map(|fr| fr.indices.len().div_ceil(BATCH as usize))
-        .sum();
+pub fn for_each_batch(what: &str, model: &AnalysedModel, frames: &[Frames], mut f: impl FnMut(&Tensor) -> Result<()>) -> Result<()> {
+    let total: usize = frames.iter().map(|fr| fr.indices.len().div_ceil(BATCH as usize)).sum();
     let bar = coinbench_train::progress::bar(true, total, &format!("{what} {}", model.label));
     for fr in frames {
         for images in model.policy_view(&fr.pixels).split(BATCH, 0) {
@@ -218,20 +192,10 @@ pub fn for_each_batch(
 }
 
 /// The JSON every analysis starts with: what was analysed, on which frames, and the caveats.
-pub fn header(
-    analysis: &str,
-    models: &[AnalysedModel],
-    frames: &[Frames],
-) -> serde_json::Map<String, Value> {
+pub fn header(analysis: &str, models: &[AnalysedModel], frames: &[Frames]) -> serde_json::Map<String, Value> {
     let mut head = serde_json::Map::new();
-    head.insert(
-        "schema".into(),
-        json!(format!("coinbench.analysis.{analysis}/1")),
-    );
-    head.insert(
-        "models".into(),
-        Value::Array(models.iter().map(AnalysedModel::describe).collect()),
-    );
+    head.insert("schema".into(), json!(format!("coinbench.analysis.{analysis}/1")));
+    head.insert("models".into(), Value::Array(models.iter().map(AnalysedModel::describe).collect()));
     head.insert(
         "frames".into(),
         Value::Array(
@@ -259,11 +223,7 @@ pub fn stem(out: &Path, analysis: &str, frames: &[Frames]) -> PathBuf {
 /// The tasks for a figure's title: their ids, or how many when more than three.
 pub fn tasks_title(frames: &[Frames]) -> String {
     if frames.len() <= 3 {
-        frames
-            .iter()
-            .map(|f| f.task.as_str())
-            .collect::<Vec<_>>()
-            .join(", ")
+        frames.iter().map(|f| f.task.as_str()).collect::<Vec<_>>().join(", ")
     } else {
         format!("{} tasks", frames.len())
     }
@@ -275,7 +235,6 @@ pub fn write_json(stem: &Path, value: &Value) -> Result<PathBuf> {
     if let Some(dir) = path.parent() {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
-    write_atomic(&path, serde_json::to_string_pretty(value)?.as_bytes())
-        .with_context(|| format!("writing {}", path.display()))?;
+    write_atomic(&path, serde_json::to_string_pretty(value)?.as_bytes()).with_context(|| format!("writing {}", path.display()))?;
     Ok(path)
 }

@@ -62,20 +62,14 @@ pub fn rollout(attentions: &[Tensor], fusion: Fusion) -> Tensor {
 /// The [CLS] row of a rollout over the patches, as B×gh×gw maps scaled to a maximum of 1.
 pub fn cls_map(rollout: &Tensor, grid: (i64, i64)) -> Tensor {
     let b = rollout.size()[0];
-    let map = rollout
-        .select(1, 0)
-        .narrow(1, 1, grid.0 * grid.1)
-        .reshape([b, grid.0, grid.1]);
+    let map = rollout.select(1, 0).narrow(1, 1, grid.0 * grid.1).reshape([b, grid.0, grid.1]);
     &map / map.amax([1, 2], true).clamp_min(1e-12)
 }
 
 /// Maps (B×h×w) upsampled bilinearly to `size`×`size` with all but the top
 /// `keep` fraction of each map's pixels set to 0.
 pub fn keep_top(maps: &Tensor, size: i64, keep: f64) -> Tensor {
-    let up = maps
-        .unsqueeze(1)
-        .upsample_bilinear2d([size, size], false, None, None)
-        .squeeze_dim(1);
+    let up = maps.unsqueeze(1).upsample_bilinear2d([size, size], false, None, None).squeeze_dim(1);
     let b = up.size()[0];
     let n = size * size;
     let kept = ((keep * n as f64).ceil() as i64).clamp(1, n);
@@ -94,12 +88,7 @@ pub fn overlay(frame: &[u8], map: &[f32]) -> Vec<u8> {
     for (px, &v) in frame.chunks_exact(3).zip(map) {
         if v > 0.0 {
             let c = ViridisRGB::get_color(v.clamp(0.0, 1.0));
-            out.extend(
-                [c.0, c.1, c.2]
-                    .iter()
-                    .zip(px)
-                    .map(|(&c, &p)| (0.45 * p as f32 + 0.55 * c as f32) as u8),
-            );
+            out.extend([c.0, c.1, c.2].iter().zip(px).map(|(&c, &p)| (0.45 * p as f32 + 0.55 * c as f32) as u8));
         } else {
             out.extend(px.iter().map(|&p| (p as f32 * 0.3) as u8));
         }
@@ -112,9 +101,7 @@ pub fn model_maps(model: &AnalysedModel, frames: &Frames, fusion: Fusion) -> Res
     let mut maps = Vec::new();
     for_each_batch("rollout", model, std::slice::from_ref(frames), |images| {
         let trace = model.trace(images)?;
-        maps.push(
-            cls_map(&rollout(&trace.attentions, fusion), trace.grid).to_device(tch::Device::Cpu),
-        );
+        maps.push(cls_map(&rollout(&trace.attentions, fusion), trace.grid).to_device(tch::Device::Cpu));
         Ok(())
     })?;
     Ok(Tensor::cat(&maps, 0))
@@ -122,17 +109,8 @@ pub fn model_maps(model: &AnalysedModel, frames: &Frames, fusion: Fusion) -> Res
 
 /// Writes `rollout_<task>.png` (rows: frames; columns: the frame, then each
 /// model's overlay) and `rollout_<task>.json` (the maps) for each task.
-pub fn run(
-    models: &[AnalysedModel],
-    frames: &[Frames],
-    fusion: Option<Fusion>,
-    keep: f64,
-    out: &Path,
-) -> Result<Vec<PathBuf>> {
-    ensure!(
-        keep > 0.0 && keep <= 1.0,
-        "--keep {keep} is not a fraction in (0, 1]"
-    );
+pub fn run(models: &[AnalysedModel], frames: &[Frames], fusion: Option<Fusion>, keep: f64, out: &Path) -> Result<Vec<PathBuf>> {
+    ensure!(keep > 0.0 && keep <= 1.0, "--keep {keep} is not a fraction in (0, 1]");
     let mut written = Vec::new();
     for f in frames {
         let fusion = fusion.unwrap_or_else(|| Fusion::for_domain(&f.domain));
@@ -162,20 +140,13 @@ pub fn run(
             let frame = &pixels[i * frame_bytes..(i + 1) * frame_bytes];
             cells.push(frame.to_vec());
             for kept in &kept_maps {
-                cells.push(overlay(
-                    frame,
-                    &kept[i * (h * w) as usize..(i + 1) * (h * w) as usize],
-                ));
+                cells.push(overlay(frame, &kept[i * (h * w) as usize..(i + 1) * (h * w) as usize]));
             }
         }
         let mut columns = vec!["frame".to_string()];
         columns.extend(models.iter().map(|m| m.label.clone()));
         let picture = PictureGrid {
-            title: format!(
-                "Attention rollout, {} ({fusion:?} over heads, top {:.0}% of pixels)",
-                f.task,
-                keep * 100.0
-            ),
+            title: format!("Attention rollout, {} ({fusion:?} over heads, top {:.0}% of pixels)", f.task, keep * 100.0),
             columns,
             cells,
             cell: h as u32,

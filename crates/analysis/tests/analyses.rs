@@ -34,16 +34,8 @@ fn a_sinusoid_peaks_at_its_own_frequency() {
         let curve = relative_diagonal(&(log_amplitude_sum(&maps) / (b * c) as f64));
         assert_eq!(curve[0], 0.0, "relative to frequency 0");
         assert_eq!(argmax(&curve), f as usize, "frequency {f}: {curve:?}");
-        let runner_up = curve
-            .iter()
-            .enumerate()
-            .filter(|&(k, _)| k != f as usize)
-            .map(|(_, v)| *v)
-            .fold(f64::MIN, f64::max);
-        assert!(
-            curve[f as usize] > runner_up + 5.0,
-            "frequency {f} stands out: {curve:?}"
-        );
+        let runner_up = curve.iter().enumerate().filter(|&(k, _)| k != f as usize).map(|(_, v)| *v).fold(f64::MIN, f64::max);
+        assert!(curve[f as usize] > runner_up + 5.0, "frequency {f} stands out: {curve:?}");
     }
 }
 
@@ -52,26 +44,13 @@ fn a_sinusoid_peaks_at_its_own_frequency() {
 /// by whole patches.
 fn conv_layers(vs: &nn::VarStore) -> impl Fn(&Tensor) -> anyhow::Result<Vec<Tensor>> {
     let p = vs.root();
-    let patchify = nn::conv2d(
-        &p / "patch",
-        3,
-        32,
-        16,
-        nn::ConvConfig {
-            stride: 16,
-            ..Default::default()
-        },
-    );
+    let patchify = nn::conv2d(&p / "patch", 3, 32, 16, nn::ConvConfig { stride: 16, ..Default::default() });
     let c1 = nn::conv2d(&p / "c1", 32, 32, 3, Default::default());
     let c2 = nn::conv2d(&p / "c2", 32, 32, 3, Default::default());
     move |x| {
         let z0 = patchify.forward(x);
-        let z1 = c1
-            .forward(&z0.pad([1, 1, 1, 1], "circular", None))
-            .gelu("none");
-        let z2 = c2
-            .forward(&z1.pad([1, 1, 1, 1], "circular", None))
-            .gelu("none");
+        let z1 = c1.forward(&z0.pad([1, 1, 1, 1], "circular", None)).gelu("none");
+        let z2 = c2.forward(&z1.pad([1, 1, 1, 1], "circular", None)).gelu("none");
         Ok(vec![z0, z1, z2])
     }
 }
@@ -88,51 +67,30 @@ fn circular_shifts_keep_a_cnn_equivariant_and_break_learned_positions() {
     let shifts = [1, 2];
 
     let conv_vs = nn::VarStore::new(Device::Cpu);
-    let conv = correlations(
-        &conv_layers(&conv_vs),
-        &images,
-        &shifts,
-        ShiftMode::Circular,
-    )
-    .unwrap();
+    let conv = correlations(&conv_layers(&conv_vs), &images, &shifts, ShiftMode::Circular).unwrap();
 
     // A small ViT whose positional embedding is as large as a trained one's.
     let mut vit = ViTConfig::custom(Flavour::Timm, 64, 3, 2, 16);
     vit.image_size = 96;
-    let cfg = EncoderConfig::Vit {
-        vit,
-        addon: AddonConfig::None,
-    };
+    let cfg = EncoderConfig::Vit { vit, addon: AddonConfig::None };
     let vs = nn::VarStore::new(Device::Cpu);
     let enc = build_encoder_with(&cfg, vs.root()).unwrap();
     let vit_layers = |x: &Tensor| Ok(layer_grids(&tch::no_grad(|| enc.trace(x)).unwrap()));
     let pos = vs.variables()["pos_embed"].shallow_clone();
     tch::no_grad(|| pos.shallow_clone().copy_(&Tensor::zeros_like(&pos)));
-    let without_positions =
-        correlations(&vit_layers, &images, &shifts, ShiftMode::Circular).unwrap();
+    let without_positions = correlations(&vit_layers, &images, &shifts, ShiftMode::Circular).unwrap();
     tch::no_grad(|| pos.shallow_clone().copy_(&(Tensor::randn_like(&pos) * 1.0)));
     let with_positions = correlations(&vit_layers, &images, &shifts, ShiftMode::Circular).unwrap();
 
     for (s, shift) in shifts.iter().enumerate() {
         let r = |c: &Vec<Vec<Vec<f64>>>| c[s].iter().map(|l| mean(l)).collect::<Vec<_>>();
         let (cnn, plain, learned) = (r(&conv), r(&without_positions), r(&with_positions));
-        println!(
-            "shift {shift}: cnn {cnn:.4?}, vit without positions {plain:.4?}, with {learned:.4?}"
-        );
-        assert!(
-            cnn.iter().all(|&r| r > 0.9999),
-            "the CNN is equivariant: {cnn:?}"
-        );
+        println!("shift {shift}: cnn {cnn:.4?}, vit without positions {plain:.4?}, with {learned:.4?}");
+        assert!(cnn.iter().all(|&r| r > 0.9999), "the CNN is equivariant: {cnn:?}");
         // Attention treats tokens as a set: only the positions break equivariance.
-        assert!(
-            plain.iter().all(|&r| r > 0.9999),
-            "a ViT without positions is equivariant: {plain:?}"
-        );
+        assert!(plain.iter().all(|&r| r > 0.9999), "a ViT without positions is equivariant: {plain:?}");
         assert_eq!(learned.len(), 4, "the embedded tokens and 3 blocks");
-        assert!(
-            learned.iter().all(|&r| r < 0.8),
-            "learned positions break equivariance: {learned:?}"
-        );
+        assert!(learned.iter().all(|&r| r < 0.8), "learned positions break equivariance: {learned:?}");
     }
 }
 
@@ -156,11 +114,7 @@ fn identity_attention_rolls_out_to_the_identity() {
     let maps = Tensor::rand([2, 14, 14], CPU);
     let kept = keep_top(&maps, 224, 0.1);
     let nonzero = kept.ne(0.0).sum(Kind::Int64).int64_value(&[]);
-    assert_eq!(
-        nonzero,
-        2 * (224 * 224 / 10 + 1),
-        "ceil(10% of 224²) per map"
-    );
+    assert_eq!(nonzero, 2 * (224 * 224 / 10 + 1), "ceil(10% of 224²) per map");
 }
 
 /// A small demo store of smooth, distinct frames (the real format; the CLI test uses rendered frames).
@@ -172,11 +126,7 @@ fn write_store(dir: &Path) {
         4,
         4,
         serde_json::json!({"test": true}),
-        ExpertInfo {
-            name: "test".into(),
-            quality: serde_json::Value::Null,
-            weights_sha256: None,
-        },
+        ExpertInfo { name: "test".into(), quality: serde_json::Value::Null, weights_sha256: None },
         DemoSource::Generated,
     );
     let mut writer = DemoWriter::create(dir, meta).unwrap();
@@ -185,10 +135,7 @@ fn write_store(dir: &Path) {
         .flat_map(|t| {
             (0..224 * 224 * 3).map(move |i| {
                 let (y, x, c) = (i / (224 * 3), (i / 3) % 224, i % 3);
-                (128.0
-                    + 100.0
-                        * ((x as f64 * 0.07 + t as f64) * (c + 1) as f64).sin()
-                        * ((y as f64 * 0.05).cos())) as u8
+                (128.0 + 100.0 * ((x as f64 * 0.07 + t as f64) * (c + 1) as f64).sin() * ((y as f64 * 0.05).cos())) as u8
             })
         })
         .collect();

@@ -6,9 +6,7 @@ use std::path::PathBuf;
 use anyhow::Result;
 use clap::{Args, Subcommand};
 use coinbench_analysis::equivariance::ShiftMode;
-use coinbench_analysis::inputs::{
-    caveats, frames_from_store, load_model, task_store, AnalysedModel, Frames,
-};
+use coinbench_analysis::inputs::{caveats, frames_from_store, load_model, task_store, AnalysedModel, Frames};
 use coinbench_analysis::rollout::Fusion;
 use coinbench_analysis::{compute, default_out_dir, equivariance, fourier, rollout};
 use tch::Device;
@@ -34,11 +32,7 @@ impl AnalyzeCommand {
             }
             AnalyzeCommand::Equivariance(a) => {
                 let (models, frames, out) = a.inputs.load(16)?;
-                let mode = if a.circular {
-                    ShiftMode::Circular
-                } else {
-                    ShiftMode::Crop
-                };
+                let mode = if a.circular { ShiftMode::Circular } else { ShiftMode::Crop };
                 equivariance::run(&models, &frames, &a.shifts, mode, &out)?
             }
             AnalyzeCommand::Rollout(a) => {
@@ -48,14 +42,7 @@ impl AnalyzeCommand {
             AnalyzeCommand::Compute(a) => {
                 let models = a.models.load()?;
                 let out = a.models.out_dir();
-                compute::run(
-                    &models,
-                    compute::Timing {
-                        runs: a.runs,
-                        warmup: a.warmup,
-                    },
-                    &out,
-                )?
+                compute::run(&models, compute::Timing { runs: a.runs, warmup: a.warmup }, &out)?
             }
         };
         for path in written {
@@ -85,11 +72,7 @@ pub struct ModelArgs {
 impl ModelArgs {
     fn load(&self) -> Result<Vec<AnalysedModel>> {
         let device = Device::cuda_if_available();
-        let models = self
-            .models
-            .iter()
-            .map(|m| load_model(m, &self.weights, device))
-            .collect::<Result<Vec<_>>>()?;
+        let models = self.models.iter().map(|m| load_model(m, &self.weights, device)).collect::<Result<Vec<_>>>()?;
         for note in caveats(&models) {
             eprintln!("note: {note}");
         }
@@ -107,11 +90,7 @@ pub struct ImageArgs {
     #[command(flatten)]
     models: ModelArgs,
     /// Tasks whose demo frames are used (comma-separated; results are averaged over them).
-    #[arg(
-        long = "task",
-        value_delimiter = ',',
-        default_value = "metaworld-drawer-open"
-    )]
+    #[arg(long = "task", value_delimiter = ',', default_value = "metaworld-drawer-open")]
     tasks: Vec<String>,
     /// The preset whose demo stores are read.
     #[arg(long, default_value = "smoke")]
@@ -127,18 +106,12 @@ pub struct ImageArgs {
 impl ImageArgs {
     fn load(&self, default_images: usize) -> Result<(Vec<AnalysedModel>, Vec<Frames>, PathBuf)> {
         let stores = if self.demos.is_empty() {
-            self.tasks
-                .iter()
-                .map(|t| task_store(t, &self.preset))
-                .collect::<Result<Vec<_>>>()?
+            self.tasks.iter().map(|t| task_store(t, &self.preset)).collect::<Result<Vec<_>>>()?
         } else {
             self.demos.clone()
         };
         let count = self.images.unwrap_or(default_images);
-        let frames = stores
-            .iter()
-            .map(|dir| frames_from_store(dir, count))
-            .collect::<Result<Vec<_>>>()?;
+        let frames = stores.iter().map(|dir| frames_from_store(dir, count)).collect::<Result<Vec<_>>>()?;
         Ok((self.models.load()?, frames, self.models.out_dir()))
     }
 }

@@ -140,11 +140,7 @@ impl TchModel {
         match what {
             Measure::Train => timed(1, 0, || {
                 self.grads.zero_grad();
-                self.encoder
-                    .forward_t(&self.train_batch, true)
-                    .square()
-                    .mean(Kind::Float)
-                    .backward();
+                self.encoder.forward_t(&self.train_batch, true).square().mean(Kind::Float).backward();
                 sync(device);
             }),
             Measure::Latency => tch::no_grad(|| {
@@ -165,9 +161,7 @@ impl TchModel {
 
 /// The PyTorch side: `ref_bench.py`, answering one JSON line per request.
 fn start_torch(threads: i32, device: Device, malloc: TorchMalloc) -> Result<ReferenceProcess> {
-    let script = coinbench_sim::paths::python_dir()
-        .join("tools")
-        .join("ref_bench.py");
+    let script = coinbench_sim::paths::python_dir().join("tools").join("ref_bench.py");
     let args = [
         "--threads".to_string(),
         threads.max(0).to_string(),
@@ -176,12 +170,7 @@ fn start_torch(threads: i32, device: Device, malloc: TorchMalloc) -> Result<Refe
     ];
     let env: Vec<(&str, Option<String>)> = crate::malloc::ENV
         .iter()
-        .map(|&(key, value)| {
-            (
-                key,
-                (malloc == TorchMalloc::Harness).then(|| value.to_string()),
-            )
-        })
+        .map(|&(key, value)| (key, (malloc == TorchMalloc::Harness).then(|| value.to_string())))
         .collect();
     ReferenceProcess::start(&script, &args, &env)
 }
@@ -189,30 +178,19 @@ fn start_torch(threads: i32, device: Device, malloc: TorchMalloc) -> Result<Refe
 impl BenchModelArgs {
     pub fn run(self) -> Result<()> {
         let rounds = if self.quick { 1 } else { self.rounds.max(1) };
-        let round = Round {
-            latency_runs: if self.quick { 2 } else { 3 },
-            throughput_batch: 32,
-            train_batch: self.train_batch,
-        };
+        let round =
+            Round { latency_runs: if self.quick { 2 } else { 3 }, throughput_batch: 32, train_batch: self.train_batch };
         if self.threads > 0 {
             tch::set_num_threads(self.threads);
         }
         let device = Device::cuda_if_available();
-        let models: Vec<ModelId> = self
-            .models
-            .split(',')
-            .map(ModelId::parse)
-            .collect::<Result<_>>()?;
+        let models: Vec<ModelId> = self.models.split(',').map(ModelId::parse).collect::<Result<_>>()?;
         for m in &models {
             if m.flavour != coinbench_models::Flavour::Timm || !m.is_vit() {
                 bail!("bench model compares timm-layout ViTs with PyTorch; {m} is not one");
             }
         }
-        let mut torch = if self.no_torch {
-            None
-        } else {
-            Some(start_torch(self.threads, device, self.torch_malloc)?)
-        };
+        let mut torch = if self.no_torch { None } else { Some(start_torch(self.threads, device, self.torch_malloc)?) };
         let mut results = serde_json::Map::new();
         for m in &models {
             let mut model = TchModel::new(m, &round, device)?;
@@ -232,17 +210,9 @@ impl BenchModelArgs {
                 let (mut ours, mut theirs) = ([0.0; 3], [0.0; 3]);
                 for (i, what) in MEASURES.into_iter().enumerate() {
                     let ours_first = (r + i) % 2 == 0;
-                    let early = if ours_first {
-                        None
-                    } else {
-                        torch_measure(what)?
-                    };
+                    let early = if ours_first { None } else { torch_measure(what)? };
                     ours[i] = model.measure(&round, what);
-                    if let Some(t) = if ours_first {
-                        torch_measure(what)?
-                    } else {
-                        early
-                    } {
+                    if let Some(t) = if ours_first { torch_measure(what)? } else { early } {
                         theirs[i] = t;
                     }
                 }
@@ -268,12 +238,8 @@ impl BenchModelArgs {
             println!("{m}: {}", serde_json::to_string(&entry)?);
             results.insert(m.to_string(), entry);
         }
-        let plain = results
-            .get("vit-b16")
-            .and_then(|v| v["tch"]["latency_ms"].as_f64());
-        let coin = results
-            .get("vit-b16+coin")
-            .and_then(|v| v["tch"]["latency_ms"].as_f64());
+        let plain = results.get("vit-b16").and_then(|v| v["tch"]["latency_ms"].as_f64());
+        let coin = results.get("vit-b16+coin").and_then(|v| v["tch"]["latency_ms"].as_f64());
         let report = json!({
             "device": if device.is_cuda() { "cuda" } else { "cpu" },
             "threads": tch::get_num_threads(),
@@ -293,15 +259,9 @@ impl BenchModelArgs {
             "models": results,
             "coin_latency_overhead": match (plain, coin) { (Some(p), Some(c)) => json!(c / p - 1.0), _ => serde_json::Value::Null },
         });
-        let out = self.out.clone().unwrap_or_else(|| {
-            coinbench_sim::paths::results_dir()
-                .join("bench")
-                .join("model.json")
-        });
-        coinbench_report::schema::write_atomic(
-            &out,
-            serde_json::to_string_pretty(&report)?.as_bytes(),
-        )?;
+        let out =
+            self.out.clone().unwrap_or_else(|| coinbench_sim::paths::results_dir().join("bench").join("model.json"));
+        coinbench_report::schema::write_atomic(&out, serde_json::to_string_pretty(&report)?.as_bytes())?;
         println!("{}", serde_json::to_string_pretty(&report)?);
         eprintln!("wrote {}", out.display());
         Ok(())

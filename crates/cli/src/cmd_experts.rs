@@ -55,10 +55,7 @@ impl ExpertsCommand {
             ExpertsCommand::Train(a) => {
                 let spec = TaskSpec::load(&a.task)?;
                 if spec.expert != "sac" {
-                    println!(
-                        "{}: its expert `{}` is scripted; there is nothing to train",
-                        spec.id, spec.expert
-                    );
+                    println!("{}: its expert `{}` is scripted; there is nothing to train", spec.id, spec.expert);
                     return Ok(());
                 }
                 let mut cfg = LearnConfig::of_spec(&spec)?;
@@ -86,9 +83,7 @@ impl ExpertsCommand {
             ExpertsCommand::Eval(a) => {
                 let spec = TaskSpec::load(&a.task)?;
                 let q = measure(&spec, a.episodes)?;
-                let out = a
-                    .out
-                    .unwrap_or_else(|| paths::results_dir().join("experts.json"));
+                let out = a.out.unwrap_or_else(|| paths::results_dir().join("experts.json"));
                 record(&out, &q)?;
                 println!(
                     "{}: expert `{}` scores {:.1} ± {:.1} ({}) over {} episodes from seed {} in {:.0} s -> {}",

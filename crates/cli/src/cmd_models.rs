@@ -50,10 +50,7 @@ impl ConvertArgs {
     pub fn run(self) -> Result<()> {
         let fmt = SourceFormat::parse(&self.from)?;
         if self.output.extension().and_then(|e| e.to_str()) != Some("safetensors") {
-            bail!(
-                "the output {} must end in .safetensors",
-                self.output.display()
-            );
+            bail!("the output {} must end in .safetensors", self.output.display());
         }
         let summary = convert_checkpoint(fmt, &self.input, &self.output)?;
         println!("{summary}");
@@ -87,17 +84,12 @@ const RESIZE: i64 = 256;
 
 /// An RGB PNG as an H×W×3 uint8 tensor.
 fn read_png(path: &Path) -> Result<Tensor> {
-    let file = std::fs::File::open(path)
-        .with_context(|| format!("cannot open image {}", path.display()))?;
+    let file = std::fs::File::open(path).with_context(|| format!("cannot open image {}", path.display()))?;
     let mut decoder = png::Decoder::new(BufReader::new(file));
     decoder.set_transformations(png::Transformations::EXPAND | png::Transformations::STRIP_16);
-    let mut reader = decoder
-        .read_info()
-        .with_context(|| format!("{} is not a PNG image", path.display()))?;
+    let mut reader = decoder.read_info().with_context(|| format!("{} is not a PNG image", path.display()))?;
     let mut buf = vec![0u8; reader.output_buffer_size().context("PNG too large")?];
-    let info = reader
-        .next_frame(&mut buf)
-        .with_context(|| format!("cannot decode {}", path.display()))?;
+    let info = reader.next_frame(&mut buf).with_context(|| format!("cannot decode {}", path.display()))?;
     let (w, h) = (info.width as usize, info.height as usize);
     let data = &buf[..info.buffer_size()];
     let rgb: Vec<u8> = match info.color_type {
@@ -117,17 +109,10 @@ fn frame_for_policy(img: &Tensor) -> Tensor {
         return img.shallow_clone();
     }
     let scale = RESIZE as f64 / h.min(w) as f64;
-    let (nh, nw) = (
-        ((h as f64) * scale).round() as i64,
-        ((w as f64) * scale).round() as i64,
-    );
+    let (nh, nw) = (((h as f64) * scale).round() as i64, ((w as f64) * scale).round() as i64);
     let x = img.permute([2, 0, 1]).unsqueeze(0).to_kind(Kind::Float);
     let y = x.internal_upsample_bilinear2d_aa([nh, nw], false, None, None);
-    y.round()
-        .clamp(0.0, 255.0)
-        .to_kind(Kind::Uint8)
-        .squeeze_dim(0)
-        .permute([1, 2, 0])
+    y.round().clamp(0.0, 255.0).to_kind(Kind::Uint8).squeeze_dim(0).permute([1, 2, 0])
 }
 
 impl EmbedArgs {
@@ -144,27 +129,17 @@ impl EmbedArgs {
             frames.push(crop_normalize(&f.unsqueeze(0), CROP, &enc.normalization()));
         }
         let x = Tensor::cat(&frames, 0).to_device(vs.device());
-        let feats = tch::no_grad(|| enc.forward_t(&x, false))
-            .to_device(Device::Cpu)
-            .contiguous();
+        let feats = tch::no_grad(|| enc.forward_t(&x, false)).to_device(Device::Cpu).contiguous();
         match &self.out {
             Some(out) => {
                 Tensor::write_safetensors(&[("features", &feats)], out)
                     .with_context(|| format!("cannot write {}", out.display()))?;
-                eprintln!(
-                    "wrote {} features of {} to {}",
-                    feats.size()[0],
-                    feats.size()[1],
-                    out.display()
-                );
+                eprintln!("wrote {} features of {} to {}", feats.size()[0], feats.size()[1], out.display());
             }
             None => {
                 for (i, p) in self.images.iter().enumerate() {
                     let v = Vec::<f32>::try_from(feats.get(i as i64))?;
-                    println!(
-                        "{}",
-                        json!({ "image": p.display().to_string(), "model": id.to_string(), "feature": v })
-                    );
+                    println!("{}", json!({ "image": p.display().to_string(), "model": id.to_string(), "feature": v }));
                 }
             }
         }

@@ -39,29 +39,14 @@ pub struct RegressArgs {
 }
 
 /// Per-episode scores of `checkpoint` over `seeds` × `episodes` (seed-major).
-fn evaluate(
-    checkpoint: &std::path::Path,
-    seeds: &[u64],
-    episodes: Option<u32>,
-    quiet: bool,
-) -> Result<(String, Metric, u32, Vec<f64>)> {
+fn evaluate(checkpoint: &std::path::Path, seeds: &[u64], episodes: Option<u32>, quiet: bool) -> Result<(String, Metric, u32, Vec<f64>)> {
     let mut scores = Vec::new();
     let mut info = None;
     for &seed in seeds {
-        let (config, outcome) = evaluate_checkpoint(
-            checkpoint,
-            None,
-            episodes.map(|e| e as usize),
-            Some(seed),
-            default_device(),
-            !quiet,
-        )?;
+        let (config, outcome) =
+            evaluate_checkpoint(checkpoint, None, episodes.map(|e| e as usize), Some(seed), default_device(), !quiet)?;
         let metric = result_metric(config.task.metric);
-        info = Some((
-            config.task.id.clone(),
-            metric,
-            outcome.episode_scores.len() as u32,
-        ));
+        info = Some((config.task.id.clone(), metric, outcome.episode_scores.len() as u32));
         scores.extend(outcome.episode_scores);
     }
     let (task, metric, episodes) = info.context("no seeds given")?;
@@ -71,27 +56,10 @@ fn evaluate(
 impl RegressArgs {
     pub fn run(self) -> Result<()> {
         if let Some(checkpoint) = &self.add {
-            let mut baseline = if self.baseline.exists() {
-                Baseline::load(&self.baseline)?
-            } else {
-                Baseline::new(Vec::new())
-            };
-            let (task, metric, episodes, scores) =
-                evaluate(checkpoint, &self.seeds, self.episodes, self.quiet)?;
-            let entry = BaselineEntry::new(
-                checkpoint.clone(),
-                &task,
-                metric,
-                self.seeds.clone(),
-                episodes,
-                scores,
-            )?;
-            println!(
-                "added {} ({task}): {:.1} over {} episodes",
-                checkpoint.display(),
-                entry.score,
-                entry.total_episodes()
-            );
+            let mut baseline = if self.baseline.exists() { Baseline::load(&self.baseline)? } else { Baseline::new(Vec::new()) };
+            let (task, metric, episodes, scores) = evaluate(checkpoint, &self.seeds, self.episodes, self.quiet)?;
+            let entry = BaselineEntry::new(checkpoint.clone(), &task, metric, self.seeds.clone(), episodes, scores)?;
+            println!("added {} ({task}): {:.1} over {} episodes", checkpoint.display(), entry.score, entry.total_episodes());
             baseline.entries.retain(|e| e.checkpoint != *checkpoint);
             baseline.entries.push(entry);
             baseline.save(&self.baseline)?;
@@ -108,24 +76,15 @@ impl RegressArgs {
             })
             .collect();
         if self.update {
-            let scores: Vec<Vec<f64>> = current
-                .into_iter()
-                .collect::<Result<_, _>>()
-                .map_err(|e| anyhow::anyhow!(e))?;
+            let scores: Vec<Vec<f64>> = current.into_iter().collect::<Result<_, _>>().map_err(|e| anyhow::anyhow!(e))?;
             baseline.updated(&scores)?.save(&self.baseline)?;
             println!("recorded a new baseline in {}", self.baseline.display());
             return Ok(());
         }
-        let thresholds = Thresholds {
-            confidence: self.confidence,
-            ..Thresholds::default()
-        };
+        let thresholds = Thresholds { confidence: self.confidence, ..Thresholds::default() };
         let report = Report::build(&self.baseline, &baseline, &current, thresholds)?;
         print!("{report}");
-        let out = self
-            .report
-            .clone()
-            .unwrap_or_else(|| self.baseline.with_extension("report.json"));
+        let out = self.report.clone().unwrap_or_else(|| self.baseline.with_extension("report.json"));
         report.save_json(&out)?;
         println!("report written to {}", out.display());
         if report.failed() {

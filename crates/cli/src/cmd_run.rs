@@ -8,9 +8,7 @@ use coinbench_report::stats::{mean, sample_std};
 use coinbench_sim::TaskSpec;
 use coinbench_train::demos::{inspect, DemoStore};
 use coinbench_train::preset::Preset;
-use coinbench_train::run::{
-    default_device, demos_dir, ensure_demos, evaluate_checkpoint, run_seed, RunRequest,
-};
+use coinbench_train::run::{default_device, demos_dir, ensure_demos, evaluate_checkpoint, run_seed, RunRequest};
 use coinbench_train::trainer::Strategy;
 
 /// What a training run is: shared by `eval` and `train`.
@@ -80,9 +78,7 @@ impl EvalArgs {
         for &seed in &seeds {
             let req = self.run.request(seed)?;
             let result = run_seed(&req)?;
-            let best = result
-                .best
-                .context("the run finished without an evaluation")?;
+            let best = result.best.context("the run finished without an evaluation")?;
             println!(
                 "{} {} {} seed {seed}: best {} {:.1} at epoch {}",
                 spec.id,
@@ -145,18 +141,9 @@ pub struct EvaluateArgs {
 
 impl EvaluateArgs {
     pub fn run(self) -> Result<()> {
-        let (config, outcome) = evaluate_checkpoint(
-            &self.checkpoint,
-            self.task.as_deref(),
-            self.episodes,
-            self.seed,
-            default_device(),
-            !self.quiet,
-        )?;
-        let recorded = config
-            .best_score
-            .map(|s| format!("{s:.1}"))
-            .unwrap_or_else(|| "-".into());
+        let (config, outcome) =
+            evaluate_checkpoint(&self.checkpoint, self.task.as_deref(), self.episodes, self.seed, default_device(), !self.quiet)?;
+        let recorded = config.best_score.map(|s| format!("{s:.1}")).unwrap_or_else(|| "-".into());
         println!(
             "{}: {} {:.1} over {} episodes (recorded at training: {recorded})",
             self.checkpoint.display(),
@@ -201,20 +188,12 @@ pub enum DemosCommand {
 impl DemosCommand {
     pub fn run(self) -> Result<()> {
         match self {
-            DemosCommand::Generate {
-                task,
-                preset,
-                force,
-                quiet,
-            } => {
+            DemosCommand::Generate { task, preset, force, quiet } => {
                 let preset = Preset::named(&preset)?;
                 let spec = TaskSpec::load(&task)?;
                 let dir = demos_dir(&preset, &spec.id);
                 if dir.exists() && !force {
-                    anyhow::bail!(
-                        "{} already exists; pass --force to regenerate it",
-                        dir.display()
-                    );
+                    anyhow::bail!("{} already exists; pass --force to regenerate it", dir.display());
                 }
                 // The old store steps aside and comes back if generation fails.
                 let aside = dir.with_extension(format!("replaced-{}", std::process::id()));
@@ -237,27 +216,15 @@ impl DemosCommand {
                     }
                 }
             }
-            DemosCommand::Import {
-                task,
-                pickle,
-                preset,
-            } => {
+            DemosCommand::Import { task, pickle, preset } => {
                 let preset = Preset::named(&preset)?;
                 let spec = TaskSpec::load(&task)?;
                 let store = coinbench_train::run::import_demos(&preset, &spec, &pickle)?;
                 println!("{}", inspect(&store));
             }
-            DemosCommand::Inspect {
-                task,
-                preset,
-                verify,
-            } => {
+            DemosCommand::Inspect { task, preset, verify } => {
                 let preset = Preset::named(&preset)?;
-                let dir = if std::path::Path::new(&task).is_dir() {
-                    PathBuf::from(&task)
-                } else {
-                    demos_dir(&preset, &task)
-                };
+                let dir = if std::path::Path::new(&task).is_dir() { PathBuf::from(&task) } else { demos_dir(&preset, &task) };
                 let store = DemoStore::open(&dir)?;
                 if verify {
                     store.verify()?;

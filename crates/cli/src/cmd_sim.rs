@@ -64,28 +64,13 @@ pub struct RenderArgs {
 impl RenderArgs {
     pub fn run(self) -> Result<()> {
         let spec = TaskSpec::load(&self.task)?;
-        let render = if self.fast {
-            RenderSettings::fast(FRAME_SIZE)
-        } else {
-            RenderSettings::full(FRAME_SIZE)
-        };
+        let render = if self.fast { RenderSettings::fast(FRAME_SIZE) } else { RenderSettings::full(FRAME_SIZE) };
         let mut env = TaskEnv::new(&spec, &render)?;
         env.reset(self.seed)?;
         let [h, w, _] = env.frame_shape();
-        let (pixels, size) = if self.full {
-            (env.pixels().to_vec(), (w, h))
-        } else {
-            (center_crop(env.pixels(), h, w, CROP), (CROP, CROP))
-        };
+        let (pixels, size) = if self.full { (env.pixels().to_vec(), (w, h)) } else { (center_crop(env.pixels(), h, w, CROP), (CROP, CROP)) };
         write_png(&self.out, &pixels, size.0, size.1)?;
-        println!(
-            "{}: seed {} -> {} ({}×{})",
-            spec.id,
-            self.seed,
-            self.out.display(),
-            size.0,
-            size.1
-        );
+        println!("{}: seed {} -> {} ({}×{})", spec.id, self.seed, self.out.display(), size.0, size.1);
         Ok(())
     }
 }
@@ -96,10 +81,8 @@ pub fn write_png(path: &std::path::Path, rgb: &[u8], width: usize, height: usize
     }
     let tmp = path.with_extension("png.partial");
     {
-        let file =
-            std::fs::File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
-        let mut encoder =
-            png::Encoder::new(std::io::BufWriter::new(file), width as u32, height as u32);
+        let file = std::fs::File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
+        let mut encoder = png::Encoder::new(std::io::BufWriter::new(file), width as u32, height as u32);
         encoder.set_color(png::ColorType::Rgb);
         encoder.set_depth(png::BitDepth::Eight);
         encoder.write_header()?.write_image_data(rgb)?;

@@ -6,9 +6,7 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use clap::{Args, Subcommand, ValueEnum};
-use coinbench_sweep::{
-    run_submission_index, Catalogue, LaunchOptions, LauncherKind, Registry, RunState, Sweep,
-};
+use coinbench_sweep::{run_submission_index, Catalogue, LaunchOptions, LauncherKind, Registry, RunState, Sweep};
 use coinbench_train::preset::Preset;
 use coinbench_train::run::runs_dir;
 
@@ -32,10 +30,7 @@ impl Catalogue for Harness {
     }
 
     fn all_tasks(&self) -> Result<Vec<String>> {
-        Ok(coinbench_sim::all_tasks()?
-            .into_iter()
-            .map(|t| t.id)
-            .collect())
+        Ok(coinbench_sim::all_tasks()?.into_iter().map(|t| t.id).collect())
     }
 }
 
@@ -120,11 +115,7 @@ impl SweepArgs {
             Some(SweepCommand::Resume { spec, launch }) => {
                 let sweep = Sweep::load(&spec, &Harness, registry())?;
                 let last = sweep.last_launcher().with_context(|| {
-                    format!(
-                        "{} was never launched; start it with `coinbench sweep {}`",
-                        spec.display(),
-                        spec.display()
-                    )
+                    format!("{} was never launched; start it with `coinbench sweep {}`", spec.display(), spec.display())
                 })?;
                 let launcher = launch.launcher.map(LauncherKind::from).unwrap_or(last);
                 sweep.launch(&options(&launch, launcher, exe))
@@ -133,18 +124,9 @@ impl SweepArgs {
                 run_submission_index(&submission, index, &Harness, &registry(), &exe)
             }
             None => {
-                let spec = self
-                    .spec
-                    .context("name a sweep file, e.g. `coinbench sweep envs/sweeps/main.json`")?;
-                let launcher = self
-                    .launch
-                    .launcher
-                    .map_or(LauncherKind::Local, LauncherKind::from);
-                Sweep::load(&spec, &Harness, registry())?.launch(&options(
-                    &self.launch,
-                    launcher,
-                    exe,
-                ))
+                let spec = self.spec.context("name a sweep file, e.g. `coinbench sweep envs/sweeps/main.json`")?;
+                let launcher = self.launch.launcher.map_or(LauncherKind::Local, LauncherKind::from);
+                Sweep::load(&spec, &Harness, registry())?.launch(&options(&self.launch, launcher, exe))
             }
         }
     }
@@ -157,8 +139,7 @@ fn options(args: &LaunchArgs, launcher: LauncherKind, exe: PathBuf) -> LaunchOpt
         jobs: args.jobs,
         retries: args.retries,
         exe,
-        results_dir: std::path::absolute(coinbench_sim::paths::results_dir())
-            .unwrap_or_else(|_| coinbench_sim::paths::results_dir()),
+        results_dir: std::path::absolute(coinbench_sim::paths::results_dir()).unwrap_or_else(|_| coinbench_sim::paths::results_dir()),
     }
 }
 
@@ -169,27 +150,14 @@ fn status(spec: &std::path::Path, json: bool) -> Result<()> {
         println!("{}", serde_json::to_string_pretty(&status)?);
         return Ok(());
     }
-    let words = [
-        "complete",
-        "queued",
-        "running",
-        "interrupted",
-        "failed",
-        "failed (retries used up)",
-        "not started",
-    ];
+    let words = ["complete", "queued", "running", "interrupted", "failed", "failed (retries used up)", "not started"];
     let counts: Vec<String> = words
         .iter()
         .map(|w| (w, status.count(w)))
         .filter(|(_, n)| *n > 0)
         .map(|(w, n)| format!("{n} {w}"))
         .collect();
-    println!(
-        "sweep {} ({} runs): {}",
-        sweep.spec.name,
-        status.runs.len(),
-        counts.join(", ")
-    );
+    println!("sweep {} ({} runs): {}", sweep.spec.name, status.runs.len(), counts.join(", "));
     if !status.slurm_jobs.is_empty() {
         println!("slurm jobs: {}", status.slurm_jobs.join(", "));
     }
@@ -197,24 +165,14 @@ fn status(spec: &std::path::Path, json: bool) -> Result<()> {
         println!("note: {note}");
     }
     for run in status.runs.iter().filter(|r| r.state.word() != "complete") {
-        let log = run
-            .log
-            .as_ref()
-            .map(|l| format!("  log {}", l.display()))
-            .unwrap_or_default();
+        let log = run.log.as_ref().map(|l| format!("  log {}", l.display())).unwrap_or_default();
         let state = match &run.state {
-            RunState::Queued { slurm_state }
-            | RunState::Interrupted {
-                slurm_state: Some(slurm_state),
-            } => {
+            RunState::Queued { slurm_state } | RunState::Interrupted { slurm_state: Some(slurm_state) } => {
                 format!("{} ({})", run.state.word(), slurm_state.to_lowercase())
             }
             other => other.word().to_string(),
         };
-        println!(
-            "{:>4} {} {state:<20} attempts {}  {}{log}",
-            run.index, run.id, run.attempts, run.run
-        );
+        println!("{:>4} {} {state:<20} attempts {}  {}{log}", run.index, run.id, run.attempts, run.run);
     }
     Ok(())
 }

@@ -20,10 +20,8 @@ const TRIM_THRESHOLD: i32 = i32::MAX;
 
 /// The same settings as glibc environment variables, for a child process that
 /// should allocate the way this one does (`bench model --torch-malloc harness`).
-pub const ENV: [(&str, i32); 2] = [
-    ("MALLOC_MMAP_THRESHOLD_", MMAP_THRESHOLD),
-    ("MALLOC_TRIM_THRESHOLD_", TRIM_THRESHOLD),
-];
+pub const ENV: [(&str, i32); 2] =
+    [("MALLOC_MMAP_THRESHOLD_", MMAP_THRESHOLD), ("MALLOC_TRIM_THRESHOLD_", TRIM_THRESHOLD)];
 
 /// Whether this process uses the settings (unless `COINBENCH_SYSTEM_MALLOC` says otherwise).
 pub fn harness_settings() -> bool {
@@ -40,6 +38,8 @@ pub fn keep_freed_memory() {
             && libc::mallopt(libc::M_TRIM_THRESHOLD, TRIM_THRESHOLD) == 1
     };
     if !ok {
-        eprintln!("warning: mallopt refused the allocator settings; freed tensors will be returned to the system (slower)");
+        eprintln!(
+            "warning: mallopt refused the allocator settings; freed tensors will be returned to the system (slower)"
+        );
     }
 }

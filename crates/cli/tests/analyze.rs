@@ -34,29 +34,15 @@ fn store() -> &'static PathBuf {
 }
 
 fn analyze(args: &[&str], out: &Path) -> String {
-    let output = coinbench()
-        .arg("analyze")
-        .args(args)
-        .arg("--out")
-        .arg(out)
-        .output()
-        .unwrap();
+    let output = coinbench().arg("analyze").args(args).arg("--out").arg(out).output().unwrap();
     let stderr = String::from_utf8_lossy(&output.stderr).into_owned();
-    assert!(
-        output.status.success(),
-        "coinbench analyze {args:?} failed:\n{stderr}"
-    );
+    assert!(output.status.success(), "coinbench analyze {args:?} failed:\n{stderr}");
     String::from_utf8_lossy(&output.stdout).into_owned() + &stderr
 }
 
 fn non_empty(path: &Path) -> Vec<u8> {
     let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-    assert!(
-        bytes.len() > 200,
-        "{} holds {} bytes",
-        path.display(),
-        bytes.len()
-    );
+    assert!(bytes.len() > 200, "{} holds {} bytes", path.display(), bytes.len());
     bytes
 }
 
@@ -70,77 +56,34 @@ fn png_size(path: &Path) -> (u32, u32) {
 fn fourier_and_rollout_write_their_files() {
     let out = tempfile::tempdir().unwrap();
     let demos = store().to_str().unwrap();
-    let log = analyze(
-        &[
-            "fourier",
-            "vit-ti16",
-            "--weights",
-            "none",
-            "--demos",
-            demos,
-            "--images",
-            "2",
-        ],
-        out.path(),
-    );
-    assert!(
-        log.contains("random initialisation"),
-        "the caveat is printed: {log}"
-    );
+    let log = analyze(&["fourier", "vit-ti16", "--weights", "none", "--demos", demos, "--images", "2"], out.path());
+    assert!(log.contains("random initialisation"), "the caveat is printed: {log}");
     let stem = out.path().join("fourier_metaworld-drawer-open");
-    let json: serde_json::Value =
-        serde_json::from_slice(&non_empty(&stem.with_extension("json"))).unwrap();
+    let json: serde_json::Value = serde_json::from_slice(&non_empty(&stem.with_extension("json"))).unwrap();
     let layers = json["results"][0]["layers"].as_array().unwrap();
     assert_eq!(layers.len(), 13, "the embedded tokens and 12 blocks");
-    assert_eq!(
-        layers[0]["relative_log_amplitude"]
-            .as_array()
-            .unwrap()
-            .len(),
-        8,
-        "0 to π on a 14×14 grid"
-    );
+    assert_eq!(layers[0]["relative_log_amplitude"].as_array().unwrap().len(), 8, "0 to π on a 14×14 grid");
     assert_eq!(json["frames"][0]["indices"].as_array().unwrap().len(), 2);
-    assert!(json["caveats"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .any(|c| c.as_str().unwrap().contains("random initialisation")));
+    assert!(json["caveats"].as_array().unwrap().iter().any(|c| c.as_str().unwrap().contains("random initialisation")));
     non_empty(&stem.with_extension("png"));
-    assert!(String::from_utf8(non_empty(&stem.with_extension("svg")))
-        .unwrap()
-        .contains("<svg"));
+    assert!(String::from_utf8(non_empty(&stem.with_extension("svg"))).unwrap().contains("<svg"));
 
-    analyze(
-        &["rollout", "vit-ti16", "--demos", demos, "--images", "2"],
-        out.path(),
-    );
+    analyze(&["rollout", "vit-ti16", "--demos", demos, "--images", "2"], out.path());
     let stem = out.path().join("rollout_metaworld-drawer-open");
-    let json: serde_json::Value =
-        serde_json::from_slice(&non_empty(&stem.with_extension("json"))).unwrap();
+    let json: serde_json::Value = serde_json::from_slice(&non_empty(&stem.with_extension("json"))).unwrap();
     assert_eq!(json["fusion"], "max", "MetaWorld fuses heads by max");
     assert_eq!(json["results"][0]["cls_maps"].as_array().unwrap().len(), 2);
     let (w, h) = png_size(&stem.with_extension("png"));
-    assert!(
-        w > 2 * 224 && h > 2 * 224,
-        "two rows of frame + overlay: {w}×{h}"
-    );
+    assert!(w > 2 * 224 && h > 2 * 224, "two rows of frame + overlay: {w}×{h}");
 }
 
 #[test]
 fn compute_writes_the_table() {
     let out = tempfile::tempdir().unwrap();
-    let log = analyze(
-        &["compute", "vit-ti16", "--runs", "2", "--warmup", "1"],
-        out.path(),
-    );
+    let log = analyze(&["compute", "vit-ti16", "--runs", "2", "--warmup", "1"], out.path());
     let table = String::from_utf8(non_empty(&out.path().join("compute.md"))).unwrap();
-    assert!(
-        table.contains("| vit-ti16 | X | 5.") && table.contains("ms"),
-        "{table}\n{log}"
-    );
-    let json: serde_json::Value =
-        serde_json::from_slice(&non_empty(&out.path().join("compute.json"))).unwrap();
+    assert!(table.contains("| vit-ti16 | X | 5.") && table.contains("ms"), "{table}\n{log}");
+    let json: serde_json::Value = serde_json::from_slice(&non_empty(&out.path().join("compute.json"))).unwrap();
     assert!(json["rows"][0]["latency_ms"].as_f64().unwrap() > 0.0);
 }
 
@@ -149,30 +92,13 @@ fn a_missing_store_says_how_to_make_one() {
     let results = tempfile::tempdir().unwrap();
     let output = coinbench()
         .env("COINBENCH_RESULTS", results.path())
-        .args([
-            "analyze",
-            "equivariance",
-            "vit-ti16",
-            "--task",
-            "metaworld-hammer",
-        ])
+        .args(["analyze", "equivariance", "vit-ti16", "--task", "metaworld-hammer"])
         .output()
         .unwrap();
     assert!(!output.status.success());
     let err = String::from_utf8(output.stderr).unwrap();
-    assert!(
-        err.contains("coinbench demos generate metaworld-hammer --preset smoke")
-            && err.contains("--demos"),
-        "{err}"
-    );
-    let output = coinbench()
-        .args(["analyze", "fourier", "resnet50", "--demos"])
-        .arg(store())
-        .output()
-        .unwrap();
+    assert!(err.contains("coinbench demos generate metaworld-hammer --preset smoke") && err.contains("--demos"), "{err}");
+    let output = coinbench().args(["analyze", "fourier", "resnet50", "--demos"]).arg(store()).output().unwrap();
     let err = String::from_utf8(output.stderr).unwrap();
-    assert!(
-        !output.status.success() && err.contains("resnet50 has no transformer blocks"),
-        "{err}"
-    );
+    assert!(!output.status.success() && err.contains("resnet50 has no transformer blocks"), "{err}");
 }

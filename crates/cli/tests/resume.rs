@@ -11,15 +11,7 @@ fn coinbench(results: &Path) -> Command {
     cmd
 }
 
-const TRAIN: [&str; 7] = [
-    "train",
-    "dmc-reacher-easy",
-    "--preset",
-    "tiny",
-    "--seed",
-    "100",
-    "--quiet",
-];
+const TRAIN: [&str; 7] = ["train", "dmc-reacher-easy", "--preset", "tiny", "--seed", "100", "--quiet"];
 
 fn result_file(results: &Path) -> Option<PathBuf> {
     let dir = results.join("runs/tiny/dmc-reacher-easy");
@@ -35,34 +27,14 @@ fn read(path: &Path) -> serde_json::Value {
 fn a_killed_run_reads_as_unfinished_and_resume_completes_it() {
     let results = tempfile::tempdir().unwrap();
     // Demos first, so that the run to be killed spends its time training.
-    let demos = coinbench(results.path())
-        .args([
-            "demos",
-            "generate",
-            "dmc-reacher-easy",
-            "--preset",
-            "tiny",
-            "--quiet",
-        ])
-        .output()
-        .unwrap();
-    assert!(
-        demos.status.success(),
-        "{}",
-        String::from_utf8_lossy(&demos.stderr)
-    );
+    let demos = coinbench(results.path()).args(["demos", "generate", "dmc-reacher-easy", "--preset", "tiny", "--quiet"]).output().unwrap();
+    assert!(demos.status.success(), "{}", String::from_utf8_lossy(&demos.stderr));
 
     let mut child = coinbench(results.path()).args(TRAIN).spawn().unwrap();
     let started = Instant::now();
     let first = loop {
-        assert!(
-            child.try_wait().unwrap().is_none(),
-            "the run finished before it could be interrupted"
-        );
-        assert!(
-            started.elapsed() < Duration::from_secs(600),
-            "no evaluation within 10 minutes"
-        );
+        assert!(child.try_wait().unwrap().is_none(), "the run finished before it could be interrupted");
+        assert!(started.elapsed() < Duration::from_secs(600), "no evaluation within 10 minutes");
         if let Some(path) = result_file(results.path()) {
             let r = read(&path);
             if r["evaluations"].as_array().is_some_and(|e| e.len() == 1) {
@@ -75,65 +47,31 @@ fn a_killed_run_reads_as_unfinished_and_resume_completes_it() {
     child.wait().unwrap();
     let path = result_file(results.path()).unwrap();
     let killed = read(&path);
-    assert_eq!(
-        killed["status"], "running",
-        "a killed run must not read as complete: {killed}"
-    );
+    assert_eq!(killed["status"], "running", "a killed run must not read as complete: {killed}");
     // The first evaluation is the best so far: the snapshot holds the best checkpoint's
     // weight files as hard links, not second copies.
-    let best = walk(&results.path().join("checkpoints"))
-        .into_iter()
-        .find(|p| p.ends_with("seed100"))
-        .expect("a best checkpoint");
+    let best = walk(&results.path().join("checkpoints")).into_iter().find(|p| p.ends_with("seed100")).expect("a best checkpoint");
     let snapshot = best.with_file_name("seed100-resume");
     for file in ["encoder.safetensors", "policy.safetensors"] {
-        let inode = |dir: &Path| {
-            std::os::unix::fs::MetadataExt::ino(&std::fs::metadata(dir.join(file)).unwrap())
-        };
-        assert_eq!(
-            inode(&best),
-            inode(&snapshot),
-            "{file} of the snapshot is not the best checkpoint's"
-        );
+        let inode = |dir: &Path| std::os::unix::fs::MetadataExt::ino(&std::fs::metadata(dir.join(file)).unwrap());
+        assert_eq!(inode(&best), inode(&snapshot), "{file} of the snapshot is not the best checkpoint's");
     }
 
-    let out = coinbench(results.path())
-        .args(TRAIN)
-        .arg("--resume")
-        .output()
-        .unwrap();
+    let out = coinbench(results.path()).args(TRAIN).arg("--resume").output().unwrap();
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "{stderr}");
-    assert!(
-        stderr.contains("resuming after epoch 1 of 2 (1 evaluations kept)"),
-        "{stderr}"
-    );
+    assert!(stderr.contains("resuming after epoch 1 of 2 (1 evaluations kept)"), "{stderr}");
     let done = read(&path);
     assert_eq!(done["status"], "complete", "{done}");
-    let epochs: Vec<u64> = done["evaluations"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|e| e["epoch"].as_u64().unwrap())
-        .collect();
+    let epochs: Vec<u64> = done["evaluations"].as_array().unwrap().iter().map(|e| e["epoch"].as_u64().unwrap()).collect();
     assert_eq!(epochs, [1, 2]);
     // The first evaluation is the interrupted run's, not a new one.
     assert_eq!(done["evaluations"][0], first["evaluations"][0]);
-    let resume_dirs: Vec<_> = walk(&results.path().join("checkpoints"))
-        .into_iter()
-        .filter(|p| p.ends_with("seed100-resume"))
-        .collect();
-    assert!(
-        resume_dirs.is_empty(),
-        "the snapshot is removed once the run is complete: {resume_dirs:?}"
-    );
+    let resume_dirs: Vec<_> = walk(&results.path().join("checkpoints")).into_iter().filter(|p| p.ends_with("seed100-resume")).collect();
+    assert!(resume_dirs.is_empty(), "the snapshot is removed once the run is complete: {resume_dirs:?}");
 
     // A complete run is not redone by --resume.
-    let again = coinbench(results.path())
-        .args(TRAIN)
-        .arg("--resume")
-        .output()
-        .unwrap();
+    let again = coinbench(results.path()).args(TRAIN).arg("--resume").output().unwrap();
     assert!(String::from_utf8_lossy(&again.stderr).contains("already complete"));
 }
 

@@ -14,10 +14,7 @@ use serde_json::Value;
 use sha2::{Digest, Sha256};
 
 fn root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../..")
-        .canonicalize()
-        .unwrap()
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..").canonicalize().unwrap()
 }
 
 fn spec() -> PathBuf {
@@ -33,11 +30,7 @@ fn coinbench(results: &Path) -> Command {
 
 fn ok(output: Output, what: &str) -> String {
     let stdout = String::from_utf8_lossy(&output.stdout).to_string();
-    assert!(
-        output.status.success(),
-        "{what} failed:\n{stdout}\n{}",
-        String::from_utf8_lossy(&output.stderr)
-    );
+    assert!(output.status.success(), "{what} failed:\n{stdout}\n{}", String::from_utf8_lossy(&output.stderr));
     stdout
 }
 
@@ -53,54 +46,30 @@ fn fresh_dir(name: &str) -> PathBuf {
 }
 
 fn status(results: &Path) -> Value {
-    let out = coinbench(results)
-        .args(["sweep", "status"])
-        .arg(spec())
-        .arg("--json")
-        .output()
-        .unwrap();
+    let out = coinbench(results).args(["sweep", "status"]).arg(spec()).arg("--json").output().unwrap();
     serde_json::from_str(&ok(out, "sweep status")).unwrap()
 }
 
 fn states(status: &Value) -> Vec<String> {
-    status["runs"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|r| r["state"].as_str().unwrap().to_string())
-        .collect()
+    status["runs"].as_array().unwrap().iter().map(|r| r["state"].as_str().unwrap().to_string()).collect()
 }
 
 fn attempts(results: &Path, id: &str) -> Vec<Value> {
     let dir = results.join("sweeps/runs").join(id).join("attempts");
     let mut files: Vec<PathBuf> = std::fs::read_dir(&dir)
-        .map(|d| {
-            d.flatten()
-                .map(|e| e.path())
-                .filter(|p| p.extension().is_some_and(|x| x == "json"))
-                .collect()
-        })
+        .map(|d| d.flatten().map(|e| e.path()).filter(|p| p.extension().is_some_and(|x| x == "json")).collect())
         .unwrap_or_default();
     files.sort();
-    files
-        .iter()
-        .map(|p| serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap())
-        .collect()
+    files.iter().map(|p| serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap()).collect()
 }
 
 fn slurm(program: &str, args: &[&str]) -> String {
-    let out = Command::new(program)
-        .args(args)
-        .output()
-        .unwrap_or_else(|e| panic!("{program}: {e}"));
+    let out = Command::new(program).args(args).output().unwrap_or_else(|e| panic!("{program}: {e}"));
     ok(out, program)
 }
 
 fn require_slurm() {
-    let answers = Command::new("sinfo")
-        .args(["-h", "-o", "%T"])
-        .output()
-        .is_ok_and(|o| o.status.success());
+    let answers = Command::new("sinfo").args(["-h", "-o", "%T"]).output().is_ok_and(|o| o.status.success());
     assert!(
         answers,
         "these tests run a sweep on a real Slurm cluster and none answers `sinfo`: `make slurm-up` starts a \
@@ -112,31 +81,19 @@ fn require_slurm() {
 fn wait_until(what: &str, limit: Duration, mut done: impl FnMut() -> bool) {
     let start = Instant::now();
     while !done() {
-        assert!(
-            start.elapsed() < limit,
-            "timed out after {limit:?} waiting for {what}"
-        );
+        assert!(start.elapsed() < limit, "timed out after {limit:?} waiting for {what}");
         std::thread::sleep(Duration::from_millis(500));
     }
 }
 
 fn wait_for_job(job: &str) {
-    wait_until(
-        &format!("job {job} to leave the queue"),
-        Duration::from_secs(600),
-        || {
-            slurm("squeue", &["-h", "-j", job, "-o", "%i"])
-                .trim()
-                .is_empty()
-        },
-    );
+    wait_until(&format!("job {job} to leave the queue"), Duration::from_secs(600), || {
+        slurm("squeue", &["-h", "-j", job, "-o", "%i"]).trim().is_empty()
+    });
 }
 
 fn submitted_job(stdout: &str) -> String {
-    let rest = stdout
-        .split("submitted job ")
-        .nth(1)
-        .unwrap_or_else(|| panic!("no job id in `{stdout}`"));
+    let rest = stdout.split("submitted job ").nth(1).unwrap_or_else(|| panic!("no job id in `{stdout}`"));
     rest.split(':').next().unwrap().to_string()
 }
 
@@ -165,62 +122,32 @@ fn slurm_sweep() -> &'static SlurmSweep {
         require_slurm();
         let started = Instant::now();
         let results = fresh_dir("sweep-slurm");
-        let out = coinbench(&results)
-            .args(["sweep"])
-            .arg(spec())
-            .args(["--launcher", "slurm"])
-            .output()
-            .unwrap();
+        let out = coinbench(&results).args(["sweep"]).arg(spec()).args(["--launcher", "slurm"]).output().unwrap();
         let first_job = submitted_job(&ok(out, "sweep --launcher slurm"));
-        let script =
-            std::fs::read_to_string(results.join("sweeps/test-tiny/submissions/001/array.sbatch"))
-                .unwrap();
-        assert!(
-            script.contains("#SBATCH --array=0-3\n")
-                && script.contains("#SBATCH --cpus-per-task=1\n"),
-            "{script}"
-        );
+        let script = std::fs::read_to_string(results.join("sweeps/test-tiny/submissions/001/array.sbatch")).unwrap();
+        assert!(script.contains("#SBATCH --array=0-3\n") && script.contains("#SBATCH --cpus-per-task=1\n"), "{script}");
 
         // Cancel run 0 once its array task has started an attempt.
         let initial = status(&results);
         let cancelled_id = initial["runs"][0]["id"].as_str().unwrap().to_string();
-        wait_until("array task 0 to start", Duration::from_secs(120), || {
-            !attempts(&results, &cancelled_id).is_empty()
-        });
+        wait_until("array task 0 to start", Duration::from_secs(120), || !attempts(&results, &cancelled_id).is_empty());
         std::thread::sleep(Duration::from_secs(3));
         slurm("scancel", &[&format!("{first_job}_0")]);
         wait_for_job(&first_job);
         let after_cancel = status(&results);
-        let cancelled_result = results
-            .join("runs/tiny-sweep/metaworld-drawer-open/random-init-vit-ti-frozen/seed100.json");
+        let cancelled_result = results.join("runs/tiny-sweep/metaworld-drawer-open/random-init-vit-ti-frozen/seed100.json");
         let cancelled_result_after_cancel = std::fs::read(&cancelled_result).ok();
 
         let mut finished_before_resume = BTreeMap::new();
-        for run in after_cancel["runs"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .filter(|r| r["state"] == "complete")
-        {
-            let dir = results
-                .join("sweeps/runs")
-                .join(run["id"].as_str().unwrap());
-            let completion: Value =
-                serde_json::from_str(&std::fs::read_to_string(dir.join("complete.json")).unwrap())
-                    .unwrap();
-            for path in [
-                PathBuf::from(completion["result"].as_str().unwrap()),
-                dir.join("complete.json"),
-            ] {
+        for run in after_cancel["runs"].as_array().unwrap().iter().filter(|r| r["state"] == "complete") {
+            let dir = results.join("sweeps/runs").join(run["id"].as_str().unwrap());
+            let completion: Value = serde_json::from_str(&std::fs::read_to_string(dir.join("complete.json")).unwrap()).unwrap();
+            for path in [PathBuf::from(completion["result"].as_str().unwrap()), dir.join("complete.json")] {
                 finished_before_resume.insert(path.clone(), mtime(&path));
             }
         }
 
-        let out = coinbench(&results)
-            .args(["sweep", "resume"])
-            .arg(spec())
-            .output()
-            .unwrap();
+        let out = coinbench(&results).args(["sweep", "resume"]).arg(spec()).output().unwrap();
         let resume_stdout = ok(out, "sweep resume");
         let resume_job = submitted_job(&resume_stdout);
         wait_for_job(&resume_job);
@@ -241,10 +168,7 @@ fn slurm_sweep() -> &'static SlurmSweep {
 #[test]
 fn a_tiny_sweep_through_sbatch_produces_every_result_and_the_tables_include_them() {
     let sweep = slurm_sweep();
-    eprintln!(
-        "slurm sweep with one cancellation and a resume: {:.0} s",
-        sweep.wall_s
-    );
+    eprintln!("slurm sweep with one cancellation and a resume: {:.0} s", sweep.wall_s);
     let (runs, warnings) = load_runs(&sweep.results.join("runs"));
     assert!(warnings.is_empty(), "{warnings:?}");
     let mut cells: Vec<(String, u64)> = runs.iter().map(|r| (r.task.clone(), r.seed)).collect();
@@ -259,9 +183,7 @@ fn a_tiny_sweep_through_sbatch_produces_every_result_and_the_tables_include_them
         ]
     );
     // tiny (and so tiny-sweep) evaluates after each of its 2 epochs.
-    assert!(runs
-        .iter()
-        .all(|r| r.preset == "tiny-sweep" && r.evaluations.len() == 2 && r.best.is_some()));
+    assert!(runs.iter().all(|r| r.preset == "tiny-sweep" && r.evaluations.len() == 2 && r.best.is_some()));
     assert_eq!(states(&status(&sweep.results)), ["complete"; 4]);
 
     // Without --results/--out, tables read and write under COINBENCH_RESULTS like every command.
@@ -273,19 +195,9 @@ fn a_tiny_sweep_through_sbatch_produces_every_result_and_the_tables_include_them
         .unwrap();
     ok(out, "tables");
     let per_task = std::fs::read_to_string(tables.join("tiny-sweep/per_task.md")).unwrap();
-    assert!(
-        per_task.contains("preset `tiny-sweep` (4 runs)"),
-        "{per_task}"
-    );
-    let row = per_task
-        .lines()
-        .find(|l| l.starts_with("| Random-init ViT-Ti Frozen"))
-        .expect("the sweep's row");
-    let filled: Vec<&str> = row
-        .split('|')
-        .map(str::trim)
-        .filter(|c| c.contains('±'))
-        .collect();
+    assert!(per_task.contains("preset `tiny-sweep` (4 runs)"), "{per_task}");
+    let row = per_task.lines().find(|l| l.starts_with("| Random-init ViT-Ti Frozen")).expect("the sweep's row");
+    let filled: Vec<&str> = row.split('|').map(str::trim).filter(|c| c.contains('±')).collect();
     assert_eq!(filled.len(), 2, "one cell per task: {row}");
     assert!(!row.contains("seeds]"), "every cell has both seeds: {row}");
 }
@@ -294,62 +206,29 @@ fn a_tiny_sweep_through_sbatch_produces_every_result_and_the_tables_include_them
 fn a_cancelled_array_task_is_resumed_and_no_finished_run_is_repeated() {
     let sweep = slurm_sweep();
     // Cancelled mid-run: it reads as interrupted, the other three as complete.
-    assert_eq!(
-        sweep.states_after_cancel,
-        ["interrupted", "complete", "complete", "complete"]
-    );
+    assert_eq!(sweep.states_after_cancel, ["interrupted", "complete", "complete", "complete"]);
     if let Some(bytes) = &sweep.cancelled_result_after_cancel {
-        assert!(
-            parse_run(bytes).is_err(),
-            "a cancelled run's result file must not read as complete"
-        );
+        assert!(parse_run(bytes).is_err(), "a cancelled run's result file must not read as complete");
     }
     // The resume submitted exactly the cancelled run.
-    assert!(
-        sweep.resume_stdout.contains(": 1 array tasks"),
-        "{}",
-        sweep.resume_stdout
-    );
-    let script = std::fs::read_to_string(
-        sweep
-            .results
-            .join("sweeps/test-tiny/submissions/002/array.sbatch"),
-    )
-    .unwrap();
+    assert!(sweep.resume_stdout.contains(": 1 array tasks"), "{}", sweep.resume_stdout);
+    let script = std::fs::read_to_string(sweep.results.join("sweeps/test-tiny/submissions/002/array.sbatch")).unwrap();
     assert!(script.contains("#SBATCH --array=0\n"), "{script}");
 
     let tries = attempts(&sweep.results, &sweep.cancelled_id);
     assert_eq!(tries.len(), 2, "{tries:?}");
     assert_eq!(tries[0]["slurm_task"], format!("{}_0", sweep.first_job));
-    assert!(
-        tries[0]["outcome"].is_null(),
-        "the cancelled attempt never finished: {:?}",
-        tries[0]
-    );
+    assert!(tries[0]["outcome"].is_null(), "the cancelled attempt never finished: {:?}", tries[0]);
     assert_eq!(tries[1]["slurm_task"], format!("{}_0", sweep.resume_job));
     assert_eq!(tries[1]["outcome"], "complete");
 
     let status = status(&sweep.results);
     for run in status["runs"].as_array().unwrap().iter().skip(1) {
-        assert_eq!(
-            attempts(&sweep.results, run["id"].as_str().unwrap()).len(),
-            1,
-            "run {} ran again",
-            run["index"]
-        );
+        assert_eq!(attempts(&sweep.results, run["id"].as_str().unwrap()).len(), 1, "run {} ran again", run["index"]);
     }
-    assert_eq!(
-        sweep.finished_before_resume.len(),
-        6,
-        "three finished runs, a result and a record each"
-    );
+    assert_eq!(sweep.finished_before_resume.len(), 6, "three finished runs, a result and a record each");
     for (path, before) in &sweep.finished_before_resume {
-        assert_eq!(
-            mtime(path),
-            *before,
-            "{} was rewritten by the resume",
-            path.display()
-        );
+        assert_eq!(mtime(path), *before, "{} was rewritten by the resume", path.display());
     }
 }
 
@@ -364,18 +243,10 @@ fn local_sweep() -> &'static PathBuf {
         slurm_sweep();
         let local = fresh_dir("sweep-local");
         let started = Instant::now();
-        let out = coinbench(&local)
-            .arg("sweep")
-            .arg(spec())
-            .args(["--launcher", "local"])
-            .output()
-            .unwrap();
+        let out = coinbench(&local).arg("sweep").arg(spec()).args(["--launcher", "local"]).output().unwrap();
         let stderr = String::from_utf8_lossy(&out.stderr).to_string();
         ok(out, "sweep --launcher local");
-        assert!(
-            stderr.contains("local launcher: 4 runs, 2 at a time"),
-            "2 cores, 1 CPU a run:\n{stderr}"
-        );
+        assert!(stderr.contains("local launcher: 4 runs, 2 at a time"), "2 cores, 1 CPU a run:\n{stderr}");
         eprintln!("local sweep: {:.0} s", started.elapsed().as_secs_f64());
         local
     })
@@ -393,40 +264,22 @@ fn the_local_launcher_gives_the_same_results_as_slurm() {
     assert_eq!(local_runs.len(), 4);
     for (s, l) in slurm_runs.iter().zip(&local_runs) {
         assert_eq!((&s.task, s.seed), (&l.task, l.seed));
-        assert_eq!(
-            s.config["demo_frames_sha256"], l.config["demo_frames_sha256"],
-            "{} {}: other demos",
-            s.task, s.seed
-        );
+        assert_eq!(s.config["demo_frames_sha256"], l.config["demo_frames_sha256"], "{} {}: other demos", s.task, s.seed);
         let scores = |r: &coinbench_report::RunResult| {
-            r.evaluations
-                .iter()
-                .map(|e| (e.epoch, e.score, e.episode_scores.clone()))
-                .collect::<Vec<_>>()
+            r.evaluations.iter().map(|e| (e.epoch, e.score, e.episode_scores.clone())).collect::<Vec<_>>()
         };
         assert_eq!(scores(s), scores(l), "{} seed {}", s.task, s.seed);
         // The trained policy itself, bit for bit: same thread count under both launchers.
         let policy = |root: &Path| {
-            root.join("checkpoints/tiny-sweep")
-                .join(&s.task)
-                .join("random-init-vit-ti-frozen")
-                .join(format!("seed{}", s.seed))
-                .join("policy.safetensors")
+            root.join("checkpoints/tiny-sweep").join(&s.task).join("random-init-vit-ti-frozen").join(format!("seed{}", s.seed)).join("policy.safetensors")
         };
-        assert_eq!(
-            sha256_file(&policy(&sweep.results)),
-            sha256_file(&policy(local)),
-            "{} seed {}",
-            s.task,
-            s.seed
-        );
+        assert_eq!(sha256_file(&policy(&sweep.results)), sha256_file(&policy(local)), "{} seed {}", s.task, s.seed);
     }
 
     // Launching again finds nothing to do.
     let out = coinbench(local).arg("sweep").arg(spec()).output().unwrap();
     assert!(out.status.success());
-    assert!(String::from_utf8_lossy(&out.stderr)
-        .contains("4 complete, 0 queued or running, 0 out of retries; 0 to launch"));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("4 complete, 0 queued or running, 0 out of retries; 0 to launch"));
 }
 
 #[test]
@@ -452,10 +305,7 @@ fn the_shipped_sweeps_expand_to_the_papers_grids_and_a_dry_run_writes_nothing() 
         let stdout = ok(out, name);
         let listed = stdout.lines().filter(|l| l.contains(" seed ")).count();
         assert_eq!(listed, runs, "{name}");
-        assert!(
-            stdout.contains(&format!("#SBATCH --array=0-{}\n", runs - 1)) && stdout.contains(line),
-            "{name}:\n{stdout}"
-        );
+        assert!(stdout.contains(&format!("#SBATCH --array=0-{}\n", runs - 1)) && stdout.contains(line), "{name}:\n{stdout}");
     }
     let ablation = coinbench(&results)
         .env("COINBENCH_WEIGHTS", "/checkpoints")
@@ -465,16 +315,8 @@ fn the_shipped_sweeps_expand_to_the_papers_grids_and_a_dry_run_writes_nothing() 
         .output()
         .unwrap();
     let stdout = ok(ablation, "finetuning-strategy");
-    for preset in [
-        "[paper]",
-        "[paper-ft-plain]",
-        "[paper-ft-wd]",
-        "[paper-ft-wd-cosine]",
-    ] {
-        assert!(
-            stdout.lines().filter(|l| l.ends_with(preset)).count() >= 36,
-            "{preset}:\n{stdout}"
-        );
+    for preset in ["[paper]", "[paper-ft-plain]", "[paper-ft-wd]", "[paper-ft-wd-cosine]"] {
+        assert!(stdout.lines().filter(|l| l.ends_with(preset)).count() >= 36, "{preset}:\n{stdout}");
     }
     assert!(!results.join("sweeps").exists(), "a dry run writes nothing");
 }
@@ -484,25 +326,13 @@ fn bad_sweep_files_are_refused_with_the_reason_and_nothing_is_written() {
     let results = fresh_dir("sweep-bad");
     let good: Value = serde_json::from_str(&std::fs::read_to_string(spec()).unwrap()).unwrap();
     let cases: [(&str, Box<dyn Fn(&mut Value)>); 5] = [
-        (
-            "unknown task `metaworld-door`",
-            Box::new(|s| s["tasks"][0] = "metaworld-door".into()),
-        ),
-        (
-            "which `weights` does not name",
-            Box::new(|s| s["rows"][0]["weights"] = "mvp".into()),
-        ),
-        (
-            "${NO_SUCH_WEIGHTS_DIR}, which is not set",
-            Box::new(|s| {
-                s["weights"] = serde_json::json!({"mvp": "mvp:${NO_SUCH_WEIGHTS_DIR}/mvp.pth"});
-                s["rows"][0]["weights"] = "mvp".into();
-            }),
-        ),
-        (
-            "unknown preset `tiny-typo`",
-            Box::new(|s| s["preset"] = "tiny-typo".into()),
-        ),
+        ("unknown task `metaworld-door`", Box::new(|s| s["tasks"][0] = "metaworld-door".into())),
+        ("which `weights` does not name", Box::new(|s| s["rows"][0]["weights"] = "mvp".into())),
+        ("${NO_SUCH_WEIGHTS_DIR}, which is not set", Box::new(|s| {
+            s["weights"] = serde_json::json!({"mvp": "mvp:${NO_SUCH_WEIGHTS_DIR}/mvp.pth"});
+            s["rows"][0]["weights"] = "mvp".into();
+        })),
+        ("unknown preset `tiny-typo`", Box::new(|s| s["preset"] = "tiny-typo".into())),
         ("unknown field `seed`", Box::new(|s| s["seed"] = 100.into())),
     ];
     for (message, edit) in cases {
@@ -510,17 +340,9 @@ fn bad_sweep_files_are_refused_with_the_reason_and_nothing_is_written() {
         edit(&mut bad);
         let path = results.join("bad.json");
         std::fs::write(&path, serde_json::to_string(&bad).unwrap()).unwrap();
-        let out = coinbench(&results)
-            .env_remove("NO_SUCH_WEIGHTS_DIR")
-            .arg("sweep")
-            .arg(&path)
-            .output()
-            .unwrap();
+        let out = coinbench(&results).env_remove("NO_SUCH_WEIGHTS_DIR").arg("sweep").arg(&path).output().unwrap();
         let stderr = String::from_utf8_lossy(&out.stderr);
-        assert!(
-            !out.status.success() && stderr.contains(message),
-            "expected `{message}`:\n{stderr}"
-        );
+        assert!(!out.status.success() && stderr.contains(message), "expected `{message}`:\n{stderr}");
     }
     assert!(!results.join("sweeps").exists() && !results.join("runs").exists());
 }
@@ -529,8 +351,7 @@ fn bad_sweep_files_are_refused_with_the_reason_and_nothing_is_written() {
 fn a_failing_run_is_tried_retries_plus_one_times_and_then_left_alone() {
     // The local sweep's results hold the task's demos, so each attempt fails fast, at the weights.
     let results = local_sweep();
-    let mut failing: Value =
-        serde_json::from_str(&std::fs::read_to_string(spec()).unwrap()).unwrap();
+    let mut failing: Value = serde_json::from_str(&std::fs::read_to_string(spec()).unwrap()).unwrap();
     failing["name"] = "test-tiny-failing".into();
     failing["tasks"] = serde_json::json!(["metaworld-drawer-open"]);
     failing["seeds"] = serde_json::json!([100]);
@@ -540,61 +361,28 @@ fn a_failing_run_is_tried_retries_plus_one_times_and_then_left_alone() {
     let path = results.join("failing.json");
     std::fs::write(&path, serde_json::to_string(&failing).unwrap()).unwrap();
     let status_of = || {
-        let out = coinbench(results)
-            .args(["sweep", "status"])
-            .arg(&path)
-            .arg("--json")
-            .output()
-            .unwrap();
+        let out = coinbench(results).args(["sweep", "status"]).arg(&path).arg("--json").output().unwrap();
         let status: Value = serde_json::from_str(&ok(out, "sweep status")).unwrap();
         status["runs"][0].clone()
     };
 
     let out = coinbench(results).arg("sweep").arg(&path).output().unwrap();
     let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(
-        !out.status.success() && stderr.contains("1 of 1 runs did not complete"),
-        "{stderr}"
-    );
+    assert!(!out.status.success() && stderr.contains("1 of 1 runs did not complete"), "{stderr}");
     let run = status_of();
-    assert_eq!(
-        (
-            run["state"].as_str(),
-            run["failures"].as_u64(),
-            run["exhausted"].as_bool()
-        ),
-        (Some("failed"), Some(2), Some(true))
-    );
+    assert_eq!((run["state"].as_str(), run["failures"].as_u64(), run["exhausted"].as_bool()), (Some("failed"), Some(2), Some(true)));
     let id = run["id"].as_str().unwrap();
     let tries = attempts(results, id);
     assert_eq!(tries.len(), 2, "one try and one retry: {tries:?}");
-    assert!(tries
-        .iter()
-        .all(|a| a["outcome"] == "failed" && a["exit_code"] == 1));
-    let log = std::fs::read_to_string(
-        results
-            .join("sweeps/runs")
-            .join(id)
-            .join("attempts/002.log"),
-    )
-    .unwrap();
-    assert!(
-        log.contains("/nonexistent/vit-ti16.safetensors"),
-        "the trainer's error is in the log:\n{log}"
-    );
+    assert!(tries.iter().all(|a| a["outcome"] == "failed" && a["exit_code"] == 1));
+    let log = std::fs::read_to_string(results.join("sweeps/runs").join(id).join("attempts/002.log")).unwrap();
+    assert!(log.contains("/nonexistent/vit-ti16.safetensors"), "the trainer's error is in the log:\n{log}");
 
     // Out of retries: launching again leaves it; more retries give it one more try.
     let out = coinbench(results).arg("sweep").arg(&path).output().unwrap();
-    assert!(
-        out.status.success() && String::from_utf8_lossy(&out.stderr).contains("1 out of retries")
-    );
+    assert!(out.status.success() && String::from_utf8_lossy(&out.stderr).contains("1 out of retries"));
     assert_eq!(attempts(results, id).len(), 2);
-    let out = coinbench(results)
-        .arg("sweep")
-        .arg(&path)
-        .args(["--retries", "2"])
-        .output()
-        .unwrap();
+    let out = coinbench(results).arg("sweep").arg(&path).args(["--retries", "2"]).output().unwrap();
     assert!(!out.status.success());
     assert_eq!(attempts(results, id).len(), 3);
 }

@@ -47,10 +47,7 @@ impl ExpertFiles {
     }
 
     pub fn in_dir(dir: &Path, task: &str) -> ExpertFiles {
-        ExpertFiles {
-            weights: dir.join(format!("{task}.safetensors")),
-            card: dir.join(format!("{task}.json")),
-        }
+        ExpertFiles { weights: dir.join(format!("{task}.safetensors")), card: dir.join(format!("{task}.json")) }
     }
 
     /// sha256 of the weights file: which training of the expert made a demo store.
@@ -84,10 +81,9 @@ impl LearnedExpert {
             return Err(missing(&files.weights));
         }
         let text = std::fs::read_to_string(&files.card)?;
-        let card: ExpertCard = serde_json::from_str(&text)
-            .with_context(|| format!("{} is not an expert card", files.card.display()))?;
-        if card.schema != CARD_SCHEMA || card.task != spec.id || card.action_dim != spec.action_dim
-        {
+        let card: ExpertCard =
+            serde_json::from_str(&text).with_context(|| format!("{} is not an expert card", files.card.display()))?;
+        if card.schema != CARD_SCHEMA || card.task != spec.id || card.action_dim != spec.action_dim {
             anyhow::bail!(
                 "{}: {} is for task `{}` with {} actions (schema {}), not this task's {} actions ({CARD_SCHEMA}); retrain with `make experts TASK={}`",
                 spec.id,
@@ -105,18 +101,11 @@ impl LearnedExpert {
             card.sac.hidden,
             (card.sac.log_std_min, card.sac.log_std_max),
         );
-        actor.vs.load(&files.weights).with_context(|| {
-            format!(
-                "{}: cannot load the expert weights {}",
-                spec.id,
-                files.weights.display()
-            )
-        })?;
-        Ok(LearnedExpert {
-            card,
-            weights_sha256: files.weights_sha256()?,
-            actor,
-        })
+        actor
+            .vs
+            .load(&files.weights)
+            .with_context(|| format!("{}: cannot load the expert weights {}", spec.id, files.weights.display()))?;
+        Ok(LearnedExpert { card, weights_sha256: files.weights_sha256()?, actor })
     }
 
     pub fn act(&self, states: &[Vec<f64>]) -> Result<Vec<Vec<f32>>> {
@@ -141,10 +130,7 @@ impl LearnedExpert {
 
 pub enum Expert {
     /// One Python expert object per env slot (scripted experts keep per-episode state).
-    Scripted {
-        name: String,
-        objects: Py<PyAny>,
-    },
+    Scripted { name: String, objects: Py<PyAny> },
     Learned(LearnedExpert),
 }
 
@@ -152,15 +138,10 @@ impl Expert {
     /// The task's expert, for `slots` envs stepped side by side.
     pub fn for_task(spec: &TaskSpec, slots: usize) -> Result<Expert> {
         if spec.expert == "sac" {
-            return Ok(Expert::Learned(LearnedExpert::load(
-                spec,
-                &ExpertFiles::of(&spec.id),
-            )?));
+            return Ok(Expert::Learned(LearnedExpert::load(spec, &ExpertFiles::of(&spec.id))?));
         }
         let objects = with_python(|py| {
-            let spec_obj = py
-                .import("json")?
-                .call_method1("loads", (spec.to_json(),))?;
+            let spec_obj = py.import("json")?.call_method1("loads", (spec.to_json(),))?;
             let module = py.import("coinbench_envs.experts")?;
             let mut list = Vec::new();
             for _ in 0..slots.max(1) {
@@ -170,9 +151,7 @@ impl Expert {
                 }
                 list.push(expert);
             }
-            Ok(Some(
-                pyo3::types::PyList::new(py, list)?.into_any().unbind(),
-            ))
+            Ok(Some(pyo3::types::PyList::new(py, list)?.into_any().unbind()))
         })?;
         let objects = objects.ok_or_else(|| {
             anyhow::anyhow!(
@@ -183,10 +162,7 @@ impl Expert {
                 spec.id
             )
         })?;
-        Ok(Expert::Scripted {
-            name: spec.expert.clone(),
-            objects,
-        })
+        Ok(Expert::Scripted { name: spec.expert.clone(), objects })
     }
 
     pub fn name(&self) -> &str {
@@ -211,14 +187,9 @@ impl Expert {
             Expert::Learned(l) => l.act(states),
             Expert::Scripted { objects, .. } => Ok(with_python(|py| {
                 let objects = objects.bind(py);
-                let chosen = slots
-                    .iter()
-                    .map(|&i| objects.get_item(i))
-                    .collect::<PyResult<Vec<_>>>()?;
+                let chosen = slots.iter().map(|&i| objects.get_item(i)).collect::<PyResult<Vec<_>>>()?;
                 let chosen = pyo3::types::PyList::new(py, chosen)?;
-                py.import("coinbench_envs.experts")?
-                    .call_method1("act_all", (chosen, states.to_vec()))?
-                    .extract()
+                py.import("coinbench_envs.experts")?.call_method1("act_all", (chosen, states.to_vec()))?.extract()
             })?),
         }
     }

@@ -29,18 +29,10 @@ impl LearnConfig {
         let t = spec.expert_training.as_ref().with_context(|| {
             format!("{}: its spec has no `expert_training` (steps, seed); only `sac` experts are trained", spec.id)
         })?;
-        let sac = SacConfig::default().with(&t.sac).with_context(|| {
-            format!(
-                "{}: the `sac` settings of its spec's `expert_training`",
-                spec.id
-            )
-        })?;
-        Ok(LearnConfig {
-            sac,
-            steps: t.steps,
-            seed: t.seed,
-            show_progress: true,
-        })
+        let sac = SacConfig::default()
+            .with(&t.sac)
+            .with_context(|| format!("{}: the `sac` settings of its spec's `expert_training`", spec.id))?;
+        Ok(LearnConfig { sac, steps: t.steps, seed: t.seed, show_progress: true })
     }
 }
 
@@ -54,13 +46,7 @@ pub fn learn(spec: &TaskSpec, cfg: &LearnConfig, files: &ExpertFiles) -> Result<
     let mut select_env = StateEnv::new(spec)?;
     let (state_dim, action_dim) = (env.state_dim(), spec.action_dim);
     let mut agent = Sac::new(state_dim as i64, action_dim as i64, &cfg.sac)?;
-    let mut buffer = ReplayBuffer::new(
-        cfg.steps,
-        state_dim,
-        action_dim,
-        cfg.sac.n_step,
-        cfg.sac.gamma,
-    );
+    let mut buffer = ReplayBuffer::new(cfg.steps, state_dim, action_dim, cfg.sac.n_step, cfg.sac.gamma);
 
     let mut card = ExpertCard {
         schema: CARD_SCHEMA.into(),
@@ -78,9 +64,7 @@ pub fn learn(spec: &TaskSpec, cfg: &LearnConfig, files: &ExpertFiles) -> Result<
     };
     // Snapshots go to a side file (safetensors: tch picks the format by extension) that
     // replaces the weights only once training has finished.
-    let best_path = files
-        .weights
-        .with_file_name(format!("{}.partial.safetensors", spec.id));
+    let best_path = files.weights.with_file_name(format!("{}.partial.safetensors", spec.id));
     if let Some(dir) = best_path.parent() {
         std::fs::create_dir_all(dir)?;
     }
@@ -93,23 +77,13 @@ pub fn learn(spec: &TaskSpec, cfg: &LearnConfig, files: &ExpertFiles) -> Result<
     let mut stats = Default::default();
     for step in 1..=cfg.steps {
         let action: Vec<f32> = if step <= cfg.sac.seed_steps {
-            Vec::<f32>::try_from(
-                Tensor::rand([action_dim as i64], (tch::Kind::Float, tch::Device::Cpu)) * 2.0 - 1.0,
-            )?
+            Vec::<f32>::try_from(Tensor::rand([action_dim as i64], (tch::Kind::Float, tch::Device::Cpu)) * 2.0 - 1.0)?
         } else {
-            let x = Tensor::from_slice(&state.iter().map(|&v| v as f32).collect::<Vec<_>>())
-                .unsqueeze(0);
+            let x = Tensor::from_slice(&state.iter().map(|&v| v as f32).collect::<Vec<_>>()).unsqueeze(0);
             Vec::<f32>::try_from(tch::no_grad(|| agent.actor.sample(&x).0).flatten(0, -1))?
         };
         let out = env.step(&action)?;
-        buffer.push(
-            &state,
-            &action,
-            out.reward,
-            &out.state,
-            out.terminated,
-            out.done,
-        );
+        buffer.push(&state, &action, out.reward, &out.state, out.terminated, out.done);
         episode_return += out.reward;
         state = out.state;
         if out.done {
@@ -123,12 +97,8 @@ pub fn learn(spec: &TaskSpec, cfg: &LearnConfig, files: &ExpertFiles) -> Result<
         }
         if step % cfg.sac.select_every == 0 || step == cfg.steps {
             let actor = &agent.actor;
-            let scores = score_episodes(
-                &mut select_env,
-                |s, _| actor.act_one(s),
-                EXPERT_SELECT_SEED_BASE,
-                cfg.sac.select_episodes,
-            )?;
+            let scores =
+                score_episodes(&mut select_env, |s, _| actor.act_one(s), EXPERT_SELECT_SEED_BASE, cfg.sac.select_episodes)?;
             let score = scores.iter().sum::<f64>() / scores.len() as f64;
             card.curve.push((step, score));
             if score > card.best_select_score {
@@ -151,9 +121,6 @@ pub fn learn(spec: &TaskSpec, cfg: &LearnConfig, files: &ExpertFiles) -> Result<
     bar.finish_and_clear();
     card.wall_s = started.elapsed().as_secs_f64();
     std::fs::rename(&best_path, &files.weights)?;
-    coinbench_report::schema::write_atomic(
-        &files.card,
-        serde_json::to_string_pretty(&card)?.as_bytes(),
-    )?;
+    coinbench_report::schema::write_atomic(&files.card, serde_json::to_string_pretty(&card)?.as_bytes())?;
     Ok(card)
 }

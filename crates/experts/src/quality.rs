@@ -88,12 +88,8 @@ pub fn measure(spec: &TaskSpec, episodes: usize) -> Result<ExpertQuality> {
 pub fn record(path: &Path, quality: &ExpertQuality) -> Result<()> {
     let mut all: BTreeMap<String, ExpertQuality> = if path.is_file() {
         let text = std::fs::read_to_string(path)?;
-        serde_json::from_str(&text).with_context(|| {
-            format!(
-                "{} is not an experts file; move it aside and measure again",
-                path.display()
-            )
-        })?
+        serde_json::from_str(&text)
+            .with_context(|| format!("{} is not an experts file; move it aside and measure again", path.display()))?
     } else {
         BTreeMap::new()
     };

@@ -43,13 +43,7 @@ fn row(values: &[f64]) -> Tensor {
 
 impl ReplayBuffer {
     /// Transitions of `n_step` steps (fewer at the end of an episode), discounted by `gamma`.
-    pub fn new(
-        capacity: usize,
-        state_dim: usize,
-        action_dim: usize,
-        n_step: usize,
-        gamma: f64,
-    ) -> ReplayBuffer {
+    pub fn new(capacity: usize, state_dim: usize, action_dim: usize, n_step: usize, gamma: f64) -> ReplayBuffer {
         assert!(n_step >= 1, "n-step returns need n ≥ 1");
         let cap = capacity as i64;
         let zeros = |d: usize| Tensor::zeros([cap, d as i64], (Kind::Float, Device::Cpu));
@@ -78,20 +72,8 @@ impl ReplayBuffer {
 
     /// Adds one env step. Its n-step transition is stored once n steps have followed it,
     /// or when the episode ends (`done`: a true end, `terminated`, or the horizon).
-    pub fn push(
-        &mut self,
-        state: &[f64],
-        action: &[f32],
-        reward: f64,
-        next_state: &[f64],
-        terminated: bool,
-        done: bool,
-    ) {
-        self.open.push_back(Open {
-            state: state.to_vec(),
-            action: action.to_vec(),
-            reward,
-        });
+    pub fn push(&mut self, state: &[f64], action: &[f32], reward: f64, next_state: &[f64], terminated: bool, done: bool) {
+        self.open.push_back(Open { state: state.to_vec(), action: action.to_vec(), reward });
         if done || terminated {
             while !self.open.is_empty() {
                 self.close_oldest(next_state, terminated);
@@ -104,11 +86,7 @@ impl ReplayBuffer {
     /// Stores the oldest open step's transition to `next_state`, k = open steps later.
     fn close_oldest(&mut self, next_state: &[f64], terminated: bool) {
         let k = self.open.len() as i32;
-        let reward = self
-            .open
-            .iter()
-            .rev()
-            .fold(0.0, |sum, step| step.reward + self.gamma * sum);
+        let reward = self.open.iter().rev().fold(0.0, |sum, step| step.reward + self.gamma * sum);
         let first = self.open.pop_front().expect("an open step");
         let discount = if terminated { 0.0 } else { self.gamma.powi(k) };
         let i = self.next;
@@ -138,34 +116,16 @@ mod tests {
     use super::*;
 
     fn stored(buffer: &ReplayBuffer) -> Vec<(f64, f64, f64, f64)> {
-        let col = |t: &Tensor, j: i64| {
-            (0..buffer.len() as i64)
-                .map(|i| t.double_value(&[i, j]))
-                .collect::<Vec<_>>()
-        };
-        let (s, r, n, d) = (
-            col(&buffer.state, 0),
-            col(&buffer.reward, 0),
-            col(&buffer.next_state, 0),
-            col(&buffer.discount, 0),
-        );
-        (0..buffer.len())
-            .map(|i| (s[i], r[i], n[i], d[i]))
-            .collect()
+        let col = |t: &Tensor, j: i64| (0..buffer.len() as i64).map(|i| t.double_value(&[i, j])).collect::<Vec<_>>();
+        let (s, r, n, d) = (col(&buffer.state, 0), col(&buffer.reward, 0), col(&buffer.next_state, 0), col(&buffer.discount, 0));
+        (0..buffer.len()).map(|i| (s[i], r[i], n[i], d[i])).collect()
     }
 
     /// Steps t = 0..len of one episode: state t, reward 10^t, next state t+1.
     fn episode(buffer: &mut ReplayBuffer, len: usize, terminated: bool) {
         for t in 0..len {
             let last = t + 1 == len;
-            buffer.push(
-                &[t as f64],
-                &[0.0],
-                10f64.powi(t as i32),
-                &[(t + 1) as f64],
-                terminated && last,
-                last,
-            );
+            buffer.push(&[t as f64], &[0.0], 10f64.powi(t as i32), &[(t + 1) as f64], terminated && last, last);
         }
     }
 
@@ -173,10 +133,7 @@ mod tests {
     fn one_step_transitions_bootstrap_by_gamma_unless_terminated() {
         let mut buffer = ReplayBuffer::new(10, 1, 1, 1, 0.5);
         episode(&mut buffer, 2, true);
-        assert_eq!(
-            stored(&buffer),
-            vec![(0.0, 1.0, 1.0, 0.5), (1.0, 10.0, 2.0, 0.0)]
-        );
+        assert_eq!(stored(&buffer), vec![(0.0, 1.0, 1.0, 0.5), (1.0, 10.0, 2.0, 0.0)]);
     }
 
     #[test]
@@ -196,9 +153,6 @@ mod tests {
         // A true end: nothing after it counts.
         let mut buffer = ReplayBuffer::new(10, 1, 1, 3, 0.5);
         episode(&mut buffer, 2, true);
-        assert_eq!(
-            stored(&buffer),
-            vec![(0.0, 1.0 + 0.5 * 10.0, 2.0, 0.0), (1.0, 10.0, 2.0, 0.0)]
-        );
+        assert_eq!(stored(&buffer), vec![(0.0, 1.0 + 0.5 * 10.0, 2.0, 0.0), (1.0, 10.0, 2.0, 0.0)]);
     }
 }

@@ -39,19 +39,12 @@ fn one() -> usize {
 impl SacConfig {
     /// These settings with some replaced, e.g. `{"n_step": 3, "batch": 256}`; a key that
     /// is not a setting is an error that names it.
-    pub fn with(
-        &self,
-        settings: &serde_json::Map<String, serde_json::Value>,
-    ) -> anyhow::Result<SacConfig> {
+    pub fn with(&self, settings: &serde_json::Map<String, serde_json::Value>) -> anyhow::Result<SacConfig> {
         let mut merged = serde_json::to_value(self)?;
         for (key, value) in settings {
             merged[key] = value.clone();
         }
-        serde_json::from_value(merged).map_err(|e| {
-            anyhow::anyhow!(
-                "{e} (the SAC settings are those of SacConfig in crates/experts/src/sac.rs)"
-            )
-        })
+        serde_json::from_value(merged).map_err(|e| anyhow::anyhow!("{e} (the SAC settings are those of SacConfig in crates/experts/src/sac.rs)"))
     }
 }
 
@@ -96,12 +89,7 @@ impl Actor {
     pub fn new(state_dim: i64, action_dim: i64, hidden: i64, log_std_range: (f64, f64)) -> Actor {
         let vs = nn::VarStore::new(Device::Cpu);
         let net = mlp(vs.root() / "actor", state_dim, hidden, 2 * action_dim);
-        Actor {
-            vs,
-            net,
-            action_dim,
-            log_std_range,
-        }
+        Actor { vs, net, action_dim, log_std_range }
     }
 
     fn mean_log_std(&self, state: &Tensor) -> (Tensor, Tensor) {
@@ -109,8 +97,7 @@ impl Actor {
         let mean = out.narrow(1, 0, self.action_dim);
         // A smooth squash of the raw log-std into its range (no hard clipping of gradients).
         let (lo, hi) = self.log_std_range;
-        let log_std =
-            (out.narrow(1, self.action_dim, self.action_dim).tanh() + 1.0) * (0.5 * (hi - lo)) + lo;
+        let log_std = (out.narrow(1, self.action_dim, self.action_dim).tanh() + 1.0) * (0.5 * (hi - lo)) + lo;
         (mean, log_std)
     }
 
@@ -121,11 +108,8 @@ impl Actor {
 
     /// `act` for one state vector.
     pub fn act_one(&self, state: &[f64]) -> anyhow::Result<Vec<f32>> {
-        let x =
-            Tensor::from_slice(&state.iter().map(|&v| v as f32).collect::<Vec<_>>()).unsqueeze(0);
-        Ok(Vec::<f32>::try_from(
-            tch::no_grad(|| self.act(&x)).flatten(0, -1),
-        )?)
+        let x = Tensor::from_slice(&state.iter().map(|&v| v as f32).collect::<Vec<_>>()).unsqueeze(0);
+        Ok(Vec::<f32>::try_from(tch::no_grad(|| self.act(&x)).flatten(0, -1))?)
     }
 
     /// A reparameterised sample and its log-probability (with the tanh correction).
@@ -134,8 +118,7 @@ impl Actor {
         let eps = mean.randn_like();
         let u = &mean + log_std.exp() * &eps;
         let action = u.tanh();
-        let gaussian = (eps.square() * -0.5 - &log_std - 0.5 * (2.0 * std::f64::consts::PI).ln())
-            .sum_dim_intlist(1, true, Kind::Float);
+        let gaussian = (eps.square() * -0.5 - &log_std - 0.5 * (2.0 * std::f64::consts::PI).ln()).sum_dim_intlist(1, true, Kind::Float);
         // log(1 − tanh(u)²) = 2·(log 2 − u − softplus(−2u)), stable for large |u|.
         let correction = ((-&u * 2.0).softplus() + &u - std::f64::consts::LN_2) * -2.0;
         let log_prob = gaussian - correction.sum_dim_intlist(1, true, Kind::Float);
@@ -192,12 +175,7 @@ pub struct Sac {
 
 impl Sac {
     pub fn new(state_dim: i64, action_dim: i64, cfg: &SacConfig) -> anyhow::Result<Sac> {
-        let actor = Actor::new(
-            state_dim,
-            action_dim,
-            cfg.hidden,
-            (cfg.log_std_min, cfg.log_std_max),
-        );
+        let actor = Actor::new(state_dim, action_dim, cfg.hidden, (cfg.log_std_min, cfg.log_std_max));
         let critic = Critic::new(state_dim, action_dim, cfg.hidden);
         let mut critic_target = Critic::new(state_dim, action_dim, cfg.hidden);
         critic_target.vs.copy(&critic.vs)?;
@@ -211,11 +189,7 @@ impl Sac {
             .collect();
         target_pairs.shrink_to_fit();
         let alpha_vs = nn::VarStore::new(Device::Cpu);
-        let log_alpha = alpha_vs.root().var(
-            "log_alpha",
-            &[1],
-            nn::Init::Const(cfg.init_temperature.ln()),
-        );
+        let log_alpha = alpha_vs.root().var("log_alpha", &[1], nn::Init::Const(cfg.init_temperature.ln()));
         let adam = || nn::Adam::default();
         Ok(Sac {
             actor_opt: adam().build(&actor.vs, cfg.lr)?,
@@ -241,8 +215,7 @@ impl Sac {
             &b.reward + &b.discount * value
         });
         let (q1, q2) = self.critic.q(&b.state, &b.action);
-        let critic_loss =
-            q1.mse_loss(&target, tch::Reduction::Mean) + q2.mse_loss(&target, tch::Reduction::Mean);
+        let critic_loss = q1.mse_loss(&target, tch::Reduction::Mean) + q2.mse_loss(&target, tch::Reduction::Mean);
         self.critic_opt.backward_step(&critic_loss);
 
         // The actor's loss must not leave gradients in the critic.
@@ -253,8 +226,7 @@ impl Sac {
         self.actor_opt.backward_step(&actor_loss);
         self.critic.vs.unfreeze();
 
-        let alpha_loss =
-            (self.log_alpha.exp() * (-log_prob.detach() - self.target_entropy)).mean(Kind::Float);
+        let alpha_loss = (self.log_alpha.exp() * (-log_prob.detach() - self.target_entropy)).mean(Kind::Float);
         self.alpha_opt.backward_step(&alpha_loss);
 
         tch::no_grad(|| {
@@ -278,20 +250,10 @@ mod tests {
 
     #[test]
     fn settings_replace_defaults_and_a_misspelt_one_is_named() {
-        let settings = |text: &str| {
-            serde_json::from_str::<serde_json::Map<String, serde_json::Value>>(text).unwrap()
-        };
-        let cfg = SacConfig::default()
-            .with(&settings(r#"{"n_step": 3, "batch": 256}"#))
-            .unwrap();
-        assert_eq!(
-            (cfg.n_step, cfg.batch, cfg.hidden),
-            (3, 256, SacConfig::default().hidden)
-        );
-        let err = SacConfig::default()
-            .with(&settings(r#"{"n_stpe": 3}"#))
-            .unwrap_err()
-            .to_string();
+        let settings = |text: &str| serde_json::from_str::<serde_json::Map<String, serde_json::Value>>(text).unwrap();
+        let cfg = SacConfig::default().with(&settings(r#"{"n_step": 3, "batch": 256}"#)).unwrap();
+        assert_eq!((cfg.n_step, cfg.batch, cfg.hidden), (3, 256, SacConfig::default().hidden));
+        let err = SacConfig::default().with(&settings(r#"{"n_stpe": 3}"#)).unwrap_err().to_string();
         assert!(err.contains("n_stpe"), "{err}");
     }
 }

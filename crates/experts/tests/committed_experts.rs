@@ -21,10 +21,7 @@ fn expert_tasks() -> Vec<TaskSpec> {
 
 fn recorded() -> BTreeMap<String, ExpertQuality> {
     let path = paths::root().join("results/experts.json");
-    serde_json::from_str(
-        &std::fs::read_to_string(&path).expect("results/experts.json is committed"),
-    )
-    .unwrap()
+    serde_json::from_str(&std::fs::read_to_string(&path).expect("results/experts.json is committed")).unwrap()
 }
 
 #[test]
@@ -37,11 +34,7 @@ fn every_expert_acts_with_its_tasks_action_size_within_range() {
         assert_eq!(actions.len(), 2, "{}", spec.id);
         for a in &actions {
             assert_eq!(a.len(), spec.action_dim, "{}", spec.id);
-            assert!(
-                a.iter().all(|v| v.is_finite() && (-1.0..=1.0).contains(v)),
-                "{}: {a:?}",
-                spec.id
-            );
+            assert!(a.iter().all(|v| v.is_finite() && (-1.0..=1.0).contains(v)), "{}: {a:?}", spec.id);
         }
         // The env takes them: the action size is right end to end.
         env.step(&actions[1]).unwrap();
@@ -52,14 +45,8 @@ fn every_expert_acts_with_its_tasks_action_size_within_range() {
 fn every_expert_scores_what_its_record_says() {
     let recorded = recorded();
     for spec in expert_tasks() {
-        let record = recorded
-            .get(&spec.id)
-            .unwrap_or_else(|| panic!("{} has no entry in results/experts.json", spec.id));
-        assert!(
-            record.episodes >= 20,
-            "{}: quality must be measured over at least 20 episodes",
-            spec.id
-        );
+        let record = recorded.get(&spec.id).unwrap_or_else(|| panic!("{} has no entry in results/experts.json", spec.id));
+        assert!(record.episodes >= 20, "{}: quality must be measured over at least 20 episodes", spec.id);
         // The first 3 of the recorded episodes, replayed: the same seeds and weights. Other
         // CPUs round differently and DMC's dynamics amplify it, so episodes may drift a
         // little; a broken expert misses by tens of points.
@@ -81,14 +68,6 @@ fn a_learned_expert_without_weights_says_how_to_train_it() {
     let mut spec = TaskSpec::load("dmc-walker-walk").unwrap();
     spec.expert = "sac".into();
     spec.id = "dmc-walker-walk-untrained".into();
-    let err = format!(
-        "{:#}",
-        Expert::for_task(&spec, 1)
-            .err()
-            .expect("no weights for this id")
-    );
-    assert!(
-        err.contains("make experts TASK=dmc-walker-walk-untrained"),
-        "{err}"
-    );
+    let err = format!("{:#}", Expert::for_task(&spec, 1).err().expect("no weights for this id"));
+    assert!(err.contains("make experts TASK=dmc-walker-walk-untrained"), "{err}");
 }

@@ -23,19 +23,7 @@ fn train(dir: &std::path::Path, seed: u64, settings: &str) -> Vec<u8> {
 fn the_same_seed_gives_the_same_expert_and_n_step_returns_change_it() {
     let dirs: Vec<_> = (0..4).map(|_| tempfile::tempdir().unwrap()).collect();
     let first = train(dirs[0].path(), 1, "{}");
-    assert_eq!(
-        first,
-        train(dirs[1].path(), 1, "{}"),
-        "two runs from seed 1 differ"
-    );
-    assert_ne!(
-        first,
-        train(dirs[2].path(), 2, "{}"),
-        "another seed gives the same weights"
-    );
-    assert_ne!(
-        first,
-        train(dirs[3].path(), 1, r#"{"n_step": 3}"#),
-        "n_step did not reach the training"
-    );
+    assert_eq!(first, train(dirs[1].path(), 1, "{}"), "two runs from seed 1 differ");
+    assert_ne!(first, train(dirs[2].path(), 2, "{}"), "another seed gives the same weights");
+    assert_ne!(first, train(dirs[3].path(), 1, r#"{"n_step": 3}"#), "n_step did not reach the training");
 }

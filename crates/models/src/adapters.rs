@@ -24,20 +24,8 @@ pub struct Bottleneck {
 impl Bottleneck {
     pub fn new(p: nn::Path, width: i64, bottleneck: i64) -> Bottleneck {
         Bottleneck {
-            down: linear_init(
-                &p / "down",
-                width,
-                bottleneck,
-                nn::init::DEFAULT_KAIMING_UNIFORM,
-                Init::Const(0.0),
-            ),
-            up: linear_init(
-                &p / "up",
-                bottleneck,
-                width,
-                Init::Const(0.0),
-                Init::Const(0.0),
-            ),
+            down: linear_init(&p / "down", width, bottleneck, nn::init::DEFAULT_KAIMING_UNIFORM, Init::Const(0.0)),
+            up: linear_init(&p / "up", bottleneck, width, Init::Const(0.0), Init::Const(0.0)),
         }
     }
 }
@@ -60,17 +48,9 @@ impl BlockAdapters {
     /// `p` is the `adapters` path; `depth` the ViT's block count.
     pub fn new(p: &nn::Path, width: i64, depth: usize, cfg: &AdapterConfig) -> BlockAdapters {
         let per_block = (0..depth)
-            .map(|i| {
-                cfg.blocks
-                    .contains(&i)
-                    .then(|| Bottleneck::new(p / i, width, cfg.bottleneck))
-            })
+            .map(|i| cfg.blocks.contains(&i).then(|| Bottleneck::new(p / i, width, cfg.bottleneck)))
             .collect();
-        BlockAdapters {
-            placement: cfg.placement,
-            scale: cfg.scale,
-            per_block,
-        }
+        BlockAdapters { placement: cfg.placement, scale: cfg.scale, per_block }
     }
 
     pub fn for_block(&self, i: usize) -> MlpAdapter<'_> {

@@ -39,13 +39,7 @@ pub struct LevelMap {
 }
 
 impl SpatialPriorCnn {
-    pub fn new(
-        p: &nn::Path,
-        c: i64,
-        width: i64,
-        levels: &[PyramidLevel],
-        with_stem_projection: bool,
-    ) -> Self {
+    pub fn new(p: &nn::Path, c: i64, width: i64, levels: &[PyramidLevel], with_stem_projection: bool) -> Self {
         let stem = p / "stem";
         // nn.Sequential numbering: conv 0, BN 1, ReLU 2, conv 3, BN 4, …, max-pool 9.
         let stem = [
@@ -68,12 +62,8 @@ impl SpatialPriorCnn {
             f1: ConvBnRelu::new(p / "f1", "0", "1", c, 2 * c, 2),
             f2: (deepest >= 16).then(|| ConvBnRelu::new(p / "f2", "0", "1", 2 * c, 4 * c, 2)),
             f3: (deepest >= 32).then(|| ConvBnRelu::new(p / "f3", "0", "1", 4 * c, 4 * c, 2)),
-            projections: levels
-                .iter()
-                .map(|&l| (l, conv(p / name(l), proj_in(l), width, 1, 1, 0, true)))
-                .collect(),
-            stem_projection: with_stem_projection
-                .then(|| conv(p / "proj_stem", c, width, 1, 1, 0, true)),
+            projections: levels.iter().map(|&l| (l, conv(p / name(l), proj_in(l), width, 1, 1, 0, true))).collect(),
+            stem_projection: with_stem_projection.then(|| conv(p / "proj_stem", c, width, 1, 1, 0, true)),
         }
     }
 
@@ -86,10 +76,7 @@ impl SpatialPriorCnn {
         let s = s.max_pool2d([3, 3], [2, 2], [1, 1], [1, 1], false);
         let f1 = self.f1.forward_t(&s, train);
         let f2 = self.f2.as_ref().map(|u| u.forward_t(&f1, train));
-        let f3 = self
-            .f3
-            .as_ref()
-            .map(|u| u.forward_t(f2.as_ref().unwrap(), train));
+        let f3 = self.f3.as_ref().map(|u| u.forward_t(f2.as_ref().unwrap(), train));
         let maps = self
             .projections
             .iter()
@@ -99,10 +86,7 @@ impl SpatialPriorCnn {
                     PyramidLevel::F2 => f2.as_ref().unwrap(),
                     PyramidLevel::F3 => f3.as_ref().unwrap(),
                 };
-                LevelMap {
-                    level: *level,
-                    map: proj.forward(src),
-                }
+                LevelMap { level: *level, map: proj.forward(src) }
             })
             .collect();
         (maps, self.stem_projection.as_ref().map(|p| p.forward(&s)))
@@ -128,26 +112,10 @@ pub struct MsDeformAttn {
 }
 
 impl MsDeformAttn {
-    pub fn new(
-        p: &nn::Path,
-        width: i64,
-        value_width: i64,
-        heads: i64,
-        levels: i64,
-        points: i64,
-    ) -> Self {
-        assert!(
-            value_width % heads == 0,
-            "value width {value_width} must divide into {heads} heads"
-        );
+    pub fn new(p: &nn::Path, width: i64, value_width: i64, heads: i64, levels: i64, points: i64) -> Self {
+        assert!(value_width % heads == 0, "value width {value_width} must divide into {heads} heads");
         let n = heads * levels * points;
-        let sampling_offsets = linear_init(
-            p / "sampling_offsets",
-            width,
-            n * 2,
-            Init::Const(0.0),
-            Init::Const(0.0),
-        );
+        let sampling_offsets = linear_init(p / "sampling_offsets", width, n * 2, Init::Const(0.0), Init::Const(0.0));
         // Head h starts looking along angle 2πh/M, its largest component 1, point k at distance k+1.
         tch::no_grad(|| {
             let mut bias = Vec::with_capacity((n * 2) as usize);
@@ -163,22 +131,11 @@ impl MsDeformAttn {
                 }
             }
             let init = Tensor::from_slice(&bias).to_device(p.device());
-            sampling_offsets
-                .bs
-                .as_ref()
-                .unwrap()
-                .shallow_clone()
-                .copy_(&init);
+            sampling_offsets.bs.as_ref().unwrap().shallow_clone().copy_(&init);
         });
         MsDeformAttn {
             sampling_offsets,
-            attention_weights: linear_init(
-                p / "attention_weights",
-                width,
-                n,
-                Init::Const(0.0),
-                Init::Const(0.0),
-            ),
+            attention_weights: linear_init(p / "attention_weights", width, n, Init::Const(0.0), Init::Const(0.0)),
             value_proj: linear_init(
                 p / "value_proj",
                 width,
@@ -202,50 +159,23 @@ impl MsDeformAttn {
     /// `query` (B, Lq, D); `reference` (1 or B, Lq, 2) normalised (x, y) in [0, 1],
     /// shared by all levels; `input` (B, Σ h·w, D) the flattened levels in
     /// `shapes` order. Returns (B, Lq, D).
-    pub fn forward(
-        &self,
-        query: &Tensor,
-        reference: &Tensor,
-        input: &Tensor,
-        shapes: &[(i64, i64)],
-    ) -> Tensor {
+    pub fn forward(&self, query: &Tensor, reference: &Tensor, input: &Tensor, shapes: &[(i64, i64)]) -> Tensor {
         let (b, lq, _) = query.size3().unwrap();
         let s = input.size()[1];
         let (m, l, k) = (self.heads, self.levels, self.points);
-        assert_eq!(
-            shapes.len() as i64,
-            l,
-            "deformable attention built for {l} levels, given {}",
-            shapes.len()
-        );
-        assert_eq!(
-            shapes.iter().map(|(h, w)| h * w).sum::<i64>(),
-            s,
-            "level shapes do not match the input length"
-        );
+        assert_eq!(shapes.len() as i64, l, "deformable attention built for {l} levels, given {}", shapes.len());
+        assert_eq!(shapes.iter().map(|(h, w)| h * w).sum::<i64>(), s, "level shapes do not match the input length");
         let value = self.value_proj.forward(input);
         let dv = value.size()[2];
         let dh = dv / m;
         let value = value.reshape([b, s, m, dh]);
 
-        let offsets = self
-            .sampling_offsets
-            .forward(query)
-            .reshape([b, lq, m, l, k, 2]);
-        let wh: Vec<f32> = shapes
-            .iter()
-            .flat_map(|&(h, w)| [w as f32, h as f32])
-            .collect();
-        let normalizer = Tensor::from_slice(&wh)
-            .to_device(query.device())
-            .reshape([1, 1, 1, l, 1, 2]);
+        let offsets = self.sampling_offsets.forward(query).reshape([b, lq, m, l, k, 2]);
+        let wh: Vec<f32> = shapes.iter().flat_map(|&(h, w)| [w as f32, h as f32]).collect();
+        let normalizer = Tensor::from_slice(&wh).to_device(query.device()).reshape([1, 1, 1, l, 1, 2]);
         let reference = reference.reshape([-1, lq, 1, 1, 1, 2]);
         let locations = reference + offsets / normalizer;
-        let weights = self
-            .attention_weights
-            .forward(query)
-            .reshape([b, lq, m, l * k])
-            .softmax(-1, Kind::Float);
+        let weights = self.attention_weights.forward(query).reshape([b, lq, m, l * k]).softmax(-1, Kind::Float);
 
         let out = sample_and_mix(&value, shapes, &locations, &weights);
         self.output_proj.forward(&out)
@@ -254,12 +184,7 @@ impl MsDeformAttn {
 
 /// The attention core: `value` (B, S, M, Dh), `locations` (B, Lq, M, L, P, 2)
 /// in [0, 1], `weights` (B, Lq, M, L·P) → (B, Lq, M·Dh).
-pub fn sample_and_mix(
-    value: &Tensor,
-    shapes: &[(i64, i64)],
-    locations: &Tensor,
-    weights: &Tensor,
-) -> Tensor {
+pub fn sample_and_mix(value: &Tensor, shapes: &[(i64, i64)], locations: &Tensor, weights: &Tensor) -> Tensor {
     let (b, _, m, dh) = value.size4().unwrap();
     let sz = locations.size();
     let (lq, l, k) = (sz[1], sz[3], sz[4]);
@@ -267,24 +192,15 @@ pub fn sample_and_mix(
     let mut start = 0;
     let mut sampled = Vec::with_capacity(shapes.len());
     for (i, &(h, w)) in shapes.iter().enumerate() {
-        let v = value
-            .narrow(1, start, h * w)
-            .permute([0, 2, 3, 1])
-            .reshape([b * m, dh, h, w]);
+        let v = value.narrow(1, start, h * w).permute([0, 2, 3, 1]).reshape([b * m, dh, h, w]);
         start += h * w;
-        let g = grids
-            .select(3, i as i64)
-            .permute([0, 2, 1, 3, 4])
-            .reshape([b * m, lq, k, 2]);
+        let g = grids.select(3, i as i64).permute([0, 2, 1, 3, 4]).reshape([b * m, lq, k, 2]);
         // mode 0 = bilinear, padding 0 = zeros.
         sampled.push(v.grid_sampler_2d(&g, 0, 0, false)); // (B·M, Dh, Lq, P)
     }
     let sampled = Tensor::stack(&sampled, -2).reshape([b * m, dh, lq, l * k]);
     let w = weights.permute([0, 2, 1, 3]).reshape([b * m, 1, lq, l * k]);
-    (sampled * w)
-        .sum_dim_intlist(-1, false, Kind::Float)
-        .reshape([b, m * dh, lq])
-        .transpose(1, 2)
+    (sampled * w).sum_dim_intlist(-1, false, Kind::Float).reshape([b, m * dh, lq]).transpose(1, 2)
 }
 
 /// Normalised centres of an (h, w) grid, (1, h·w, 2) as (x, y): `((j+0.5)/w, (i+0.5)/h)`.
@@ -296,9 +212,7 @@ pub fn grid_centres(h: i64, w: i64, device: tch::Device) -> Tensor {
             v.push(((i as f64 + 0.5) / h as f64) as f32);
         }
     }
-    Tensor::from_slice(&v)
-        .to_device(device)
-        .reshape([1, h * w, 2])
+    Tensor::from_slice(&v).to_device(device).reshape([1, h * w, 2])
 }
 
 /// `query + γ · MSDeformAttn(LN(query), ref, LN(feat))`, γ per channel from 0.
@@ -311,14 +225,7 @@ pub struct Injector {
 }
 
 impl Injector {
-    pub fn new(
-        p: &nn::Path,
-        width: i64,
-        value_width: i64,
-        heads: i64,
-        levels: i64,
-        points: i64,
-    ) -> Injector {
+    pub fn new(p: &nn::Path, width: i64, value_width: i64, heads: i64, levels: i64, points: i64) -> Injector {
         Injector {
             query_norm: layer_norm(p / "query_norm", width, 1e-6),
             feat_norm: layer_norm(p / "feat_norm", width, 1e-6),
@@ -327,19 +234,8 @@ impl Injector {
         }
     }
 
-    pub fn forward(
-        &self,
-        query: &Tensor,
-        reference: &Tensor,
-        feat: &Tensor,
-        shapes: &[(i64, i64)],
-    ) -> Tensor {
-        let attn = self.attn.forward(
-            &self.query_norm.forward(query),
-            reference,
-            &self.feat_norm.forward(feat),
-            shapes,
-        );
+    pub fn forward(&self, query: &Tensor, reference: &Tensor, feat: &Tensor, shapes: &[(i64, i64)]) -> Tensor {
+        let attn = self.attn.forward(&self.query_norm.forward(query), reference, &self.feat_norm.forward(feat), shapes);
         query + &self.gamma * attn
     }
 }
@@ -374,14 +270,7 @@ impl Coin {
         let levels = cfg.levels.len() as i64;
         Coin {
             cnn: SpatialPriorCnn::new(&(p / "cnn"), cfg.cnn_channels, width, &cfg.levels, false),
-            level_embed: p.var(
-                "level_embed",
-                &[levels, width],
-                Init::Randn {
-                    mean: 0.0,
-                    stdev: 1.0,
-                },
-            ),
+            level_embed: p.var("level_embed", &[levels, width], Init::Randn { mean: 0.0, stdev: 1.0 }),
             injector: Injector::new(
                 &(p / "injector"),
                 width,
@@ -395,13 +284,7 @@ impl Coin {
 
     /// Injects the pyramid into the patch tokens of `tokens` (B, 1+N, D), the
     /// [CLS] token untouched; `grid` is the ViT's (gh, gw) patch grid.
-    pub fn inject(
-        &self,
-        images: &Tensor,
-        tokens: &Tensor,
-        grid: (i64, i64),
-        train: bool,
-    ) -> Tensor {
+    pub fn inject(&self, images: &Tensor, tokens: &Tensor, grid: (i64, i64), train: bool) -> Tensor {
         let (maps, _) = self.cnn.forward_t(images, train);
         let (feat, shapes) = flatten_levels(&maps, &self.level_embed);
         let n = grid.0 * grid.1;

@@ -30,10 +30,8 @@ pub struct Normalization {
 }
 
 impl Normalization {
-    pub const IMAGENET: Normalization = Normalization {
-        mean: [0.485, 0.456, 0.406],
-        std: [0.229, 0.224, 0.225],
-    };
+    pub const IMAGENET: Normalization =
+        Normalization { mean: [0.485, 0.456, 0.406], std: [0.229, 0.224, 0.225] };
     pub const CLIP: Normalization = Normalization {
         mean: [0.48145466, 0.4578275, 0.40821073],
         std: [0.26862954, 0.26130258, 0.27577711],
@@ -198,16 +196,7 @@ impl VitAdapterConfig {
         let d = vit.depth;
         let q = (d / 4).max(1);
         let interactions = (0..4.min(d))
-            .map(|i| {
-                (
-                    i * q,
-                    if i == 3.min(d - 1) {
-                        d - 1
-                    } else {
-                        (i + 1) * q - 1
-                    },
-                )
-            })
+            .map(|i| (i * q, if i == 3.min(d - 1) { d - 1 } else { (i + 1) * q - 1 }))
             .collect();
         VitAdapterConfig {
             cnn_channels: 64,
@@ -321,9 +310,7 @@ impl ModelId {
         let (body, flavour) = match s.rsplit_once('@') {
             Some((body, "clip")) => (body, Some(Flavour::Clip)),
             Some((body, "timm")) | Some((body, "mae")) => (body, Some(Flavour::Timm)),
-            Some((_, other)) => {
-                bail!("unknown layout suffix '@{other}' in model id '{s}' (use @clip or @timm)")
-            }
+            Some((_, other)) => bail!("unknown layout suffix '@{other}' in model id '{s}' (use @clip or @timm)"),
             None => (s, None),
         };
         let (bb, addon) = match body.split_once('+') {
@@ -336,29 +323,18 @@ impl ModelId {
                 Self::valid_ids().join(", ")
             )
         };
-        let backbone = BACKBONES
-            .iter()
-            .find(|(n, _)| n.eq_ignore_ascii_case(bb))
-            .map(|(_, b)| *b)
-            .ok_or_else(invalid)?;
+        let backbone =
+            BACKBONES.iter().find(|(n, _)| n.eq_ignore_ascii_case(bb)).map(|(_, b)| *b).ok_or_else(invalid)?;
         let addon = match addon {
             None => Addon::None,
-            Some(a) => ADDONS
-                .iter()
-                .find(|(n, _)| n.eq_ignore_ascii_case(a))
-                .map(|(_, x)| *x)
-                .ok_or_else(invalid)?,
+            Some(a) => {
+                ADDONS.iter().find(|(n, _)| n.eq_ignore_ascii_case(a)).map(|(_, x)| *x).ok_or_else(invalid)?
+            }
         };
-        if backbone == Backbone::ResNet50
-            && (addon != Addon::None || flavour == Some(Flavour::Clip))
-        {
+        if backbone == Backbone::ResNet50 && (addon != Addon::None || flavour == Some(Flavour::Clip)) {
             return Err(invalid());
         }
-        Ok(ModelId {
-            backbone,
-            addon,
-            flavour: flavour.unwrap_or(Flavour::Timm),
-        })
+        Ok(ModelId { backbone, addon, flavour: flavour.unwrap_or(Flavour::Timm) })
     }
 
     /// The same model in the layout the weights need (CLIP weights → CLIP tree;
@@ -377,10 +353,7 @@ impl ModelId {
     /// bottleneck MLPs (`+coin-peft`); other models are unchanged.
     pub fn peft_variant(self) -> ModelId {
         match self.addon {
-            Addon::Coin => ModelId {
-                addon: Addon::CoinPeft,
-                ..self
-            },
+            Addon::Coin => ModelId { addon: Addon::CoinPeft, ..self },
             _ => self,
         }
     }
@@ -410,14 +383,8 @@ pub fn addon_config(addon: Addon, vit: &ViTConfig) -> AddonConfig {
     match addon {
         Addon::None => AddonConfig::None,
         Addon::Coin => AddonConfig::Coin(CoinConfig::for_vit(vit)),
-        Addon::CoinF2 => AddonConfig::Coin(CoinConfig {
-            levels: vec![PyramidLevel::F2],
-            ..CoinConfig::for_vit(vit)
-        }),
-        Addon::CoinPeft => AddonConfig::Coin(CoinConfig {
-            peft_bottleneck: Some(64),
-            ..CoinConfig::for_vit(vit)
-        }),
+        Addon::CoinF2 => AddonConfig::Coin(CoinConfig { levels: vec![PyramidLevel::F2], ..CoinConfig::for_vit(vit) }),
+        Addon::CoinPeft => AddonConfig::Coin(CoinConfig { peft_bottleneck: Some(64), ..CoinConfig::for_vit(vit) }),
         Addon::AdaptFormer(b) => AddonConfig::Adapters(AdapterConfig {
             placement: AdapterPlacement::ParallelMlp,
             bottleneck: b,
@@ -436,11 +403,7 @@ pub fn addon_config(addon: Addon, vit: &ViTConfig) -> AddonConfig {
 
 impl fmt::Display for ModelId {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        let bb = BACKBONES
-            .iter()
-            .find(|(_, b)| *b == self.backbone)
-            .map(|(n, _)| *n)
-            .unwrap_or("?");
+        let bb = BACKBONES.iter().find(|(_, b)| *b == self.backbone).map(|(n, _)| *n).unwrap_or("?");
         write!(f, "{bb}")?;
         if let Some((name, _)) = ADDONS.iter().find(|(_, a)| *a == self.addon) {
             write!(f, "+{name}")?;

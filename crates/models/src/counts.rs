@@ -11,10 +11,7 @@
 
 use serde::Serialize;
 
-use crate::config::{
-    AdapterConfig, AddonConfig, CoinConfig, EncoderConfig, Flavour, ModelId, PyramidLevel,
-    ViTConfig, VitAdapterConfig,
-};
+use crate::config::{AddonConfig, AdapterConfig, CoinConfig, EncoderConfig, Flavour, ModelId, PyramidLevel, ViTConfig, VitAdapterConfig};
 use crate::resnet::STAGES;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -66,14 +63,7 @@ fn count_vit(t: &mut Tally, cfg: &ViTConfig, image: i64) {
     let g = image / cfg.patch_size;
     let tokens = g * g + 1;
     let built_tokens = cfg.grid() * cfg.grid() + 1;
-    t.conv(
-        (g, g),
-        3,
-        d,
-        cfg.patch_size,
-        1,
-        cfg.flavour == Flavour::Timm,
-    );
+    t.conv((g, g), 3, d, cfg.patch_size, 1, cfg.flavour == Flavour::Timm);
     t.param(d + built_tokens * d);
     if cfg.flavour == Flavour::Clip {
         t.norm(tokens * d, d);
@@ -93,13 +83,7 @@ fn count_vit(t: &mut Tally, cfg: &ViTConfig, image: i64) {
 }
 
 /// The CNN of CoIn and ViT-Adapter; returns the (h, w) of F1, F2, F3.
-fn count_cnn(
-    t: &mut Tally,
-    c: i64,
-    width: i64,
-    levels: &[PyramidLevel],
-    image: i64,
-) -> [(i64, i64); 3] {
+fn count_cnn(t: &mut Tally, c: i64, width: i64, levels: &[PyramidLevel], image: i64) -> [(i64, i64); 3] {
     let s1 = conv_out(image, 3, 2, 1);
     let unit = |t: &mut Tally, hw: i64, cin: i64, cout: i64| {
         t.conv((hw, hw), cin, cout, 3, 1, false);
@@ -133,44 +117,17 @@ fn count_cnn(
     [(f1, f1), (f2, f2), (f3, f3)]
 }
 
-fn count_deform_attn(
-    t: &mut Tally,
-    width: i64,
-    value_width: i64,
-    heads: i64,
-    levels: i64,
-    points: i64,
-    queries: i64,
-    values: i64,
-) {
+fn count_deform_attn(t: &mut Tally, width: i64, value_width: i64, heads: i64, levels: i64, points: i64, queries: i64, values: i64) {
     t.linear(queries, width, heads * levels * points * 2);
     t.linear(queries, width, heads * levels * points);
     t.linear(values, width, value_width);
     t.linear(queries, value_width, width);
 }
 
-fn count_injector(
-    t: &mut Tally,
-    width: i64,
-    value_width: i64,
-    heads: i64,
-    levels: i64,
-    points: i64,
-    queries: i64,
-    values: i64,
-) {
+fn count_injector(t: &mut Tally, width: i64, value_width: i64, heads: i64, levels: i64, points: i64, queries: i64, values: i64) {
     t.norm(queries * width, width);
     t.norm(values * width, width);
-    count_deform_attn(
-        t,
-        width,
-        value_width,
-        heads,
-        levels,
-        points,
-        queries,
-        values,
-    );
+    count_deform_attn(t, width, value_width, heads, levels, points, queries, values);
     t.param(width); // γ
 }
 
@@ -192,16 +149,7 @@ fn count_coin(t: &mut Tally, vit: &ViTConfig, cfg: &CoinConfig, image: i64) {
     let levels = cfg.levels.len() as i64;
     t.param(levels * d);
     let g = image / vit.patch_size;
-    count_injector(
-        t,
-        d,
-        cfg.value_width.unwrap_or(d),
-        cfg.heads,
-        levels,
-        cfg.points,
-        g * g,
-        values,
-    );
+    count_injector(t, d, cfg.value_width.unwrap_or(d), cfg.heads, levels, cfg.points, g * g, values);
     if let Some(b) = cfg.peft_bottleneck {
         for _ in 0..cfg.peft_blocks.min(vit.depth) {
             count_bottleneck(t, g * g + 1, d, b);
@@ -305,10 +253,5 @@ pub fn count_config(cfg: &EncoderConfig, image: i64) -> ModelCounts {
         }
     }
     let params = backbone.params + added.params;
-    ModelCounts {
-        params,
-        trainable_params: params,
-        added_params: added.params,
-        macs: backbone.macs + added.macs,
-    }
+    ModelCounts { params, trainable_params: params, added_params: added.params, macs: backbone.macs + added.macs }
 }

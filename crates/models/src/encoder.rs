@@ -55,10 +55,7 @@ impl BlockTrace {
     /// A layer's patch tokens as a feature map, (B, D, gh, gw).
     pub fn patch_grid(tokens: &Tensor, grid: (i64, i64)) -> Tensor {
         let (b, _, d) = tokens.size3().unwrap();
-        tokens
-            .narrow(1, 1, grid.0 * grid.1)
-            .transpose(1, 2)
-            .reshape([b, d, grid.0, grid.1])
+        tokens.narrow(1, 1, grid.0 * grid.1).transpose(1, 2).reshape([b, d, grid.0, grid.1])
     }
 }
 
@@ -108,19 +105,10 @@ impl VitEncoder {
                 }
                 VitAddon::Coin(Coin::new(&(p / "coin"), d, c))
             }
-            AddonConfig::Adapters(a) => {
-                VitAddon::Adapters(BlockAdapters::new(&(p / "adapters"), d, depth, a))
-            }
-            AddonConfig::VitAdapter(a) => {
-                VitAddon::VitAdapter(VitAdapter::new(&(p / "vit_adapter"), d, depth, a))
-            }
+            AddonConfig::Adapters(a) => VitAddon::Adapters(BlockAdapters::new(&(p / "adapters"), d, depth, a)),
+            AddonConfig::VitAdapter(a) => VitAddon::VitAdapter(VitAdapter::new(&(p / "vit_adapter"), d, depth, a)),
         };
-        VitEncoder {
-            prefix: prefix_of(p),
-            vit,
-            addon,
-            peft_adapters,
-        }
+        VitEncoder { prefix: prefix_of(p), vit, addon, peft_adapters }
     }
 
     fn block_adapter(&self, i: usize) -> MlpAdapter<'_> {
@@ -137,12 +125,7 @@ impl VitEncoder {
 
     /// Tokens after the last block and the patch grid; `observe(i, input, output)`
     /// sees every block as it runs (the hook [`Encoder::trace`] records through).
-    fn run_blocks(
-        &self,
-        images: &Tensor,
-        train: bool,
-        observe: &dyn Fn(usize, &Tensor, &Tensor),
-    ) -> (Tensor, (i64, i64)) {
+    fn run_blocks(&self, images: &Tensor, train: bool, observe: &dyn Fn(usize, &Tensor, &Tensor)) -> (Tensor, (i64, i64)) {
         let (tokens, grid) = self.vit.embed(images);
         let x = match &self.addon {
             VitAddon::VitAdapter(va) => va.forward_blocks(
@@ -183,21 +166,12 @@ impl Encoder for VitEncoder {
     fn trace(&self, images: &Tensor) -> Option<BlockTrace> {
         let seen = std::cell::RefCell::new(Vec::with_capacity(self.vit.blocks.len()));
         let (_, grid) = self.run_blocks(images, false, &|i, x, y| {
-            seen.borrow_mut().push((
-                self.vit.blocks[i].attention_probs(x),
-                x.shallow_clone(),
-                y.shallow_clone(),
-            ));
+            seen.borrow_mut().push((self.vit.blocks[i].attention_probs(x), x.shallow_clone(), y.shallow_clone()));
         });
         let seen = seen.into_inner();
         let embedded = seen.first().map(|s| s.1.shallow_clone())?;
         let (attentions, blocks) = seen.into_iter().map(|(a, _, y)| (a, y)).unzip();
-        Some(BlockTrace {
-            grid,
-            embedded,
-            blocks,
-            attentions,
-        })
+        Some(BlockTrace { grid, embedded, blocks, attentions })
     }
     fn feature_dim(&self) -> i64 {
         self.vit.cfg.width
@@ -210,9 +184,7 @@ impl Encoder for VitEncoder {
     }
     fn layer_id(&self, param_name: &str) -> usize {
         let depth = self.depth();
-        let Some(rel) = self.relative(param_name) else {
-            return depth + 1;
-        };
+        let Some(rel) = self.relative(param_name) else { return depth + 1 };
         let f = self.vit.cfg.flavour;
         if ADDED_ROOTS.iter().any(|r| rel.starts_with(r)) {
             depth + 1
@@ -225,8 +197,7 @@ impl Encoder for VitEncoder {
         }
     }
     fn is_added(&self, param_name: &str) -> bool {
-        self.relative(param_name)
-            .is_some_and(|rel| ADDED_ROOTS.iter().any(|r| rel.starts_with(r)))
+        self.relative(param_name).is_some_and(|rel| ADDED_ROOTS.iter().any(|r| rel.starts_with(r)))
     }
 }
 
@@ -269,17 +240,9 @@ pub fn build_encoder(id: &ModelId, path: nn::Path) -> Result<Box<dyn Encoder>> {
 pub fn build_encoder_with(cfg: &EncoderConfig, path: nn::Path) -> Result<Box<dyn Encoder>> {
     Ok(match cfg {
         EncoderConfig::Vit { vit, addon } => {
-            anyhow::ensure!(
-                vit.width % vit.heads == 0,
-                "ViT width {} is not divisible by {} heads",
-                vit.width,
-                vit.heads
-            );
+            anyhow::ensure!(vit.width % vit.heads == 0, "ViT width {} is not divisible by {} heads", vit.width, vit.heads);
             Box::new(VitEncoder::new(&path, vit, addon))
         }
-        EncoderConfig::ResNet50 => Box::new(ResNetEncoder {
-            prefix: prefix_of(&path),
-            net: ResNet50::new(&path),
-        }),
+        EncoderConfig::ResNet50 => Box::new(ResNetEncoder { prefix: prefix_of(&path), net: ResNet50::new(&path) }),
     })
 }

@@ -6,65 +6,26 @@ use tch::nn::{self, Init, Module, ModuleT};
 use tch::Tensor;
 
 /// Truncation is irrelevant at std 0.02 for our purposes; timm uses trunc_normal(0.02).
-pub const VIT_INIT: Init = Init::Randn {
-    mean: 0.0,
-    stdev: 0.02,
-};
+pub const VIT_INIT: Init = Init::Randn { mean: 0.0, stdev: 0.02 };
 
 pub fn xavier_uniform(fan_in: i64, fan_out: i64) -> Init {
     let bound = (6.0 / (fan_in + fan_out) as f64).sqrt();
-    Init::Uniform {
-        lo: -bound,
-        up: bound,
-    }
+    Init::Uniform { lo: -bound, up: bound }
 }
 
 pub fn linear(p: nn::Path, input: i64, output: i64) -> nn::Linear {
-    nn::linear(
-        p,
-        input,
-        output,
-        nn::LinearConfig {
-            ws_init: VIT_INIT,
-            bs_init: Some(Init::Const(0.0)),
-            bias: true,
-        },
-    )
+    nn::linear(p, input, output, nn::LinearConfig { ws_init: VIT_INIT, bs_init: Some(Init::Const(0.0)), bias: true })
 }
 
 pub fn linear_init(p: nn::Path, input: i64, output: i64, ws: Init, bs: Init) -> nn::Linear {
-    nn::linear(
-        p,
-        input,
-        output,
-        nn::LinearConfig {
-            ws_init: ws,
-            bs_init: Some(bs),
-            bias: true,
-        },
-    )
+    nn::linear(p, input, output, nn::LinearConfig { ws_init: ws, bs_init: Some(bs), bias: true })
 }
 
 pub fn layer_norm(p: nn::Path, dim: i64, eps: f64) -> nn::LayerNorm {
-    nn::layer_norm(
-        p,
-        vec![dim],
-        nn::LayerNormConfig {
-            eps,
-            ..Default::default()
-        },
-    )
+    nn::layer_norm(p, vec![dim], nn::LayerNormConfig { eps, ..Default::default() })
 }
 
-pub fn conv(
-    p: nn::Path,
-    cin: i64,
-    cout: i64,
-    k: i64,
-    stride: i64,
-    padding: i64,
-    bias: bool,
-) -> nn::Conv2D {
+pub fn conv(p: nn::Path, cin: i64, cout: i64, k: i64, stride: i64, padding: i64, bias: bool) -> nn::Conv2D {
     nn::conv2d(
         p,
         cin,
@@ -97,18 +58,8 @@ pub struct ConvBnRelu {
 }
 
 impl ConvBnRelu {
-    pub fn new(
-        p: nn::Path,
-        conv_name: &str,
-        bn_name: &str,
-        cin: i64,
-        cout: i64,
-        stride: i64,
-    ) -> Self {
-        ConvBnRelu {
-            conv: conv(p.sub(conv_name), cin, cout, 3, stride, 1, false),
-            bn: batch_norm(p.sub(bn_name), cout),
-        }
+    pub fn new(p: nn::Path, conv_name: &str, bn_name: &str, cin: i64, cout: i64, stride: i64) -> Self {
+        ConvBnRelu { conv: conv(p.sub(conv_name), cin, cout, 3, stride, 1, false), bn: batch_norm(p.sub(bn_name), cout) }
     }
     pub fn forward_t(&self, x: &Tensor, train: bool) -> Tensor {
         // In place, as the references' `nn.ReLU(inplace=True)`: batch norm's backward
@@ -129,9 +80,7 @@ pub fn resample_grid(grid_tokens: &Tensor, old: (i64, i64), new: (i64, i64)) -> 
         return grid_tokens.shallow_clone();
     }
     let d = grid_tokens.size()[2];
-    let x = grid_tokens
-        .reshape([1, old.0, old.1, d])
-        .permute([0, 3, 1, 2]);
+    let x = grid_tokens.reshape([1, old.0, old.1, d]).permute([0, 3, 1, 2]);
     let y = x.internal_upsample_bicubic2d_aa([new.0, new.1], false, None, None);
     y.permute([0, 2, 3, 1]).reshape([1, new.0 * new.1, d])
 }

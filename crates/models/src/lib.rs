@@ -27,8 +27,8 @@ pub mod vit_adapter;
 pub mod weights;
 
 pub use config::{
-    AdapterConfig, AdapterPlacement, Addon, AddonConfig, Backbone, CoinConfig, EncoderConfig,
-    Flavour, ModelId, Normalization, PyramidLevel, ViTConfig, VitAdapterConfig,
+    Addon, AddonConfig, AdapterConfig, AdapterPlacement, Backbone, CoinConfig, EncoderConfig, Flavour, ModelId,
+    Normalization, PyramidLevel, ViTConfig, VitAdapterConfig,
 };
 pub use counts::{count, count_config, ModelCounts};
 pub use encoder::{build_encoder, build_encoder_with, BlockTrace, Encoder};

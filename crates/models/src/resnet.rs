@@ -21,12 +21,8 @@ impl Bottleneck {
     fn new(p: nn::Path, cin: i64, planes: i64, stride: i64) -> Bottleneck {
         let cout = planes * 4;
         // torchvision v1.5: the stride sits on the 3×3 convolution.
-        let downsample = (stride != 1 || cin != cout).then(|| {
-            (
-                conv(&p / "downsample" / "0", cin, cout, 1, stride, 0, false),
-                batch_norm(&p / "downsample" / "1", cout),
-            )
-        });
+        let downsample = (stride != 1 || cin != cout)
+            .then(|| (conv(&p / "downsample" / "0", cin, cout, 1, stride, 0, false), batch_norm(&p / "downsample" / "1", cout)));
         Bottleneck {
             conv1: conv(&p / "conv1", cin, planes, 1, 1, 0, false),
             bn1: batch_norm(&p / "bn1", planes),
@@ -71,30 +67,18 @@ impl ResNet50 {
             .map(|(i, &(blocks, planes, stride))| {
                 (0..blocks)
                     .map(|j| {
-                        let b = Bottleneck::new(
-                            p / format!("layer{}", i + 1) / j,
-                            cin,
-                            planes,
-                            if j == 0 { stride } else { 1 },
-                        );
+                        let b = Bottleneck::new(p / format!("layer{}", i + 1) / j, cin, planes, if j == 0 { stride } else { 1 });
                         cin = planes * 4;
                         b
                     })
                     .collect()
             })
             .collect();
-        ResNet50 {
-            conv1: conv(p / "conv1", 3, 64, 7, 2, 3, false),
-            bn1: batch_norm(p / "bn1", 64),
-            layers,
-        }
+        ResNet50 { conv1: conv(p / "conv1", 3, 64, 7, 2, 3, false), bn1: batch_norm(p / "bn1", 64), layers }
     }
 
     pub fn forward_t(&self, images: &Tensor, train: bool) -> Tensor {
-        let x = self
-            .bn1
-            .forward_t(&self.conv1.forward(images), train)
-            .relu();
+        let x = self.bn1.forward_t(&self.conv1.forward(images), train).relu();
         let mut x = x.max_pool2d([3, 3], [2, 2], [1, 1], [1, 1], false);
         for stage in &self.layers {
             for block in stage {

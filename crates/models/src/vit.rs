@@ -73,24 +73,11 @@ impl Block {
 
     fn attention(&self, x: &Tensor) -> Tensor {
         let (b, n, d) = x.size3().unwrap();
-        let qkv = self
-            .qkv
-            .forward(x)
-            .reshape([b, n, 3, self.heads, d / self.heads])
-            .permute([2, 0, 3, 1, 4]);
+        let qkv = self.qkv.forward(x).reshape([b, n, 3, self.heads, d / self.heads]).permute([2, 0, 3, 1, 4]);
         // unbind, as timm does: its backward stacks the three gradients into one
         // tensor, where three selects would each fill a zeroed qkv-sized tensor and add.
         let [q, k, v]: [Tensor; 3] = qkv.unbind(0).try_into().unwrap();
-        let y = Tensor::scaled_dot_product_attention(
-            &q,
-            &k,
-            &v,
-            None::<Tensor>,
-            0.0,
-            false,
-            None,
-            false,
-        );
+        let y = Tensor::scaled_dot_product_attention(&q, &k, &v, None::<Tensor>, 0.0, false, None, false);
         self.proj.forward(&y.transpose(1, 2).reshape([b, n, d]))
     }
 
@@ -100,22 +87,14 @@ impl Block {
     pub fn attention_probs(&self, x: &Tensor) -> Tensor {
         let (b, n, d) = x.size3().unwrap();
         let dh = d / self.heads;
-        let qkv = self
-            .qkv
-            .forward(&self.ln1.forward(x))
-            .reshape([b, n, 3, self.heads, dh])
-            .permute([2, 0, 3, 1, 4]);
+        let qkv = self.qkv.forward(&self.ln1.forward(x)).reshape([b, n, 3, self.heads, dh]).permute([2, 0, 3, 1, 4]);
         let (q, k) = (qkv.get(0), qkv.get(1));
         (q.matmul(&k.transpose(-2, -1)) / (dh as f64).sqrt()).softmax(-1, q.kind())
     }
 
     fn mlp(&self, x: &Tensor) -> Tensor {
         let h = self.fc1.forward(x);
-        let h = if self.quick_gelu {
-            quick_gelu(&h)
-        } else {
-            h.gelu("none")
-        };
+        let h = if self.quick_gelu { quick_gelu(&h) } else { h.gelu("none") };
         self.fc2.forward(&h)
     }
 
@@ -153,29 +132,15 @@ impl VisionTransformer {
         let d = cfg.width;
         let tokens = cfg.grid() * cfg.grid() + 1;
         let ps = cfg.patch_size;
-        let conv_cfg = |bias| nn::ConvConfig {
-            stride: ps,
-            bias,
-            ws_init: VIT_INIT,
-            ..Default::default()
-        };
+        let conv_cfg = |bias| nn::ConvConfig { stride: ps, bias, ws_init: VIT_INIT, ..Default::default() };
         match cfg.flavour {
             Flavour::Timm => VisionTransformer {
                 cfg: cfg.clone(),
                 patch_embed: nn::conv2d(p / "patch_embed" / "proj", 3, d, ps, conv_cfg(true)),
-                cls_token: p.var(
-                    "cls_token",
-                    &[1, 1, d],
-                    Init::Randn {
-                        mean: 0.0,
-                        stdev: 1e-6,
-                    },
-                ),
+                cls_token: p.var("cls_token", &[1, 1, d], Init::Randn { mean: 0.0, stdev: 1e-6 }),
                 pos_embed: p.var("pos_embed", &[1, tokens, d], VIT_INIT),
                 ln_pre: None,
-                blocks: (0..cfg.depth)
-                    .map(|i| Block::new(p / "blocks" / i, cfg))
-                    .collect(),
+                blocks: (0..cfg.depth).map(|i| Block::new(p / "blocks" / i, cfg)).collect(),
                 norm: layer_norm(p / "norm", d, cfg.norm_eps),
             },
             Flavour::Clip => {
@@ -183,26 +148,10 @@ impl VisionTransformer {
                 VisionTransformer {
                     cfg: cfg.clone(),
                     patch_embed: nn::conv2d(p / "conv1", 3, d, ps, conv_cfg(false)),
-                    cls_token: p.var(
-                        "class_embedding",
-                        &[d],
-                        Init::Randn {
-                            mean: 0.0,
-                            stdev: scale,
-                        },
-                    ),
-                    pos_embed: p.var(
-                        "positional_embedding",
-                        &[tokens, d],
-                        Init::Randn {
-                            mean: 0.0,
-                            stdev: scale,
-                        },
-                    ),
+                    cls_token: p.var("class_embedding", &[d], Init::Randn { mean: 0.0, stdev: scale }),
+                    pos_embed: p.var("positional_embedding", &[tokens, d], Init::Randn { mean: 0.0, stdev: scale }),
                     ln_pre: Some(layer_norm(p / "ln_pre", d, cfg.norm_eps)),
-                    blocks: (0..cfg.depth)
-                        .map(|i| Block::new(p / "transformer" / "resblocks" / i, cfg))
-                        .collect(),
+                    blocks: (0..cfg.depth).map(|i| Block::new(p / "transformer" / "resblocks" / i, cfg)).collect(),
                     norm: layer_norm(p / "ln_post", d, cfg.norm_eps),
                 }
             }
@@ -259,9 +208,7 @@ impl VisionTransformer {
     /// Variable names (relative to the ViT root) that belong to the embedding stage.
     pub fn is_embedding_param(flavour: Flavour, name: &str) -> bool {
         match flavour {
-            Flavour::Timm => {
-                name.starts_with("patch_embed.") || name == "cls_token" || name == "pos_embed"
-            }
+            Flavour::Timm => name.starts_with("patch_embed.") || name == "cls_token" || name == "pos_embed",
             Flavour::Clip => {
                 name.starts_with("conv1.")
                     || name == "class_embedding"

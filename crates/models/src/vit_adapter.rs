@@ -26,12 +26,7 @@ struct ConvFfn {
 
 impl ConvFfn {
     fn new(p: &nn::Path, width: i64, hidden: i64) -> ConvFfn {
-        let dw = nn::ConvConfig {
-            padding: 1,
-            groups: hidden,
-            bias: true,
-            ..Default::default()
-        };
+        let dw = nn::ConvConfig { padding: 1, groups: hidden, bias: true, ..Default::default() };
         ConvFfn {
             fc1: linear(p / "fc1", width, hidden),
             dwconv: nn::conv2d(p / "dwconv" / "dwconv", hidden, hidden, 3, dw),
@@ -46,10 +41,7 @@ impl ConvFfn {
         let parts: Vec<Tensor> = shapes
             .iter()
             .map(|&(hh, ww)| {
-                let part = h
-                    .narrow(1, start, hh * ww)
-                    .transpose(1, 2)
-                    .reshape([b, c, hh, ww]);
+                let part = h.narrow(1, start, hh * ww).transpose(1, 2).reshape([b, c, hh, ww]);
                 start += hh * ww;
                 self.dwconv.forward(&part).flatten(2, 3).transpose(1, 2)
             })
@@ -80,20 +72,8 @@ impl Extractor {
         }
     }
 
-    fn forward(
-        &self,
-        c: &Tensor,
-        c_ref: &Tensor,
-        patches: &Tensor,
-        grid: (i64, i64),
-        c_shapes: &[(i64, i64)],
-    ) -> Tensor {
-        let attn = self.attn.forward(
-            &self.query_norm.forward(c),
-            c_ref,
-            &self.feat_norm.forward(patches),
-            &[grid],
-        );
+    fn forward(&self, c: &Tensor, c_ref: &Tensor, patches: &Tensor, grid: (i64, i64), c_shapes: &[(i64, i64)]) -> Tensor {
+        let attn = self.attn.forward(&self.query_norm.forward(c), c_ref, &self.feat_norm.forward(patches), &[grid]);
         let c = c + attn;
         let f = self.ffn.forward(&self.ffn_norm.forward(&c), c_shapes);
         c + f
@@ -121,18 +101,10 @@ impl VitAdapter {
     pub fn new(p: &nn::Path, width: i64, depth: usize, cfg: &VitAdapterConfig) -> VitAdapter {
         let mut next = 0;
         for &(a, b) in &cfg.interactions {
-            assert!(
-                a == next && b >= a,
-                "ViT-Adapter interactions must cover the blocks in order: {:?}",
-                cfg.interactions
-            );
+            assert!(a == next && b >= a, "ViT-Adapter interactions must cover the blocks in order: {:?}", cfg.interactions);
             next = b + 1;
         }
-        assert_eq!(
-            next, depth,
-            "ViT-Adapter interactions {:?} must cover all {depth} blocks",
-            cfg.interactions
-        );
+        assert_eq!(next, depth, "ViT-Adapter interactions {:?} must cover all {depth} blocks", cfg.interactions);
         let levels = [PyramidLevel::F1, PyramidLevel::F2, PyramidLevel::F3];
         let value_width = (width as f64 * cfg.deform_ratio) as i64;
         let interactions = cfg
@@ -144,32 +116,16 @@ impl VitAdapter {
                 Interaction {
                     first_block: a,
                     last_block: b,
-                    injector: Injector::new(
-                        &(&q / "injector"),
-                        width,
-                        value_width,
-                        cfg.heads,
-                        3,
-                        cfg.points,
-                    ),
+                    injector: Injector::new(&(&q / "injector"), width, value_width, cfg.heads, 3, cfg.points),
                     extractor: Extractor::new(&(&q / "extractor"), width, cfg),
                 }
             })
             .collect();
         VitAdapter {
             cnn: SpatialPriorCnn::new(&(p / "cnn"), cfg.cnn_channels, width, &levels, false),
-            level_embed: p.var(
-                "level_embed",
-                &[3, width],
-                Init::Randn {
-                    mean: 0.0,
-                    stdev: 1.0,
-                },
-            ),
+            level_embed: p.var("level_embed", &[3, width], Init::Randn { mean: 0.0, stdev: 1.0 }),
             interactions,
-            extra_extractors: (0..cfg.extra_extractors)
-                .map(|i| Extractor::new(&(p / "extra_extractors" / i), width, cfg))
-                .collect(),
+            extra_extractors: (0..cfg.extra_extractors).map(|i| Extractor::new(&(p / "extra_extractors" / i), width, cfg)).collect(),
         }
     }
 
@@ -190,19 +146,11 @@ impl VitAdapter {
         let (mut c, c_shapes) = flatten_levels(&maps, &self.level_embed);
         let dev = tokens.device();
         let patch_ref = grid_centres(grid.0, grid.1, dev);
-        let c_ref = Tensor::cat(
-            &c_shapes
-                .iter()
-                .map(|&(h, w)| grid_centres(h, w, dev))
-                .collect::<Vec<_>>(),
-            1,
-        );
+        let c_ref = Tensor::cat(&c_shapes.iter().map(|&(h, w)| grid_centres(h, w, dev)).collect::<Vec<_>>(), 1);
         let n = grid.0 * grid.1;
         let mut x = tokens;
         for (i, inter) in self.interactions.iter().enumerate() {
-            let patches = inter
-                .injector
-                .forward(&x.narrow(1, 1, n), &patch_ref, &c, &c_shapes);
+            let patches = inter.injector.forward(&x.narrow(1, 1, n), &patch_ref, &c, &c_shapes);
             x = Tensor::cat(&[x.narrow(1, 0, 1), patches], 1);
             if i == 0 {
                 x = pre_blocks(x);
@@ -211,9 +159,7 @@ impl VitAdapter {
                 x = block(b, &x);
             }
             let patches = x.narrow(1, 1, n);
-            c = inter
-                .extractor
-                .forward(&c, &c_ref, &patches, grid, &c_shapes);
+            c = inter.extractor.forward(&c, &c_ref, &patches, grid, &c_shapes);
             if i + 1 == self.interactions.len() {
                 for e in &self.extra_extractors {
                     c = e.forward(&c, &c_ref, &patches, grid, &c_shapes);

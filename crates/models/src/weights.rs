@@ -61,9 +61,7 @@ impl SourceFormat {
             "r3m" => SourceFormat::R3m,
             "vip" => SourceFormat::Vip,
             "timm" | "mae" => SourceFormat::Timm,
-            other => {
-                bail!("unknown checkpoint format '{other}'; use clip, mvp, vc1, r3m, vip or timm")
-            }
+            other => bail!("unknown checkpoint format '{other}'; use clip, mvp, vc1, r3m, vip or timm"),
         })
     }
     fn is_resnet(self) -> bool {
@@ -103,12 +101,9 @@ impl Weights {
     pub fn path(&self) -> Option<&Path> {
         match self {
             Weights::Random => None,
-            Weights::Clip(p)
-            | Weights::Mvp(p)
-            | Weights::Vc1(p)
-            | Weights::R3m(p)
-            | Weights::Vip(p)
-            | Weights::Safetensors(p) => Some(p),
+            Weights::Clip(p) | Weights::Mvp(p) | Weights::Vc1(p) | Weights::R3m(p) | Weights::Vip(p) | Weights::Safetensors(p) => {
+                Some(p)
+            }
         }
     }
 
@@ -191,16 +186,11 @@ struct SafetensorsHeader {
 impl SafetensorsHeader {
     fn read(path: &Path) -> Result<SafetensorsHeader> {
         use std::io::Read;
-        let mut f = std::fs::File::open(path)
-            .with_context(|| format!("cannot open weights file {}", path.display()))?;
+        let mut f = std::fs::File::open(path).with_context(|| format!("cannot open weights file {}", path.display()))?;
         let len = f.metadata()?.len();
         let mut n = [0u8; 8];
-        f.read_exact(&mut n).map_err(|_| {
-            anyhow!(
-                "{} is not a safetensors file: only {len} bytes long",
-                path.display()
-            )
-        })?;
+        f.read_exact(&mut n)
+            .map_err(|_| anyhow!("{} is not a safetensors file: only {len} bytes long", path.display()))?;
         let n = u64::from_le_bytes(n);
         if n > 100_000_000 || n + 8 > len {
             bail!(
@@ -211,15 +201,9 @@ impl SafetensorsHeader {
         }
         let mut header = vec![0u8; n as usize];
         f.read_exact(&mut header)?;
-        let json: serde_json::Value = serde_json::from_slice(&header).map_err(|e| {
-            anyhow!(
-                "{} is not a safetensors file: its header is not JSON ({e})",
-                path.display()
-            )
-        })?;
-        let obj = json
-            .as_object()
-            .ok_or_else(|| anyhow!("{}: safetensors header is not an object", path.display()))?;
+        let json: serde_json::Value = serde_json::from_slice(&header)
+            .map_err(|e| anyhow!("{} is not a safetensors file: its header is not JSON ({e})", path.display()))?;
+        let obj = json.as_object().ok_or_else(|| anyhow!("{}: safetensors header is not an object", path.display()))?;
         let mut shapes = BTreeMap::new();
         let mut metadata = HashMap::new();
         let mut data_end = 0u64;
@@ -232,13 +216,8 @@ impl SafetensorsHeader {
                 }
                 continue;
             }
-            let shape = v["shape"]
-                .as_array()
-                .ok_or_else(|| anyhow!("{}: tensor '{k}' has no shape", path.display()))?;
-            shapes.insert(
-                k.clone(),
-                shape.iter().map(|d| d.as_i64().unwrap_or(-1)).collect(),
-            );
+            let shape = v["shape"].as_array().ok_or_else(|| anyhow!("{}: tensor '{k}' has no shape", path.display()))?;
+            shapes.insert(k.clone(), shape.iter().map(|d| d.as_i64().unwrap_or(-1)).collect());
             if let Some(end) = v["data_offsets"].get(1).and_then(|e| e.as_u64()) {
                 data_end = data_end.max(end);
             }
@@ -276,37 +255,20 @@ impl SafetensorsHeader {
     fn describe_vit(&self, layout: Layout) -> String {
         let (patch_key, block_prefix, pos_key) = match layout {
             Layout::VitTimm => ("patch_embed.proj.weight", "blocks.", "pos_embed"),
-            Layout::VitClip => (
-                "conv1.weight",
-                "transformer.resblocks.",
-                "positional_embedding",
-            ),
+            Layout::VitClip => ("conv1.weight", "transformer.resblocks.", "positional_embedding"),
             Layout::ResNet50 => return "a ResNet-50".into(),
         };
         let blocks = self
             .shapes
             .keys()
-            .filter_map(|k| {
-                k.strip_prefix(block_prefix)?
-                    .split('.')
-                    .next()?
-                    .parse::<usize>()
-                    .ok()
-            })
+            .filter_map(|k| k.strip_prefix(block_prefix)?.split('.').next()?.parse::<usize>().ok())
             .max()
             .map_or(0, |b| b + 1);
         match self.shapes.get(patch_key) {
             Some(s) if s.len() == 4 => {
-                let tokens = self
-                    .shapes
-                    .get(pos_key)
-                    .map(|p| p[p.len() - 2])
-                    .unwrap_or(0);
+                let tokens = self.shapes.get(pos_key).map(|p| p[p.len() - 2]).unwrap_or(0);
                 let grid = ((tokens - 1).max(0) as f64).sqrt() as i64;
-                format!(
-                    "a ViT of width {}, {blocks} blocks, patch {}, {grid}×{grid} positional grid",
-                    s[0], s[2]
-                )
+                format!("a ViT of width {}, {blocks} blocks, patch {}, {grid}×{grid} positional grid", s[0], s[2])
             }
             _ => "an unrecognised ViT".into(),
         }
@@ -332,9 +294,7 @@ pub fn convert_checkpoint(format: SourceFormat, input: &Path, output: &Path) -> 
         bail!("checkpoint {} does not exist", input.display());
     }
     // The checkout and the venv are resolved in one place, the simulator bridge's paths.
-    let script = coinbench_sim::paths::python_dir()
-        .join("tools")
-        .join("checkpoints.py");
+    let script = coinbench_sim::paths::python_dir().join("tools").join("checkpoints.py");
     let python = coinbench_sim::paths::venv_python();
     let out = Command::new(&python)
         .arg(&script)
@@ -342,27 +302,11 @@ pub fn convert_checkpoint(format: SourceFormat, input: &Path, output: &Path) -> 
         .arg(input)
         .arg(output)
         .output()
-        .with_context(|| {
-            format!(
-                "cannot run the checkpoint converter {} with {}",
-                script.display(),
-                python.display()
-            )
-        })?;
+        .with_context(|| format!("cannot run the checkpoint converter {} with {}", script.display(), python.display()))?;
     if !out.status.success() {
         let err = String::from_utf8_lossy(&out.stderr);
-        let msg = err
-            .lines()
-            .rev()
-            .find(|l| l.starts_with("error:"))
-            .map(str::to_string)
-            .unwrap_or_else(|| err.trim().to_string());
-        bail!(
-            "converting {} checkpoint {} failed: {}",
-            format.name(),
-            input.display(),
-            msg.trim_start_matches("error: ")
-        );
+        let msg = err.lines().rev().find(|l| l.starts_with("error:")).map(str::to_string).unwrap_or_else(|| err.trim().to_string());
+        bail!("converting {} checkpoint {} failed: {}", format.name(), input.display(), msg.trim_start_matches("error: "));
     }
     Ok(String::from_utf8_lossy(&out.stdout).trim().to_string())
 }
@@ -375,10 +319,7 @@ fn cache_dir() -> PathBuf {
         return PathBuf::from(d).join("coinbench").join("checkpoints");
     }
     match std::env::var("HOME") {
-        Ok(h) => PathBuf::from(h)
-            .join(".cache")
-            .join("coinbench")
-            .join("checkpoints"),
+        Ok(h) => PathBuf::from(h).join(".cache").join("coinbench").join("checkpoints"),
         Err(_) => std::env::temp_dir().join("coinbench-checkpoints"),
     }
 }
@@ -387,29 +328,15 @@ fn cache_dir() -> PathBuf {
 /// (keyed by path, size, modification time and format).
 fn converted(format: SourceFormat, input: &Path) -> Result<PathBuf> {
     use std::hash::{Hash, Hasher};
-    let meta = std::fs::metadata(input)
-        .map_err(|_| anyhow!("weights file {} does not exist", input.display()))?;
+    let meta = std::fs::metadata(input).map_err(|_| anyhow!("weights file {} does not exist", input.display()))?;
     let canonical = input.canonicalize().unwrap_or_else(|_| input.to_path_buf());
     let mut h = std::collections::hash_map::DefaultHasher::new();
-    (
-        canonical.to_string_lossy().as_ref(),
-        meta.len(),
-        format.name(),
-        1u32,
-    )
-        .hash(&mut h);
+    (canonical.to_string_lossy().as_ref(), meta.len(), format.name(), 1u32).hash(&mut h);
     if let Ok(m) = meta.modified() {
         m.hash(&mut h);
     }
-    let stem = input
-        .file_stem()
-        .map(|s| s.to_string_lossy().to_string())
-        .unwrap_or_else(|| "ckpt".into());
-    let out = cache_dir().join(format!(
-        "{stem}-{}-{:016x}.safetensors",
-        format.name(),
-        h.finish()
-    ));
+    let stem = input.file_stem().map(|s| s.to_string_lossy().to_string()).unwrap_or_else(|| "ckpt".into());
+    let out = cache_dir().join(format!("{stem}-{}-{:016x}.safetensors", format.name(), h.finish()));
     if !out.is_file() {
         std::fs::create_dir_all(out.parent().unwrap())?;
         convert_checkpoint(format, input, &out)?;
@@ -420,30 +347,19 @@ fn converted(format: SourceFormat, input: &Path) -> Result<PathBuf> {
 /// Loads `weights` into the encoder `id` built in `vs` (anywhere in it: the
 /// encoder's prefix is found from its variable names).
 pub fn load_weights(vs: &mut nn::VarStore, id: &ModelId, weights: &Weights) -> Result<()> {
-    load_weights_with(vs, &id.config(), weights)
-        .with_context(|| format!("loading weights {weights} into {id}"))
+    load_weights_with(vs, &id.config(), weights).with_context(|| format!("loading weights {weights} into {id}"))
 }
 
 /// [`load_weights`] for an explicit configuration.
-pub fn load_weights_with(
-    vs: &mut nn::VarStore,
-    cfg: &EncoderConfig,
-    weights: &Weights,
-) -> Result<()> {
-    let Some(path) = weights.path() else {
-        return Ok(());
-    };
+pub fn load_weights_with(vs: &mut nn::VarStore, cfg: &EncoderConfig, weights: &Weights) -> Result<()> {
+    let Some(path) = weights.path() else { return Ok(()) };
     let model_layout = Layout::of_config(cfg);
     if let Some(fmt) = weights.source_format() {
         if fmt.is_resnet() != (model_layout == Layout::ResNet50) {
             bail!(
                 "{} weights are for {}, but the model is {}",
                 fmt.name(),
-                if fmt.is_resnet() {
-                    "a ResNet-50"
-                } else {
-                    "a ViT"
-                },
+                if fmt.is_resnet() { "a ResNet-50" } else { "a ViT" },
                 model_layout.describe()
             );
         }
@@ -451,10 +367,7 @@ pub fn load_weights_with(
             bail!("CLIP weights need the CLIP layout: build the model from ModelId::with_weights (or name it MODEL@clip)");
         }
         if matches!(fmt, SourceFormat::Mvp | SourceFormat::Vc1) && model_layout == Layout::VitClip {
-            bail!(
-                "{} weights are in the timm/MAE layout, but the model was built in the CLIP layout",
-                fmt.name()
-            );
+            bail!("{} weights are in the timm/MAE layout, but the model was built in the CLIP layout", fmt.name());
         }
     }
     if !path.is_file() {
@@ -476,23 +389,15 @@ fn find_prefix(vs: &nn::VarStore, layout: Layout) -> Result<String> {
             if k == anchor {
                 Some(String::new())
             } else {
-                k.strip_suffix(anchor)
-                    .filter(|p| p.ends_with('.'))
-                    .map(str::to_string)
+                k.strip_suffix(anchor).filter(|p| p.ends_with('.')).map(str::to_string)
             }
         })
         .collect();
     found.sort();
     match found.len() {
         1 => Ok(found.pop().unwrap()),
-        0 => bail!(
-            "the VarStore holds no encoder built as {} (no variable '{anchor}')",
-            layout.describe()
-        ),
-        _ => bail!(
-            "the VarStore holds several encoders ({}): load each with an explicit prefix",
-            found.join(", ")
-        ),
+        0 => bail!("the VarStore holds no encoder built as {} (no variable '{anchor}')", layout.describe()),
+        _ => bail!("the VarStore holds several encoders ({}): load each with an explicit prefix", found.join(", ")),
     }
 }
 
@@ -508,19 +413,11 @@ fn load_safetensors(vs: &mut nn::VarStore, cfg: &EncoderConfig, file: &Path) -> 
         )
     })?;
     if file_layout != model_layout {
-        bail!(
-            "{} holds {}, but the model is {}",
-            file.display(),
-            file_layout.describe(),
-            model_layout.describe()
-        );
+        bail!("{} holds {}, but the model is {}", file.display(), file_layout.describe(), model_layout.describe());
     }
     let prefix = find_prefix(vs, model_layout)?;
-    let model: BTreeMap<String, Tensor> = vs
-        .variables()
-        .into_iter()
-        .filter_map(|(k, v)| Some((k.strip_prefix(prefix.as_str())?.to_string(), v)))
-        .collect();
+    let model: BTreeMap<String, Tensor> =
+        vs.variables().into_iter().filter_map(|(k, v)| Some((k.strip_prefix(prefix.as_str())?.to_string(), v))).collect();
     let is_added = |k: &str| ADDED_ROOTS.iter().any(|r| k.starts_with(r));
 
     let mut unexpected = Vec::new();
@@ -539,10 +436,7 @@ fn load_safetensors(vs: &mut nn::VarStore, cfg: &EncoderConfig, file: &Path) -> 
             Some(_) => {}
         }
     }
-    let missing: Vec<&String> = model
-        .keys()
-        .filter(|k| !header.shapes.contains_key(*k) && !is_added(k))
-        .collect();
+    let missing: Vec<&String> = model.keys().filter(|k| !header.shapes.contains_key(*k) && !is_added(k)).collect();
     if !(unexpected.is_empty() && misshaped.is_empty() && missing.is_empty()) {
         let mut msg = format!(
             "{} does not fit the model: the file holds {}, the model is {}",
@@ -558,24 +452,16 @@ fn load_safetensors(vs: &mut nn::VarStore, cfg: &EncoderConfig, file: &Path) -> 
             }
         };
         msg += &list("mis-shaped", &misshaped);
-        msg += &list(
-            "missing from the file",
-            &missing.iter().map(|s| s.to_string()).collect::<Vec<_>>(),
-        );
+        msg += &list("missing from the file", &missing.iter().map(|s| s.to_string()).collect::<Vec<_>>());
         msg += &list("unexpected in the file", &unexpected);
         bail!(msg);
     }
 
-    let tensors =
-        Tensor::read_safetensors(file).with_context(|| format!("reading {}", file.display()))?;
+    let tensors = Tensor::read_safetensors(file).with_context(|| format!("reading {}", file.display()))?;
     tch::no_grad(|| -> Result<()> {
         for (k, t) in tensors {
             let mut var = model[&k].shallow_clone();
-            let t = if resample.contains(&k) {
-                resample_positional(&t, &var.size())?
-            } else {
-                t
-            };
+            let t = if resample.contains(&k) { resample_positional(&t, &var.size())? } else { t };
             var.f_copy_(&t.to_kind(var.kind()).to_device(var.device()))?;
         }
         Ok(())
@@ -595,16 +481,8 @@ fn resample_positional(t: &Tensor, target: &[i64]) -> Result<Tensor> {
     let n_new = target[target.len() - 2] - 1;
     let (g_old, g_new) = ((n_old as f64).sqrt() as i64, (n_new as f64).sqrt() as i64);
     if g_old * g_old != n_old || g_new * g_new != n_new {
-        bail!(
-            "cannot resample a positional embedding of {} tokens to {} (not square grids)",
-            n_old + 1,
-            n_new + 1
-        );
+        bail!("cannot resample a positional embedding of {} tokens to {} (not square grids)", n_old + 1, n_new + 1);
     }
-    let grid = resample_grid(
-        &flat.narrow(1, 1, n_old).to_kind(tch::Kind::Float),
-        (g_old, g_old),
-        (g_new, g_new),
-    );
+    let grid = resample_grid(&flat.narrow(1, 1, n_old).to_kind(tch::Kind::Float), (g_old, g_old), (g_new, g_new));
     Ok(Tensor::cat(&[flat.narrow(1, 0, 1).to_kind(tch::Kind::Float), grid], 1).reshape(target))
 }

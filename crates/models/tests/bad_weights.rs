@@ -16,10 +16,7 @@ fn tmp(name: &str) -> PathBuf {
 }
 
 fn tiny(width: i64, depth: usize) -> EncoderConfig {
-    EncoderConfig::Vit {
-        vit: ViTConfig::custom(Flavour::Timm, width, depth, 2, 16),
-        addon: AddonConfig::None,
-    }
+    EncoderConfig::Vit { vit: ViTConfig::custom(Flavour::Timm, width, depth, 2, 16), addon: AddonConfig::None }
 }
 
 fn load_err(cfg: &EncoderConfig, w: Weights) -> String {
@@ -52,36 +49,18 @@ fn wrong_model_size_names_the_keys_and_the_sizes() {
     let path = saved(64, 2, "w64.safetensors");
     let err = load_err(&tiny(96, 3), Weights::Safetensors(path));
     println!("{err}");
-    assert!(
-        err.contains("width 64, 2 blocks") && err.contains("width 96, 3 blocks"),
-        "{err}"
-    );
-    assert!(
-        err.contains("mis-shaped") && err.contains("blocks.0.attn.qkv.weight"),
-        "{err}"
-    );
-    assert!(
-        err.contains("missing from the file") && err.contains("blocks.2.norm1.weight"),
-        "{err}"
-    );
+    assert!(err.contains("width 64, 2 blocks") && err.contains("width 96, 3 blocks"), "{err}");
+    assert!(err.contains("mis-shaped") && err.contains("blocks.0.attn.qkv.weight"), "{err}");
+    assert!(err.contains("missing from the file") && err.contains("blocks.2.norm1.weight"), "{err}");
 }
 
 #[test]
 fn missing_and_unexpected_keys_are_named() {
     let path = saved(64, 3, "deep.safetensors");
     let err = load_err(&tiny(64, 2), Weights::Safetensors(path));
-    assert!(
-        err.contains("unexpected in the file") && err.contains("blocks.2.mlp.fc1.weight"),
-        "{err}"
-    );
-    let err = load_err(
-        &EncoderConfig::ResNet50,
-        Weights::Safetensors(saved(64, 2, "vit.safetensors")),
-    );
-    assert!(
-        err.contains("timm/MAE layout") && err.contains("ResNet-50"),
-        "{err}"
-    );
+    assert!(err.contains("unexpected in the file") && err.contains("blocks.2.mlp.fc1.weight"), "{err}");
+    let err = load_err(&EncoderConfig::ResNet50, Weights::Safetensors(saved(64, 2, "vit.safetensors")));
+    assert!(err.contains("timm/MAE layout") && err.contains("ResNet-50"), "{err}");
 }
 
 #[test]
@@ -103,10 +82,7 @@ fn wrong_format_and_missing_file() {
     assert!(err.contains("not a safetensors file"), "{err}");
     let err = load_err(&tiny(64, 2), Weights::Mvp(junk));
     println!("{err}");
-    assert!(
-        err.contains("cannot read") && err.contains("junk.pth"),
-        "{err}"
-    );
+    assert!(err.contains("cannot read") && err.contains("junk.pth"), "{err}");
     let err = load_err(&tiny(64, 2), Weights::Mvp(tmp("nope.pth")));
     assert!(err.contains("does not exist"), "{err}");
     let err = load_err(&tiny(64, 2), Weights::R3m(tmp("nope.pth")));

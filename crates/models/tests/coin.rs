@@ -34,11 +34,7 @@ fn identity_at_init(flavour: Flavour, addon: Addon) {
     for train in [false, true] {
         let a = tch::no_grad(|| enc_coin.forward_t(&x, train));
         let b = tch::no_grad(|| enc_plain.forward_t(&x, train));
-        assert!(
-            a.equal(&b),
-            "{addon:?} ({flavour:?}, train={train}) changes the features at init: {}",
-            rel_err(&a, &b)
-        );
+        assert!(a.equal(&b), "{addon:?} ({flavour:?}, train={train}) changes the features at init: {}", rel_err(&a, &b));
     }
 }
 
@@ -47,10 +43,7 @@ fn randomize_backbone(vs: &nn::VarStore) {
     tch::manual_seed(3);
     tch::no_grad(|| {
         for (name, mut v) in vs.variables() {
-            if !["coin.", "adapters.", "vit_adapter."]
-                .iter()
-                .any(|r| name.starts_with(r))
-            {
+            if !["coin.", "adapters.", "vit_adapter."].iter().any(|r| name.starts_with(r)) {
                 let _ = v.g_add_(&(Tensor::randn_like(&v) * 0.05));
             }
         }
@@ -74,16 +67,7 @@ fn adapters_are_the_identity_at_init() {
 
 /// Bilinear sample of channel-last `map` (h, w, c) at normalised (x, y),
 /// `align_corners=false`, zero outside.
-fn bilinear(
-    map: &[f64],
-    h: usize,
-    w: usize,
-    c: usize,
-    x: f64,
-    y: f64,
-    out: &mut [f64],
-    weight: f64,
-) {
+fn bilinear(map: &[f64], h: usize, w: usize, c: usize, x: f64, y: f64, out: &mut [f64], weight: f64) {
     let px = x * w as f64 - 0.5;
     let py = y * h as f64 - 0.5;
     let (x0, y0) = (px.floor(), py.floor());
@@ -107,9 +91,7 @@ fn to_vec(t: &Tensor) -> Vec<f64> {
 }
 
 fn lin(x: &Tensor, w: &Tensor, b: &Tensor) -> Tensor {
-    x.to_kind(Kind::Double)
-        .matmul(&w.to_kind(Kind::Double).tr())
-        + b.to_kind(Kind::Double)
+    x.to_kind(Kind::Double).matmul(&w.to_kind(Kind::Double).tr()) + b.to_kind(Kind::Double)
 }
 
 #[test]
@@ -146,39 +128,18 @@ fn deformable_attention_matches_a_per_point_loop() {
     };
     let q = ln(&query, "query_norm");
     let f = ln(&feat, "feat_norm");
-    let value = to_vec(&lin(
-        &f,
-        &p("attn.value_proj.weight"),
-        &p("attn.value_proj.bias"),
-    )); // (B, S, Dv)
-    let offsets = to_vec(&lin(
-        &q,
-        &p("attn.sampling_offsets.weight"),
-        &p("attn.sampling_offsets.bias"),
-    ));
-    let logits = to_vec(&lin(
-        &q,
-        &p("attn.attention_weights.weight"),
-        &p("attn.attention_weights.bias"),
-    ));
+    let value = to_vec(&lin(&f, &p("attn.value_proj.weight"), &p("attn.value_proj.bias"))); // (B, S, Dv)
+    let offsets = to_vec(&lin(&q, &p("attn.sampling_offsets.weight"), &p("attn.sampling_offsets.bias")));
+    let logits = to_vec(&lin(&q, &p("attn.attention_weights.weight"), &p("attn.attention_weights.bias")));
     let refs = to_vec(&reference);
     let dh = (dv / m) as usize;
-    let (bu, lqu, mu, lu, ku, dvu) = (
-        b as usize,
-        lq as usize,
-        m as usize,
-        l as usize,
-        k as usize,
-        dv as usize,
-    );
+    let (bu, lqu, mu, lu, ku, dvu) = (b as usize, lq as usize, m as usize, l as usize, k as usize, dv as usize);
     let mut mixed = vec![0.0; bu * lqu * dvu];
     for bi in 0..bu {
         for qi in 0..lqu {
             for h in 0..mu {
                 let base = ((bi * lqu + qi) * mu + h) * lu * ku;
-                let mx = (0..lu * ku)
-                    .map(|j| logits[base + j])
-                    .fold(f64::MIN, f64::max);
+                let mx = (0..lu * ku).map(|j| logits[base + j]).fold(f64::MIN, f64::max);
                 let z: f64 = (0..lu * ku).map(|j| (logits[base + j] - mx).exp()).sum();
                 let mut start = 0;
                 for (li, &(hh, ww)) in shapes.iter().enumerate() {
@@ -187,8 +148,7 @@ fn deformable_attention_matches_a_per_point_loop() {
                     let mut map = vec![0.0; hh * ww * dh];
                     for pix in 0..hh * ww {
                         for ch in 0..dh {
-                            map[pix * dh + ch] =
-                                value[(bi * s as usize + start + pix) * dvu + h * dh + ch];
+                            map[pix * dh + ch] = value[(bi * s as usize + start + pix) * dvu + h * dh + ch];
                         }
                     }
                     start += hh * ww;
@@ -198,8 +158,7 @@ fn deformable_attention_matches_a_per_point_loop() {
                         let o = (base + j) * 2;
                         let x = refs[qi * 2] + offsets[o] / ww as f64;
                         let y = refs[qi * 2 + 1] + offsets[o + 1] / hh as f64;
-                        let out = &mut mixed
-                            [(bi * lqu + qi) * dvu + h * dh..(bi * lqu + qi) * dvu + (h + 1) * dh];
+                        let out = &mut mixed[(bi * lqu + qi) * dvu + h * dh..(bi * lqu + qi) * dvu + (h + 1) * dh];
                         bilinear(&map, hh, ww, dh, x, y, out, a);
                     }
                 }
@@ -207,16 +166,9 @@ fn deformable_attention_matches_a_per_point_loop() {
         }
     }
     let mixed = Tensor::from_slice(&mixed).reshape([b, lq, dv]);
-    let attn = lin(
-        &mixed,
-        &p("attn.output_proj.weight"),
-        &p("attn.output_proj.bias"),
-    );
+    let attn = lin(&mixed, &p("attn.output_proj.weight"), &p("attn.output_proj.bias"));
     let want = query.to_kind(Kind::Double) + p("gamma").to_kind(Kind::Double) * attn;
-    let err = (&got.to_kind(Kind::Double) - &want)
-        .abs()
-        .max()
-        .double_value(&[]);
+    let err = (&got.to_kind(Kind::Double) - &want).abs().max().double_value(&[]);
     let scale = want.abs().max().double_value(&[]);
     println!("injector vs loop: max abs error {err:.2e} (scale {scale:.2})");
     assert!(err <= 1e-5 * scale.max(1.0), "max abs error {err}");
@@ -236,9 +188,7 @@ fn every_coin_parameter_gets_a_gradient() {
         let y = enc.forward_t(&x, true).square().sum(Kind::Float);
         y.backward();
         let gamma = &vs.variables()["enc.coin.injector.gamma"];
-        assert!(
-            gamma.grad().defined() && gamma.grad().abs().sum(Kind::Float).double_value(&[]) > 0.0
-        );
+        assert!(gamma.grad().defined() && gamma.grad().abs().sum(Kind::Float).double_value(&[]) > 0.0);
         // With γ ≠ 0 and random weights (at init the zero offset and attention
         // weights hide the query from its norm) every CoIn parameter gets a gradient.
         tch::no_grad(|| {
@@ -258,21 +208,14 @@ fn every_coin_parameter_gets_a_gradient() {
         }
         let y = enc.forward_t(&x, true).square().sum(Kind::Float);
         y.backward();
-        let mut names: Vec<_> = vs
-            .variables()
-            .into_iter()
-            .filter(|(n, v)| enc.is_added(n) && v.requires_grad())
-            .collect();
+        let mut names: Vec<_> = vs.variables().into_iter().filter(|(n, v)| enc.is_added(n) && v.requires_grad()).collect();
         names.sort_by(|a, b| a.0.cmp(&b.0));
         assert!(names.len() > 20, "CoIn has {} parameters?", names.len());
         for (name, v) in names {
             let g = v.grad();
             assert!(g.defined(), "{name} ({addon:?}) got no gradient");
             let n = g.abs().sum(Kind::Float).double_value(&[]);
-            assert!(
-                n > 0.0 && n.is_finite(),
-                "{name} ({addon:?}) gradient norm {n}"
-            );
+            assert!(n > 0.0 && n.is_finite(), "{name} ({addon:?}) gradient norm {n}");
         }
     }
 }
@@ -290,33 +233,21 @@ fn trace_of_coin_starts_after_the_injection() {
     let enc_plain = build_encoder_with(&tiny(Flavour::Timm, Addon::None), vs_plain.root()).unwrap();
     vs_plain.copy(&vs_coin).unwrap();
     tch::no_grad(|| {
-        let _ = vs_coin.variables()["coin.injector.gamma"]
-            .shallow_clone()
-            .fill_(0.5);
+        let _ = vs_coin.variables()["coin.injector.gamma"].shallow_clone().fill_(0.5);
     });
     let x = images(2, 64);
-    let (coin, plain) =
-        tch::no_grad(|| (enc_coin.trace(&x).unwrap(), enc_plain.trace(&x).unwrap()));
+    let (coin, plain) = tch::no_grad(|| (enc_coin.trace(&x).unwrap(), enc_plain.trace(&x).unwrap()));
     assert_eq!(coin.grid, (4, 4));
     assert_eq!((coin.blocks.len(), coin.attentions.len()), (2, 2));
     let cls = |t: &Tensor| t.narrow(1, 0, 1);
     let patches = |t: &Tensor| t.narrow(1, 1, 16);
-    assert!(
-        cls(&coin.embedded).equal(&cls(&plain.embedded)),
-        "the injection leaves [CLS] alone"
-    );
-    assert!(
-        rel_err(&patches(&coin.embedded), &patches(&plain.embedded)) > 1e-3,
-        "the injection changes the patch tokens"
-    );
+    assert!(cls(&coin.embedded).equal(&cls(&plain.embedded)), "the injection leaves [CLS] alone");
+    assert!(rel_err(&patches(&coin.embedded), &patches(&plain.embedded)) > 1e-3, "the injection changes the patch tokens");
     assert!(rel_err(&coin.blocks[1], &plain.blocks[1]) > 1e-3);
     for a in &coin.attentions {
         assert_eq!(a.size(), [2, 4, 17, 17]);
         let row_sums = a.sum_dim_intlist(-1, false, Kind::Float);
         assert!((row_sums - 1.0).abs().max().double_value(&[]) < 1e-5);
     }
-    assert_eq!(
-        BlockTrace::patch_grid(&coin.blocks[0], coin.grid).size(),
-        [2, 64, 4, 4]
-    );
+    assert_eq!(BlockTrace::patch_grid(&coin.blocks[0], coin.grid).size(), [2, 64, 4, 4]);
 }

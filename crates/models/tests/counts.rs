@@ -21,56 +21,26 @@ fn within(value: f64, target: f64, rel: f64) -> bool {
 fn paper_counts() {
     let vit = counts("vit-b16");
     println!("vit-b16 {:.2}M {:.3}G", m(vit.params), g(vit.macs));
-    assert!(
-        (m(vit.params) - 85.8).abs() < 0.05,
-        "vit-b16 params {}",
-        m(vit.params)
-    );
-    assert!(
-        within(g(vit.macs), 16.88, 0.01),
-        "vit-b16 MACs {}",
-        g(vit.macs)
-    );
+    assert!((m(vit.params) - 85.8).abs() < 0.05, "vit-b16 params {}", m(vit.params));
+    assert!(within(g(vit.macs), 16.88, 0.01), "vit-b16 MACs {}", g(vit.macs));
 
     let coin = counts("vit-b16+coin");
-    println!(
-        "vit-b16+coin {:.2}M (+{:.3}M) {:.3}G",
-        m(coin.params),
-        m(coin.added_params),
-        g(coin.macs)
-    );
+    println!("vit-b16+coin {:.2}M (+{:.3}M) {:.3}G", m(coin.params), m(coin.added_params), g(coin.macs));
     assert!(within(m(coin.params), 88.9, 0.01));
     assert!((m(coin.added_params) - 3.1).abs() < 0.1);
-    assert!(
-        within(g(coin.macs), 19.06, 0.03),
-        "vit-b16+coin MACs {}",
-        g(coin.macs)
-    );
+    assert!(within(g(coin.macs), 19.06, 0.03), "vit-b16+coin MACs {}", g(coin.macs));
 
     let l = counts("vit-l14");
     let lc = counts("vit-l14+coin");
-    println!(
-        "vit-l14 {:.2}M, +coin {:.2}M (+{:.3}M)",
-        m(l.params),
-        m(lc.params),
-        m(lc.added_params)
-    );
+    println!("vit-l14 {:.2}M, +coin {:.2}M (+{:.3}M)", m(l.params), m(lc.params), m(lc.added_params));
     assert!(within(m(l.params), 303.3, 0.005));
     assert!(within(m(lc.params), 307.7, 0.01));
     assert!((m(lc.added_params) - 4.4).abs() < 0.1);
 
-    for (id, added) in [
-        ("vit-b16+adaptformer64", 1.2),
-        ("vit-b16+roboadapter64", 1.2),
-        ("vit-b16+roboadapter192", 3.5),
-    ] {
+    for (id, added) in [("vit-b16+adaptformer64", 1.2), ("vit-b16+roboadapter64", 1.2), ("vit-b16+roboadapter192", 3.5)] {
         let c = counts(id);
         println!("{id} +{:.3}M", m(c.added_params));
-        assert!(
-            (m(c.added_params) - added).abs() <= 0.1,
-            "{id} adds {}",
-            m(c.added_params)
-        );
+        assert!((m(c.added_params) - added).abs() <= 0.1, "{id} adds {}", m(c.added_params));
         assert_eq!(c.params, vit.params + c.added_params);
     }
 
@@ -80,23 +50,13 @@ fn paper_counts() {
     assert!(within(g(va.macs), 26.07, 0.05));
 
     let peft = counts("vit-b16+coin-peft");
-    assert!(
-        (m(peft.added_params - coin.added_params) - 0.2).abs() < 0.05,
-        "PEFT MLPs {}",
-        m(peft.added_params - coin.added_params)
-    );
+    assert!((m(peft.added_params - coin.added_params) - 0.2).abs() < 0.05, "PEFT MLPs {}", m(peft.added_params - coin.added_params));
     let f2 = counts("vit-b16+coin-f2");
     assert!(f2.params < coin.params && f2.macs < coin.macs);
     let r = counts("resnet50");
     println!("resnet50 {:.2}M {:.3}G", m(r.params), g(r.macs));
-    assert!(
-        (m(r.params) - 23.5).abs() < 0.05,
-        "ResNet-50 without fc has 23.5M parameters"
-    );
-    assert!(
-        within(g(r.macs), 4.11, 0.02),
-        "ResNet-50 trunk at 224 is about 4.1 GMACs"
-    );
+    assert!((m(r.params) - 23.5).abs() < 0.05, "ResNet-50 without fc has 23.5M parameters");
+    assert!(within(g(r.macs), 4.11, 0.02), "ResNet-50 trunk at 224 is about 4.1 GMACs");
 }
 
 fn built_params(cfg: &EncoderConfig) -> (i64, i64) {
@@ -130,16 +90,9 @@ fn analytic_counts_match_the_module_trees() {
     for flavour in [Flavour::Timm, Flavour::Clip] {
         for addon in addons {
             let vit = ViTConfig::custom(flavour, 96, 4, 4, 16);
-            let cfg = EncoderConfig::Vit {
-                addon: coinbench_models::config::addon_config(addon, &vit),
-                vit,
-            };
+            let cfg = EncoderConfig::Vit { addon: coinbench_models::config::addon_config(addon, &vit), vit };
             let c = count_config(&cfg, 224);
-            assert_eq!(
-                built_params(&cfg),
-                (c.params, c.added_params),
-                "{flavour:?} {addon:?}"
-            );
+            assert_eq!(built_params(&cfg), (c.params, c.added_params), "{flavour:?} {addon:?}");
         }
     }
     let c = count_config(&EncoderConfig::ResNet50, 224);
@@ -156,46 +109,22 @@ fn model_ids_round_trip_and_reject_unknown_names() {
     assert_eq!(clip.flavour, Flavour::Clip);
     assert_eq!(clip.to_string(), "vit-b16+coin@clip");
     let err = ModelId::parse("vit-b17+coin").unwrap_err().to_string();
-    assert!(
-        err.contains("vit-b16+coin") && err.contains("resnet50"),
-        "{err}"
-    );
+    assert!(err.contains("vit-b16+coin") && err.contains("resnet50"), "{err}");
     assert!(ModelId::parse("resnet50+coin").is_err());
-    assert_eq!(
-        ModelId::parse("vit-b16+coin")
-            .unwrap()
-            .peft_variant()
-            .to_string(),
-        "vit-b16+coin-peft"
-    );
-    assert_eq!(
-        ModelId::parse("vit-b16")
-            .unwrap()
-            .with_weights(&Weights::parse("clip:/x.pt").unwrap())
-            .flavour,
-        Flavour::Clip
-    );
+    assert_eq!(ModelId::parse("vit-b16+coin").unwrap().peft_variant().to_string(), "vit-b16+coin-peft");
+    assert_eq!(ModelId::parse("vit-b16").unwrap().with_weights(&Weights::parse("clip:/x.pt").unwrap()).flavour, Flavour::Clip);
 
-    assert_eq!(
-        Weights::parse("mvp:/x.pth").unwrap(),
-        Weights::Mvp("/x.pth".into())
-    );
+    assert_eq!(Weights::parse("mvp:/x.pth").unwrap(), Weights::Mvp("/x.pth".into()));
     assert_eq!(Weights::parse("").unwrap(), Weights::Random);
     assert_eq!(Weights::parse("none").unwrap(), Weights::Random);
-    assert_eq!(
-        Weights::parse("/a/b.safetensors").unwrap(),
-        Weights::Safetensors("/a/b.safetensors".into())
-    );
+    assert_eq!(Weights::parse("/a/b.safetensors").unwrap(), Weights::Safetensors("/a/b.safetensors".into()));
     assert!(Weights::parse("/a/b.pth").is_err());
 }
 
 #[test]
 fn layer_groups_and_added_modules() {
     let vit = ViTConfig::custom(Flavour::Timm, 64, 3, 2, 16);
-    let cfg = EncoderConfig::Vit {
-        addon: coinbench_models::config::addon_config(Addon::Coin, &vit),
-        vit,
-    };
+    let cfg = EncoderConfig::Vit { addon: coinbench_models::config::addon_config(Addon::Coin, &vit), vit };
     let vs = nn::VarStore::new(Device::Cpu);
     let enc = build_encoder_with(&cfg, vs.root() / "encoder").unwrap();
     assert_eq!(enc.depth(), 3);
@@ -209,26 +138,16 @@ fn layer_groups_and_added_modules() {
     assert!(!enc.is_added("encoder.blocks.0.norm1.weight"));
     for name in vs.variables().keys() {
         assert!(enc.layer_id(name) <= enc.depth() + 1);
-        assert_eq!(
-            enc.is_added(name),
-            name.starts_with("encoder.coin."),
-            "{name}"
-        );
+        assert_eq!(enc.is_added(name), name.starts_with("encoder.coin."), "{name}");
     }
 
     let clip = ViTConfig::custom(Flavour::Clip, 64, 3, 2, 16);
-    let cfg = EncoderConfig::Vit {
-        addon: coinbench_models::config::addon_config(Addon::AdaptFormer(64), &clip),
-        vit: clip,
-    };
+    let cfg = EncoderConfig::Vit { addon: coinbench_models::config::addon_config(Addon::AdaptFormer(64), &clip), vit: clip };
     let vs = nn::VarStore::new(Device::Cpu);
     let enc = build_encoder_with(&cfg, vs.root()).unwrap();
     assert_eq!(enc.layer_id("class_embedding"), 0);
     assert_eq!(enc.layer_id("ln_pre.weight"), 0);
-    assert_eq!(
-        enc.layer_id("transformer.resblocks.1.attn.in_proj_weight"),
-        2
-    );
+    assert_eq!(enc.layer_id("transformer.resblocks.1.attn.in_proj_weight"), 2);
     assert_eq!(enc.layer_id("ln_post.bias"), 4);
     assert!(enc.is_added("adapters.1.down.weight"));
     assert_eq!(enc.normalization(), Normalization::CLIP);

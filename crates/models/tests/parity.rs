@@ -17,28 +17,13 @@ fn references() -> &'static PathBuf {
     DIR.get_or_init(|| {
         let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("coinbench-parity");
         let _ = std::fs::remove_dir_all(&dir);
-        run_tool(
-            "ref_models.py",
-            &[
-                "all",
-                dir.to_str().unwrap(),
-                "--width",
-                "64",
-                "--depth",
-                "2",
-                "--heads",
-                "2",
-            ],
-        );
+        run_tool("ref_models.py", &["all", dir.to_str().unwrap(), "--width", "64", "--depth", "2", "--heads", "2"]);
         dir
     })
 }
 
 fn tiny_vit(flavour: Flavour) -> EncoderConfig {
-    EncoderConfig::Vit {
-        vit: ViTConfig::custom(flavour, 64, 2, 2, 16),
-        addon: AddonConfig::None,
-    }
+    EncoderConfig::Vit { vit: ViTConfig::custom(flavour, 64, 2, 2, 16), addon: AddonConfig::None }
 }
 
 fn check(cfg: &EncoderConfig, weights: Weights, reference: &std::path::Path, sizes: &[i64]) {
@@ -55,14 +40,8 @@ fn check(cfg: &EncoderConfig, weights: Weights, reference: &std::path::Path, siz
         assert_eq!(got.size(), want.size(), "feature shape at {s}px");
         let e = rel_err(&got, want);
         // Guard against a vacuous comparison: the features are non-trivial and differ per image.
-        assert!(
-            want.norm().double_value(&[]) > 1e-3,
-            "reference features are zero"
-        );
-        assert!(
-            rel_err(&want.get(0), &want.get(-1)) > 1e-3 || want.size()[0] == 1,
-            "identical features for different images"
-        );
+        assert!(want.norm().double_value(&[]) > 1e-3, "reference features are zero");
+        assert!(rel_err(&want.get(0), &want.get(-1)) > 1e-3 || want.size()[0] == 1, "identical features for different images");
         println!("{cfg:?} at {s}px: relative error {e:.2e}");
         assert!(e <= 1e-4, "relative error {e} at {s}px");
     }
@@ -71,34 +50,19 @@ fn check(cfg: &EncoderConfig, weights: Weights, reference: &std::path::Path, siz
 #[test]
 fn mae_layout_matches_timm() {
     let dir = references().join("mae");
-    check(
-        &tiny_vit(Flavour::Timm),
-        Weights::Mvp(dir.join("checkpoint.pth")),
-        &dir.join("reference.safetensors"),
-        &[224, 160],
-    );
+    check(&tiny_vit(Flavour::Timm), Weights::Mvp(dir.join("checkpoint.pth")), &dir.join("reference.safetensors"), &[224, 160]);
 }
 
 #[test]
 fn clip_layout_matches_open_clip() {
     let dir = references().join("clip");
-    check(
-        &tiny_vit(Flavour::Clip),
-        Weights::Clip(dir.join("checkpoint.pt")),
-        &dir.join("reference.safetensors"),
-        &[224, 160],
-    );
+    check(&tiny_vit(Flavour::Clip), Weights::Clip(dir.join("checkpoint.pt")), &dir.join("reference.safetensors"), &[224, 160]);
 }
 
 #[test]
 fn resnet50_matches_torchvision() {
     let dir = references().join("resnet");
-    check(
-        &EncoderConfig::ResNet50,
-        Weights::R3m(dir.join("checkpoint.pth")),
-        &dir.join("reference.safetensors"),
-        &[64, 224],
-    );
+    check(&EncoderConfig::ResNet50, Weights::R3m(dir.join("checkpoint.pth")), &dir.join("reference.safetensors"), &[64, 224]);
 }
 
 #[test]
@@ -114,17 +78,8 @@ fn converted_file_loads_as_safetensors_and_records_its_layout() {
     .unwrap();
     let w = Weights::Safetensors(out);
     let id = ModelId::parse("vit-b16").unwrap().with_weights(&w);
-    assert_eq!(
-        id.flavour,
-        Flavour::Clip,
-        "the layout comes from the file's metadata"
-    );
-    check(
-        &tiny_vit(Flavour::Clip),
-        w,
-        &dir.join("reference.safetensors"),
-        &[224],
-    );
+    assert_eq!(id.flavour, Flavour::Clip, "the layout comes from the file's metadata");
+    check(&tiny_vit(Flavour::Clip), w, &dir.join("reference.safetensors"), &[224]);
 }
 
 #[test]
@@ -141,16 +96,10 @@ fn block_trace_matches_timm() {
     assert_eq!(trace.grid, (14, 14));
     assert_eq!(trace.blocks.len(), 2);
     for (i, (blk, attn)) in trace.blocks.iter().zip(&trace.attentions).enumerate() {
-        let (want_blk, want_attn) = (
-            r["blocks_224"].get(i as i64),
-            r["attentions_224"].get(i as i64),
-        );
+        let (want_blk, want_attn) = (r["blocks_224"].get(i as i64), r["attentions_224"].get(i as i64));
         assert_eq!(attn.size(), want_attn.size(), "block {i} attention shape");
         let (eb, ea) = (rel_err(blk, &want_blk), rel_err(attn, &want_attn));
         println!("block {i}: tokens relative error {eb:.2e}, attention {ea:.2e}");
-        assert!(
-            eb <= 1e-4 && ea <= 1e-4,
-            "block {i}: tokens {eb}, attention {ea}"
-        );
+        assert!(eb <= 1e-4 && ea <= 1e-4, "block {i}: tokens {eb}, attention {ea}");
     }
 }

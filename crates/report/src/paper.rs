@@ -208,12 +208,8 @@ pub struct PaperCompute {
 
 /// The compute table's rows, by label.
 pub fn compute_table() -> Vec<PaperCompute> {
-    let root: Value =
-        serde_json::from_str(EMBEDDED).expect("the embedded paper_results.json parses");
-    let Some(table) = root
-        .get("compute_vitb16_224_batch1")
-        .and_then(Value::as_object)
-    else {
+    let root: Value = serde_json::from_str(EMBEDDED).expect("the embedded paper_results.json parses");
+    let Some(table) = root.get("compute_vitb16_224_batch1").and_then(Value::as_object) else {
         return Vec::new();
     };
     table

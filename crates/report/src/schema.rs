@@ -76,9 +76,7 @@ impl std::str::FromStr for Strategy {
             "frozen" => Ok(Strategy::Frozen),
             "finetune" => Ok(Strategy::Finetune),
             "peft" => Ok(Strategy::Peft),
-            other => Err(format!(
-                "unknown strategy `{other}`: use frozen, finetune or peft"
-            )),
+            other => Err(format!("unknown strategy `{other}`: use frozen, finetune or peft")),
         }
     }
 }
@@ -712,14 +710,11 @@ pub fn sha256_of_file(path: &Path) -> anyhow::Result<String> {
     use anyhow::Context;
     use sha2::Digest;
     use std::io::Read;
-    let mut file =
-        std::fs::File::open(path).with_context(|| format!("cannot open {}", path.display()))?;
+    let mut file = std::fs::File::open(path).with_context(|| format!("cannot open {}", path.display()))?;
     let mut hasher = sha2::Sha256::new();
     let mut buf = vec![0u8; 8 << 20];
     loop {
-        let n = file
-            .read(&mut buf)
-            .with_context(|| format!("cannot read {}", path.display()))?;
+        let n = file.read(&mut buf).with_context(|| format!("cannot read {}", path.display()))?;
         if n == 0 {
             break;
         }

@@ -213,8 +213,5 @@ fn a_missing_baseline_says_how_to_record_one() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("nightly.json");
     let err = format!("{:#}", Baseline::load(&path).unwrap_err());
-    assert!(
-        err.contains("there is no baseline") && err.contains("--add results/checkpoints/"),
-        "{err}"
-    );
+    assert!(err.contains("there is no baseline") && err.contains("--add results/checkpoints/"), "{err}");
 }

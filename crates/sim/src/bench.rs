@@ -15,9 +15,7 @@ use crate::TaskEnv;
 
 /// The fixed action sequence both sides step with (`coinbench_envs.bench.wave`).
 pub fn wave(action_dim: usize, t: usize) -> Vec<f32> {
-    (0..action_dim)
-        .map(|j| ((t as f64) * 0.3 + j as f64).sin() as f32 * 0.8)
-        .collect()
+    (0..action_dim).map(|j| ((t as f64) * 0.3 + j as f64).sin() as f32 * 0.8).collect()
 }
 
 /// The median of `v` (NaN when empty): benchmarks report medians of repeats.
@@ -27,11 +25,7 @@ pub fn median(mut v: Vec<f64>) -> f64 {
         return f64::NAN;
     }
     let m = v.len() / 2;
-    if v.len() % 2 == 1 {
-        v[m]
-    } else {
-        0.5 * (v[m - 1] + v[m])
-    }
+    if v.len() % 2 == 1 { v[m] } else { 0.5 * (v[m - 1] + v[m]) }
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -57,12 +51,7 @@ pub struct SimBench {
 
 /// Benchmarks one task over `steps` steps per measurement, each repeated `repeats`
 /// times (medians).
-pub fn bench_task(
-    spec: &TaskSpec,
-    render: &RenderSettings,
-    steps: usize,
-    repeats: usize,
-) -> Result<SimBench> {
+pub fn bench_task(spec: &TaskSpec, render: &RenderSettings, steps: usize, repeats: usize) -> Result<SimBench> {
     // Direct Python and the bridge take turns, `repeats` times: a single run of each
     // gave per-task overheads from −36% to +17% on this noisy machine.
     let time_direct = || {
@@ -70,9 +59,7 @@ pub fn bench_task(
             let json = py.import("json")?;
             let s = json.call_method1("loads", (spec.to_json(),))?;
             let r = json.call_method1("loads", (render.to_json(),))?;
-            let out = py
-                .import("coinbench_envs.bench")?
-                .call_method1("time_adapter", (s, r, steps))?;
+            let out = py.import("coinbench_envs.bench")?.call_method1("time_adapter", (s, r, steps))?;
             let get = |k: &str| -> PyResult<f64> { out.get_item(k)?.extract() };
             Ok((get("step_s")?, get("physics_s")?, get("render_s")?))
         })
@@ -154,9 +141,7 @@ pub fn bench_task(
 fn with_lp_threads<T>(threads: &str, f: impl FnOnce() -> Result<T>) -> Result<T> {
     let previous: Option<String> = with_python(|py| {
         let environ = py.import("os")?.getattr("environ")?;
-        let previous = environ
-            .call_method1("get", ("LP_NUM_THREADS",))?
-            .extract()?;
+        let previous = environ.call_method1("get", ("LP_NUM_THREADS",))?.extract()?;
         environ.set_item("LP_NUM_THREADS", threads)?;
         Ok(previous)
     })?;
@@ -165,9 +150,7 @@ fn with_lp_threads<T>(threads: &str, f: impl FnOnce() -> Result<T>) -> Result<T>
         let environ = py.import("os")?.getattr("environ")?;
         match &previous {
             Some(v) => environ.set_item("LP_NUM_THREADS", v),
-            None => environ
-                .call_method1("pop", ("LP_NUM_THREADS", py.None()))
-                .map(|_| ()),
+            None => environ.call_method1("pop", ("LP_NUM_THREADS", py.None())).map(|_| ()),
         }
     })?;
     out

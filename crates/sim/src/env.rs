@@ -28,20 +28,13 @@ pub fn check_action(spec: &TaskSpec, action: &[f32]) -> Result<()> {
         );
     }
     if let Some(i) = action.iter().position(|a| !a.is_finite()) {
-        anyhow::bail!(
-            "{}: action value {i} is {} (NaN or infinite); the policy diverged",
-            spec.id,
-            action[i]
-        );
+        anyhow::bail!("{}: action value {i} is {} (NaN or infinite); the policy diverged", spec.id, action[i]);
     }
     Ok(())
 }
 
 fn read_obs(obs: &Bound<'_, PyAny>) -> PyResult<(Vec<f32>, Vec<f64>)> {
-    Ok((
-        obs.get_item("proprio")?.extract()?,
-        obs.get_item("state")?.extract()?,
-    ))
+    Ok((obs.get_item("proprio")?.extract()?, obs.get_item("state")?.extract()?))
 }
 
 pub struct TaskEnv {
@@ -59,20 +52,11 @@ impl TaskEnv {
             let json = py.import("json")?;
             let spec_obj = json.call_method1("loads", (spec.to_json(),))?;
             let render_obj = json.call_method1("loads", (render.to_json(),))?;
-            let adapter = py
-                .import("coinbench_envs")?
-                .call_method1("make", (spec_obj, render_obj))?;
+            let adapter = py.import("coinbench_envs")?.call_method1("make", (spec_obj, render_obj))?;
             let pixels = FrameBuffer::new(&adapter.getattr("frames")?.getattr("pixels")?)?;
             Ok((adapter.unbind(), pixels))
         })?;
-        Ok(TaskEnv {
-            spec: spec.clone(),
-            render: render.clone(),
-            adapter,
-            pixels,
-            proprio: Vec::new(),
-            state: Vec::new(),
-        })
+        Ok(TaskEnv { spec: spec.clone(), render: render.clone(), adapter, pixels, proprio: Vec::new(), state: Vec::new() })
     }
 
     pub fn spec(&self) -> &TaskSpec {
@@ -97,23 +81,12 @@ impl TaskEnv {
     pub fn step(&mut self, action: &[f32]) -> Result<StepResult> {
         check_action(&self.spec, action)?;
         let (proprio, state, result) = with_python(|py| {
-            let out = self
-                .adapter
-                .bind(py)
-                .call_method1("step", (action.to_vec(),))?;
+            let out = self.adapter.bind(py).call_method1("step", (action.to_vec(),))?;
             let (proprio, state) = read_obs(&out.get_item(0)?)?;
             let reward: f64 = out.get_item(1)?.extract()?;
             let done: bool = out.get_item(2)?.extract()?;
             let success: bool = out.get_item(3)?.get_item("success")?.extract()?;
-            Ok((
-                proprio,
-                state,
-                StepResult {
-                    reward,
-                    done,
-                    success,
-                },
-            ))
+            Ok((proprio, state, StepResult { reward, done, success }))
         })?;
         self.proprio = proprio;
         self.state = state;
@@ -141,12 +114,7 @@ impl TaskEnv {
 
     /// The physical state (qpos, qvel, ...) that episode records store.
     pub fn physics_state(&self) -> Result<Vec<f64>> {
-        Ok(with_python(|py| {
-            self.adapter
-                .bind(py)
-                .call_method0("physics_state")?
-                .extract()
-        })?)
+        Ok(with_python(|py| self.adapter.bind(py).call_method0("physics_state")?.extract())?)
     }
 
     /// The Python adapter object, for callers that drive it directly (experts).

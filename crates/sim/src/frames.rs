@@ -26,19 +26,12 @@ impl FrameBuffer {
     pub fn new(array: &Bound<'_, PyAny>) -> PyResult<Self> {
         let array = array.cast::<PyArrayDyn<u8>>().map_err(PyErr::from)?;
         if !array.is_c_contiguous() {
-            return Err(pyo3::exceptions::PyValueError::new_err(
-                "frame buffer is not C-contiguous",
-            ));
+            return Err(pyo3::exceptions::PyValueError::new_err("frame buffer is not C-contiguous"));
         }
         let shape = array.shape().to_vec();
         let len = array.len();
         let ptr = array.data() as *const u8;
-        Ok(FrameBuffer {
-            _array: array.clone().unbind(),
-            ptr,
-            len,
-            shape,
-        })
+        Ok(FrameBuffer { _array: array.clone().unbind(), ptr, len, shape })
     }
 
     pub fn as_slice(&self) -> &[u8] {

@@ -41,11 +41,7 @@ pub fn crop_offset(size: usize, crop: usize) -> usize {
 
 /// The centre `crop`×`crop` of an H×W×3 uint8 frame, as a new buffer.
 pub fn center_crop(frame: &[u8], height: usize, width: usize, crop: usize) -> Vec<u8> {
-    assert_eq!(
-        frame.len(),
-        height * width * 3,
-        "frame is not {height}×{width}×3"
-    );
+    assert_eq!(frame.len(), height * width * 3, "frame is not {height}×{width}×3");
     let (top, left) = (crop_offset(height, crop), crop_offset(width, crop));
     let (rows, cols) = (crop.min(height), crop.min(width));
     let mut out = Vec::with_capacity(rows * cols * 3);

@@ -18,11 +18,7 @@ pub enum PyBridgeError {
     #[error("{0}")]
     Setup(String),
     #[error("Python raised {kind}: {message}\n{traceback}")]
-    Raised {
-        kind: String,
-        message: String,
-        traceback: String,
-    },
+    Raised { kind: String, message: String, traceback: String },
 }
 
 /// Turns a Python exception into an error that carries its type, message and traceback.
@@ -37,11 +33,7 @@ pub fn describe(py: Python<'_>, err: PyErr) -> PyBridgeError {
         .traceback(py)
         .and_then(|tb| tb.format().ok())
         .unwrap_or_default();
-    PyBridgeError::Raised {
-        kind,
-        message,
-        traceback,
-    }
+    PyBridgeError::Raised { kind, message, traceback }
 }
 
 fn setup_error(what: &str) -> PyBridgeError {
@@ -71,14 +63,11 @@ fn initialise() -> Result<(), String> {
             pydir = paths::python_dir().display().to_string(),
         );
         let code = std::ffi::CString::new(code).map_err(|e| e.to_string())?;
-        py.run(&code, None, None)
-            .map_err(|e| describe(py, e).to_string())?;
+        py.run(&code, None, None).map_err(|e| describe(py, e).to_string())?;
         for module in ["numpy", "mujoco", "coinbench_envs"] {
             if let Err(e) = py.import(module) {
                 let detail = describe(py, e);
-                return Err(
-                    setup_error(&format!("cannot import `{module}` ({detail})")).to_string()
-                );
+                return Err(setup_error(&format!("cannot import `{module}` ({detail})")).to_string());
             }
         }
         Ok(())

@@ -23,11 +23,7 @@ pub struct ReferenceProcess {
 impl ReferenceProcess {
     /// Runs `script` with the venv's Python; `env` sets (`Some`) or removes (`None`)
     /// variables of the child. Waits for its first line.
-    pub fn start(
-        script: &Path,
-        args: &[String],
-        env: &[(&str, Option<String>)],
-    ) -> Result<ReferenceProcess> {
+    pub fn start(script: &Path, args: &[String], env: &[(&str, Option<String>)]) -> Result<ReferenceProcess> {
         let mut command = Command::new(paths::venv_python());
         for (key, value) in env {
             match value {
@@ -42,18 +38,10 @@ impl ReferenceProcess {
             .stdout(Stdio::piped())
             .spawn()
             .with_context(|| format!("cannot run {}", script.display()))?;
-        let name = script
-            .file_name()
-            .map_or("the reference".into(), |n| n.to_string_lossy().into_owned());
+        let name = script.file_name().map_or("the reference".into(), |n| n.to_string_lossy().into_owned());
         let requests = child.stdin.take().context("the reference's stdin")?;
         let replies = BufReader::new(child.stdout.take().context("the reference's stdout")?);
-        let mut reference = ReferenceProcess {
-            name,
-            child,
-            requests,
-            replies,
-            about: serde_json::Value::Null,
-        };
+        let mut reference = ReferenceProcess { name, child, requests, replies, about: serde_json::Value::Null };
         reference.about = reference.reply()?;
         Ok(reference)
     }
@@ -68,19 +56,14 @@ impl ReferenceProcess {
     /// `ask`, for the references that answer `{"seconds": …}`.
     pub fn seconds(&mut self, request: &serde_json::Value) -> Result<f64> {
         let reply = self.ask(request)?;
-        reply["seconds"]
-            .as_f64()
-            .with_context(|| format!("{} answered {reply} (no \"seconds\")", self.name))
+        reply["seconds"].as_f64().with_context(|| format!("{} answered {reply} (no \"seconds\")", self.name))
     }
 
     fn reply(&mut self) -> Result<serde_json::Value> {
         let mut line = String::new();
         if self.replies.read_line(&mut line)? == 0 {
             let status = self.child.wait()?;
-            bail!(
-                "{} exited ({status}) without answering; its error is above",
-                self.name
-            );
+            bail!("{} exited ({status}) without answering; its error is above", self.name);
         }
         serde_json::from_str(&line).with_context(|| format!("{} answered {line:?}", self.name))
     }

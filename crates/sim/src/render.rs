@@ -24,26 +24,12 @@ pub struct RenderSettings {
 impl RenderSettings {
     /// The simulators' own quality at the protocol's 256×256 (the paper preset).
     pub fn full(size: usize) -> Self {
-        RenderSettings {
-            width: size,
-            height: size,
-            shadows: true,
-            reflections: true,
-            shadow_size: None,
-            offsamples: None,
-        }
+        RenderSettings { width: size, height: size, shadows: true, reflections: true, shadow_size: None, offsamples: None }
     }
 
     /// Shadows, reflections and multisampling off: 5–10× cheaper on a CPU renderer.
     pub fn fast(size: usize) -> Self {
-        RenderSettings {
-            width: size,
-            height: size,
-            shadows: false,
-            reflections: false,
-            shadow_size: None,
-            offsamples: Some(0),
-        }
+        RenderSettings { width: size, height: size, shadows: false, reflections: false, shadow_size: None, offsamples: Some(0) }
     }
 
     /// Everything that decides what a task's frames look like: these settings plus the
@@ -51,10 +37,7 @@ impl RenderSettings {
     pub fn describe(&self, spec: &TaskSpec) -> serde_json::Value {
         let mut value = serde_json::to_value(self).expect("render settings serialise");
         let map = value.as_object_mut().expect("an object");
-        map.insert(
-            "camera".into(),
-            serde_json::to_value(&spec.camera).expect("camera serialises"),
-        );
+        map.insert("camera".into(), serde_json::to_value(&spec.camera).expect("camera serialises"));
         map.insert("rotate_180".into(), spec.rotate_180.into());
         value
     }

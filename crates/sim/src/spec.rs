@@ -141,36 +141,21 @@ impl TaskSpec {
         let path = paths::envs_dir().join(format!("{id}.json"));
         if !path.is_file() {
             let valid = all_tasks()?.into_iter().map(|t| t.id).collect();
-            return Err(SpecError::UnknownTask {
-                given: id.to_string(),
-                valid,
-            });
+            return Err(SpecError::UnknownTask { given: id.to_string(), valid });
         }
         Self::load_file(&path)
     }
 
     pub fn load_file(path: &Path) -> Result<TaskSpec, SpecError> {
-        let invalid = |message: String| SpecError::Invalid {
-            path: path.display().to_string(),
-            message,
-        };
+        let invalid = |message: String| SpecError::Invalid { path: path.display().to_string(), message };
         let text = std::fs::read_to_string(path).map_err(|e| invalid(e.to_string()))?;
         let spec: TaskSpec = serde_json::from_str(&text).map_err(|e| invalid(e.to_string()))?;
         if spec.schema != SPEC_SCHEMA {
-            return Err(invalid(format!(
-                "schema `{}`, expected `{SPEC_SCHEMA}`",
-                spec.schema
-            )));
+            return Err(invalid(format!("schema `{}`, expected `{SPEC_SCHEMA}`", spec.schema)));
         }
-        let stem = path
-            .file_stem()
-            .map(|s| s.to_string_lossy().to_string())
-            .unwrap_or_default();
+        let stem = path.file_stem().map(|s| s.to_string_lossy().to_string()).unwrap_or_default();
         if stem != spec.id {
-            return Err(invalid(format!(
-                "file name says `{stem}` but id is `{}`",
-                spec.id
-            )));
+            return Err(invalid(format!("file name says `{stem}` but id is `{}`", spec.id)));
         }
         Ok(spec)
     }
@@ -192,9 +177,7 @@ impl TaskSpec {
     /// Whether an episode with these per-step success flags counts as a success.
     pub fn episode_succeeded(&self, successes: &[bool]) -> bool {
         match self.success_rule {
-            SuccessRule::GoalSteps { more_than } => {
-                successes.iter().filter(|&&s| s).count() > more_than
-            }
+            SuccessRule::GoalSteps { more_than } => successes.iter().filter(|&&s| s).count() > more_than,
             SuccessRule::FinalStep => successes.last().copied().unwrap_or(false),
             SuccessRule::None => false,
         }

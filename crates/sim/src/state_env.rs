@@ -36,19 +36,10 @@ fn state_of(obs: &Bound<'_, PyAny>) -> PyResult<Vec<f64>> {
 impl StateEnv {
     pub fn new(spec: &TaskSpec) -> Result<Self> {
         let adapter = with_python(|py| {
-            let spec_obj = py
-                .import("json")?
-                .call_method1("loads", (spec.to_json(),))?;
-            Ok(py
-                .import("coinbench_envs")?
-                .call_method1("make", (spec_obj, py.None()))?
-                .unbind())
+            let spec_obj = py.import("json")?.call_method1("loads", (spec.to_json(),))?;
+            Ok(py.import("coinbench_envs")?.call_method1("make", (spec_obj, py.None()))?.unbind())
         })?;
-        let mut env = StateEnv {
-            spec: spec.clone(),
-            adapter,
-            state_dim: 0,
-        };
+        let mut env = StateEnv { spec: spec.clone(), adapter, state_dim: 0 };
         env.state_dim = env.reset(0)?.len();
         Ok(env)
     }
@@ -62,18 +53,13 @@ impl StateEnv {
     }
 
     pub fn reset(&mut self, seed: u64) -> Result<Vec<f64>> {
-        Ok(with_python(|py| {
-            state_of(&self.adapter.bind(py).call_method1("reset", (seed,))?)
-        })?)
+        Ok(with_python(|py| state_of(&self.adapter.bind(py).call_method1("reset", (seed,))?))?)
     }
 
     pub fn step(&mut self, action: &[f32]) -> Result<StateStep> {
         check_action(&self.spec, action)?;
         Ok(with_python(|py| {
-            let out = self
-                .adapter
-                .bind(py)
-                .call_method1("step", (action.to_vec(),))?;
+            let out = self.adapter.bind(py).call_method1("step", (action.to_vec(),))?;
             let info = out.get_item(3)?;
             Ok(StateStep {
                 state: state_of(&out.get_item(0)?)?,

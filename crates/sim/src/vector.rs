@@ -40,12 +40,7 @@ pub struct VecEnv {
 }
 
 impl VecEnv {
-    pub fn new(
-        spec: &TaskSpec,
-        render: &RenderSettings,
-        num_envs: usize,
-        placement: Placement,
-    ) -> Result<Self> {
+    pub fn new(spec: &TaskSpec, render: &RenderSettings, num_envs: usize, placement: Placement) -> Result<Self> {
         anyhow::ensure!(num_envs > 0, "a vector needs at least one env");
         let workers = match placement {
             Placement::InProcess => 0,
@@ -57,9 +52,7 @@ impl VecEnv {
             let spec_obj = json.call_method1("loads", (spec.to_json(),))?;
             let render_obj = json.call_method1("loads", (render.to_json(),))?;
             let module = py.import("coinbench_envs.vector")?;
-            let vector = module
-                .getattr("VectorEnv")?
-                .call1((spec_obj, render_obj, num_envs, workers, python))?;
+            let vector = module.getattr("VectorEnv")?.call1((spec_obj, render_obj, num_envs, workers, python))?;
             let frames = FrameBuffer::new(&vector.getattr("frames")?)?;
             Ok((vector.unbind(), frames))
         })?;
@@ -112,19 +105,11 @@ impl VecEnv {
 
     /// Resets env i with `seeds[i]`; `None` leaves env i as it is.
     pub fn reset(&mut self, seeds: &[Option<u64>]) -> Result<()> {
-        anyhow::ensure!(
-            seeds.len() == self.num_envs,
-            "reset needs {} seeds, got {}",
-            self.num_envs,
-            seeds.len()
-        );
+        anyhow::ensure!(seeds.len() == self.num_envs, "reset needs {} seeds, got {}", self.num_envs, seeds.len());
         anyhow::ensure!(self.pending.is_none(), "reset while a step is in flight");
         with_python(|py| {
             let seeds = PyList::new(py, seeds.iter().copied())?;
-            self.vector
-                .bind(py)
-                .call_method1("reset", (seeds,))
-                .map(|_| ())
+            self.vector.bind(py).call_method1("reset", (seeds,)).map(|_| ())
         })?;
         self.pull()
     }
@@ -133,10 +118,7 @@ impl VecEnv {
     /// None) and returns at once: the workers simulate and render while the caller
     /// does other work. `step_wait` collects the results.
     pub fn step_async(&mut self, actions: &[f32], active: Option<&[usize]>) -> Result<()> {
-        anyhow::ensure!(
-            self.pending.is_none(),
-            "step_async called twice without step_wait"
-        );
+        anyhow::ensure!(self.pending.is_none(), "step_async called twice without step_wait");
         let dim = self.spec.action_dim;
         anyhow::ensure!(
             actions.len() == self.num_envs * dim,
@@ -150,20 +132,13 @@ impl VecEnv {
             None => (0..self.num_envs).collect(),
         };
         for &i in &active {
-            anyhow::ensure!(
-                i < self.num_envs,
-                "env index {i} out of range (vector of {})",
-                self.num_envs
-            );
+            anyhow::ensure!(i < self.num_envs, "env index {i} out of range (vector of {})", self.num_envs);
             check_action(&self.spec, &actions[i * dim..(i + 1) * dim])?;
         }
         with_python(|py| {
             let np = py.import("numpy")?;
             let actions = np.call_method1("asarray", (actions.to_vec(),))?;
-            self.vector
-                .bind(py)
-                .call_method1("step_async", (actions, active.clone()))
-                .map(|_| ())
+            self.vector.bind(py).call_method1("step_async", (actions, active.clone())).map(|_| ())
         })?;
         self.pending = Some(active);
         Ok(())
@@ -171,10 +146,7 @@ impl VecEnv {
 
     /// Waits for the step sent by `step_async`; returns the envs that were stepped.
     pub fn step_wait(&mut self) -> Result<Vec<usize>> {
-        let active = self
-            .pending
-            .take()
-            .ok_or_else(|| anyhow::anyhow!("step_wait without step_async"))?;
+        let active = self.pending.take().ok_or_else(|| anyhow::anyhow!("step_wait without step_async"))?;
         with_python(|py| self.vector.bind(py).call_method0("step_wait").map(|_| ()))?;
         self.pull()?;
         Ok(active)
@@ -210,56 +182,32 @@ impl VecEnv {
     }
 
     pub fn result(&self, i: usize) -> StepResult {
-        StepResult {
-            reward: self.rewards[i],
-            done: self.dones[i],
-            success: self.successes[i],
-        }
+        StepResult { reward: self.rewards[i], done: self.dones[i], success: self.successes[i] }
     }
 
     /// Env i's full state observation.
     pub fn state(&self, i: usize) -> Result<Vec<f64>> {
-        Ok(with_python(|py| {
-            self.vector
-                .bind(py)
-                .getattr("state")?
-                .get_item(i)?
-                .extract()
-        })?)
+        Ok(with_python(|py| self.vector.bind(py).getattr("state")?.get_item(i)?.extract())?)
     }
 
     /// Env i's physical state (qpos, qvel, ...).
     pub fn physics_state(&self, i: usize) -> Result<Vec<f64>> {
-        Ok(with_python(|py| {
-            self.vector
-                .bind(py)
-                .call_method1("physics_state", (i,))?
-                .extract()
-        })?)
+        Ok(with_python(|py| self.vector.bind(py).call_method1("physics_state", (i,))?.extract())?)
     }
 
     /// The worker processes' ids (empty in process).
     pub fn worker_pids(&self) -> Result<Vec<u32>> {
-        Ok(with_python(|py| {
-            self.vector.bind(py).call_method0("worker_pids")?.extract()
-        })?)
+        Ok(with_python(|py| self.vector.bind(py).call_method0("worker_pids")?.extract())?)
     }
 
     /// Test hook: makes worker i die abruptly, as a segfaulting simulator would.
     pub fn crash_worker(&self, i: usize) -> Result<()> {
-        Ok(with_python(|py| {
-            self.vector
-                .bind(py)
-                .call_method1("crash_worker", (i,))
-                .map(|_| ())
-        })?)
+        Ok(with_python(|py| self.vector.bind(py).call_method1("crash_worker", (i,)).map(|_| ()))?)
     }
 
     /// Shuts the workers down (also done on drop).
     pub fn close(&mut self) -> Result<()> {
-        Ok(with_python(|py| {
-            self.vector.bind(py).call_method0("close").map(|_| ())
-        })?)
+        Ok(with_python(|py| self.vector.bind(py).call_method0("close").map(|_| ()))?)
     }
 }
 

@@ -3,9 +3,7 @@
 
 use coinbench_sim::protocol::{center_crop, CROP, FRAME_SIZE};
 use coinbench_sim::python::with_python;
-use coinbench_sim::{
-    all_tasks, Domain, Metric, Placement, RenderSettings, TaskEnv, TaskSpec, VecEnv,
-};
+use coinbench_sim::{all_tasks, Domain, Metric, Placement, RenderSettings, TaskEnv, TaskSpec, VecEnv};
 use pyo3::prelude::*;
 
 fn fast() -> RenderSettings {
@@ -18,9 +16,7 @@ fn zeros(spec: &TaskSpec) -> Vec<f32> {
 
 /// A fixed, non-trivial action sequence in [-1, 1].
 fn wave(spec: &TaskSpec, t: usize) -> Vec<f32> {
-    (0..spec.action_dim)
-        .map(|j| ((t as f32) * 0.3 + j as f32).sin() * 0.8)
-        .collect()
+    (0..spec.action_dim).map(|j| ((t as f32) * 0.3 + j as f32).sin() * 0.8).collect()
 }
 
 #[test]
@@ -34,14 +30,8 @@ fn every_task_resets_steps_and_renders_deterministically() {
         assert_eq!((h, w, c), (FRAME_SIZE, FRAME_SIZE, 3), "{}", spec.id);
         let crop = center_crop(env.pixels(), h, w, CROP);
         assert_eq!(crop.len(), CROP * CROP * 3);
-        let (lo, hi) = crop
-            .iter()
-            .fold((255u8, 0u8), |(lo, hi), &p| (lo.min(p), hi.max(p)));
-        assert!(
-            hi - lo > 40,
-            "{}: the crop is nearly constant ({lo}..{hi})",
-            spec.id
-        );
+        let (lo, hi) = crop.iter().fold((255u8, 0u8), |(lo, hi), &p| (lo.min(p), hi.max(p)));
+        assert!(hi - lo > 40, "{}: the crop is nearly constant ({lo}..{hi})", spec.id);
         assert_eq!(env.proprio().len(), spec.proprio.dim, "{}", spec.id);
         let first_frame = env.pixels().to_vec();
         let first_proprio = env.proprio().to_vec();
@@ -52,58 +42,22 @@ fn every_task_resets_steps_and_renders_deterministically() {
             assert!(r.reward.is_finite(), "{}", spec.id);
             match spec.domain {
                 // DMC rewards are in [0, 1] per control step, summed over the action repeat.
-                Domain::Dmc => assert!(
-                    (0.0..=spec.action_repeat as f64).contains(&r.reward),
-                    "{}: {}",
-                    spec.id,
-                    r.reward
-                ),
+                Domain::Dmc => assert!((0.0..=spec.action_repeat as f64).contains(&r.reward), "{}: {}", spec.id, r.reward),
                 _ => {}
             }
-            assert!(
-                !r.done,
-                "{}: done after {} of {} steps",
-                spec.id,
-                t + 1,
-                spec.horizon
-            );
+            assert!(!r.done, "{}: done after {} of {} steps", spec.id, t + 1, spec.horizon);
             if spec.metric == Metric::NormalizedReturn {
                 assert!(!r.success, "{}: DMC has no success signal", spec.id);
             }
         }
-        assert_ne!(
-            env.pixels(),
-            &first_frame[..],
-            "{}: stepping did not change the frame",
-            spec.id
-        );
+        assert_ne!(env.pixels(), &first_frame[..], "{}: stepping did not change the frame", spec.id);
 
         env.reset(7).unwrap();
-        assert_eq!(
-            env.pixels(),
-            &first_frame[..],
-            "{}: same seed, different first frame",
-            spec.id
-        );
-        assert_eq!(
-            env.proprio(),
-            &first_proprio[..],
-            "{}: same seed, different proprio",
-            spec.id
-        );
+        assert_eq!(env.pixels(), &first_frame[..], "{}: same seed, different first frame", spec.id);
+        assert_eq!(env.proprio(), &first_proprio[..], "{}: same seed, different proprio", spec.id);
         env.reset(8).unwrap();
-        assert_ne!(
-            env.state(),
-            &first_state[..],
-            "{}: different seed, same initial state",
-            spec.id
-        );
-        assert_ne!(
-            env.pixels(),
-            &first_frame[..],
-            "{}: different seed, same first frame",
-            spec.id
-        );
+        assert_ne!(env.state(), &first_state[..], "{}: different seed, same initial state", spec.id);
+        assert_ne!(env.pixels(), &first_frame[..], "{}: different seed, same first frame", spec.id);
     }
 }
 
@@ -125,16 +79,11 @@ fn episodes_end_at_the_horizon() {
 
 #[test]
 fn metaworld_scripted_experts_succeed_through_the_bridge() {
-    for spec in all_tasks()
-        .unwrap()
-        .iter()
-        .filter(|s| s.domain == Domain::Metaworld)
-    {
+    for spec in all_tasks().unwrap().iter().filter(|s| s.domain == Domain::Metaworld) {
         let mut env = TaskEnv::new(spec, &fast()).unwrap();
         let policy = with_python(|py| {
             let m = py.import("coinbench_envs.metaworld_tasks")?;
-            Ok(m.call_method1("scripted_policy", (spec.env_id.clone(),))?
-                .unbind())
+            Ok(m.call_method1("scripted_policy", (spec.env_id.clone(),))?.unbind())
         })
         .unwrap();
         env.reset(100).unwrap();
@@ -154,11 +103,7 @@ fn metaworld_scripted_experts_succeed_through_the_bridge() {
                 break;
             }
         }
-        assert!(
-            succeeded,
-            "{}: the scripted expert never succeeded",
-            spec.id
-        );
+        assert!(succeeded, "{}: the scripted expert never succeeded", spec.id);
     }
 }
 
@@ -188,17 +133,11 @@ def direct(actions, seed, repeat):
     return total
 ";
         let module = PyModule::from_code(py, code, c"direct_dmc.py", c"direct_dmc")?;
-        module
-            .getattr("direct")?
-            .call1((actions, 5, spec.action_repeat))?
-            .extract()
+        module.getattr("direct")?.call1((actions, 5, spec.action_repeat))?.extract()
     })
     .unwrap();
     assert!(bridge_return > 0.0, "cheetah collected no reward");
-    assert!(
-        (bridge_return - direct_return).abs() < 1e-9,
-        "bridge {bridge_return} vs direct {direct_return}"
-    );
+    assert!((bridge_return - direct_return).abs() < 1e-9, "bridge {bridge_return} vs direct {direct_return}");
     assert!(bridge_return <= 1000.0);
 }
 
@@ -219,11 +158,7 @@ fn two_workers_match_two_sequential_envs() {
         .collect();
     for t in 0..5 {
         for (i, single) in singles.iter().enumerate() {
-            assert_eq!(
-                vector.frame(i),
-                single.pixels(),
-                "env {i} frame differs at step {t}"
-            );
+            assert_eq!(vector.frame(i), single.pixels(), "env {i} frame differs at step {t}");
         }
         let a0 = wave(&spec, t);
         let a1 = wave(&spec, t + 7);
@@ -251,10 +186,7 @@ fn in_process_vector_matches_workers() {
 fn unknown_task_lists_the_valid_ones() {
     let err = TaskSpec::load("adroit-door").unwrap_err().to_string();
     assert!(err.contains("unknown task `adroit-door`"), "{err}");
-    assert!(
-        err.contains("adroit-relocate") && err.contains("dmc-cheetah-run"),
-        "{err}"
-    );
+    assert!(err.contains("adroit-relocate") && err.contains("dmc-cheetah-run"), "{err}");
 }
 
 #[test]
@@ -263,10 +195,7 @@ fn bad_actions_are_refused_with_the_reason() {
     let mut env = TaskEnv::new(&spec, &fast()).unwrap();
     env.reset(1).unwrap();
     let err = env.step(&[0.0; 3]).unwrap_err().to_string();
-    assert!(
-        err.contains("action has 3 values but the task takes 2"),
-        "{err}"
-    );
+    assert!(err.contains("action has 3 values but the task takes 2"), "{err}");
     let err = env.step(&[0.0, f32::NAN]).unwrap_err().to_string();
     assert!(err.contains("NaN or infinite"), "{err}");
     let err = env.step(&[f32::INFINITY, 0.0]).unwrap_err().to_string();
@@ -279,25 +208,13 @@ fn bad_actions_are_refused_with_the_reason() {
 fn simulator_exceptions_carry_the_python_traceback() {
     let mut spec = TaskSpec::load("metaworld-hammer").unwrap();
     spec.env_id = "no-such-task-v3".into();
-    let err = TaskEnv::new(&spec, &fast())
-        .err()
-        .expect("a bad env id must fail")
-        .to_string();
+    let err = TaskEnv::new(&spec, &fast()).err().expect("a bad env id must fail").to_string();
     assert!(err.contains("Python raised"), "{err}");
-    assert!(
-        err.contains("Traceback") || err.contains("File \""),
-        "{err}"
-    );
+    assert!(err.contains("Traceback") || err.contains("File \""), "{err}");
     assert!(err.contains("no-such-task-v3"), "{err}");
 
-    let err = VecEnv::new(&spec, &fast(), 2, Placement::Workers)
-        .err()
-        .expect("must fail in a worker too")
-        .to_string();
-    assert!(
-        err.contains("worker 0 raised") && err.contains("Traceback"),
-        "{err}"
-    );
+    let err = VecEnv::new(&spec, &fast(), 2, Placement::Workers).err().expect("must fail in a worker too").to_string();
+    assert!(err.contains("worker 0 raised") && err.contains("Traceback"), "{err}");
 }
 
 #[test]
@@ -308,15 +225,9 @@ fn a_crashed_worker_is_reported_and_the_others_shut_down() {
     let pids = vector.worker_pids().unwrap();
     vector.crash_worker(1).unwrap();
     let err = vector.step(&[0.0; 4], None).unwrap_err().to_string();
-    assert!(
-        err.contains("worker 1") && err.contains("died with exit code 11"),
-        "{err}"
-    );
+    assert!(err.contains("worker 1") && err.contains("died with exit code 11"), "{err}");
     for pid in pids {
         let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap_or_default();
-        assert!(
-            status.is_empty() || status.contains("State:\tZ"),
-            "worker {pid} is still running"
-        );
+        assert!(status.is_empty() || status.contains("State:\tZ"), "worker {pid} is still running");
     }
 }

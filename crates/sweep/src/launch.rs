@@ -40,14 +40,8 @@ pub struct Sweep {
 impl Sweep {
     pub fn load(path: &Path, catalogue: &dyn Catalogue, registry: Registry) -> Result<Self> {
         let spec = SweepSpec::load(path)?;
-        let runs = spec
-            .expand(catalogue)
-            .with_context(|| format!("expanding {}", path.display()))?;
-        Ok(Sweep {
-            spec,
-            runs,
-            registry,
-        })
+        let runs = spec.expand(catalogue).with_context(|| format!("expanding {}", path.display()))?;
+        Ok(Sweep { spec, runs, registry })
     }
 
     pub fn status(&self) -> SweepStatus {
@@ -56,10 +50,7 @@ impl Sweep {
 
     /// The launcher of the sweep's latest submission (what `resume` uses by default).
     pub fn last_launcher(&self) -> Option<LauncherKind> {
-        self.registry
-            .submissions(&self.spec.name)
-            .last()
-            .map(|(_, s)| s.launcher)
+        self.registry.submissions(&self.spec.name).last().map(|(_, s)| s.launcher)
     }
 
     /// Launches every run that is not complete, queued or running, and not out of retries.
@@ -71,12 +62,8 @@ impl Sweep {
         for note in &status.scheduler_notes {
             eprintln!("note: {note}");
         }
-        let pending: Vec<&Run> = status
-            .runs
-            .iter()
-            .filter(|s| s.state.wants_launch())
-            .map(|s| &self.runs[s.index])
-            .collect();
+        let pending: Vec<&Run> =
+            status.runs.iter().filter(|s| s.state.wants_launch()).map(|s| &self.runs[s.index]).collect();
         let exhausted = status.count("failed (retries used up)");
         eprintln!(
             "sweep {}: {} runs; {} complete, {} queued or running, {} out of retries{}; {} to launch",
@@ -99,13 +86,9 @@ impl Sweep {
         let frozen = self.spec.with_env_expanded()?;
         match options.launcher {
             LauncherKind::Local => {
-                let cores = std::thread::available_parallelism()
-                    .map(|n| n.get())
-                    .unwrap_or(1);
+                let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
                 let gpus = visible_gpus().len();
-                let width = options
-                    .jobs
-                    .unwrap_or_else(|| default_width(&frozen.resources, cores, gpus));
+                let width = options.jobs.unwrap_or_else(|| default_width(&frozen.resources, cores, gpus));
                 if frozen.resources.gpus > 0 && gpus < frozen.resources.gpus as usize {
                     eprintln!(
                         "warning: each run asks for {} GPU(s) and this machine shows {gpus}: the runs go on the CPU",
@@ -116,17 +99,8 @@ impl Sweep {
                     println!("local launcher: {width} runs at a time ({cores} cores, {gpus} GPUs)");
                     return Ok(());
                 }
-                let (dir, _) =
-                    self.registry
-                        .new_submission(&frozen, LauncherKind::Local, &pending)?;
-                let summary = run_pool(
-                    &self.registry,
-                    &pending,
-                    width,
-                    &frozen.resources,
-                    &options.exe,
-                    &dir,
-                )?;
+                let (dir, _) = self.registry.new_submission(&frozen, LauncherKind::Local, &pending)?;
+                let summary = run_pool(&self.registry, &pending, width, &frozen.resources, &options.exe, &dir)?;
                 if !summary.failed.is_empty() {
                     bail!(
                         "{} of {} runs did not complete (indices {:?}); see `coinbench sweep status`",
@@ -135,24 +109,13 @@ impl Sweep {
                         summary.failed
                     );
                 }
-                eprintln!(
-                    "sweep {}: {} runs complete",
-                    self.spec.name, summary.complete
-                );
+                eprintln!("sweep {}: {} runs complete", self.spec.name, summary.complete);
                 Ok(())
             }
             LauncherKind::Slurm => {
                 let indices: Vec<usize> = pending.iter().map(|r| r.index).collect();
-                let next = self
-                    .registry
-                    .submissions(&self.spec.name)
-                    .last()
-                    .map_or(1, |(_, s)| s.number + 1);
-                let planned_dir = self
-                    .registry
-                    .sweep_dir(&self.spec.name)
-                    .join("submissions")
-                    .join(format!("{next:03}"));
+                let next = self.registry.submissions(&self.spec.name).last().map_or(1, |(_, s)| s.number + 1);
+                let planned_dir = self.registry.sweep_dir(&self.spec.name).join("submissions").join(format!("{next:03}"));
                 let script_for = |dir: &Path| {
                     array_script(&ScriptInput {
                         job_name: &format!("coinbench-{}", self.spec.name),
@@ -167,9 +130,7 @@ impl Sweep {
                     println!("{}", script_for(&absolute(&planned_dir)));
                     return Ok(());
                 }
-                let (dir, mut submission) =
-                    self.registry
-                        .new_submission(&frozen, LauncherKind::Slurm, &pending)?;
+                let (dir, mut submission) = self.registry.new_submission(&frozen, LauncherKind::Slurm, &pending)?;
                 let script_path = dir.join("array.sbatch");
                 std::fs::write(&script_path, script_for(&absolute(&dir)))?;
                 let job = match submit(&script_path) {
@@ -194,13 +155,7 @@ impl Sweep {
 }
 
 /// Performs run `index` of the submission in `dir` (what an array task or pool slot runs).
-pub fn run_submission_index(
-    dir: &Path,
-    index: usize,
-    catalogue: &dyn Catalogue,
-    registry: &Registry,
-    exe: &Path,
-) -> Result<()> {
+pub fn run_submission_index(dir: &Path, index: usize, catalogue: &dyn Catalogue, registry: &Registry, exe: &Path) -> Result<()> {
     let spec = SweepSpec::load(&dir.join("spec.json"))?;
     let submission: Submission = read_json(&dir.join("submission.json"))?;
     let expected = submission
@@ -208,14 +163,7 @@ pub fn run_submission_index(
         .get(&index)
         .with_context(|| format!("submission {} has no run at index {index}", dir.display()))?;
     let runs = spec.expand(catalogue)?;
-    let run = runs.get(index).with_context(|| {
-        format!(
-            "{} expands to {} runs, not {}",
-            dir.display(),
-            runs.len(),
-            index + 1
-        )
-    })?;
+    let run = runs.get(index).with_context(|| format!("{} expands to {} runs, not {}", dir.display(), runs.len(), index + 1))?;
     if &run.id != expected {
         bail!(
             "run {index} of {} is now {} but was {expected} when submitted: its config changed since \
@@ -225,9 +173,7 @@ pub fn run_submission_index(
         );
     }
     match run_one(registry, &spec, run, exe)? {
-        RunOneOutcome::Failed { failures } => {
-            bail!("run {} failed {failures} times; retries used up", run.id)
-        }
+        RunOneOutcome::Failed { failures } => bail!("run {} failed {failures} times; retries used up", run.id),
         _ => Ok(()),
     }
 }

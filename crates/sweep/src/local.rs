@@ -14,12 +14,7 @@ use crate::spec::{Resources, Run};
 /// The GPUs this process may use: `CUDA_VISIBLE_DEVICES` where set, else those `nvidia-smi -L` lists.
 pub fn visible_gpus() -> Vec<String> {
     if let Ok(list) = std::env::var("CUDA_VISIBLE_DEVICES") {
-        return list
-            .split(',')
-            .map(str::trim)
-            .filter(|s| !s.is_empty())
-            .map(str::to_string)
-            .collect();
+        return list.split(',').map(str::trim).filter(|s| !s.is_empty()).map(str::to_string).collect();
     }
     match Command::new("nvidia-smi").arg("-L").output() {
         Ok(out) if out.status.success() => String::from_utf8_lossy(&out.stdout)
@@ -67,11 +62,7 @@ pub fn run_pool(
     submission_dir: &Path,
 ) -> Result<PoolSummary> {
     let gpus_per_run = resources.gpus as usize;
-    let mut free_gpus = if gpus_per_run > 0 {
-        visible_gpus()
-    } else {
-        Vec::new()
-    };
+    let mut free_gpus = if gpus_per_run > 0 { visible_gpus() } else { Vec::new() };
     let use_gpus = gpus_per_run > 0 && free_gpus.len() >= gpus_per_run;
     let mut queue: Vec<&Run> = runs.iter().rev().copied().collect();
     let mut slots: Vec<Slot> = Vec::new();
@@ -81,16 +72,9 @@ pub fn run_pool(
     while !queue.is_empty() || !slots.is_empty() {
         while slots.len() < width.max(1) {
             let Some(run) = queue.pop() else { break };
-            let gpus: Vec<String> = if use_gpus {
-                free_gpus.drain(..gpus_per_run).collect()
-            } else {
-                Vec::new()
-            };
-            let log = submission_dir
-                .join("logs")
-                .join(format!("{}.log", run.index));
-            let out = std::fs::File::create(&log)
-                .with_context(|| format!("creating {}", log.display()))?;
+            let gpus: Vec<String> = if use_gpus { free_gpus.drain(..gpus_per_run).collect() } else { Vec::new() };
+            let log = submission_dir.join("logs").join(format!("{}.log", run.index));
+            let out = std::fs::File::create(&log).with_context(|| format!("creating {}", log.display()))?;
             let mut command = Command::new(exe);
             command
                 .args(["sweep", "run-one"])
@@ -102,22 +86,9 @@ pub fn run_pool(
             if use_gpus {
                 command.env("CUDA_VISIBLE_DEVICES", gpus.join(","));
             }
-            let child = command
-                .spawn()
-                .with_context(|| format!("starting {}", exe.display()))?;
-            eprintln!(
-                "[{}/{total} done] started run {} ({}): {}",
-                summary.complete + summary.failed.len(),
-                run.index,
-                run.id,
-                run.describe()
-            );
-            slots.push(Slot {
-                child,
-                run: run.index,
-                gpus,
-                started: Instant::now(),
-            });
+            let child = command.spawn().with_context(|| format!("starting {}", exe.display()))?;
+            eprintln!("[{}/{total} done] started run {} ({}): {}", summary.complete + summary.failed.len(), run.index, run.id, run.describe());
+            slots.push(Slot { child, run: run.index, gpus, started: Instant::now() });
         }
         std::thread::sleep(Duration::from_millis(200));
         let mut i = 0;
@@ -128,26 +99,17 @@ pub fn run_pool(
             };
             let slot = slots.swap_remove(i);
             free_gpus.extend(slot.gpus);
-            let run = runs
-                .iter()
-                .find(|r| r.index == slot.run)
-                .expect("a slot runs one of the runs");
+            let run = runs.iter().find(|r| r.index == slot.run).expect("a slot runs one of the runs");
             let done = summary.complete + summary.failed.len() + 1;
             match registry.completion(run) {
                 Some((completion, _)) if status.success() => {
                     summary.complete += 1;
                     let score = completion.score.map_or("-".into(), |s| format!("{s:.1}"));
-                    eprintln!(
-                        "[{done}/{total} done] run {} complete: score {score} ({:.0} s)",
-                        run.index,
-                        slot.started.elapsed().as_secs_f64()
-                    );
+                    eprintln!("[{done}/{total} done] run {} complete: score {score} ({:.0} s)", run.index, slot.started.elapsed().as_secs_f64());
                 }
                 _ => {
                     summary.failed.push(run.index);
-                    let log = submission_dir
-                        .join("logs")
-                        .join(format!("{}.log", run.index));
+                    let log = submission_dir.join("logs").join(format!("{}.log", run.index));
                     eprintln!(
                         "[{done}/{total} done] run {} did not complete ({status}); log {}\n{}",
                         run.index,
@@ -184,15 +146,7 @@ mod tests {
         assert_eq!(default_width(&resources(0, 8), 2, 0), 1, "at least one run");
         assert_eq!(default_width(&resources(1, 8), 64, 4), 4, "one run per GPU");
         assert_eq!(default_width(&resources(2, 4), 64, 4), 2);
-        assert_eq!(
-            default_width(&resources(1, 8), 16, 4),
-            2,
-            "cores still bound it"
-        );
-        assert_eq!(
-            default_width(&resources(1, 1), 2, 0),
-            2,
-            "no GPUs: runs go on the CPUs"
-        );
+        assert_eq!(default_width(&resources(1, 8), 16, 4), 2, "cores still bound it");
+        assert_eq!(default_width(&resources(1, 1), 2, 0), 2, "no GPUs: runs go on the CPUs");
     }
 }

@@ -95,10 +95,7 @@ pub struct Registry {
 
 impl Registry {
     pub fn new(results_dir: &Path, runs_root: &Path) -> Self {
-        Registry {
-            root: results_dir.join("sweeps"),
-            runs_root: runs_root.to_path_buf(),
-        }
+        Registry { root: results_dir.join("sweeps"), runs_root: runs_root.to_path_buf() }
     }
 
     pub fn run_dir(&self, id: &str) -> PathBuf {
@@ -112,20 +109,16 @@ impl Registry {
     /// Takes the run's lock without waiting; `None` when another process holds it.
     pub fn try_lock(&self, run: &Run) -> Result<Option<File>> {
         let dir = self.run_dir(&run.id);
-        std::fs::create_dir_all(dir.join("attempts"))
-            .with_context(|| format!("creating {}", dir.display()))?;
+        std::fs::create_dir_all(dir.join("attempts")).with_context(|| format!("creating {}", dir.display()))?;
         let path = dir.join("run.json");
         if !path.exists() {
             write_json(&path, &run.config)?;
         }
-        let lock = File::create(dir.join("lock"))
-            .with_context(|| format!("creating {}/lock", dir.display()))?;
+        let lock = File::create(dir.join("lock")).with_context(|| format!("creating {}/lock", dir.display()))?;
         match lock.try_lock() {
             Ok(()) => Ok(Some(lock)),
             Err(std::fs::TryLockError::WouldBlock) => Ok(None),
-            Err(std::fs::TryLockError::Error(e)) => {
-                Err(e).with_context(|| format!("locking {}/lock", dir.display()))
-            }
+            Err(std::fs::TryLockError::Error(e)) => Err(e).with_context(|| format!("locking {}/lock", dir.display())),
         }
     }
 
@@ -153,9 +146,7 @@ impl Registry {
     }
 
     pub fn attempt_path(&self, id: &str, number: u32, ext: &str) -> PathBuf {
-        self.run_dir(id)
-            .join("attempts")
-            .join(format!("{number:03}.{ext}"))
+        self.run_dir(id).join("attempts").join(format!("{number:03}.{ext}"))
     }
 
     pub fn save_attempt(&self, id: &str, attempt: &Attempt) -> Result<()> {
@@ -164,8 +155,7 @@ impl Registry {
 
     /// The run's completion, if its result file is still there, complete, and of this config.
     pub fn completion(&self, run: &Run) -> Option<(Completion, RunResult)> {
-        let completion: Completion =
-            read_json(&self.run_dir(&run.id).join("complete.json")).ok()?;
+        let completion: Completion = read_json(&self.run_dir(&run.id).join("complete.json")).ok()?;
         let result = parse_run(&std::fs::read(&completion.result).ok()?).ok()?;
         result_matches(&result, &run.config).then_some((completion, result))
     }
@@ -208,28 +198,13 @@ impl Registry {
     }
 
     /// Makes the next submission's directory with the frozen spec and the run map.
-    pub fn new_submission(
-        &self,
-        spec: &SweepSpec,
-        launcher: LauncherKind,
-        runs: &[&Run],
-    ) -> Result<(PathBuf, Submission)> {
-        let number = self
-            .submissions(&spec.name)
-            .last()
-            .map_or(1, |(_, s)| s.number + 1);
-        let dir = self
-            .sweep_dir(&spec.name)
-            .join("submissions")
-            .join(format!("{number:03}"));
+    pub fn new_submission(&self, spec: &SweepSpec, launcher: LauncherKind, runs: &[&Run]) -> Result<(PathBuf, Submission)> {
+        let number = self.submissions(&spec.name).last().map_or(1, |(_, s)| s.number + 1);
+        let dir = self.sweep_dir(&spec.name).join("submissions").join(format!("{number:03}"));
         std::fs::create_dir_all(dir.parent().context("a submission dir has a parent")?)?;
         // create_dir, not create_dir_all: of two launches at once, one gets the number.
-        std::fs::create_dir(&dir).with_context(|| {
-            format!(
-                "creating {} (is another launch of this sweep running?)",
-                dir.display()
-            )
-        })?;
+        std::fs::create_dir(&dir)
+            .with_context(|| format!("creating {} (is another launch of this sweep running?)", dir.display()))?;
         std::fs::create_dir(dir.join("logs"))?;
         write_json(&dir.join("spec.json"), spec)?;
         let submission = Submission {
@@ -250,13 +225,7 @@ impl Registry {
 
 /// A result file holds a run when the fields the sweep sets are the run's.
 fn result_matches(result: &RunResult, config: &RunConfig) -> bool {
-    let recorded = |key: &str| {
-        result
-            .config
-            .get(key)
-            .and_then(|v| v.as_str())
-            .map(str::to_string)
-    };
+    let recorded = |key: &str| result.config.get(key).and_then(|v| v.as_str()).map(str::to_string);
     result.task == config.task
         && result.model == config.model
         && result.strategy == config.strategy
@@ -272,7 +241,6 @@ pub fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<()> {
 }
 
 pub fn read_json<T: DeserializeOwned>(path: &Path) -> Result<T> {
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
     serde_json::from_str(&text).with_context(|| format!("{} is not valid", path.display()))
 }

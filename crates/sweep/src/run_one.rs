@@ -21,9 +21,7 @@ pub enum RunOneOutcome {
     Busy,
     Complete(Completion),
     /// Every attempt the retries allow has failed.
-    Failed {
-        failures: u32,
-    },
+    Failed { failures: u32 },
 }
 
 /// The name of this machine, for attempt records.
@@ -34,18 +32,9 @@ pub fn host_name() -> String {
 }
 
 /// Performs `run` with the binary `exe` (this coinbench).
-pub fn run_one(
-    registry: &Registry,
-    spec: &SweepSpec,
-    run: &Run,
-    exe: &Path,
-) -> Result<RunOneOutcome> {
+pub fn run_one(registry: &Registry, spec: &SweepSpec, run: &Run, exe: &Path) -> Result<RunOneOutcome> {
     let Some(_lock) = registry.try_lock(run)? else {
-        eprintln!(
-            "run {} ({}): another process is on it; leaving it",
-            run.id,
-            run.describe()
-        );
+        eprintln!("run {} ({}): another process is on it; leaving it", run.id, run.describe());
         return Ok(RunOneOutcome::Busy);
     };
     if registry.completion(run).is_some() {
@@ -54,15 +43,9 @@ pub fn run_one(
     }
     let previous = registry.attempts(&run.id);
     let allowed = spec.retries + 1;
-    let mut failures = previous
-        .iter()
-        .filter(|a| a.outcome == Some(Outcome::Failed))
-        .count() as u32;
+    let mut failures = previous.iter().filter(|a| a.outcome == Some(Outcome::Failed)).count() as u32;
     let mut number = previous.last().map_or(0, |a| a.number);
-    let slurm_task = match (
-        std::env::var("SLURM_ARRAY_JOB_ID"),
-        std::env::var("SLURM_ARRAY_TASK_ID"),
-    ) {
+    let slurm_task = match (std::env::var("SLURM_ARRAY_JOB_ID"), std::env::var("SLURM_ARRAY_TASK_ID")) {
         (Ok(job), Ok(task)) => Some(format!("{job}_{task}")),
         _ => None,
     };
@@ -103,9 +86,7 @@ pub fn run_one(
         attempt.exit_code = status.code();
         attempt.finished = Some(utc_timestamp());
         let completed = if status.success() {
-            reported_result(&stdout).and_then(|result| {
-                registry.mark_complete(run, &result.path_in(&registry.runs_root), number)
-            })
+            reported_result(&stdout).and_then(|result| registry.mark_complete(run, &result.path_in(&registry.runs_root), number))
         } else {
             Err(anyhow::anyhow!("coinbench train exited with {status}"))
         };
@@ -114,21 +95,14 @@ pub fn run_one(
                 attempt.outcome = Some(Outcome::Complete);
                 registry.save_attempt(&run.id, &attempt)?;
                 let score = completion.score.map_or("-".into(), |s| format!("{s:.1}"));
-                eprintln!(
-                    "run {}: complete, score {score} ({:.0} s)",
-                    run.id, attempt.wall_s
-                );
+                eprintln!("run {}: complete, score {score} ({:.0} s)", run.id, attempt.wall_s);
                 return Ok(RunOneOutcome::Complete(completion));
             }
             Err(err) => {
                 attempt.outcome = Some(Outcome::Failed);
                 registry.save_attempt(&run.id, &attempt)?;
                 failures += 1;
-                eprintln!(
-                    "run {}: attempt {number} failed: {err:#}\n{}",
-                    run.id,
-                    last_lines(&log, 5)
-                );
+                eprintln!("run {}: attempt {number} failed: {err:#}\n{}", run.id, last_lines(&log, 5));
             }
         }
     }
@@ -139,27 +113,14 @@ pub fn run_one(
 fn reported_result(stdout: &Path) -> Result<RunResult> {
     let text = std::fs::read_to_string(stdout)?;
     // Anything a library printed before the JSON is skipped.
-    let start = if text.starts_with('{') {
-        0
-    } else {
-        text.find("\n{")
-            .map(|i| i + 1)
-            .context("no result JSON on stdout")?
-    };
+    let start = if text.starts_with('{') { 0 } else { text.find("\n{").map(|i| i + 1).context("no result JSON on stdout")? };
     let mut stream = serde_json::Deserializer::from_str(&text[start..]).into_iter::<RunResult>();
-    stream
-        .next()
-        .context("no result JSON on stdout")?
-        .context("the result JSON on stdout is not a run result")
+    stream.next().context("no result JSON on stdout")?.context("the result JSON on stdout is not a run result")
 }
 
 /// The last `n` lines of a log, indented, for error messages.
 pub fn last_lines(path: &Path, n: usize) -> String {
     let text = std::fs::read_to_string(path).unwrap_or_default();
     let lines: Vec<&str> = text.lines().collect();
-    lines[lines.len().saturating_sub(n)..]
-        .iter()
-        .map(|l| format!("    {l}"))
-        .collect::<Vec<_>>()
-        .join("\n")
+    lines[lines.len().saturating_sub(n)..].iter().map(|l| format!("    {l}")).collect::<Vec<_>>().join("\n")
 }

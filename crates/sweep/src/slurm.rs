@@ -50,20 +50,11 @@ pub fn array_script(input: &ScriptInput) -> String {
     for option in &r.sbatch {
         lines.push(format!("#SBATCH {option}"));
     }
-    lines.push(format!(
-        "#SBATCH --output={}/logs/%A_%a.out",
-        input.submission_dir.display()
-    ));
+    lines.push(format!("#SBATCH --output={}/logs/%A_%a.out", input.submission_dir.display()));
     lines.push(String::new());
-    lines.push(
-        "# One array task = one run of the sweep: the index is the run's place in spec.json."
-            .into(),
-    );
+    lines.push("# One array task = one run of the sweep: the index is the run's place in spec.json.".into());
     lines.push("set -euo pipefail".into());
-    lines.push(format!(
-        "export COINBENCH_RESULTS={}",
-        shell_quote(&input.results_dir.display().to_string())
-    ));
+    lines.push(format!("export COINBENCH_RESULTS={}", shell_quote(&input.results_dir.display().to_string())));
     lines.push(format!(
         "exec {} sweep run-one {} --index \"$SLURM_ARRAY_TASK_ID\"",
         shell_quote(&input.exe.display().to_string()),
@@ -87,21 +78,14 @@ pub fn compress_ranges(indices: &[usize]) -> String {
             i += 1;
             end = sorted[i];
         }
-        parts.push(if start == end {
-            start.to_string()
-        } else {
-            format!("{start}-{end}")
-        });
+        parts.push(if start == end { start.to_string() } else { format!("{start}-{end}") });
         i += 1;
     }
     parts.join(",")
 }
 
 fn shell_quote(text: &str) -> String {
-    if text
-        .chars()
-        .all(|c| c.is_ascii_alphanumeric() || "/._-+=:,".contains(c))
-    {
+    if text.chars().all(|c| c.is_ascii_alphanumeric() || "/._-+=:,".contains(c)) {
         text.to_string()
     } else {
         format!("'{}'", text.replace('\'', "'\\''"))
@@ -123,25 +107,12 @@ fn slurm_command(program: &str, args: &[&str]) -> Result<std::process::Output> {
 pub fn submit(script: &Path) -> Result<String> {
     let out = slurm_command("sbatch", &["--parsable", &script.display().to_string()])?;
     if !out.status.success() {
-        bail!(
-            "sbatch {} failed: {}",
-            script.display(),
-            String::from_utf8_lossy(&out.stderr).trim()
-        );
+        bail!("sbatch {} failed: {}", script.display(), String::from_utf8_lossy(&out.stderr).trim());
     }
     // `--parsable` prints `JOBID` or `JOBID;CLUSTER`.
     let text = String::from_utf8_lossy(&out.stdout);
-    let id = text
-        .trim()
-        .split(';')
-        .next()
-        .unwrap_or_default()
-        .to_string();
-    anyhow::ensure!(
-        !id.is_empty() && id.chars().all(|c| c.is_ascii_digit()),
-        "sbatch printed no job id: `{}`",
-        text.trim()
-    );
+    let id = text.trim().split(';').next().unwrap_or_default().to_string();
+    anyhow::ensure!(!id.is_empty() && id.chars().all(|c| c.is_ascii_digit()), "sbatch printed no job id: `{}`", text.trim());
     Ok(id)
 }
 
@@ -173,21 +144,10 @@ pub fn accounted_tasks(job_ids: &[String]) -> Result<BTreeMap<(String, usize), S
         return Ok(BTreeMap::new());
     }
     let list = job_ids.join(",");
-    let out = slurm_command(
-        "sacct",
-        &["-n", "-P", "-X", "-j", &list, "-o", "JobID,State"],
-    )
-    .map_err(|e| e.to_string())?;
+    let out = slurm_command("sacct", &["-n", "-P", "-X", "-j", &list, "-o", "JobID,State"]).map_err(|e| e.to_string())?;
     let stderr = String::from_utf8_lossy(&out.stderr).trim().to_string();
     if !out.status.success() || stderr.contains("disabled") {
-        return Err(format!(
-            "sacct: {}",
-            if stderr.is_empty() {
-                "failed".into()
-            } else {
-                stderr
-            }
-        ));
+        return Err(format!("sacct: {}", if stderr.is_empty() { "failed".into() } else { stderr }));
     }
     Ok(array_task_lines(&String::from_utf8_lossy(&out.stdout)))
 }
@@ -217,15 +177,9 @@ mod tests {
 
     #[test]
     fn array_task_lines_are_read() {
-        let tasks = array_task_lines(
-            "12_0|RUNNING\n12_[1-3%2]|PENDING\n12_4.batch|CANCELLED\n13_7|COMPLETED\n",
-        );
-        let expected: BTreeMap<(String, usize), String> = [
-            (("12".into(), 0), "RUNNING".into()),
-            (("13".into(), 7), "COMPLETED".into()),
-        ]
-        .into_iter()
-        .collect();
+        let tasks = array_task_lines("12_0|RUNNING\n12_[1-3%2]|PENDING\n12_4.batch|CANCELLED\n13_7|COMPLETED\n");
+        let expected: BTreeMap<(String, usize), String> =
+            [(("12".into(), 0), "RUNNING".into()), (("13".into(), 7), "COMPLETED".into())].into_iter().collect();
         assert_eq!(tasks, expected);
     }
 

@@ -129,13 +129,7 @@ impl RunConfig {
     pub fn result_slot(&self) -> String {
         let kind = (self.weights != "none").then(|| weights_kind(&self.weights));
         let row = RowKey::new(kind.as_deref(), &self.model, self.strategy);
-        format!(
-            "{}/{}/{}/seed{}.json",
-            self.preset,
-            self.task,
-            row.slug(),
-            self.seed
-        )
+        format!("{}/{}/{}/seed{}.json", self.preset, self.task, row.slug(), self.seed)
     }
 
     /// The `coinbench train` arguments that perform this run.
@@ -177,10 +171,7 @@ impl Run {
     /// `task model weights strategy seed`, for listings.
     pub fn describe(&self) -> String {
         let c = &self.config;
-        format!(
-            "{} {} {} {} seed {} [{}]",
-            c.task, c.model, self.weights_name, c.strategy, c.seed, c.preset
-        )
+        format!("{} {} {} {} seed {} [{}]", c.task, c.model, self.weights_name, c.strategy, c.seed, c.preset)
     }
 }
 
@@ -188,39 +179,22 @@ impl SweepSpec {
     /// Reads and checks a sweep file; errors name the file and the field.
     pub fn load(path: &Path) -> Result<Self> {
         let text = std::fs::read_to_string(path).with_context(|| {
-            format!(
-                "cannot read the sweep file {} (the shipped ones are envs/sweeps/*.json)",
-                path.display()
-            )
+            format!("cannot read the sweep file {} (the shipped ones are envs/sweeps/*.json)", path.display())
         })?;
-        let spec: SweepSpec = serde_json::from_str(&text).with_context(|| {
-            format!(
-                "{} is not a valid sweep file ({SWEEP_SCHEMA})",
-                path.display()
-            )
-        })?;
-        spec.check()
-            .with_context(|| format!("in {}", path.display()))?;
+        let spec: SweepSpec = serde_json::from_str(&text)
+            .with_context(|| format!("{} is not a valid sweep file ({SWEEP_SCHEMA})", path.display()))?;
+        spec.check().with_context(|| format!("in {}", path.display()))?;
         Ok(spec)
     }
 
     fn check(&self) -> Result<()> {
         if self.schema != SWEEP_SCHEMA {
-            bail!(
-                "schema `{}`, this coinbench reads `{SWEEP_SCHEMA}`",
-                self.schema
-            );
+            bail!("schema `{}`, this coinbench reads `{SWEEP_SCHEMA}`", self.schema);
         }
         let name_ok = !self.name.is_empty()
-            && self
-                .name
-                .chars()
-                .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_');
+            && self.name.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_');
         if !name_ok {
-            bail!(
-                "`name` must be letters, digits, `-` or `_` (it names a directory), not `{}`",
-                self.name
-            );
+            bail!("`name` must be letters, digits, `-` or `_` (it names a directory), not `{}`", self.name);
         }
         if self.tasks.is_empty() || self.rows.is_empty() {
             bail!("`tasks` and `rows` must each name at least one entry");
@@ -269,9 +243,7 @@ impl SweepSpec {
             catalogue.all_tasks()?
         } else {
             for task in &spec.tasks {
-                catalogue
-                    .check_task(task)
-                    .with_context(|| format!("`tasks`: {task}"))?;
+                catalogue.check_task(task).with_context(|| format!("`tasks`: {task}"))?;
             }
             spec.tasks.clone()
         };
@@ -282,9 +254,7 @@ impl SweepSpec {
         for (i, row) in spec.rows.iter().enumerate() {
             let preset = row.preset.clone().unwrap_or_else(|| spec.preset.clone());
             if !presets.contains_key(&preset) {
-                let settings = catalogue
-                    .preset(&preset)
-                    .with_context(|| format!("row {i}: preset `{preset}`"))?;
+                let settings = catalogue.preset(&preset).with_context(|| format!("row {i}: preset `{preset}`"))?;
                 presets.insert(preset.clone(), settings);
             }
             let settings = &presets[&preset];
@@ -294,18 +264,11 @@ impl SweepSpec {
             };
             catalogue
                 .check_model(&row.model, &weights)
-                .with_context(|| {
-                    format!(
-                        "row {i}: model `{}` with weights `{}`",
-                        row.model, row.weights
-                    )
-                })?;
+                .with_context(|| format!("row {i}: model `{}` with weights `{}`", row.model, row.weights))?;
             let seeds = match &spec.seeds {
                 Some(seeds) => seeds.clone(),
                 None => serde_json::from_value(settings.get("seeds").cloned().unwrap_or_default())
-                    .with_context(|| {
-                        format!("preset `{preset}` names no seeds; give `seeds` in the sweep file")
-                    })?,
+                    .with_context(|| format!("preset `{preset}` names no seeds; give `seeds` in the sweep file"))?,
             };
             for &strategy in &row.strategies {
                 for task in &tasks {
@@ -332,12 +295,7 @@ impl SweepSpec {
                                 weights_kind(&weights)
                             );
                         }
-                        runs.push(Run {
-                            index: runs.len(),
-                            id,
-                            weights_name: row.weights.clone(),
-                            config,
-                        });
+                        runs.push(Run { index: runs.len(), id, weights_name: row.weights.clone(), config });
                     }
                 }
             }
@@ -353,9 +311,7 @@ pub fn expand_env(text: &str) -> Result<String> {
     while let Some(start) = rest.find("${") {
         out.push_str(&rest[..start]);
         let after = &rest[start + 2..];
-        let end = after
-            .find('}')
-            .with_context(|| format!("`{text}` has a `${{` without its `}}`"))?;
+        let end = after.find('}').with_context(|| format!("`{text}` has a `${{` without its `}}`"))?;
         let name = &after[..end];
         let value = std::env::var(name).map_err(|_| {
             anyhow::anyhow!(
@@ -383,14 +339,7 @@ pub fn canonical_json(value: &serde_json::Value) -> String {
                 .collect();
             format!("{{{}}}", fields.join(","))
         }
-        Value::Array(items) => format!(
-            "[{}]",
-            items
-                .iter()
-                .map(canonical_json)
-                .collect::<Vec<_>>()
-                .join(",")
-        ),
+        Value::Array(items) => format!("[{}]", items.iter().map(canonical_json).collect::<Vec<_>>().join(",")),
         other => other.to_string(),
     }
 }
@@ -410,9 +359,7 @@ mod tests {
             Ok(())
         }
         fn check_task(&self, task: &str) -> Result<()> {
-            known_task(task)
-                .map(|_| ())
-                .with_context(|| format!("unknown task `{task}`"))
+            known_task(task).map(|_| ()).with_context(|| format!("unknown task `{task}`"))
         }
         fn all_tasks(&self) -> Result<Vec<String>> {
             Ok(TASKS.iter().map(|t| t.id.to_string()).collect())
@@ -439,15 +386,9 @@ mod tests {
     fn the_grid_expands_rows_strategies_tasks_seeds_in_order() {
         let runs = spec(GRID).expand(&Known).unwrap();
         assert_eq!(runs.len(), 3 * 12 * 3, "seeds default to the preset's");
-        assert_eq!(
-            runs.iter().map(|r| r.index).collect::<Vec<_>>(),
-            (0..runs.len()).collect::<Vec<_>>()
-        );
+        assert_eq!(runs.iter().map(|r| r.index).collect::<Vec<_>>(), (0..runs.len()).collect::<Vec<_>>());
         let first = &runs[0].config;
-        assert_eq!(
-            (first.task.as_str(), first.strategy, first.seed),
-            ("adroit-pen", Strategy::Frozen, 100)
-        );
+        assert_eq!((first.task.as_str(), first.strategy, first.seed), ("adroit-pen", Strategy::Frozen, 100));
         assert_eq!(runs[1].config.seed, 200);
         assert_eq!(runs[3].config.task, "adroit-relocate");
         assert_eq!(runs[36].config.strategy, Strategy::Finetune);
@@ -469,10 +410,7 @@ mod tests {
         for (k, v) in value.as_object().unwrap().iter().rev() {
             reversed.insert(k.clone(), v.clone());
         }
-        assert_eq!(
-            canonical_json(&value),
-            canonical_json(&serde_json::Value::Object(reversed))
-        );
+        assert_eq!(canonical_json(&value), canonical_json(&serde_json::Value::Object(reversed)));
         // Any field, the preset's settings included, changes it.
         let mut other = config.clone();
         other.seed = 101;
@@ -503,27 +441,9 @@ mod tests {
                 preset: "paper".into(),
                 preset_settings: serde_json::Value::Null,
             };
-            let recorded = (weights != "none").then(|| Weights {
-                kind: weights_kind(weights),
-                path: "p".into(),
-                sha256: None,
-            });
-            let result = RunResult::new(
-                "adroit-pen",
-                "adroit",
-                Metric::Success,
-                model,
-                recorded,
-                strategy,
-                "paper",
-                200,
-                serde_json::Value::Null,
-            );
-            assert_eq!(
-                Path::new(&config.result_slot()),
-                result.path_in(Path::new("")),
-                "{model} {weights}"
-            );
+            let recorded = (weights != "none").then(|| Weights { kind: weights_kind(weights), path: "p".into(), sha256: None });
+            let result = RunResult::new("adroit-pen", "adroit", Metric::Success, model, recorded, strategy, "paper", 200, serde_json::Value::Null);
+            assert_eq!(Path::new(&config.result_slot()), result.path_in(Path::new("")), "{model} {weights}");
         }
     }
 
@@ -531,36 +451,14 @@ mod tests {
     fn bad_grids_name_the_problem() {
         let err = |text: &str| {
             let spec: SweepSpec = serde_json::from_str(text).unwrap();
-            format!(
-                "{:#}",
-                spec.check()
-                    .and_then(|_| spec.expand(&Known).map(|_| ()))
-                    .unwrap_err()
-            )
+            format!("{:#}", spec.check().and_then(|_| spec.expand(&Known).map(|_| ())).unwrap_err())
         };
-        let repeated = GRID
-            .replace(r#""preset": "paper-ft-wd""#, r#""preset": "paper""#)
-            .replace("vit-b16+coin", "vit-b16");
-        assert!(
-            err(&repeated).contains("repeats a run of an earlier row"),
-            "{}",
-            err(&repeated)
-        );
-        let unnamed = GRID.replace(
-            r#""weights": "mvp", "strategies": ["finetune"]"#,
-            r#""weights": "vc1", "strategies": ["finetune"]"#,
-        );
-        assert!(
-            err(&unnamed).contains("uses weights `vc1`, which `weights` does not name"),
-            "{}",
-            err(&unnamed)
-        );
+        let repeated = GRID.replace(r#""preset": "paper-ft-wd""#, r#""preset": "paper""#).replace("vit-b16+coin", "vit-b16");
+        assert!(err(&repeated).contains("repeats a run of an earlier row"), "{}", err(&repeated));
+        let unnamed = GRID.replace(r#""weights": "mvp", "strategies": ["finetune"]"#, r#""weights": "vc1", "strategies": ["finetune"]"#);
+        assert!(err(&unnamed).contains("uses weights `vc1`, which `weights` does not name"), "{}", err(&unnamed));
         let task = GRID.replace(r#"["all"]"#, r#"["adroit-door"]"#);
-        assert!(
-            err(&task).contains("unknown task `adroit-door`"),
-            "{}",
-            err(&task)
-        );
+        assert!(err(&task).contains("unknown task `adroit-door`"), "{}", err(&task));
         // Two files of one kind (mvp) for one model and strategy: one table row, one result file.
         let same_row = r#"{
             "schema": "coinbench.sweep/1", "name": "grid", "preset": "paper", "tasks": ["adroit-pen"], "seeds": [100],
@@ -571,12 +469,7 @@ mod tests {
             ],
             "resources": {"gpus": 0, "cpus_per_task": 1, "mem": "1G", "time": "1:00:00"}
         }"#;
-        assert!(
-            err(&same_row)
-                .contains("rows 0 and 1 both write paper/adroit-pen/mvp-finetuned/seed100.json"),
-            "{}",
-            err(&same_row)
-        );
+        assert!(err(&same_row).contains("rows 0 and 1 both write paper/adroit-pen/mvp-finetuned/seed100.json"), "{}", err(&same_row));
         let name = GRID.replace(r#""name": "grid""#, r#""name": "a/b""#);
         assert!(err(&name).contains("names a directory"), "{}", err(&name));
     }
@@ -585,18 +478,10 @@ mod tests {
     fn environment_variables_expand_and_an_unset_one_is_named() {
         // SAFETY: only this test reads or writes these variables.
         unsafe { std::env::set_var("COINBENCH_SWEEP_TEST_DIR", "/ckpt") };
-        assert_eq!(
-            expand_env("mvp:${COINBENCH_SWEEP_TEST_DIR}/mvp.pth").unwrap(),
-            "mvp:/ckpt/mvp.pth"
-        );
+        assert_eq!(expand_env("mvp:${COINBENCH_SWEEP_TEST_DIR}/mvp.pth").unwrap(), "mvp:/ckpt/mvp.pth");
         assert_eq!(expand_env("none").unwrap(), "none");
-        let err = expand_env("vc1:${COINBENCH_SWEEP_TEST_UNSET}/vc1.pth")
-            .unwrap_err()
-            .to_string();
-        assert!(
-            err.contains("${COINBENCH_SWEEP_TEST_UNSET}, which is not set"),
-            "{err}"
-        );
+        let err = expand_env("vc1:${COINBENCH_SWEEP_TEST_UNSET}/vc1.pth").unwrap_err().to_string();
+        assert!(err.contains("${COINBENCH_SWEEP_TEST_UNSET}, which is not set"), "{err}");
         assert!(expand_env("${OPEN").is_err());
     }
 }

@@ -13,24 +13,15 @@ use crate::spec::{Run, SweepSpec};
 #[derive(Debug, Clone, PartialEq, Serialize)]
 #[serde(rename_all = "snake_case", tag = "state")]
 pub enum RunState {
-    Complete {
-        score: Option<f64>,
-    },
+    Complete { score: Option<f64> },
     /// In Slurm's queue: pending, running, completing, … (squeue's word).
-    Queued {
-        slurm_state: String,
-    },
+    Queued { slurm_state: String },
     /// An attempt holds the run's lock.
     Running,
     /// The last attempt failed; `exhausted` when the retries are used up.
-    Failed {
-        failures: u32,
-        exhausted: bool,
-    },
+    Failed { failures: u32, exhausted: bool },
     /// The last attempt started and never finished (cancelled, timed out, killed).
-    Interrupted {
-        slurm_state: Option<String>,
-    },
+    Interrupted { slurm_state: Option<String> },
     NotStarted,
 }
 
@@ -40,9 +31,7 @@ impl RunState {
             RunState::Complete { .. } => "complete",
             RunState::Queued { .. } => "queued",
             RunState::Running => "running",
-            RunState::Failed {
-                exhausted: true, ..
-            } => "failed (retries used up)",
+            RunState::Failed { exhausted: true, .. } => "failed (retries used up)",
             RunState::Failed { .. } => "failed",
             RunState::Interrupted { .. } => "interrupted",
             RunState::NotStarted => "not started",
@@ -51,15 +40,7 @@ impl RunState {
 
     /// Whether a launch or resume should (re)start the run.
     pub fn wants_launch(&self) -> bool {
-        matches!(
-            self,
-            RunState::Interrupted { .. }
-                | RunState::NotStarted
-                | RunState::Failed {
-                    exhausted: false,
-                    ..
-                }
-        )
+        matches!(self, RunState::Interrupted { .. } | RunState::NotStarted | RunState::Failed { exhausted: false, .. })
     }
 }
 
@@ -102,16 +83,10 @@ pub fn sweep_status(registry: &Registry, spec: &SweepSpec, runs: &[Run]) -> Swee
             }
         }
     }
-    let jobs: Vec<String> = submissions
-        .iter()
-        .filter_map(|(_, s)| s.slurm_job.clone())
-        .collect();
+    let jobs: Vec<String> = submissions.iter().filter_map(|(_, s)| s.slurm_job.clone()).collect();
     let mut notes = Vec::new();
     let by_id = |tasks: BTreeMap<(String, usize), String>| -> BTreeMap<String, String> {
-        tasks
-            .into_iter()
-            .filter_map(|(key, state)| slurm_runs.get(&key).map(|id| (id.clone(), state)))
-            .collect()
+        tasks.into_iter().filter_map(|(key, state)| slurm_runs.get(&key).map(|id| (id.clone(), state))).collect()
     };
     let queued = match slurm::queued_tasks(&jobs) {
         Ok(tasks) => by_id(tasks),
@@ -132,30 +107,22 @@ pub fn sweep_status(registry: &Registry, spec: &SweepSpec, runs: &[Run]) -> Swee
         .iter()
         .map(|run| {
             let attempts = registry.attempts(&run.id);
-            let failures = attempts
-                .iter()
-                .filter(|a| a.outcome == Some(Outcome::Failed))
-                .count() as u32;
+            let failures = attempts.iter().filter(|a| a.outcome == Some(Outcome::Failed)).count() as u32;
             let state = if let Some((completion, _)) = registry.completion(run) {
-                RunState::Complete {
-                    score: completion.score,
-                }
+                RunState::Complete { score: completion.score }
             } else if let Some(state) = queued.get(&run.id) {
-                RunState::Queued {
-                    slurm_state: state.clone(),
-                }
+                RunState::Queued { slurm_state: state.clone() }
             } else if registry.is_locked(&run.id) {
                 RunState::Running
             } else {
                 match attempts.last() {
                     None => RunState::NotStarted,
-                    Some(a) if a.outcome.is_none() => RunState::Interrupted {
-                        slurm_state: accounted.get(&run.id).cloned(),
-                    },
-                    Some(a) if a.outcome == Some(Outcome::Failed) => RunState::Failed {
-                        failures,
-                        exhausted: failures >= allowed,
-                    },
+                    Some(a) if a.outcome.is_none() => {
+                        RunState::Interrupted { slurm_state: accounted.get(&run.id).cloned() }
+                    }
+                    Some(a) if a.outcome == Some(Outcome::Failed) => {
+                        RunState::Failed { failures, exhausted: failures >= allowed }
+                    }
                     // Complete once, but its result file is gone or was replaced.
                     Some(_) => RunState::NotStarted,
                 }
@@ -166,15 +133,9 @@ pub fn sweep_status(registry: &Registry, spec: &SweepSpec, runs: &[Run]) -> Swee
                 run: run.describe(),
                 state,
                 attempts: attempts.len(),
-                log: attempts
-                    .last()
-                    .map(|a| registry.attempt_path(&run.id, a.number, "log")),
+                log: attempts.last().map(|a| registry.attempt_path(&run.id, a.number, "log")),
             }
         })
         .collect();
-    SweepStatus {
-        runs: statuses,
-        slurm_jobs: jobs,
-        scheduler_notes: notes,
-    }
+    SweepStatus { runs: statuses, slurm_jobs: jobs, scheduler_notes: notes }
 }

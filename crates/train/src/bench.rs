@@ -46,24 +46,13 @@ impl BenchModel {
         let encoder_vs = VarStore::new(Device::Cpu);
         let encoder = build_encoder(&id, encoder_vs.root() / "encoder")?;
         let policy_vs = VarStore::new(Device::Cpu);
-        let config =
-            PolicyConfig::new(encoder.feature_dim(), proprio_dim as i64, action_dim as i64);
+        let config = PolicyConfig::new(encoder.feature_dim(), proprio_dim as i64, action_dim as i64);
         let policy = Policy::new(&(policy_vs.root() / "policy"), config);
-        Ok(BenchModel {
-            encoder_vs,
-            encoder,
-            policy_vs,
-            policy,
-        })
+        Ok(BenchModel { encoder_vs, encoder, policy_vs, policy })
     }
 
     fn parameters(&self) -> i64 {
-        self.encoder_vs
-            .variables()
-            .values()
-            .chain(self.policy_vs.variables().values())
-            .map(|t| t.numel() as i64)
-            .sum()
+        self.encoder_vs.variables().values().chain(self.policy_vs.variables().values()).map(|t| t.numel() as i64).sum()
     }
 }
 
@@ -108,53 +97,24 @@ pub struct EvalRound {
 }
 
 /// Env-steps per second of one evaluation of `evaluator`'s setup.
-fn eval_rate(
-    evaluator: &mut Evaluator,
-    encoder: &dyn coinbench_models::Encoder,
-    policy: &Policy,
-    seed: u64,
-) -> Result<f64> {
+fn eval_rate(evaluator: &mut Evaluator, encoder: &dyn coinbench_models::Encoder, policy: &Policy, seed: u64) -> Result<f64> {
     let mut actor = PolicyActor::new(encoder, policy, evaluator.setup().envs, 224, Device::Cpu);
     let out = evaluator.run(seed, &mut actor)?;
     Ok(out.env_steps as f64 / out.wall_s)
 }
 
 /// Env-steps per second of the plain Python loop, in its own process like a user's script.
-fn python_rate(
-    spec: &TaskSpec,
-    render: &RenderSettings,
-    model: &str,
-    episodes: usize,
-    seed: u64,
-) -> Result<f64> {
-    let script = paths::python_dir()
-        .join("tools")
-        .join("bench_python_eval.py");
+fn python_rate(spec: &TaskSpec, render: &RenderSettings, model: &str, episodes: usize, seed: u64) -> Result<f64> {
+    let script = paths::python_dir().join("tools").join("bench_python_eval.py");
     let out = Command::new(paths::venv_python())
         .arg(&script)
         .arg(spec.to_json())
         .arg(render.to_json())
-        .args([
-            "--episodes",
-            &episodes.to_string(),
-            "--model",
-            timm_name(model)?,
-            "--seed",
-            &seed.to_string(),
-        ])
+        .args(["--episodes", &episodes.to_string(), "--model", timm_name(model)?, "--seed", &seed.to_string()])
         .output()
         .context("running the Python reference loop")?;
-    anyhow::ensure!(
-        out.status.success(),
-        "the Python reference failed:\n{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let json: serde_json::Value = serde_json::from_slice(
-        out.stdout
-            .split(|&b| b == b'\n')
-            .rfind(|l| !l.is_empty())
-            .unwrap_or(&[]),
-    )?;
+    anyhow::ensure!(out.status.success(), "the Python reference failed:\n{}", String::from_utf8_lossy(&out.stderr));
+    let json: serde_json::Value = serde_json::from_slice(out.stdout.split(|&b| b == b'\n').rfind(|l| !l.is_empty()).unwrap_or(&[]))?;
     json["steps_per_s"].as_f64().context("steps_per_s")
 }
 
@@ -181,16 +141,8 @@ fn sim_round_s(vector: &mut VecEnv, steps: usize) -> Result<f64> {
 /// measures every loop and part once, in turn, and every ratio is the median of the
 /// repeats' ratios: measured as blocks, one loop after another, the machine's drift
 /// (±40% within minutes here) lands on one loop only.
-pub fn bench_eval(
-    spec: &TaskSpec,
-    render: &RenderSettings,
-    model: &str,
-    episodes: usize,
-    repeats: usize,
-) -> Result<EvalBench> {
-    let BenchModel {
-        encoder, policy, ..
-    } = BenchModel::new(model, spec.proprio.dim, spec.action_dim)?;
+pub fn bench_eval(spec: &TaskSpec, render: &RenderSettings, model: &str, episodes: usize, repeats: usize) -> Result<EvalBench> {
+    let BenchModel { encoder, policy, .. } = BenchModel::new(model, spec.proprio.dim, spec.action_dim)?;
     let setup = |envs: usize, placement: Placement| EvalSetup {
         spec: spec.clone(),
         render: render.clone(),
@@ -205,23 +157,10 @@ pub fn bench_eval(
     let mut vector_eval = Evaluator::new(setup(episodes, Placement::Workers))?;
     let mut sim_vector = VecEnv::new(spec, render, episodes, Placement::Workers)?;
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-    let (vector_groups, vector_torch_threads) =
-        crate::evaluate::pipeline_plan(episodes, Placement::Workers, cores);
+    let (vector_groups, vector_torch_threads) = crate::evaluate::pipeline_plan(episodes, Placement::Workers, cores);
 
-    let frames = Tensor::randint(
-        256,
-        [
-            episodes as i64,
-            render.height as i64,
-            render.width as i64,
-            3,
-        ],
-        (Kind::Uint8, Device::Cpu),
-    );
-    let proprio = Tensor::zeros(
-        [episodes as i64, spec.proprio.dim as i64],
-        (Kind::Float, Device::Cpu),
-    );
+    let frames = Tensor::randint(256, [episodes as i64, render.height as i64, render.width as i64, 3], (Kind::Uint8, Device::Cpu));
+    let proprio = Tensor::zeros([episodes as i64, spec.proprio.dim as i64], (Kind::Float, Device::Cpu));
     let model_time = |threads: usize| {
         let previous = tch::get_num_threads();
         tch::set_num_threads(threads as i32);
@@ -252,15 +191,7 @@ pub fn bench_eval(
         // simulation hides behind (or hides) a 1-thread policy forward over all envs;
         // or the simulation, then the policy on every core.
         let round = sim_round.max(model_one).min(sim_round + model_all);
-        rounds.push(EvalRound {
-            sequential,
-            vector,
-            python,
-            sim_round,
-            model_one,
-            model_all,
-            ideal: episodes as f64 / round,
-        });
+        rounds.push(EvalRound { sequential, vector, python, sim_round, model_one, model_all, ideal: episodes as f64 / round });
     }
     let m = |f: fn(&EvalRound) -> f64| median(rounds.iter().map(f).collect());
     Ok(EvalBench {
@@ -297,25 +228,10 @@ pub struct TrainBench {
 
 /// Finetuning steps (encoder + policy, AdamW) on random frame histories, against the
 /// same steps in PyTorch eager, the two sides taking turns step by step.
-pub fn bench_train(
-    model: &str,
-    batch: usize,
-    steps: usize,
-    action_dim: usize,
-    proprio_dim: usize,
-) -> Result<TrainBench> {
-    let BenchModel {
-        encoder_vs: vs,
-        encoder,
-        policy_vs: pvs,
-        policy,
-    } = BenchModel::new(model, proprio_dim, action_dim)?;
+pub fn bench_train(model: &str, batch: usize, steps: usize, action_dim: usize, proprio_dim: usize) -> Result<TrainBench> {
+    let BenchModel { encoder_vs: vs, encoder, policy_vs: pvs, policy } = BenchModel::new(model, proprio_dim, action_dim)?;
     // The optimiser training uses: AdamW with layer-wise decay groups.
-    let mut opt = GroupedOptimizer::for_encoder_and_policy(
-        Some((encoder.as_ref(), &vs)),
-        &pvs,
-        &OptimConfig::default(),
-    )?;
+    let mut opt = GroupedOptimizer::for_encoder_and_policy(Some((encoder.as_ref(), &vs)), &pvs, &OptimConfig::default())?;
     let b = batch as i64;
     let frames = Tensor::randint(256, [3 * b, 256, 256, 3], (Kind::Uint8, Device::Cpu));
     let proprio = Tensor::randn([b, proprio_dim as i64], (Kind::Float, Device::Cpu));
@@ -324,17 +240,13 @@ pub fn bench_train(
         let start = Instant::now();
         let f = encode_frames(encoder.as_ref(), &frames, 224, true).view([b, 3, -1]);
         let p = (proprio_dim > 0).then(|| proprio.shallow_clone());
-        let loss = policy
-            .forward_t(&flare_fuse(&f, p.as_ref()), true)
-            .mse_loss(&target, tch::Reduction::Mean);
+        let loss = policy.forward_t(&flare_fuse(&f, p.as_ref()), true).mse_loss(&target, tch::Reduction::Mean);
         opt.zero_grad()?;
         loss.backward();
         opt.step()?;
         Ok(start.elapsed().as_secs_f64())
     };
-    let script = paths::python_dir()
-        .join("tools")
-        .join("bench_python_train.py");
+    let script = paths::python_dir().join("tools").join("bench_python_train.py");
     let args: Vec<String> = [
         ("--model", timm_name(model)?.to_string()),
         ("--batch", batch.to_string()),
@@ -344,8 +256,7 @@ pub fn bench_train(
     .into_iter()
     .flat_map(|(k, v)| [k.to_string(), v])
     .collect();
-    let mut pytorch = ReferenceProcess::start(&script, &args, &[])
-        .context("starting the PyTorch training reference")?;
+    let mut pytorch = ReferenceProcess::start(&script, &args, &[]).context("starting the PyTorch training reference")?;
     let mut pytorch_step = || pytorch.seconds(&serde_json::json!({ "step": true }));
     // Two warm-up steps each, then the sides take turns step by step, the first
     // alternating, so that a drift favours neither.
@@ -417,26 +328,15 @@ const GB: f64 = 1e9;
 /// Writes a store of `frames` frames of `spec`'s shapes, in episodes of `episode_len`,
 /// with seeded random pixels: memory does not depend on what the pixels show, and
 /// rendering gigabytes of real frames would take the benchmark an hour.
-pub fn write_synthetic_store(
-    dir: &std::path::Path,
-    spec: &TaskSpec,
-    frames: usize,
-    episode_len: usize,
-) -> Result<crate::demos::DemoStore> {
+pub fn write_synthetic_store(dir: &std::path::Path, spec: &TaskSpec, frames: usize, episode_len: usize) -> Result<crate::demos::DemoStore> {
     use crate::demos::{DemoMeta, DemoSource, DemoWriter, EpisodeData, ExpertInfo};
     let crop = coinbench_sim::protocol::CROP;
     let meta = DemoMeta::for_task(
         spec,
         crop,
         serde_json::json!({"synthetic": true}),
-        ExpertInfo {
-            name: "none (random pixels, memory benchmark)".into(),
-            quality: serde_json::Value::Null,
-            weights_sha256: None,
-        },
-        DemoSource::Imported {
-            from: "synthetic".into(),
-        },
+        ExpertInfo { name: "none (random pixels, memory benchmark)".into(), quality: serde_json::Value::Null, weights_sha256: None },
+        DemoSource::Imported { from: "synthetic".into() },
     );
     let mut writer = DemoWriter::create(dir, meta)?;
     tch::manual_seed(0);
@@ -444,14 +344,8 @@ pub fn write_synthetic_store(
     let mut seed = 0;
     while written < frames {
         let len = episode_len.min(frames - written);
-        let pixels = Vec::<u8>::try_from(Tensor::randint(
-            256,
-            [(len * crop * crop * 3) as i64],
-            (Kind::Uint8, Device::Cpu),
-        ))?;
-        let actions = Vec::<f32>::try_from(
-            Tensor::rand([(len * spec.action_dim) as i64], (Kind::Float, Device::Cpu)) * 2.0 - 1.0,
-        )?;
+        let pixels = Vec::<u8>::try_from(Tensor::randint(256, [(len * crop * crop * 3) as i64], (Kind::Uint8, Device::Cpu)))?;
+        let actions = Vec::<f32>::try_from(Tensor::rand([(len * spec.action_dim) as i64], (Kind::Float, Device::Cpu)) * 2.0 - 1.0)?;
         let proprio = vec![0.0f32; len * spec.proprio.dim];
         writer.push_episode(&EpisodeData {
             seed,
@@ -471,22 +365,11 @@ pub fn write_synthetic_store(
 
 /// The child side of the memory benchmark: `steps` finetuning steps of `model` on the
 /// store at `store_dir` through the real training loop, then this process's peak RSS.
-pub fn train_memory_run(
-    store_dir: &std::path::Path,
-    model: &str,
-    batch: usize,
-    micro_batch: Option<usize>,
-    steps: usize,
-) -> Result<MemoryPoint> {
+pub fn train_memory_run(store_dir: &std::path::Path, model: &str, batch: usize, micro_batch: Option<usize>, steps: usize) -> Result<MemoryPoint> {
     use crate::trainer::{train, Strategy, TrainConfig};
     let started = Instant::now();
     let store = crate::demos::DemoStore::open(store_dir)?;
-    let BenchModel {
-        encoder_vs: vs,
-        encoder,
-        policy_vs: pvs,
-        policy,
-    } = BenchModel::new(model, store.proprio_dim(), store.action_dim())?;
+    let BenchModel { encoder_vs: vs, encoder, policy_vs: pvs, policy } = BenchModel::new(model, store.proprio_dim(), store.action_dim())?;
     let cfg = TrainConfig {
         epochs: 1,
         batch_size: batch,
@@ -496,16 +379,7 @@ pub fn train_memory_run(
         show_progress: false,
         ..TrainConfig::paper(Strategy::Finetune, Device::Cpu, 0, model)
     };
-    train(
-        &cfg,
-        encoder.as_ref(),
-        &vs,
-        &policy,
-        &pvs,
-        &store,
-        &mut |_| Ok(0.0),
-        &mut |_| {},
-    )?;
+    train(&cfg, encoder.as_ref(), &vs, &policy, &pvs, &store, &mut |_| Ok(0.0), &mut |_| {})?;
     let peak = peak_rss_bytes().context("reading VmHWM from /proc/self/status")?;
     let store_bytes = std::fs::metadata(store_dir.join(crate::demos::FRAMES_FILE))?.len();
     Ok(MemoryPoint {
@@ -531,44 +405,22 @@ pub fn bench_train_memory(
     store_frames: &[usize],
     scratch: &std::path::Path,
 ) -> Result<MemoryBench> {
-    anyhow::ensure!(
-        !store_frames.is_empty(),
-        "the memory benchmark needs at least one store size"
-    );
+    anyhow::ensure!(!store_frames.is_empty(), "the memory benchmark needs at least one store size");
     let params = BenchModel::new(model, spec.proprio.dim, spec.action_dim)?.parameters();
     std::fs::create_dir_all(scratch)?;
     // Removed on drop, also when a run fails.
-    let tmp = tempfile::Builder::new()
-        .prefix("bench-memory-")
-        .tempdir_in(scratch)?;
+    let tmp = tempfile::Builder::new().prefix("bench-memory-").tempdir_in(scratch)?;
     let exe = std::env::current_exe().context("locating this binary to run the training child")?;
     let child = |dir: &std::path::Path, micro: Option<usize>| -> Result<MemoryPoint> {
         let mut cmd = Command::new(&exe);
         cmd.args(["bench", "train-memory", "--store"]).arg(dir);
-        cmd.args([
-            "--model",
-            model,
-            "--batch",
-            &batch.to_string(),
-            "--steps",
-            &steps.to_string(),
-        ]);
+        cmd.args(["--model", model, "--batch", &batch.to_string(), "--steps", &steps.to_string()]);
         if let Some(m) = micro {
             cmd.args(["--micro-batch", &m.to_string()]);
         }
-        let out = cmd
-            .output()
-            .context("running the training child of the memory benchmark")?;
-        anyhow::ensure!(
-            out.status.success(),
-            "the training child failed:\n{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-        let line = out
-            .stdout
-            .split(|&b| b == b'\n')
-            .rfind(|l| !l.is_empty())
-            .unwrap_or(&[]);
+        let out = cmd.output().context("running the training child of the memory benchmark")?;
+        anyhow::ensure!(out.status.success(), "the training child failed:\n{}", String::from_utf8_lossy(&out.stderr));
+        let line = out.stdout.split(|&b| b == b'\n').rfind(|l| !l.is_empty()).unwrap_or(&[]);
         serde_json::from_slice(line).context("the training child's JSON line")
     };
     let mut sizes = store_frames.to_vec();
@@ -585,11 +437,7 @@ pub fn bench_train_memory(
     }
     let whole: Vec<&MemoryPoint> = points.iter().filter(|p| p.micro_batch.is_none()).collect();
     let (first, last) = (whole[0], whole[whole.len() - 1]);
-    let growth = if last.store_gb > first.store_gb {
-        (last.peak_rss_gb - first.peak_rss_gb) / (last.store_gb - first.store_gb)
-    } else {
-        0.0
-    };
+    let growth = if last.store_gb > first.store_gb { (last.peak_rss_gb - first.peak_rss_gb) / (last.store_gb - first.store_gb) } else { 0.0 };
     Ok(MemoryBench {
         model: model.into(),
         strategy: "finetune".into(),

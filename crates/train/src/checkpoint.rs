@@ -56,11 +56,7 @@ impl RunConfig {
     /// are in the checkpoint), as `run::run_seed` builds it.
     pub fn model_id(&self) -> Result<ModelId> {
         let id = ModelId::parse(&self.model)?.with_weights(&Weights::parse(&self.weights)?);
-        Ok(if self.strategy == Strategy::Peft {
-            id.peft_variant()
-        } else {
-            id
-        })
+        Ok(if self.strategy == Strategy::Peft { id.peft_variant() } else { id })
     }
 }
 
@@ -86,9 +82,7 @@ pub enum WeightsFile<'a> {
 impl WeightsFile<'_> {
     fn write(&self, to: &Path) -> Result<()> {
         match self {
-            WeightsFile::Save(vs) => vs
-                .save(to)
-                .with_context(|| format!("saving {}", to.display())),
+            WeightsFile::Save(vs) => vs.save(to).with_context(|| format!("saving {}", to.display())),
             WeightsFile::Link(from) => std::fs::hard_link(from, to)
                 .or_else(|_| std::fs::copy(from, to).map(|_| ()))
                 .with_context(|| format!("linking {} to {}", from.display(), to.display())),
@@ -101,37 +95,19 @@ pub const POLICY_FILE: &str = "policy.safetensors";
 
 /// Saves the encoder, the policy and `config` into `dir`, replacing what was there;
 /// each weights file is either serialised or linked from another checkpoint.
-pub fn save(
-    dir: &Path,
-    config: &RunConfig,
-    encoder: WeightsFile,
-    policy: WeightsFile,
-) -> Result<()> {
+pub fn save(dir: &Path, config: &RunConfig, encoder: WeightsFile, policy: WeightsFile) -> Result<()> {
     let parent = dir.parent().context("checkpoint dir has no parent")?;
     std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
-    let tmp = parent.join(format!(
-        ".{}.partial",
-        dir.file_name().unwrap_or_default().to_string_lossy()
-    ));
+    let tmp = parent.join(format!(".{}.partial", dir.file_name().unwrap_or_default().to_string_lossy()));
     if tmp.exists() {
         std::fs::remove_dir_all(&tmp)?;
     }
     std::fs::create_dir_all(&tmp)?;
-    encoder
-        .write(&tmp.join(ENCODER_FILE))
-        .context("writing the encoder")?;
-    policy
-        .write(&tmp.join(POLICY_FILE))
-        .context("writing the policy")?;
-    write_atomic(
-        &tmp.join("config.json"),
-        serde_json::to_string_pretty(config)?.as_bytes(),
-    )?;
+    encoder.write(&tmp.join(ENCODER_FILE)).context("writing the encoder")?;
+    policy.write(&tmp.join(POLICY_FILE)).context("writing the policy")?;
+    write_atomic(&tmp.join("config.json"), serde_json::to_string_pretty(config)?.as_bytes())?;
     if dir.exists() {
-        let old = parent.join(format!(
-            ".{}.old",
-            dir.file_name().unwrap_or_default().to_string_lossy()
-        ));
+        let old = parent.join(format!(".{}.old", dir.file_name().unwrap_or_default().to_string_lossy()));
         if old.exists() {
             std::fs::remove_dir_all(&old)?;
         }
@@ -146,22 +122,13 @@ pub fn save(
 
 /// Loads the weights of a checkpoint saved by [`save`] into existing variable stores
 /// (an interrupted run's snapshot, into the run being resumed). Returns its config.
-pub fn restore(
-    dir: &Path,
-    encoder_vs: &mut VarStore,
-    policy_vs: &mut VarStore,
-) -> Result<RunConfig> {
+pub fn restore(dir: &Path, encoder_vs: &mut VarStore, policy_vs: &mut VarStore) -> Result<RunConfig> {
     let config_path = dir.join("config.json");
-    let text = std::fs::read_to_string(&config_path)
-        .with_context(|| format!("reading {}", config_path.display()))?;
-    let config: RunConfig = serde_json::from_str(&text)
-        .with_context(|| format!("{} is not a valid checkpoint config", config_path.display()))?;
-    encoder_vs
-        .load(dir.join("encoder.safetensors"))
-        .with_context(|| format!("restoring the encoder from {}", dir.display()))?;
-    policy_vs
-        .load(dir.join("policy.safetensors"))
-        .with_context(|| format!("restoring the policy from {}", dir.display()))?;
+    let text = std::fs::read_to_string(&config_path).with_context(|| format!("reading {}", config_path.display()))?;
+    let config: RunConfig =
+        serde_json::from_str(&text).with_context(|| format!("{} is not a valid checkpoint config", config_path.display()))?;
+    encoder_vs.load(dir.join("encoder.safetensors")).with_context(|| format!("restoring the encoder from {}", dir.display()))?;
+    policy_vs.load(dir.join("policy.safetensors")).with_context(|| format!("restoring the policy from {}", dir.display()))?;
     Ok(config)
 }
 
@@ -173,13 +140,7 @@ pub fn load(dir: &Path, device: Device) -> Result<Checkpoint> {
     tch::no_grad(|| policy_vs.load(dir.join("policy.safetensors")))
         .with_context(|| format!("loading {}/policy.safetensors", dir.display()))?;
     policy_vs.freeze();
-    Ok(Checkpoint {
-        config,
-        encoder,
-        encoder_vs,
-        policy,
-        policy_vs,
-    })
+    Ok(Checkpoint { config, encoder, encoder_vs, policy, policy_vs })
 }
 
 /// Whether `dir` looks like a checkpoint directory (it holds a `config.json`).
@@ -193,8 +154,8 @@ pub fn load_encoder(dir: &Path, device: Device) -> Result<(RunConfig, Box<dyn En
     let text = std::fs::read_to_string(&config_path).with_context(|| {
         format!("{} is not a checkpoint (no config.json); checkpoints are saved under results/checkpoints/", dir.display())
     })?;
-    let config: RunConfig = serde_json::from_str(&text)
-        .with_context(|| format!("{} is not a valid checkpoint config", config_path.display()))?;
+    let config: RunConfig =
+        serde_json::from_str(&text).with_context(|| format!("{} is not a valid checkpoint config", config_path.display()))?;
     anyhow::ensure!(
         config.schema == CHECKPOINT_SCHEMA,
         "{}: checkpoint schema `{}`, this coinbench reads `{CHECKPOINT_SCHEMA}`",

@@ -118,16 +118,7 @@ impl DemoMeta {
         expert: ExpertInfo,
         source: DemoSource,
     ) -> Self {
-        DemoMeta::new(
-            &spec.id,
-            spec.domain.name(),
-            [crop, crop, 3],
-            spec.action_dim,
-            spec.proprio.dim,
-            render,
-            expert,
-            source,
-        )
+        DemoMeta::new(&spec.id, spec.domain.name(), [crop, crop, 3], spec.action_dim, spec.proprio.dim, render, expert, source)
     }
 
     pub fn frame_bytes(&self) -> usize {
@@ -228,20 +219,12 @@ struct HashedFile {
 impl HashedFile {
     fn create(dir: &Path, name: &'static str) -> Result<Self> {
         let path = dir.join(name);
-        let file =
-            File::create(&path).with_context(|| format!("cannot create {}", path.display()))?;
-        Ok(HashedFile {
-            name,
-            out: BufWriter::with_capacity(1 << 20, file),
-            hasher: Sha256::new(),
-            bytes: 0,
-        })
+        let file = File::create(&path).with_context(|| format!("cannot create {}", path.display()))?;
+        Ok(HashedFile { name, out: BufWriter::with_capacity(1 << 20, file), hasher: Sha256::new(), bytes: 0 })
     }
 
     fn write(&mut self, data: &[u8]) -> Result<()> {
-        self.out
-            .write_all(data)
-            .with_context(|| format!("cannot write {}", self.name))?;
+        self.out.write_all(data).with_context(|| format!("cannot write {}", self.name))?;
         self.hasher.update(data);
         self.bytes += data.len() as u64;
         Ok(())
@@ -253,17 +236,9 @@ impl HashedFile {
     }
 
     fn finish(self) -> Result<(String, FileRecord)> {
-        let file = self
-            .out
-            .into_inner()
-            .map_err(|e| e.into_error())
-            .with_context(|| format!("cannot write {}", self.name))?;
-        file.sync_all()
-            .with_context(|| format!("cannot sync {}", self.name))?;
-        let record = FileRecord {
-            bytes: self.bytes,
-            sha256: hex::encode(self.hasher.finalize()),
-        };
+        let file = self.out.into_inner().map_err(|e| e.into_error()).with_context(|| format!("cannot write {}", self.name))?;
+        file.sync_all().with_context(|| format!("cannot sync {}", self.name))?;
+        let record = FileRecord { bytes: self.bytes, sha256: hex::encode(self.hasher.finalize()) };
         Ok((self.name.to_string(), record))
     }
 }
@@ -282,10 +257,7 @@ pub struct DemoWriter {
 
 /// `DIR.partial`, beside `DIR`.
 pub fn partial_dir_of(dir: &Path) -> PathBuf {
-    let mut name = dir
-        .file_name()
-        .map(|n| n.to_os_string())
-        .unwrap_or_default();
+    let mut name = dir.file_name().map(|n| n.to_os_string()).unwrap_or_default();
     name.push(".partial");
     dir.with_file_name(name)
 }
@@ -345,9 +317,7 @@ impl DemoWriter {
         let index = self.meta.episodes.len();
         let expect = |what: &str, got: usize, want: usize| -> Result<()> {
             if got != want {
-                bail!(
-                    "episode {index}: {what} has {got} values, expected {want} for {steps} steps"
-                );
+                bail!("episode {index}: {what} has {got} values, expected {want} for {steps} steps");
             }
             Ok(())
         };
@@ -380,28 +350,17 @@ impl DemoWriter {
             bail!("no episodes were written to {}", self.partial_dir.display());
         }
         let mut meta = self.meta;
-        for file in [
-            self.frames,
-            self.actions,
-            self.proprio,
-            self.rewards,
-            self.success,
-        ] {
+        for file in [self.frames, self.actions, self.proprio, self.rewards, self.success] {
             let (name, record) = file.finish()?;
             meta.files.insert(name, record);
         }
         let meta_path = self.partial_dir.join(META_FILE);
         let text = serde_json::to_string_pretty(&meta)?;
-        let mut file = File::create(&meta_path)
-            .with_context(|| format!("cannot create {}", meta_path.display()))?;
+        let mut file = File::create(&meta_path).with_context(|| format!("cannot create {}", meta_path.display()))?;
         file.write_all(text.as_bytes())?;
         file.sync_all()?;
         std::fs::rename(&self.partial_dir, &self.final_dir).with_context(|| {
-            format!(
-                "cannot rename {} to {}",
-                self.partial_dir.display(),
-                self.final_dir.display()
-            )
+            format!("cannot rename {} to {}", self.partial_dir.display(), self.final_dir.display())
         })?;
         if let Some(parent) = self.final_dir.parent() {
             // Persist the rename itself; failure here only weakens crash safety.
@@ -461,19 +420,10 @@ fn read_checked(dir: &Path, meta: &DemoMeta, name: &str, want_bytes: u64) -> Res
 }
 
 /// Checks that `name` exists with the size its shape and its record demand.
-fn check_size<'m>(
-    dir: &Path,
-    meta: &'m DemoMeta,
-    name: &str,
-    want_bytes: u64,
-) -> Result<&'m FileRecord> {
+fn check_size<'m>(dir: &Path, meta: &'m DemoMeta, name: &str, want_bytes: u64) -> Result<&'m FileRecord> {
     let path = dir.join(name);
     let Some(record) = meta.files.get(name) else {
-        bail!(
-            "{} has no checksum record for {name}; {}",
-            dir.join(META_FILE).display(),
-            meta.remedy(dir)
-        );
+        bail!("{} has no checksum record for {name}; {}", dir.join(META_FILE).display(), meta.remedy(dir));
     };
     let actual = std::fs::metadata(&path)
         .with_context(|| format!("{} is missing; {}", path.display(), meta.remedy(dir)))?
@@ -492,10 +442,7 @@ fn check_size<'m>(
 }
 
 fn f32s_from_le(bytes: &[u8]) -> Vec<f32> {
-    bytes
-        .chunks_exact(4)
-        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-        .collect()
+    bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
 }
 
 impl DemoStore {
@@ -549,34 +496,16 @@ impl DemoStore {
             );
         }
         if meta.episodes.is_empty() {
-            bail!(
-                "{} records no episodes; {}",
-                meta_path.display(),
-                meta.remedy(dir)
-            );
+            bail!("{} records no episodes; {}", meta_path.display(), meta.remedy(dir));
         }
         let rows = meta.num_frames() as u64;
         check_size(dir, &meta, FRAMES_FILE, rows * meta.frame_bytes() as u64)?;
-        let actions = f32s_from_le(&read_checked(
-            dir,
-            &meta,
-            ACTIONS_FILE,
-            rows * 4 * meta.action_dim as u64,
-        )?);
-        let proprio = f32s_from_le(&read_checked(
-            dir,
-            &meta,
-            PROPRIO_FILE,
-            rows * 4 * meta.proprio_dim as u64,
-        )?);
+        let actions = f32s_from_le(&read_checked(dir, &meta, ACTIONS_FILE, rows * 4 * meta.action_dim as u64)?);
+        let proprio = f32s_from_le(&read_checked(dir, &meta, PROPRIO_FILE, rows * 4 * meta.proprio_dim as u64)?);
         let rewards = f32s_from_le(&read_checked(dir, &meta, REWARDS_FILE, rows * 4)?);
-        let successes = read_checked(dir, &meta, SUCCESS_FILE, rows)?
-            .into_iter()
-            .map(|b| b != 0)
-            .collect();
+        let successes = read_checked(dir, &meta, SUCCESS_FILE, rows)?.into_iter().map(|b| b != 0).collect();
         let frames_path = dir.join(FRAMES_FILE);
-        let frames_file = File::open(&frames_path)
-            .with_context(|| format!("cannot open {}", frames_path.display()))?;
+        let frames_file = File::open(&frames_path).with_context(|| format!("cannot open {}", frames_path.display()))?;
         // SAFETY: the store is read-only once finished; nothing in this program writes to it
         // while it is mapped (a writer only ever writes into a fresh `.partial` directory).
         let frames = unsafe { Mmap::map(&frames_file) }
@@ -647,10 +576,7 @@ impl DemoStore {
 
     /// The episode that row `global_index` belongs to.
     pub fn episode_of(&self, global_index: usize) -> usize {
-        assert!(
-            global_index < self.num_frames(),
-            "row {global_index} out of range"
-        );
+        assert!(global_index < self.num_frames(), "row {global_index} out of range");
         // The last start not greater than the index.
         self.episode_starts.partition_point(|&s| s <= global_index) - 1
     }
@@ -736,36 +662,16 @@ impl DemoStore {
         }
         let mut differences = Vec::new();
         if self.num_episodes() != episodes {
-            differences.push(format!(
-                "it holds {} demos, the run wants {episodes}",
-                self.num_episodes()
-            ));
+            differences.push(format!("it holds {} demos, the run wants {episodes}", self.num_episodes()));
         }
         if self.meta.horizon != Some(horizon) {
-            let had = self
-                .meta
-                .horizon
-                .map_or("an unrecorded horizon".to_string(), |h| {
-                    format!("horizon {h}")
-                });
-            differences.push(format!(
-                "it was cut at {had}, the run uses horizon {horizon}"
-            ));
+            let had = self.meta.horizon.map_or("an unrecorded horizon".to_string(), |h| format!("horizon {h}"));
+            differences.push(format!("it was cut at {had}, the run uses horizon {horizon}"));
         }
         if self.meta.expert.name != expert {
-            differences.push(format!(
-                "its expert is `{}`, the task's is `{expert}`",
-                self.meta.expert.name
-            ));
-        } else if let Some(now) =
-            expert_weights.filter(|&now| self.meta.expert.weights_sha256.as_deref() != Some(now))
-        {
-            let had = self
-                .meta
-                .expert
-                .weights_sha256
-                .as_deref()
-                .map_or("unrecorded".to_string(), |h| format!("sha256 {h}"));
+            differences.push(format!("its expert is `{}`, the task's is `{expert}`", self.meta.expert.name));
+        } else if let Some(now) = expert_weights.filter(|&now| self.meta.expert.weights_sha256.as_deref() != Some(now)) {
+            let had = self.meta.expert.weights_sha256.as_deref().map_or("unrecorded".to_string(), |h| format!("sha256 {h}"));
             differences.push(format!("its expert's weights ({had}) are not the task's expert's now (sha256 {now}): the expert was retrained"));
         }
         if differences.is_empty() {
@@ -799,32 +705,17 @@ impl DemoStore {
 }
 
 /// Lists the keys (dotted paths) where `demos` and `now` differ.
-fn diff_json(
-    demos: &serde_json::Value,
-    now: &serde_json::Value,
-    prefix: &str,
-    out: &mut Vec<String>,
-) {
+fn diff_json(demos: &serde_json::Value, now: &serde_json::Value, prefix: &str, out: &mut Vec<String>) {
     use serde_json::Value;
-    let key_of = |k: &str| {
-        if prefix.is_empty() {
-            k.to_string()
-        } else {
-            format!("{prefix}.{k}")
-        }
-    };
+    let key_of = |k: &str| if prefix.is_empty() { k.to_string() } else { format!("{prefix}.{k}") };
     match (demos, now) {
         (Value::Object(a), Value::Object(b)) => {
             let keys: std::collections::BTreeSet<&String> = a.keys().chain(b.keys()).collect();
             for k in keys {
                 match (a.get(k), b.get(k)) {
                     (Some(x), Some(y)) => diff_json(x, y, &key_of(k), out),
-                    (Some(x), None) => {
-                        out.push(format!("`{}` (demos: {x}, now: absent)", key_of(k)))
-                    }
-                    (None, Some(y)) => {
-                        out.push(format!("`{}` (demos: absent, now: {y})", key_of(k)))
-                    }
+                    (Some(x), None) => out.push(format!("`{}` (demos: {x}, now: absent)", key_of(k))),
+                    (None, Some(y)) => out.push(format!("`{}` (demos: absent, now: {y})", key_of(k))),
                     (None, None) => unreachable!(),
                 }
             }
@@ -833,11 +724,7 @@ fn diff_json(
         // Numbers written as 1 and 1.0 are the same setting.
         (Value::Number(a), Value::Number(b)) if a.as_f64() == b.as_f64() => {}
         (a, b) => {
-            let key = if prefix.is_empty() {
-                "(whole settings)".to_string()
-            } else {
-                prefix.to_string()
-            };
+            let key = if prefix.is_empty() { "(whole settings)".to_string() } else { prefix.to_string() };
             out.push(format!("`{key}` (demos: {a}, now: {b})"));
         }
     }
@@ -848,39 +735,24 @@ fn diff_json(
 pub fn gather_frames(store: &DemoStore, indices: &[usize], device: Device) -> Tensor {
     let [h, w, c] = store.frame_shape();
     let frame_bytes = store.frame_bytes();
-    let staging = Tensor::empty(
-        [indices.len() as i64, h as i64, w as i64, c as i64],
-        (Kind::Uint8, Device::Cpu),
-    );
+    let staging = Tensor::empty([indices.len() as i64, h as i64, w as i64, c as i64], (Kind::Uint8, Device::Cpu));
     if !indices.is_empty() {
         // SAFETY: `staging` is a fresh contiguous CPU uint8 tensor of exactly
         // indices.len() * frame_bytes bytes, owned here and not aliased while we fill it.
         let buffer = unsafe {
-            std::slice::from_raw_parts_mut(
-                staging.data_ptr() as *mut u8,
-                indices.len() * frame_bytes,
-            )
+            std::slice::from_raw_parts_mut(staging.data_ptr() as *mut u8, indices.len() * frame_bytes)
         };
         // `pread`, not the mapping: mapped pages a process has touched count as its
         // resident memory, so an epoch over the mapping would grow the trainer's RSS to
         // the size of the store. Read pages stay in the page cache, which the kernel reclaims.
         use std::os::unix::fs::FileExt;
-        buffer
-            .par_chunks_mut(frame_bytes)
-            .zip(indices.par_iter())
-            .for_each(|(dst, &i)| {
-                assert!(
-                    i < store.num_frames(),
-                    "frame {i} of a store with {} frames",
-                    store.num_frames()
-                );
-                store
-                    .frames_file
-                    .read_exact_at(dst, (i * frame_bytes) as u64)
-                    .unwrap_or_else(|e| {
-                        panic!("reading frame {i} of {}: {e}", store.dir.display())
-                    });
-            });
+        buffer.par_chunks_mut(frame_bytes).zip(indices.par_iter()).for_each(|(dst, &i)| {
+            assert!(i < store.num_frames(), "frame {i} of a store with {} frames", store.num_frames());
+            store
+                .frames_file
+                .read_exact_at(dst, (i * frame_bytes) as u64)
+                .unwrap_or_else(|e| panic!("reading frame {i} of {}: {e}", store.dir.display()));
+        });
     }
     if device == Device::Cpu {
         staging
@@ -912,9 +784,9 @@ pub fn inspect(store: &DemoStore) -> String {
     let successes = episodes.iter().filter(|e| e.success).count();
     let mean_len = episodes.iter().map(|e| e.len as f64).sum::<f64>() / n;
     let mean_ret = episodes.iter().map(|e| e.ret).sum::<f64>() / n;
-    let (min_len, max_len) = episodes.iter().fold((usize::MAX, 0), |(lo, hi), e| {
-        (lo.min(e.len), hi.max(e.len))
-    });
+    let (min_len, max_len) = episodes
+        .iter()
+        .fold((usize::MAX, 0), |(lo, hi), e| (lo.min(e.len), hi.max(e.len)));
     let source = match &meta.source {
         DemoSource::Generated => "generated by the harness's expert".to_string(),
         DemoSource::Imported { from } => format!("imported from {from}"),
@@ -927,10 +799,7 @@ pub fn inspect(store: &DemoStore) -> String {
     line(format!("demo store   {}", store.dir().display()));
     line(format!("task         {} ({})", meta.task, meta.domain));
     line(format!("source       {source}"));
-    line(format!(
-        "expert       {}  quality: {}",
-        meta.expert.name, meta.expert.quality
-    ));
+    line(format!("expert       {}  quality: {}", meta.expert.name, meta.expert.quality));
     line(format!(
         "episodes     {}  ({} successful, {:.1}%)  length mean {:.1} (min {}, max {})  return mean {:.2}",
         episodes.len(),
@@ -942,31 +811,17 @@ pub fn inspect(store: &DemoStore) -> String {
         mean_ret
     ));
     let [h, w, c] = meta.frame_shape;
-    line(format!(
-        "frames       {} of {h}×{w}×{c} uint8",
-        store.num_frames()
-    ));
-    line(format!(
-        "action dim   {}   proprio dim {}",
-        meta.action_dim, meta.proprio_dim
-    ));
+    line(format!("frames       {} of {h}×{w}×{c} uint8", store.num_frames()));
+    line(format!("action dim   {}   proprio dim {}", meta.action_dim, meta.proprio_dim));
     line(format!("render       {}", meta.render));
     for (name, record) in &meta.files {
-        line(format!(
-            "file         {name:<12} {:>10}  sha256 {}",
-            human_bytes(record.bytes),
-            record.sha256
-        ));
+        line(format!("file         {name:<12} {:>10}  sha256 {}", human_bytes(record.bytes), record.sha256));
     }
     match store.verify() {
         Ok(()) => line("checksums    ok".to_string()),
         Err(e) => line(format!("checksums    FAILED: {e:#}")),
     }
-    let seeds: Vec<String> = episodes
-        .iter()
-        .take(8)
-        .map(|e| e.seed.to_string())
-        .collect();
+    let seeds: Vec<String> = episodes.iter().take(8).map(|e| e.seed.to_string()).collect();
     let more = if episodes.len() > 8 { ", …" } else { "" };
     line(format!("seeds        {}{more}", seeds.join(", ")));
     out
@@ -1041,13 +896,7 @@ pub fn import_cortexbench(pickle: &Path, spec: &ImportSpec, out: &Path) -> Resul
         for index in 0..count {
             let episode = module.call_method1(
                 "episode_arrays",
-                (
-                    paths.get_item(index)?,
-                    proprio_kind,
-                    proprio_key.as_str(),
-                    spec.proprio_dim,
-                    index,
-                ),
+                (paths.get_item(index)?, proprio_kind, proprio_key.as_str(), spec.proprio_dim, index),
             )?;
             let images: PyReadonlyArray4<u8> = episode.get_item("images")?.extract()?;
             let actions: PyReadonlyArray2<f32> = episode.get_item("actions")?.extract()?;
@@ -1077,18 +926,14 @@ pub fn import_cortexbench(pickle: &Path, spec: &ImportSpec, out: &Path) -> Resul
                     std::borrow::Cow::Owned(
                         frames_all
                             .chunks_exact(frame_bytes)
-                            .flat_map(|frame| {
-                                coinbench_sim::protocol::center_crop(frame, h, w, size)
-                            })
+                            .flat_map(|frame| coinbench_sim::protocol::center_crop(frame, h, w, size))
                             .collect::<Vec<u8>>(),
                     )
                 };
                 let successes: Vec<bool> = flags.as_slice().context("success flags")?.to_vec();
                 let success = match spec.success_rule {
                     EpisodeSuccessRule::FinalStep => successes.last().copied().unwrap_or(false),
-                    EpisodeSuccessRule::MoreThanSteps(n) => {
-                        successes.iter().filter(|&&s| s).count() > n
-                    }
+                    EpisodeSuccessRule::MoreThanSteps(n) => successes.iter().filter(|&&s| s).count() > n,
                     EpisodeSuccessRule::NotApplicable => false,
                 };
                 if writer.is_none() {
@@ -1099,30 +944,23 @@ pub fn import_cortexbench(pickle: &Path, spec: &ImportSpec, out: &Path) -> Resul
                         action_dim,
                         spec.proprio_dim,
                         spec.render.clone(),
-                        ExpertInfo {
-                            name: spec.expert_name.clone(),
-                            quality: serde_json::Value::Null,
-                            weights_sha256: None,
-                        },
-                        DemoSource::Imported {
-                            from: pickle_text.clone(),
-                        },
+                        ExpertInfo { name: spec.expert_name.clone(), quality: serde_json::Value::Null, weights_sha256: None },
+                        DemoSource::Imported { from: pickle_text.clone() },
                     );
                     writer = Some(DemoWriter::create(out, meta)?);
                 }
                 let writer = writer.as_mut().unwrap();
-                writer
-                    .push_episode(&EpisodeData {
-                        seed: index as u64,
-                        init_state: &init_state,
-                        frames: &frames,
-                        actions: actions.as_slice().context("actions")?,
-                        proprio: proprio.as_slice().context("proprio")?,
-                        rewards: rewards.as_slice().context("rewards")?,
-                        successes: &successes,
-                        success,
-                    })
-                    .with_context(|| format!("path {index} of {pickle_text}"))?;
+                writer.push_episode(&EpisodeData {
+                    seed: index as u64,
+                    init_state: &init_state,
+                    frames: &frames,
+                    actions: actions.as_slice().context("actions")?,
+                    proprio: proprio.as_slice().context("proprio")?,
+                    rewards: rewards.as_slice().context("rewards")?,
+                    successes: &successes,
+                    success,
+                })
+                .with_context(|| format!("path {index} of {pickle_text}"))?;
                 successes_kept += success as usize;
                 Ok(())
             })();

@@ -38,22 +38,9 @@ pub struct PolicyActor<'a> {
 }
 
 impl<'a> PolicyActor<'a> {
-    pub fn new(
-        encoder: &'a dyn Encoder,
-        policy: &'a Policy,
-        num_envs: usize,
-        crop: i64,
-        device: Device,
-    ) -> Self {
+    pub fn new(encoder: &'a dyn Encoder, policy: &'a Policy, num_envs: usize, crop: i64, device: Device) -> Self {
         let uses_proprio = policy.config().proprio_dim > 0;
-        PolicyActor {
-            encoder,
-            policy,
-            history: FrameHistory::new(num_envs),
-            crop,
-            device,
-            uses_proprio,
-        }
+        PolicyActor { encoder, policy, history: FrameHistory::new(num_envs), crop, device, uses_proprio }
     }
 }
 
@@ -64,22 +51,12 @@ impl Actor for PolicyActor<'_> {
 
     fn act(&mut self, envs: &[usize], frames: &Tensor, proprio: &Tensor) -> Result<Tensor> {
         tch::no_grad(|| {
-            let features = encode_frames(
-                self.encoder,
-                &frames.to_device(self.device),
-                self.crop,
-                false,
-            );
-            let histories: Vec<Tensor> = envs
-                .iter()
-                .enumerate()
-                .map(|(j, &env)| self.history.push(env, &features.get(j as i64)))
-                .collect();
+            let features = encode_frames(self.encoder, &frames.to_device(self.device), self.crop, false);
+            let histories: Vec<Tensor> =
+                envs.iter().enumerate().map(|(j, &env)| self.history.push(env, &features.get(j as i64))).collect();
             let histories = Tensor::stack(&histories, 0);
             let proprio = self.uses_proprio.then(|| proprio.to_device(self.device));
-            Ok(act_on_features(self.policy, &histories, proprio.as_ref())
-                .to_device(Device::Cpu)
-                .to_kind(Kind::Float))
+            Ok(act_on_features(self.policy, &histories, proprio.as_ref()).to_device(Device::Cpu).to_kind(Kind::Float))
         })
     }
 }
@@ -166,26 +143,14 @@ impl Evaluator {
         result
     }
 
-    fn run_episodes(
-        &mut self,
-        seed: u64,
-        actor: &mut dyn Actor,
-        groups: usize,
-    ) -> Result<EvalOutcome> {
+    fn run_episodes(&mut self, seed: u64, actor: &mut dyn Actor, groups: usize) -> Result<EvalOutcome> {
         let started = Instant::now();
         let spec = self.setup.spec.clone();
         let episodes = self.setup.episodes;
         let n = self.vector.num_envs();
         let bar = crate::progress::bar(self.setup.show_progress, episodes, "eval episodes");
 
-        let mut slots = vec![
-            Slot {
-                episode: None,
-                ret: 0.0,
-                successes: Vec::new()
-            };
-            n
-        ];
+        let mut slots = vec![Slot { episode: None, ret: 0.0, successes: Vec::new() }; n];
         let mut scores = vec![f64::NAN; episodes];
         let mut returns = vec![f64::NAN; episodes];
         let mut next_episode = 0;
@@ -214,40 +179,19 @@ impl Evaluator {
         'outer: loop {
             for g in 0..groups.len() {
                 if pending == Some(g) {
-                    env_steps += self.finish_step(
-                        &mut slots,
-                        &mut scores,
-                        &mut returns,
-                        &mut next_episode,
-                        seed,
-                        actor,
-                        &bar,
-                    )?;
+                    env_steps += self.finish_step(&mut slots, &mut scores, &mut returns, &mut next_episode, seed, actor, &bar)?;
                     pending = None;
                 }
-                let active: Vec<usize> = groups[g]
-                    .iter()
-                    .copied()
-                    .filter(|&i| slots[i].episode.is_some())
-                    .collect();
+                let active: Vec<usize> = groups[g].iter().copied().filter(|&i| slots[i].episode.is_some()).collect();
                 if active.is_empty() {
                     continue;
                 }
                 let chosen = self.act(actor, &active)?;
                 if let Some(_other) = pending.take() {
-                    env_steps += self.finish_step(
-                        &mut slots,
-                        &mut scores,
-                        &mut returns,
-                        &mut next_episode,
-                        seed,
-                        actor,
-                        &bar,
-                    )?;
+                    env_steps += self.finish_step(&mut slots, &mut scores, &mut returns, &mut next_episode, seed, actor, &bar)?;
                 }
                 for (j, &i) in active.iter().enumerate() {
-                    actions[i * action_dim..(i + 1) * action_dim]
-                        .copy_from_slice(&chosen[j * action_dim..(j + 1) * action_dim]);
+                    actions[i * action_dim..(i + 1) * action_dim].copy_from_slice(&chosen[j * action_dim..(j + 1) * action_dim]);
                 }
                 self.vector.step_async(&actions, Some(&active))?;
                 pending = Some(g);
@@ -270,24 +214,16 @@ impl Evaluator {
 
     /// Actions for `active` envs from their current frames and proprio.
     fn act(&self, actor: &mut dyn Actor, active: &[usize]) -> Result<Vec<f32>> {
-        let [h, w] = [
-            self.setup.render.height as i64,
-            self.setup.render.width as i64,
-        ];
+        let [h, w] = [self.setup.render.height as i64, self.setup.render.width as i64];
         let n = self.vector.num_envs() as i64;
         let all = self.vector.frames();
         // SAFETY: `all` is the vector's frame buffer, alive and unchanged while `self`
         // is borrowed; `index_select` copies the rows out before this function returns.
-        let frames = unsafe {
-            Tensor::from_blob(all.as_ptr(), &[n, h, w, 3], &[], Kind::Uint8, Device::Cpu)
-        };
+        let frames = unsafe { Tensor::from_blob(all.as_ptr(), &[n, h, w, 3], &[], Kind::Uint8, Device::Cpu) };
         let index = Tensor::from_slice(&active.iter().map(|&i| i as i64).collect::<Vec<_>>());
         let frames = frames.index_select(0, &index);
         let p = self.setup.spec.proprio.dim;
-        let proprio: Vec<f32> = active
-            .iter()
-            .flat_map(|&i| self.vector.proprio(i).to_vec())
-            .collect();
+        let proprio: Vec<f32> = active.iter().flat_map(|&i| self.vector.proprio(i).to_vec()).collect();
         let proprio = Tensor::from_slice(&proprio).view([active.len() as i64, p as i64]);
         let out = actor.act(active, &frames, &proprio)?;
         let out: Vec<f32> = out.contiguous().view([-1]).try_into()?;

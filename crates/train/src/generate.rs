@@ -5,9 +5,9 @@
 use std::path::Path;
 
 use anyhow::{Context, Result};
-use coinbench_experts::Expert;
 use coinbench_sim::protocol::{center_crop, CROP};
 use coinbench_sim::{Metric, Placement, RenderSettings, TaskSpec, VecEnv};
+use coinbench_experts::Expert;
 use serde::Serialize;
 
 use crate::demos::{DemoMeta, DemoSource, DemoStore, DemoWriter, EpisodeData, ExpertInfo};
@@ -57,11 +57,7 @@ pub fn generate(cfg: &GenerateConfig, out: &Path) -> Result<(DemoStore, ExpertQu
     let started = std::time::Instant::now();
     let spec = &cfg.spec;
     let n = cfg.workers.clamp(1, cfg.episodes.max(1));
-    let placement = if n > 1 {
-        Placement::Workers
-    } else {
-        Placement::InProcess
-    };
+    let placement = if n > 1 { Placement::Workers } else { Placement::InProcess };
     let expert = Expert::for_task(spec, n)?;
     let mut vector = VecEnv::new(spec, &cfg.render, n, placement)?;
     let (h, w) = (cfg.render.height, cfg.render.width);
@@ -79,16 +75,9 @@ pub fn generate(cfg: &GenerateConfig, out: &Path) -> Result<(DemoStore, ExpertQu
         },
         DemoSource::Generated,
     );
-    let meta = DemoMeta {
-        horizon: Some(spec.horizon),
-        ..meta
-    };
+    let meta = DemoMeta { horizon: Some(spec.horizon), ..meta };
     let mut writer = DemoWriter::create(out, meta)?;
-    let bar = crate::progress::bar(
-        cfg.show_progress,
-        cfg.episodes,
-        &format!("demos {}", spec.id),
-    );
+    let bar = crate::progress::bar(cfg.show_progress, cfg.episodes, &format!("demos {}", spec.id));
 
     let mut attempts = 0usize;
     let mut scores_all = Vec::new();
@@ -98,17 +87,16 @@ pub fn generate(cfg: &GenerateConfig, out: &Path) -> Result<(DemoStore, ExpertQu
 
     // Hands env i its next episode seed; returns false when no attempts are left.
     let mut next_seed = DEMO_SEED_BASE;
-    let mut start =
-        |i: usize, seeds: &mut Vec<Option<u64>>, active: &mut Vec<bool>, attempts: &mut usize| {
-            if *attempts >= cfg.max_attempts {
-                active[i] = false;
-                return;
-            }
-            seeds[i] = Some(next_seed);
-            next_seed += 1;
-            *attempts += 1;
-            active[i] = true;
-        };
+    let mut start = |i: usize, seeds: &mut Vec<Option<u64>>, active: &mut Vec<bool>, attempts: &mut usize| {
+        if *attempts >= cfg.max_attempts {
+            active[i] = false;
+            return;
+        }
+        seeds[i] = Some(next_seed);
+        next_seed += 1;
+        *attempts += 1;
+        active[i] = true;
+    };
     let mut seeds = vec![None; n];
     for i in 0..n {
         start(i, &mut seeds, &mut active, &mut attempts);
@@ -116,11 +104,7 @@ pub fn generate(cfg: &GenerateConfig, out: &Path) -> Result<(DemoStore, ExpertQu
     vector.reset(&seeds)?;
     for i in 0..n {
         if let Some(seed) = seeds[i] {
-            recordings[i] = Recording {
-                seed,
-                init_state: vector.physics_state(i)?,
-                ..Default::default()
-            };
+            recordings[i] = Recording { seed, init_state: vector.physics_state(i)?, ..Default::default() };
         }
     }
 
@@ -130,8 +114,7 @@ pub fn generate(cfg: &GenerateConfig, out: &Path) -> Result<(DemoStore, ExpertQu
         let mut states = Vec::with_capacity(idx.len());
         for &i in &idx {
             let rec = &mut recordings[i];
-            rec.frames
-                .extend_from_slice(&center_crop(vector.frame(i), h, w, crop));
+            rec.frames.extend_from_slice(&center_crop(vector.frame(i), h, w, crop));
             rec.proprio.extend_from_slice(vector.proprio(i));
             states.push(vector.state(i)?);
         }
@@ -182,23 +165,13 @@ pub fn generate(cfg: &GenerateConfig, out: &Path) -> Result<(DemoStore, ExpertQu
             for i in 0..n {
                 if let Some(seed) = seeds[i] {
                     expert.reset(i)?;
-                    recordings[i] = Recording {
-                        seed,
-                        init_state: vector.physics_state(i)?,
-                        ..Default::default()
-                    };
+                    recordings[i] = Recording { seed, init_state: vector.physics_state(i)?, ..Default::default() };
                 }
             }
         }
     }
     bar.finish_and_clear();
-    let mean = |v: &[f64]| {
-        if v.is_empty() {
-            0.0
-        } else {
-            v.iter().sum::<f64>() / v.len() as f64
-        }
-    };
+    let mean = |v: &[f64]| if v.is_empty() { 0.0 } else { v.iter().sum::<f64>() / v.len() as f64 };
     let quality = ExpertQuality {
         metric: spec.metric.name().into(),
         attempts: scores_all.len(),

@@ -97,63 +97,31 @@ pub struct ParamPlan {
 }
 
 /// Plans the encoder's trainable parameters (those with `requires_grad`), named as in `vs`.
-pub fn plan_encoder(
-    encoder: &dyn Encoder,
-    vs: &VarStore,
-    cfg: &OptimConfig,
-) -> Vec<(ParamPlan, Tensor)> {
+pub fn plan_encoder(encoder: &dyn Encoder, vs: &VarStore, cfg: &OptimConfig) -> Vec<(ParamPlan, Tensor)> {
     let depth = encoder.depth();
-    let mut params: Vec<(String, Tensor)> = vs
-        .variables()
-        .into_iter()
-        .filter(|(_, t)| t.requires_grad())
-        .collect();
+    let mut params: Vec<(String, Tensor)> =
+        vs.variables().into_iter().filter(|(_, t)| t.requires_grad()).collect();
     params.sort_by(|a, b| a.0.cmp(&b.0));
     params
         .into_iter()
         .map(|(name, tensor)| {
             let layer_id = encoder.layer_id(&name).min(depth + 1);
             let lr = cfg.encoder_lr * cfg.layer_decay.powi((depth + 1 - layer_id) as i32);
-            let wd = if is_no_decay(&name, tensor.dim()) {
-                0.0
-            } else {
-                cfg.weight_decay
-            };
-            (
-                ParamPlan {
-                    owner: Owner::Encoder,
-                    name,
-                    layer_id: Some(layer_id),
-                    lr,
-                    weight_decay: wd,
-                },
-                tensor,
-            )
+            let wd = if is_no_decay(&name, tensor.dim()) { 0.0 } else { cfg.weight_decay };
+            (ParamPlan { owner: Owner::Encoder, name, layer_id: Some(layer_id), lr, weight_decay: wd }, tensor)
         })
         .collect()
 }
 
 /// Plans the policy's trainable parameters: `policy_lr`, no weight decay (Adam).
 pub fn plan_policy(vs: &VarStore, cfg: &OptimConfig) -> Vec<(ParamPlan, Tensor)> {
-    let mut params: Vec<(String, Tensor)> = vs
-        .variables()
-        .into_iter()
-        .filter(|(_, t)| t.requires_grad())
-        .collect();
+    let mut params: Vec<(String, Tensor)> =
+        vs.variables().into_iter().filter(|(_, t)| t.requires_grad()).collect();
     params.sort_by(|a, b| a.0.cmp(&b.0));
     params
         .into_iter()
         .map(|(name, tensor)| {
-            (
-                ParamPlan {
-                    owner: Owner::Policy,
-                    name,
-                    layer_id: None,
-                    lr: cfg.policy_lr,
-                    weight_decay: 0.0,
-                },
-                tensor,
-            )
+            (ParamPlan { owner: Owner::Policy, name, layer_id: None, lr: cfg.policy_lr, weight_decay: 0.0 }, tensor)
         })
         .collect()
 }
@@ -179,9 +147,7 @@ pub struct GroupedOptimizer {
 
 impl std::fmt::Debug for GroupedOptimizer {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("GroupedOptimizer")
-            .field("groups", &self.groups)
-            .finish()
+        f.debug_struct("GroupedOptimizer").field("groups", &self.groups).finish()
     }
 }
 
@@ -221,12 +187,7 @@ impl GroupedOptimizer {
             opt.set_learning_rate_group(i, g.lr)?;
             opt.set_weight_decay_group(i, g.weight_decay)?;
         }
-        Ok(GroupedOptimizer {
-            opt,
-            groups,
-            group_of,
-            params,
-        })
+        Ok(GroupedOptimizer { opt, groups, group_of, params })
     }
 
     /// The optimiser for an encoder (its trainable parameters; `None` when it is frozen)
@@ -250,15 +211,11 @@ impl GroupedOptimizer {
 
     /// The rate in force for a parameter, if it is optimised.
     pub fn lr_of(&self, owner: Owner, name: &str) -> Option<f64> {
-        self.group_of
-            .get(&(owner, name.to_string()))
-            .map(|&g| self.groups[g].lr)
+        self.group_of.get(&(owner, name.to_string())).map(|&g| self.groups[g].lr)
     }
 
     pub fn weight_decay_of(&self, owner: Owner, name: &str) -> Option<f64> {
-        self.group_of
-            .get(&(owner, name.to_string()))
-            .map(|&g| self.groups[g].weight_decay)
+        self.group_of.get(&(owner, name.to_string())).map(|&g| self.groups[g].weight_decay)
     }
 
     /// Sets every group of `owner` to its peak rate times `factor`.
@@ -300,11 +257,7 @@ pub struct LrSchedule {
 impl LrSchedule {
     pub fn new(warmup_epochs: usize, epochs: usize, steps_per_epoch: usize, cosine: bool) -> Self {
         let total_steps = epochs * steps_per_epoch;
-        LrSchedule {
-            warmup_steps: (warmup_epochs * steps_per_epoch).min(total_steps),
-            total_steps,
-            cosine,
-        }
+        LrSchedule { warmup_steps: (warmup_epochs * steps_per_epoch).min(total_steps), total_steps, cosine }
     }
 
     /// Factor for optimiser step `step` (0-based): `(step + 1) / warmup_steps` while

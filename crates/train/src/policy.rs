@@ -29,12 +29,7 @@ pub struct PolicyConfig {
 impl PolicyConfig {
     /// The paper's policy: hidden (256, 256, 256).
     pub fn new(feature_dim: i64, proprio_dim: i64, action_dim: i64) -> Self {
-        PolicyConfig {
-            feature_dim,
-            proprio_dim,
-            action_dim,
-            hidden: vec![256, 256, 256],
-        }
+        PolicyConfig { feature_dim, proprio_dim, action_dim, hidden: vec![256, 256, 256] }
     }
 
     /// Width of the fused input: 3 feature blocks plus proprio.
@@ -54,8 +49,7 @@ pub struct Policy {
 impl Policy {
     /// Creates the policy's variables under `path` (`input_norm`, `fc0` … `fcN`).
     pub fn new(path: &nn::Path, config: PolicyConfig) -> Self {
-        let input_norm =
-            nn::batch_norm1d(path / "input_norm", config.input_dim(), Default::default());
+        let input_norm = nn::batch_norm1d(path / "input_norm", config.input_dim(), Default::default());
         let mut widths = vec![config.input_dim()];
         widths.extend(&config.hidden);
         widths.push(config.action_dim);
@@ -64,11 +58,7 @@ impl Policy {
             .enumerate()
             .map(|(i, w)| nn::linear(path / format!("fc{i}"), w[0], w[1], Default::default()))
             .collect();
-        Policy {
-            config,
-            input_norm,
-            layers,
-        }
+        Policy { config, input_norm, layers }
     }
 
     pub fn config(&self) -> &PolicyConfig {
@@ -109,11 +99,7 @@ pub fn flare_fuse(features: &Tensor, proprio: Option<&Tensor>) -> Tensor {
 /// episode starting at `episode_start`, clamped to the start (so the first frame repeats).
 pub fn history_indices(episode_start: usize, t_global: usize) -> [usize; HISTORY] {
     debug_assert!(t_global >= episode_start);
-    [
-        t_global.saturating_sub(2).max(episode_start),
-        t_global.saturating_sub(1).max(episode_start),
-        t_global,
-    ]
+    [t_global.saturating_sub(2).max(episode_start), t_global.saturating_sub(1).max(episode_start), t_global]
 }
 
 /// Per-environment history of the last 3 frame features, for evaluation: after a reset
@@ -125,11 +111,7 @@ pub struct FrameHistory {
 
 impl FrameHistory {
     pub fn new(num_envs: usize) -> Self {
-        FrameHistory {
-            envs: (0..num_envs)
-                .map(|_| VecDeque::with_capacity(HISTORY))
-                .collect(),
-        }
+        FrameHistory { envs: (0..num_envs).map(|_| VecDeque::with_capacity(HISTORY)).collect() }
     }
 
     pub fn num_envs(&self) -> usize {
@@ -162,14 +144,9 @@ impl FrameHistory {
     /// Adds one feature per env (`num_envs × D`, row i for env i) and returns all
     /// histories, `num_envs × 3 × D`, ready for [`flare_fuse`].
     pub fn push_all(&mut self, features: &Tensor) -> Tensor {
-        assert_eq!(
-            features.size()[0] as usize,
-            self.envs.len(),
-            "one feature row per env"
-        );
-        let histories: Vec<Tensor> = (0..self.envs.len())
-            .map(|env| self.push(env, &features.get(env as i64)))
-            .collect();
+        assert_eq!(features.size()[0] as usize, self.envs.len(), "one feature row per env");
+        let histories: Vec<Tensor> =
+            (0..self.envs.len()).map(|env| self.push(env, &features.get(env as i64))).collect();
         Tensor::stack(&histories, 0)
     }
 }

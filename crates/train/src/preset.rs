@@ -139,9 +139,7 @@ impl Preset {
             "smoke" => Ok(Preset::smoke()),
             "tiny" => Ok(Preset::tiny()),
             other => {
-                let path = paths::envs_dir()
-                    .join("presets")
-                    .join(format!("{other}.json"));
+                let path = paths::envs_dir().join("presets").join(format!("{other}.json"));
                 if !path.is_file() {
                     anyhow::bail!(
                         "unknown preset `{other}`; presets: {}, or a file {}",
@@ -155,14 +153,9 @@ impl Preset {
     }
 
     fn from_file(name: &str, path: &std::path::Path) -> Result<Self> {
-        let text =
-            std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-        let file: PresetFile = serde_json::from_str(&text).with_context(|| {
-            format!(
-                "{}: expected {{\"base\": PRESET, \"set\": {{SETTING: VALUE, ...}}}}",
-                path.display()
-            )
-        })?;
+        let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        let file: PresetFile = serde_json::from_str(&text)
+            .with_context(|| format!("{}: expected {{\"base\": PRESET, \"set\": {{SETTING: VALUE, ...}}}}", path.display()))?;
         anyhow::ensure!(
             Preset::NAMES.contains(&file.base.as_str()),
             "{}: base `{}` is not a built-in preset ({})",
@@ -172,26 +165,19 @@ impl Preset {
         );
         let base = Preset::named(&file.base)?;
         let mut value = serde_json::to_value(&base)?;
-        let fields = value
-            .as_object_mut()
-            .context("a preset serialises to an object")?;
+        let fields = value.as_object_mut().context("a preset serialises to an object")?;
         for (key, setting) in &file.set {
             anyhow::ensure!(
                 key != "name" && key != "demos_from" && fields.contains_key(key),
                 "{}: `{key}` is not a preset setting; settings: {}",
                 path.display(),
-                fields
-                    .keys()
-                    .filter(|k| *k != "name")
-                    .cloned()
-                    .collect::<Vec<_>>()
-                    .join(", ")
+                fields.keys().filter(|k| *k != "name").cloned().collect::<Vec<_>>().join(", ")
             );
             fields.insert(key.clone(), setting.clone());
         }
         fields.insert("name".into(), name.into());
-        let mut preset: Preset = serde_json::from_value(value)
-            .with_context(|| format!("{}: a setting has the wrong type", path.display()))?;
+        let mut preset: Preset =
+            serde_json::from_value(value).with_context(|| format!("{}: a setting has the wrong type", path.display()))?;
         if !file.set.keys().any(|k| DEMO_SETTINGS.contains(&k.as_str())) {
             preset.demos_from = Some(base.name);
         }
@@ -222,15 +208,8 @@ impl Preset {
 
     /// Episodes in flight: all of them by default, one worker process each.
     pub fn eval_envs_for(&self, spec: &TaskSpec) -> (usize, Placement) {
-        let envs = self
-            .eval_envs
-            .unwrap_or_else(|| self.eval_episodes_for(spec))
-            .max(1);
-        let placement = if envs > 1 {
-            Placement::Workers
-        } else {
-            Placement::InProcess
-        };
+        let envs = self.eval_envs.unwrap_or_else(|| self.eval_episodes_for(spec)).max(1);
+        let placement = if envs > 1 { Placement::Workers } else { Placement::InProcess };
         (envs, placement)
     }
 }
@@ -243,34 +222,13 @@ mod tests {
     fn preset_files_change_a_built_in_preset_and_share_its_demos_where_they_can() {
         let plain = Preset::named("paper-ft-plain").unwrap();
         let paper = Preset::paper();
-        assert_eq!(
-            (plain.weight_decay, plain.cosine, plain.layer_decay),
-            (0.0, false, 1.0)
-        );
+        assert_eq!((plain.weight_decay, plain.cosine, plain.layer_decay), (0.0, false, 1.0));
         assert_eq!(plain.name, "paper-ft-plain");
-        assert_eq!(
-            Preset {
-                name: "paper".into(),
-                weight_decay: 0.05,
-                cosine: true,
-                layer_decay: 0.75,
-                demos_from: None,
-                ..plain.clone()
-            },
-            paper
-        );
-        assert_eq!(
-            plain.demos_name(),
-            "paper",
-            "optimiser settings leave the demos as they are"
-        );
+        assert_eq!(Preset { name: "paper".into(), weight_decay: 0.05, cosine: true, layer_decay: 0.75, demos_from: None, ..plain.clone() }, paper);
+        assert_eq!(plain.demos_name(), "paper", "optimiser settings leave the demos as they are");
         let sweep = Preset::named("tiny-sweep").unwrap();
         assert_eq!(sweep.horizon_cap, Some(110));
-        assert_eq!(
-            sweep.demos_name(),
-            "tiny-sweep",
-            "a longer horizon needs its own demos"
-        );
+        assert_eq!(sweep.demos_name(), "tiny-sweep", "a longer horizon needs its own demos");
     }
 
     #[test]
@@ -279,18 +237,10 @@ mod tests {
         let path = dir.path().join("typo.json");
         std::fs::write(&path, r#"{"base": "paper", "set": {"weigth_decay": 0}}"#).unwrap();
         let err = format!("{:#}", Preset::from_file("typo", &path).unwrap_err());
-        assert!(
-            err.contains("`weigth_decay` is not a preset setting") && err.contains("weight_decay"),
-            "{err}"
-        );
+        assert!(err.contains("`weigth_decay` is not a preset setting") && err.contains("weight_decay"), "{err}");
         std::fs::write(&path, r#"{"base": "paper", "set": {"cosine": 3}}"#).unwrap();
-        assert!(
-            format!("{:#}", Preset::from_file("typo", &path).unwrap_err()).contains("wrong type")
-        );
+        assert!(format!("{:#}", Preset::from_file("typo", &path).unwrap_err()).contains("wrong type"));
         let err = Preset::named("no-such-preset").unwrap_err().to_string();
-        assert!(
-            err.contains("unknown preset `no-such-preset`") && err.contains("paper, smoke, tiny"),
-            "{err}"
-        );
+        assert!(err.contains("unknown preset `no-such-preset`") && err.contains("paper, smoke, tiny"), "{err}");
     }
 }

@@ -16,9 +16,7 @@ use coinbench_report::schema::{Evaluation, Metric as ResultMetric, RunResult, St
 use coinbench_sim::{paths, Metric, TaskSpec};
 use tch::{nn::VarStore, Device};
 
-use crate::checkpoint::{
-    self, RunConfig, WeightsFile, CHECKPOINT_SCHEMA, ENCODER_FILE, POLICY_FILE,
-};
+use crate::checkpoint::{self, RunConfig, WeightsFile, CHECKPOINT_SCHEMA, ENCODER_FILE, POLICY_FILE};
 use crate::demos::DemoStore;
 use crate::evaluate::{EvalOutcome, EvalSetup, Evaluator, PolicyActor};
 use crate::generate::{generate, GenerateConfig};
@@ -49,10 +47,7 @@ pub fn default_device() -> Device {
 }
 
 pub fn demos_dir(preset: &Preset, task: &str) -> PathBuf {
-    paths::results_dir()
-        .join("demos")
-        .join(preset.demos_name())
-        .join(task)
+    paths::results_dir().join("demos").join(preset.demos_name()).join(task)
 }
 
 pub fn runs_dir() -> PathBuf {
@@ -77,21 +72,13 @@ pub fn ensure_demos(preset: &Preset, spec: &TaskSpec, show_progress: bool) -> Re
             episodes: preset.demos_for(spec),
             max_attempts: 4 * preset.demos_for(spec) + 8,
             // One worker per core: generation is simulation and rendering only.
-            workers: std::thread::available_parallelism()
-                .map(|n| n.get())
-                .unwrap_or(2),
+            workers: std::thread::available_parallelism().map(|n| n.get()).unwrap_or(2),
             show_progress,
         };
         let (_, quality) = generate(&cfg, &dir)?;
         eprintln!(
             "{}: {} demos kept of {} attempts; expert {} {:.1} over all, {:.1} over kept ({:.0} s)",
-            spec.id,
-            quality.kept,
-            quality.attempts,
-            quality.metric,
-            quality.score_all,
-            quality.score_kept,
-            quality.wall_s
+            spec.id, quality.kept, quality.attempts, quality.metric, quality.score_all, quality.score_kept, quality.wall_s
         );
     }
     let store = DemoStore::open(&dir)?;
@@ -99,35 +86,22 @@ pub fn ensure_demos(preset: &Preset, spec: &TaskSpec, show_progress: bool) -> Re
     // Only a generated store names an expert to compare with: an imported one (pen's
     // CortexBench demos) is used without the task's expert ever being trained here.
     let expert_weights = match (&spec.expert_training, &store.meta().source) {
-        (Some(_), crate::demos::DemoSource::Generated) => {
-            Some(coinbench_experts::ExpertFiles::of(&spec.id).weights_sha256()?)
-        }
+        (Some(_), crate::demos::DemoSource::Generated) => Some(coinbench_experts::ExpertFiles::of(&spec.id).weights_sha256()?),
         _ => None,
     };
-    store.require_generated_like(
-        preset.demos_for(spec),
-        task.horizon,
-        &spec.expert,
-        expert_weights.as_deref(),
-        &preset.name,
-    )?;
+    store.require_generated_like(preset.demos_for(spec), task.horizon, &spec.expert, expert_weights.as_deref(), &preset.name)?;
     Ok(store)
 }
 
 /// An exclusive lock on `DIR.lock`, held until the file is dropped (the kernel
 /// releases it if the process dies).
 fn lock_beside(dir: &Path) -> Result<std::fs::File> {
-    let mut name = dir
-        .file_name()
-        .context("demo dir has a name")?
-        .to_os_string();
+    let mut name = dir.file_name().context("demo dir has a name")?.to_os_string();
     name.push(".lock");
     let path = dir.with_file_name(name);
     std::fs::create_dir_all(path.parent().context("demo dir has a parent")?)?;
-    let file =
-        std::fs::File::create(&path).with_context(|| format!("creating {}", path.display()))?;
-    file.lock()
-        .with_context(|| format!("locking {}", path.display()))?;
+    let file = std::fs::File::create(&path).with_context(|| format!("creating {}", path.display()))?;
+    file.lock().with_context(|| format!("locking {}", path.display()))?;
     Ok(file)
 }
 
@@ -142,20 +116,11 @@ pub fn result_metric(metric: Metric) -> ResultMetric {
 fn result_weights(weights: &Weights, given: &str) -> Option<coinbench_report::schema::Weights> {
     let path = weights.path()?;
     let kind = coinbench_report::schema::weights_kind(given);
-    Some(coinbench_report::schema::Weights {
-        kind,
-        path: path.display().to_string(),
-        sha256: None,
-    })
+    Some(coinbench_report::schema::Weights { kind, path: path.display().to_string(), sha256: None })
 }
 
 /// The evaluation setup of `task` under `preset`.
-pub fn eval_setup(
-    preset: &Preset,
-    task: &TaskSpec,
-    spec: &TaskSpec,
-    show_progress: bool,
-) -> EvalSetup {
+pub fn eval_setup(preset: &Preset, task: &TaskSpec, spec: &TaskSpec, show_progress: bool) -> EvalSetup {
     let (envs, placement) = preset.eval_envs_for(spec);
     EvalSetup {
         spec: task.clone(),
@@ -196,24 +161,14 @@ pub fn run_seed(req: &RunRequest) -> Result<RunResult> {
     let mut interrupted = None;
     if let Some(previous) = read_result(&result_path) {
         if previous.status == Status::Complete && !req.force {
-            eprintln!(
-                "{}: seed {} already complete ({}); pass --force to rerun",
-                spec.id,
-                req.seed,
-                result_path.display()
-            );
+            eprintln!("{}: seed {} already complete ({}); pass --force to rerun", spec.id, req.seed, result_path.display());
             return Ok(previous);
         }
         if previous.status != Status::Complete {
             if req.resume && resume_dir.join("config.json").is_file() {
                 interrupted = Some(previous);
             } else if req.resume {
-                eprintln!(
-                    "{}: seed {}: nothing to resume (no snapshot in {}); starting over",
-                    spec.id,
-                    req.seed,
-                    resume_dir.display()
-                );
+                eprintln!("{}: seed {}: nothing to resume (no snapshot in {}); starting over", spec.id, req.seed, resume_dir.display());
             } else {
                 eprintln!(
                     "{}: seed {}: an unfinished run ({}) is started over; pass --resume to continue it instead",
@@ -232,11 +187,7 @@ pub fn run_seed(req: &RunRequest) -> Result<RunResult> {
     let encoder = build_encoder(&id, encoder_vs.root() / "encoder")?;
     load_weights(&mut encoder_vs, &id, &weights)?;
     let mut policy_vs = VarStore::new(req.device);
-    let policy_cfg = PolicyConfig::new(
-        encoder.feature_dim(),
-        spec.proprio.dim as i64,
-        spec.action_dim as i64,
-    );
+    let policy_cfg = PolicyConfig::new(encoder.feature_dim(), spec.proprio.dim as i64, spec.action_dim as i64);
     let policy = Policy::new(&(policy_vs.root() / "policy"), policy_cfg.clone());
 
     // Resuming: the snapshot's weights, and the evaluations up to its epoch (a kill
@@ -245,11 +196,7 @@ pub fn run_seed(req: &RunRequest) -> Result<RunResult> {
     if let Some(previous) = interrupted {
         let saved = checkpoint::restore(&resume_dir, &mut encoder_vs, &mut policy_vs)?;
         resume_after_epoch = saved.saved_epoch.unwrap_or(0);
-        for evaluation in previous
-            .evaluations
-            .into_iter()
-            .filter(|e| e.epoch as usize <= resume_after_epoch)
-        {
+        for evaluation in previous.evaluations.into_iter().filter(|e| e.epoch as usize <= resume_after_epoch) {
             result.push_evaluation(evaluation);
         }
         eprintln!(
@@ -282,14 +229,7 @@ pub fn run_seed(req: &RunRequest) -> Result<RunResult> {
     result.config = serde_json::to_value(&config)?;
     result.save(&runs_dir())?;
 
-    let mut train_cfg = train_config(
-        &req.preset,
-        req.strategy,
-        &id,
-        req.device,
-        req.seed,
-        req.show_progress,
-    );
+    let mut train_cfg = train_config(&req.preset, req.strategy, &id, req.device, req.seed, req.show_progress);
     train_cfg.resume_after_epoch = resume_after_epoch;
     let checkpoint_dir = checkpoint_dir_of(&result);
     let mut evaluator = Evaluator::new(eval_setup(&req.preset, &task, &spec, req.show_progress))?;
@@ -299,13 +239,7 @@ pub fn run_seed(req: &RunRequest) -> Result<RunResult> {
     // place may hold other weights.)
     let mut frozen_encoder: Option<PathBuf> = None;
     let mut on_eval = |epoch: usize| -> Result<f64> {
-        let mut actor = PolicyActor::new(
-            encoder.as_ref(),
-            &policy,
-            evaluator.setup().envs,
-            train_cfg.crop,
-            req.device,
-        );
+        let mut actor = PolicyActor::new(encoder.as_ref(), &policy, evaluator.setup().envs, train_cfg.crop, req.device);
         let outcome: EvalOutcome = evaluator.run(req.seed, &mut actor)?;
         let improved = result.best.is_none_or(|b| outcome.score > b.score);
         result.push_evaluation(Evaluation {
@@ -316,28 +250,16 @@ pub fn run_seed(req: &RunRequest) -> Result<RunResult> {
             wall_s: outcome.wall_s,
         });
         config.saved_epoch = Some(epoch);
-        let encoder_file = || {
-            frozen_encoder
-                .clone()
-                .map_or(WeightsFile::Save(&encoder_vs), WeightsFile::Link)
-        };
+        let encoder_file = || frozen_encoder.clone().map_or(WeightsFile::Save(&encoder_vs), WeightsFile::Link);
         if improved {
             config.best_epoch = Some(epoch);
             config.best_score = Some(outcome.score);
-            checkpoint::save(
-                &checkpoint_dir,
-                &config,
-                encoder_file(),
-                WeightsFile::Save(&policy_vs),
-            )?;
+            checkpoint::save(&checkpoint_dir, &config, encoder_file(), WeightsFile::Save(&policy_vs))?;
         }
         // The snapshot `--resume` continues from, saved before the result that refers to it;
         // after an improvement it holds the best checkpoint's weights, linked, not rewritten.
         let (encoder, policy) = if improved {
-            (
-                WeightsFile::Link(checkpoint_dir.join(ENCODER_FILE)),
-                WeightsFile::Link(checkpoint_dir.join(POLICY_FILE)),
-            )
+            (WeightsFile::Link(checkpoint_dir.join(ENCODER_FILE)), WeightsFile::Link(checkpoint_dir.join(POLICY_FILE)))
         } else {
             (encoder_file(), WeightsFile::Save(&policy_vs))
         };
@@ -360,16 +282,7 @@ pub fn run_seed(req: &RunRequest) -> Result<RunResult> {
         }
         Ok(outcome.score)
     };
-    let outcome = train(
-        &train_cfg,
-        encoder.as_ref(),
-        &encoder_vs,
-        &policy,
-        &policy_vs,
-        &store,
-        &mut on_eval,
-        &mut |_| {},
-    );
+    let outcome = train(&train_cfg, encoder.as_ref(), &encoder_vs, &policy, &policy_vs, &store, &mut on_eval, &mut |_| {});
     drop(evaluator);
     match outcome {
         Ok(_) => {
@@ -408,25 +321,14 @@ fn read_result(path: &Path) -> Option<RunResult> {
 }
 
 /// The trainer's settings under `preset`.
-pub fn train_config(
-    preset: &Preset,
-    strategy: Strategy,
-    id: &ModelId,
-    device: Device,
-    seed: u64,
-    show: bool,
-) -> TrainConfig {
+pub fn train_config(preset: &Preset, strategy: Strategy, id: &ModelId, device: Device, seed: u64, show: bool) -> TrainConfig {
     let mut cfg = TrainConfig::paper(strategy, device, seed, &id.to_string());
     cfg.epochs = preset.epochs;
     cfg.eval_every = preset.eval_every;
     cfg.batch_size = preset.batch_size;
     cfg.micro_batch_size = preset.micro_batch;
     cfg.warmup_epochs = preset.warmup_epochs;
-    cfg.encoder_lr = if id.flavour == coinbench_models::Flavour::Clip {
-        preset.clip_encoder_lr
-    } else {
-        preset.encoder_lr
-    };
+    cfg.encoder_lr = if id.flavour == coinbench_models::Flavour::Clip { preset.clip_encoder_lr } else { preset.encoder_lr };
     cfg.policy_lr = preset.policy_lr;
     cfg.layer_decay = preset.layer_decay;
     cfg.weight_decay = preset.weight_decay;
@@ -438,14 +340,7 @@ pub fn train_config(
 
 /// Evaluates a saved checkpoint on its own task (or `task`, which must fit it) with
 /// the run's seed, the way training evaluated it.
-pub fn evaluate_checkpoint(
-    dir: &Path,
-    task: Option<&str>,
-    episodes: Option<usize>,
-    seed: Option<u64>,
-    device: Device,
-    show: bool,
-) -> Result<(RunConfig, EvalOutcome)> {
+pub fn evaluate_checkpoint(dir: &Path, task: Option<&str>, episodes: Option<usize>, seed: Option<u64>, device: Device, show: bool) -> Result<(RunConfig, EvalOutcome)> {
     let ckpt = checkpoint::load(dir, device)?;
     let config = ckpt.config.clone();
     let spec = match task {
@@ -478,16 +373,8 @@ pub fn evaluate_checkpoint(
     }
     let mut evaluator = Evaluator::new(setup)?;
     let crop = coinbench_sim::protocol::CROP as i64;
-    let mut actor = PolicyActor::new(
-        ckpt.encoder.as_ref(),
-        &ckpt.policy,
-        evaluator.setup().envs,
-        crop,
-        device,
-    );
-    let outcome = evaluator
-        .run(seed.unwrap_or(config.seed), &mut actor)
-        .context("evaluating the checkpoint")?;
+    let mut actor = PolicyActor::new(ckpt.encoder.as_ref(), &ckpt.policy, evaluator.setup().envs, crop, device);
+    let outcome = evaluator.run(seed.unwrap_or(config.seed), &mut actor).context("evaluating the checkpoint")?;
     Ok((config, outcome))
 }
 
@@ -497,11 +384,7 @@ pub fn import_demos(preset: &Preset, spec: &TaskSpec, pickle: &Path) -> Result<D
     use crate::demos::{import_cortexbench, EpisodeSuccessRule, ImportSpec, ProprioSource};
     use coinbench_sim::SuccessRule;
     let dir = demos_dir(preset, &spec.id);
-    anyhow::ensure!(
-        !dir.exists(),
-        "{} already exists; remove it to import again",
-        dir.display()
-    );
+    anyhow::ensure!(!dir.exists(), "{} already exists; remove it to import again", dir.display());
     let task = preset.task(spec);
     let proprio = match spec.proprio.source.as_str() {
         "hand_qpos" => ProprioSource::EnvInfo("qp".into()),

@@ -166,11 +166,9 @@ impl TrainConfig {
     }
 
     fn cache_root(&self) -> PathBuf {
-        self.feature_cache_dir.clone().unwrap_or_else(|| {
-            coinbench_sim::paths::results_dir()
-                .join("cache")
-                .join("features")
-        })
+        self.feature_cache_dir
+            .clone()
+            .unwrap_or_else(|| coinbench_sim::paths::results_dir().join("cache").join("features"))
     }
 }
 
@@ -271,13 +269,7 @@ pub fn encode_frames(encoder: &dyn Encoder, frames_u8: &Tensor, crop: i64, train
 
 /// Actions for a batch of frame histories: `frames_u8_hist` is `N×3×H×W×3` uint8 (oldest
 /// first), `proprio` `N×P` (the current step's). Runs in eval mode without gradients.
-pub fn act(
-    encoder: &dyn Encoder,
-    policy: &Policy,
-    frames_u8_hist: &Tensor,
-    proprio: Option<&Tensor>,
-    crop: i64,
-) -> Tensor {
+pub fn act(encoder: &dyn Encoder, policy: &Policy, frames_u8_hist: &Tensor, proprio: Option<&Tensor>, crop: i64) -> Tensor {
     tch::no_grad(|| {
         let size = frames_u8_hist.size();
         let n = size[0];
@@ -325,12 +317,7 @@ fn weights_fingerprint(vs: &VarStore) -> String {
 }
 
 /// The cache key's inputs, also written beside the features for people reading the cache.
-fn cache_identity(
-    cfg: &TrainConfig,
-    encoder: &dyn Encoder,
-    vs: &VarStore,
-    store: &DemoStore,
-) -> serde_json::Value {
+fn cache_identity(cfg: &TrainConfig, encoder: &dyn Encoder, vs: &VarStore, store: &DemoStore) -> serde_json::Value {
     let norm = encoder.normalization();
     serde_json::json!({
         "cache_version": 1,
@@ -350,22 +337,14 @@ fn read_features(path: &Path, rows: usize, dim: usize) -> Option<Tensor> {
     if bytes.len() != rows * dim * 4 {
         return None;
     }
-    let values: Vec<f32> = bytes
-        .chunks_exact(4)
-        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-        .collect();
+    let values: Vec<f32> = bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
     Some(Tensor::from_slice(&values).view([rows as i64, dim as i64]))
 }
 
 /// Loads the frozen features for (encoder, weights, store, crop) from the cache, or
 /// computes every frame's feature once and stores them (atomically: a temporary
 /// directory renamed into place).
-pub fn frozen_features(
-    cfg: &TrainConfig,
-    encoder: &dyn Encoder,
-    enc_vs: &VarStore,
-    store: &DemoStore,
-) -> Result<FeatureCache> {
+pub fn frozen_features(cfg: &TrainConfig, encoder: &dyn Encoder, enc_vs: &VarStore, store: &DemoStore) -> Result<FeatureCache> {
     let identity = cache_identity(cfg, encoder, enc_vs, store);
     let key = hex::encode(Sha256::digest(identity.to_string().as_bytes()));
     let dir = cfg.cache_root().join(&key[..32]);
@@ -373,11 +352,7 @@ pub fn frozen_features(
     let rows = store.num_frames();
     let dim = encoder.feature_dim() as usize;
     if let Some(features) = read_features(&features_path, rows, dim) {
-        return Ok(FeatureCache {
-            dir,
-            features: features.to_device(cfg.device),
-            frames_encoded: 0,
-        });
+        return Ok(FeatureCache { dir, features: features.to_device(cfg.device), frames_encoded: 0 });
     }
 
     let bar = crate::progress::bar(cfg.show_progress, rows, "features");
@@ -390,11 +365,7 @@ pub fn frozen_features(
             let frames = gather_frames(store, chunk, cfg.device);
             let features = encode_frames(encoder, &frames, cfg.crop, false);
             if features.size() != [chunk.len() as i64, dim as i64] {
-                bail!(
-                    "encoder returned features of shape {:?} for {} frames",
-                    features.size(),
-                    chunk.len()
-                );
+                bail!("encoder returned features of shape {:?} for {} frames", features.size(), chunk.len());
             }
             pieces.push(features.to_device(Device::Cpu).to_kind(Kind::Float));
             encoded += chunk.len();
@@ -410,11 +381,7 @@ pub fn frozen_features(
     // Unique per process and call, so concurrent runs never write into one directory.
     static WRITES: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
     let write_id = WRITES.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-    let tmp = root.join(format!(
-        "{}.partial-{}-{write_id}",
-        &key[..32],
-        std::process::id()
-    ));
+    let tmp = root.join(format!("{}.partial-{}-{write_id}", &key[..32], std::process::id()));
     if tmp.exists() {
         std::fs::remove_dir_all(&tmp)?;
     }
@@ -424,10 +391,7 @@ pub fn frozen_features(
     let mut file = std::fs::File::create(tmp.join("features.f32"))?;
     file.write_all(&bytes)?;
     file.sync_all()?;
-    std::fs::write(
-        tmp.join("key.json"),
-        serde_json::to_string_pretty(&identity)?,
-    )?;
+    std::fs::write(tmp.join("key.json"), serde_json::to_string_pretty(&identity)?)?;
     if dir.exists() {
         // A stale or concurrent entry: ours is complete, replace it.
         let _ = std::fs::remove_dir_all(&dir);
@@ -436,15 +400,10 @@ pub fn frozen_features(
         // Another run may have just put the same entry in place; ours is then redundant.
         let _ = std::fs::remove_dir_all(&tmp);
         if !dir.join("features.f32").is_file() {
-            return Err(e)
-                .with_context(|| format!("cannot move the feature cache into {}", dir.display()));
+            return Err(e).with_context(|| format!("cannot move the feature cache into {}", dir.display()));
         }
     }
-    Ok(FeatureCache {
-        dir,
-        features: features.to_device(cfg.device),
-        frames_encoded: encoded,
-    })
+    Ok(FeatureCache { dir, features: features.to_device(cfg.device), frames_encoded: encoded })
 }
 
 /// Each sample's frame-history rows (3 per sample, flattened), in the order of `samples`.
@@ -458,73 +417,38 @@ fn histories_of(store: &DemoStore, samples: &[usize]) -> Vec<usize> {
 /// Actions and proprio of `samples` as tensors on `device`.
 fn targets_of(store: &DemoStore, samples: &[usize], device: Device) -> (Tensor, Option<Tensor>) {
     let n = samples.len() as i64;
-    let actions: Vec<f32> = samples
-        .iter()
-        .flat_map(|&t| store.action(t).iter().copied())
-        .collect();
-    let actions = Tensor::from_slice(&actions)
-        .view([n, store.action_dim() as i64])
-        .to_device(device);
+    let actions: Vec<f32> = samples.iter().flat_map(|&t| store.action(t).iter().copied()).collect();
+    let actions = Tensor::from_slice(&actions).view([n, store.action_dim() as i64]).to_device(device);
     let proprio = (store.proprio_dim() > 0).then(|| {
-        let values: Vec<f32> = samples
-            .iter()
-            .flat_map(|&t| store.proprio(t).iter().copied())
-            .collect();
-        Tensor::from_slice(&values)
-            .view([n, store.proprio_dim() as i64])
-            .to_device(device)
+        let values: Vec<f32> = samples.iter().flat_map(|&t| store.proprio(t).iter().copied()).collect();
+        Tensor::from_slice(&values).view([n, store.proprio_dim() as i64]).to_device(device)
     });
     (actions, proprio)
 }
 
 /// Feature histories `N×3×D` for samples, encoding each distinct frame once.
-fn encoded_histories(
-    encoder: &dyn Encoder,
-    store: &DemoStore,
-    samples: &[usize],
-    crop: i64,
-    device: Device,
-    train: bool,
-) -> Tensor {
+fn encoded_histories(encoder: &dyn Encoder, store: &DemoStore, samples: &[usize], crop: i64, device: Device, train: bool) -> Tensor {
     let rows = histories_of(store, samples);
     let mut distinct = rows.clone();
     distinct.sort_unstable();
     distinct.dedup();
-    let position: HashMap<usize, i64> = distinct
-        .iter()
-        .enumerate()
-        .map(|(i, &r)| (r, i as i64))
-        .collect();
+    let position: HashMap<usize, i64> = distinct.iter().enumerate().map(|(i, &r)| (r, i as i64)).collect();
     let inverse: Vec<i64> = rows.iter().map(|r| position[r]).collect();
     let frames = gather_frames(store, &distinct, device);
     let features = encode_frames(encoder, &frames, crop, train);
     let inverse = Tensor::from_slice(&inverse).to_device(device);
-    features
-        .index_select(0, &inverse)
-        .view([samples.len() as i64, HISTORY as i64, -1])
+    features.index_select(0, &inverse).view([samples.len() as i64, HISTORY as i64, -1])
 }
 
 /// Feature histories `N×3×D` for samples from cached features.
 fn cached_histories(store: &DemoStore, cache: &Tensor, samples: &[usize]) -> Tensor {
-    let rows: Vec<i64> = histories_of(store, samples)
-        .into_iter()
-        .map(|r| r as i64)
-        .collect();
+    let rows: Vec<i64> = histories_of(store, samples).into_iter().map(|r| r as i64).collect();
     let index = Tensor::from_slice(&rows).to_device(cache.device());
-    cache
-        .index_select(0, &index)
-        .view([samples.len() as i64, HISTORY as i64, -1])
+    cache.index_select(0, &index).view([samples.len() as i64, HISTORY as i64, -1])
 }
 
 /// Mean MSE of the policy on every sample of the store, eval mode (a check of the fit).
-pub fn bc_loss(
-    encoder: &dyn Encoder,
-    policy: &Policy,
-    store: &DemoStore,
-    crop: i64,
-    device: Device,
-    batch_size: usize,
-) -> Result<f64> {
+pub fn bc_loss(encoder: &dyn Encoder, policy: &Policy, store: &DemoStore, crop: i64, device: Device, batch_size: usize) -> Result<f64> {
     let samples: Vec<usize> = (0..store.num_frames()).collect();
     let mut total = 0.0;
     tch::no_grad(|| -> Result<()> {
@@ -532,9 +456,7 @@ pub fn bc_loss(
             let features = encoded_histories(encoder, store, chunk, crop, device, false);
             let (actions, proprio) = targets_of(store, chunk, device);
             let predicted = policy.forward_t(&flare_fuse(&features, proprio.as_ref()), false);
-            let loss = predicted
-                .mse_loss(&actions, Reduction::Sum)
-                .double_value(&[]);
+            let loss = predicted.mse_loss(&actions, Reduction::Sum).double_value(&[]);
             total += loss / store.action_dim() as f64;
         }
         Ok(())
@@ -545,11 +467,7 @@ pub fn bc_loss(
 fn check_shapes(encoder: &dyn Encoder, policy: &Policy, store: &DemoStore) -> Result<()> {
     let pc = policy.config();
     if pc.feature_dim != encoder.feature_dim() {
-        bail!(
-            "the policy expects {}-d features, the encoder gives {}",
-            pc.feature_dim,
-            encoder.feature_dim()
-        );
+        bail!("the policy expects {}-d features, the encoder gives {}", pc.feature_dim, encoder.feature_dim());
     }
     if pc.action_dim as usize != store.action_dim() {
         bail!(
@@ -587,11 +505,7 @@ pub fn train(
     let started = Instant::now();
     check_shapes(encoder, policy, store)?;
     if cfg.epochs == 0 || cfg.batch_size < 2 {
-        bail!(
-            "need at least one epoch and batches of at least 2 (BatchNorm), got {} and {}",
-            cfg.epochs,
-            cfg.batch_size
-        );
+        bail!("need at least one epoch and batches of at least 2 (BatchNorm), got {} and {}", cfg.epochs, cfg.batch_size);
     }
     tch::manual_seed(cfg.seed as i64);
 
@@ -611,18 +525,13 @@ pub fn train(
         bail!(
             "strategy {} trains encoder parameters, but the encoder has none to train{}",
             cfg.strategy,
-            if cfg.strategy == Strategy::Peft {
-                " (no added module: use a model id with +coin or an adapter)"
-            } else {
-                ""
-            }
+            if cfg.strategy == Strategy::Peft { " (no added module: use a model id with +coin or an adapter)" } else { "" }
         );
     }
 
     let num_samples = store.num_frames();
     // A last batch of one sample cannot be batch-normalised: it is dropped.
-    let steps_per_epoch =
-        num_samples / cfg.batch_size + usize::from(num_samples % cfg.batch_size >= 2);
+    let steps_per_epoch = num_samples / cfg.batch_size + usize::from(num_samples % cfg.batch_size >= 2);
     let schedule = LrSchedule::new(cfg.warmup_epochs, cfg.epochs, steps_per_epoch, cfg.cosine);
     let peak_encoder_lr = optimizer
         .groups()
@@ -633,18 +542,8 @@ pub fn train(
 
     // The epoch and batch bars are drawn together, one above the other.
     let bars = indicatif::MultiProgress::new();
-    let shown = |bar: indicatif::ProgressBar| {
-        if cfg.show_progress {
-            bars.add(bar)
-        } else {
-            bar
-        }
-    };
-    let epochs_bar = shown(crate::progress::bar(
-        cfg.show_progress,
-        cfg.epochs,
-        "epochs",
-    ));
+    let shown = |bar: indicatif::ProgressBar| if cfg.show_progress { bars.add(bar) } else { bar };
+    let epochs_bar = shown(crate::progress::bar(cfg.show_progress, cfg.epochs, "epochs"));
     let mut reports = Vec::with_capacity(cfg.epochs);
     let mut best: Option<(f64, usize)> = None;
     let mut step = cfg.resume_after_epoch * steps_per_epoch;
@@ -653,11 +552,7 @@ pub fn train(
         let epoch_started = Instant::now();
         let mut order: Vec<usize> = (0..num_samples).collect();
         Shuffler::new(cfg.seed, epoch).shuffle(&mut order);
-        let batches_bar = shown(crate::progress::bar(
-            cfg.show_progress,
-            steps_per_epoch,
-            "batches",
-        ));
+        let batches_bar = shown(crate::progress::bar(cfg.show_progress, steps_per_epoch, "batches"));
         let mut loss_sum = 0.0;
         let mut batches = 0;
         for batch in order.chunks(cfg.batch_size).filter(|b| b.len() >= 2) {
@@ -669,9 +564,7 @@ pub fn train(
             }
             optimizer.zero_grad()?;
             let pieces: Vec<&[usize]> = match cfg.micro_batch_size {
-                Some(m) if m >= 2 && m < batch.len() => {
-                    batch.chunks(m).filter(|p| p.len() >= 2).collect()
-                }
+                Some(m) if m >= 2 && m < batch.len() => batch.chunks(m).filter(|p| p.len() >= 2).collect(),
                 _ => vec![batch],
             };
             let used: usize = pieces.iter().map(|p| p.len()).sum();
@@ -713,8 +606,7 @@ pub fn train(
             epoch,
             mean_loss,
             score,
-            encoder_lr: encoder_trains
-                .then(|| peak_encoder_lr * schedule.factor(step.saturating_sub(1))),
+            encoder_lr: encoder_trains.then(|| peak_encoder_lr * schedule.factor(step.saturating_sub(1))),
             seconds: epoch_started.elapsed().as_secs_f64(),
         };
         epochs_bar.inc(1);

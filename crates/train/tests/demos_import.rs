@@ -3,9 +3,7 @@
 use std::path::Path;
 use std::process::Command;
 
-use coinbench_train::demos::{
-    import_cortexbench, DemoSource, DemoStore, EpisodeSuccessRule, ImportSpec, ProprioSource,
-};
+use coinbench_train::demos::{import_cortexbench, DemoSource, DemoStore, EpisodeSuccessRule, ImportSpec, ProprioSource};
 use serde_json::json;
 
 /// Pixel of image (t, y, x, c) in the pickle, before any crop.
@@ -51,12 +49,7 @@ with open(out, "wb") as f:
     assert!(status.success());
 }
 
-fn spec(
-    frame_size: usize,
-    proprio: ProprioSource,
-    proprio_dim: usize,
-    rule: EpisodeSuccessRule,
-) -> ImportSpec {
+fn spec(frame_size: usize, proprio: ProprioSource, proprio_dim: usize, rule: EpisodeSuccessRule) -> ImportSpec {
     ImportSpec {
         task: "adroit-pen".into(),
         domain: "adroit".into(),
@@ -75,12 +68,7 @@ fn adroit_pickle_imports_with_centre_crop_and_hand_qpos() {
     let pickle = tmp.path().join("pen.pickle");
     write_pickle(&pickle, &[5, 4], 12, false);
     let out = tmp.path().join("store");
-    let spec = spec(
-        8,
-        ProprioSource::EnvInfo("qp".into()),
-        24,
-        EpisodeSuccessRule::MoreThanSteps(2),
-    );
+    let spec = spec(8, ProprioSource::EnvInfo("qp".into()), 24, EpisodeSuccessRule::MoreThanSteps(2));
     import_cortexbench(&pickle, &spec, &out).unwrap();
 
     let store = DemoStore::open(&out).unwrap();
@@ -103,11 +91,7 @@ fn adroit_pickle_imports_with_centre_crop_and_hand_qpos() {
     for y in 0..8 {
         for x in 0..8 {
             for c in 0..3 {
-                assert_eq!(
-                    frame[(y * 8 + x) * 3 + c],
-                    pixel(1, y + 2, x + 2, c),
-                    "pixel {y},{x},{c}"
-                );
+                assert_eq!(frame[(y * 8 + x) * 3 + c], pixel(1, y + 2, x + 2, c), "pixel {y},{x},{c}");
             }
         }
     }
@@ -124,21 +108,13 @@ fn metaworld_pickle_takes_proprio_from_observations() {
     let pickle = tmp.path().join("drawer.pickle");
     write_pickle(&pickle, &[3], 8, true);
     let out = tmp.path().join("store");
-    let mut spec = spec(
-        8,
-        ProprioSource::Observations,
-        4,
-        EpisodeSuccessRule::FinalStep,
-    );
+    let mut spec = spec(8, ProprioSource::Observations, 4, EpisodeSuccessRule::FinalStep);
     spec.task = "metaworld-drawer-open".into();
     spec.domain = "metaworld".into();
     let store = import_cortexbench(&pickle, &spec, &out).unwrap();
     assert_eq!(store.proprio(2), &[2.0, 3.0, 4.0, 5.0]);
     assert!(store.meta().episodes[0].success);
-    assert_eq!(
-        store.frame(0)[..3],
-        [pixel(0, 0, 0, 0), pixel(0, 0, 0, 1), pixel(0, 0, 0, 2)]
-    );
+    assert_eq!(store.frame(0)[..3], [pixel(0, 0, 0, 0), pixel(0, 0, 0, 1), pixel(0, 0, 0, 2)]);
 }
 
 #[test]
@@ -148,10 +124,7 @@ fn images_smaller_than_the_store_are_refused() {
     write_pickle(&pickle, &[2], 6, false);
     let out = tmp.path().join("store");
     let spec = spec(8, ProprioSource::None, 0, EpisodeSuccessRule::NotApplicable);
-    let err = format!(
-        "{:#}",
-        import_cortexbench(&pickle, &spec, &out).unwrap_err()
-    );
+    let err = format!("{:#}", import_cortexbench(&pickle, &spec, &out).unwrap_err());
     assert!(err.contains("6×6") && err.contains("8×8"), "{err}");
     assert!(DemoStore::open(&out).is_err(), "no store is left behind");
 }

@@ -3,8 +3,7 @@
 use std::path::Path;
 
 use coinbench_train::demos::{
-    gather_frames, inspect, partial_dir_of, DemoMeta, DemoSource, DemoStore, DemoWriter,
-    EpisodeData, ExpertInfo,
+    gather_frames, inspect, partial_dir_of, DemoMeta, DemoSource, DemoStore, DemoWriter, EpisodeData, ExpertInfo,
 };
 use serde_json::json;
 use tch::Device;
@@ -22,17 +21,10 @@ fn meta() -> DemoMeta {
         ACTION_DIM,
         PROPRIO_DIM,
         json!({"camera": "corner", "width": 256, "shadowsize": 1024, "offsamples": 0}),
-        ExpertInfo {
-            name: "scripted".into(),
-            quality: json!({"success_rate": 0.9}),
-            weights_sha256: None,
-        },
+        ExpertInfo { name: "scripted".into(), quality: json!({"success_rate": 0.9}), weights_sha256: None },
         DemoSource::Generated,
     );
-    DemoMeta {
-        horizon: Some(150),
-        ..meta
-    }
+    DemoMeta { horizon: Some(150), ..meta }
 }
 
 /// Pixel value of frame `t` (global row) at byte `i`: distinct per frame and position.
@@ -50,15 +42,9 @@ fn write_store_with(dir: &Path, lengths: &[usize], meta: DemoMeta) -> DemoStore 
     let mut row = 0;
     for (e, &len) in lengths.iter().enumerate() {
         let rows: Vec<usize> = (row..row + len).collect();
-        let frames: Vec<u8> = rows
-            .iter()
-            .flat_map(|&t| (0..H * W * 3).map(move |i| pixel(t, i)))
-            .collect();
+        let frames: Vec<u8> = rows.iter().flat_map(|&t| (0..H * W * 3).map(move |i| pixel(t, i))).collect();
         let actions: Vec<f32> = rows.iter().flat_map(|&t| [t as f32, -(t as f32)]).collect();
-        let proprio: Vec<f32> = rows
-            .iter()
-            .flat_map(|&t| [t as f32 + 0.5; PROPRIO_DIM])
-            .collect();
+        let proprio: Vec<f32> = rows.iter().flat_map(|&t| [t as f32 + 0.5; PROPRIO_DIM]).collect();
         let rewards: Vec<f32> = rows.iter().map(|&t| t as f32 * 0.25).collect();
         let successes: Vec<bool> = rows.iter().map(|&t| t == row + len - 1).collect();
         writer
@@ -83,10 +69,7 @@ fn round_trip_keeps_every_array_and_record() {
     let tmp = tempfile::tempdir().unwrap();
     let dir = tmp.path().join("demos");
     let written = write_store(&dir, &[3, 5, 2]);
-    assert!(
-        !partial_dir_of(&dir).exists(),
-        "the partial directory is renamed away"
-    );
+    assert!(!partial_dir_of(&dir).exists(), "the partial directory is renamed away");
     let store = DemoStore::open(&dir).unwrap();
     assert_eq!(store.meta(), written.meta());
     assert_eq!(store.num_episodes(), 3);
@@ -117,10 +100,7 @@ fn round_trip_keeps_every_array_and_record() {
     assert_eq!(gathered.size(), [3, H as i64, W as i64, 3]);
     assert_eq!(gathered.kind(), tch::Kind::Uint8);
     let bytes = Vec::<u8>::try_from(&gathered.view([-1])).unwrap();
-    let expected: Vec<u8> = [9usize, 0, 4]
-        .iter()
-        .flat_map(|&t| store.frame(t).to_vec())
-        .collect();
+    let expected: Vec<u8> = [9usize, 0, 4].iter().flat_map(|&t| store.frame(t).to_vec()).collect();
     assert_eq!(bytes, expected);
 
     let summary = inspect(&store);
@@ -137,19 +117,11 @@ fn truncated_frames_are_refused_with_the_file_and_the_fix() {
     write_store(&dir, &[3, 2]);
     let frames = dir.join("frames.u8");
     let len = std::fs::metadata(&frames).unwrap().len();
-    std::fs::OpenOptions::new()
-        .write(true)
-        .open(&frames)
-        .unwrap()
-        .set_len(len - 10)
-        .unwrap();
+    std::fs::OpenOptions::new().write(true).open(&frames).unwrap().set_len(len - 10).unwrap();
     let err = format!("{:#}", DemoStore::open(&dir).unwrap_err());
     assert!(err.contains("frames.u8"), "{err}");
     assert!(err.contains("truncated"), "{err}");
-    assert!(
-        err.contains("coinbench demos generate metaworld-drawer-open"),
-        "{err}"
-    );
+    assert!(err.contains("coinbench demos generate metaworld-drawer-open"), "{err}");
 }
 
 #[test]
@@ -162,10 +134,7 @@ fn corrupt_small_array_is_caught_on_open() {
     bytes[5] ^= 0xff;
     std::fs::write(&path, bytes).unwrap();
     let err = format!("{:#}", DemoStore::open(&dir).unwrap_err());
-    assert!(
-        err.contains("actions.f32") && err.contains("corrupt") && err.contains("sha256"),
-        "{err}"
-    );
+    assert!(err.contains("actions.f32") && err.contains("corrupt") && err.contains("sha256"), "{err}");
 }
 
 #[test]
@@ -180,24 +149,15 @@ fn corrupt_frames_are_caught_by_verify_and_inspect() {
     // Same size: opening stays fast and succeeds, the hash check finds it.
     let store = DemoStore::open(&dir).unwrap();
     let err = format!("{:#}", store.verify().unwrap_err());
-    assert!(
-        err.contains("frames.u8") && err.contains("corrupt"),
-        "{err}"
-    );
+    assert!(err.contains("frames.u8") && err.contains("corrupt"), "{err}");
     assert!(inspect(&store).contains("checksums    FAILED"));
 }
 
 #[test]
 fn missing_or_broken_meta_gives_a_clear_error() {
     let tmp = tempfile::tempdir().unwrap();
-    let err = format!(
-        "{:#}",
-        DemoStore::open(&tmp.path().join("nothing")).unwrap_err()
-    );
-    assert!(
-        err.contains("no demo store") && err.contains("coinbench demos generate"),
-        "{err}"
-    );
+    let err = format!("{:#}", DemoStore::open(&tmp.path().join("nothing")).unwrap_err());
+    assert!(err.contains("no demo store") && err.contains("coinbench demos generate"), "{err}");
 
     let dir = tmp.path().join("demos");
     write_store(&dir, &[2]);
@@ -210,24 +170,11 @@ fn missing_or_broken_meta_gives_a_clear_error() {
 fn a_store_of_another_size_horizon_or_expert_is_refused_not_reused() {
     let tmp = tempfile::tempdir().unwrap();
     let store = write_store(&tmp.path().join("demos"), &[2, 3]);
-    store
-        .require_generated_like(2, 150, "scripted", None, "smoke")
-        .unwrap();
-    let err = format!(
-        "{:#}",
-        store
-            .require_generated_like(25, 500, "sac", Some("b0b0"), "paper")
-            .unwrap_err()
-    );
+    store.require_generated_like(2, 150, "scripted", None, "smoke").unwrap();
+    let err = format!("{:#}", store.require_generated_like(25, 500, "sac", Some("b0b0"), "paper").unwrap_err());
     assert!(err.contains("holds 2 demos, the run wants 25"), "{err}");
-    assert!(
-        err.contains("cut at horizon 150, the run uses horizon 500"),
-        "{err}"
-    );
-    assert!(
-        err.contains("expert is `scripted`, the task's is `sac`"),
-        "{err}"
-    );
+    assert!(err.contains("cut at horizon 150, the run uses horizon 500"), "{err}");
+    assert!(err.contains("expert is `scripted`, the task's is `sac`"), "{err}");
     assert!(err.contains("--preset paper --force"), "{err}");
 }
 
@@ -235,38 +182,17 @@ fn a_store_of_another_size_horizon_or_expert_is_refused_not_reused() {
 fn a_store_made_before_its_learned_expert_was_retrained_is_refused() {
     let tmp = tempfile::tempdir().unwrap();
     let sac = |weights: Option<&str>| DemoMeta {
-        expert: ExpertInfo {
-            name: "sac".into(),
-            quality: json!(null),
-            weights_sha256: weights.map(String::from),
-        },
+        expert: ExpertInfo { name: "sac".into(), quality: json!(null), weights_sha256: weights.map(String::from) },
         ..meta()
     };
     let store = write_store_with(&tmp.path().join("demos"), &[2], sac(Some("a1a1")));
-    store
-        .require_generated_like(1, 150, "sac", Some("a1a1"), "smoke")
-        .unwrap();
-    let err = format!(
-        "{:#}",
-        store
-            .require_generated_like(1, 150, "sac", Some("c2c2"), "smoke")
-            .unwrap_err()
-    );
-    assert!(
-        err.contains("sha256 a1a1") && err.contains("sha256 c2c2") && err.contains("retrained"),
-        "{err}"
-    );
-    assert!(
-        err.contains("--force"),
-        "the message says how to regenerate: {err}"
-    );
+    store.require_generated_like(1, 150, "sac", Some("a1a1"), "smoke").unwrap();
+    let err = format!("{:#}", store.require_generated_like(1, 150, "sac", Some("c2c2"), "smoke").unwrap_err());
+    assert!(err.contains("sha256 a1a1") && err.contains("sha256 c2c2") && err.contains("retrained"), "{err}");
+    assert!(err.contains("--force"), "the message says how to regenerate: {err}");
     // A store from before weights were recorded cannot show it was made by these weights.
     let old = write_store_with(&tmp.path().join("old"), &[2], sac(None));
-    let err = format!(
-        "{:#}",
-        old.require_generated_like(1, 150, "sac", Some("c2c2"), "smoke")
-            .unwrap_err()
-    );
+    let err = format!("{:#}", old.require_generated_like(1, 150, "sac", Some("c2c2"), "smoke").unwrap_err());
     assert!(err.contains("(unrecorded)"), "{err}");
 }
 
@@ -275,29 +201,19 @@ fn render_mismatch_is_refused_naming_the_keys() {
     let tmp = tempfile::tempdir().unwrap();
     let store = write_store(&tmp.path().join("demos"), &[2]);
     store
-        .require_render(
-            &json!({"camera": "corner", "width": 256.0, "shadowsize": 1024, "offsamples": 0}),
-        )
+        .require_render(&json!({"camera": "corner", "width": 256.0, "shadowsize": 1024, "offsamples": 0}))
         .unwrap();
     let err = format!(
         "{:#}",
         store
-            .require_render(
-                &json!({"camera": "corner", "width": 256, "shadowsize": 4096, "shadows": false})
-            )
+            .require_render(&json!({"camera": "corner", "width": 256, "shadowsize": 4096, "shadows": false}))
             .unwrap_err()
     );
-    assert!(
-        err.contains("`shadowsize` (demos: 1024, now: 4096)"),
-        "{err}"
-    );
+    assert!(err.contains("`shadowsize` (demos: 1024, now: 4096)"), "{err}");
     assert!(err.contains("`offsamples`"), "{err}");
     assert!(err.contains("`shadows`"), "{err}");
     assert!(!err.contains("`camera`"), "{err}");
-    assert!(
-        err.contains("regenerate the demos") && err.contains("preset"),
-        "{err}"
-    );
+    assert!(err.contains("regenerate the demos") && err.contains("preset"), "{err}");
 }
 
 #[test]
@@ -328,10 +244,7 @@ fn an_unfinished_store_never_opens() {
     // A new writer discards the stale partial directory and completes.
     write_store(&dir, &[2]);
     assert!(DemoStore::open(&dir).is_ok());
-    assert!(
-        DemoWriter::create(&dir, meta()).is_err(),
-        "an existing store is never overwritten"
-    );
+    assert!(DemoWriter::create(&dir, meta()).is_err(), "an existing store is never overwritten");
 }
 
 #[test]
@@ -351,8 +264,5 @@ fn episodes_with_inconsistent_arrays_are_refused() {
             success: false,
         })
         .unwrap_err();
-    assert!(
-        err.to_string().contains("actions has 3 values, expected 4"),
-        "{err}"
-    );
+    assert!(err.to_string().contains("actions has 3 values, expected 4"), "{err}");
 }

@@ -12,9 +12,7 @@ fn each_expert_task_generates_two_demos() {
         .unwrap()
         .into_iter()
         .filter(|t| t.expert != "metaworld-scripted" && t.expert != "none")
-        .filter(|t| {
-            t.expert != "sac" || coinbench_experts::ExpertFiles::of(&t.id).weights.is_file()
-        })
+        .filter(|t| t.expert != "sac" || coinbench_experts::ExpertFiles::of(&t.id).weights.is_file())
         .collect();
     assert!(!tasks.is_empty());
     for spec in tasks {
@@ -27,18 +25,13 @@ fn each_expert_task_generates_two_demos() {
             workers: 2,
             show_progress: false,
         };
-        let (store, quality) = generate(&cfg, &dir.path().join("store"))
-            .unwrap_or_else(|e| panic!("{}: {e:#}", spec.id));
+        let (store, quality) = generate(&cfg, &dir.path().join("store")).unwrap_or_else(|e| panic!("{}: {e:#}", spec.id));
         assert_eq!(store.num_episodes(), 2, "{}", spec.id);
         assert_eq!(store.meta().frame_shape, [224, 224, 3], "{}", spec.id);
         assert_eq!(store.meta().action_dim, spec.action_dim, "{}", spec.id);
         assert_eq!(quality.kept, 2);
         if spec.metric == Metric::Success {
-            assert_eq!(
-                quality.score_kept, 100.0,
-                "{}: only successful episodes are kept",
-                spec.id
-            );
+            assert_eq!(quality.score_kept, 100.0, "{}: only successful episodes are kept", spec.id);
         }
         assert!(quality.score_kept.is_finite() && quality.score_all.is_finite());
 
@@ -51,19 +44,9 @@ fn each_expert_task_generates_two_demos() {
         let dim = spec.action_dim;
         for (t, g) in range.clone().enumerate().take(20) {
             let crop = coinbench_sim::protocol::center_crop(env.pixels(), 256, 256, 224);
-            assert_eq!(
-                crop.as_slice(),
-                store.frame(g),
-                "{}: frame {t} of the replay differs",
-                spec.id
-            );
+            assert_eq!(crop.as_slice(), store.frame(g), "{}: frame {t} of the replay differs", spec.id);
             let r = env.step(&store.actions()[g * dim..(g + 1) * dim]).unwrap();
-            assert_eq!(
-                r.reward as f32,
-                store.rewards()[g],
-                "{}: reward {t}",
-                spec.id
-            );
+            assert_eq!(r.reward as f32, store.rewards()[g], "{}: reward {t}", spec.id);
         }
     }
 }

@@ -2,10 +2,7 @@
 //! libtorch, and the warm-up + cosine schedule.
 
 use coinbench_models::{build_encoder, Encoder, ModelId};
-use coinbench_train::optim::{
-    is_no_decay, plan_encoder, plan_policy, GroupedOptimizer, LrSchedule, OptimConfig, Owner,
-    ParamPlan,
-};
+use coinbench_train::optim::{is_no_decay, plan_encoder, plan_policy, GroupedOptimizer, LrSchedule, OptimConfig, Owner, ParamPlan};
 use coinbench_train::policy::{Policy, PolicyConfig};
 use tch::{nn, Device, Kind, Tensor};
 
@@ -14,11 +11,7 @@ fn tiny_vit(vs: &nn::VarStore) -> Box<dyn Encoder> {
 }
 
 fn plan_of<'a>(plans: &'a [(ParamPlan, Tensor)], name: &str) -> &'a ParamPlan {
-    &plans
-        .iter()
-        .find(|(p, _)| p.name == name)
-        .unwrap_or_else(|| panic!("no parameter {name}"))
-        .0
+    &plans.iter().find(|(p, _)| p.name == name).unwrap_or_else(|| panic!("no parameter {name}")).0
 }
 
 #[test]
@@ -33,12 +26,7 @@ fn block_i_gets_base_times_decay_to_the_depth_minus_i() {
         let layer = encoder.layer_id(&plan.name);
         assert_eq!(plan.layer_id, Some(layer));
         let expected = cfg.encoder_lr * 0.75f64.powi((depth + 1 - layer) as i32);
-        assert!(
-            (plan.lr - expected).abs() < 1e-15,
-            "{}: {} vs {expected}",
-            plan.name,
-            plan.lr
-        );
+        assert!((plan.lr - expected).abs() < 1e-15, "{}: {} vs {expected}", plan.name, plan.lr);
         if layer >= 1 && layer <= depth {
             let block = layer - 1;
             let by_block = cfg.encoder_lr * 0.75f64.powi((depth - block) as i32);
@@ -50,20 +38,10 @@ fn block_i_gets_base_times_decay_to_the_depth_minus_i() {
     let max = lrs.iter().cloned().fold(0.0, f64::max);
     assert!((max - cfg.encoder_lr).abs() < 1e-15);
     let min = lrs.iter().cloned().fold(1.0, f64::min);
-    assert!(
-        (min - cfg.encoder_lr * 0.75f64.powi(depth as i32 + 1)).abs() < 1e-15,
-        "embeddings get decay^(depth+1)"
-    );
+    assert!((min - cfg.encoder_lr * 0.75f64.powi(depth as i32 + 1)).abs() < 1e-15, "embeddings get decay^(depth+1)");
 
     // Layer decay 1.0 switches it off.
-    let flat = plan_encoder(
-        encoder.as_ref(),
-        &vs,
-        &OptimConfig {
-            layer_decay: 1.0,
-            ..cfg.clone()
-        },
-    );
+    let flat = plan_encoder(encoder.as_ref(), &vs, &OptimConfig { layer_decay: 1.0, ..cfg.clone() });
     assert!(flat.iter().all(|(p, _)| p.lr == cfg.encoder_lr));
 }
 
@@ -78,25 +56,14 @@ fn norms_biases_and_embeddings_get_no_weight_decay() {
             || plan.name.ends_with("bias")
             || plan.name.contains("pos_embed")
             || plan.name.contains("cls_token");
-        assert_eq!(
-            plan.weight_decay,
-            if exempt { 0.0 } else { 0.05 },
-            "{}",
-            plan.name
-        );
+        assert_eq!(plan.weight_decay, if exempt { 0.0 } else { 0.05 }, "{}", plan.name);
         decayed += (!exempt) as usize;
     }
     assert!(decayed > 0);
     let names: Vec<&str> = plans.iter().map(|(p, _)| p.name.as_str()).collect();
-    let qkv = names
-        .iter()
-        .find(|n| n.contains("qkv.weight"))
-        .expect("a qkv weight");
+    let qkv = names.iter().find(|n| n.contains("qkv.weight")).expect("a qkv weight");
     assert_eq!(plan_of(&plans, qkv).weight_decay, 0.05);
-    for n in names
-        .iter()
-        .filter(|n| n.contains("pos_embed") || n.contains("cls_token") || n.contains("norm"))
-    {
+    for n in names.iter().filter(|n| n.contains("pos_embed") || n.contains("cls_token") || n.contains("norm")) {
         assert_eq!(plan_of(&plans, n).weight_decay, 0.0, "{n}");
     }
     // The rule itself, on the names of CLIP and CoIn.
@@ -104,19 +71,9 @@ fn norms_biases_and_embeddings_get_no_weight_decay() {
     assert!(is_no_decay("coin.level_embed", 2));
     assert!(is_no_decay("coin.injector.gamma", 1));
     assert!(is_no_decay("visual.conv1.bias", 1));
-    assert!(!is_no_decay(
-        "visual.transformer.resblocks.0.mlp.c_fc.weight",
-        2
-    ));
+    assert!(!is_no_decay("visual.transformer.resblocks.0.mlp.c_fc.weight", 2));
     // Weight decay 0 (the ablation) gives 0 everywhere.
-    let none = plan_encoder(
-        encoder.as_ref(),
-        &vs,
-        &OptimConfig {
-            weight_decay: 0.0,
-            ..OptimConfig::default()
-        },
-    );
+    let none = plan_encoder(encoder.as_ref(), &vs, &OptimConfig { weight_decay: 0.0, ..OptimConfig::default() });
     assert!(none.iter().all(|(p, _)| p.weight_decay == 0.0));
 }
 
@@ -124,15 +81,10 @@ fn norms_biases_and_embeddings_get_no_weight_decay() {
 fn policy_uses_adam_at_its_own_rate() {
     let vs = nn::VarStore::new(Device::Cpu);
     let _policy = Policy::new(&vs.root(), PolicyConfig::new(8, 0, 2));
-    let cfg = OptimConfig {
-        policy_lr: 3e-4,
-        ..OptimConfig::default()
-    };
+    let cfg = OptimConfig { policy_lr: 3e-4, ..OptimConfig::default() };
     let plans = plan_policy(&vs, &cfg);
     assert_eq!(plans.len(), vs.trainable_variables().len());
-    assert!(plans
-        .iter()
-        .all(|(p, _)| p.lr == 3e-4 && p.weight_decay == 0.0 && p.owner == Owner::Policy));
+    assert!(plans.iter().all(|(p, _)| p.lr == 3e-4 && p.weight_decay == 0.0 && p.owner == Owner::Policy));
 }
 
 /// One parameter of one element with gradient 1: Adam's first step moves it by lr.
@@ -148,16 +100,7 @@ fn libtorch_applies_each_groups_rate_and_the_schedule_scales_only_the_encoder() 
     let slow = scalar_param(&enc_vs, "slow");
     let policy = scalar_param(&pol_vs, "w");
     let plan = |owner, name: &str, lr, t: &Tensor| {
-        (
-            ParamPlan {
-                owner,
-                name: name.into(),
-                layer_id: None,
-                lr,
-                weight_decay: 0.0,
-            },
-            t.shallow_clone(),
-        )
+        (ParamPlan { owner, name: name.into(), layer_id: None, lr, weight_decay: 0.0 }, t.shallow_clone())
     };
     let cfg = OptimConfig::default();
     let mut opt = GroupedOptimizer::new(
@@ -189,22 +132,9 @@ fn weight_decay_is_decoupled_and_per_group() {
     let decayed = scalar_param(&vs, "decayed");
     let exempt = scalar_param(&vs, "exempt");
     let plan = |name: &str, wd, t: &Tensor| {
-        (
-            ParamPlan {
-                owner: Owner::Encoder,
-                name: name.into(),
-                layer_id: None,
-                lr: 0.1,
-                weight_decay: wd,
-            },
-            t.shallow_clone(),
-        )
+        (ParamPlan { owner: Owner::Encoder, name: name.into(), layer_id: None, lr: 0.1, weight_decay: wd }, t.shallow_clone())
     };
-    let mut opt = GroupedOptimizer::new(
-        vec![plan("decayed", 0.5, &decayed), plan("exempt", 0.0, &exempt)],
-        &OptimConfig::default(),
-    )
-    .unwrap();
+    let mut opt = GroupedOptimizer::new(vec![plan("decayed", 0.5, &decayed), plan("exempt", 0.0, &exempt)], &OptimConfig::default()).unwrap();
     opt.zero_grad().unwrap();
     // A zero gradient: only weight decay can move a parameter.
     ((&decayed + &exempt) * 0.0).sum(Kind::Float).backward();
@@ -221,10 +151,7 @@ fn schedule_warms_up_linearly_then_follows_a_cosine() {
     assert!((s.factor(4) - 0.5).abs() < 1e-12);
     assert!((s.factor(9) - 1.0).abs() < 1e-12);
     assert!((s.factor(10) - 1.0).abs() < 1e-12);
-    assert!(
-        (s.factor(30) - 0.5).abs() < 1e-12,
-        "half way through the decay"
-    );
+    assert!((s.factor(30) - 0.5).abs() < 1e-12, "half way through the decay");
     assert!(s.factor(49) < 0.01);
     assert!(s.factor(20) > s.factor(21));
     let constant = LrSchedule::new(2, 10, 5, false);

@@ -20,56 +20,29 @@ fn history_is_clamped_to_the_episode_start() {
 #[test]
 fn flare_fusion_is_differences_then_current_then_proprio() {
     // Two samples, D = 2: e0, e1, e2 per sample.
-    let features = Tensor::from_slice(&[
-        1.0f32, 2.0, 4.0, 7.0, 11.0, 16.0, 0.0, 0.0, 1.0, 1.0, 3.0, 5.0,
-    ])
-    .view([2, 3, 2]);
+    let features = Tensor::from_slice(&[1.0f32, 2.0, 4.0, 7.0, 11.0, 16.0, 0.0, 0.0, 1.0, 1.0, 3.0, 5.0]).view([2, 3, 2]);
     let proprio = Tensor::from_slice(&[9.0f32, 8.0, 7.0, 6.0]).view([2, 2]);
     let fused = flare_fuse(&features, Some(&proprio));
     assert_eq!(fused.size(), [2, 8]);
-    assert_eq!(
-        values(&fused.get(0)),
-        [3.0, 5.0, 7.0, 9.0, 11.0, 16.0, 9.0, 8.0]
-    );
-    assert_eq!(
-        values(&fused.get(1)),
-        [1.0, 1.0, 2.0, 4.0, 3.0, 5.0, 7.0, 6.0]
-    );
+    assert_eq!(values(&fused.get(0)), [3.0, 5.0, 7.0, 9.0, 11.0, 16.0, 9.0, 8.0]);
+    assert_eq!(values(&fused.get(1)), [1.0, 1.0, 2.0, 4.0, 3.0, 5.0, 7.0, 6.0]);
     // Without proprio (DMC) only the three feature blocks remain.
     assert_eq!(flare_fuse(&features, None).size(), [2, 6]);
     // A padded history (first frame repeated) gives zero differences.
     let padded = Tensor::from_slice(&[5.0f32, 6.0, 5.0, 6.0, 5.0, 6.0]).view([1, 3, 2]);
-    assert_eq!(
-        values(&flare_fuse(&padded, None)),
-        [0.0, 0.0, 0.0, 0.0, 5.0, 6.0]
-    );
+    assert_eq!(values(&flare_fuse(&padded, None)), [0.0, 0.0, 0.0, 0.0, 5.0, 6.0]);
 }
 
 #[test]
 fn frame_history_pads_with_the_first_feature_and_resets_per_episode() {
     let mut history = FrameHistory::new(2);
     let f = |v: f32| Tensor::from_slice(&[v, -v]);
-    assert_eq!(
-        values(&history.push(0, &f(1.0))),
-        [1.0, -1.0, 1.0, -1.0, 1.0, -1.0]
-    );
-    assert_eq!(
-        values(&history.push(0, &f(2.0))),
-        [1.0, -1.0, 1.0, -1.0, 2.0, -2.0]
-    );
-    assert_eq!(
-        values(&history.push(0, &f(3.0))),
-        [1.0, -1.0, 2.0, -2.0, 3.0, -3.0]
-    );
-    assert_eq!(
-        values(&history.push(0, &f(4.0))),
-        [2.0, -2.0, 3.0, -3.0, 4.0, -4.0]
-    );
+    assert_eq!(values(&history.push(0, &f(1.0))), [1.0, -1.0, 1.0, -1.0, 1.0, -1.0]);
+    assert_eq!(values(&history.push(0, &f(2.0))), [1.0, -1.0, 1.0, -1.0, 2.0, -2.0]);
+    assert_eq!(values(&history.push(0, &f(3.0))), [1.0, -1.0, 2.0, -2.0, 3.0, -3.0]);
+    assert_eq!(values(&history.push(0, &f(4.0))), [2.0, -2.0, 3.0, -3.0, 4.0, -4.0]);
     history.reset(0);
-    assert_eq!(
-        values(&history.push(0, &f(9.0))),
-        [9.0, -9.0, 9.0, -9.0, 9.0, -9.0]
-    );
+    assert_eq!(values(&history.push(0, &f(9.0))), [9.0, -9.0, 9.0, -9.0, 9.0, -9.0]);
 
     // Batched: one row per env, envs independent.
     let mut history = FrameHistory::new(2);
@@ -87,31 +60,14 @@ fn policy_is_batchnorm_then_four_linear_layers() {
     let config = PolicyConfig::new(16, 4, 7);
     assert_eq!(config.input_dim(), 3 * 16 + 4);
     let policy = Policy::new(&vs.root(), config);
-    let mut names: Vec<(String, Vec<i64>)> = vs
-        .variables()
-        .into_iter()
-        .map(|(n, t)| (n, t.size()))
-        .collect();
+    let mut names: Vec<(String, Vec<i64>)> = vs.variables().into_iter().map(|(n, t)| (n, t.size())).collect();
     names.sort();
-    let linear: Vec<&(String, Vec<i64>)> = names
-        .iter()
-        .filter(|(n, _)| n.ends_with(".weight") && n.starts_with("fc"))
-        .collect();
+    let linear: Vec<&(String, Vec<i64>)> = names.iter().filter(|(n, _)| n.ends_with(".weight") && n.starts_with("fc")).collect();
     assert_eq!(
-        linear
-            .iter()
-            .map(|(n, s)| (n.as_str(), s.clone()))
-            .collect::<Vec<_>>(),
-        [
-            ("fc0.weight", vec![256, 52]),
-            ("fc1.weight", vec![256, 256]),
-            ("fc2.weight", vec![256, 256]),
-            ("fc3.weight", vec![7, 256])
-        ]
+        linear.iter().map(|(n, s)| (n.as_str(), s.clone())).collect::<Vec<_>>(),
+        [("fc0.weight", vec![256, 52]), ("fc1.weight", vec![256, 256]), ("fc2.weight", vec![256, 256]), ("fc3.weight", vec![7, 256])]
     );
-    assert!(names
-        .iter()
-        .any(|(n, s)| n == "input_norm.weight" && s == &vec![52]));
+    assert!(names.iter().any(|(n, s)| n == "input_norm.weight" && s == &vec![52]));
     let out = policy.forward_t(&Tensor::randn([5, 52], (Kind::Float, Device::Cpu)), true);
     assert_eq!(out.size(), [5, 7]);
     // Eval mode uses the running statistics, so a single sample works too.

@@ -9,11 +9,9 @@ use coinbench_sim::protocol::{center_crop, CROP};
 use coinbench_sim::{RenderSettings, TaskEnv, TaskSpec};
 use coinbench_train::demos::DemoStore;
 use coinbench_train::evaluate::{Actor, Evaluator};
-use coinbench_train::policy::Policy;
 use coinbench_train::preset::Preset;
-use coinbench_train::run::{
-    demos_dir, ensure_demos, eval_setup, evaluate_checkpoint, run_seed, RunRequest,
-};
+use coinbench_train::run::{demos_dir, ensure_demos, eval_setup, evaluate_checkpoint, run_seed, RunRequest};
+use coinbench_train::policy::Policy;
 use coinbench_train::trainer::{bc_loss, Strategy};
 use tch::{Device, Kind, Tensor};
 
@@ -31,11 +29,7 @@ fn results_root() -> &'static PathBuf {
 /// The smoke preset on drawer-open (20 demos, 150-step episodes, 10 epochs, evaluated
 /// after epochs 5 and 10), seed 100.
 fn learning_preset() -> Preset {
-    Preset {
-        name: "test-learning".into(),
-        seeds: vec![100],
-        ..Preset::smoke()
-    }
+    Preset { name: "test-learning".into(), seeds: vec![100], ..Preset::smoke() }
 }
 
 fn request(preset: &Preset, strategy: Strategy) -> RunRequest {
@@ -57,17 +51,8 @@ fn request(preset: &Preset, strategy: Strategy) -> RunRequest {
 struct RandomActor(usize);
 impl Actor for RandomActor {
     fn reset(&mut self, _env: usize) {}
-    fn act(
-        &mut self,
-        envs: &[usize],
-        _frames: &Tensor,
-        _proprio: &Tensor,
-    ) -> anyhow::Result<Tensor> {
-        Ok(Tensor::rand(
-            [envs.len() as i64, self.0 as i64],
-            (Kind::Float, Device::Cpu),
-        ) * 2.0
-            - 1.0)
+    fn act(&mut self, envs: &[usize], _frames: &Tensor, _proprio: &Tensor) -> anyhow::Result<Tensor> {
+        Ok(Tensor::rand([envs.len() as i64, self.0 as i64], (Kind::Float, Device::Cpu)) * 2.0 - 1.0)
     }
 }
 
@@ -86,100 +71,38 @@ fn bc_fits_the_demos_evaluates_and_the_checkpoint_reproduces_its_score() {
     // with a random-init encoder (no pretrained weights can be had here).
     let task = preset.task(&spec);
     let mut evaluator = Evaluator::new(eval_setup(&preset, &task, &spec, false)).unwrap();
-    let random = evaluator
-        .run(100, &mut RandomActor(spec.action_dim))
-        .unwrap();
+    let random = evaluator.run(100, &mut RandomActor(spec.action_dim)).unwrap();
     drop(evaluator);
-    eprintln!(
-        "BC success {:.1}% vs random {:.1}% over {} episodes",
-        best.score,
-        random.score,
-        random.episode_scores.len()
-    );
-    assert!(
-        best.score >= 30.0 && best.score >= random.score + 20.0,
-        "BC {:.1}% vs random {:.1}%",
-        best.score,
-        random.score
-    );
+    eprintln!("BC success {:.1}% vs random {:.1}% over {} episodes", best.score, random.score, random.episode_scores.len());
+    assert!(best.score >= 30.0 && best.score >= random.score + 20.0, "BC {:.1}% vs random {:.1}%", best.score, random.score);
 
     // The saved policy fits the demos far better than an untrained one.
     let dir = coinbench_train::run::checkpoint_dir_of(&result);
     let ckpt = coinbench_train::checkpoint::load(&dir, Device::Cpu).unwrap();
     let store = DemoStore::open(&ckpt.config.demo_store).unwrap();
-    let trained = bc_loss(
-        ckpt.encoder.as_ref(),
-        &ckpt.policy,
-        &store,
-        CROP as i64,
-        Device::Cpu,
-        64,
-    )
-    .unwrap();
+    let trained = bc_loss(ckpt.encoder.as_ref(), &ckpt.policy, &store, CROP as i64, Device::Cpu, 64).unwrap();
     let fresh_vs = tch::nn::VarStore::new(Device::Cpu);
     let fresh = Policy::new(&(fresh_vs.root() / "policy"), ckpt.config.policy.clone());
-    let untrained = bc_loss(
-        ckpt.encoder.as_ref(),
-        &fresh,
-        &store,
-        CROP as i64,
-        Device::Cpu,
-        64,
-    )
-    .unwrap();
+    let untrained = bc_loss(ckpt.encoder.as_ref(), &fresh, &store, CROP as i64, Device::Cpu, 64).unwrap();
     eprintln!("BC loss on the demos: trained {trained:.4}, untrained {untrained:.4}");
-    assert!(
-        trained < 0.5 * untrained,
-        "trained loss {trained} vs untrained {untrained}"
-    );
+    assert!(trained < 0.5 * untrained, "trained loss {trained} vs untrained {untrained}");
     drop(ckpt);
 
     // The saved checkpoint gives the recorded score on the same seeds.
-    let (config, outcome) =
-        evaluate_checkpoint(&dir, None, None, None, Device::Cpu, false).unwrap();
+    let (config, outcome) = evaluate_checkpoint(&dir, None, None, None, Device::Cpu, false).unwrap();
     assert_eq!(config.best_score, Some(best.score));
-    assert_eq!(
-        outcome.score, best.score,
-        "re-evaluation {:?}",
-        outcome.episode_scores
-    );
+    assert_eq!(outcome.score, best.score, "re-evaluation {:?}", outcome.episode_scores);
 
     // A checkpoint whose action size does not fit the task is refused by name.
-    let err = evaluate_checkpoint(
-        &dir,
-        Some("dmc-cheetah-run"),
-        Some(1),
-        None,
-        Device::Cpu,
-        false,
-    )
-    .err()
-    .unwrap()
-    .to_string();
-    assert!(
-        err.contains("outputs 4 actions but dmc-cheetah-run takes 6"),
-        "{err}"
-    );
+    let err = evaluate_checkpoint(&dir, Some("dmc-cheetah-run"), Some(1), None, Device::Cpu, false).err().unwrap().to_string();
+    assert!(err.contains("outputs 4 actions but dmc-cheetah-run takes 6"), "{err}");
 
     // The nightly regression's comparison on this real checkpoint: its re-evaluation
     // passes against the recorded scores, a copy with noise on every policy weight is flagged.
     use coinbench_report::regress::{compare, BaselineEntry, Outcome, Thresholds};
-    let recorded = result
-        .evaluations
-        .iter()
-        .find(|e| e.epoch == best.epoch)
-        .unwrap()
-        .episode_scores
-        .clone();
-    let entry = BaselineEntry::new(
-        dir.clone(),
-        &spec.id,
-        coinbench_report::schema::Metric::Success,
-        vec![100],
-        recorded.len() as u32,
-        recorded,
-    )
-    .unwrap();
+    let recorded = result.evaluations.iter().find(|e| e.epoch == best.epoch).unwrap().episode_scores.clone();
+    let entry = BaselineEntry::new(dir.clone(), &spec.id, coinbench_report::schema::Metric::Success, vec![100], recorded.len() as u32, recorded)
+        .unwrap();
     let unchanged = compare(&entry, &outcome.episode_scores, &Thresholds::default()).unwrap();
     assert_eq!(unchanged.outcome, Outcome::Pass, "{unchanged:?}");
     let degraded = degraded_copy(&dir);
@@ -217,12 +140,7 @@ fn degraded_copy(dir: &std::path::Path) -> PathBuf {
 #[test]
 fn demo_frames_are_exactly_what_evaluation_sees() {
     results_root();
-    let preset = Preset {
-        name: "test-replay".into(),
-        demos: Some(2),
-        horizon_cap: Some(110),
-        ..Preset::smoke()
-    };
+    let preset = Preset { name: "test-replay".into(), demos: Some(2), horizon_cap: Some(110), ..Preset::smoke() };
     let spec = TaskSpec::load("metaworld-drawer-open").unwrap();
     let store = ensure_demos(&preset, &spec, false).unwrap();
     assert_eq!(store.num_episodes(), 2);
@@ -235,20 +153,13 @@ fn demo_frames_are_exactly_what_evaluation_sees() {
         env.reset(record.seed).unwrap();
         let [h, w, _] = env.frame_shape();
         let first = store.frame(store.episode_range(ep).start);
-        assert_eq!(
-            center_crop(env.pixels(), h, w, CROP),
-            first,
-            "episode {ep}: replayed first frame differs"
-        );
+        assert_eq!(center_crop(env.pixels(), h, w, CROP), first, "episode {ep}: replayed first frame differs");
         // Bit-identical frames; the physical state agrees to the last few ulps (a
         // worker process and this one may take different SIMD paths).
         let state = env.physics_state().unwrap();
         assert_eq!(state.len(), record.init_state.len());
         for (a, b) in state.iter().zip(&record.init_state) {
-            assert!(
-                (a - b).abs() <= 1e-12 * (1.0 + b.abs()),
-                "initial state differs: {a} vs {b}"
-            );
+            assert!((a - b).abs() <= 1e-12 * (1.0 + b.abs()), "initial state differs: {a} vs {b}");
         }
     }
 }
@@ -256,31 +167,14 @@ fn demo_frames_are_exactly_what_evaluation_sees() {
 #[test]
 fn missing_demos_and_other_render_settings_are_refused() {
     results_root();
-    let err = DemoStore::open(&results_root().join("no-such-store"))
-        .err()
-        .unwrap()
-        .to_string();
+    let err = DemoStore::open(&results_root().join("no-such-store")).err().unwrap().to_string();
     assert!(err.contains("no-such-store"), "{err}");
 
-    let preset = Preset {
-        name: "test-render".into(),
-        demos: Some(1),
-        horizon_cap: Some(110),
-        ..Preset::smoke()
-    };
+    let preset = Preset { name: "test-render".into(), demos: Some(1), horizon_cap: Some(110), ..Preset::smoke() };
     let spec = TaskSpec::load("metaworld-drawer-open").unwrap();
     ensure_demos(&preset, &spec, false).unwrap();
-    let full = Preset {
-        render: RenderSettings::full(256),
-        ..preset.clone()
-    };
+    let full = Preset { render: RenderSettings::full(256), ..preset.clone() };
     let err = ensure_demos(&full, &spec, false).err().unwrap().to_string();
-    assert!(
-        err.contains("shadows"),
-        "the mismatch names the differing setting: {err}"
-    );
-    assert!(
-        demos_dir(&preset, &spec.id).exists(),
-        "the existing store is untouched"
-    );
+    assert!(err.contains("shadows"), "the mismatch names the differing setting: {err}");
+    assert!(demos_dir(&preset, &spec.id).exists(), "the existing store is untouched");
 }

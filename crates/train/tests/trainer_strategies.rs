@@ -6,13 +6,9 @@ use std::collections::HashMap;
 use std::path::Path;
 
 use coinbench_models::{build_encoder, Encoder, ModelId};
-use coinbench_train::demos::{
-    DemoMeta, DemoSource, DemoStore, DemoWriter, EpisodeData, ExpertInfo,
-};
+use coinbench_train::demos::{DemoMeta, DemoSource, DemoStore, DemoWriter, EpisodeData, ExpertInfo};
 use coinbench_train::policy::{flare_fuse, Policy, PolicyConfig};
-use coinbench_train::trainer::{
-    act, act_on_features, bc_loss, encode_frames, train, Strategy, TrainConfig,
-};
+use coinbench_train::trainer::{act, act_on_features, bc_loss, encode_frames, train, Strategy, TrainConfig};
 use tch::{nn, Device, Kind, Tensor};
 
 const SIZE: usize = 32;
@@ -31,36 +27,25 @@ fn synthetic_store(dir: &Path) -> DemoStore {
         ACTION_DIM,
         PROPRIO_DIM,
         serde_json::json!({"camera": "corner"}),
-        ExpertInfo {
-            name: "synthetic".into(),
-            quality: serde_json::Value::Null,
-            weights_sha256: None,
-        },
+        ExpertInfo { name: "synthetic".into(), quality: serde_json::Value::Null, weights_sha256: None },
         DemoSource::Generated,
     );
     let mut writer = DemoWriter::create(dir, meta).unwrap();
     for e in 0..EPISODES {
-        let phases: Vec<f32> = (0..STEPS)
-            .map(|t| e as f32 * 0.7 + t as f32 * 0.35)
-            .collect();
+        let phases: Vec<f32> = (0..STEPS).map(|t| e as f32 * 0.7 + t as f32 * 0.35).collect();
         let mut frames = Vec::with_capacity(STEPS * SIZE * SIZE * 3);
         for &phase in &phases {
             for y in 0..SIZE {
                 for x in 0..SIZE {
                     for c in 0..3 {
-                        let v = 128.0
-                            + 100.0 * (phase * (c as f32 + 1.0) + (x + 2 * y) as f32 * 0.15).sin();
+                        let v = 128.0 + 100.0 * (phase * (c as f32 + 1.0) + (x + 2 * y) as f32 * 0.15).sin();
                         frames.push(v as u8);
                     }
                 }
             }
         }
         let actions: Vec<f32> = phases.iter().flat_map(|p| [p.sin(), p.cos()]).collect();
-        let proprio: Vec<f32> = phases
-            .iter()
-            .enumerate()
-            .flat_map(|(t, p)| [p.sin(), 0.1 * t as f32, e as f32])
-            .collect();
+        let proprio: Vec<f32> = phases.iter().enumerate().flat_map(|(t, p)| [p.sin(), 0.1 * t as f32, e as f32]).collect();
         writer
             .push_episode(&EpisodeData {
                 seed: e as u64,
@@ -87,10 +72,7 @@ fn build_vit(id: &str, seed: i64) -> (nn::VarStore, Box<dyn Encoder>) {
 fn policy_for(encoder: &dyn Encoder, seed: i64) -> (nn::VarStore, Policy) {
     tch::manual_seed(seed);
     let vs = nn::VarStore::new(Device::Cpu);
-    let policy = Policy::new(
-        &vs.root(),
-        PolicyConfig::new(encoder.feature_dim(), PROPRIO_DIM as i64, ACTION_DIM as i64),
-    );
+    let policy = Policy::new(&vs.root(), PolicyConfig::new(encoder.feature_dim(), PROPRIO_DIM as i64, ACTION_DIM as i64));
     (vs, policy)
 }
 
@@ -108,10 +90,7 @@ fn config(strategy: Strategy, cache: &Path, epochs: usize) -> TrainConfig {
 }
 
 fn snapshot(vs: &nn::VarStore) -> HashMap<String, Tensor> {
-    vs.variables()
-        .into_iter()
-        .map(|(n, t)| (n, t.detach().copy()))
-        .collect()
+    vs.variables().into_iter().map(|(n, t)| (n, t.detach().copy())).collect()
 }
 
 fn changed(before: &HashMap<String, Tensor>, vs: &nn::VarStore) -> Vec<String> {
@@ -140,70 +119,24 @@ fn frozen_encodes_each_frame_exactly_once_and_keeps_the_encoder() {
     let (pol_vs, policy) = policy_for(encoder.as_ref(), 2);
     let policy_before = snapshot(&pol_vs);
     let cfg = config(Strategy::Frozen, &cache, 2);
-    let first = train(
-        &cfg,
-        encoder.as_ref(),
-        &enc_vs,
-        &policy,
-        &pol_vs,
-        &store,
-        &mut no_eval,
-        &mut |_| {},
-    )
-    .unwrap();
-    assert_eq!(
-        first.frames_encoded_for_cache,
-        EPISODES * STEPS,
-        "every demo frame encoded once"
-    );
+    let first = train(&cfg, encoder.as_ref(), &enc_vs, &policy, &pol_vs, &store, &mut no_eval, &mut |_| {}).unwrap();
+    assert_eq!(first.frames_encoded_for_cache, EPISODES * STEPS, "every demo frame encoded once");
     assert!(!first.feature_cache_hit);
-    assert!(
-        changed(&before, &enc_vs).is_empty(),
-        "frozen must not change the encoder"
-    );
-    assert!(
-        !changed(&policy_before, &pol_vs).is_empty(),
-        "the policy trains"
-    );
-    assert!(
-        enc_vs.variables().values().any(|t| t.requires_grad()),
-        "trainable flags are restored"
-    );
+    assert!(changed(&before, &enc_vs).is_empty(), "frozen must not change the encoder");
+    assert!(!changed(&policy_before, &pol_vs).is_empty(), "the policy trains");
+    assert!(enc_vs.variables().values().any(|t| t.requires_grad()), "trainable flags are restored");
 
     // Another seed reuses the cache: no frame is encoded again.
     let (pol_vs2, policy2) = policy_for(encoder.as_ref(), 3);
-    let cfg2 = TrainConfig {
-        seed: 200,
-        ..cfg.clone()
-    };
-    let second = train(
-        &cfg2,
-        encoder.as_ref(),
-        &enc_vs,
-        &policy2,
-        &pol_vs2,
-        &store,
-        &mut no_eval,
-        &mut |_| {},
-    )
-    .unwrap();
+    let cfg2 = TrainConfig { seed: 200, ..cfg.clone() };
+    let second = train(&cfg2, encoder.as_ref(), &enc_vs, &policy2, &pol_vs2, &store, &mut no_eval, &mut |_| {}).unwrap();
     assert_eq!(second.frames_encoded_for_cache, 0);
     assert!(second.feature_cache_hit);
     assert_eq!(second.feature_cache, first.feature_cache);
 
     // Other weights are another cache entry.
     let (other_vs, other) = build_vit("vit-ti16", 7);
-    let third = train(
-        &cfg,
-        other.as_ref(),
-        &other_vs,
-        &policy2,
-        &pol_vs2,
-        &store,
-        &mut no_eval,
-        &mut |_| {},
-    )
-    .unwrap();
+    let third = train(&cfg, other.as_ref(), &other_vs, &policy2, &pol_vs2, &store, &mut no_eval, &mut |_| {}).unwrap();
     assert_eq!(third.frames_encoded_for_cache, EPISODES * STEPS);
     assert_ne!(third.feature_cache, first.feature_cache);
 }
@@ -220,17 +153,7 @@ fn same_seed_same_result() {
     let run = || {
         let (mut pol_vs, policy) = policy_for(encoder.as_ref(), 5);
         pol_vs.copy(&init_vs).unwrap();
-        let summary = train(
-            &cfg,
-            encoder.as_ref(),
-            &enc_vs,
-            &policy,
-            &pol_vs,
-            &store,
-            &mut no_eval,
-            &mut |_| {},
-        )
-        .unwrap();
+        let summary = train(&cfg, encoder.as_ref(), &enc_vs, &policy, &pol_vs, &store, &mut no_eval, &mut |_| {}).unwrap();
         (snapshot(&pol_vs), summary.epochs.last().unwrap().mean_loss)
     };
     let (a, loss_a) = run();
@@ -249,55 +172,19 @@ fn finetune_changes_the_encoder() {
     let before = snapshot(&enc_vs);
     let (pol_vs, policy) = policy_for(encoder.as_ref(), 2);
     let cfg = config(Strategy::Finetune, &tmp.path().join("cache"), 1);
-    let summary = train(
-        &cfg,
-        encoder.as_ref(),
-        &enc_vs,
-        &policy,
-        &pol_vs,
-        &store,
-        &mut no_eval,
-        &mut |_| {},
-    )
-    .unwrap();
+    let summary = train(&cfg, encoder.as_ref(), &enc_vs, &policy, &pol_vs, &store, &mut no_eval, &mut |_| {}).unwrap();
     assert_eq!(summary.frames_encoded_for_cache, 0);
     assert!(summary.feature_cache.is_none());
     let moved = changed(&before, &enc_vs);
-    assert!(
-        moved
-            .iter()
-            .any(|n| n.contains("blocks.11.") || n.contains("resblocks.11.")),
-        "{moved:?}"
-    );
-    assert!(
-        moved
-            .iter()
-            .any(|n| n.contains("blocks.0.") || n.contains("resblocks.0.")),
-        "{moved:?}"
-    );
-    assert!(
-        moved.len() * 2 > enc_vs.trainable_variables().len(),
-        "most encoder tensors move: {moved:?}"
-    );
+    assert!(moved.iter().any(|n| n.contains("blocks.11.") || n.contains("resblocks.11.")), "{moved:?}");
+    assert!(moved.iter().any(|n| n.contains("blocks.0.") || n.contains("resblocks.0.")), "{moved:?}");
+    assert!(moved.len() * 2 > enc_vs.trainable_variables().len(), "most encoder tensors move: {moved:?}");
     assert!(summary.epochs[0].encoder_lr.is_some());
 
     // Micro-batches accumulate gradients into one step per batch.
     let before = snapshot(&enc_vs);
-    let cfg = TrainConfig {
-        micro_batch_size: Some(4),
-        ..cfg
-    };
-    train(
-        &cfg,
-        encoder.as_ref(),
-        &enc_vs,
-        &policy,
-        &pol_vs,
-        &store,
-        &mut no_eval,
-        &mut |_| {},
-    )
-    .unwrap();
+    let cfg = TrainConfig { micro_batch_size: Some(4), ..cfg };
+    train(&cfg, encoder.as_ref(), &enc_vs, &policy, &pol_vs, &store, &mut no_eval, &mut |_| {}).unwrap();
     assert!(!changed(&before, &enc_vs).is_empty());
 }
 
@@ -306,50 +193,23 @@ fn peft_changes_only_the_added_parameters() {
     let tmp = tempfile::tempdir().unwrap();
     let store = synthetic_store(&tmp.path().join("demos"));
     let (enc_vs, encoder) = build_vit("vit-ti16+adaptformer64", 1);
-    assert!(
-        enc_vs.variables().keys().any(|n| encoder.is_added(n)),
-        "the model has added parameters"
-    );
+    assert!(enc_vs.variables().keys().any(|n| encoder.is_added(n)), "the model has added parameters");
     let before = snapshot(&enc_vs);
     let (pol_vs, policy) = policy_for(encoder.as_ref(), 2);
     let cfg = config(Strategy::Peft, &tmp.path().join("cache"), 1);
-    train(
-        &cfg,
-        encoder.as_ref(),
-        &enc_vs,
-        &policy,
-        &pol_vs,
-        &store,
-        &mut no_eval,
-        &mut |_| {},
-    )
-    .unwrap();
+    train(&cfg, encoder.as_ref(), &enc_vs, &policy, &pol_vs, &store, &mut no_eval, &mut |_| {}).unwrap();
     let moved = changed(&before, &enc_vs);
     assert!(!moved.is_empty());
     for name in &moved {
         assert!(encoder.is_added(name), "peft changed the backbone's {name}");
     }
     // The backbone's flags are restored for the caller.
-    assert!(enc_vs
-        .variables()
-        .iter()
-        .filter(|(n, _)| !encoder.is_added(n))
-        .any(|(_, t)| t.requires_grad()));
+    assert!(enc_vs.variables().iter().filter(|(n, _)| !encoder.is_added(n)).any(|(_, t)| t.requires_grad()));
 
     // Without added parameters peft has nothing to train in the encoder: a clear error.
     let (plain_vs, plain) = build_vit("vit-ti16", 1);
     let (pol_vs, policy) = policy_for(plain.as_ref(), 2);
-    let err = train(
-        &cfg,
-        plain.as_ref(),
-        &plain_vs,
-        &policy,
-        &pol_vs,
-        &store,
-        &mut no_eval,
-        &mut |_| {},
-    )
-    .unwrap_err();
+    let err = train(&cfg, plain.as_ref(), &plain_vs, &policy, &pol_vs, &store, &mut no_eval, &mut |_| {}).unwrap_err();
     assert!(err.to_string().contains("peft"), "{err}");
 }
 
@@ -369,27 +229,12 @@ fn evaluation_runs_every_five_epochs_and_at_the_last() {
         })
     };
     let mut seen = Vec::new();
-    let summary = train(
-        &cfg,
-        encoder.as_ref(),
-        &enc_vs,
-        &policy,
-        &pol_vs,
-        &store,
-        &mut eval,
-        &mut |r| seen.push(r.epoch),
-    )
-    .unwrap();
+    let summary = train(&cfg, encoder.as_ref(), &enc_vs, &policy, &pol_vs, &store, &mut eval, &mut |r| seen.push(r.epoch)).unwrap();
     assert_eq!(calls, [5, 10, 12]);
     assert_eq!(seen, (1..=12).collect::<Vec<_>>());
     assert_eq!(summary.best_score, Some(80.0));
     assert_eq!(summary.best_epoch, Some(10));
-    let scored: Vec<usize> = summary
-        .epochs
-        .iter()
-        .filter(|r| r.score.is_some())
-        .map(|r| r.epoch)
-        .collect();
+    let scored: Vec<usize> = summary.epochs.iter().filter(|r| r.score.is_some()).map(|r| r.epoch).collect();
     assert_eq!(scored, [5, 10, 12]);
 }
 
@@ -399,36 +244,10 @@ fn behaviour_cloning_fits_the_demos() {
     let store = synthetic_store(&tmp.path().join("demos"));
     let (enc_vs, encoder) = build_vit("vit-ti16", 1);
     let (pol_vs, policy) = policy_for(encoder.as_ref(), 2);
-    let initial = bc_loss(
-        encoder.as_ref(),
-        &policy,
-        &store,
-        SIZE as i64,
-        Device::Cpu,
-        16,
-    )
-    .unwrap();
+    let initial = bc_loss(encoder.as_ref(), &policy, &store, SIZE as i64, Device::Cpu, 16).unwrap();
     let cfg = config(Strategy::Frozen, &tmp.path().join("cache"), 80);
-    let summary = train(
-        &cfg,
-        encoder.as_ref(),
-        &enc_vs,
-        &policy,
-        &pol_vs,
-        &store,
-        &mut no_eval,
-        &mut |_| {},
-    )
-    .unwrap();
-    let fitted = bc_loss(
-        encoder.as_ref(),
-        &policy,
-        &store,
-        SIZE as i64,
-        Device::Cpu,
-        16,
-    )
-    .unwrap();
+    let summary = train(&cfg, encoder.as_ref(), &enc_vs, &policy, &pol_vs, &store, &mut no_eval, &mut |_| {}).unwrap();
+    let fitted = bc_loss(encoder.as_ref(), &policy, &store, SIZE as i64, Device::Cpu, 16).unwrap();
     eprintln!("BC loss on the demos: {initial:.4} before, {fitted:.4} after training");
     assert!(fitted < 0.1 * initial, "loss {initial} → {fitted}");
     assert!(summary.epochs.last().unwrap().mean_loss < 0.2 * summary.epochs[0].mean_loss);
@@ -441,38 +260,14 @@ fn act_runs_encoder_and_policy_on_frame_histories() {
     let (_enc_vs, encoder) = build_vit("vit-ti16", 1);
     let (_pol_vs, policy) = policy_for(encoder.as_ref(), 2);
     let rows = [0usize, 0, 1, 3, 4, 5];
-    let frames = coinbench_train::demos::gather_frames(&store, &rows, Device::Cpu).view([
-        2,
-        3,
-        SIZE as i64,
-        SIZE as i64,
-        3,
-    ]);
+    let frames = coinbench_train::demos::gather_frames(&store, &rows, Device::Cpu).view([2, 3, SIZE as i64, SIZE as i64, 3]);
     let proprio = Tensor::from_slice(&[0.1f32, 0.2, 0.3, 0.4, 0.5, 0.6]).view([2, 3]);
-    let actions = act(
-        encoder.as_ref(),
-        &policy,
-        &frames,
-        Some(&proprio),
-        SIZE as i64,
-    );
+    let actions = act(encoder.as_ref(), &policy, &frames, Some(&proprio), SIZE as i64);
     assert_eq!(actions.size(), [2, ACTION_DIM as i64]);
-    let features = tch::no_grad(|| {
-        encode_frames(
-            encoder.as_ref(),
-            &frames.view([6, SIZE as i64, SIZE as i64, 3]),
-            SIZE as i64,
-            false,
-        )
-    });
+    let features = tch::no_grad(|| encode_frames(encoder.as_ref(), &frames.view([6, SIZE as i64, SIZE as i64, 3]), SIZE as i64, false));
     let direct = act_on_features(&policy, &features.view([2, 3, -1]), Some(&proprio));
     assert!(actions.allclose(&direct, 1e-5, 1e-6, false));
-    let by_hand = tch::no_grad(|| {
-        policy.forward_t(
-            &flare_fuse(&features.view([2, 3, -1]), Some(&proprio)),
-            false,
-        )
-    });
+    let by_hand = tch::no_grad(|| policy.forward_t(&flare_fuse(&features.view([2, 3, -1]), Some(&proprio)), false));
     assert!(actions.allclose(&by_hand, 1e-5, 1e-6, false));
     assert_eq!(actions.kind(), Kind::Float);
 }
@@ -483,24 +278,8 @@ fn a_policy_that_does_not_fit_the_demos_is_refused() {
     let store = synthetic_store(&tmp.path().join("demos"));
     let (enc_vs, encoder) = build_vit("vit-ti16", 1);
     let pol_vs = nn::VarStore::new(Device::Cpu);
-    let policy = Policy::new(
-        &pol_vs.root(),
-        PolicyConfig::new(encoder.feature_dim(), PROPRIO_DIM as i64, 5),
-    );
+    let policy = Policy::new(&pol_vs.root(), PolicyConfig::new(encoder.feature_dim(), PROPRIO_DIM as i64, 5));
     let cfg = config(Strategy::Frozen, &tmp.path().join("cache"), 1);
-    let err = train(
-        &cfg,
-        encoder.as_ref(),
-        &enc_vs,
-        &policy,
-        &pol_vs,
-        &store,
-        &mut no_eval,
-        &mut |_| {},
-    )
-    .unwrap_err();
-    assert!(
-        err.to_string().contains("5 actions") && err.to_string().contains("have 2"),
-        "{err}"
-    );
+    let err = train(&cfg, encoder.as_ref(), &enc_vs, &policy, &pol_vs, &store, &mut no_eval, &mut |_| {}).unwrap_err();
+    assert!(err.to_string().contains("5 actions") && err.to_string().contains("have 2"), "{err}");
 }

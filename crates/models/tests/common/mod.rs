@@ -20,16 +20,8 @@ pub fn tools_dir() -> PathBuf {
 
 /// Runs a script of `python/tools` and panics with its stderr on failure.
 pub fn run_tool(script: &str, args: &[&str]) {
-    let out = Command::new(python())
-        .arg(tools_dir().join(script))
-        .args(args)
-        .output()
-        .expect("cannot start python");
-    assert!(
-        out.status.success(),
-        "{script} {args:?} failed:\n{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let out = Command::new(python()).arg(tools_dir().join(script)).args(args).output().expect("cannot start python");
+    assert!(out.status.success(), "{script} {args:?} failed:\n{}", String::from_utf8_lossy(&out.stderr));
 }
 
 /// Keeps converted checkpoints of the tests out of the user's cache.
@@ -46,10 +38,7 @@ pub fn rel_err(a: &Tensor, b: &Tensor) -> f64 {
 }
 
 pub fn tensor_map(path: &std::path::Path) -> std::collections::HashMap<String, Tensor> {
-    Tensor::read_safetensors(path)
-        .expect("read safetensors")
-        .into_iter()
-        .collect()
+    Tensor::read_safetensors(path).expect("read safetensors").into_iter().collect()
 }
 
 /// Fills every variable of a VarStore with random values (deterministic per seed).
