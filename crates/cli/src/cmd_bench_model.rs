@@ -217,10 +217,9 @@ impl BenchModelArgs {
                     }
                 }
                 tch_rounds.push(ours);
-                torch_rounds.push(theirs);
-            }
-            if self.no_torch {
-                torch_rounds.clear();
+                if !self.no_torch {
+                    torch_rounds.push(theirs);
+                }
             }
             let mut entry = json!({ "tch": Speeds::from_median_times(&tch_rounds, &round) });
             if !torch_rounds.is_empty() {
