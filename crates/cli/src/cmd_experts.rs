@@ -9,7 +9,8 @@ use coinbench_sim::{paths, TaskSpec};
 
 #[derive(Subcommand)]
 pub enum ExpertsCommand {
-    /// Train a task's SAC expert from the recipe in its spec (reproducible from the seed).
+    /// Train a task's SAC expert from the recipe in its spec (reproducible from the seed;
+    /// resumes from the checkpoint of an interrupted or shorter run of the same recipe).
     Train(TrainExpertArgs),
     /// Score a task's expert on held-out seeds and record it in results/experts.json.
     Eval(EvalExpertArgs),
@@ -28,9 +29,16 @@ pub struct TrainExpertArgs {
     /// a recipe that is kept goes into the spec's `expert_training.sac`).
     #[arg(long, value_parser = parse_settings)]
     sac: Option<serde_json::Map<String, serde_json::Value>>,
-    /// Directory of the weights and card (default: envs/experts, where demo generation looks).
+    /// Directory of the weights, card and checkpoint (default: envs/experts, where demo
+    /// generation looks, with the checkpoint in results/checkpoints/experts).
     #[arg(long)]
     out_dir: Option<PathBuf>,
+    /// Policy steps between checkpoints (each at an episode's end).
+    #[arg(long, default_value_t = coinbench_experts::CHECKPOINT_EVERY)]
+    checkpoint_every: usize,
+    /// Start over even where a checkpoint of this training exists (it is replaced).
+    #[arg(long)]
+    fresh: bool,
     #[arg(long)]
     quiet: bool,
 }
@@ -65,6 +73,7 @@ impl ExpertsCommand {
                     cfg.sac = cfg.sac.with(settings)?;
                 }
                 cfg.show_progress = !a.quiet;
+                (cfg.checkpoint_every, cfg.fresh) = (a.checkpoint_every, a.fresh);
                 let files = match &a.out_dir {
                     Some(dir) => ExpertFiles::in_dir(dir, &spec.id),
                     None => ExpertFiles::of(&spec.id),

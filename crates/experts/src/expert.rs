@@ -15,6 +15,15 @@ use tch::Tensor;
 use crate::sac::{Actor, SacConfig};
 
 pub const CARD_SCHEMA: &str = "coinbench.expert/1";
+/// Which trainer made a card: "coinbench-sac/1" had libtorch's Adam and one generator
+/// stream for the whole run (and no checkpoints); /2 has its own Adam and draws each
+/// episode's randomness from (seed, episode). The same recipe gives different experts
+/// under the two.
+pub const TRAINER: &str = "coinbench-sac/2";
+
+fn first_trainer() -> String {
+    "coinbench-sac/1".into()
+}
 
 /// What `coinbench experts train` records beside a learned expert's weights.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -22,6 +31,8 @@ pub struct ExpertCard {
     pub schema: String,
     pub task: String,
     pub algorithm: String,
+    #[serde(default = "first_trainer")]
+    pub trainer: String,
     pub state_dim: usize,
     pub action_dim: usize,
     pub seed: u64,
@@ -35,19 +46,29 @@ pub struct ExpertCard {
     pub wall_s: f64,
 }
 
-/// Where a task's learned expert lives: `envs/experts/TASK.{safetensors,json}`.
+/// Where a task's learned expert lives: `envs/experts/TASK.{safetensors,json}`, and
+/// the checkpoint its training resumes from (large: the replay buffer; never committed).
 pub struct ExpertFiles {
     pub weights: PathBuf,
     pub card: PathBuf,
+    pub resume: PathBuf,
 }
 
 impl ExpertFiles {
     pub fn of(task: &str) -> ExpertFiles {
-        Self::in_dir(&paths::envs_dir().join("experts"), task)
+        ExpertFiles {
+            resume: paths::results_dir().join("checkpoints").join("experts").join(format!("{task}.resume.safetensors")),
+            ..Self::in_dir(&paths::envs_dir().join("experts"), task)
+        }
     }
 
+    /// All three in `dir`.
     pub fn in_dir(dir: &Path, task: &str) -> ExpertFiles {
-        ExpertFiles { weights: dir.join(format!("{task}.safetensors")), card: dir.join(format!("{task}.json")) }
+        ExpertFiles {
+            weights: dir.join(format!("{task}.safetensors")),
+            card: dir.join(format!("{task}.json")),
+            resume: dir.join(format!("{task}.resume.safetensors")),
+        }
     }
 
     /// sha256 of the weights file: which training of the expert made a demo store.

@@ -1,6 +1,12 @@
 //! Training a task's expert with SAC on the state-only env, reproducibly from the
 //! seed in its spec, keeping the snapshot that scores best on the selection seeds.
+//!
+//! A run can stop and go on: at episode ends it writes a checkpoint, and a later run
+//! of the same recipe resumes from it (also to train for more steps than first
+//! planned). Each episode's randomness is drawn from a generator seeded by (seed,
+//! episode), so a resumed run makes the same expert as one that never stopped.
 
+use std::collections::HashMap;
 use std::time::Instant;
 
 use anyhow::{Context, Result};
@@ -9,10 +15,15 @@ use coinbench_sim::protocol::{EXPERT_SELECT_SEED_BASE, EXPERT_TRAIN_SEED_BASE};
 use coinbench_sim::{StateEnv, TaskSpec};
 use tch::Tensor;
 
-use crate::expert::{ExpertCard, ExpertFiles, CARD_SCHEMA};
+use crate::checkpoint::{self, Progress, CHECKPOINT_SCHEMA};
+use crate::expert::{ExpertCard, ExpertFiles, CARD_SCHEMA, TRAINER};
 use crate::quality::score_episodes;
 use crate::replay::ReplayBuffer;
 use crate::sac::{Sac, SacConfig};
+
+/// Policy steps between checkpoints (about a minute of writing per hour of training
+/// at a million steps' buffer; less for shorter runs).
+pub const CHECKPOINT_EVERY: usize = 50_000;
 
 pub struct LearnConfig {
     pub sac: SacConfig,
@@ -20,6 +31,11 @@ pub struct LearnConfig {
     pub steps: usize,
     pub seed: u64,
     pub show_progress: bool,
+    /// A checkpoint is written at the first episode end this many steps after the
+    /// last one, and at the run's last episode end.
+    pub checkpoint_every: usize,
+    /// Start over even where a checkpoint of this training exists (it is replaced).
+    pub fresh: bool,
 }
 
 impl LearnConfig {
@@ -32,11 +48,45 @@ impl LearnConfig {
         let sac = SacConfig::default()
             .with(&t.sac)
             .with_context(|| format!("{}: the `sac` settings of its spec's `expert_training`", spec.id))?;
-        Ok(LearnConfig { sac, steps: t.steps, seed: t.seed, show_progress: true })
+        Ok(LearnConfig { sac, steps: t.steps, seed: t.seed, show_progress: true, checkpoint_every: CHECKPOINT_EVERY, fresh: false })
     }
 }
 
-/// Trains, then writes the best snapshot's weights and card to `files` (each atomically).
+/// The generator's seed for an episode's exploration and minibatches.
+fn episode_seed(seed: u64, episode: u64) -> i64 {
+    // splitmix64's finaliser: nearby (seed, episode) pairs give unrelated streams.
+    let mut z = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ episode.wrapping_add(0xD1B5_4A32_D192_ED03);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    ((z ^ (z >> 31)) >> 1) as i64
+}
+
+/// Why a checkpoint cannot be resumed by this run, if it cannot.
+fn mismatch(card: &ExpertCard, spec: &TaskSpec, cfg: &LearnConfig, state_dim: usize, step: usize) -> Option<String> {
+    if card.task != spec.id || (card.state_dim, card.action_dim) != (state_dim, spec.action_dim) {
+        return Some(format!("it is of task {} with {}-d states and {}-d actions", card.task, card.state_dim, card.action_dim));
+    }
+    if card.seed != cfg.seed {
+        return Some(format!("it was trained from seed {}, not {}", card.seed, cfg.seed));
+    }
+    if card.sac != cfg.sac {
+        let json = |c: &SacConfig| serde_json::to_string(c).unwrap_or_default();
+        return Some(format!("its SAC settings are {}, not {}", json(&card.sac), json(&cfg.sac)));
+    }
+    if step > cfg.steps {
+        return Some(format!("it is at step {step}, past the {} steps asked for", cfg.steps));
+    }
+    None
+}
+
+fn copy_of(vars: HashMap<String, Tensor>) -> Vec<(String, Tensor)> {
+    let mut out: Vec<_> = vars.into_iter().map(|(name, t)| (name, t.detach().copy())).collect();
+    out.sort_by(|a, b| a.0.cmp(&b.0));
+    out
+}
+
+/// Trains (resuming from `files.resume` where a checkpoint of this recipe is), then
+/// writes the best snapshot's weights and card to `files` (each atomically).
 pub fn learn(spec: &TaskSpec, cfg: &LearnConfig, files: &ExpertFiles) -> Result<ExpertCard> {
     let started = Instant::now();
     // Small networks: one intra-op thread is fastest, and leaves the other core to the simulator.
@@ -52,6 +102,7 @@ pub fn learn(spec: &TaskSpec, cfg: &LearnConfig, files: &ExpertFiles) -> Result<
         schema: CARD_SCHEMA.into(),
         task: spec.id.clone(),
         algorithm: "sac".into(),
+        trainer: TRAINER.into(),
         state_dim,
         action_dim,
         seed: cfg.seed,
@@ -62,20 +113,42 @@ pub fn learn(spec: &TaskSpec, cfg: &LearnConfig, files: &ExpertFiles) -> Result<
         curve: Vec::new(),
         wall_s: 0.0,
     };
-    // Snapshots go to a side file (safetensors: tch picks the format by extension) that
-    // replaces the weights only once training has finished.
-    let best_path = files.weights.with_file_name(format!("{}.partial.safetensors", spec.id));
-    if let Some(dir) = best_path.parent() {
-        std::fs::create_dir_all(dir)?;
+    // The best snapshot's actor variables, written out when training ends.
+    let mut best_actor: Vec<(String, Tensor)> = Vec::new();
+    let (mut done_steps, mut episode, mut last_return) = (0, 0u64, f64::NAN);
+    let resumed = if cfg.fresh { None } else { checkpoint::read(&files.resume)? };
+    if let Some(ck) = resumed {
+        let p = ck.progress;
+        if let Some(why) = mismatch(&p.card, spec, cfg, state_dim, p.step) {
+            anyhow::bail!(
+                "{} holds a checkpoint this training cannot resume: {why}. Pass --fresh to start over (the checkpoint \
+                 is replaced), train into another --out-dir, or ask for the checkpoint's settings",
+                files.resume.display()
+            );
+        }
+        agent.restore(&ck.tensors)?;
+        buffer.restore(&ck.tensors)?;
+        best_actor = copy_of(
+            ck.tensors.iter().filter_map(|(k, t)| Some((k.strip_prefix("best_actor/")?.to_string(), t.shallow_clone()))).collect(),
+        );
+        (done_steps, episode, last_return) = (p.step, p.episode, p.last_return);
+        // Checkpoints exist since trainer /2 (a trainer whose results differ must bump
+        // CHECKPOINT_SCHEMA); the first ones did not name it.
+        card = ExpertCard { steps: cfg.steps, trainer: TRAINER.into(), ..p.card };
+        if cfg.show_progress || done_steps < cfg.steps {
+            eprintln!("{}: resuming from the checkpoint of step {done_steps} ({})", spec.id, files.resume.display());
+        }
     }
+    let wall_before = card.wall_s;
+    let mut last_checkpoint = done_steps;
     let bar = progress::bar(cfg.show_progress, cfg.steps, &format!("expert {}", spec.id));
+    bar.set_position(done_steps as u64);
 
-    let mut episode = 0u64;
-    let mut state = env.reset(EXPERT_TRAIN_SEED_BASE)?;
+    tch::manual_seed(episode_seed(cfg.seed, episode));
+    let mut state = env.reset(EXPERT_TRAIN_SEED_BASE + episode)?;
     let mut episode_return = 0.0;
-    let mut last_return = f64::NAN;
     let mut stats = Default::default();
-    for step in 1..=cfg.steps {
+    for step in done_steps + 1..=cfg.steps {
         let action: Vec<f32> = if step <= cfg.sac.seed_steps {
             Vec::<f32>::try_from(Tensor::rand([action_dim as i64], (tch::Kind::Float, tch::Device::Cpu)) * 2.0 - 1.0)?
         } else {
@@ -86,12 +159,6 @@ pub fn learn(spec: &TaskSpec, cfg: &LearnConfig, files: &ExpertFiles) -> Result<
         buffer.push(&state, &action, out.reward, &out.state, out.terminated, out.done);
         episode_return += out.reward;
         state = out.state;
-        if out.done {
-            episode += 1;
-            last_return = episode_return;
-            episode_return = 0.0;
-            state = env.reset(EXPERT_TRAIN_SEED_BASE + episode)?;
-        }
         if step > cfg.sac.seed_steps {
             stats = agent.update(&buffer.sample(cfg.sac.batch));
         }
@@ -104,7 +171,7 @@ pub fn learn(spec: &TaskSpec, cfg: &LearnConfig, files: &ExpertFiles) -> Result<
             if score > card.best_select_score {
                 card.best_select_score = score;
                 card.best_step = step;
-                agent.actor.vs.save(&best_path)?;
+                best_actor = copy_of(agent.actor.vs.variables());
             }
             // `suspend` rather than `println`: the line must reach logs too, where the bar is hidden.
             bar.suspend(|| eprintln!(
@@ -113,14 +180,37 @@ pub fn learn(spec: &TaskSpec, cfg: &LearnConfig, files: &ExpertFiles) -> Result<
                 spec.id, card.best_select_score, card.best_step, stats.critic_loss, stats.mean_q, stats.entropy, stats.temperature
             ));
         }
+        if out.done {
+            episode += 1;
+            last_return = episode_return;
+            episode_return = 0.0;
+            // The last episode end of the run is checkpointed too, so that it can be trained on.
+            if step >= last_checkpoint + cfg.checkpoint_every || cfg.steps - step < spec.horizon {
+                let mut tensors = agent.state();
+                tensors.extend(buffer.state());
+                tensors.extend(best_actor.iter().map(|(k, t)| (format!("best_actor/{k}"), t.shallow_clone())));
+                card.wall_s = wall_before + started.elapsed().as_secs_f64();
+                let progress = Progress { schema: CHECKPOINT_SCHEMA.into(), step, episode, last_return, card: card.clone() };
+                checkpoint::write(&files.resume, &progress, tensors)?;
+                last_checkpoint = step;
+            }
+            tch::manual_seed(episode_seed(cfg.seed, episode));
+            state = env.reset(EXPERT_TRAIN_SEED_BASE + episode)?;
+        }
         if step % 1000 == 0 {
             bar.set_position(step as u64);
             bar.set_message(format!("return {last_return:.0}"));
         }
     }
     bar.finish_and_clear();
-    card.wall_s = started.elapsed().as_secs_f64();
-    std::fs::rename(&best_path, &files.weights)?;
+    anyhow::ensure!(!best_actor.is_empty(), "{}: training made no snapshot (0 steps?)", spec.id);
+    card.wall_s = wall_before + started.elapsed().as_secs_f64();
+    if let Some(dir) = files.weights.parent() {
+        std::fs::create_dir_all(dir)?;
+    }
+    let partial = files.weights.with_extension("partial");
+    Tensor::write_safetensors(&best_actor, &partial)?;
+    std::fs::rename(&partial, &files.weights)?;
     coinbench_report::schema::write_atomic(&files.card, serde_json::to_string_pretty(&card)?.as_bytes())?;
     Ok(card)
 }

@@ -3,6 +3,8 @@
 //! policies trained here. All act on the task's full state vector, never on pixels.
 //! Depends on the simulator bridge only; demo generation (train) uses it.
 
+pub mod adam;
+pub mod checkpoint;
 pub mod expert;
 pub mod learn;
 pub mod quality;
@@ -10,5 +12,5 @@ pub mod replay;
 pub mod sac;
 
 pub use expert::{Expert, ExpertCard, ExpertFiles, LearnedExpert};
-pub use learn::{learn, LearnConfig};
+pub use learn::{learn, LearnConfig, CHECKPOINT_EVERY};
 pub use quality::{measure, record, ExpertQuality};

@@ -1,8 +1,9 @@
 //! The replay buffer of expert training: a ring of n-step transitions in
 //! preallocated tensors, sampled uniformly with libtorch's seeded generator.
 
-use std::collections::VecDeque;
+use std::collections::{HashMap, VecDeque};
 
+use anyhow::{Context, Result};
 use tch::{Device, Kind, Tensor};
 
 pub struct Batch {
@@ -97,6 +98,54 @@ impl ReplayBuffer {
         let _ = self.discount.get(i).fill_(discount);
         self.next = (self.next + 1) % self.capacity;
         self.len = (self.len + 1).min(self.capacity);
+    }
+
+    fn columns(&self) -> [(&'static str, &Tensor); 5] {
+        [
+            ("state", &self.state),
+            ("action", &self.action),
+            ("reward", &self.reward),
+            ("next_state", &self.next_state),
+            ("discount", &self.discount),
+        ]
+    }
+
+    /// The stored transitions, named for a checkpoint. Only between episodes: the steps
+    /// of an episode still open are not transitions yet.
+    pub fn state(&self) -> Vec<(String, Tensor)> {
+        assert!(self.open.is_empty(), "a replay checkpoint is taken between episodes");
+        let mut out = vec![("replay.ring".to_string(), Tensor::from_slice(&[self.next, self.capacity]))];
+        out.extend(self.columns().map(|(name, t)| (format!("replay.{name}"), t.narrow(0, 0, self.len))));
+        out
+    }
+
+    /// Takes back what `state` saved, into a buffer of this (possibly larger) capacity.
+    pub fn restore(&mut self, saved: &HashMap<String, Tensor>) -> Result<()> {
+        let get = |name: &str| saved.get(&format!("replay.{name}")).with_context(|| format!("the checkpoint has no `replay.{name}`"));
+        let ring = get("ring")?;
+        let (next, capacity) = (ring.int64_value(&[0]), ring.int64_value(&[1]));
+        let len = get("state")?.size()[0];
+        // Rows 0..len are oldest to newest unless the ring has wrapped: then its order
+        // survives only at the same capacity.
+        let in_order = next == len % capacity;
+        anyhow::ensure!(
+            len <= self.capacity && (in_order || capacity == self.capacity),
+            "the checkpoint's replay buffer ({len} transitions in a ring of {capacity}) does not fit, in order, \
+             a buffer of {}",
+            self.capacity
+        );
+        for (name, column) in self.columns() {
+            let t = get(name)?;
+            anyhow::ensure!(
+                t.size()[0] == len && t.size()[1..] == column.size()[1..],
+                "the checkpoint's `replay.{name}` has shape {:?}",
+                t.size()
+            );
+            column.narrow(0, 0, len).copy_(t);
+        }
+        let next = if in_order { len % self.capacity } else { next };
+        (self.len, self.next, self.open) = (len, next, VecDeque::with_capacity(self.n_step));
+        Ok(())
     }
 
     pub fn sample(&self, batch: i64) -> Batch {

@@ -2,10 +2,14 @@
 //! second paper) on state vectors: a tanh-Gaussian actor, two Q critics with
 //! Polyak-averaged targets, and a temperature tuned to an entropy of −|A|.
 
+use std::collections::HashMap;
+
+use anyhow::{Context, Result};
 use serde::{Deserialize, Serialize};
-use tch::nn::{self, Module, OptimizerConfig};
+use tch::nn::{self, Module};
 use tch::{Device, Kind, Tensor};
 
+use crate::adam::Adam;
 use crate::replay::Batch;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -165,16 +169,16 @@ pub struct Sac {
     /// (target, online) variable pairs of the critics, for the Polyak update.
     target_pairs: Vec<(Tensor, Tensor)>,
     log_alpha: Tensor,
-    _alpha_vs: nn::VarStore,
-    actor_opt: nn::Optimizer,
-    critic_opt: nn::Optimizer,
-    alpha_opt: nn::Optimizer,
+    alpha_vs: nn::VarStore,
+    actor_opt: Adam,
+    critic_opt: Adam,
+    alpha_opt: Adam,
     target_entropy: f64,
     cfg: SacConfig,
 }
 
 impl Sac {
-    pub fn new(state_dim: i64, action_dim: i64, cfg: &SacConfig) -> anyhow::Result<Sac> {
+    pub fn new(state_dim: i64, action_dim: i64, cfg: &SacConfig) -> Result<Sac> {
         let actor = Actor::new(state_dim, action_dim, cfg.hidden, (cfg.log_std_min, cfg.log_std_max));
         let critic = Critic::new(state_dim, action_dim, cfg.hidden);
         let mut critic_target = Critic::new(state_dim, action_dim, cfg.hidden);
@@ -190,17 +194,16 @@ impl Sac {
         target_pairs.shrink_to_fit();
         let alpha_vs = nn::VarStore::new(Device::Cpu);
         let log_alpha = alpha_vs.root().var("log_alpha", &[1], nn::Init::Const(cfg.init_temperature.ln()));
-        let adam = || nn::Adam::default();
         Ok(Sac {
-            actor_opt: adam().build(&actor.vs, cfg.lr)?,
-            critic_opt: adam().build(&critic.vs, cfg.lr)?,
-            alpha_opt: adam().build(&alpha_vs, cfg.lr)?,
+            actor_opt: Adam::new(&actor.vs, cfg.lr),
+            critic_opt: Adam::new(&critic.vs, cfg.lr),
+            alpha_opt: Adam::new(&alpha_vs, cfg.lr),
             actor,
             critic,
             critic_target,
             target_pairs,
             log_alpha,
-            _alpha_vs: alpha_vs,
+            alpha_vs,
             target_entropy: -(action_dim as f64),
             cfg: cfg.clone(),
         })
@@ -241,6 +244,38 @@ impl Sac {
             mean_q: q1.mean(Kind::Float).double_value(&[]),
             entropy: -log_prob.mean(Kind::Float).double_value(&[]),
         }
+    }
+
+    fn stores(&self) -> [(&'static str, &nn::VarStore); 4] {
+        [("actor", &self.actor.vs), ("critic", &self.critic.vs), ("critic_target", &self.critic_target.vs), ("alpha", &self.alpha_vs)]
+    }
+
+    /// Everything the next updates depend on: the networks, the temperature and the
+    /// optimisers' moments, named for a checkpoint.
+    pub fn state(&self) -> Vec<(String, Tensor)> {
+        let mut out = Vec::new();
+        for (store, vs) in self.stores() {
+            out.extend(vs.variables().into_iter().map(|(name, t)| (format!("{store}/{name}"), t)));
+        }
+        out.extend(self.actor_opt.state("actor_opt"));
+        out.extend(self.critic_opt.state("critic_opt"));
+        out.extend(self.alpha_opt.state("alpha_opt"));
+        out
+    }
+
+    /// Takes back what `state` saved.
+    pub fn restore(&mut self, saved: &HashMap<String, Tensor>) -> Result<()> {
+        for (store, vs) in self.stores() {
+            for (name, mut var) in vs.variables() {
+                let key = format!("{store}/{name}");
+                let t = saved.get(&key).with_context(|| format!("the checkpoint has no `{key}`"))?;
+                anyhow::ensure!(t.size() == var.size(), "the checkpoint's `{key}` has shape {:?}, not {:?}", t.size(), var.size());
+                tch::no_grad(|| var.copy_(t));
+            }
+        }
+        self.actor_opt.restore(saved, "actor_opt")?;
+        self.critic_opt.restore(saved, "critic_opt")?;
+        self.alpha_opt.restore(saved, "alpha_opt")
     }
 }
 
