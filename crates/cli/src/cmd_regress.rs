@@ -11,7 +11,7 @@ use anyhow::{Context, Result};
 use clap::Args;
 use coinbench_report::regress::{Baseline, BaselineEntry, Report, Thresholds};
 use coinbench_report::schema::Metric;
-use coinbench_train::run::{default_device, evaluate_checkpoint, result_metric};
+use coinbench_train::run::{default_device, evaluate_checkpoint};
 
 #[derive(Args)]
 pub struct RegressArgs {
@@ -45,7 +45,7 @@ fn evaluate(checkpoint: &std::path::Path, seeds: &[u64], episodes: Option<u32>, 
     for &seed in seeds {
         let (config, outcome) =
             evaluate_checkpoint(checkpoint, None, episodes.map(|e| e as usize), Some(seed), default_device(), !quiet)?;
-        let metric = result_metric(config.task.metric);
+        let metric = config.task.metric;
         info = Some((config.task.id.clone(), metric, outcome.episode_scores.len() as u32));
         scores.extend(outcome.episode_scores);
     }

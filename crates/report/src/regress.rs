@@ -503,7 +503,7 @@ impl fmt::Display for Report {
             let mut cells = vec![
                 row.checkpoint.display().to_string(),
                 row.task.clone(),
-                row.metric.as_str().to_string(),
+                row.metric.name().to_string(),
             ];
             match (&row.verdict, &row.error) {
                 (Some(v), _) => cells.extend([

@@ -26,7 +26,7 @@ pub enum Metric {
 }
 
 impl Metric {
-    pub fn as_str(self) -> &'static str {
+    pub fn name(self) -> &'static str {
         match self {
             Metric::Success => "success",
             Metric::NormalizedReturn => "normalized_return",
@@ -268,8 +268,8 @@ impl RunResult {
                 return Err(format!(
                     "task {} is scored by {}, the file says {}",
                     self.task,
-                    known.metric.as_str(),
-                    self.metric.as_str()
+                    known.metric.name(),
+                    self.metric.name()
                 ));
             }
         }

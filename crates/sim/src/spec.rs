@@ -25,22 +25,8 @@ impl Domain {
     }
 }
 
-/// How a task is scored: a success rate or a normalised return (both in %).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Metric {
-    Success,
-    NormalizedReturn,
-}
-
-impl Metric {
-    pub fn name(self) -> &'static str {
-        match self {
-            Metric::Success => "success",
-            Metric::NormalizedReturn => "normalized_return",
-        }
-    }
-}
+/// How a task is scored, as its spec and its result files name it.
+pub use coinbench_report::schema::Metric;
 
 /// When an episode counts as a success.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]

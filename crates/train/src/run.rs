@@ -12,8 +12,8 @@ use std::time::Instant;
 
 use anyhow::{Context, Result};
 use coinbench_models::{build_encoder, load_weights, ModelId, Weights};
-use coinbench_report::schema::{Evaluation, Metric as ResultMetric, RunResult, Status};
-use coinbench_sim::{paths, Metric, TaskSpec};
+use coinbench_report::schema::{Evaluation, RunResult, Status};
+use coinbench_sim::{paths, TaskSpec};
 use tch::{nn::VarStore, Device};
 
 use crate::checkpoint::{self, RunConfig, WeightsFile, CHECKPOINT_SCHEMA, ENCODER_FILE, POLICY_FILE};
@@ -105,14 +105,6 @@ fn lock_beside(dir: &Path) -> Result<std::fs::File> {
     Ok(file)
 }
 
-/// A task's metric as result files name it.
-pub fn result_metric(metric: Metric) -> ResultMetric {
-    match metric {
-        Metric::Success => ResultMetric::Success,
-        Metric::NormalizedReturn => ResultMetric::NormalizedReturn,
-    }
-}
-
 fn result_weights(weights: &Weights, given: &str) -> Option<coinbench_report::schema::Weights> {
     let path = weights.path()?;
     let kind = coinbench_report::schema::weights_kind(given);
@@ -148,7 +140,7 @@ pub fn run_seed(req: &RunRequest) -> Result<RunResult> {
     let mut result = RunResult::new(
         &spec.id,
         spec.domain.name(),
-        result_metric(spec.metric),
+        spec.metric,
         &req.model,
         result_weights(&weights, &req.weights),
         req.strategy,
