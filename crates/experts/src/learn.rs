@@ -70,8 +70,17 @@ fn mismatch(card: &ExpertCard, spec: &TaskSpec, cfg: &LearnConfig, state_dim: us
         return Some(format!("it was trained from seed {}, not {}", card.seed, cfg.seed));
     }
     if card.sac != cfg.sac {
-        let json = |c: &SacConfig| serde_json::to_string(c).unwrap_or_default();
-        return Some(format!("its SAC settings are {}, not {}", json(&card.sac), json(&cfg.sac)));
+        let fields = |c: &SacConfig| match serde_json::to_value(c) {
+            Ok(serde_json::Value::Object(m)) => m,
+            _ => Default::default(),
+        };
+        let (theirs, ours) = (fields(&card.sac), fields(&cfg.sac));
+        let differ: Vec<String> = theirs
+            .iter()
+            .filter(|(k, v)| ours.get(*k) != Some(*v))
+            .map(|(k, v)| format!("{k} {v} there, {} here", ours.get(k).map_or("unset".into(), |o| o.to_string())))
+            .collect();
+        return Some(format!("its SAC settings differ ({})", differ.join("; ")));
     }
     if step > cfg.steps {
         return Some(format!("it is at step {step}, past the {} steps asked for", cfg.steps));

@@ -67,7 +67,7 @@ fn a_resumed_training_makes_the_expert_of_an_unbroken_one() {
     let err = train(broken_dir.path(), &Run { seed: 2, ..long }).unwrap_err().to_string();
     assert!(err.contains("seed 1, not 2") && err.contains("--fresh"), "{err}");
     let err = train(broken_dir.path(), &Run { settings: r#"{"n_step": 3}"#, ..long }).unwrap_err().to_string();
-    assert!(err.contains("SAC settings") && err.contains("--fresh"), "{err}");
+    assert!(err.contains("SAC settings differ (n_step 1 there, 3 here)") && err.contains("--fresh"), "{err}");
     // ... unless asked to start over, which gives the expert of a run from scratch.
     let (_, fresh) = train(broken_dir.path(), &Run { seed: 2, fresh: true, ..long }).unwrap();
     let (_, scratch) = train(tempfile::tempdir().unwrap().path(), &Run { seed: 2, ..long }).unwrap();
