@@ -219,7 +219,7 @@ impl DemosCommand {
             DemosCommand::Import { task, pickle, preset } => {
                 let preset = Preset::named(&preset)?;
                 let spec = TaskSpec::load(&task)?;
-                let store = coinbench_train::run::import_demos(&preset, &spec, &pickle)?;
+                let store = coinbench_train::import::import_demos(&preset, &spec, &pickle)?;
                 println!("{}", inspect(&store));
             }
             DemosCommand::Inspect { task, preset, verify } => {

@@ -40,6 +40,17 @@ pub enum SuccessRule {
     None,
 }
 
+impl SuccessRule {
+    /// Whether an episode with these per-step success flags counts as a success.
+    pub fn episode_succeeded(self, successes: &[bool]) -> bool {
+        match self {
+            SuccessRule::GoalSteps { more_than } => successes.iter().filter(|&&s| s).count() > more_than,
+            SuccessRule::FinalStep => successes.last().copied().unwrap_or(false),
+            SuccessRule::None => false,
+        }
+    }
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Proprio {
     /// `hand_qpos` (Adroit), `obs_prefix` (MetaWorld) or `none` (DMC).
@@ -162,11 +173,7 @@ impl TaskSpec {
 
     /// Whether an episode with these per-step success flags counts as a success.
     pub fn episode_succeeded(&self, successes: &[bool]) -> bool {
-        match self.success_rule {
-            SuccessRule::GoalSteps { more_than } => successes.iter().filter(|&&s| s).count() > more_than,
-            SuccessRule::FinalStep => successes.last().copied().unwrap_or(false),
-            SuccessRule::None => false,
-        }
+        self.success_rule.episode_succeeded(successes)
     }
 
     /// The spec as the JSON object the Python adapters take.

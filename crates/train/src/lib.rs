@@ -7,6 +7,7 @@ pub mod checkpoint;
 pub mod demos;
 pub mod evaluate;
 pub mod generate;
+pub mod import;
 pub mod optim;
 pub mod policy;
 pub mod preset;

@@ -369,35 +369,3 @@ pub fn evaluate_checkpoint(dir: &Path, task: Option<&str>, episodes: Option<usiz
     let outcome = evaluator.run(seed.unwrap_or(config.seed), &mut actor).context("evaluating the checkpoint")?;
     Ok((config, outcome))
 }
-
-/// Imports a CortexBench pickle as the task's demo store under `preset`. The pickle's
-/// images must have been rendered the way the preset evaluates (camera, 256×256).
-pub fn import_demos(preset: &Preset, spec: &TaskSpec, pickle: &Path) -> Result<DemoStore> {
-    use crate::demos::{import_cortexbench, EpisodeSuccessRule, ImportSpec, ProprioSource};
-    use coinbench_sim::SuccessRule;
-    let dir = demos_dir(preset, &spec.id);
-    anyhow::ensure!(!dir.exists(), "{} already exists; remove it to import again", dir.display());
-    let task = preset.task(spec);
-    let proprio = match spec.proprio.source.as_str() {
-        "hand_qpos" => ProprioSource::EnvInfo("qp".into()),
-        "obs_prefix" => ProprioSource::Observations,
-        _ => ProprioSource::None,
-    };
-    let success_rule = match spec.success_rule {
-        SuccessRule::GoalSteps { more_than } => EpisodeSuccessRule::MoreThanSteps(more_than),
-        SuccessRule::FinalStep => EpisodeSuccessRule::FinalStep,
-        SuccessRule::None => EpisodeSuccessRule::NotApplicable,
-    };
-    let import = ImportSpec {
-        task: spec.id.clone(),
-        domain: spec.domain.name().into(),
-        frame_size: coinbench_sim::protocol::CROP,
-        proprio,
-        proprio_dim: spec.proprio.dim,
-        render: preset.render.describe(&task),
-        success_rule,
-        expert_name: "cortexbench".into(),
-    };
-    std::fs::create_dir_all(dir.parent().context("demo dir has a parent")?)?;
-    import_cortexbench(pickle, &import, &dir)
-}

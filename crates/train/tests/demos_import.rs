@@ -3,7 +3,9 @@
 use std::path::Path;
 use std::process::Command;
 
-use coinbench_train::demos::{import_cortexbench, DemoSource, DemoStore, EpisodeSuccessRule, ImportSpec, ProprioSource};
+use coinbench_sim::SuccessRule;
+use coinbench_train::demos::{DemoSource, DemoStore};
+use coinbench_train::import::{import_cortexbench, ImportSpec, ProprioSource};
 use serde_json::json;
 
 /// Pixel of image (t, y, x, c) in the pickle, before any crop.
@@ -49,7 +51,7 @@ with open(out, "wb") as f:
     assert!(status.success());
 }
 
-fn spec(frame_size: usize, proprio: ProprioSource, proprio_dim: usize, rule: EpisodeSuccessRule) -> ImportSpec {
+fn spec(frame_size: usize, proprio: ProprioSource, proprio_dim: usize, rule: SuccessRule) -> ImportSpec {
     ImportSpec {
         task: "adroit-pen".into(),
         domain: "adroit".into(),
@@ -68,7 +70,7 @@ fn adroit_pickle_imports_with_centre_crop_and_hand_qpos() {
     let pickle = tmp.path().join("pen.pickle");
     write_pickle(&pickle, &[5, 4], 12, false);
     let out = tmp.path().join("store");
-    let spec = spec(8, ProprioSource::EnvInfo("qp".into()), 24, EpisodeSuccessRule::MoreThanSteps(2));
+    let spec = spec(8, ProprioSource::EnvInfo("qp".into()), 24, SuccessRule::GoalSteps { more_than: 2 });
     import_cortexbench(&pickle, &spec, &out).unwrap();
 
     let store = DemoStore::open(&out).unwrap();
@@ -108,7 +110,7 @@ fn metaworld_pickle_takes_proprio_from_observations() {
     let pickle = tmp.path().join("drawer.pickle");
     write_pickle(&pickle, &[3], 8, true);
     let out = tmp.path().join("store");
-    let mut spec = spec(8, ProprioSource::Observations, 4, EpisodeSuccessRule::FinalStep);
+    let mut spec = spec(8, ProprioSource::Observations, 4, SuccessRule::FinalStep);
     spec.task = "metaworld-drawer-open".into();
     spec.domain = "metaworld".into();
     let store = import_cortexbench(&pickle, &spec, &out).unwrap();
@@ -123,7 +125,7 @@ fn images_smaller_than_the_store_are_refused() {
     let pickle = tmp.path().join("small.pickle");
     write_pickle(&pickle, &[2], 6, false);
     let out = tmp.path().join("store");
-    let spec = spec(8, ProprioSource::None, 0, EpisodeSuccessRule::NotApplicable);
+    let spec = spec(8, ProprioSource::None, 0, SuccessRule::None);
     let err = format!("{:#}", import_cortexbench(&pickle, &spec, &out).unwrap_err());
     assert!(err.contains("6×6") && err.contains("8×8"), "{err}");
     assert!(DemoStore::open(&out).is_err(), "no store is left behind");

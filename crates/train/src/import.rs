@@ -1,0 +1,176 @@
+//! CortexBench import: a demo pickle of the public sets (a list of path dicts) made
+//! into a demo store, for users who have the pickles; the harness makes its own demos
+//! otherwise.
+
+use std::path::Path;
+
+use anyhow::{bail, Context, Result};
+use coinbench_sim::{SuccessRule, TaskSpec};
+
+use crate::demos::{DemoMeta, DemoSource, DemoStore, DemoWriter, EpisodeData, ExpertInfo};
+use crate::preset::Preset;
+use crate::run::demos_dir;
+
+/// Imports a CortexBench pickle as the task's demo store under `preset`. The pickle's
+/// images must have been rendered the way the preset evaluates (camera, 256×256).
+pub fn import_demos(preset: &Preset, spec: &TaskSpec, pickle: &Path) -> Result<DemoStore> {
+    let dir = demos_dir(preset, &spec.id);
+    anyhow::ensure!(!dir.exists(), "{} already exists; remove it to import again", dir.display());
+    let task = preset.task(spec);
+    let proprio = match spec.proprio.source.as_str() {
+        "hand_qpos" => ProprioSource::EnvInfo("qp".into()),
+        "obs_prefix" => ProprioSource::Observations,
+        _ => ProprioSource::None,
+    };
+    let import = ImportSpec {
+        task: spec.id.clone(),
+        domain: spec.domain.name().into(),
+        frame_size: coinbench_sim::protocol::CROP,
+        proprio,
+        proprio_dim: spec.proprio.dim,
+        render: preset.render.describe(&task),
+        success_rule: spec.success_rule,
+        expert_name: "cortexbench".into(),
+    };
+    std::fs::create_dir_all(dir.parent().context("demo dir has a parent")?)?;
+    import_cortexbench(pickle, &import, &dir)
+}
+
+/// Where a CortexBench path keeps the domain's proprio.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum ProprioSource {
+    /// The domain has none (DMC).
+    None,
+    /// The first `proprio_dim` columns of `env_infos[key]` (Adroit: `qp`, the hand qpos).
+    EnvInfo(String),
+    /// The first `proprio_dim` columns of `observations` (MetaWorld: hand xyz + gripper).
+    Observations,
+}
+
+/// What the importer needs to know about the task beyond the pickle itself.
+#[derive(Clone, Debug)]
+pub struct ImportSpec {
+    pub task: String,
+    pub domain: String,
+    /// Stored frames are `frame_size × frame_size × 3`; larger images are centre-cropped.
+    pub frame_size: usize,
+    pub proprio: ProprioSource,
+    pub proprio_dim: usize,
+    /// Render settings the pickle's images correspond to (the task's evaluation settings).
+    pub render: serde_json::Value,
+    /// How an episode's success follows from its per-step flags (the task's rule; a
+    /// return-scored task's episodes are recorded as not successful).
+    pub success_rule: SuccessRule,
+    pub expert_name: String,
+}
+
+/// Reads a CortexBench pickle (a list of path dicts: `images` T×H×W×3 uint8, `actions`,
+/// `rewards`, `observations`, `env_infos`) into a new store at `out`.
+///
+/// The pickles record no reset seeds: an episode's seed is its index in the pickle, and
+/// its initial state is `observations[0]` (the task's full state vector). Per-step
+/// success comes from `env_infos['success']` or `env_infos['goal_achieved']` when present.
+pub fn import_cortexbench(pickle: &Path, spec: &ImportSpec, out: &Path) -> Result<DemoStore> {
+    use numpy::{PyReadonlyArray1, PyReadonlyArray2, PyReadonlyArray4, PyUntypedArrayMethods};
+    use pyo3::prelude::*;
+
+    let pickle_text = pickle.display().to_string();
+    if !pickle.is_file() {
+        bail!("CortexBench pickle {pickle_text} not found");
+    }
+    let (proprio_kind, proprio_key) = match &spec.proprio {
+        ProprioSource::None => ("none", String::new()),
+        ProprioSource::EnvInfo(key) => ("env_info", key.clone()),
+        ProprioSource::Observations => ("observations", String::new()),
+    };
+    let size = spec.frame_size;
+    let imported = coinbench_sim::python::with_python(|py| -> PyResult<Result<DemoStore>> {
+        let module = py.import("coinbench_envs.importers")?;
+        let paths = module.call_method1("load_paths", (pickle_text.as_str(),))?;
+        let count: usize = paths.len()?;
+        let mut writer: Option<DemoWriter> = None;
+        let mut successes_kept = 0usize;
+        for index in 0..count {
+            let episode = module.call_method1(
+                "episode_arrays",
+                (paths.get_item(index)?, proprio_kind, proprio_key.as_str(), spec.proprio_dim, index),
+            )?;
+            let images: PyReadonlyArray4<u8> = episode.get_item("images")?.extract()?;
+            let actions: PyReadonlyArray2<f32> = episode.get_item("actions")?.extract()?;
+            let proprio: PyReadonlyArray2<f32> = episode.get_item("proprio")?.extract()?;
+            let rewards: PyReadonlyArray1<f32> = episode.get_item("rewards")?.extract()?;
+            let flags: PyReadonlyArray1<bool> = episode.get_item("success")?.extract()?;
+            let init_state: Vec<f64> = episode.get_item("init_state")?.extract()?;
+            let shape = images.shape().to_vec();
+            let (h, w) = (shape[1], shape[2]);
+            let action_dim = actions.shape()[1];
+            let result = (|| -> Result<()> {
+                if shape[3] != 3 {
+                    bail!("path {index} of {pickle_text}: images are {shape:?}, not T×H×W×3");
+                }
+                if h < size || w < size || (h > size) != (w > size) {
+                    bail!(
+                        "path {index} of {pickle_text}: images are {h}×{w}; the store needs \
+                         {size}×{size} (larger square images are centre-cropped)"
+                    );
+                }
+                let frames_all = images.as_slice().context("images are not contiguous")?;
+                let frames = if h == size && w == size {
+                    std::borrow::Cow::Borrowed(frames_all)
+                } else {
+                    // The same crop as generated demos and evaluation frames get.
+                    let frame_bytes = h * w * 3;
+                    std::borrow::Cow::Owned(
+                        frames_all
+                            .chunks_exact(frame_bytes)
+                            .flat_map(|frame| coinbench_sim::protocol::center_crop(frame, h, w, size))
+                            .collect::<Vec<u8>>(),
+                    )
+                };
+                let successes: Vec<bool> = flags.as_slice().context("success flags")?.to_vec();
+                let success = spec.success_rule.episode_succeeded(&successes);
+                if writer.is_none() {
+                    let meta = DemoMeta::new(
+                        &spec.task,
+                        &spec.domain,
+                        [size, size, 3],
+                        action_dim,
+                        spec.proprio_dim,
+                        spec.render.clone(),
+                        ExpertInfo { name: spec.expert_name.clone(), quality: serde_json::Value::Null, weights_sha256: None },
+                        DemoSource::Imported { from: pickle_text.clone() },
+                    );
+                    writer = Some(DemoWriter::create(out, meta)?);
+                }
+                let writer = writer.as_mut().unwrap();
+                writer.push_episode(&EpisodeData {
+                    seed: index as u64,
+                    init_state: &init_state,
+                    frames: &frames,
+                    actions: actions.as_slice().context("actions")?,
+                    proprio: proprio.as_slice().context("proprio")?,
+                    rewards: rewards.as_slice().context("rewards")?,
+                    successes: &successes,
+                    success,
+                })
+                .with_context(|| format!("path {index} of {pickle_text}"))?;
+                successes_kept += success as usize;
+                Ok(())
+            })();
+            if let Err(e) = result {
+                return Ok(Err(e));
+            }
+        }
+        let Some(mut writer) = writer else {
+            return Ok(Err(anyhow::anyhow!("{pickle_text} holds no paths")));
+        };
+        writer.set_expert_quality(serde_json::json!({
+            "episodes": count,
+            "successful": successes_kept,
+            "success_rate": successes_kept as f64 / count as f64,
+            "seeds": "episode index in the pickle (CortexBench records none)",
+        }));
+        Ok(writer.finish())
+    })?;
+    imported
+}
