@@ -116,12 +116,7 @@ impl LearnedExpert {
                 spec.id
             );
         }
-        let mut actor = Actor::new(
-            card.state_dim as i64,
-            card.action_dim as i64,
-            card.sac.hidden,
-            (card.sac.log_std_min, card.sac.log_std_max),
-        );
+        let mut actor = Actor::new(card.state_dim as i64, card.action_dim as i64, &card.sac);
         actor
             .vs
             .load(&files.weights)

@@ -34,10 +34,43 @@ pub struct SacConfig {
     /// (1: plain SAC; cards written before this setting existed trained with 1).
     #[serde(default = "one")]
     pub n_step: usize,
+    /// How the linear layers start (cards written before this setting existed used
+    /// tch's default, `kaiming_relu`).
+    #[serde(default = "kaiming_relu")]
+    pub init: LinearInit,
 }
 
 fn one() -> usize {
     1
+}
+
+fn kaiming_relu() -> LinearInit {
+    LinearInit::KaimingRelu
+}
+
+/// The initial weights of the networks' linear layers (biases are uniform in
+/// ±1/√fan_in under both).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LinearInit {
+    /// PyTorch's `nn.Linear`: uniform in ±1/√fan_in, as the SAC implementations whose
+    /// learning curves are published initialise.
+    Torch,
+    /// tch's default: Kaiming-uniform with the ReLU gain, ±√(6/fan_in), √6 times
+    /// PyTorch's. The experts trained before this setting existed started so.
+    KaimingRelu,
+}
+
+impl LinearInit {
+    fn weights(self, fan_in: i64) -> nn::Init {
+        match self {
+            LinearInit::Torch => {
+                let bound = 1.0 / (fan_in as f64).sqrt();
+                nn::Init::Uniform { lo: -bound, up: bound }
+            }
+            LinearInit::KaimingRelu => nn::init::DEFAULT_KAIMING_UNIFORM,
+        }
+    }
 }
 
 impl SacConfig {
@@ -67,17 +100,21 @@ impl Default for SacConfig {
             select_every: 5_000,
             select_episodes: 5,
             n_step: 1,
+            init: LinearInit::Torch,
         }
     }
 }
 
-fn mlp(p: nn::Path, input: i64, hidden: i64, output: i64) -> nn::Sequential {
+fn mlp(p: nn::Path, input: i64, hidden: i64, output: i64, init: LinearInit) -> nn::Sequential {
+    let linear = |name: &str, i: i64, o: i64| {
+        nn::linear(&p / name, i, o, nn::LinearConfig { ws_init: init.weights(i), ..Default::default() })
+    };
     nn::seq()
-        .add(nn::linear(&p / "l0", input, hidden, Default::default()))
+        .add(linear("l0", input, hidden))
         .add_fn(|x| x.relu())
-        .add(nn::linear(&p / "l1", hidden, hidden, Default::default()))
+        .add(linear("l1", hidden, hidden))
         .add_fn(|x| x.relu())
-        .add(nn::linear(&p / "l2", hidden, output, Default::default()))
+        .add(linear("l2", hidden, output))
 }
 
 /// The policy: state → tanh-squashed Gaussian over actions in [−1, 1].
@@ -90,10 +127,10 @@ pub struct Actor {
 }
 
 impl Actor {
-    pub fn new(state_dim: i64, action_dim: i64, hidden: i64, log_std_range: (f64, f64)) -> Actor {
+    pub fn new(state_dim: i64, action_dim: i64, cfg: &SacConfig) -> Actor {
         let vs = nn::VarStore::new(Device::Cpu);
-        let net = mlp(vs.root() / "actor", state_dim, hidden, 2 * action_dim);
-        Actor { vs, net, action_dim, log_std_range }
+        let net = mlp(vs.root() / "actor", state_dim, cfg.hidden, 2 * action_dim, cfg.init);
+        Actor { vs, net, action_dim, log_std_range: (cfg.log_std_min, cfg.log_std_max) }
     }
 
     fn mean_log_std(&self, state: &Tensor) -> (Tensor, Tensor) {
@@ -138,10 +175,10 @@ struct Critic {
 }
 
 impl Critic {
-    fn new(state_dim: i64, action_dim: i64, hidden: i64) -> Critic {
+    fn new(state_dim: i64, action_dim: i64, cfg: &SacConfig) -> Critic {
         let vs = nn::VarStore::new(Device::Cpu);
-        let q1 = mlp(vs.root() / "q1", state_dim + action_dim, hidden, 1);
-        let q2 = mlp(vs.root() / "q2", state_dim + action_dim, hidden, 1);
+        let q1 = mlp(vs.root() / "q1", state_dim + action_dim, cfg.hidden, 1, cfg.init);
+        let q2 = mlp(vs.root() / "q2", state_dim + action_dim, cfg.hidden, 1, cfg.init);
         Critic { vs, q1, q2 }
     }
 
@@ -179,9 +216,9 @@ pub struct Sac {
 
 impl Sac {
     pub fn new(state_dim: i64, action_dim: i64, cfg: &SacConfig) -> Result<Sac> {
-        let actor = Actor::new(state_dim, action_dim, cfg.hidden, (cfg.log_std_min, cfg.log_std_max));
-        let critic = Critic::new(state_dim, action_dim, cfg.hidden);
-        let mut critic_target = Critic::new(state_dim, action_dim, cfg.hidden);
+        let actor = Actor::new(state_dim, action_dim, cfg);
+        let critic = Critic::new(state_dim, action_dim, cfg);
+        let mut critic_target = Critic::new(state_dim, action_dim, cfg);
         critic_target.vs.copy(&critic.vs)?;
         critic_target.vs.freeze();
         let online = critic.vs.variables();
@@ -290,5 +327,22 @@ mod tests {
         assert_eq!((cfg.n_step, cfg.batch, cfg.hidden), (3, 256, SacConfig::default().hidden));
         let err = SacConfig::default().with(&settings(r#"{"n_stpe": 3}"#)).unwrap_err().to_string();
         assert!(err.contains("n_stpe"), "{err}");
+    }
+
+    #[test]
+    fn cards_without_an_init_say_kaiming_and_torch_init_stays_within_its_bound() {
+        let mut old = serde_json::to_value(SacConfig::default()).unwrap();
+        old.as_object_mut().unwrap().remove("init");
+        assert_eq!(serde_json::from_value::<SacConfig>(old).unwrap().init, LinearInit::KaimingRelu);
+
+        // The hidden layer's fan-in is 256: PyTorch's bound 1/16, Kaiming-ReLU's √6 times it.
+        let max_hidden_weight = |init| {
+            let cfg = SacConfig { init, ..SacConfig::default() };
+            let actor = Actor::new(9, 2, &cfg);
+            actor.vs.variables()["actor.l1.weight"].abs().max().double_value(&[])
+        };
+        let torch = max_hidden_weight(LinearInit::Torch);
+        assert!(torch <= 1.0 / 16.0 && torch > 0.9 / 16.0, "{torch}");
+        assert!(max_hidden_weight(LinearInit::KaimingRelu) > 2.0 / 16.0);
     }
 }

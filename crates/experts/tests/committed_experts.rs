@@ -4,7 +4,7 @@
 
 use std::collections::BTreeMap;
 
-use coinbench_experts::{measure, Expert, ExpertFiles, ExpertQuality};
+use coinbench_experts::{measure, Expert, ExpertCard, ExpertFiles, ExpertQuality, LearnConfig};
 use coinbench_sim::{all_tasks, paths, StateEnv, TaskSpec};
 
 /// Tasks whose demos the harness's own committed experts make: scripted ones, and
@@ -59,6 +59,24 @@ fn every_expert_scores_what_its_record_says() {
             spec.id,
             replay.first_seed,
             replay.first_seed + 2
+        );
+    }
+}
+
+/// `make experts TASK` trains from the spec's recipe: it must be the recipe of the
+/// committed expert's card, or the spec no longer says how that expert was made.
+#[test]
+fn every_learned_experts_card_has_its_specs_recipe() {
+    for spec in expert_tasks().into_iter().filter(|t| t.expert == "sac") {
+        let files = ExpertFiles::of(&spec.id);
+        let card: ExpertCard = serde_json::from_str(&std::fs::read_to_string(&files.card).unwrap()).unwrap();
+        let recipe = LearnConfig::of_spec(&spec).unwrap();
+        assert_eq!(
+            (card.steps, card.seed, &card.sac),
+            (recipe.steps, recipe.seed, &recipe.sac),
+            "{}: the card's recipe (steps, seed, SAC settings) differs from expert_training in envs/{}.json",
+            spec.id,
+            spec.id
         );
     }
 }
