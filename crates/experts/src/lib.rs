@@ -1,7 +1,8 @@
 //! Experts that make the demonstrations where no public demo set can be had: the
 //! scripted controllers of `python/coinbench_envs/experts.py` and state-based SAC
 //! policies trained here. All act on the task's full state vector, never on pixels.
-//! Depends on the simulator bridge only; demo generation (train) uses it.
+//! Depends on the simulator bridge (and the models crate's layer initialisations); demo
+//! generation (train) uses it.
 
 pub mod adam;
 pub mod checkpoint;

@@ -64,10 +64,7 @@ pub enum LinearInit {
 impl LinearInit {
     fn weights(self, fan_in: i64) -> nn::Init {
         match self {
-            LinearInit::Torch => {
-                let bound = 1.0 / (fan_in as f64).sqrt();
-                nn::Init::Uniform { lo: -bound, up: bound }
-            }
+            LinearInit::Torch => coinbench_models::layers::torch_linear_init(fan_in),
             LinearInit::KaimingRelu => nn::init::DEFAULT_KAIMING_UNIFORM,
         }
     }

@@ -13,6 +13,20 @@ pub fn xavier_uniform(fan_in: i64, fan_out: i64) -> Init {
     Init::Uniform { lo: -bound, up: bound }
 }
 
+/// PyTorch's `nn.Linear` initialisation: weights and biases uniform in ±1/√fan_in.
+/// tch's default draws weights Kaiming-uniform with the ReLU gain, √6 times wider,
+/// which layers trained from scratch to match a PyTorch reference must not use.
+pub fn torch_linear_init(fan_in: i64) -> Init {
+    let bound = 1.0 / (fan_in as f64).sqrt();
+    Init::Uniform { lo: -bound, up: bound }
+}
+
+/// A linear layer initialised as PyTorch's `nn.Linear`.
+pub fn torch_linear(p: nn::Path, input: i64, output: i64) -> nn::Linear {
+    let init = torch_linear_init(input);
+    nn::linear(p, input, output, nn::LinearConfig { ws_init: init, bs_init: Some(init), bias: true })
+}
+
 pub fn linear(p: nn::Path, input: i64, output: i64) -> nn::Linear {
     nn::linear(p, input, output, nn::LinearConfig { ws_init: VIT_INIT, bs_init: Some(Init::Const(0.0)), bias: true })
 }

@@ -56,7 +56,8 @@ impl Policy {
         let layers = widths
             .windows(2)
             .enumerate()
-            .map(|(i, w)| nn::linear(path / format!("fc{i}"), w[0], w[1], Default::default()))
+            // CortexBench's policy is PyTorch `nn.Linear`s with their default initialisation.
+            .map(|(i, w)| coinbench_models::layers::torch_linear(path / format!("fc{i}"), w[0], w[1]))
             .collect();
         Policy { config, input_norm, layers }
     }

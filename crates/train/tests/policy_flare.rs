@@ -68,6 +68,16 @@ fn policy_is_batchnorm_then_four_linear_layers() {
         [("fc0.weight", vec![256, 52]), ("fc1.weight", vec![256, 256]), ("fc2.weight", vec![256, 256]), ("fc3.weight", vec![7, 256])]
     );
     assert!(names.iter().any(|(n, s)| n == "input_norm.weight" && s == &vec![52]));
+    // PyTorch's nn.Linear initialisation, as CortexBench's policy starts: uniform in
+    // ±1/√fan_in, weights and biases (tch's default weights reach √6 times that).
+    let vars = vs.variables();
+    // (fc3's 7 biases are too few for their maximum to be near the bound every draw.)
+    let fan_ins = [("fc0.weight", 52.0f64), ("fc0.bias", 52.0), ("fc1.weight", 256.0), ("fc1.bias", 256.0), ("fc3.weight", 256.0)];
+    for (name, fan_in) in fan_ins {
+        let max = vars[name].abs().max().double_value(&[]);
+        let bound = 1.0 / fan_in.sqrt();
+        assert!(max <= bound && max > 0.8 * bound, "{name}: max |w| {max}, PyTorch's bound {bound}");
+    }
     let out = policy.forward_t(&Tensor::randn([5, 52], (Kind::Float, Device::Cpu)), true);
     assert_eq!(out.size(), [5, 7]);
     // Eval mode uses the running statistics, so a single sample works too.
