@@ -11,7 +11,7 @@ use tch::nn::{self, Init, Module};
 use tch::Tensor;
 
 use crate::config::{AdapterConfig, AdapterPlacement};
-use crate::layers::linear_init;
+use crate::layers::{linear_init, torch_linear_init};
 use crate::vit::MlpAdapter;
 
 /// `up(relu(down(x)))`, no residual of its own.
@@ -24,7 +24,9 @@ pub struct Bottleneck {
 impl Bottleneck {
     pub fn new(p: nn::Path, width: i64, bottleneck: i64) -> Bottleneck {
         Bottleneck {
-            down: linear_init(&p / "down", width, bottleneck, nn::init::DEFAULT_KAIMING_UNIFORM, Init::Const(0.0)),
+            // AdaptFormer's "lora" init draws the down-projection kaiming_uniform(a=√5):
+            // PyTorch's nn.Linear bound, not tch's ReLU-gain default (√6 times wider).
+            down: linear_init(&p / "down", width, bottleneck, torch_linear_init(width), Init::Const(0.0)),
             up: linear_init(&p / "up", bottleneck, width, Init::Const(0.0), Init::Const(0.0)),
         }
     }
