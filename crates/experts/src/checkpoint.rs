@@ -36,14 +36,18 @@ pub struct Checkpoint {
 
 /// Writes `tensors` and `progress` to `path`, replacing it only once complete.
 pub fn write(path: &Path, progress: &Progress, tensors: Vec<(String, Tensor)>) -> Result<()> {
-    let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    std::fs::create_dir_all(dir)?;
     let json = serde_json::to_vec(progress)?;
     let mut all = tensors;
     all.push((PROGRESS_KEY.into(), Tensor::from_slice(&json)));
+    write_tensors_atomic(path, &all)
+}
+
+/// Writes a safetensors file beside `path` and renames it over `path` once complete.
+pub fn write_tensors_atomic(path: &Path, tensors: &[(String, Tensor)]) -> Result<()> {
+    let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    std::fs::create_dir_all(dir)?;
     let partial = path.with_extension("partial");
-    Tensor::write_safetensors(&all, &partial)
-        .with_context(|| format!("writing the checkpoint {}", partial.display()))?;
+    Tensor::write_safetensors(tensors, &partial).with_context(|| format!("writing {}", partial.display()))?;
     std::fs::rename(&partial, path)?;
     Ok(())
 }

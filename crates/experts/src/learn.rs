@@ -6,7 +6,6 @@
 //! planned). Each episode's randomness is drawn from a generator seeded by (seed,
 //! episode), so a resumed run makes the same expert as one that never stopped.
 
-use std::collections::HashMap;
 use std::time::Instant;
 
 use anyhow::{Context, Result};
@@ -88,8 +87,9 @@ fn mismatch(card: &ExpertCard, spec: &TaskSpec, cfg: &LearnConfig, state_dim: us
     None
 }
 
-fn copy_of(vars: HashMap<String, Tensor>) -> Vec<(String, Tensor)> {
-    let mut out: Vec<_> = vars.into_iter().map(|(name, t)| (name, t.detach().copy())).collect();
+/// Named tensors in name order (the order the weights file is written in).
+fn sorted(vars: impl IntoIterator<Item = (String, Tensor)>) -> Vec<(String, Tensor)> {
+    let mut out: Vec<_> = vars.into_iter().collect();
     out.sort_by(|a, b| a.0.cmp(&b.0));
     out
 }
@@ -137,8 +137,8 @@ pub fn learn(spec: &TaskSpec, cfg: &LearnConfig, files: &ExpertFiles) -> Result<
         }
         agent.restore(&ck.tensors)?;
         buffer.restore(&ck.tensors)?;
-        best_actor = copy_of(
-            ck.tensors.iter().filter_map(|(k, t)| Some((k.strip_prefix("best_actor/")?.to_string(), t.shallow_clone()))).collect(),
+        best_actor = sorted(
+            ck.tensors.iter().filter_map(|(k, t)| Some((k.strip_prefix("best_actor/")?.to_string(), t.shallow_clone()))),
         );
         (done_steps, episode, last_return) = (p.step, p.episode, p.last_return);
         // Checkpoints exist since trainer /2 (a trainer whose results differ must bump
@@ -180,7 +180,8 @@ pub fn learn(spec: &TaskSpec, cfg: &LearnConfig, files: &ExpertFiles) -> Result<
             if score > card.best_select_score {
                 card.best_select_score = score;
                 card.best_step = step;
-                best_actor = copy_of(agent.actor.vs.variables());
+                // Copies: the live variables go on training.
+                best_actor = sorted(agent.actor.vs.variables().into_iter().map(|(k, t)| (k, t.detach().copy())));
             }
             // `suspend` rather than `println`: the line must reach logs too, where the bar is hidden.
             bar.suspend(|| eprintln!(
@@ -214,12 +215,7 @@ pub fn learn(spec: &TaskSpec, cfg: &LearnConfig, files: &ExpertFiles) -> Result<
     bar.finish_and_clear();
     anyhow::ensure!(!best_actor.is_empty(), "{}: training made no snapshot (0 steps?)", spec.id);
     card.wall_s = wall_before + started.elapsed().as_secs_f64();
-    if let Some(dir) = files.weights.parent() {
-        std::fs::create_dir_all(dir)?;
-    }
-    let partial = files.weights.with_extension("partial");
-    Tensor::write_safetensors(&best_actor, &partial)?;
-    std::fs::rename(&partial, &files.weights)?;
+    checkpoint::write_tensors_atomic(&files.weights, &best_actor)?;
     coinbench_report::schema::write_atomic(&files.card, serde_json::to_string_pretty(&card)?.as_bytes())?;
     Ok(card)
 }
