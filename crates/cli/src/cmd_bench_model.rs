@@ -253,7 +253,8 @@ impl BenchModelArgs {
             // Which glibc allocator settings each side ran with (see malloc.rs).
             "malloc": {
                 "tch": if crate::malloc::harness_settings() { "harness" } else { "default" },
-                "torch": format!("{:?}", self.torch_malloc).to_lowercase(),
+                // The name the command line takes, so that a figure can be rerun as recorded.
+                "torch": clap::ValueEnum::to_possible_value(&self.torch_malloc).map(|v| v.get_name().to_string()),
             },
             "models": results,
             "coin_latency_overhead": match (plain, coin) { (Some(p), Some(c)) => json!(c / p - 1.0), _ => serde_json::Value::Null },
