@@ -165,7 +165,7 @@ pub fn learn(spec: &TaskSpec, cfg: &LearnConfig, files: &ExpertFiles) -> Result<
             Vec::<f32>::try_from(tch::no_grad(|| agent.actor.sample(&x).0).flatten(0, -1))?
         };
         let out = env.step(&action)?;
-        buffer.push(&state, &action, out.reward, &out.state, out.terminated, out.done);
+        buffer.push(&state, &action, out.reward * cfg.sac.reward_scale, &out.state, out.terminated, out.done);
         episode_return += out.reward;
         state = out.state;
         if step > cfg.sac.seed_steps {

@@ -38,10 +38,20 @@ pub struct SacConfig {
     /// tch's default, `kaiming_relu`).
     #[serde(default = "kaiming_relu")]
     pub init: LinearInit,
+    /// The critics learn from the environment's rewards times this. Pen's bonuses
+    /// (+10 and +50 a step near the goal) put its returns in the thousands, and Adam,
+    /// whose steps have a fixed size, takes that long to reach them (cards written
+    /// before this setting existed trained with 1).
+    #[serde(default = "unscaled")]
+    pub reward_scale: f64,
 }
 
 fn one() -> usize {
     1
+}
+
+fn unscaled() -> f64 {
+    1.0
 }
 
 fn kaiming_relu() -> LinearInit {
@@ -98,6 +108,7 @@ impl Default for SacConfig {
             select_episodes: 5,
             n_step: 1,
             init: LinearInit::Torch,
+            reward_scale: 1.0,
         }
     }
 }
@@ -327,10 +338,12 @@ mod tests {
     }
 
     #[test]
-    fn cards_without_an_init_say_kaiming_and_torch_init_stays_within_its_bound() {
-        let mut old = serde_json::to_value(SacConfig::default()).unwrap();
+    fn cards_without_an_init_or_reward_scale_say_kaiming_and_unscaled_and_torch_init_stays_within_its_bound() {
+        let mut old = serde_json::to_value(SacConfig { reward_scale: 0.1, ..SacConfig::default() }).unwrap();
         old.as_object_mut().unwrap().remove("init");
-        assert_eq!(serde_json::from_value::<SacConfig>(old).unwrap().init, LinearInit::KaimingRelu);
+        old.as_object_mut().unwrap().remove("reward_scale");
+        let old = serde_json::from_value::<SacConfig>(old).unwrap();
+        assert_eq!((old.init, old.reward_scale), (LinearInit::KaimingRelu, 1.0));
 
         // The hidden layer's fan-in is 256: PyTorch's bound 1/16, Kaiming-ReLU's √6 times it.
         let max_hidden_weight = |init| {

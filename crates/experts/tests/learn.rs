@@ -1,11 +1,12 @@
 //! Expert training is reproducible from its seed, the recipe's settings reach it, and a
 //! run that stops and resumes makes the same expert as one that never stopped: short
-//! SAC runs on the real finger-spin task, compared by their weights files.
+//! SAC runs on the real finger-spin (and cheetah-run) tasks, compared by their weights files.
 
 use coinbench_experts::{learn, ExpertCard, ExpertFiles, LearnConfig};
 use coinbench_sim::TaskSpec;
 
 struct Run<'a> {
+    task: &'a str,
     seed: u64,
     settings: &'a str,
     steps: usize,
@@ -15,7 +16,7 @@ struct Run<'a> {
     fresh: bool,
 }
 
-const RUN: Run = Run { seed: 1, settings: "{}", steps: 300, horizon: None, fresh: false };
+const RUN: Run = Run { task: "dmc-finger-spin", seed: 1, settings: "{}", steps: 300, horizon: None, fresh: false };
 
 /// libtorch's generator is one per process: the tests' trainings take turns.
 static GENERATOR: std::sync::Mutex<()> = std::sync::Mutex::new(());
@@ -23,7 +24,7 @@ static GENERATOR: std::sync::Mutex<()> = std::sync::Mutex::new(());
 /// A run of `run.steps` steps (updates after the first 100) over a quick recipe.
 fn train(dir: &std::path::Path, run: &Run) -> anyhow::Result<(ExpertCard, Vec<u8>)> {
     let _turn = GENERATOR.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
-    let mut spec = TaskSpec::load("dmc-finger-spin").unwrap();
+    let mut spec = TaskSpec::load(run.task).unwrap();
     spec.horizon = run.horizon.unwrap_or(spec.horizon);
     let mut cfg = LearnConfig::of_spec(&spec).unwrap();
     let quick = r#"{"seed_steps": 100, "select_every": 150, "select_episodes": 1, "batch": 32}"#;
@@ -38,14 +39,19 @@ fn train(dir: &std::path::Path, run: &Run) -> anyhow::Result<(ExpertCard, Vec<u8
 }
 
 #[test]
-fn the_same_seed_gives_the_same_expert_and_n_step_returns_change_it() {
-    let dirs: Vec<_> = (0..4).map(|_| tempfile::tempdir().unwrap()).collect();
+fn the_same_seed_gives_the_same_expert_and_n_step_returns_and_reward_scale_change_it() {
+    let dirs: Vec<_> = (0..6).map(|_| tempfile::tempdir().unwrap()).collect();
     let (card, first) = train(dirs[0].path(), &RUN).unwrap();
     assert_eq!(card.curve.len(), 2, "selection at steps 150 and 300");
     assert_eq!(first, train(dirs[1].path(), &RUN).unwrap().1, "two runs from seed 1 differ");
     assert_ne!(first, train(dirs[2].path(), &Run { seed: 2, ..RUN }).unwrap().1, "another seed gives the same weights");
     let n_step = Run { settings: r#"{"n_step": 3}"#, ..RUN };
     assert_ne!(first, train(dirs[3].path(), &n_step).unwrap().1, "n_step did not reach the training");
+    // Finger-spin's first rewards are all 0, which no scale changes; cheetah-run's are not.
+    let cheetah = Run { task: "dmc-cheetah-run", ..RUN };
+    let scaled = Run { settings: r#"{"reward_scale": 0.1}"#, ..cheetah };
+    let unscaled = train(dirs[4].path(), &cheetah).unwrap().1;
+    assert!(unscaled != train(dirs[5].path(), &scaled).unwrap().1, "reward_scale did not reach the training");
 }
 
 #[test]
