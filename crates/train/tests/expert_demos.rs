@@ -21,8 +21,8 @@ fn each_expert_task_generates_two_demos() {
             spec: spec.clone(),
             render: RenderSettings::fast(256),
             episodes: 2,
-            // Success-scored tasks keep only successes: pen's expert succeeds on about
-            // half of its episodes (results/experts.json), so it may need several tries.
+            // Success-scored tasks keep only successes: pen's expert fails on about
+            // three in ten of its episodes (results/experts.json), so it may need several tries.
             max_attempts: 24,
             workers: 2,
             show_progress: false,
