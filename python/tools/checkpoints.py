@@ -7,8 +7,9 @@ The harness layout is the checkpoint's own key names for the backbone alone:
     `pos_embed`, `blocks.N.*`, `norm.*`  (MAE's decoder, mask token and any
     classification head are dropped);
   * ViT, CLIP layout: the visual tower's keys without `visual.` (`conv1.weight`,
-    `class_embedding`, ..., `ln_post.*`); the text tower and the 512-d
-    projection `visual.proj` are dropped (the feature is ln_post of [CLS]);
+    `class_embedding`, ..., `ln_post.*`, `proj`); the text tower is dropped.
+    The projection is kept for `@clip-proj` models; the default feature is
+    ln_post of [CLS] before it, as CortexBench's CLIP port gives the policy;
   * ResNet-50 (R3M, VIP): torchvision keys, i.e. `module.convnet.` stripped;
     the language / reward heads, VIP's `fc` (2048 -> 1024) and BatchNorm's
     `num_batches_tracked` are dropped (the feature is the pooled 2048-d map).
@@ -86,8 +87,9 @@ def load_clip(path):
             f"{path} is a CLIP checkpoint but its visual tower is not a ViT in OpenAI's layout "
             f"(visual keys: {list(visual)[:8]})"
         )
-    dropped = [k for k in state if not k.startswith("visual.")] + (["visual.proj"] if "proj" in visual else [])
-    visual.pop("proj", None)
+    # `visual.proj` is kept: the default feature is ln_post([CLS]) before it, as
+    # CortexBench feeds the policy, and `@clip-proj` models apply it.
+    dropped = [k for k in state if not k.startswith("visual.")]
     return visual, "vit-clip", dropped
 
 

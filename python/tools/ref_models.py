@@ -14,6 +14,7 @@ Writes OUTDIR/checkpoint.{pth,pt} and OUTDIR/reference.safetensors holding, for
 each size S, `images_S` (already normalised N×3×S×S) and `features_S` (the
 feature the harness defines: timm norm(x)[:, 0]; CLIP ln_post(x[:, 0]) without
 the projection, the positional embedding resampled like timm for other sizes;
+for clip also `projected_S`, open_clip's own output ln_post(x[:, 0]) @ proj;
 ResNet-50 pooled 2048-d, eval-mode BatchNorm); for mae also `blocks_S` and
 `attentions_S` at the first size: every block's output tokens (L×N×T×D) and
 attention probabilities (L×N×heads×T×T).
@@ -102,20 +103,24 @@ def build_clip(args, out):
     torch.jit.save(traced, path)
     _ = open_clip  # the package provides the reference layout
 
+    projected = copy.deepcopy(model.visual)  # open_clip's own forward: ln_post(x[:, 0]) @ proj
     visual = copy.deepcopy(model.visual)
-    visual.proj = None  # the harness's feature is ln_post([CLS]), 768-d for ViT-B
+    visual.proj = None  # the harness's default feature is ln_post([CLS]), 768-d for ViT-B
     grid = 224 // args.patch
 
-    def feature(x):
-        g = x.shape[-1] // args.patch
-        v = visual
-        if g != grid:
-            v = copy.deepcopy(visual)
-            pos = resample_abs_pos_embed(visual.positional_embedding.unsqueeze(0), new_size=(g, g),
-                                         old_size=(grid, grid), num_prefix_tokens=1)
-            v.positional_embedding = torch.nn.Parameter(pos[0])
-        return v(x)
+    def resized(v, g):
+        if g == grid:
+            return v
+        v = copy.deepcopy(v)
+        pos = resample_abs_pos_embed(v.positional_embedding.unsqueeze(0), new_size=(g, g),
+                                     old_size=(grid, grid), num_prefix_tokens=1)
+        v.positional_embedding = torch.nn.Parameter(pos[0])
+        return v
 
+    def feature(x):
+        return resized(visual, x.shape[-1] // args.patch)(x)
+
+    feature.projected = lambda x: resized(projected, x.shape[-1] // args.patch)(x)
     return feature
 
 
@@ -167,6 +172,8 @@ def write(kind, args, out, sizes):
             x = images(batch, size, seed=100 + i)
             tensors[f"images_{size}"] = x.contiguous()
             tensors[f"features_{size}"] = feature(x).contiguous()
+            if hasattr(feature, "projected"):
+                tensors[f"projected_{size}"] = feature.projected(x).contiguous()
             if hasattr(feature, "trace") and i == 0:
                 blocks, attentions = feature.trace(x)
                 tensors[f"blocks_{size}"] = blocks.contiguous()

@@ -51,6 +51,11 @@ pub struct ViTConfig {
     pub image_size: i64,
     pub mlp_hidden: i64,
     pub norm_eps: f64,
+    /// CLIP's output projection `proj` (width → this), applied after `ln_post`
+    /// when set. `None` keeps the width-wide [CLS] feature before it, which is
+    /// what CortexBench's CLIP port feeds the policy (its forward never applies
+    /// the head); `@clip-proj` ids set it to OpenAI's embedding width.
+    pub output_proj: Option<i64>,
 }
 
 impl ViTConfig {
@@ -67,6 +72,7 @@ impl ViTConfig {
                 Flavour::Timm => 1e-6,
                 Flavour::Clip => 1e-5,
             },
+            output_proj: None,
         }
     }
     pub fn vit_base_patch16(flavour: Flavour) -> ViTConfig {
@@ -88,6 +94,10 @@ impl ViTConfig {
     /// A free-form ViT (tests, experiments); the MLP is 4× wide.
     pub fn custom(flavour: Flavour, width: i64, depth: usize, heads: i64, patch: i64) -> ViTConfig {
         Self::preset(flavour, width, depth, heads, patch)
+    }
+    /// Width of the feature the ViT hands the policy.
+    pub fn feature_dim(&self) -> i64 {
+        self.output_proj.unwrap_or(self.width)
     }
     pub fn grid(&self) -> i64 {
         self.image_size / self.patch_size
@@ -288,11 +298,26 @@ const ADDONS: &[(&str, Addon)] = &[
 /// `resnet50`, … An optional `@clip` / `@timm` suffix fixes the checkpoint
 /// layout; without it a ViT is built in the timm/MAE layout, and
 /// [`ModelId::with_weights`] switches it to CLIP when CLIP weights are given.
+/// `@clip-proj` is the CLIP layout with OpenAI's output projection applied
+/// (`ln_post(x[:, 0]) @ proj`, 512-d for ViT-B/16, 768-d for ViT-L/14).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub struct ModelId {
     pub backbone: Backbone,
     pub addon: Addon,
     pub flavour: Flavour,
+    /// CLIP's projected feature instead of the [CLS] feature before `proj`.
+    pub clip_proj: bool,
+}
+
+/// OpenAI CLIP's embedding width (the output of `visual.proj`) for a backbone.
+/// ViT-B/16 and ViT-L/14 are OpenAI's; the other backbones have no CLIP
+/// release, so their projection is square (tests, experiments).
+fn clip_embed_dim(backbone: Backbone, width: i64) -> i64 {
+    match backbone {
+        Backbone::VitB16 => 512,
+        Backbone::VitL14 | Backbone::VitL16 => 768,
+        _ => width,
+    }
 }
 
 impl ModelId {
@@ -312,11 +337,14 @@ impl ModelId {
 
     pub fn parse(s: &str) -> Result<ModelId> {
         let s = s.trim();
-        let (body, flavour) = match s.rsplit_once('@') {
-            Some((body, "clip")) => (body, Some(Flavour::Clip)),
-            Some((body, "timm")) | Some((body, "mae")) => (body, Some(Flavour::Timm)),
-            Some((_, other)) => bail!("unknown layout suffix '@{other}' in model id '{s}' (use @clip or @timm)"),
-            None => (s, None),
+        let (body, flavour, clip_proj) = match s.rsplit_once('@') {
+            Some((body, "clip")) => (body, Some(Flavour::Clip), false),
+            Some((body, "clip-proj")) => (body, Some(Flavour::Clip), true),
+            Some((body, "timm")) | Some((body, "mae")) => (body, Some(Flavour::Timm), false),
+            Some((_, other)) => {
+                bail!("unknown layout suffix '@{other}' in model id '{s}' (use @clip, @clip-proj or @timm)")
+            }
+            None => (s, None, false),
         };
         let (bb, addon) = match body.split_once('+') {
             Some((bb, addon)) => (bb, Some(addon)),
@@ -324,7 +352,7 @@ impl ModelId {
         };
         let invalid = || {
             anyhow::anyhow!(
-                "unknown model id '{s}'; valid ids: {} (optionally with @clip or @timm)",
+                "unknown model id '{s}'; valid ids: {} (optionally with @clip, @clip-proj or @timm)",
                 Self::valid_ids().join(", ")
             )
         };
@@ -339,7 +367,7 @@ impl ModelId {
         if backbone == Backbone::ResNet50 && (addon != Addon::None || flavour == Some(Flavour::Clip)) {
             return Err(invalid());
         }
-        Ok(ModelId { backbone, addon, flavour: flavour.unwrap_or(Flavour::Timm) })
+        Ok(ModelId { backbone, addon, flavour: flavour.unwrap_or(Flavour::Timm), clip_proj })
     }
 
     /// The same model in the layout the weights need (CLIP weights → CLIP tree;
@@ -349,7 +377,8 @@ impl ModelId {
             return self;
         }
         match crate::weights::weights_flavour(weights) {
-            Some(flavour) => ModelId { flavour, ..self },
+            // Weights of the timm layout drop the CLIP projection with the CLIP tree.
+            Some(flavour) => ModelId { flavour, clip_proj: self.clip_proj && flavour == Flavour::Clip, ..self },
             None => self,
         }
     }
@@ -369,7 +398,7 @@ impl ModelId {
 
     pub fn config(&self) -> EncoderConfig {
         let f = self.flavour;
-        let vit = match self.backbone {
+        let mut vit = match self.backbone {
             Backbone::VitB16 => ViTConfig::vit_base_patch16(f),
             Backbone::VitL14 => ViTConfig::vit_large_patch14(f),
             Backbone::VitL16 => ViTConfig::vit_large_patch16(f),
@@ -377,6 +406,9 @@ impl ModelId {
             Backbone::VitTi16 => ViTConfig::vit_tiny_patch16(f),
             Backbone::ResNet50 => return EncoderConfig::ResNet50,
         };
+        if self.clip_proj && f == Flavour::Clip {
+            vit.output_proj = Some(clip_embed_dim(self.backbone, vit.width));
+        }
         let addon = addon_config(self.addon, &vit);
         EncoderConfig::Vit { vit, addon }
     }
@@ -413,8 +445,10 @@ impl fmt::Display for ModelId {
         if let Some((name, _)) = ADDONS.iter().find(|(_, a)| *a == self.addon) {
             write!(f, "+{name}")?;
         }
-        if self.flavour == Flavour::Clip {
-            write!(f, "@clip")?;
+        match (self.flavour, self.clip_proj) {
+            (Flavour::Clip, true) => write!(f, "@clip-proj")?,
+            (Flavour::Clip, false) => write!(f, "@clip")?,
+            (Flavour::Timm, _) => {}
         }
         Ok(())
     }

@@ -80,6 +80,11 @@ fn count_vit(t: &mut Tally, cfg: &ViTConfig, image: i64) {
         t.linear(tokens, cfg.mlp_hidden, d);
     }
     t.norm(tokens * d, d);
+    if let Some(e) = cfg.output_proj {
+        // CLIP's `proj`: a bias-free matrix product on the [CLS] token.
+        t.params += d * e;
+        t.macs += d * e;
+    }
 }
 
 /// The CNN of CoIn and ViT-Adapter; returns the (h, w) of F1, F2, F3.

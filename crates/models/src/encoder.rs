@@ -174,7 +174,7 @@ impl Encoder for VitEncoder {
         Some(BlockTrace { grid, embedded, blocks, attentions })
     }
     fn feature_dim(&self) -> i64 {
-        self.vit.cfg.width
+        self.vit.cfg.feature_dim()
     }
     fn normalization(&self) -> Normalization {
         self.vit.cfg.normalization()

@@ -124,6 +124,8 @@ pub struct VisionTransformer {
     ln_pre: Option<nn::LayerNorm>,
     pub blocks: Vec<Block>,
     norm: nn::LayerNorm,
+    /// CLIP's `proj` (width × embedding), when the config asks for the projected feature.
+    proj: Option<Tensor>,
 }
 
 impl VisionTransformer {
@@ -142,6 +144,7 @@ impl VisionTransformer {
                 ln_pre: None,
                 blocks: (0..cfg.depth).map(|i| Block::new(p / "blocks" / i, cfg)).collect(),
                 norm: layer_norm(p / "norm", d, cfg.norm_eps),
+                proj: None,
             },
             Flavour::Clip => {
                 let scale = (d as f64).powf(-0.5);
@@ -153,6 +156,7 @@ impl VisionTransformer {
                     ln_pre: Some(layer_norm(p / "ln_pre", d, cfg.norm_eps)),
                     blocks: (0..cfg.depth).map(|i| Block::new(p / "transformer" / "resblocks" / i, cfg)).collect(),
                     norm: layer_norm(p / "ln_post", d, cfg.norm_eps),
+                    proj: cfg.output_proj.map(|e| p.var("proj", &[d, e], Init::Randn { mean: 0.0, stdev: scale })),
                 }
             }
         }
@@ -191,9 +195,13 @@ impl VisionTransformer {
     }
 
     /// The [CLS] feature: timm `norm(x)[:, 0]`, CLIP `ln_post(x[:, 0])` (the same
-    /// numbers, since the norm acts per token).
+    /// numbers, since the norm acts per token), times `proj` when it is built.
     pub fn feature(&self, x: &Tensor) -> Tensor {
-        self.norm.forward(&x.select(1, 0))
+        let cls = self.norm.forward(&x.select(1, 0));
+        match &self.proj {
+            Some(proj) => cls.matmul(proj),
+            None => cls,
+        }
     }
 
     pub fn forward(&self, images: &Tensor) -> Tensor {

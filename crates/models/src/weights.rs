@@ -331,7 +331,8 @@ fn converted(format: SourceFormat, input: &Path) -> Result<PathBuf> {
     let meta = std::fs::metadata(input).map_err(|_| anyhow!("weights file {} does not exist", input.display()))?;
     let canonical = input.canonicalize().unwrap_or_else(|_| input.to_path_buf());
     let mut h = std::collections::hash_map::DefaultHasher::new();
-    (canonical.to_string_lossy().as_ref(), meta.len(), format.name(), 1u32).hash(&mut h);
+    // The trailing number is the converter's output version: 2 keeps CLIP's `proj`.
+    (canonical.to_string_lossy().as_ref(), meta.len(), format.name(), 2u32).hash(&mut h);
     if let Ok(m) = meta.modified() {
         m.hash(&mut h);
     }
@@ -425,6 +426,8 @@ fn load_safetensors(vs: &mut nn::VarStore, cfg: &EncoderConfig, file: &Path) -> 
     let mut resample = Vec::new();
     for (k, shape) in &header.shapes {
         match model.get(k) {
+            // CLIP's output projection is only read by `@clip-proj` models.
+            None if is_clip_projection(file_layout, k) => {}
             None => unexpected.push(k.clone()),
             Some(v) if v.size() != *shape => {
                 if is_positional(k) && shape.len() == v.dim() && shape.last() == v.size().last() {
@@ -454,18 +457,26 @@ fn load_safetensors(vs: &mut nn::VarStore, cfg: &EncoderConfig, file: &Path) -> 
         msg += &list("mis-shaped", &misshaped);
         msg += &list("missing from the file", &missing.iter().map(|s| s.to_string()).collect::<Vec<_>>());
         msg += &list("unexpected in the file", &unexpected);
+        if missing.iter().any(|k| is_clip_projection(file_layout, k)) {
+            msg += "\n  the CLIP projection `proj` is missing: convert the OpenAI checkpoint again with `coinbench convert` (older conversions dropped it), or use `@clip` for the feature before it";
+        }
         bail!(msg);
     }
 
     let tensors = Tensor::read_safetensors(file).with_context(|| format!("reading {}", file.display()))?;
     tch::no_grad(|| -> Result<()> {
         for (k, t) in tensors {
-            let mut var = model[&k].shallow_clone();
+            let Some(var) = model.get(&k) else { continue };
+            let mut var = var.shallow_clone();
             let t = if resample.contains(&k) { resample_positional(&t, &var.size())? } else { t };
             var.f_copy_(&t.to_kind(var.kind()).to_device(var.device()))?;
         }
         Ok(())
     })
+}
+
+fn is_clip_projection(layout: Layout, key: &str) -> bool {
+    layout == Layout::VitClip && key == "proj"
 }
 
 fn is_positional(key: &str) -> bool {

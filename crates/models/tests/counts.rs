@@ -95,6 +95,12 @@ fn analytic_counts_match_the_module_trees() {
             assert_eq!(built_params(&cfg), (c.params, c.added_params), "{flavour:?} {addon:?}");
         }
     }
+    let projected = EncoderConfig::Vit {
+        vit: ViTConfig { output_proj: Some(48), ..ViTConfig::custom(Flavour::Clip, 96, 4, 4, 16) },
+        addon: AddonConfig::None,
+    };
+    let c = count_config(&projected, 224);
+    assert_eq!(built_params(&projected), (c.params, 0), "CLIP with its projection");
     let c = count_config(&EncoderConfig::ResNet50, 224);
     assert_eq!(built_params(&EncoderConfig::ResNet50), (c.params, 0));
 }
@@ -108,6 +114,12 @@ fn model_ids_round_trip_and_reject_unknown_names() {
     let clip = ModelId::parse("vit-b16+coin@clip").unwrap();
     assert_eq!(clip.flavour, Flavour::Clip);
     assert_eq!(clip.to_string(), "vit-b16+coin@clip");
+    let proj = ModelId::parse("vit-b16@clip-proj").unwrap();
+    assert_eq!((proj.flavour, proj.clip_proj, proj.to_string().as_str()), (Flavour::Clip, true, "vit-b16@clip-proj"));
+    assert_eq!(proj.config().vit().unwrap().feature_dim(), 512, "OpenAI ViT-B/16 embeds in 512-d");
+    assert_eq!(ModelId::parse("vit-l14@clip-proj").unwrap().config().vit().unwrap().feature_dim(), 768);
+    assert_eq!(clip.config().vit().unwrap().feature_dim(), 768, "the default CLIP feature is before proj");
+    assert!(ModelId::parse("resnet50@clip-proj").is_err());
     let err = ModelId::parse("vit-b17+coin").unwrap_err().to_string();
     assert!(err.contains("vit-b16+coin") && err.contains("resnet50"), "{err}");
     assert!(ModelId::parse("resnet50+coin").is_err());

@@ -9,7 +9,7 @@ use std::sync::OnceLock;
 
 use coinbench_models::*;
 use common::*;
-use tch::{nn, Device};
+use tch::{nn, Device, Tensor};
 
 /// The three reference models, written once per test binary by one Python process.
 fn references() -> &'static PathBuf {
@@ -27,6 +27,11 @@ fn tiny_vit(flavour: Flavour) -> EncoderConfig {
 }
 
 fn check(cfg: &EncoderConfig, weights: Weights, reference: &std::path::Path, sizes: &[i64]) {
+    check_feature(cfg, weights, reference, "features", sizes)
+}
+
+/// `key`: which reference output to compare (`features`, or `projected` for CLIP's `@ proj`).
+fn check_feature(cfg: &EncoderConfig, weights: Weights, reference: &std::path::Path, key: &str, sizes: &[i64]) {
     isolate_cache();
     tch::set_num_threads(1);
     let mut vs = nn::VarStore::new(Device::Cpu);
@@ -35,7 +40,7 @@ fn check(cfg: &EncoderConfig, weights: Weights, reference: &std::path::Path, siz
     let r = tensor_map(reference);
     for s in sizes {
         let x = &r[&format!("images_{s}")];
-        let want = &r[&format!("features_{s}")];
+        let want = &r[&format!("{key}_{s}")];
         let got = tch::no_grad(|| enc.forward_t(x, false));
         assert_eq!(got.size(), want.size(), "feature shape at {s}px");
         let e = rel_err(&got, want);
@@ -59,6 +64,41 @@ fn clip_layout_matches_open_clip() {
     check(&tiny_vit(Flavour::Clip), Weights::Clip(dir.join("checkpoint.pt")), &dir.join("reference.safetensors"), &[224, 160]);
 }
 
+/// `@clip-proj`: open_clip's own output, `ln_post(x[:, 0]) @ proj` (the reference's embedding is 32-d).
+#[test]
+fn clip_projected_feature_matches_open_clip() {
+    let dir = references().join("clip");
+    let mut cfg = tiny_vit(Flavour::Clip);
+    let EncoderConfig::Vit { vit, .. } = &mut cfg else { unreachable!() };
+    vit.output_proj = Some(32);
+    check_feature(&cfg, Weights::Clip(dir.join("checkpoint.pt")), &dir.join("reference.safetensors"), "projected", &[224, 160]);
+    let mut vs = nn::VarStore::new(Device::Cpu);
+    assert_eq!(build_encoder_with(&cfg, vs.root() / "encoder").unwrap().feature_dim(), 32);
+    // A file without `proj` (a conversion from before it was kept) is refused by name.
+    let full = Tensor::read_safetensors(converted_clip()).unwrap();
+    let without: Vec<(String, Tensor)> = full.into_iter().filter(|(k, _)| k != "proj").collect();
+    let old = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("clip-without-proj.safetensors");
+    Tensor::write_safetensors(&without, &old).unwrap();
+    let err = load_weights_with(&mut vs, &cfg, &Weights::Safetensors(old)).unwrap_err().to_string();
+    assert!(err.contains("proj") && err.contains("coinbench convert"), "{err}");
+}
+
+/// The reference CLIP through the converter, once per test binary (tests run in parallel).
+fn converted_clip() -> PathBuf {
+    static OUT: OnceLock<PathBuf> = OnceLock::new();
+    OUT.get_or_init(|| {
+        let out = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("clip-converted.safetensors");
+        coinbench_models::weights::convert_checkpoint(
+            coinbench_models::weights::SourceFormat::Clip,
+            &references().join("clip").join("checkpoint.pt"),
+            &out,
+        )
+        .unwrap();
+        out
+    })
+    .clone()
+}
+
 #[test]
 fn resnet50_matches_torchvision() {
     let dir = references().join("resnet");
@@ -69,14 +109,7 @@ fn resnet50_matches_torchvision() {
 fn converted_file_loads_as_safetensors_and_records_its_layout() {
     isolate_cache();
     let dir = references().join("clip");
-    let out = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("clip-converted.safetensors");
-    coinbench_models::weights::convert_checkpoint(
-        coinbench_models::weights::SourceFormat::Clip,
-        &dir.join("checkpoint.pt"),
-        &out,
-    )
-    .unwrap();
-    let w = Weights::Safetensors(out);
+    let w = Weights::Safetensors(converted_clip());
     let id = ModelId::parse("vit-b16").unwrap().with_weights(&w);
     assert_eq!(id.flavour, Flavour::Clip, "the layout comes from the file's metadata");
     check(&tiny_vit(Flavour::Clip), w, &dir.join("reference.safetensors"), &[224]);
