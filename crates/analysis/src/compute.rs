@@ -153,7 +153,13 @@ pub fn run(models: &[AnalysedModel], timing: Timing, out: &Path) -> Result<Vec<P
         .iter()
         .map(|m| {
             let row = measure(m, timing);
-            eprintln!("{}: {:.1}M params, {:.2}G MACs, {:.2} ms", row.label, row.params as f64 / 1e6, row.macs as f64 / 1e9, row.latency_ms);
+            eprintln!(
+                "{}: {:.1}M params, {:.2}G MACs, {:.2} ms",
+                row.label,
+                row.params as f64 / 1e6,
+                row.macs as f64 / 1e9,
+                row.latency_ms
+            );
             row
         })
         .collect();

@@ -42,7 +42,9 @@ pub fn shift_images(images: &Tensor, pixels: i64, mode: ShiftMode) -> Tensor {
     let (_, _, h, w) = images.size4().unwrap();
     match mode {
         ShiftMode::Circular => images.roll([pixels, pixels], [2, 3]),
-        ShiftMode::Crop => images.narrow(2, 0, h - pixels).narrow(3, 0, w - pixels).constant_pad_nd([pixels, 0, pixels, 0]),
+        ShiftMode::Crop => {
+            images.narrow(2, 0, h - pixels).narrow(3, 0, w - pixels).constant_pad_nd([pixels, 0, pixels, 0])
+        }
     }
 }
 
@@ -52,10 +54,9 @@ pub fn shifted_correlation(of_shifted: &Tensor, out: &Tensor, k: i64, mode: Shif
     let (_, _, gh, gw) = out.size4().unwrap();
     let (a, b) = match mode {
         ShiftMode::Circular => (of_shifted.shallow_clone(), out.roll([k, k], [2, 3])),
-        ShiftMode::Crop => (
-            of_shifted.narrow(2, k, gh - k).narrow(3, k, gw - k),
-            out.narrow(2, 0, gh - k).narrow(3, 0, gw - k),
-        ),
+        ShiftMode::Crop => {
+            (of_shifted.narrow(2, k, gh - k).narrow(3, k, gw - k), out.narrow(2, 0, gh - k).narrow(3, 0, gw - k))
+        }
     };
     pearson(&a, &b)
 }
@@ -68,7 +69,8 @@ pub fn pearson(a: &Tensor, b: &Tensor) -> Vec<f64> {
     };
     let (a, b) = (centre(a), centre(b));
     let r = (&a * &b).sum_dim_intlist(1, false, Kind::Double)
-        / (a.square().sum_dim_intlist(1, false, Kind::Double) * b.square().sum_dim_intlist(1, false, Kind::Double)).sqrt();
+        / (a.square().sum_dim_intlist(1, false, Kind::Double) * b.square().sum_dim_intlist(1, false, Kind::Double))
+            .sqrt();
     Vec::<f64>::try_from(r.to_device(tch::Device::Cpu)).expect("a vector of correlations")
 }
 
@@ -113,7 +115,12 @@ pub fn vit_layers(model: &AnalysedModel) -> impl Fn(&Tensor) -> Result<Vec<Tenso
     move |images| Ok(layer_grids(&model.trace(images)?))
 }
 
-pub fn model_curves(model: &AnalysedModel, frames: &[Frames], shifts: &[i64], mode: ShiftMode) -> Result<Vec<ShiftCurve>> {
+pub fn model_curves(
+    model: &AnalysedModel,
+    frames: &[Frames],
+    shifts: &[i64],
+    mode: ShiftMode,
+) -> Result<Vec<ShiftCurve>> {
     let layers = vit_layers(model);
     // [shift][layer] → every image's correlation.
     let mut all: Vec<Vec<Vec<f64>>> = Vec::new();
@@ -141,7 +148,13 @@ pub fn model_curves(model: &AnalysedModel, frames: &[Frames], shifts: &[i64], mo
 }
 
 /// Runs the analysis and writes `equivariance_<task>.{json,png,svg}` under `out`.
-pub fn run(models: &[AnalysedModel], frames: &[Frames], shifts: &[i64], mode: ShiftMode, out: &Path) -> Result<Vec<PathBuf>> {
+pub fn run(
+    models: &[AnalysedModel],
+    frames: &[Frames],
+    shifts: &[i64],
+    mode: ShiftMode,
+    out: &Path,
+) -> Result<Vec<PathBuf>> {
     let mut report = header("equivariance", models, frames);
     report.insert("shift_mode".into(), json!(mode));
     report.insert("shifts_in_patches".into(), json!(shifts));
@@ -161,7 +174,11 @@ pub fn run(models: &[AnalysedModel], frames: &[Frames], shifts: &[i64], mode: Sh
     let stem = stem(out, "equivariance", frames);
     let mut written = vec![write_json(&stem, &report.into())?];
     let chart = LayersChart {
-        title: format!("Translation equivariance ({} diagonal shifts), {}", mode.describe(), crate::inputs::tasks_title(frames)),
+        title: format!(
+            "Translation equivariance ({} diagonal shifts), {}",
+            mode.describe(),
+            crate::inputs::tasks_title(frames)
+        ),
         y_desc: "Pearson r of f(T(X)) and T(f(X))".into(),
         series,
     };

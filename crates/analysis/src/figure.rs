@@ -88,7 +88,8 @@ impl Figure for PictureGrid {
 
     fn draw<DB: DrawingBackend>(&self, area: &DrawingArea<DB, Shift>) -> anyhow::Result<()> {
         area.fill(&WHITE).map_err(plot_error)?;
-        let centred = |size| TextStyle::from(("sans-serif", size).into_font()).pos(Pos::new(HPos::Center, VPos::Center));
+        let centred =
+            |size| TextStyle::from(("sans-serif", size).into_font()).pos(Pos::new(HPos::Center, VPos::Center));
         let (width, _) = self.size();
         area.draw(&Text::new(self.title.clone(), (width as i32 / 2, 14), centred(16))).map_err(plot_error)?;
         let step = (self.cell + GAP) as i32;

@@ -59,7 +59,13 @@ pub fn model_spectra(model: &AnalysedModel, frames: &[Frames]) -> Result<(Vec<f6
     for_each_batch("fourier", model, frames, |images| {
         let trace = model.trace(images)?;
         grid = trace.grid;
-        ensure!(grid.0 == grid.1, "{}: the patch grid is {}×{}, the frequency axis needs a square one", model.label, grid.0, grid.1);
+        ensure!(
+            grid.0 == grid.1,
+            "{}: the patch grid is {}×{}, the frequency axis needs a square one",
+            model.label,
+            grid.0,
+            grid.1
+        );
         let layer_sums: Vec<Tensor> = layer_grids(&trace).iter().map(log_amplitude_sum).collect();
         count += images.size()[0] * trace.embedded.size()[2];
         sums = if sums.is_empty() { layer_sums } else { sums.iter().zip(&layer_sums).map(|(a, b)| a + b).collect() };

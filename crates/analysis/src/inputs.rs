@@ -41,7 +41,10 @@ impl AnalysedModel {
     /// The block trace of already-normalised images, or an error for encoders without blocks.
     pub fn trace(&self, images: &Tensor) -> Result<BlockTrace> {
         tch::no_grad(|| self.encoder.trace(&images.to_device(self.device))).with_context(|| {
-            format!("{} has no transformer blocks: this analysis is for ViTs (compute works for every model)", self.label)
+            format!(
+                "{} has no transformer blocks: this analysis is for ViTs (compute works for every model)",
+                self.label
+            )
         })
     }
 
@@ -88,12 +91,21 @@ pub fn load_model(model: &str, weights: &str, device: Device) -> Result<Analysed
     let encoder = build_encoder(&id, vs.root() / "encoder")?;
     load_weights(&mut vs, &id, &parsed)?;
     vs.freeze();
-    Ok(AnalysedModel { label: id.to_string(), id, weights: weights.to_string(), checkpoint: None, encoder, device, _vs: vs })
+    Ok(AnalysedModel {
+        label: id.to_string(),
+        id,
+        weights: weights.to_string(),
+        checkpoint: None,
+        encoder,
+        device,
+        _vs: vs,
+    })
 }
 
 /// `…/<task>/<row>/seed100` → `<task>/<row>/seed100`: enough to tell checkpoints apart.
 fn checkpoint_name(dir: &Path) -> String {
-    let parts: Vec<String> = dir.components().rev().take(3).map(|c| c.as_os_str().to_string_lossy().into_owned()).collect();
+    let parts: Vec<String> =
+        dir.components().rev().take(3).map(|c| c.as_os_str().to_string_lossy().into_owned()).collect();
     parts.into_iter().rev().collect::<Vec<_>>().join("/")
 }
 
@@ -178,7 +190,12 @@ pub fn frames_from_store(dir: &Path, count: usize) -> Result<Frames> {
 
 /// Runs `f` on every forward-pass batch of `frames` as `model` sees them
 /// (normalised, on its device), with a progress bar labelled `what`.
-pub fn for_each_batch(what: &str, model: &AnalysedModel, frames: &[Frames], mut f: impl FnMut(&Tensor) -> Result<()>) -> Result<()> {
+pub fn for_each_batch(
+    what: &str,
+    model: &AnalysedModel,
+    frames: &[Frames],
+    mut f: impl FnMut(&Tensor) -> Result<()>,
+) -> Result<()> {
     let total: usize = frames.iter().map(|fr| fr.indices.len().div_ceil(BATCH as usize)).sum();
     let bar = coinbench_train::progress::bar(true, total, &format!("{what} {}", model.label));
     for fr in frames {
@@ -235,6 +252,7 @@ pub fn write_json(stem: &Path, value: &Value) -> Result<PathBuf> {
     if let Some(dir) = path.parent() {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
-    write_atomic(&path, serde_json::to_string_pretty(value)?.as_bytes()).with_context(|| format!("writing {}", path.display()))?;
+    write_atomic(&path, serde_json::to_string_pretty(value)?.as_bytes())
+        .with_context(|| format!("writing {}", path.display()))?;
     Ok(path)
 }

@@ -109,7 +109,13 @@ pub fn model_maps(model: &AnalysedModel, frames: &Frames, fusion: Fusion) -> Res
 
 /// Writes `rollout_<task>.png` (rows: frames; columns: the frame, then each
 /// model's overlay) and `rollout_<task>.json` (the maps) for each task.
-pub fn run(models: &[AnalysedModel], frames: &[Frames], fusion: Option<Fusion>, keep: f64, out: &Path) -> Result<Vec<PathBuf>> {
+pub fn run(
+    models: &[AnalysedModel],
+    frames: &[Frames],
+    fusion: Option<Fusion>,
+    keep: f64,
+    out: &Path,
+) -> Result<Vec<PathBuf>> {
     ensure!(keep > 0.0 && keep <= 1.0, "--keep {keep} is not a fraction in (0, 1]");
     let mut written = Vec::new();
     for f in frames {

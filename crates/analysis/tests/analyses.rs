@@ -34,7 +34,8 @@ fn a_sinusoid_peaks_at_its_own_frequency() {
         let curve = relative_diagonal(&(log_amplitude_sum(&maps) / (b * c) as f64));
         assert_eq!(curve[0], 0.0, "relative to frequency 0");
         assert_eq!(argmax(&curve), f as usize, "frequency {f}: {curve:?}");
-        let runner_up = curve.iter().enumerate().filter(|&(k, _)| k != f as usize).map(|(_, v)| *v).fold(f64::MIN, f64::max);
+        let runner_up =
+            curve.iter().enumerate().filter(|&(k, _)| k != f as usize).map(|(_, v)| *v).fold(f64::MIN, f64::max);
         assert!(curve[f as usize] > runner_up + 5.0, "frequency {f} stands out: {curve:?}");
     }
 }
@@ -135,7 +136,8 @@ fn write_store(dir: &Path) {
         .flat_map(|t| {
             (0..224 * 224 * 3).map(move |i| {
                 let (y, x, c) = (i / (224 * 3), (i / 3) % 224, i % 3);
-                (128.0 + 100.0 * ((x as f64 * 0.07 + t as f64) * (c + 1) as f64).sin() * ((y as f64 * 0.05).cos())) as u8
+                (128.0 + 100.0 * ((x as f64 * 0.07 + t as f64) * (c + 1) as f64).sin() * ((y as f64 * 0.05).cos()))
+                    as u8
             })
         })
         .collect();

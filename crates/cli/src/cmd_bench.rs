@@ -38,7 +38,13 @@ pub struct TrainMemoryArgs {
 
 impl TrainMemoryArgs {
     fn run(self) -> Result<()> {
-        let point = coinbench_train::bench::train_memory_run(&self.store, &self.model, self.batch, self.micro_batch, self.steps)?;
+        let point = coinbench_train::bench::train_memory_run(
+            &self.store,
+            &self.model,
+            self.batch,
+            self.micro_batch,
+            self.steps,
+        )?;
         println!("{}", serde_json::to_string(&point)?);
         Ok(())
     }
@@ -95,7 +101,10 @@ impl PerfBenchArgs {
         spec.horizon = spec.horizon.min(self.horizon);
         let render = RenderSettings::fast(FRAME_SIZE);
         let eval = bench_eval(&spec, &render, &self.model, self.episodes, self.repeats)?;
-        println!("evaluation, {} × {} steps of {} with {} ({} repeats, medians):", eval.episodes, eval.horizon, eval.task, eval.model, eval.repeats);
+        println!(
+            "evaluation, {} × {} steps of {} with {} ({} repeats, medians):",
+            eval.episodes, eval.horizon, eval.task, eval.model, eval.repeats
+        );
         println!("  sequential batch-1 loop   {:8.2} env-steps/s", eval.sequential_steps_per_s);
         println!("  Python loop (PyTorch)     {:8.2} env-steps/s", eval.python_steps_per_s);
         println!("  pipelined vector          {:8.2} env-steps/s", eval.vector_steps_per_s);
@@ -106,17 +115,34 @@ impl PerfBenchArgs {
             eval.model_batch_s * 1e3,
             eval.model_batch_all_cores_s * 1e3
         );
-        println!("  vector schedule: {} group(s), {} libtorch thread(s)", eval.vector_groups, eval.vector_torch_threads);
+        println!(
+            "  vector schedule: {} group(s), {} libtorch thread(s)",
+            eval.vector_groups, eval.vector_torch_threads
+        );
         println!("  vector / sequential {:.2}× (target ≥ 1.8), vector / python {:.2}× (target ≥ 2), fraction of bound {:.2} (target ≥ 0.85)", eval.eval_vector_vs_sequential, eval.eval_vector_vs_python, eval.eval_fraction_of_bound);
         let train = bench_train(&self.model, self.train_batch, self.repeats.max(3), spec.action_dim, spec.proprio.dim)?;
         println!("training (finetune step, batch {} × 3 frames): tch {:.1} images/s, PyTorch {:.1} images/s, ratio {:.2} (target ≥ 1.0)", train.batch, train.rust_images_per_s, train.pytorch_images_per_s, train.train_vs_pytorch);
         let batch = coinbench_train::preset::Preset::smoke().batch_size;
         let scratch = paths::results_dir().join("cache");
-        let memory = bench_train_memory(&spec, &self.model, batch, self.memory_micro_batch, self.memory_steps, &self.memory_frames, &scratch)?;
-        println!("training memory (finetune {}, batch {} × 3 frames, {} steps per run, one process per store):", memory.model, memory.batch, self.memory_steps);
+        let memory = bench_train_memory(
+            &spec,
+            &self.model,
+            batch,
+            self.memory_micro_batch,
+            self.memory_steps,
+            &self.memory_frames,
+            &scratch,
+        )?;
+        println!(
+            "training memory (finetune {}, batch {} × 3 frames, {} steps per run, one process per store):",
+            memory.model, memory.batch, self.memory_steps
+        );
         for p in &memory.points {
             let pieces = p.micro_batch.map_or("whole batches".to_string(), |m| format!("pieces of {m} samples"));
-            println!("  store {:6} frames {:6.2} GB, {pieces:<20} peak RSS {:5.2} GB", p.store_frames, p.store_gb, p.peak_rss_gb);
+            println!(
+                "  store {:6} frames {:6.2} GB, {pieces:<20} peak RSS {:5.2} GB",
+                p.store_frames, p.store_gb, p.peak_rss_gb
+            );
         }
         println!(
             "  model (weights, gradients, AdamW moments) {:.2} GB; limit 1.5 GB + model = {:.2} GB; peak {:.2} GB whole, {:.2} GB in pieces; {:+.3} GB of RSS per GB of store",
@@ -166,10 +192,21 @@ impl SimBenchArgs {
             Some(ids) => ids.iter().map(|t| TaskSpec::load(t)).collect::<Result<_, _>>()?,
             None => all_tasks()?,
         };
-        let render = if self.full_quality { RenderSettings::full(FRAME_SIZE) } else { RenderSettings::fast(FRAME_SIZE) };
+        let render =
+            if self.full_quality { RenderSettings::full(FRAME_SIZE) } else { RenderSettings::fast(FRAME_SIZE) };
         println!(
             "{:<32} {:>10} {:>10} {:>9} {:>9} {:>9} {:>10} {:>10} {:>7} {:>11} {:>8}",
-            "task", "bridge ms", "python ms", "physics", "render", "overhead", "1 worker/s", "2 workers/s", "2 vs 1", "1w 1thr/s", "2 vs it"
+            "task",
+            "bridge ms",
+            "python ms",
+            "physics",
+            "render",
+            "overhead",
+            "1 worker/s",
+            "2 workers/s",
+            "2 vs 1",
+            "1w 1thr/s",
+            "2 vs it"
         );
         let mut rows = Vec::new();
         for spec in &specs {
@@ -193,7 +230,10 @@ impl SimBenchArgs {
         let overhead = median(rows.iter().map(|r| r.bridge_overhead).collect());
         let speedup = median(rows.iter().map(|r| r.vector2_vs_vector1).collect());
         let speedup_one_thread = median(rows.iter().map(|r| r.vector2_vs_vector1_one_render_thread).collect());
-        println!("median bridge overhead {:.1}% (target ≤ 5%), median 2-worker speed-up {speedup:.2}× (target ≥ 1.6×)", overhead * 100.0);
+        println!(
+            "median bridge overhead {:.1}% (target ≤ 5%), median 2-worker speed-up {speedup:.2}× (target ≥ 1.6×)",
+            overhead * 100.0
+        );
         println!("median 2-worker speed-up over one worker with one render thread: {speedup_one_thread:.2}× (one worker alone rasterises on every core)");
         let out = paths::results_dir().join("bench").join("sim.json");
         let json = serde_json::json!({

@@ -39,7 +39,12 @@ pub struct RegressArgs {
 }
 
 /// Per-episode scores of `checkpoint` over `seeds` × `episodes` (seed-major).
-fn evaluate(checkpoint: &std::path::Path, seeds: &[u64], episodes: Option<u32>, quiet: bool) -> Result<(String, Metric, u32, Vec<f64>)> {
+fn evaluate(
+    checkpoint: &std::path::Path,
+    seeds: &[u64],
+    episodes: Option<u32>,
+    quiet: bool,
+) -> Result<(String, Metric, u32, Vec<f64>)> {
     let mut scores = Vec::new();
     let mut info = None;
     for &seed in seeds {
@@ -56,10 +61,16 @@ fn evaluate(checkpoint: &std::path::Path, seeds: &[u64], episodes: Option<u32>, 
 impl RegressArgs {
     pub fn run(self) -> Result<()> {
         if let Some(checkpoint) = &self.add {
-            let mut baseline = if self.baseline.exists() { Baseline::load(&self.baseline)? } else { Baseline::new(Vec::new()) };
+            let mut baseline =
+                if self.baseline.exists() { Baseline::load(&self.baseline)? } else { Baseline::new(Vec::new()) };
             let (task, metric, episodes, scores) = evaluate(checkpoint, &self.seeds, self.episodes, self.quiet)?;
             let entry = BaselineEntry::new(checkpoint.clone(), &task, metric, self.seeds.clone(), episodes, scores)?;
-            println!("added {} ({task}): {:.1} over {} episodes", checkpoint.display(), entry.score, entry.total_episodes());
+            println!(
+                "added {} ({task}): {:.1} over {} episodes",
+                checkpoint.display(),
+                entry.score,
+                entry.total_episodes()
+            );
             baseline.entries.retain(|e| e.checkpoint != *checkpoint);
             baseline.entries.push(entry);
             baseline.save(&self.baseline)?;
@@ -76,7 +87,8 @@ impl RegressArgs {
             })
             .collect();
         if self.update {
-            let scores: Vec<Vec<f64>> = current.into_iter().collect::<Result<_, _>>().map_err(|e| anyhow::anyhow!(e))?;
+            let scores: Vec<Vec<f64>> =
+                current.into_iter().collect::<Result<_, _>>().map_err(|e| anyhow::anyhow!(e))?;
             baseline.updated(&scores)?.save(&self.baseline)?;
             println!("recorded a new baseline in {}", self.baseline.display());
             return Ok(());

@@ -3,9 +3,7 @@
 use anyhow::{bail, Context};
 use std::path::PathBuf;
 
-use coinbench_report::{
-    build_tables, load_runs, plot_domain_bars, plot_learning_curves, Paper, TableOptions,
-};
+use coinbench_report::{build_tables, load_runs, plot_domain_bars, plot_learning_curves, Paper, TableOptions};
 
 /// Builds the per-task and main tables (Markdown and LaTeX, one set per preset)
 /// beside the paper's numbers, and the learning curves and bar charts.
@@ -47,8 +45,7 @@ impl TablesArgs {
             eprintln!("warning: {w}");
         }
         if let Some(preset) = &self.preset {
-            let found: std::collections::BTreeSet<String> =
-                runs.iter().map(|r| r.preset.clone()).collect();
+            let found: std::collections::BTreeSet<String> = runs.iter().map(|r| r.preset.clone()).collect();
             if !found.contains(preset) {
                 bail!(
                     "no complete runs of preset `{preset}` under {} (presets found: {})",
@@ -63,24 +60,13 @@ impl TablesArgs {
             runs.retain(|r| &r.preset == preset);
         }
         if runs.is_empty() {
-            println!(
-                "no complete runs under {}; nothing to tabulate",
-                results.display()
-            );
+            println!("no complete runs under {}; nothing to tabulate", results.display());
             return Ok(());
         }
 
-        let sets = build_tables(
-            &runs,
-            Paper::embedded(),
-            TableOptions {
-                expected_seeds: self.expected_seeds,
-            },
-        );
+        let sets = build_tables(&runs, Paper::embedded(), TableOptions { expected_seeds: self.expected_seeds });
         for set in &sets {
-            let written = set
-                .write(&out)
-                .with_context(|| format!("writing tables under {}", out.display()))?;
+            let written = set.write(&out).with_context(|| format!("writing tables under {}", out.display()))?;
             println!("{}\n{}", set.main_markdown(), set.per_task_markdown());
             for path in written {
                 eprintln!("wrote {}", path.display());
@@ -90,22 +76,14 @@ impl TablesArgs {
         if !self.no_plots {
             // The tables are on disk by now, so a plotting failure (for example no
             // fonts on the machine) loses nothing but the figures; it still fails the command.
-            let mut figures =
-                plot_learning_curves(&runs, &plots_out).context("drawing learning curves")?;
+            let mut figures = plot_learning_curves(&runs, &plots_out).context("drawing learning curves")?;
             for set in &sets {
                 figures.extend(plot_domain_bars(set, &plots_out).context("drawing bar charts")?);
             }
-            eprintln!(
-                "wrote {} plot files under {}",
-                figures.len(),
-                plots_out.display()
-            );
+            eprintln!("wrote {} plot files under {}", figures.len(), plots_out.display());
         }
         if !warnings.is_empty() {
-            eprintln!(
-                "{} result files skipped (see the warnings above)",
-                warnings.len()
-            );
+            eprintln!("{} result files skipped (see the warnings above)", warnings.len());
         }
         Ok(())
     }

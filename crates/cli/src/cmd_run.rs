@@ -141,8 +141,14 @@ pub struct EvaluateArgs {
 
 impl EvaluateArgs {
     pub fn run(self) -> Result<()> {
-        let (config, outcome) =
-            evaluate_checkpoint(&self.checkpoint, self.task.as_deref(), self.episodes, self.seed, default_device(), !self.quiet)?;
+        let (config, outcome) = evaluate_checkpoint(
+            &self.checkpoint,
+            self.task.as_deref(),
+            self.episodes,
+            self.seed,
+            default_device(),
+            !self.quiet,
+        )?;
         let recorded = config.best_score.map(|s| format!("{s:.1}")).unwrap_or_else(|| "-".into());
         println!(
             "{}: {} {:.1} over {} episodes (recorded at training: {recorded})",
@@ -224,7 +230,8 @@ impl DemosCommand {
             }
             DemosCommand::Inspect { task, preset, verify } => {
                 let preset = Preset::named(&preset)?;
-                let dir = if std::path::Path::new(&task).is_dir() { PathBuf::from(&task) } else { demos_dir(&preset, &task) };
+                let dir =
+                    if std::path::Path::new(&task).is_dir() { PathBuf::from(&task) } else { demos_dir(&preset, &task) };
                 let store = DemoStore::open(&dir)?;
                 if verify {
                     store.verify()?;

@@ -68,7 +68,11 @@ impl RenderArgs {
         let mut env = TaskEnv::new(&spec, &render)?;
         env.reset(self.seed)?;
         let [h, w, _] = env.frame_shape();
-        let (pixels, size) = if self.full { (env.pixels().to_vec(), (w, h)) } else { (center_crop(env.pixels(), h, w, CROP), (CROP, CROP)) };
+        let (pixels, size) = if self.full {
+            (env.pixels().to_vec(), (w, h))
+        } else {
+            (center_crop(env.pixels(), h, w, CROP), (CROP, CROP))
+        };
         write_png(&self.out, &pixels, size.0, size.1)?;
         println!("{}: seed {} -> {} ({}×{})", spec.id, self.seed, self.out.display(), size.0, size.1);
         Ok(())

@@ -141,7 +141,8 @@ fn options(args: &LaunchArgs, launcher: LauncherKind, exe: PathBuf) -> LaunchOpt
         jobs: args.jobs,
         retries: args.retries,
         exe,
-        results_dir: std::path::absolute(coinbench_sim::paths::results_dir()).unwrap_or_else(|_| coinbench_sim::paths::results_dir()),
+        results_dir: std::path::absolute(coinbench_sim::paths::results_dir())
+            .unwrap_or_else(|_| coinbench_sim::paths::results_dir()),
     }
 }
 
@@ -153,12 +154,8 @@ fn status(spec: &std::path::Path, json: bool) -> Result<()> {
         return Ok(());
     }
     let words = ["complete", "queued", "running", "interrupted", "failed", "failed (retries used up)", "not started"];
-    let counts: Vec<String> = words
-        .iter()
-        .map(|w| (w, status.count(w)))
-        .filter(|(_, n)| *n > 0)
-        .map(|(w, n)| format!("{n} {w}"))
-        .collect();
+    let counts: Vec<String> =
+        words.iter().map(|w| (w, status.count(w))).filter(|(_, n)| *n > 0).map(|(w, n)| format!("{n} {w}")).collect();
     println!("sweep {} ({} runs): {}", sweep.spec.name, status.runs.len(), counts.join(", "));
     if !status.slurm_jobs.is_empty() {
         println!("slurm jobs: {}", status.slurm_jobs.join(", "));

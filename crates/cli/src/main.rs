@@ -16,7 +16,11 @@ mod cmd_sweep;
 mod malloc;
 
 #[derive(Parser)]
-#[command(name = "coinbench", version, about = "Visuo-motor BC on pretrained ViTs, with and without the Convolution Injector")]
+#[command(
+    name = "coinbench",
+    version,
+    about = "Visuo-motor BC on pretrained ViTs, with and without the Convolution Injector"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,

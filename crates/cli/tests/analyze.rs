@@ -97,7 +97,10 @@ fn a_missing_store_says_how_to_make_one() {
         .unwrap();
     assert!(!output.status.success());
     let err = String::from_utf8(output.stderr).unwrap();
-    assert!(err.contains("coinbench demos generate metaworld-hammer --preset smoke") && err.contains("--demos"), "{err}");
+    assert!(
+        err.contains("coinbench demos generate metaworld-hammer --preset smoke") && err.contains("--demos"),
+        "{err}"
+    );
     let output = coinbench().args(["analyze", "fourier", "resnet50", "--demos"]).arg(store()).output().unwrap();
     let err = String::from_utf8(output.stderr).unwrap();
     assert!(!output.status.success() && err.contains("resnet50 has no transformer blocks"), "{err}");

@@ -27,7 +27,10 @@ fn read(path: &Path) -> serde_json::Value {
 fn a_killed_run_reads_as_unfinished_and_resume_completes_it() {
     let results = tempfile::tempdir().unwrap();
     // Demos first, so that the run to be killed spends its time training.
-    let demos = coinbench(results.path()).args(["demos", "generate", "dmc-reacher-easy", "--preset", "tiny", "--quiet"]).output().unwrap();
+    let demos = coinbench(results.path())
+        .args(["demos", "generate", "dmc-reacher-easy", "--preset", "tiny", "--quiet"])
+        .output()
+        .unwrap();
     assert!(demos.status.success(), "{}", String::from_utf8_lossy(&demos.stderr));
 
     let mut child = coinbench(results.path()).args(TRAIN).spawn().unwrap();
@@ -50,7 +53,10 @@ fn a_killed_run_reads_as_unfinished_and_resume_completes_it() {
     assert_eq!(killed["status"], "running", "a killed run must not read as complete: {killed}");
     // The first evaluation is the best so far: the snapshot holds the best checkpoint's
     // weight files as hard links, not second copies.
-    let best = walk(&results.path().join("checkpoints")).into_iter().find(|p| p.ends_with("seed100")).expect("a best checkpoint");
+    let best = walk(&results.path().join("checkpoints"))
+        .into_iter()
+        .find(|p| p.ends_with("seed100"))
+        .expect("a best checkpoint");
     let snapshot = best.with_file_name("seed100-resume");
     for file in ["encoder.safetensors", "policy.safetensors"] {
         let inode = |dir: &Path| std::os::unix::fs::MetadataExt::ino(&std::fs::metadata(dir.join(file)).unwrap());
@@ -63,11 +69,13 @@ fn a_killed_run_reads_as_unfinished_and_resume_completes_it() {
     assert!(stderr.contains("resuming after epoch 2 of 3 (1 evaluations kept)"), "{stderr}");
     let done = read(&path);
     assert_eq!(done["status"], "complete", "{done}");
-    let epochs: Vec<u64> = done["evaluations"].as_array().unwrap().iter().map(|e| e["epoch"].as_u64().unwrap()).collect();
+    let epochs: Vec<u64> =
+        done["evaluations"].as_array().unwrap().iter().map(|e| e["epoch"].as_u64().unwrap()).collect();
     assert_eq!(epochs, [2, 3]);
     // The first evaluation is the interrupted run's, not a new one.
     assert_eq!(done["evaluations"][0], first["evaluations"][0]);
-    let resume_dirs: Vec<_> = walk(&results.path().join("checkpoints")).into_iter().filter(|p| p.ends_with("seed100-resume")).collect();
+    let resume_dirs: Vec<_> =
+        walk(&results.path().join("checkpoints")).into_iter().filter(|p| p.ends_with("seed100-resume")).collect();
     assert!(resume_dirs.is_empty(), "the snapshot is removed once the run is complete: {resume_dirs:?}");
 
     // A complete run is not redone by --resume.

@@ -135,13 +135,15 @@ fn slurm_sweep() -> &'static SlurmSweep {
         slurm("scancel", &[&format!("{first_job}_0")]);
         wait_for_job(&first_job);
         let after_cancel = status(&results);
-        let cancelled_result = results.join("runs/tiny-sweep/metaworld-drawer-open/random-init-vit-ti-frozen/seed100.json");
+        let cancelled_result =
+            results.join("runs/tiny-sweep/metaworld-drawer-open/random-init-vit-ti-frozen/seed100.json");
         let cancelled_result_after_cancel = std::fs::read(&cancelled_result).ok();
 
         let mut finished_before_resume = BTreeMap::new();
         for run in after_cancel["runs"].as_array().unwrap().iter().filter(|r| r["state"] == "complete") {
             let dir = results.join("sweeps/runs").join(run["id"].as_str().unwrap());
-            let completion: Value = serde_json::from_str(&std::fs::read_to_string(dir.join("complete.json")).unwrap()).unwrap();
+            let completion: Value =
+                serde_json::from_str(&std::fs::read_to_string(dir.join("complete.json")).unwrap()).unwrap();
             for path in [PathBuf::from(completion["result"].as_str().unwrap()), dir.join("complete.json")] {
                 finished_before_resume.insert(path.clone(), mtime(&path));
             }
@@ -188,11 +190,7 @@ fn a_tiny_sweep_through_sbatch_produces_every_result_and_the_tables_include_them
 
     // Without --results/--out, tables read and write under COINBENCH_RESULTS like every command.
     let tables = sweep.results.join("tables");
-    let out = coinbench(&sweep.results)
-        .arg("tables")
-        .args(["--no-plots", "--expected-seeds", "2"])
-        .output()
-        .unwrap();
+    let out = coinbench(&sweep.results).arg("tables").args(["--no-plots", "--expected-seeds", "2"]).output().unwrap();
     ok(out, "tables");
     let per_task = std::fs::read_to_string(tables.join("tiny-sweep/per_task.md")).unwrap();
     assert!(per_task.contains("preset `tiny-sweep` (4 runs)"), "{per_task}");
@@ -267,14 +265,22 @@ fn the_local_launcher_gives_the_same_results_as_slurm() {
     assert_eq!(local_runs.len(), 4);
     for (s, l) in slurm_runs.iter().zip(&local_runs) {
         assert_eq!((&s.task, s.seed), (&l.task, l.seed));
-        assert_eq!(s.config["demo_frames_sha256"], l.config["demo_frames_sha256"], "{} {}: other demos", s.task, s.seed);
+        assert_eq!(
+            s.config["demo_frames_sha256"], l.config["demo_frames_sha256"],
+            "{} {}: other demos",
+            s.task, s.seed
+        );
         let scores = |r: &coinbench_report::RunResult| {
             r.evaluations.iter().map(|e| (e.epoch, e.score, e.episode_scores.clone())).collect::<Vec<_>>()
         };
         assert_eq!(scores(s), scores(l), "{} seed {}", s.task, s.seed);
         // The trained policy itself, bit for bit: same thread count under both launchers.
         let policy = |root: &Path| {
-            root.join("checkpoints/tiny-sweep").join(&s.task).join("random-init-vit-ti-frozen").join(format!("seed{}", s.seed)).join("policy.safetensors")
+            root.join("checkpoints/tiny-sweep")
+                .join(&s.task)
+                .join("random-init-vit-ti-frozen")
+                .join(format!("seed{}", s.seed))
+                .join("policy.safetensors")
         };
         assert_eq!(sha256_file(&policy(&sweep.results)), sha256_file(&policy(local)), "{} seed {}", s.task, s.seed);
     }
@@ -282,7 +288,9 @@ fn the_local_launcher_gives_the_same_results_as_slurm() {
     // Launching again finds nothing to do.
     let out = coinbench(local).arg("sweep").arg(spec()).output().unwrap();
     assert!(out.status.success());
-    assert!(String::from_utf8_lossy(&out.stderr).contains("4 complete, 0 queued or running, 0 out of retries; 0 to launch"));
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("4 complete, 0 queued or running, 0 out of retries; 0 to launch")
+    );
 }
 
 #[test]
@@ -308,7 +316,10 @@ fn the_shipped_sweeps_expand_to_the_papers_grids_and_a_dry_run_writes_nothing() 
         let stdout = ok(out, name);
         let listed = stdout.lines().filter(|l| l.contains(" seed ")).count();
         assert_eq!(listed, runs, "{name}");
-        assert!(stdout.contains(&format!("#SBATCH --array=0-{}\n", runs - 1)) && stdout.contains(line), "{name}:\n{stdout}");
+        assert!(
+            stdout.contains(&format!("#SBATCH --array=0-{}\n", runs - 1)) && stdout.contains(line),
+            "{name}:\n{stdout}"
+        );
     }
     let ablation = coinbench(&results)
         .env("COINBENCH_WEIGHTS", "/checkpoints")
@@ -331,10 +342,13 @@ fn bad_sweep_files_are_refused_with_the_reason_and_nothing_is_written() {
     let cases: [(&str, Box<dyn Fn(&mut Value)>); 5] = [
         ("unknown task `metaworld-door`", Box::new(|s| s["tasks"][0] = "metaworld-door".into())),
         ("which `weights` does not name", Box::new(|s| s["rows"][0]["weights"] = "mvp".into())),
-        ("${NO_SUCH_WEIGHTS_DIR}, which is not set", Box::new(|s| {
-            s["weights"] = serde_json::json!({"mvp": "mvp:${NO_SUCH_WEIGHTS_DIR}/mvp.pth"});
-            s["rows"][0]["weights"] = "mvp".into();
-        })),
+        (
+            "${NO_SUCH_WEIGHTS_DIR}, which is not set",
+            Box::new(|s| {
+                s["weights"] = serde_json::json!({"mvp": "mvp:${NO_SUCH_WEIGHTS_DIR}/mvp.pth"});
+                s["rows"][0]["weights"] = "mvp".into();
+            }),
+        ),
         ("unknown preset `tiny-typo`", Box::new(|s| s["preset"] = "tiny-typo".into())),
         ("unknown field `seed`", Box::new(|s| s["seed"] = 100.into())),
     ];
@@ -373,7 +387,10 @@ fn a_failing_run_is_tried_retries_plus_one_times_and_then_left_alone() {
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success() && stderr.contains("1 of 1 runs did not complete"), "{stderr}");
     let run = status_of();
-    assert_eq!((run["state"].as_str(), run["failures"].as_u64(), run["exhausted"].as_bool()), (Some("failed"), Some(2), Some(true)));
+    assert_eq!(
+        (run["state"].as_str(), run["failures"].as_u64(), run["exhausted"].as_bool()),
+        (Some("failed"), Some(2), Some(true))
+    );
     let id = run["id"].as_str().unwrap();
     let tries = attempts(results, id);
     assert_eq!(tries.len(), 2, "one try and one retry: {tries:?}");

@@ -31,5 +31,8 @@ fn micro_batches_lower_the_peak_memory_of_finetuning() {
     let whole = peak_rss_gb(&store, None);
     let pieces = peak_rss_gb(&store, Some(2));
     // 24 images keep ~0.8 GB of ViT-Ti activations, pieces of 6 images a quarter of that.
-    assert!(pieces < whole - 0.3, "peak {pieces:.2} GB in pieces of 2 samples against {whole:.2} GB for whole batches of 8");
+    assert!(
+        pieces < whole - 0.3,
+        "peak {pieces:.2} GB in pieces of 2 samples against {whole:.2} GB for whole batches of 8"
+    );
 }

@@ -146,7 +146,10 @@ impl LearnedExpert {
 
 pub enum Expert {
     /// One Python expert object per env slot (scripted experts keep per-episode state).
-    Scripted { name: String, objects: Py<PyAny> },
+    Scripted {
+        name: String,
+        objects: Py<PyAny>,
+    },
     Learned(LearnedExpert),
 }
 

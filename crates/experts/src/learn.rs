@@ -47,7 +47,14 @@ impl LearnConfig {
         let sac = SacConfig::default()
             .with(&t.sac)
             .with_context(|| format!("{}: the `sac` settings of its spec's `expert_training`", spec.id))?;
-        Ok(LearnConfig { sac, steps: t.steps, seed: t.seed, show_progress: true, checkpoint_every: CHECKPOINT_EVERY, fresh: false })
+        Ok(LearnConfig {
+            sac,
+            steps: t.steps,
+            seed: t.seed,
+            show_progress: true,
+            checkpoint_every: CHECKPOINT_EVERY,
+            fresh: false,
+        })
     }
 }
 
@@ -63,7 +70,10 @@ fn episode_seed(seed: u64, episode: u64) -> i64 {
 /// Why a checkpoint cannot be resumed by this run, if it cannot.
 fn mismatch(card: &ExpertCard, spec: &TaskSpec, cfg: &LearnConfig, state_dim: usize, step: usize) -> Option<String> {
     if card.task != spec.id || (card.state_dim, card.action_dim) != (state_dim, spec.action_dim) {
-        return Some(format!("it is of task {} with {}-d states and {}-d actions", card.task, card.state_dim, card.action_dim));
+        return Some(format!(
+            "it is of task {} with {}-d states and {}-d actions",
+            card.task, card.state_dim, card.action_dim
+        ));
     }
     if card.seed != cfg.seed {
         return Some(format!("it was trained from seed {}, not {}", card.seed, cfg.seed));
@@ -138,7 +148,9 @@ pub fn learn(spec: &TaskSpec, cfg: &LearnConfig, files: &ExpertFiles) -> Result<
         agent.restore(&ck.tensors)?;
         buffer.restore(&ck.tensors)?;
         best_actor = sorted(
-            ck.tensors.iter().filter_map(|(k, t)| Some((k.strip_prefix("best_actor/")?.to_string(), t.shallow_clone()))),
+            ck.tensors
+                .iter()
+                .filter_map(|(k, t)| Some((k.strip_prefix("best_actor/")?.to_string(), t.shallow_clone()))),
         );
         (done_steps, episode, last_return) = (p.step, p.episode, p.last_return);
         // Checkpoints exist since trainer /2 (a trainer whose results differ must bump
@@ -173,8 +185,12 @@ pub fn learn(spec: &TaskSpec, cfg: &LearnConfig, files: &ExpertFiles) -> Result<
         }
         if step % cfg.sac.select_every == 0 || step == cfg.steps {
             let actor = &agent.actor;
-            let scores =
-                score_episodes(&mut select_env, |s, _| actor.act_one(s), EXPERT_SELECT_SEED_BASE, cfg.sac.select_episodes)?;
+            let scores = score_episodes(
+                &mut select_env,
+                |s, _| actor.act_one(s),
+                EXPERT_SELECT_SEED_BASE,
+                cfg.sac.select_episodes,
+            )?;
             let score = scores.iter().sum::<f64>() / scores.len() as f64;
             card.curve.push((step, score));
             if score > card.best_select_score {
@@ -200,7 +216,8 @@ pub fn learn(spec: &TaskSpec, cfg: &LearnConfig, files: &ExpertFiles) -> Result<
                 tensors.extend(buffer.state());
                 tensors.extend(best_actor.iter().map(|(k, t)| (format!("best_actor/{k}"), t.shallow_clone())));
                 card.wall_s = wall_before + started.elapsed().as_secs_f64();
-                let progress = Progress { schema: CHECKPOINT_SCHEMA.into(), step, episode, last_return, card: card.clone() };
+                let progress =
+                    Progress { schema: CHECKPOINT_SCHEMA.into(), step, episode, last_return, card: card.clone() };
                 checkpoint::write(&files.resume, &progress, tensors)?;
                 last_checkpoint = step;
             }

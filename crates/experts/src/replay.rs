@@ -73,7 +73,15 @@ impl ReplayBuffer {
 
     /// Adds one env step. Its n-step transition is stored once n steps have followed it,
     /// or when the episode ends (`done`: a true end, `terminated`, or the horizon).
-    pub fn push(&mut self, state: &[f64], action: &[f32], reward: f64, next_state: &[f64], terminated: bool, done: bool) {
+    pub fn push(
+        &mut self,
+        state: &[f64],
+        action: &[f32],
+        reward: f64,
+        next_state: &[f64],
+        terminated: bool,
+        done: bool,
+    ) {
         self.open.push_back(Open { state: state.to_vec(), action: action.to_vec(), reward });
         if done || terminated {
             while !self.open.is_empty() {
@@ -121,7 +129,9 @@ impl ReplayBuffer {
 
     /// Takes back what `state` saved, into a buffer of this (possibly larger) capacity.
     pub fn restore(&mut self, saved: &HashMap<String, Tensor>) -> Result<()> {
-        let get = |name: &str| saved.get(&format!("replay.{name}")).with_context(|| format!("the checkpoint has no `replay.{name}`"));
+        let get = |name: &str| {
+            saved.get(&format!("replay.{name}")).with_context(|| format!("the checkpoint has no `replay.{name}`"))
+        };
         let ring = get("ring")?;
         let (next, capacity) = (ring.int64_value(&[0]), ring.int64_value(&[1]));
         let len = get("state")?.size()[0];
@@ -166,7 +176,8 @@ mod tests {
 
     fn stored(buffer: &ReplayBuffer) -> Vec<(f64, f64, f64, f64)> {
         let col = |t: &Tensor, j: i64| (0..buffer.len() as i64).map(|i| t.double_value(&[i, j])).collect::<Vec<_>>();
-        let (s, r, n, d) = (col(&buffer.state, 0), col(&buffer.reward, 0), col(&buffer.next_state, 0), col(&buffer.discount, 0));
+        let (s, r, n, d) =
+            (col(&buffer.state, 0), col(&buffer.reward, 0), col(&buffer.next_state, 0), col(&buffer.discount, 0));
         (0..buffer.len()).map(|i| (s[i], r[i], n[i], d[i])).collect()
     }
 

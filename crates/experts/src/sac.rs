@@ -88,7 +88,8 @@ impl SacConfig {
         for (key, value) in settings {
             merged[key] = value.clone();
         }
-        serde_json::from_value(merged).map_err(|e| anyhow::anyhow!("{e} (the SAC settings are those of SacConfig in crates/experts/src/sac.rs)"))
+        serde_json::from_value(merged)
+            .map_err(|e| anyhow::anyhow!("{e} (the SAC settings are those of SacConfig in crates/experts/src/sac.rs)"))
     }
 }
 
@@ -167,7 +168,11 @@ impl Actor {
         let eps = mean.randn_like();
         let u = &mean + log_std.exp() * &eps;
         let action = u.tanh();
-        let gaussian = (eps.square() * -0.5 - &log_std - 0.5 * (2.0 * std::f64::consts::PI).ln()).sum_dim_intlist(1, true, Kind::Float);
+        let gaussian = (eps.square() * -0.5 - &log_std - 0.5 * (2.0 * std::f64::consts::PI).ln()).sum_dim_intlist(
+            1,
+            true,
+            Kind::Float,
+        );
         // log(1 − tanh(u)²) = 2·(log 2 − u − softplus(−2u)), stable for large |u|.
         let correction = ((-&u * 2.0).softplus() + &u - std::f64::consts::LN_2) * -2.0;
         let log_prob = gaussian - correction.sum_dim_intlist(1, true, Kind::Float);
@@ -230,12 +235,8 @@ impl Sac {
         critic_target.vs.copy(&critic.vs)?;
         critic_target.vs.freeze();
         let online = critic.vs.variables();
-        let mut target_pairs: Vec<(Tensor, Tensor)> = critic_target
-            .vs
-            .variables()
-            .into_iter()
-            .map(|(name, t)| (t, online[&name].shallow_clone()))
-            .collect();
+        let mut target_pairs: Vec<(Tensor, Tensor)> =
+            critic_target.vs.variables().into_iter().map(|(name, t)| (t, online[&name].shallow_clone())).collect();
         target_pairs.shrink_to_fit();
         let alpha_vs = nn::VarStore::new(Device::Cpu);
         let log_alpha = alpha_vs.root().var("log_alpha", &[1], nn::Init::Const(cfg.init_temperature.ln()));
@@ -292,7 +293,12 @@ impl Sac {
     }
 
     fn stores(&self) -> [(&'static str, &nn::VarStore); 4] {
-        [("actor", &self.actor.vs), ("critic", &self.critic.vs), ("critic_target", &self.critic_target.vs), ("alpha", &self.alpha_vs)]
+        [
+            ("actor", &self.actor.vs),
+            ("critic", &self.critic.vs),
+            ("critic_target", &self.critic_target.vs),
+            ("alpha", &self.alpha_vs),
+        ]
     }
 
     /// Everything the next updates depend on: the networks, the temperature and the
@@ -314,7 +320,12 @@ impl Sac {
             for (name, mut var) in vs.variables() {
                 let key = format!("{store}/{name}");
                 let t = saved.get(&key).with_context(|| format!("the checkpoint has no `{key}`"))?;
-                anyhow::ensure!(t.size() == var.size(), "the checkpoint's `{key}` has shape {:?}, not {:?}", t.size(), var.size());
+                anyhow::ensure!(
+                    t.size() == var.size(),
+                    "the checkpoint's `{key}` has shape {:?}, not {:?}",
+                    t.size(),
+                    var.size()
+                );
                 tch::no_grad(|| var.copy_(t));
             }
         }

@@ -11,11 +11,7 @@ use coinbench_sim::{all_tasks, paths, StateEnv, TaskSpec};
 /// learned ones whose weights are in envs/experts (MetaWorld's scripted experts are
 /// tested in the sim crate).
 fn expert_tasks() -> Vec<TaskSpec> {
-    all_tasks()
-        .unwrap()
-        .into_iter()
-        .filter(|t| t.expert != "metaworld-scripted" && t.expert != "none")
-        .collect()
+    all_tasks().unwrap().into_iter().filter(|t| t.expert != "metaworld-scripted" && t.expert != "none").collect()
 }
 
 /// Every learned expert's weights and card are committed: the tests below would
@@ -26,7 +22,12 @@ fn every_learned_expert_is_committed() {
     assert!(learned.len() >= 5, "the specs name {} learned experts", learned.len());
     for spec in learned {
         let files = ExpertFiles::of(&spec.id);
-        assert!(files.weights.is_file() && files.card.is_file(), "{}: {} or its card is missing", spec.id, files.weights.display());
+        assert!(
+            files.weights.is_file() && files.card.is_file(),
+            "{}: {} or its card is missing",
+            spec.id,
+            files.weights.display()
+        );
     }
 }
 
@@ -56,7 +57,8 @@ fn every_expert_acts_with_its_tasks_action_size_within_range() {
 fn every_expert_scores_what_its_record_says() {
     let recorded = recorded();
     for spec in expert_tasks() {
-        let record = recorded.get(&spec.id).unwrap_or_else(|| panic!("{} has no entry in results/experts.json", spec.id));
+        let record =
+            recorded.get(&spec.id).unwrap_or_else(|| panic!("{} has no entry in results/experts.json", spec.id));
         assert!(record.episodes >= 20, "{}: quality must be measured over at least 20 episodes", spec.id);
         // The first 3 of the recorded episodes, replayed: the same seeds and weights. Other
         // CPUs round differently and DMC's dynamics amplify it, so episodes may drift a

@@ -30,12 +30,9 @@ pub struct Normalization {
 }
 
 impl Normalization {
-    pub const IMAGENET: Normalization =
-        Normalization { mean: [0.485, 0.456, 0.406], std: [0.229, 0.224, 0.225] };
-    pub const CLIP: Normalization = Normalization {
-        mean: [0.48145466, 0.4578275, 0.40821073],
-        std: [0.26862954, 0.26130258, 0.27577711],
-    };
+    pub const IMAGENET: Normalization = Normalization { mean: [0.485, 0.456, 0.406], std: [0.229, 0.224, 0.225] };
+    pub const CLIP: Normalization =
+        Normalization { mean: [0.48145466, 0.4578275, 0.40821073], std: [0.26862954, 0.26130258, 0.27577711] };
 }
 
 /// Sizes of a plain Vision Transformer.
@@ -210,9 +207,8 @@ impl VitAdapterConfig {
     pub fn for_vit(vit: &ViTConfig) -> VitAdapterConfig {
         let d = vit.depth;
         let q = (d / 4).max(1);
-        let interactions = (0..4.min(d))
-            .map(|i| (i * q, if i == 3.min(d - 1) { d - 1 } else { (i + 1) * q - 1 }))
-            .collect();
+        let interactions =
+            (0..4.min(d)).map(|i| (i * q, if i == 3.min(d - 1) { d - 1 } else { (i + 1) * q - 1 })).collect();
         VitAdapterConfig {
             cnn_channels: 64,
             heads: vit.heads,
@@ -360,9 +356,7 @@ impl ModelId {
             BACKBONES.iter().find(|(n, _)| n.eq_ignore_ascii_case(bb)).map(|(_, b)| *b).ok_or_else(invalid)?;
         let addon = match addon {
             None => Addon::None,
-            Some(a) => {
-                ADDONS.iter().find(|(n, _)| n.eq_ignore_ascii_case(a)).map(|(_, x)| *x).ok_or_else(invalid)?
-            }
+            Some(a) => ADDONS.iter().find(|(n, _)| n.eq_ignore_ascii_case(a)).map(|(_, x)| *x).ok_or_else(invalid)?,
         };
         if backbone == Backbone::ResNet50 && (addon != Addon::None || flavour == Some(Flavour::Clip)) {
             return Err(invalid());

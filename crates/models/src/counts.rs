@@ -11,7 +11,9 @@
 
 use serde::Serialize;
 
-use crate::config::{AddonConfig, AdapterConfig, CoinConfig, EncoderConfig, Flavour, ModelId, PyramidLevel, ViTConfig, VitAdapterConfig};
+use crate::config::{
+    AdapterConfig, AddonConfig, CoinConfig, EncoderConfig, Flavour, ModelId, PyramidLevel, ViTConfig, VitAdapterConfig,
+};
 use crate::resnet::STAGES;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -122,14 +124,32 @@ fn count_cnn(t: &mut Tally, c: i64, width: i64, levels: &[PyramidLevel], image: 
     [(f1, f1), (f2, f2), (f3, f3)]
 }
 
-fn count_deform_attn(t: &mut Tally, width: i64, value_width: i64, heads: i64, levels: i64, points: i64, queries: i64, values: i64) {
+fn count_deform_attn(
+    t: &mut Tally,
+    width: i64,
+    value_width: i64,
+    heads: i64,
+    levels: i64,
+    points: i64,
+    queries: i64,
+    values: i64,
+) {
     t.linear(queries, width, heads * levels * points * 2);
     t.linear(queries, width, heads * levels * points);
     t.linear(values, width, value_width);
     t.linear(queries, value_width, width);
 }
 
-fn count_injector(t: &mut Tally, width: i64, value_width: i64, heads: i64, levels: i64, points: i64, queries: i64, values: i64) {
+fn count_injector(
+    t: &mut Tally,
+    width: i64,
+    value_width: i64,
+    heads: i64,
+    levels: i64,
+    points: i64,
+    queries: i64,
+    values: i64,
+) {
     t.norm(queries * width, width);
     t.norm(values * width, width);
     count_deform_attn(t, width, value_width, heads, levels, points, queries, values);

@@ -125,21 +125,21 @@ impl VitEncoder {
 
     /// Tokens after the last block and the patch grid; `observe(i, input, output)`
     /// sees every block as it runs (the hook [`Encoder::trace`] records through).
-    fn run_blocks(&self, images: &Tensor, train: bool, observe: &dyn Fn(usize, &Tensor, &Tensor)) -> (Tensor, (i64, i64)) {
+    fn run_blocks(
+        &self,
+        images: &Tensor,
+        train: bool,
+        observe: &dyn Fn(usize, &Tensor, &Tensor),
+    ) -> (Tensor, (i64, i64)) {
         let (tokens, grid) = self.vit.embed(images);
         let x = match &self.addon {
-            VitAddon::VitAdapter(va) => va.forward_blocks(
-                images,
-                tokens,
-                grid,
-                train,
-                &|x| self.vit.pre_blocks(x),
-                &|i, x| {
+            VitAddon::VitAdapter(va) => {
+                va.forward_blocks(images, tokens, grid, train, &|x| self.vit.pre_blocks(x), &|i, x| {
                     let y = self.vit.blocks[i].forward(x, MlpAdapter::None);
                     observe(i, x, &y);
                     y
-                },
-            ),
+                })
+            }
             other => {
                 let tokens = match other {
                     VitAddon::Coin(coin) => coin.inject(images, &tokens, grid, train),
@@ -240,7 +240,12 @@ pub fn build_encoder(id: &ModelId, path: nn::Path) -> Result<Box<dyn Encoder>> {
 pub fn build_encoder_with(cfg: &EncoderConfig, path: nn::Path) -> Result<Box<dyn Encoder>> {
     Ok(match cfg {
         EncoderConfig::Vit { vit, addon } => {
-            anyhow::ensure!(vit.width % vit.heads == 0, "ViT width {} is not divisible by {} heads", vit.width, vit.heads);
+            anyhow::ensure!(
+                vit.width % vit.heads == 0,
+                "ViT width {} is not divisible by {} heads",
+                vit.width,
+                vit.heads
+            );
             Box::new(VitEncoder::new(&path, vit, addon))
         }
         EncoderConfig::ResNet50 => Box::new(ResNetEncoder { prefix: prefix_of(&path), net: ResNet50::new(&path) }),

@@ -80,7 +80,10 @@ pub struct ConvBnRelu {
 
 impl ConvBnRelu {
     pub fn new(p: nn::Path, conv_name: &str, bn_name: &str, cin: i64, cout: i64, stride: i64) -> Self {
-        ConvBnRelu { conv: conv(p.sub(conv_name), cin, cout, 3, stride, 1, false), bn: batch_norm(p.sub(bn_name), cout) }
+        ConvBnRelu {
+            conv: conv(p.sub(conv_name), cin, cout, 3, stride, 1, false),
+            bn: batch_norm(p.sub(bn_name), cout),
+        }
     }
     pub fn forward_t(&self, x: &Tensor, train: bool) -> Tensor {
         // In place, as the references' `nn.ReLU(inplace=True)`: batch norm's backward

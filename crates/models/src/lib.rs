@@ -27,7 +27,7 @@ pub mod vit_adapter;
 pub mod weights;
 
 pub use config::{
-    Addon, AddonConfig, AdapterConfig, AdapterPlacement, Backbone, CoinConfig, EncoderConfig, Flavour, ModelId,
+    AdapterConfig, AdapterPlacement, Addon, AddonConfig, Backbone, CoinConfig, EncoderConfig, Flavour, ModelId,
     Normalization, PyramidLevel, ViTConfig, VitAdapterConfig,
 };
 pub use counts::{count, count_config, ModelCounts};

@@ -21,8 +21,9 @@ impl Bottleneck {
     fn new(p: nn::Path, cin: i64, planes: i64, stride: i64) -> Bottleneck {
         let cout = planes * 4;
         // torchvision v1.5: the stride sits on the 3×3 convolution.
-        let downsample = (stride != 1 || cin != cout)
-            .then(|| (conv(&p / "downsample" / "0", cin, cout, 1, stride, 0, false), batch_norm(&p / "downsample" / "1", cout)));
+        let downsample = (stride != 1 || cin != cout).then(|| {
+            (conv(&p / "downsample" / "0", cin, cout, 1, stride, 0, false), batch_norm(&p / "downsample" / "1", cout))
+        });
         Bottleneck {
             conv1: conv(&p / "conv1", cin, planes, 1, 1, 0, false),
             bn1: batch_norm(&p / "bn1", planes),
@@ -67,7 +68,12 @@ impl ResNet50 {
             .map(|(i, &(blocks, planes, stride))| {
                 (0..blocks)
                     .map(|j| {
-                        let b = Bottleneck::new(p / format!("layer{}", i + 1) / j, cin, planes, if j == 0 { stride } else { 1 });
+                        let b = Bottleneck::new(
+                            p / format!("layer{}", i + 1) / j,
+                            cin,
+                            planes,
+                            if j == 0 { stride } else { 1 },
+                        );
                         cin = planes * 4;
                         b
                     })

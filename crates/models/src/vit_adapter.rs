@@ -72,7 +72,14 @@ impl Extractor {
         }
     }
 
-    fn forward(&self, c: &Tensor, c_ref: &Tensor, patches: &Tensor, grid: (i64, i64), c_shapes: &[(i64, i64)]) -> Tensor {
+    fn forward(
+        &self,
+        c: &Tensor,
+        c_ref: &Tensor,
+        patches: &Tensor,
+        grid: (i64, i64),
+        c_shapes: &[(i64, i64)],
+    ) -> Tensor {
         let attn = self.attn.forward(&self.query_norm.forward(c), c_ref, &self.feat_norm.forward(patches), &[grid]);
         let c = c + attn;
         let f = self.ffn.forward(&self.ffn_norm.forward(&c), c_shapes);
@@ -101,7 +108,11 @@ impl VitAdapter {
     pub fn new(p: &nn::Path, width: i64, depth: usize, cfg: &VitAdapterConfig) -> VitAdapter {
         let mut next = 0;
         for &(a, b) in &cfg.interactions {
-            assert!(a == next && b >= a, "ViT-Adapter interactions must cover the blocks in order: {:?}", cfg.interactions);
+            assert!(
+                a == next && b >= a,
+                "ViT-Adapter interactions must cover the blocks in order: {:?}",
+                cfg.interactions
+            );
             next = b + 1;
         }
         assert_eq!(next, depth, "ViT-Adapter interactions {:?} must cover all {depth} blocks", cfg.interactions);
@@ -125,7 +136,9 @@ impl VitAdapter {
             cnn: SpatialPriorCnn::new(&(p / "cnn"), cfg.cnn_channels, width, &levels, false),
             level_embed: p.var("level_embed", &[3, width], Init::Randn { mean: 0.0, stdev: 1.0 }),
             interactions,
-            extra_extractors: (0..cfg.extra_extractors).map(|i| Extractor::new(&(p / "extra_extractors" / i), width, cfg)).collect(),
+            extra_extractors: (0..cfg.extra_extractors)
+                .map(|i| Extractor::new(&(p / "extra_extractors" / i), width, cfg))
+                .collect(),
         }
     }
 

@@ -101,9 +101,12 @@ impl Weights {
     pub fn path(&self) -> Option<&Path> {
         match self {
             Weights::Random => None,
-            Weights::Clip(p) | Weights::Mvp(p) | Weights::Vc1(p) | Weights::R3m(p) | Weights::Vip(p) | Weights::Safetensors(p) => {
-                Some(p)
-            }
+            Weights::Clip(p)
+            | Weights::Mvp(p)
+            | Weights::Vc1(p)
+            | Weights::R3m(p)
+            | Weights::Vip(p)
+            | Weights::Safetensors(p) => Some(p),
         }
     }
 
@@ -186,7 +189,8 @@ struct SafetensorsHeader {
 impl SafetensorsHeader {
     fn read(path: &Path) -> Result<SafetensorsHeader> {
         use std::io::Read;
-        let mut f = std::fs::File::open(path).with_context(|| format!("cannot open weights file {}", path.display()))?;
+        let mut f =
+            std::fs::File::open(path).with_context(|| format!("cannot open weights file {}", path.display()))?;
         let len = f.metadata()?.len();
         let mut n = [0u8; 8];
         f.read_exact(&mut n)
@@ -216,7 +220,8 @@ impl SafetensorsHeader {
                 }
                 continue;
             }
-            let shape = v["shape"].as_array().ok_or_else(|| anyhow!("{}: tensor '{k}' has no shape", path.display()))?;
+            let shape =
+                v["shape"].as_array().ok_or_else(|| anyhow!("{}: tensor '{k}' has no shape", path.display()))?;
             shapes.insert(k.clone(), shape.iter().map(|d| d.as_i64().unwrap_or(-1)).collect());
             if let Some(end) = v["data_offsets"].get(1).and_then(|e| e.as_u64()) {
                 data_end = data_end.max(end);
@@ -302,11 +307,23 @@ pub fn convert_checkpoint(format: SourceFormat, input: &Path, output: &Path) -> 
         .arg(input)
         .arg(output)
         .output()
-        .with_context(|| format!("cannot run the checkpoint converter {} with {}", script.display(), python.display()))?;
+        .with_context(|| {
+            format!("cannot run the checkpoint converter {} with {}", script.display(), python.display())
+        })?;
     if !out.status.success() {
         let err = String::from_utf8_lossy(&out.stderr);
-        let msg = err.lines().rev().find(|l| l.starts_with("error:")).map(str::to_string).unwrap_or_else(|| err.trim().to_string());
-        bail!("converting {} checkpoint {} failed: {}", format.name(), input.display(), msg.trim_start_matches("error: "));
+        let msg = err
+            .lines()
+            .rev()
+            .find(|l| l.starts_with("error:"))
+            .map(str::to_string)
+            .unwrap_or_else(|| err.trim().to_string());
+        bail!(
+            "converting {} checkpoint {} failed: {}",
+            format.name(),
+            input.display(),
+            msg.trim_start_matches("error: ")
+        );
     }
     Ok(String::from_utf8_lossy(&out.stdout).trim().to_string())
 }
@@ -365,7 +382,9 @@ pub fn load_weights_with(vs: &mut nn::VarStore, cfg: &EncoderConfig, weights: &W
             );
         }
         if fmt == SourceFormat::Clip && model_layout == Layout::VitTimm {
-            bail!("CLIP weights need the CLIP layout: build the model from ModelId::with_weights (or name it MODEL@clip)");
+            bail!(
+                "CLIP weights need the CLIP layout: build the model from ModelId::with_weights (or name it MODEL@clip)"
+            );
         }
         if matches!(fmt, SourceFormat::Mvp | SourceFormat::Vc1) && model_layout == Layout::VitClip {
             bail!("{} weights are in the timm/MAE layout, but the model was built in the CLIP layout", fmt.name());
@@ -417,8 +436,11 @@ fn load_safetensors(vs: &mut nn::VarStore, cfg: &EncoderConfig, file: &Path) -> 
         bail!("{} holds {}, but the model is {}", file.display(), file_layout.describe(), model_layout.describe());
     }
     let prefix = find_prefix(vs, model_layout)?;
-    let model: BTreeMap<String, Tensor> =
-        vs.variables().into_iter().filter_map(|(k, v)| Some((k.strip_prefix(prefix.as_str())?.to_string(), v))).collect();
+    let model: BTreeMap<String, Tensor> = vs
+        .variables()
+        .into_iter()
+        .filter_map(|(k, v)| Some((k.strip_prefix(prefix.as_str())?.to_string(), v)))
+        .collect();
     let is_added = |k: &str| ADDED_ROOTS.iter().any(|r| k.starts_with(r));
 
     let mut unexpected = Vec::new();

@@ -34,7 +34,11 @@ fn identity_at_init(flavour: Flavour, addon: Addon) {
     for train in [false, true] {
         let a = tch::no_grad(|| enc_coin.forward_t(&x, train));
         let b = tch::no_grad(|| enc_plain.forward_t(&x, train));
-        assert!(a.equal(&b), "{addon:?} ({flavour:?}, train={train}) changes the features at init: {}", rel_err(&a, &b));
+        assert!(
+            a.equal(&b),
+            "{addon:?} ({flavour:?}, train={train}) changes the features at init: {}",
+            rel_err(&a, &b)
+        );
     }
 }
 
@@ -216,7 +220,8 @@ fn every_coin_parameter_gets_a_gradient() {
         }
         let y = enc.forward_t(&x, true).square().sum(Kind::Float);
         y.backward();
-        let mut names: Vec<_> = vs.variables().into_iter().filter(|(n, v)| enc.is_added(n) && v.requires_grad()).collect();
+        let mut names: Vec<_> =
+            vs.variables().into_iter().filter(|(n, v)| enc.is_added(n) && v.requires_grad()).collect();
         names.sort_by(|a, b| a.0.cmp(&b.0));
         assert!(names.len() > 20, "CoIn has {} parameters?", names.len());
         for (name, v) in names {
@@ -250,7 +255,10 @@ fn trace_of_coin_starts_after_the_injection() {
     let cls = |t: &Tensor| t.narrow(1, 0, 1);
     let patches = |t: &Tensor| t.narrow(1, 1, 16);
     assert!(cls(&coin.embedded).equal(&cls(&plain.embedded)), "the injection leaves [CLS] alone");
-    assert!(rel_err(&patches(&coin.embedded), &patches(&plain.embedded)) > 1e-3, "the injection changes the patch tokens");
+    assert!(
+        rel_err(&patches(&coin.embedded), &patches(&plain.embedded)) > 1e-3,
+        "the injection changes the patch tokens"
+    );
     assert!(rel_err(&coin.blocks[1], &plain.blocks[1]) > 1e-3);
     for a in &coin.attentions {
         assert_eq!(a.size(), [2, 4, 17, 17]);

@@ -37,7 +37,8 @@ fn paper_counts() {
     assert!(within(m(lc.params), 307.7, 0.01));
     assert!((m(lc.added_params) - 4.4).abs() < 0.1);
 
-    for (id, added) in [("vit-b16+adaptformer64", 1.2), ("vit-b16+roboadapter64", 1.2), ("vit-b16+roboadapter192", 3.5)] {
+    for (id, added) in [("vit-b16+adaptformer64", 1.2), ("vit-b16+roboadapter64", 1.2), ("vit-b16+roboadapter192", 3.5)]
+    {
         let c = counts(id);
         println!("{id} +{:.3}M", m(c.added_params));
         assert!((m(c.added_params) - added).abs() <= 0.1, "{id} adds {}", m(c.added_params));
@@ -50,7 +51,11 @@ fn paper_counts() {
     assert!(within(g(va.macs), 26.07, 0.05));
 
     let peft = counts("vit-b16+coin-peft");
-    assert!((m(peft.added_params - coin.added_params) - 0.2).abs() < 0.05, "PEFT MLPs {}", m(peft.added_params - coin.added_params));
+    assert!(
+        (m(peft.added_params - coin.added_params) - 0.2).abs() < 0.05,
+        "PEFT MLPs {}",
+        m(peft.added_params - coin.added_params)
+    );
     let f2 = counts("vit-b16+coin-f2");
     assert!(f2.params < coin.params && f2.macs < coin.macs);
     let r = counts("resnet50");
@@ -124,7 +129,10 @@ fn model_ids_round_trip_and_reject_unknown_names() {
     assert!(err.contains("vit-b16+coin") && err.contains("resnet50"), "{err}");
     assert!(ModelId::parse("resnet50+coin").is_err());
     assert_eq!(ModelId::parse("vit-b16+coin").unwrap().peft_variant().to_string(), "vit-b16+coin-peft");
-    assert_eq!(ModelId::parse("vit-b16").unwrap().with_weights(&Weights::parse("clip:/x.pt").unwrap()).flavour, Flavour::Clip);
+    assert_eq!(
+        ModelId::parse("vit-b16").unwrap().with_weights(&Weights::parse("clip:/x.pt").unwrap()).flavour,
+        Flavour::Clip
+    );
 
     assert_eq!(Weights::parse("mvp:/x.pth").unwrap(), Weights::Mvp("/x.pth".into()));
     assert_eq!(Weights::parse("").unwrap(), Weights::Random);
@@ -154,7 +162,8 @@ fn layer_groups_and_added_modules() {
     }
 
     let clip = ViTConfig::custom(Flavour::Clip, 64, 3, 2, 16);
-    let cfg = EncoderConfig::Vit { addon: coinbench_models::config::addon_config(Addon::AdaptFormer(64), &clip), vit: clip };
+    let cfg =
+        EncoderConfig::Vit { addon: coinbench_models::config::addon_config(Addon::AdaptFormer(64), &clip), vit: clip };
     let vs = nn::VarStore::new(Device::Cpu);
     let enc = build_encoder_with(&cfg, vs.root()).unwrap();
     assert_eq!(enc.layer_id("class_embedding"), 0);

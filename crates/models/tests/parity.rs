@@ -46,7 +46,10 @@ fn check_feature(cfg: &EncoderConfig, weights: Weights, reference: &std::path::P
         let e = rel_err(&got, want);
         // Guard against a vacuous comparison: the features are non-trivial and differ per image.
         assert!(want.norm().double_value(&[]) > 1e-3, "reference features are zero");
-        assert!(rel_err(&want.get(0), &want.get(-1)) > 1e-3 || want.size()[0] == 1, "identical features for different images");
+        assert!(
+            rel_err(&want.get(0), &want.get(-1)) > 1e-3 || want.size()[0] == 1,
+            "identical features for different images"
+        );
         println!("{cfg:?} at {s}px: relative error {e:.2e}");
         assert!(e <= 1e-4, "relative error {e} at {s}px");
     }
@@ -55,13 +58,23 @@ fn check_feature(cfg: &EncoderConfig, weights: Weights, reference: &std::path::P
 #[test]
 fn mae_layout_matches_timm() {
     let dir = references().join("mae");
-    check(&tiny_vit(Flavour::Timm), Weights::Mvp(dir.join("checkpoint.pth")), &dir.join("reference.safetensors"), &[224, 160]);
+    check(
+        &tiny_vit(Flavour::Timm),
+        Weights::Mvp(dir.join("checkpoint.pth")),
+        &dir.join("reference.safetensors"),
+        &[224, 160],
+    );
 }
 
 #[test]
 fn clip_layout_matches_open_clip() {
     let dir = references().join("clip");
-    check(&tiny_vit(Flavour::Clip), Weights::Clip(dir.join("checkpoint.pt")), &dir.join("reference.safetensors"), &[224, 160]);
+    check(
+        &tiny_vit(Flavour::Clip),
+        Weights::Clip(dir.join("checkpoint.pt")),
+        &dir.join("reference.safetensors"),
+        &[224, 160],
+    );
 }
 
 /// `@clip-proj`: open_clip's own output, `ln_post(x[:, 0]) @ proj` (the reference's embedding is 32-d).
@@ -71,7 +84,13 @@ fn clip_projected_feature_matches_open_clip() {
     let mut cfg = tiny_vit(Flavour::Clip);
     let EncoderConfig::Vit { vit, .. } = &mut cfg else { unreachable!() };
     vit.output_proj = Some(32);
-    check_feature(&cfg, Weights::Clip(dir.join("checkpoint.pt")), &dir.join("reference.safetensors"), "projected", &[224, 160]);
+    check_feature(
+        &cfg,
+        Weights::Clip(dir.join("checkpoint.pt")),
+        &dir.join("reference.safetensors"),
+        "projected",
+        &[224, 160],
+    );
     let mut vs = nn::VarStore::new(Device::Cpu);
     assert_eq!(build_encoder_with(&cfg, vs.root() / "encoder").unwrap().feature_dim(), 32);
     // A file without `proj` (a conversion from before it was kept) is refused by name.
@@ -102,7 +121,12 @@ fn converted_clip() -> PathBuf {
 #[test]
 fn resnet50_matches_torchvision() {
     let dir = references().join("resnet");
-    check(&EncoderConfig::ResNet50, Weights::R3m(dir.join("checkpoint.pth")), &dir.join("reference.safetensors"), &[64, 224]);
+    check(
+        &EncoderConfig::ResNet50,
+        Weights::R3m(dir.join("checkpoint.pth")),
+        &dir.join("reference.safetensors"),
+        &[64, 224],
+    );
 }
 
 #[test]

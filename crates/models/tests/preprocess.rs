@@ -4,7 +4,10 @@ use tch::{Device, Kind, Tensor};
 
 #[test]
 fn centre_crop_and_normalise() {
-    let frames = Tensor::arange(2 * 6 * 8 * 3, (Kind::Int64, Device::Cpu)).remainder(251).to_kind(Kind::Uint8).reshape([2, 6, 8, 3]);
+    let frames = Tensor::arange(2 * 6 * 8 * 3, (Kind::Int64, Device::Cpu))
+        .remainder(251)
+        .to_kind(Kind::Uint8)
+        .reshape([2, 6, 8, 3]);
     let norm = Normalization::IMAGENET;
     let out = crop_normalize(&frames, 4, &norm);
     assert_eq!(out.size(), [2, 3, 4, 4]);

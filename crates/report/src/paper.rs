@@ -42,9 +42,7 @@ impl Paper {
     /// The paper's numbers as shipped with the crate.
     pub fn embedded() -> &'static Paper {
         static PAPER: OnceLock<Paper> = OnceLock::new();
-        PAPER.get_or_init(|| {
-            Paper::from_json(EMBEDDED).expect("the embedded paper_results.json parses")
-        })
+        PAPER.get_or_init(|| Paper::from_json(EMBEDDED).expect("the embedded paper_results.json parses"))
     }
 
     pub fn from_json(text: &str) -> anyhow::Result<Paper> {
@@ -65,23 +63,17 @@ impl Paper {
         }
 
         // Tables that print domain scores: (table, how its keys name a row).
-        let by_family =
-            |table: &str, name: fn(&str, &str) -> Option<String>| -> Vec<(String, &Value)> {
-                let mut out = Vec::new();
-                for (family, modules) in root
-                    .get(table)
-                    .and_then(Value::as_object)
-                    .into_iter()
-                    .flatten()
-                {
-                    for (module, entry) in modules.as_object().into_iter().flatten() {
-                        if let Some(label) = name(family, module) {
-                            out.push((label, entry));
-                        }
+        let by_family = |table: &str, name: fn(&str, &str) -> Option<String>| -> Vec<(String, &Value)> {
+            let mut out = Vec::new();
+            for (family, modules) in root.get(table).and_then(Value::as_object).into_iter().flatten() {
+                for (module, entry) in modules.as_object().into_iter().flatten() {
+                    if let Some(label) = name(family, module) {
+                        out.push((label, entry));
                     }
                 }
-                out
-            };
+            }
+            out
+        };
         let mut printed: Vec<(String, &Value)> = Vec::new();
         printed.extend(by_family("adapters_full_finetune", |family, module| {
             Some(match module {
@@ -89,30 +81,19 @@ impl Paper {
                 m => format!("{family} Finetuned + {m}"),
             })
         }));
-        printed.extend(by_family(
-            "adapters_peft_frozen_backbone",
-            |family, module| {
-                Some(match module {
-                    "none" => format!("{family} Frozen"),
-                    m => format!("{family} PEFT + {m}"),
-                })
-            },
-        ));
-        printed.extend(by_family(
-            "feature_pyramid_ablation_finetuned",
-            |family, module| match module {
-                "none" => Some(format!("{family} Finetuned")),
-                "F2 only" => Some(format!("{family} Finetuned + CoIn (F2 only)")),
-                "F1,F2,F3" => Some(format!("{family} Finetuned + CoIn")),
-                _ => None,
-            },
-        ));
-        for (scale, entry) in root
-            .get("scaling_vc1_finetuned")
-            .and_then(Value::as_object)
-            .into_iter()
-            .flatten()
-        {
+        printed.extend(by_family("adapters_peft_frozen_backbone", |family, module| {
+            Some(match module {
+                "none" => format!("{family} Frozen"),
+                m => format!("{family} PEFT + {m}"),
+            })
+        }));
+        printed.extend(by_family("feature_pyramid_ablation_finetuned", |family, module| match module {
+            "none" => Some(format!("{family} Finetuned")),
+            "F2 only" => Some(format!("{family} Finetuned + CoIn (F2 only)")),
+            "F1,F2,F3" => Some(format!("{family} Finetuned + CoIn")),
+            _ => None,
+        }));
+        for (scale, entry) in root.get("scaling_vc1_finetuned").and_then(Value::as_object).into_iter().flatten() {
             let label = match scale.as_str() {
                 "ViT-B" => "VC-1 Finetuned",
                 "ViT-B + CoIn" => "VC-1 Finetuned + CoIn",
@@ -122,9 +103,8 @@ impl Paper {
             };
             printed.push((label.to_string(), entry));
         }
-        if let Some(entry) = root
-            .get("compute_vitb16_224_batch1")
-            .and_then(|c| c.get("VC-1 + ViT-Adapter (injector and extractor)"))
+        if let Some(entry) =
+            root.get("compute_vitb16_224_batch1").and_then(|c| c.get("VC-1 + ViT-Adapter (injector and extractor)"))
         {
             printed.push(("VC-1 Finetuned + ViT-Adapter".to_string(), entry));
         }
@@ -166,9 +146,8 @@ impl PaperRow {
     pub fn aggregated_from_tasks(&self) -> Option<(BTreeMap<String, MeanStd>, f64)> {
         let mut domains = BTreeMap::new();
         for domain in DOMAINS {
-            let cells: Option<Vec<MeanStd>> = known_tasks_of(domain.id)
-                .map(|t| self.tasks.get(t.id).copied())
-                .collect();
+            let cells: Option<Vec<MeanStd>> =
+                known_tasks_of(domain.id).map(|t| self.tasks.get(t.id).copied()).collect();
             domains.insert(domain.id.to_string(), domain_score(&cells?)?);
         }
         let means: Vec<f64> = DOMAINS.iter().map(|d| domains[d.id].mean).collect();
@@ -187,10 +166,7 @@ impl PaperRow {
 }
 
 fn mean_std(value: &Value) -> Option<MeanStd> {
-    Some(MeanStd {
-        mean: value.get("mean")?.as_f64()?,
-        std: value.get("std").and_then(Value::as_f64),
-    })
+    Some(MeanStd { mean: value.get("mean")?.as_f64()?, std: value.get("std").and_then(Value::as_f64) })
 }
 
 /// One row of the paper's ViT-Adapter comparison table (ViT-B/16 at 224×224,

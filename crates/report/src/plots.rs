@@ -31,9 +31,7 @@ pub fn save_figure(figure: &impl Figure, stem: &Path) -> anyhow::Result<Vec<Path
     let mut text = String::new();
     {
         let area = SVGBackend::with_string(&mut text, figure.size()).into_drawing_area();
-        figure
-            .draw(&area)
-            .with_context(|| format!("drawing {}", svg.display()))?;
+        figure.draw(&area).with_context(|| format!("drawing {}", svg.display()))?;
         area.present().map_err(plot_error)?;
     }
     write_atomic(&svg, text.as_bytes()).with_context(|| format!("writing {}", svg.display()))?;
@@ -45,10 +43,7 @@ pub fn save_figure(figure: &impl Figure, stem: &Path) -> anyhow::Result<Vec<Path
 pub fn save_png(figure: &impl Figure, stem: &Path) -> anyhow::Result<PathBuf> {
     let dir = stem.parent().unwrap_or(Path::new("."));
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    let name = stem
-        .file_name()
-        .ok_or_else(|| anyhow!("{} has no file name", stem.display()))?
-        .to_string_lossy();
+    let name = stem.file_name().ok_or_else(|| anyhow!("{} has no file name", stem.display()))?.to_string_lossy();
 
     // The PNG encoder picks its format from the extension, so the temporary
     // name keeps `.png` at the end; it starts with a dot to stay out of listings.
@@ -60,9 +55,7 @@ pub fn save_png(figure: &impl Figure, stem: &Path) -> anyhow::Result<PathBuf> {
         area.present().map_err(plot_error)
     })();
     match drawn {
-        Ok(()) => {
-            std::fs::rename(&tmp, &png).with_context(|| format!("writing {}", png.display()))?
-        }
+        Ok(()) => std::fs::rename(&tmp, &png).with_context(|| format!("writing {}", png.display()))?,
         Err(e) => {
             let _ = std::fs::remove_file(&tmp);
             return Err(e.context(format!("drawing {}", png.display())));
@@ -97,11 +90,7 @@ impl CurveFigure {
         let mut seeds: Vec<(u64, Vec<(f64, f64)>)> = runs
             .iter()
             .map(|r| {
-                let mut points: Vec<(f64, f64)> = r
-                    .evaluations
-                    .iter()
-                    .map(|e| (f64::from(e.epoch), e.score))
-                    .collect();
+                let mut points: Vec<(f64, f64)> = r.evaluations.iter().map(|e| (f64::from(e.epoch), e.score)).collect();
                 points.sort_by(|a, b| a.0.total_cmp(&b.0));
                 (r.seed, points)
             })
@@ -115,16 +104,9 @@ impl CurveFigure {
         }
         let mean = by_epoch
             .into_iter()
-            .filter_map(|(epoch, scores)| {
-                Some((f64::from(epoch), mean(&scores)?, sample_std(&scores)))
-            })
+            .filter_map(|(epoch, scores)| Some((f64::from(epoch), mean(&scores)?, sample_std(&scores))))
             .collect();
-        CurveFigure {
-            title,
-            metric: runs[0].metric,
-            seeds,
-            mean,
-        }
+        CurveFigure { title, metric: runs[0].metric, seeds, mean }
     }
 }
 
@@ -136,16 +118,8 @@ impl Figure for CurveFigure {
     fn draw<DB: DrawingBackend>(&self, area: &DrawingArea<DB, Shift>) -> anyhow::Result<()> {
         area.fill(&WHITE).map_err(plot_error)?;
         let x_max = self.mean.iter().map(|m| m.0).fold(1.0, f64::max);
-        let y_top = self
-            .mean
-            .iter()
-            .map(|m| m.1 + m.2.unwrap_or(0.0))
-            .fold(100.0, f64::max);
-        let y_max = self
-            .seeds
-            .iter()
-            .flat_map(|s| s.1.iter().map(|p| p.1))
-            .fold(y_top, f64::max);
+        let y_top = self.mean.iter().map(|m| m.1 + m.2.unwrap_or(0.0)).fold(100.0, f64::max);
+        let y_max = self.seeds.iter().flat_map(|s| s.1.iter().map(|p| p.1)).fold(y_top, f64::max);
         let mut chart = ChartBuilder::on(area)
             .caption(&self.title, ("sans-serif", 20))
             .margin(12)
@@ -153,39 +127,21 @@ impl Figure for CurveFigure {
             .y_label_area_size(55)
             .build_cartesian_2d(0f64..x_max, 0f64..y_max * 1.02)
             .map_err(plot_error)?;
-        chart
-            .configure_mesh()
-            .x_desc("epoch")
-            .y_desc(y_description(self.metric))
-            .draw()
-            .map_err(plot_error)?;
+        chart.configure_mesh().x_desc("epoch").y_desc(y_description(self.metric)).draw().map_err(plot_error)?;
 
         let band: Vec<(f64, f64)> = self
             .mean
             .iter()
             .filter_map(|&(x, m, s)| Some((x, m + s?)))
-            .chain(
-                self.mean
-                    .iter()
-                    .rev()
-                    .filter_map(|&(x, m, s)| Some((x, m - s?))),
-            )
+            .chain(self.mean.iter().rev().filter_map(|&(x, m, s)| Some((x, m - s?))))
             .collect();
         let mean_colour = RGBAColor(20, 20, 120, 1.0);
         if band.len() >= 4 {
             chart
-                .draw_series(std::iter::once(Polygon::new(
-                    band,
-                    mean_colour.mix(0.18).filled(),
-                )))
+                .draw_series(std::iter::once(Polygon::new(band, mean_colour.mix(0.18).filled())))
                 .map_err(plot_error)?
                 .label("mean ± std")
-                .legend(move |(x, y)| {
-                    Rectangle::new(
-                        [(x, y - 5), (x + 20, y + 5)],
-                        mean_colour.mix(0.18).filled(),
-                    )
-                });
+                .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 20, y + 5)], mean_colour.mix(0.18).filled()));
         }
         for (i, (seed, points)) in self.seeds.iter().enumerate() {
             let c = colour(i + 1);
@@ -193,23 +149,14 @@ impl Figure for CurveFigure {
                 .draw_series(LineSeries::new(points.iter().copied(), c.stroke_width(1)))
                 .map_err(plot_error)?
                 .label(format!("seed {seed}"))
-                .legend(move |(x, y)| {
-                    PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2))
-                });
-            chart
-                .draw_series(points.iter().map(|&p| Circle::new(p, 3, c.filled())))
-                .map_err(plot_error)?;
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)));
+            chart.draw_series(points.iter().map(|&p| Circle::new(p, 3, c.filled()))).map_err(plot_error)?;
         }
         chart
-            .draw_series(LineSeries::new(
-                self.mean.iter().map(|m| (m.0, m.1)),
-                mean_colour.stroke_width(3),
-            ))
+            .draw_series(LineSeries::new(self.mean.iter().map(|m| (m.0, m.1)), mean_colour.stroke_width(3)))
             .map_err(plot_error)?
             .label("mean")
-            .legend(move |(x, y)| {
-                PathElement::new(vec![(x, y), (x + 20, y)], mean_colour.stroke_width(3))
-            });
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], mean_colour.stroke_width(3)));
         chart
             .configure_series_labels()
             .position(SeriesLabelPosition::LowerRight)
@@ -226,10 +173,7 @@ impl Figure for CurveFigure {
 pub fn plot_learning_curves(runs: &[RunResult], out: &Path) -> anyhow::Result<Vec<PathBuf>> {
     let mut groups: BTreeMap<(String, String, String), Vec<&RunResult>> = BTreeMap::new();
     for r in runs {
-        groups
-            .entry((r.preset.clone(), r.task.clone(), r.row_key().slug()))
-            .or_default()
-            .push(r);
+        groups.entry((r.preset.clone(), r.task.clone(), r.row_key().slug())).or_default().push(r);
     }
     let mut written = Vec::new();
     for ((preset, task, slug), group) in groups {
@@ -297,12 +241,10 @@ impl Figure for BarsFigure {
             .map_err(plot_error)?;
         // Category names centred under their groups: plotters places numeric ticks
         // where it likes, so the names are drawn at the groups' own pixel positions.
-        let name_style =
-            TextStyle::from(("sans-serif", 15).into_font()).pos(Pos::new(HPos::Center, VPos::Top));
+        let name_style = TextStyle::from(("sans-serif", 15).into_font()).pos(Pos::new(HPos::Center, VPos::Top));
         for (i, name) in self.categories.iter().enumerate() {
             let (x, y) = chart.backend_coord(&(i as f64 + 0.5, 0.0));
-            area.draw(&Text::new(name.clone(), (x, y + 8), name_style.clone()))
-                .map_err(plot_error)?;
+            area.draw(&Text::new(name.clone(), (x, y + 8), name_style.clone())).map_err(plot_error)?;
         }
 
         let width = 0.8 / self.series.len().max(1) as f64;
@@ -318,18 +260,12 @@ impl Figure for BarsFigure {
                 })
                 .collect();
             chart
-                .draw_series(
-                    bars.iter()
-                        .map(|&(x0, x1, m)| Rectangle::new([(x0, 0.0), (x1, m)], c.filled())),
-                )
+                .draw_series(bars.iter().map(|&(x0, x1, m)| Rectangle::new([(x0, 0.0), (x1, m)], c.filled())))
                 .map_err(plot_error)?;
             let error_bars = series.values.iter().enumerate().filter_map(|(i, v)| {
                 let (m, s) = ((*v)?.mean, (*v)?.std?);
                 let x = i as f64 + 0.1 + (j as f64 + 0.5) * width;
-                Some(PathElement::new(
-                    vec![(x, (m - s).max(0.0)), (x, m + s)],
-                    ERROR_BAR.stroke_width(1),
-                ))
+                Some(PathElement::new(vec![(x, (m - s).max(0.0)), (x, m + s)], ERROR_BAR.stroke_width(1)))
             });
             chart.draw_series(error_bars).map_err(plot_error)?;
         }
@@ -341,10 +277,7 @@ impl Figure for BarsFigure {
                 series.values.iter().enumerate().filter_map(move |(i, v)| {
                     let p = (*v)?.paper?;
                     let x0 = i as f64 + 0.1 + j as f64 * width;
-                    Some(PathElement::new(
-                        vec![(x0, p), (x0 + width, p)],
-                        BLACK.stroke_width(3),
-                    ))
+                    Some(PathElement::new(vec![(x0, p), (x0 + width, p)], BLACK.stroke_width(3)))
                 })
             })
             .collect();
@@ -355,40 +288,20 @@ impl Figure for BarsFigure {
         // labels are clipped there, so it is drawn on the whole area.
         let (area_width, _) = area.dim_in_pixel();
         let x = area_width as i32 - LEGEND_WIDTH as i32 + 16;
-        let label_style =
-            TextStyle::from(("sans-serif", 14).into_font()).pos(Pos::new(HPos::Left, VPos::Center));
+        let label_style = TextStyle::from(("sans-serif", 14).into_font()).pos(Pos::new(HPos::Left, VPos::Center));
         let mut y = 60;
         for (j, series) in self.series.iter().enumerate() {
-            area.draw(&Rectangle::new(
-                [(x, y - 6), (x + 16, y + 6)],
-                colour(j).filled(),
-            ))
-            .map_err(plot_error)?;
-            area.draw(&Text::new(
-                series.label.clone(),
-                (x + 24, y),
-                label_style.clone(),
-            ))
-            .map_err(plot_error)?;
+            area.draw(&Rectangle::new([(x, y - 6), (x + 16, y + 6)], colour(j).filled())).map_err(plot_error)?;
+            area.draw(&Text::new(series.label.clone(), (x + 24, y), label_style.clone())).map_err(plot_error)?;
             y += 22;
         }
         if has_paper {
-            area.draw(&PathElement::new(
-                vec![(x, y), (x + 16, y)],
-                BLACK.stroke_width(3),
-            ))
-            .map_err(plot_error)?;
-            area.draw(&Text::new("paper", (x + 24, y), label_style.clone()))
-                .map_err(plot_error)?;
+            area.draw(&PathElement::new(vec![(x, y), (x + 16, y)], BLACK.stroke_width(3))).map_err(plot_error)?;
+            area.draw(&Text::new("paper", (x + 24, y), label_style.clone())).map_err(plot_error)?;
             y += 22;
         }
-        area.draw(&PathElement::new(
-            vec![(x, y), (x + 16, y)],
-            ERROR_BAR.stroke_width(1),
-        ))
-        .map_err(plot_error)?;
-        area.draw(&Text::new("± std over seeds", (x + 24, y), label_style))
-            .map_err(plot_error)?;
+        area.draw(&PathElement::new(vec![(x, y), (x + 16, y)], ERROR_BAR.stroke_width(1))).map_err(plot_error)?;
+        area.draw(&Text::new("± std over seeds", (x + 24, y), label_style)).map_err(plot_error)?;
         Ok(())
     }
 }
@@ -402,11 +315,7 @@ pub fn plot_domain_bars(set: &TableSet, out: &Path) -> anyhow::Result<Vec<PathBu
         if rows.is_empty() {
             continue;
         }
-        let mut categories: Vec<String> = domain
-            .tasks
-            .iter()
-            .map(|&t| set.tasks[t].title.clone())
-            .collect();
+        let mut categories: Vec<String> = domain.tasks.iter().map(|&t| set.tasks[t].title.clone()).collect();
         categories.push(format!("{} score", domain.title));
         let series = rows
             .iter()
@@ -417,43 +326,21 @@ pub fn plot_domain_bars(set: &TableSet, out: &Path) -> anyhow::Result<Vec<PathBu
                     .iter()
                     .map(|&t| {
                         let cell = row.tasks[t].as_ref()?;
-                        let p = paper
-                            .and_then(|p| p.tasks.get(&set.tasks[t].id))
-                            .map(|v| v.mean);
-                        Some(BarValue {
-                            mean: cell.value.mean,
-                            std: cell.value.std,
-                            paper: p,
-                        })
+                        let p = paper.and_then(|p| p.tasks.get(&set.tasks[t].id)).map(|v| v.mean);
+                        Some(BarValue { mean: cell.value.mean, std: cell.value.std, paper: p })
                     })
                     .collect();
                 values.push(row.domains[d].as_ref().map(|cell| {
-                    let p = paper
-                        .and_then(|p| p.domains.get(&domain.id))
-                        .map(|v| v.mean);
-                    BarValue {
-                        mean: cell.value.mean,
-                        std: cell.value.std,
-                        paper: p,
-                    }
+                    let p = paper.and_then(|p| p.domains.get(&domain.id)).map(|v| v.mean);
+                    BarValue { mean: cell.value.mean, std: cell.value.std, paper: p }
                 }));
-                BarSeries {
-                    label: row.label.clone(),
-                    values,
-                }
+                BarSeries { label: row.label.clone(), values }
             })
             .collect();
         let metric = set.tasks[domain.tasks[0]].metric;
-        let figure = BarsFigure {
-            title: format!("{} (preset {})", domain.title, set.preset),
-            metric,
-            categories,
-            series,
-        };
-        written.extend(save_figure(
-            &figure,
-            &out.join(&set.preset).join("bars").join(&domain.id),
-        )?);
+        let figure =
+            BarsFigure { title: format!("{} (preset {})", domain.title, set.preset), metric, categories, series };
+        written.extend(save_figure(&figure, &out.join(&set.preset).join("bars").join(&domain.id))?);
     }
     Ok(written)
 }

@@ -90,11 +90,7 @@ impl BaselineEntry {
     }
 
     pub fn validate(&self) -> anyhow::Result<()> {
-        let what = format!(
-            "baseline entry {} ({})",
-            self.checkpoint.display(),
-            self.task
-        );
+        let what = format!("baseline entry {} ({})", self.checkpoint.display(), self.task);
         if self.seeds.is_empty() || self.episodes == 0 {
             bail!("{what}: no seeds or no episodes");
         }
@@ -109,10 +105,7 @@ impl BaselineEntry {
         check_scores(self.metric, &self.episode_scores).with_context(|| what.clone())?;
         let m = mean(&self.episode_scores).unwrap_or(f64::NAN);
         if (m - self.score).abs() > 1e-6 {
-            bail!(
-                "{what}: score {} is not the mean of its episode scores ({m})",
-                self.score
-            );
+            bail!("{what}: score {} is not the mean of its episode scores ({m})", self.score);
         }
         Ok(())
     }
@@ -143,11 +136,7 @@ pub struct Baseline {
 
 impl Baseline {
     pub fn new(entries: Vec<BaselineEntry>) -> Self {
-        Baseline {
-            schema: BASELINE_SCHEMA.to_string(),
-            created: utc_timestamp(),
-            entries,
-        }
+        Baseline { schema: BASELINE_SCHEMA.to_string(), created: utc_timestamp(), entries }
     }
 
     /// Reads and checks a baseline; every problem is an error that names the file.
@@ -161,27 +150,20 @@ impl Baseline {
                 path.display()
             );
         }
-        let bytes =
-            std::fs::read(path).with_context(|| format!("reading baseline {}", path.display()))?;
-        let value: serde_json::Value = serde_json::from_slice(&bytes)
-            .with_context(|| format!("baseline {} is not valid JSON", path.display()))?;
+        let bytes = std::fs::read(path).with_context(|| format!("reading baseline {}", path.display()))?;
+        let value: serde_json::Value =
+            serde_json::from_slice(&bytes).with_context(|| format!("baseline {} is not valid JSON", path.display()))?;
         match value.get("schema").and_then(|s| s.as_str()) {
             Some(BASELINE_SCHEMA) => {}
-            Some(other) => bail!(
-                "baseline {} has schema `{other}`; this version reads {BASELINE_SCHEMA}",
-                path.display()
-            ),
-            None => bail!(
-                "baseline {} has no `schema` field; this version reads {BASELINE_SCHEMA}",
-                path.display()
-            ),
+            Some(other) => {
+                bail!("baseline {} has schema `{other}`; this version reads {BASELINE_SCHEMA}", path.display())
+            }
+            None => bail!("baseline {} has no `schema` field; this version reads {BASELINE_SCHEMA}", path.display()),
         }
-        let baseline: Baseline = serde_json::from_value(value)
-            .with_context(|| format!("baseline {} is malformed", path.display()))?;
+        let baseline: Baseline =
+            serde_json::from_value(value).with_context(|| format!("baseline {} is malformed", path.display()))?;
         for entry in &baseline.entries {
-            entry
-                .validate()
-                .with_context(|| format!("in {}", path.display()))?;
+            entry.validate().with_context(|| format!("in {}", path.display()))?;
         }
         Ok(baseline)
     }
@@ -196,11 +178,7 @@ impl Baseline {
     /// A new baseline with each entry's scores replaced by `current[i]` (`--update`).
     pub fn updated(&self, current: &[Vec<f64>]) -> anyhow::Result<Baseline> {
         if current.len() != self.entries.len() {
-            bail!(
-                "{} evaluations for {} baseline entries",
-                current.len(),
-                self.entries.len()
-            );
+            bail!("{} evaluations for {} baseline entries", current.len(), self.entries.len());
         }
         let entries = self
             .entries
@@ -223,10 +201,7 @@ pub struct Thresholds {
 
 impl Default for Thresholds {
     fn default() -> Self {
-        Thresholds {
-            confidence: 0.95,
-            min_return_band: 1.0,
-        }
+        Thresholds { confidence: 0.95, min_return_band: 1.0 }
     }
 }
 
@@ -275,17 +250,10 @@ pub struct Verdict {
 
 /// Compares a new evaluation (`current`: per-episode scores, same unit as the
 /// baseline's) with `baseline`. Errors on scores that cannot be compared.
-pub fn compare(
-    baseline: &BaselineEntry,
-    current: &[f64],
-    thresholds: &Thresholds,
-) -> anyhow::Result<Verdict> {
+pub fn compare(baseline: &BaselineEntry, current: &[f64], thresholds: &Thresholds) -> anyhow::Result<Verdict> {
     check_scores(baseline.metric, current).context("current evaluation")?;
     if !(thresholds.confidence > 0.5 && thresholds.confidence < 1.0) {
-        bail!(
-            "confidence must lie in (0.5, 1), got {}",
-            thresholds.confidence
-        );
+        bail!("confidence must lie in (0.5, 1), got {}", thresholds.confidence);
     }
     let z = normal_quantile(thresholds.confidence);
     let old = &baseline.episode_scores;
@@ -299,13 +267,7 @@ pub fn compare(
         Metric::Success => {
             let k_old = old.iter().filter(|&&s| s == 100.0).count();
             let k_new = current.iter().filter(|&&s| s == 100.0).count();
-            let (low, high) = newcombe_difference_interval(
-                k_new as u64,
-                n_new as u64,
-                k_old as u64,
-                n_old as u64,
-                z,
-            );
+            let (low, high) = newcombe_difference_interval(k_new as u64, n_new as u64, k_old as u64, n_old as u64, z);
             (
                 low * 100.0,
                 high * 100.0,
@@ -420,11 +382,7 @@ impl Report {
         thresholds: Thresholds,
     ) -> anyhow::Result<Report> {
         if current.len() != baseline.entries.len() {
-            bail!(
-                "{} evaluations for {} baseline entries",
-                current.len(),
-                baseline.entries.len()
-            );
+            bail!("{} evaluations for {} baseline entries", current.len(), baseline.entries.len());
         }
         let mut report = Report::new(baseline_path, thresholds);
         for (entry, result) in baseline.entries.iter().zip(current) {
@@ -438,9 +396,7 @@ impl Report {
 
     /// Whether the nightly must fail: a regression, or a checkpoint that could not be checked.
     pub fn failed(&self) -> bool {
-        self.rows
-            .iter()
-            .any(|r| matches!(r.outcome(), Outcome::Regressed | Outcome::Error))
+        self.rows.iter().any(|r| matches!(r.outcome(), Outcome::Regressed | Outcome::Error))
     }
 
     pub fn count(&self, outcome: Outcome) -> usize {
@@ -455,8 +411,7 @@ impl Report {
     pub fn save_json(&self, path: &Path) -> anyhow::Result<()> {
         let mut text = self.to_json();
         text.push('\n');
-        write_atomic(path, text.as_bytes())
-            .with_context(|| format!("writing report {}", path.display()))
+        write_atomic(path, text.as_bytes()).with_context(|| format!("writing report {}", path.display()))
     }
 }
 
@@ -488,23 +443,10 @@ impl fmt::Display for Report {
             self.rows.len(),
             self.thresholds.min_return_band
         )?;
-        let header = [
-            "checkpoint",
-            "task",
-            "metric",
-            "baseline",
-            "current",
-            "Δ",
-            "bounds of Δ",
-            "verdict",
-        ];
+        let header = ["checkpoint", "task", "metric", "baseline", "current", "Δ", "bounds of Δ", "verdict"];
         let mut lines: Vec<Vec<String>> = vec![header.iter().map(|s| s.to_string()).collect()];
         for row in &self.rows {
-            let mut cells = vec![
-                row.checkpoint.display().to_string(),
-                row.task.clone(),
-                row.metric.name().to_string(),
-            ];
+            let mut cells = vec![row.checkpoint.display().to_string(), row.task.clone(), row.metric.name().to_string()];
             match (&row.verdict, &row.error) {
                 (Some(v), _) => cells.extend([
                     score_text(v.baseline_score, v.baseline_successes, v.baseline_episodes),
@@ -523,15 +465,8 @@ impl fmt::Display for Report {
             }
             lines.push(cells);
         }
-        let widths: Vec<usize> = (0..header.len())
-            .map(|c| {
-                lines
-                    .iter()
-                    .map(|l| l[c].chars().count())
-                    .max()
-                    .unwrap_or(0)
-            })
-            .collect();
+        let widths: Vec<usize> =
+            (0..header.len()).map(|c| lines.iter().map(|l| l[c].chars().count()).max().unwrap_or(0)).collect();
         for line in &lines {
             let mut text = String::new();
             for (c, cell) in line.iter().enumerate() {

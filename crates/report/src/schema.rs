@@ -196,10 +196,7 @@ impl RunResult {
     pub fn push_evaluation(&mut self, evaluation: Evaluation) -> bool {
         let better = becomes_best(evaluation.score, self.best.map(|b| b.score));
         if better {
-            self.best = Some(Best {
-                epoch: evaluation.epoch,
-                score: evaluation.score,
-            });
+            self.best = Some(Best { epoch: evaluation.epoch, score: evaluation.score });
         }
         self.evaluations.push(evaluation);
         better
@@ -219,11 +216,7 @@ impl RunResult {
 
     /// Which table row the run belongs to.
     pub fn row_key(&self) -> RowKey {
-        RowKey::new(
-            self.weights.as_ref().map(|w| w.kind.as_str()),
-            &self.model,
-            self.strategy,
-        )
+        RowKey::new(self.weights.as_ref().map(|w| w.kind.as_str()), &self.model, self.strategy)
     }
 
     /// The row's name, spelled as the paper's tables spell it where the paper has the row
@@ -252,12 +245,9 @@ impl RunResult {
 
     /// Why a complete run cannot be used in a table, if it cannot.
     pub fn validate(&self) -> Result<(), String> {
-        for (name, value) in [
-            ("task", &self.task),
-            ("domain", &self.domain),
-            ("preset", &self.preset),
-            ("model", &self.model),
-        ] {
+        for (name, value) in
+            [("task", &self.task), ("domain", &self.domain), ("preset", &self.preset), ("model", &self.model)]
+        {
             if value.trim().is_empty() {
                 return Err(format!("empty `{name}`"));
             }
@@ -280,10 +270,7 @@ impl RunResult {
         }
         for e in &self.evaluations {
             if !e.score.is_finite() {
-                return Err(format!(
-                    "evaluation at epoch {} has a non-finite score",
-                    e.epoch
-                ));
+                return Err(format!("evaluation at epoch {} has a non-finite score", e.epoch));
             }
             if !e.episode_scores.is_empty() && e.episode_scores.len() != e.episodes as usize {
                 return Err(format!(
@@ -299,19 +286,12 @@ impl RunResult {
             .evaluations
             .iter()
             .map(|e| e.score)
-            .fold(None, |acc: Option<f64>, s| {
-                Some(acc.map_or(s, |a| a.max(s)))
-            })
+            .fold(None, |acc: Option<f64>, s| Some(acc.map_or(s, |a| a.max(s))))
             .ok_or("no evaluations")?;
-        let matches_an_evaluation = self
-            .evaluations
-            .iter()
-            .any(|e| e.epoch == best.epoch && (e.score - best.score).abs() < 1e-9);
+        let matches_an_evaluation =
+            self.evaluations.iter().any(|e| e.epoch == best.epoch && (e.score - best.score).abs() < 1e-9);
         if (top - best.score).abs() > 1e-9 || !matches_an_evaluation {
-            return Err(format!(
-                "`best` ({} at epoch {}) is not the best evaluation ({top})",
-                best.score, best.epoch
-            ));
+            return Err(format!("`best` ({} at epoch {}) is not the best evaluation ({top})", best.score, best.epoch));
         }
         Ok(())
     }
@@ -320,10 +300,7 @@ impl RunResult {
 /// The weights `kind` a result records for a `--weights` argument given with a
 /// file: its prefix (`mvp:PATH` -> `mvp`), or `safetensors` for a bare path.
 pub fn weights_kind(weights_arg: &str) -> String {
-    weights_arg
-        .split_once(':')
-        .map(|(k, _)| k.to_ascii_lowercase())
-        .unwrap_or_else(|| "safetensors".into())
+    weights_arg.split_once(':').map(|(k, _)| k.to_ascii_lowercase()).unwrap_or_else(|| "safetensors".into())
 }
 
 /// The identity of a table row: pretrained weights, backbone, strategy and added module.
@@ -468,10 +445,7 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
     };
     std::fs::create_dir_all(&dir)?;
     let name = path.file_name().ok_or_else(|| {
-        std::io::Error::new(
-            std::io::ErrorKind::InvalidInput,
-            format!("{} has no file name", path.display()),
-        )
+        std::io::Error::new(std::io::ErrorKind::InvalidInput, format!("{} has no file name", path.display()))
     })?;
     // A name that ends in neither `.json` nor anything a reader looks for, so a
     // crash mid-write leaves nothing that load_runs would pick up.
@@ -502,10 +476,8 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
 
 /// Now, as `YYYY-MM-DDTHH:MM:SSZ` (UTC).
 pub fn utc_timestamp() -> String {
-    let secs = std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map(|d| d.as_secs() as i64)
-        .unwrap_or(0);
+    let secs =
+        std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs() as i64).unwrap_or(0);
     format_utc(secs)
 }
 
@@ -522,12 +494,7 @@ pub fn format_utc(secs: i64) -> String {
     let day = doy - (153 * mp + 2) / 5 + 1;
     let month = if mp < 10 { mp + 3 } else { mp - 9 };
     let year = yoe + era * 400 + i64::from(month <= 2);
-    format!(
-        "{year:04}-{month:02}-{day:02}T{:02}:{:02}:{:02}Z",
-        rem / 3600,
-        rem / 60 % 60,
-        rem % 60
-    )
+    format!("{year:04}-{month:02}-{day:02}T{:02}:{:02}:{:02}Z", rem / 3600, rem / 60 % 60, rem % 60)
 }
 
 /// Why a file under the results directory was not used.
@@ -566,35 +533,21 @@ impl fmt::Display for Warning {
 
 /// Parses one run file; every way it can be unusable is a [`Problem`].
 pub fn parse_run(bytes: &[u8]) -> Result<RunResult, Problem> {
-    let value: serde_json::Value =
-        serde_json::from_slice(bytes).map_err(|e| Problem::Corrupt(e.to_string()))?;
+    let value: serde_json::Value = serde_json::from_slice(bytes).map_err(|e| Problem::Corrupt(e.to_string()))?;
     let schema = match value.get("schema") {
         None => return Err(Problem::NoSchema),
-        Some(s) => s
-            .as_str()
-            .ok_or_else(|| Problem::Corrupt("`schema` is not a string".into()))?
-            .to_string(),
+        Some(s) => s.as_str().ok_or_else(|| Problem::Corrupt("`schema` is not a string".into()))?.to_string(),
     };
     if schema != RUN_SCHEMA {
-        return Err(
-            match schema
-                .strip_prefix(RUN_SCHEMA_FAMILY)
-                .and_then(|v| v.parse::<u32>().ok())
-            {
-                Some(v) => Problem::OtherSchemaVersion {
-                    found: schema,
-                    age: if v < RUN_SCHEMA_VERSION {
-                        "older"
-                    } else {
-                        "newer"
-                    },
-                },
-                None => Problem::NotARun { found: schema },
+        return Err(match schema.strip_prefix(RUN_SCHEMA_FAMILY).and_then(|v| v.parse::<u32>().ok()) {
+            Some(v) => Problem::OtherSchemaVersion {
+                found: schema,
+                age: if v < RUN_SCHEMA_VERSION { "older" } else { "newer" },
             },
-        );
+            None => Problem::NotARun { found: schema },
+        });
     }
-    let run: RunResult =
-        serde_json::from_value(value).map_err(|e| Problem::Corrupt(e.to_string()))?;
+    let run: RunResult = serde_json::from_value(value).map_err(|e| Problem::Corrupt(e.to_string()))?;
     match run.status {
         Status::Complete => {}
         Status::Running => return Err(Problem::Partial { status: "running" }),
@@ -615,12 +568,10 @@ pub fn load_runs(dir: &Path) -> (Vec<RunResult>, Vec<Warning>) {
     collect_json_files(dir, &mut files, &mut warnings);
     files.sort();
 
-    let mut by_identity: BTreeMap<(String, String, String, u64), (PathBuf, RunResult)> =
-        BTreeMap::new();
+    let mut by_identity: BTreeMap<(String, String, String, u64), (PathBuf, RunResult)> = BTreeMap::new();
     for path in files {
-        let parsed = std::fs::read(&path)
-            .map_err(|e| Problem::Unreadable(e.to_string()))
-            .and_then(|bytes| parse_run(&bytes));
+        let parsed =
+            std::fs::read(&path).map_err(|e| Problem::Unreadable(e.to_string())).and_then(|bytes| parse_run(&bytes));
         let run = match parsed {
             Ok(run) => run,
             Err(problem) => {
@@ -628,29 +579,16 @@ pub fn load_runs(dir: &Path) -> (Vec<RunResult>, Vec<Warning>) {
                 continue;
             }
         };
-        let identity = (
-            run.preset.clone(),
-            run.task.clone(),
-            run.row_label(),
-            run.seed,
-        );
+        let identity = (run.preset.clone(), run.task.clone(), run.row_label(), run.seed);
         match by_identity.remove(&identity) {
             None => {
                 by_identity.insert(identity, (path, run));
             }
             Some((old_path, old_run)) => {
                 // Paths come in sorted order, so on equal `finished` the new one is the later path.
-                let (kept, dropped) = if old_run.finished > run.finished {
-                    ((old_path, old_run), path)
-                } else {
-                    ((path, run), old_path)
-                };
-                warnings.push(Warning {
-                    path: dropped,
-                    problem: Problem::Duplicate {
-                        kept: kept.0.clone(),
-                    },
-                });
+                let (kept, dropped) =
+                    if old_run.finished > run.finished { ((old_path, old_run), path) } else { ((path, run), old_path) };
+                warnings.push(Warning { path: dropped, problem: Problem::Duplicate { kept: kept.0.clone() } });
                 by_identity.insert(identity, kept);
             }
         }
@@ -664,10 +602,7 @@ fn collect_json_files(dir: &Path, files: &mut Vec<PathBuf>, warnings: &mut Vec<W
     let entries = match std::fs::read_dir(dir) {
         Ok(entries) => entries,
         Err(e) => {
-            warnings.push(Warning {
-                path: dir.to_path_buf(),
-                problem: Problem::Unreadable(e.to_string()),
-            });
+            warnings.push(Warning { path: dir.to_path_buf(), problem: Problem::Unreadable(e.to_string()) });
             return;
         }
     };
@@ -675,10 +610,7 @@ fn collect_json_files(dir: &Path, files: &mut Vec<PathBuf>, warnings: &mut Vec<W
         let entry = match entry {
             Ok(entry) => entry,
             Err(e) => {
-                warnings.push(Warning {
-                    path: dir.to_path_buf(),
-                    problem: Problem::Unreadable(e.to_string()),
-                });
+                warnings.push(Warning { path: dir.to_path_buf(), problem: Problem::Unreadable(e.to_string()) });
                 continue;
             }
         };
@@ -706,27 +638,12 @@ mod tests {
     #[test]
     fn labels() {
         let l = |k: Option<&str>, m: &str, s| RowKey::new(k, m, s).label();
-        assert_eq!(
-            l(Some("mvp"), "vit-b16", Strategy::Finetune),
-            "MVP Finetuned"
-        );
-        assert_eq!(
-            l(Some("mvp"), "vit-b16+coin", Strategy::Finetune),
-            "MVP Finetuned + CoIn"
-        );
+        assert_eq!(l(Some("mvp"), "vit-b16", Strategy::Finetune), "MVP Finetuned");
+        assert_eq!(l(Some("mvp"), "vit-b16+coin", Strategy::Finetune), "MVP Finetuned + CoIn");
         assert_eq!(l(Some("vip"), "resnet50", Strategy::Frozen), "VIP Frozen");
-        assert_eq!(
-            l(Some("vc1"), "vit-l14+coin", Strategy::Finetune),
-            "VC-1 ViT-L Finetuned + CoIn"
-        );
-        assert_eq!(
-            l(Some("clip"), "vit-b16+adaptformer64", Strategy::Peft),
-            "CLIP PEFT + AdaptFormer-64"
-        );
-        assert_eq!(
-            l(None, "vit-ti16", Strategy::Finetune),
-            "Random-init ViT-Ti Finetuned"
-        );
+        assert_eq!(l(Some("vc1"), "vit-l14+coin", Strategy::Finetune), "VC-1 ViT-L Finetuned + CoIn");
+        assert_eq!(l(Some("clip"), "vit-b16+adaptformer64", Strategy::Peft), "CLIP PEFT + AdaptFormer-64");
+        assert_eq!(l(None, "vit-ti16", Strategy::Finetune), "Random-init ViT-Ti Finetuned");
         assert_eq!(
             RowKey::new(Some("vc1"), "vit-b16+coin-f2", Strategy::Finetune).slug(),
             "vc-1-finetuned-coin-f2-only"

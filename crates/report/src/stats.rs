@@ -27,10 +27,7 @@ pub fn sample_std(xs: &[f64]) -> Option<f64> {
 /// Acklam's rational approximation (relative error below 1.2e-9), ample for
 /// choosing a z for a confidence level.
 pub fn normal_quantile(p: f64) -> f64 {
-    assert!(
-        p > 0.0 && p < 1.0,
-        "normal_quantile needs 0 < p < 1, got {p}"
-    );
+    assert!(p > 0.0 && p < 1.0, "normal_quantile needs 0 < p < 1, got {p}");
     const A: [f64; 6] = [
         -3.969683028665376e+01,
         2.209460984245205e+02,
@@ -54,12 +51,7 @@ pub fn normal_quantile(p: f64) -> f64 {
         4.374664141464968e+00,
         2.938163982698783e+00,
     ];
-    const D: [f64; 4] = [
-        7.784695709041462e-03,
-        3.224671290700398e-01,
-        2.445134137142996e+00,
-        3.754408661907416e+00,
-    ];
+    const D: [f64; 4] = [7.784695709041462e-03, 3.224671290700398e-01, 2.445134137142996e+00, 3.754408661907416e+00];
     const P_LOW: f64 = 0.02425;
     let tail = |q: f64| {
         (((((C[0] * q + C[1]) * q + C[2]) * q + C[3]) * q + C[4]) * q + C[5])

@@ -21,10 +21,7 @@ use crate::tasks::{known_domain, known_task, DOMAINS, TASKS};
 pub fn domain_score(tasks: &[MeanStd]) -> Option<MeanStd> {
     let means: Vec<f64> = tasks.iter().map(|t| t.mean).collect();
     let stds: Vec<f64> = tasks.iter().filter_map(|t| t.std).collect();
-    Some(MeanStd {
-        mean: mean(&means)?,
-        std: mean(&stds),
-    })
+    Some(MeanStd { mean: mean(&means)?, std: mean(&stds) })
 }
 
 /// The Mean column: the mean of the domain scores.
@@ -124,44 +121,23 @@ pub fn build_tables(runs: &[RunResult], paper: &Paper, options: TableOptions) ->
 }
 
 fn domain_rank(domain: &str) -> usize {
-    DOMAINS
-        .iter()
-        .position(|d| d.id == domain)
-        .unwrap_or(DOMAINS.len())
+    DOMAINS.iter().position(|d| d.id == domain).unwrap_or(DOMAINS.len())
 }
 
-fn build_table_set(
-    preset: &str,
-    runs: &[&RunResult],
-    paper: &Paper,
-    options: TableOptions,
-) -> TableSet {
+fn build_table_set(preset: &str, runs: &[&RunResult], paper: &Paper, options: TableOptions) -> TableSet {
     // Columns: the protocol's 12 tasks always (the paper's layout), then any other task found.
     let mut tasks: Vec<TaskColumn> = TASKS
         .iter()
-        .map(|t| TaskColumn {
-            id: t.id.into(),
-            domain: t.domain.into(),
-            title: t.paper_name.into(),
-            metric: t.metric,
-        })
+        .map(|t| TaskColumn { id: t.id.into(), domain: t.domain.into(), title: t.paper_name.into(), metric: t.metric })
         .collect();
     let mut extra: BTreeMap<(usize, String, String), Metric> = BTreeMap::new();
     for r in runs {
         if known_task(&r.task).is_none() {
-            extra.insert(
-                (domain_rank(&r.domain), r.domain.clone(), r.task.clone()),
-                r.metric,
-            );
+            extra.insert((domain_rank(&r.domain), r.domain.clone(), r.task.clone()), r.metric);
         }
     }
     for ((_, domain, id), metric) in extra {
-        tasks.push(TaskColumn {
-            title: id.clone(),
-            id,
-            domain,
-            metric,
-        });
+        tasks.push(TaskColumn { title: id.clone(), id, domain, metric });
     }
     tasks.sort_by_key(|t| domain_rank(&t.domain)); // stable: keeps the order within a domain
 
@@ -183,12 +159,7 @@ fn build_table_set(
     let mut by_row: BTreeMap<RowKey, BTreeMap<&str, SeedScores>> = BTreeMap::new();
     for r in runs {
         let Some(score) = r.score() else { continue };
-        by_row
-            .entry(r.row_key())
-            .or_default()
-            .entry(r.task.as_str())
-            .or_default()
-            .push((r.seed, score));
+        by_row.entry(r.row_key()).or_default().entry(r.task.as_str()).or_default().push((r.seed, score));
     }
 
     let expected = options.expected_seeds;
@@ -203,10 +174,7 @@ fn build_table_set(
                     let scores: Vec<f64> = seeded.iter().map(|s| s.1).collect();
                     Some(TaskCell {
                         seeds: seeded.iter().map(|s| s.0).collect(),
-                        value: MeanStd {
-                            mean: mean(&scores)?,
-                            std: sample_std(&scores),
-                        },
+                        value: MeanStd { mean: mean(&scores)?, std: sample_std(&scores) },
                         scores,
                     })
                 })
@@ -214,11 +182,7 @@ fn build_table_set(
             let domain_cells: Vec<Option<AggregateCell>> = domains
                 .iter()
                 .map(|d| {
-                    let present: Vec<&TaskCell> = d
-                        .tasks
-                        .iter()
-                        .filter_map(|&i| task_cells[i].as_ref())
-                        .collect();
+                    let present: Vec<&TaskCell> = d.tasks.iter().filter_map(|&i| task_cells[i].as_ref()).collect();
                     let values: Vec<MeanStd> = present.iter().map(|c| c.value).collect();
                     Some(AggregateCell {
                         value: domain_score(&values)?,
@@ -228,13 +192,9 @@ fn build_table_set(
                 })
                 .collect();
             let mean_cell = {
-                let counted: Vec<(&DomainColumn, &Option<AggregateCell>)> = domains
-                    .iter()
-                    .zip(&domain_cells)
-                    .filter(|(d, _)| d.in_mean)
-                    .collect();
-                let present: Vec<&AggregateCell> =
-                    counted.iter().filter_map(|(_, c)| c.as_ref()).collect();
+                let counted: Vec<(&DomainColumn, &Option<AggregateCell>)> =
+                    domains.iter().zip(&domain_cells).filter(|(d, _)| d.in_mean).collect();
+                let present: Vec<&AggregateCell> = counted.iter().filter_map(|(_, c)| c.as_ref()).collect();
                 let means: Vec<f64> = present.iter().map(|c| c.value.mean).collect();
                 overall_mean(&means).map(|m| AggregateCell {
                     value: MeanStd { mean: m, std: None },
@@ -254,14 +214,7 @@ fn build_table_set(
         })
         .collect();
 
-    TableSet {
-        preset: preset.to_string(),
-        expected_seeds: expected,
-        tasks,
-        domains,
-        rows,
-        runs: runs.len(),
-    }
+    TableSet { preset: preset.to_string(), expected_seeds: expected, tasks, domains, rows, runs: runs.len() }
 }
 
 /// One decimal, without a negative zero.
@@ -305,11 +258,7 @@ impl Format {
         match (v.std, self) {
             (None, _) => one_decimal(v.mean),
             (Some(s), Format::Markdown) => format!("{} ± {}", one_decimal(v.mean), one_decimal(s)),
-            (Some(s), Format::Latex) => format!(
-                "{} \\small{{$\\pm$ {}}}",
-                one_decimal(v.mean),
-                one_decimal(s)
-            ),
+            (Some(s), Format::Latex) => format!("{} \\small{{$\\pm$ {}}}", one_decimal(v.mean), one_decimal(s)),
         }
     }
 
@@ -318,11 +267,7 @@ impl Format {
         let delta = signed(ours - p.mean);
         match self {
             Format::Markdown => format!(" (paper {}, Δ {delta})", self.value(p)),
-            Format::Latex => format!(
-                " (paper {}, $\\Delta$ {})",
-                self.value(p),
-                delta.replace('-', "$-$")
-            ),
+            Format::Latex => format!(" (paper {}, $\\Delta$ {})", self.value(p), delta.replace('-', "$-$")),
         }
     }
 
@@ -338,11 +283,7 @@ impl Format {
         } else {
             String::new()
         };
-        format!(
-            "{}{note}{}",
-            self.value(cell.value),
-            self.versus_paper(cell.value.mean, paper)
-        )
+        format!("{}{note}{}", self.value(cell.value), self.versus_paper(cell.value.mean, paper))
     }
 
     fn aggregate_cell(self, cell: Option<&AggregateCell>, paper: Option<MeanStd>) -> String {
@@ -354,11 +295,7 @@ impl Format {
         } else {
             format!(" [incomplete: {}/{} runs]", cell.runs, cell.expected_runs)
         };
-        format!(
-            "{}{note}{}",
-            self.value(cell.value),
-            self.versus_paper(cell.value.mean, paper)
-        )
+        format!("{}{note}{}", self.value(cell.value), self.versus_paper(cell.value.mean, paper))
     }
 }
 
@@ -384,11 +321,8 @@ impl TableSet {
         self.tasks
             .iter()
             .map(|t| {
-                let domain = self
-                    .domains
-                    .iter()
-                    .find(|d| d.id == t.domain)
-                    .map_or(t.domain.as_str(), |d| d.title.as_str());
+                let domain =
+                    self.domains.iter().find(|d| d.id == t.domain).map_or(t.domain.as_str(), |d| d.title.as_str());
                 format!("{domain} {}", t.title)
             })
             .collect()
@@ -403,10 +337,7 @@ impl TableSet {
     }
 
     fn paper_mean(row: &Row) -> Option<MeanStd> {
-        Some(MeanStd {
-            mean: row.paper.as_ref()?.mean?,
-            std: None,
-        })
+        Some(MeanStd { mean: row.paper.as_ref()?.mean?, std: None })
     }
 
     fn runs_text(&self) -> String {
@@ -471,11 +402,7 @@ impl TableSet {
             .map(|row| {
                 let mut cells = vec![row.label.clone()];
                 for (t, cell) in self.tasks.iter().zip(&row.tasks) {
-                    cells.push(MARKDOWN.task_cell(
-                        cell.as_ref(),
-                        Self::paper_task(row, t),
-                        self.expected_seeds,
-                    ));
+                    cells.push(MARKDOWN.task_cell(cell.as_ref(), Self::paper_task(row, t), self.expected_seeds));
                 }
                 cells
             })
@@ -507,15 +434,7 @@ impl TableSet {
         if let Some(g) = group_header {
             let _ = writeln!(out, "{g} \\\\");
         }
-        let _ = writeln!(
-            out,
-            "{} \\\\",
-            header
-                .iter()
-                .map(|h| latex_escape(h))
-                .collect::<Vec<_>>()
-                .join(" & ")
-        );
+        let _ = writeln!(out, "{} \\\\", header.iter().map(|h| latex_escape(h)).collect::<Vec<_>>().join(" & "));
         let _ = writeln!(out, "\\midrule");
         for r in rows {
             let _ = writeln!(out, "{} \\\\", r.join(" & "));
@@ -544,13 +463,7 @@ impl TableSet {
             })
             .collect();
         let spec = format!("l{}", "c".repeat(self.domains.len() + 1));
-        self.latex_table(
-            &format!("Main results, preset {}", self.preset),
-            &spec,
-            None,
-            &header,
-            &rows,
-        )
+        self.latex_table(&format!("Main results, preset {}", self.preset), &spec, None, &header, &rows)
     }
 
     /// The per-task table as a LaTeX `tabular`, tasks grouped under their domains.
@@ -563,42 +476,22 @@ impl TableSet {
             .map(|row| {
                 let mut cells = vec![latex_escape(&row.label)];
                 for (t, cell) in self.tasks.iter().zip(&row.tasks) {
-                    cells.push(LATEX.task_cell(
-                        cell.as_ref(),
-                        Self::paper_task(row, t),
-                        self.expected_seeds,
-                    ));
+                    cells.push(LATEX.task_cell(cell.as_ref(), Self::paper_task(row, t), self.expected_seeds));
                 }
                 cells
             })
             .collect();
-        let spec = format!(
-            "l|{}",
-            self.domains
-                .iter()
-                .map(|d| "c".repeat(d.tasks.len()))
-                .collect::<Vec<_>>()
-                .join("|")
-        );
+        let spec =
+            format!("l|{}", self.domains.iter().map(|d| "c".repeat(d.tasks.len())).collect::<Vec<_>>().join("|"));
         let last = self.domains.len().saturating_sub(1);
         let group = std::iter::once(String::new())
             .chain(self.domains.iter().enumerate().map(|(i, d)| {
                 let rule = if i == last { "c" } else { "c|" };
-                format!(
-                    "\\multicolumn{{{}}}{{{rule}}}{{{}}}",
-                    d.tasks.len(),
-                    latex_escape(&d.title)
-                )
+                format!("\\multicolumn{{{}}}{{{rule}}}{{{}}}", d.tasks.len(), latex_escape(&d.title))
             }))
             .collect::<Vec<_>>()
             .join(" & ");
-        self.latex_table(
-            &format!("Per-task results, preset {}", self.preset),
-            &spec,
-            Some(group),
-            &header,
-            &rows,
-        )
+        self.latex_table(&format!("Per-task results, preset {}", self.preset), &spec, Some(group), &header, &rows)
     }
 
     /// Writes `main.md`, `per_task.md`, `main.tex`, `per_task.tex` under `out/<preset>/`

@@ -28,32 +28,13 @@ pub struct KnownDomain {
 }
 
 pub const DOMAINS: [KnownDomain; 3] = [
-    KnownDomain {
-        id: "adroit",
-        title: "Adroit",
-    },
-    KnownDomain {
-        id: "metaworld",
-        title: "MetaWorld",
-    },
-    KnownDomain {
-        id: "dmc",
-        title: "DMC",
-    },
+    KnownDomain { id: "adroit", title: "Adroit" },
+    KnownDomain { id: "metaworld", title: "MetaWorld" },
+    KnownDomain { id: "dmc", title: "DMC" },
 ];
 
-const fn task(
-    id: &'static str,
-    domain: &'static str,
-    paper_name: &'static str,
-    metric: Metric,
-) -> KnownTask {
-    KnownTask {
-        id,
-        domain,
-        paper_name,
-        metric,
-    }
+const fn task(id: &'static str, domain: &'static str, paper_name: &'static str, metric: Metric) -> KnownTask {
+    KnownTask { id, domain, paper_name, metric }
 }
 
 // DMC is scored by normalised return, the manipulation domains by success (DESIGN §3).
@@ -65,12 +46,7 @@ pub const TASKS: [KnownTask; 12] = [
     task("adroit-relocate", "adroit", "relocate", SUCCESS),
     task("metaworld-hammer", "metaworld", "hammer", SUCCESS),
     task("metaworld-drawer-open", "metaworld", "drawer open", SUCCESS),
-    task(
-        "metaworld-button-press-topdown",
-        "metaworld",
-        "button press",
-        SUCCESS,
-    ),
+    task("metaworld-button-press-topdown", "metaworld", "button press", SUCCESS),
     task("metaworld-bin-picking", "metaworld", "bin picking", SUCCESS),
     task("metaworld-assembly", "metaworld", "assembly", SUCCESS),
     task("dmc-walker-stand", "dmc", "walker stand", RETURN),

@@ -2,9 +2,7 @@
 
 mod common;
 
-use coinbench_report::{
-    build_tables, load_runs, plot_domain_bars, plot_learning_curves, Paper, TableOptions,
-};
+use coinbench_report::{build_tables, load_runs, plot_domain_bars, plot_learning_curves, Paper, TableOptions};
 use std::path::Path;
 
 fn assert_real_png(path: &Path) {
@@ -16,11 +14,7 @@ fn assert_real_png(path: &Path) {
     let channels = info.color_type.samples();
     let first = &pixels[..channels];
     let differing = pixels.chunks(channels).filter(|p| *p != first).count();
-    assert!(
-        differing > 1000,
-        "{}: only {differing} pixels differ from the first",
-        path.display()
-    );
+    assert!(differing > 1000, "{}: only {differing} pixels differ from the first", path.display());
 }
 
 #[test]
@@ -28,8 +22,8 @@ fn curves_and_bars_are_written_and_not_empty() {
     let dir = tempfile::tempdir().unwrap();
     common::write_fixture(&dir.path().join("runs"));
     let (runs, _) = load_runs(&dir.path().join("runs"));
-    let out = std::env::var_os("COINBENCH_KEEP_PLOTS")
-        .map_or_else(|| dir.path().join("plots"), std::path::PathBuf::from);
+    let out =
+        std::env::var_os("COINBENCH_KEEP_PLOTS").map_or_else(|| dir.path().join("plots"), std::path::PathBuf::from);
 
     let curves = plot_learning_curves(&runs, &out).unwrap();
     // 7 (preset, task, row) groups in the fixture (paper: pen ×3 rows, relocate ×2, walker stand; smoke: pen), two formats each.
@@ -43,10 +37,7 @@ fn curves_and_bars_are_written_and_not_empty() {
         bars.extend(plot_domain_bars(set, &out).unwrap());
     }
     // paper: Adroit and DMC have results; smoke: Adroit.
-    assert!(
-        bars.contains(&out.join("paper/bars/adroit.png")),
-        "{bars:?}"
-    );
+    assert!(bars.contains(&out.join("paper/bars/adroit.png")), "{bars:?}");
     assert!(bars.contains(&out.join("paper/bars/dmc.svg")), "{bars:?}");
     assert_eq!(bars.len(), 6, "{bars:?}");
 
@@ -57,11 +48,7 @@ fn curves_and_bars_are_written_and_not_empty() {
             Some("png") => assert_real_png(path),
             Some("svg") => {
                 let text = std::fs::read_to_string(path).unwrap();
-                assert!(
-                    text.contains("<svg") && text.contains("<text"),
-                    "{}",
-                    path.display()
-                );
+                assert!(text.contains("<svg") && text.contains("<text"), "{}", path.display());
             }
             other => panic!("unexpected file {other:?}"),
         }

@@ -23,10 +23,7 @@ fn success_entry(k: usize) -> BaselineEntry {
 
 /// Ten normalised returns around `centre` with per-episode sample std ≈ 3.2.
 fn returns(centre: f64) -> Vec<f64> {
-    [-4.0, 3.0, -2.0, 5.0, 0.0, -3.0, 2.0, -5.0, 4.0, 0.0]
-        .iter()
-        .map(|d| centre + d)
-        .collect()
+    [-4.0, 3.0, -2.0, 5.0, 0.0, -3.0, 2.0, -5.0, 4.0, 0.0].iter().map(|d| centre + d).collect()
 }
 
 fn return_entry(scores: Vec<f64>) -> BaselineEntry {
@@ -42,52 +39,25 @@ fn return_entry(scores: Vec<f64>) -> BaselineEntry {
 }
 
 fn outcome(entry: &BaselineEntry, current: &[f64]) -> Outcome {
-    compare(entry, current, &Thresholds::default())
-        .unwrap()
-        .outcome
+    compare(entry, current, &Thresholds::default()).unwrap().outcome
 }
 
 #[test]
 fn success_rates() {
     let base = success_entry(24);
-    assert_eq!(
-        outcome(&base, &successes(24, 25)),
-        Outcome::Pass,
-        "unchanged"
-    );
-    assert_eq!(
-        outcome(&base, &successes(22, 25)),
-        Outcome::Pass,
-        "24 → 22 of 25 is within noise"
-    );
-    assert_eq!(
-        outcome(&base, &successes(12, 25)),
-        Outcome::Regressed,
-        "24 → 12 of 25"
-    );
-    assert_eq!(
-        outcome(&base, &successes(25, 25)),
-        Outcome::Pass,
-        "one more success"
-    );
-    assert_eq!(
-        outcome(&success_entry(12), &successes(24, 25)),
-        Outcome::Improved
-    );
+    assert_eq!(outcome(&base, &successes(24, 25)), Outcome::Pass, "unchanged");
+    assert_eq!(outcome(&base, &successes(22, 25)), Outcome::Pass, "24 → 22 of 25 is within noise");
+    assert_eq!(outcome(&base, &successes(12, 25)), Outcome::Regressed, "24 → 12 of 25");
+    assert_eq!(outcome(&base, &successes(25, 25)), Outcome::Pass, "one more success");
+    assert_eq!(outcome(&success_entry(12), &successes(24, 25)), Outcome::Improved);
     // A different number of episodes is compared as such (the interval widens with fewer).
     assert_eq!(outcome(&base, &successes(9, 10)), Outcome::Pass);
     assert_eq!(outcome(&base, &successes(40, 100)), Outcome::Regressed);
 
     let v = compare(&base, &successes(12, 25), &Thresholds::default()).unwrap();
-    assert_eq!(
-        (v.baseline_successes, v.current_successes),
-        (Some(24), Some(12))
-    );
+    assert_eq!((v.baseline_successes, v.current_successes), (Some(24), Some(12)));
     assert!((v.delta + 48.0).abs() < 1e-9);
-    assert!(
-        v.delta_low < v.delta && v.delta < v.delta_high && v.delta_high < 0.0,
-        "{v:?}"
-    );
+    assert!(v.delta_low < v.delta && v.delta < v.delta_high && v.delta_high < 0.0, "{v:?}");
 }
 
 #[test]
@@ -95,16 +65,8 @@ fn normalised_returns() {
     let base = return_entry(returns(80.0));
     assert_eq!(outcome(&base, &returns(80.0)), Outcome::Pass, "unchanged");
     // Band: 1.645 · √(2 · 10.0/10) ≈ 2.3 points.
-    assert_eq!(
-        outcome(&base, &returns(78.5)),
-        Outcome::Pass,
-        "1.5 points is within noise"
-    );
-    assert_eq!(
-        outcome(&base, &returns(70.0)),
-        Outcome::Regressed,
-        "10 points down"
-    );
+    assert_eq!(outcome(&base, &returns(78.5)), Outcome::Pass, "1.5 points is within noise");
+    assert_eq!(outcome(&base, &returns(70.0)), Outcome::Regressed, "10 points down");
     assert_eq!(outcome(&base, &returns(90.0)), Outcome::Improved);
 
     // A deterministic task (std 0): the minimum band of 1 point still absorbs numerical noise.
@@ -117,19 +79,8 @@ fn normalised_returns() {
 fn scores_that_cannot_be_compared_are_errors() {
     let base = success_entry(24);
     assert!(compare(&base, &[], &Thresholds::default()).is_err());
-    assert!(
-        compare(&base, &[100.0, 1.0], &Thresholds::default()).is_err(),
-        "success scores are 0 or 100"
-    );
-    assert!(BaselineEntry::new(
-        PathBuf::from("x"),
-        "t",
-        Metric::Success,
-        vec![1],
-        25,
-        successes(3, 5)
-    )
-    .is_err());
+    assert!(compare(&base, &[100.0, 1.0], &Thresholds::default()).is_err(), "success scores are 0 or 100");
+    assert!(BaselineEntry::new(PathBuf::from("x"), "t", Metric::Success, vec![1], 25, successes(3, 5)).is_err());
 }
 
 #[test]
@@ -148,26 +99,14 @@ fn baseline_round_trip_update_and_report() {
     assert_eq!(report.rows[0].outcome(), Outcome::Regressed);
     assert_eq!(report.rows[1].outcome(), Outcome::Pass);
     let text = report.to_string();
-    assert!(
-        text.contains("REGRESSED")
-            && text.contains("96.0 (24/25)")
-            && text.contains("48.0 (12/25)"),
-        "{text}"
-    );
-    assert!(
-        text.ends_with("1 passed, 0 improved, 1 regressed, 0 errors\n"),
-        "{text}"
-    );
+    assert!(text.contains("REGRESSED") && text.contains("96.0 (24/25)") && text.contains("48.0 (12/25)"), "{text}");
+    assert!(text.ends_with("1 passed, 0 improved, 1 regressed, 0 errors\n"), "{text}");
     let json: serde_json::Value = serde_json::from_str(&report.to_json()).unwrap();
     assert_eq!(json["schema"], "coinbench.regress/1");
     assert_eq!(json["rows"][0]["verdict"]["outcome"], "regressed");
 
     let unchanged = vec![Ok(successes(24, 25)), Ok(returns(80.0))];
-    assert!(
-        !Report::build(&path, &loaded, &unchanged, Thresholds::default())
-            .unwrap()
-            .failed()
-    );
+    assert!(!Report::build(&path, &loaded, &unchanged, Thresholds::default()).unwrap().failed());
 
     let missing = vec![Err("checkpoint not found".to_string()), Ok(returns(80.0))];
     let report = Report::build(&path, &loaded, &missing, Thresholds::default()).unwrap();
@@ -186,23 +125,15 @@ fn baseline_round_trip_update_and_report() {
 fn a_baseline_with_another_schema_is_refused_with_its_name() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("old.json");
-    std::fs::write(
-        &path,
-        r#"{"schema": "coinbench.baseline/0", "created": "", "entries": []}"#,
-    )
-    .unwrap();
+    std::fs::write(&path, r#"{"schema": "coinbench.baseline/0", "created": "", "entries": []}"#).unwrap();
     let err = format!("{:#}", Baseline::load(&path).unwrap_err());
-    assert!(
-        err.contains("old.json") && err.contains("coinbench.baseline/0"),
-        "{err}"
-    );
+    assert!(err.contains("old.json") && err.contains("coinbench.baseline/0"), "{err}");
 }
 
 /// The example shipped in results/baselines documents the format; it must stay loadable.
 #[test]
 fn the_shipped_example_baseline_loads() {
-    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../../results/baselines/example.json");
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../results/baselines/example.json");
     let baseline = Baseline::load(&path).unwrap();
     assert_eq!(baseline.entries.len(), 2);
     assert_eq!(baseline.entries[0].total_episodes(), 25);

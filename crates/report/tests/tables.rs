@@ -7,7 +7,8 @@ mod common;
 use coinbench_report::{build_tables, load_runs, Paper, Problem, TableOptions};
 use std::path::Path;
 
-const LEGEND: &str = "Cells: ours, mean ± sample std over seeds (expected 3), then the paper's value and Δ = ours − paper. \
+const LEGEND: &str =
+    "Cells: ours, mean ± sample std over seeds (expected 3), then the paper's value and Δ = ours − paper. \
 A domain is the mean of its tasks ± their mean std; Mean is the mean of Adroit, MetaWorld and DMC. \
 [k/3 seeds] and [incomplete: runs/expected] mark cells short of runs.";
 
@@ -59,36 +60,14 @@ fn results_directory_gives_exactly_the_expected_tables() {
 
     // Each bad file is named, with what is wrong with it, and nothing else is skipped.
     let named: Vec<&Path> = warnings.iter().map(|w| w.path.as_path()).collect();
-    assert_eq!(
-        named,
-        bad.iter().map(|p| p.as_path()).collect::<Vec<_>>(),
-        "{warnings:?}"
-    );
-    assert!(
-        matches!(warnings[0].problem, Problem::Corrupt(_)),
-        "{}",
-        warnings[0]
-    );
-    assert!(
-        matches!(
-            &warnings[1].problem,
-            Problem::OtherSchemaVersion { age: "older", .. }
-        ),
-        "{}",
-        warnings[1]
-    );
+    assert_eq!(named, bad.iter().map(|p| p.as_path()).collect::<Vec<_>>(), "{warnings:?}");
+    assert!(matches!(warnings[0].problem, Problem::Corrupt(_)), "{}", warnings[0]);
+    assert!(matches!(&warnings[1].problem, Problem::OtherSchemaVersion { age: "older", .. }), "{}", warnings[1]);
     assert_eq!(warnings[2].problem, Problem::Partial { status: "running" });
-    assert!(
-        warnings[1].to_string().contains("seed500.json"),
-        "{}",
-        warnings[1]
-    );
+    assert!(warnings[1].to_string().contains("seed500.json"), "{}", warnings[1]);
 
     let sets = build_tables(&runs, Paper::embedded(), TableOptions::default());
-    assert_eq!(
-        sets.iter().map(|s| s.preset.as_str()).collect::<Vec<_>>(),
-        ["paper", "smoke"]
-    );
+    assert_eq!(sets.iter().map(|s| s.preset.as_str()).collect::<Vec<_>>(), ["paper", "smoke"]);
     let (paper, smoke) = (&sets[0], &sets[1]);
     assert_eq!(paper.main_markdown(), expected_paper_main());
     assert_eq!(paper.per_task_markdown(), expected_paper_per_task());
@@ -96,34 +75,20 @@ fn results_directory_gives_exactly_the_expected_tables() {
     assert_eq!(smoke.per_task_markdown(), expected_smoke_per_task());
 
     let latex = paper.per_task_latex();
+    assert!(latex.contains("\\begin{tabular}{l|cc|ccccc|ccccc}"), "{latex}");
     assert!(
-        latex.contains("\\begin{tabular}{l|cc|ccccc|ccccc}"),
+        latex.contains(
+            "MVP Finetuned & 80.0 \\small{$\\pm$ 4.0} (paper 81.3 \\small{$\\pm$ 2.3}, $\\Delta$ $-$1.3) & \
+84.0 \\small{$\\pm$ 5.7} [2/3 seeds] (paper 82.7 \\small{$\\pm$ 8.3}, $\\Delta$ +1.3) & --"
+        ),
         "{latex}"
     );
-    assert!(latex.contains(
-        "MVP Finetuned & 80.0 \\small{$\\pm$ 4.0} (paper 81.3 \\small{$\\pm$ 2.3}, $\\Delta$ $-$1.3) & \
-84.0 \\small{$\\pm$ 5.7} [2/3 seeds] (paper 82.7 \\small{$\\pm$ 8.3}, $\\Delta$ +1.3) & --"
-    ), "{latex}");
 
     let out = dir.path().join("tables");
     let written = paper.write(&out).unwrap();
-    let names: Vec<String> = written
-        .iter()
-        .map(|p| p.strip_prefix(&out).unwrap().display().to_string())
-        .collect();
-    assert_eq!(
-        names,
-        [
-            "paper/main.md",
-            "paper/per_task.md",
-            "paper/main.tex",
-            "paper/per_task.tex"
-        ]
-    );
-    assert_eq!(
-        std::fs::read_to_string(&written[0]).unwrap(),
-        expected_paper_main()
-    );
+    let names: Vec<String> = written.iter().map(|p| p.strip_prefix(&out).unwrap().display().to_string()).collect();
+    assert_eq!(names, ["paper/main.md", "paper/per_task.md", "paper/main.tex", "paper/per_task.tex"]);
+    assert_eq!(std::fs::read_to_string(&written[0]).unwrap(), expected_paper_main());
     // Nothing but the four files: the temporary files of the atomic writes are gone.
     assert_eq!(std::fs::read_dir(out.join("paper")).unwrap().count(), 4);
 }
@@ -172,14 +137,8 @@ fn a_hand_written_run_file_parses() {
         Path::new("results/runs/paper/metaworld-drawer-open/mvp-finetuned-coin/seed100.json")
     );
     // A `best` that is not the best evaluation is refused.
-    let wrong = text.replace(
-        r#""best": {"epoch": 5, "score": 84.0}"#,
-        r#""best": {"epoch": 5, "score": 90.0}"#,
-    );
-    assert!(matches!(
-        coinbench_report::schema::parse_run(wrong.as_bytes()),
-        Err(Problem::Invalid(_))
-    ));
+    let wrong = text.replace(r#""best": {"epoch": 5, "score": 84.0}"#, r#""best": {"epoch": 5, "score": 90.0}"#);
+    assert!(matches!(coinbench_report::schema::parse_run(wrong.as_bytes()), Err(Problem::Invalid(_))));
     let newer = text.replace("coinbench.run/1", "coinbench.run/2");
     assert!(matches!(
         coinbench_report::schema::parse_run(newer.as_bytes()),
@@ -191,50 +150,18 @@ fn a_hand_written_run_file_parses() {
 type MainRow = (&'static str, [(f64, f64); 3], f64);
 const MAIN_TABLE: [MainRow; 13] = [
     ("VIP Frozen", [(58.0, 7.6), (92.0, 3.5), (64.4, 3.8)], 71.5),
-    (
-        "VIP Finetuned",
-        [(63.3, 4.6), (95.5, 3.9), (82.4, 1.8)],
-        80.4,
-    ),
+    ("VIP Finetuned", [(63.3, 4.6), (95.5, 3.9), (82.4, 1.8)], 80.4),
     ("R3M Frozen", [(61.3, 6.3), (92.5, 2.9), (69.8, 3.8)], 74.5),
-    (
-        "R3M Finetuned",
-        [(78.7, 3.5), (94.9, 3.5), (81.8, 1.7)],
-        85.1,
-    ),
+    ("R3M Finetuned", [(78.7, 3.5), (94.9, 3.5), (81.8, 1.7)], 85.1),
     ("CLIP Frozen", [(38.7, 3.2), (60.5, 5.1), (37.4, 2.3)], 45.5),
-    (
-        "CLIP Finetuned",
-        [(47.3, 3.2), (68.8, 8.1), (62.8, 4.6)],
-        59.6,
-    ),
-    (
-        "CLIP Finetuned + CoIn",
-        [(52.7, 6.2), (88.8, 3.1), (71.1, 3.7)],
-        70.9,
-    ),
+    ("CLIP Finetuned", [(47.3, 3.2), (68.8, 8.1), (62.8, 4.6)], 59.6),
+    ("CLIP Finetuned + CoIn", [(52.7, 6.2), (88.8, 3.1), (71.1, 3.7)], 70.9),
     ("MVP Frozen", [(58.0, 3.5), (89.6, 5.0), (64.6, 5.2)], 70.7),
-    (
-        "MVP Finetuned",
-        [(82.0, 5.3), (94.1, 4.9), (77.4, 1.9)],
-        84.5,
-    ),
-    (
-        "MVP Finetuned + CoIn",
-        [(83.3, 4.6), (94.9, 3.5), (80.5, 2.5)],
-        86.2,
-    ),
+    ("MVP Finetuned", [(82.0, 5.3), (94.1, 4.9), (77.4, 1.9)], 84.5),
+    ("MVP Finetuned + CoIn", [(83.3, 4.6), (94.9, 3.5), (80.5, 2.5)], 86.2),
     ("VC-1 Frozen", [(50.0, 5.4), (86.7, 5.4), (61.0, 3.2)], 65.9),
-    (
-        "VC-1 Finetuned",
-        [(73.3, 5.2), (93.9, 4.0), (74.9, 3.5)],
-        80.7,
-    ),
-    (
-        "VC-1 Finetuned + CoIn",
-        [(77.3, 5.1), (95.7, 2.2), (80.7, 4.2)],
-        84.6,
-    ),
+    ("VC-1 Finetuned", [(73.3, 5.2), (93.9, 4.0), (74.9, 3.5)], 80.7),
+    ("VC-1 Finetuned + CoIn", [(77.3, 5.1), (95.7, 2.2), (80.7, 4.2)], 84.6),
 ];
 
 #[test]
@@ -242,23 +169,16 @@ fn aggregation_reproduces_the_papers_main_table_from_its_per_task_table() {
     let paper = Paper::embedded();
     // The paper rounds half-way values either way (83.35 → 83.3, 80.56 → 80.5), so "to 0.1"
     // means within 0.1 of the printed value.
-    let close =
-        |a: f64, b: f64, what: &str| assert!((a - b).abs() <= 0.1 + 1e-9, "{what}: {a} vs {b}");
+    let close = |a: f64, b: f64, what: &str| assert!((a - b).abs() <= 0.1 + 1e-9, "{what}: {a} vs {b}");
     for (label, domains, mean) in MAIN_TABLE {
-        let row = paper
-            .row(label)
-            .unwrap_or_else(|| panic!("{label} missing"));
+        let row = paper.row(label).unwrap_or_else(|| panic!("{label} missing"));
         let (aggregated, aggregated_mean) = row.aggregated_from_tasks().unwrap();
         for (domain, (m, s)) in ["adroit", "metaworld", "dmc"].into_iter().zip(domains) {
             let v = aggregated[domain];
             close(v.mean, m, &format!("{label} {domain} mean"));
             close(v.std.unwrap(), s, &format!("{label} {domain} std"));
             // What the tables compare against agrees too, whichever table printed it.
-            close(
-                row.domains[domain].mean,
-                m,
-                &format!("{label} {domain} reference"),
-            );
+            close(row.domains[domain].mean, m, &format!("{label} {domain} reference"));
         }
         close(aggregated_mean, mean, &format!("{label} Mean"));
         close(row.mean.unwrap(), mean, &format!("{label} Mean reference"));
@@ -279,8 +199,7 @@ fn aggregation_reproduces_the_papers_main_table_from_its_per_task_table() {
 /// The crate ships a copy of the paper's numbers; it must not drift from the project's.
 #[test]
 fn embedded_paper_numbers_match_the_shared_copy() {
-    let shared =
-        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/paper/paper_results.json");
+    let shared = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/paper/paper_results.json");
     let Ok(text) = std::fs::read_to_string(&shared) else {
         eprintln!("{} not present; skipped", shared.display());
         return;
@@ -288,10 +207,5 @@ fn embedded_paper_numbers_match_the_shared_copy() {
     let embedded = include_str!("../data/paper_results.json");
     let a: serde_json::Value = serde_json::from_str(&text).unwrap();
     let b: serde_json::Value = serde_json::from_str(embedded).unwrap();
-    assert_eq!(
-        a,
-        b,
-        "crates/report/data/paper_results.json differs from {}",
-        shared.display()
-    );
+    assert_eq!(a, b, "crates/report/data/paper_results.json differs from {}", shared.display());
 }

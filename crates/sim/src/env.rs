@@ -56,7 +56,14 @@ impl TaskEnv {
             let pixels = FrameBuffer::new(&adapter.getattr("frames")?.getattr("pixels")?)?;
             Ok((adapter.unbind(), pixels))
         })?;
-        Ok(TaskEnv { spec: spec.clone(), render: render.clone(), adapter, pixels, proprio: Vec::new(), state: Vec::new() })
+        Ok(TaskEnv {
+            spec: spec.clone(),
+            render: render.clone(),
+            adapter,
+            pixels,
+            proprio: Vec::new(),
+            state: Vec::new(),
+        })
     }
 
     pub fn spec(&self) -> &TaskSpec {

@@ -23,16 +23,9 @@ pub enum PyBridgeError {
 
 /// Turns a Python exception into an error that carries its type, message and traceback.
 pub fn describe(py: Python<'_>, err: PyErr) -> PyBridgeError {
-    let kind = err
-        .get_type(py)
-        .name()
-        .map(|n| n.to_string())
-        .unwrap_or_else(|_| "Exception".into());
+    let kind = err.get_type(py).name().map(|n| n.to_string()).unwrap_or_else(|_| "Exception".into());
     let message = err.value(py).to_string();
-    let traceback = err
-        .traceback(py)
-        .and_then(|tb| tb.format().ok())
-        .unwrap_or_default();
+    let traceback = err.traceback(py).and_then(|tb| tb.format().ok()).unwrap_or_default();
     PyBridgeError::Raised { kind, message, traceback }
 }
 
@@ -79,9 +72,6 @@ pub fn with_python<F, R>(f: F) -> Result<R, PyBridgeError>
 where
     F: for<'py> FnOnce(Python<'py>) -> PyResult<R>,
 {
-    READY
-        .get_or_init(initialise)
-        .clone()
-        .map_err(PyBridgeError::Setup)?;
+    READY.get_or_init(initialise).clone().map_err(PyBridgeError::Setup)?;
     Python::attach(|py| f(py).map_err(|e| describe(py, e)))
 }

@@ -24,12 +24,26 @@ pub struct RenderSettings {
 impl RenderSettings {
     /// The simulators' own quality at the protocol's 256×256 (the paper preset).
     pub fn full(size: usize) -> Self {
-        RenderSettings { width: size, height: size, shadows: true, reflections: true, shadow_size: None, offsamples: None }
+        RenderSettings {
+            width: size,
+            height: size,
+            shadows: true,
+            reflections: true,
+            shadow_size: None,
+            offsamples: None,
+        }
     }
 
     /// Shadows, reflections and multisampling off: 5–10× cheaper on a CPU renderer.
     pub fn fast(size: usize) -> Self {
-        RenderSettings { width: size, height: size, shadows: false, reflections: false, shadow_size: None, offsamples: Some(0) }
+        RenderSettings {
+            width: size,
+            height: size,
+            shadows: false,
+            reflections: false,
+            shadow_size: None,
+            offsamples: Some(0),
+        }
     }
 
     /// Everything that decides what a task's frames look like: these settings plus the

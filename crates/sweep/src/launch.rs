@@ -115,7 +115,8 @@ impl Sweep {
             LauncherKind::Slurm => {
                 let indices: Vec<usize> = pending.iter().map(|r| r.index).collect();
                 let next = self.registry.submissions(&self.spec.name).last().map_or(1, |(_, s)| s.number + 1);
-                let planned_dir = self.registry.sweep_dir(&self.spec.name).join("submissions").join(format!("{next:03}"));
+                let planned_dir =
+                    self.registry.sweep_dir(&self.spec.name).join("submissions").join(format!("{next:03}"));
                 let script_for = |dir: &Path| {
                     array_script(&ScriptInput {
                         job_name: &format!("coinbench-{}", self.spec.name),
@@ -155,7 +156,13 @@ impl Sweep {
 }
 
 /// Performs run `index` of the submission in `dir` (what an array task or pool slot runs).
-pub fn run_submission_index(dir: &Path, index: usize, catalogue: &dyn Catalogue, registry: &Registry, exe: &Path) -> Result<()> {
+pub fn run_submission_index(
+    dir: &Path,
+    index: usize,
+    catalogue: &dyn Catalogue,
+    registry: &Registry,
+    exe: &Path,
+) -> Result<()> {
     let spec = SweepSpec::load(&dir.join("spec.json"))?;
     let submission: Submission = read_json(&dir.join("submission.json"))?;
     let expected = submission
@@ -163,7 +170,9 @@ pub fn run_submission_index(dir: &Path, index: usize, catalogue: &dyn Catalogue,
         .get(&index)
         .with_context(|| format!("submission {} has no run at index {index}", dir.display()))?;
     let runs = spec.expand(catalogue)?;
-    let run = runs.get(index).with_context(|| format!("{} expands to {} runs, not {}", dir.display(), runs.len(), index + 1))?;
+    let run = runs
+        .get(index)
+        .with_context(|| format!("{} expands to {} runs, not {}", dir.display(), runs.len(), index + 1))?;
     if &run.id != expected {
         bail!(
             "run {index} of {} is now {} but was {expected} when submitted: its config changed since \

@@ -89,7 +89,13 @@ pub fn run_pool(
                 command.env("CUDA_VISIBLE_DEVICES", gpus.join(","));
             }
             let child = command.spawn().with_context(|| format!("starting {}", exe.display()))?;
-            eprintln!("[{}/{total} done] started run {} ({}): {}", summary.complete + summary.failed.len(), run.index, run.id, run.describe());
+            eprintln!(
+                "[{}/{total} done] started run {} ({}): {}",
+                summary.complete + summary.failed.len(),
+                run.index,
+                run.id,
+                run.describe()
+            );
             slots.push(Slot { child, run: run.index, gpus, started: Instant::now() });
         }
         std::thread::sleep(Duration::from_millis(200));
@@ -107,7 +113,11 @@ pub fn run_pool(
                 Some((completion, _)) if status.success() => {
                     summary.complete += 1;
                     let score = completion.score.map_or("-".into(), |s| format!("{s:.1}"));
-                    eprintln!("[{done}/{total} done] run {} complete: score {score} ({:.0} s)", run.index, slot.started.elapsed().as_secs_f64());
+                    eprintln!(
+                        "[{done}/{total} done] run {} complete: score {score} ({:.0} s)",
+                        run.index,
+                        slot.started.elapsed().as_secs_f64()
+                    );
                 }
                 _ => {
                     summary.failed.push(run.index);

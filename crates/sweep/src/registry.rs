@@ -162,8 +162,8 @@ impl Registry {
 
     /// Records the run as complete; `result` must be a complete result file of it.
     pub fn mark_complete(&self, run: &Run, result_path: &Path, attempt: u32) -> Result<Completion> {
-        let result = parse_run(&std::fs::read(result_path)?)
-            .map_err(|p| anyhow::anyhow!("{} {p}", result_path.display()))?;
+        let result =
+            parse_run(&std::fs::read(result_path)?).map_err(|p| anyhow::anyhow!("{} {p}", result_path.display()))?;
         anyhow::ensure!(
             result_matches(&result, &run.config),
             "{} does not hold run {} ({})",
@@ -171,12 +171,8 @@ impl Registry {
             run.id,
             run.describe()
         );
-        let completion = Completion {
-            result: result_path.to_path_buf(),
-            attempt,
-            finished: utc_timestamp(),
-            score: result.score(),
-        };
+        let completion =
+            Completion { result: result_path.to_path_buf(), attempt, finished: utc_timestamp(), score: result.score() };
         write_json(&self.run_dir(&run.id).join("complete.json"), &completion)?;
         Ok(completion)
     }
@@ -198,7 +194,12 @@ impl Registry {
     }
 
     /// Makes the next submission's directory with the frozen spec and the run map.
-    pub fn new_submission(&self, spec: &SweepSpec, launcher: LauncherKind, runs: &[&Run]) -> Result<(PathBuf, Submission)> {
+    pub fn new_submission(
+        &self,
+        spec: &SweepSpec,
+        launcher: LauncherKind,
+        runs: &[&Run],
+    ) -> Result<(PathBuf, Submission)> {
         let number = self.submissions(&spec.name).last().map_or(1, |(_, s)| s.number + 1);
         let dir = self.sweep_dir(&spec.name).join("submissions").join(format!("{number:03}"));
         std::fs::create_dir_all(dir.parent().context("a submission dir has a parent")?)?;

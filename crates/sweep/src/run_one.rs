@@ -21,7 +21,9 @@ pub enum RunOneOutcome {
     Busy,
     Complete(Completion),
     /// Every attempt the retries allow has failed.
-    Failed { failures: u32 },
+    Failed {
+        failures: u32,
+    },
 }
 
 /// The name of this machine, for attempt records.
@@ -65,12 +67,7 @@ pub fn run_one(registry: &Registry, spec: &SweepSpec, run: &Run, exe: &Path) -> 
         registry.save_attempt(&run.id, &attempt)?;
         let log = registry.attempt_path(&run.id, number, "log");
         let stdout = registry.attempt_path(&run.id, number, "stdout");
-        eprintln!(
-            "run {} ({}): attempt {number} of at most {allowed}, log {}",
-            run.id,
-            run.describe(),
-            log.display()
-        );
+        eprintln!("run {} ({}): attempt {number} of at most {allowed}, log {}", run.id, run.describe(), log.display());
         let started = Instant::now();
         let status = Command::new(exe)
             .args(run.config.train_args())
@@ -86,7 +83,8 @@ pub fn run_one(registry: &Registry, spec: &SweepSpec, run: &Run, exe: &Path) -> 
         attempt.exit_code = status.code();
         attempt.finished = Some(utc_timestamp());
         let completed = if status.success() {
-            reported_result(&stdout).and_then(|result| registry.mark_complete(run, &result.path_in(&registry.runs_root), number))
+            reported_result(&stdout)
+                .and_then(|result| registry.mark_complete(run, &result.path_in(&registry.runs_root), number))
         } else {
             Err(anyhow::anyhow!("coinbench train exited with {status}"))
         };
@@ -113,7 +111,8 @@ pub fn run_one(registry: &Registry, spec: &SweepSpec, run: &Run, exe: &Path) -> 
 fn reported_result(stdout: &Path) -> Result<RunResult> {
     let text = std::fs::read_to_string(stdout)?;
     // Anything a library printed before the JSON is skipped.
-    let start = if text.starts_with('{') { 0 } else { text.find("\n{").map(|i| i + 1).context("no result JSON on stdout")? };
+    let start =
+        if text.starts_with('{') { 0 } else { text.find("\n{").map(|i| i + 1).context("no result JSON on stdout")? };
     let mut stream = serde_json::Deserializer::from_str(&text[start..]).into_iter::<RunResult>();
     stream.next().context("no result JSON on stdout")?.context("the result JSON on stdout is not a run result")
 }

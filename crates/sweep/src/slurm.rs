@@ -112,7 +112,11 @@ pub fn submit(script: &Path) -> Result<String> {
     // `--parsable` prints `JOBID` or `JOBID;CLUSTER`.
     let text = String::from_utf8_lossy(&out.stdout);
     let id = text.trim().split(';').next().unwrap_or_default().to_string();
-    anyhow::ensure!(!id.is_empty() && id.chars().all(|c| c.is_ascii_digit()), "sbatch printed no job id: `{}`", text.trim());
+    anyhow::ensure!(
+        !id.is_empty() && id.chars().all(|c| c.is_ascii_digit()),
+        "sbatch printed no job id: `{}`",
+        text.trim()
+    );
     Ok(id)
 }
 
@@ -144,7 +148,8 @@ pub fn accounted_tasks(job_ids: &[String]) -> Result<BTreeMap<(String, usize), S
         return Ok(BTreeMap::new());
     }
     let list = job_ids.join(",");
-    let out = slurm_command("sacct", &["-n", "-P", "-X", "-j", &list, "-o", "JobID,State"]).map_err(|e| e.to_string())?;
+    let out =
+        slurm_command("sacct", &["-n", "-P", "-X", "-j", &list, "-o", "JobID,State"]).map_err(|e| e.to_string())?;
     let stderr = String::from_utf8_lossy(&out.stderr).trim().to_string();
     if !out.status.success() || stderr.contains("disabled") {
         return Err(format!("sacct: {}", if stderr.is_empty() { "failed".into() } else { stderr }));

@@ -191,8 +191,8 @@ impl SweepSpec {
         if self.schema != SWEEP_SCHEMA {
             bail!("schema `{}`, this coinbench reads `{SWEEP_SCHEMA}`", self.schema);
         }
-        let name_ok = !self.name.is_empty()
-            && self.name.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_');
+        let name_ok =
+            !self.name.is_empty() && self.name.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_');
         if !name_ok {
             bail!("`name` must be letters, digits, `-` or `_` (it names a directory), not `{}`", self.name);
         }
@@ -284,7 +284,10 @@ impl SweepSpec {
                         };
                         let id = config.id();
                         if !seen.insert(id.clone()) {
-                            bail!("row {i} repeats a run of an earlier row: {task} {} {strategy} seed {seed}", row.model);
+                            bail!(
+                                "row {i} repeats a run of an earlier row: {task} {} {strategy} seed {seed}",
+                                row.model
+                            );
                         }
                         // Two runs with one result file would overwrite each other's results.
                         let slot = config.result_slot();
@@ -441,8 +444,19 @@ mod tests {
                 preset: "paper".into(),
                 preset_settings: serde_json::Value::Null,
             };
-            let recorded = (weights != "none").then(|| Weights { kind: weights_kind(weights), path: "p".into(), sha256: None });
-            let result = RunResult::new("adroit-pen", "adroit", Metric::Success, model, recorded, strategy, "paper", 200, serde_json::Value::Null);
+            let recorded =
+                (weights != "none").then(|| Weights { kind: weights_kind(weights), path: "p".into(), sha256: None });
+            let result = RunResult::new(
+                "adroit-pen",
+                "adroit",
+                Metric::Success,
+                model,
+                recorded,
+                strategy,
+                "paper",
+                200,
+                serde_json::Value::Null,
+            );
             assert_eq!(Path::new(&config.result_slot()), result.path_in(Path::new("")), "{model} {weights}");
         }
     }
@@ -453,9 +467,13 @@ mod tests {
             let spec: SweepSpec = serde_json::from_str(text).unwrap();
             format!("{:#}", spec.check().and_then(|_| spec.expand(&Known).map(|_| ())).unwrap_err())
         };
-        let repeated = GRID.replace(r#""preset": "paper-ft-wd""#, r#""preset": "paper""#).replace("vit-b16+coin", "vit-b16");
+        let repeated =
+            GRID.replace(r#""preset": "paper-ft-wd""#, r#""preset": "paper""#).replace("vit-b16+coin", "vit-b16");
         assert!(err(&repeated).contains("repeats a run of an earlier row"), "{}", err(&repeated));
-        let unnamed = GRID.replace(r#""weights": "mvp", "strategies": ["finetune"]"#, r#""weights": "vc1", "strategies": ["finetune"]"#);
+        let unnamed = GRID.replace(
+            r#""weights": "mvp", "strategies": ["finetune"]"#,
+            r#""weights": "vc1", "strategies": ["finetune"]"#,
+        );
         assert!(err(&unnamed).contains("uses weights `vc1`, which `weights` does not name"), "{}", err(&unnamed));
         let task = GRID.replace(r#"["all"]"#, r#"["adroit-door"]"#);
         assert!(err(&task).contains("unknown task `adroit-door`"), "{}", err(&task));
@@ -469,7 +487,11 @@ mod tests {
             ],
             "resources": {"gpus": 0, "cpus_per_task": 1, "mem": "1G", "time": "1:00:00"}
         }"#;
-        assert!(err(&same_row).contains("rows 0 and 1 both write paper/adroit-pen/mvp-finetuned/seed100.json"), "{}", err(&same_row));
+        assert!(
+            err(&same_row).contains("rows 0 and 1 both write paper/adroit-pen/mvp-finetuned/seed100.json"),
+            "{}",
+            err(&same_row)
+        );
         let name = GRID.replace(r#""name": "grid""#, r#""name": "a/b""#);
         assert!(err(&name).contains("names a directory"), "{}", err(&name));
     }

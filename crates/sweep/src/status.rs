@@ -13,15 +13,24 @@ use crate::spec::{Run, SweepSpec};
 #[derive(Debug, Clone, PartialEq, Serialize)]
 #[serde(rename_all = "snake_case", tag = "state")]
 pub enum RunState {
-    Complete { score: Option<f64> },
+    Complete {
+        score: Option<f64>,
+    },
     /// In Slurm's queue: pending, running, completing, … (squeue's word).
-    Queued { slurm_state: String },
+    Queued {
+        slurm_state: String,
+    },
     /// An attempt holds the run's lock.
     Running,
     /// The last attempt failed; `exhausted` when the retries are used up.
-    Failed { failures: u32, exhausted: bool },
+    Failed {
+        failures: u32,
+        exhausted: bool,
+    },
     /// The last attempt started and never finished (cancelled, timed out, killed).
-    Interrupted { slurm_state: Option<String> },
+    Interrupted {
+        slurm_state: Option<String>,
+    },
     NotStarted,
 }
 

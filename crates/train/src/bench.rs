@@ -97,7 +97,12 @@ pub struct EvalRound {
 }
 
 /// Env-steps per second of one evaluation of `evaluator`'s setup.
-fn eval_rate(evaluator: &mut Evaluator, encoder: &dyn coinbench_models::Encoder, policy: &Policy, seed: u64) -> Result<f64> {
+fn eval_rate(
+    evaluator: &mut Evaluator,
+    encoder: &dyn coinbench_models::Encoder,
+    policy: &Policy,
+    seed: u64,
+) -> Result<f64> {
     let mut actor = PolicyActor::new(encoder, policy, evaluator.setup().envs, 224, Device::Cpu);
     let out = evaluator.run(crate::evaluate::EvalRound::first(seed), &mut actor)?;
     Ok(out.env_steps as f64 / out.wall_s)
@@ -114,7 +119,8 @@ fn python_rate(spec: &TaskSpec, render: &RenderSettings, model: &str, episodes: 
         .output()
         .context("running the Python reference loop")?;
     anyhow::ensure!(out.status.success(), "the Python reference failed:\n{}", String::from_utf8_lossy(&out.stderr));
-    let json: serde_json::Value = serde_json::from_slice(out.stdout.split(|&b| b == b'\n').rfind(|l| !l.is_empty()).unwrap_or(&[]))?;
+    let json: serde_json::Value =
+        serde_json::from_slice(out.stdout.split(|&b| b == b'\n').rfind(|l| !l.is_empty()).unwrap_or(&[]))?;
     json["steps_per_s"].as_f64().context("steps_per_s")
 }
 
@@ -141,7 +147,13 @@ fn sim_round_s(vector: &mut VecEnv, steps: usize) -> Result<f64> {
 /// measures every loop and part once, in turn, and every ratio is the median of the
 /// repeats' ratios: measured as blocks, one loop after another, the machine's drift
 /// (±40% within minutes here) lands on one loop only.
-pub fn bench_eval(spec: &TaskSpec, render: &RenderSettings, model: &str, episodes: usize, repeats: usize) -> Result<EvalBench> {
+pub fn bench_eval(
+    spec: &TaskSpec,
+    render: &RenderSettings,
+    model: &str,
+    episodes: usize,
+    repeats: usize,
+) -> Result<EvalBench> {
     let BenchModel { encoder, policy, .. } = BenchModel::new(model, spec.proprio.dim, spec.action_dim)?;
     let setup = |envs: usize, placement: Placement| EvalSetup {
         spec: spec.clone(),
@@ -159,7 +171,11 @@ pub fn bench_eval(spec: &TaskSpec, render: &RenderSettings, model: &str, episode
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
     let (vector_groups, vector_torch_threads) = crate::evaluate::pipeline_plan(episodes, Placement::Workers, cores);
 
-    let frames = Tensor::randint(256, [episodes as i64, render.height as i64, render.width as i64, 3], (Kind::Uint8, Device::Cpu));
+    let frames = Tensor::randint(
+        256,
+        [episodes as i64, render.height as i64, render.width as i64, 3],
+        (Kind::Uint8, Device::Cpu),
+    );
     let proprio = Tensor::zeros([episodes as i64, spec.proprio.dim as i64], (Kind::Float, Device::Cpu));
     let model_time = |threads: usize| {
         let previous = tch::get_num_threads();
@@ -191,7 +207,15 @@ pub fn bench_eval(spec: &TaskSpec, render: &RenderSettings, model: &str, episode
         // simulation hides behind (or hides) a 1-thread policy forward over all envs;
         // or the simulation, then the policy on every core.
         let round = sim_round.max(model_one).min(sim_round + model_all);
-        rounds.push(EvalRound { sequential, vector, python, sim_round, model_one, model_all, ideal: episodes as f64 / round });
+        rounds.push(EvalRound {
+            sequential,
+            vector,
+            python,
+            sim_round,
+            model_one,
+            model_all,
+            ideal: episodes as f64 / round,
+        });
     }
     let m = |f: fn(&EvalRound) -> f64| median(rounds.iter().map(f).collect());
     Ok(EvalBench {
@@ -228,10 +252,18 @@ pub struct TrainBench {
 
 /// Finetuning steps (encoder + policy, AdamW) on random frame histories, against the
 /// same steps in PyTorch eager, the two sides taking turns step by step.
-pub fn bench_train(model: &str, batch: usize, steps: usize, action_dim: usize, proprio_dim: usize) -> Result<TrainBench> {
-    let BenchModel { encoder_vs: vs, encoder, policy_vs: pvs, policy } = BenchModel::new(model, proprio_dim, action_dim)?;
+pub fn bench_train(
+    model: &str,
+    batch: usize,
+    steps: usize,
+    action_dim: usize,
+    proprio_dim: usize,
+) -> Result<TrainBench> {
+    let BenchModel { encoder_vs: vs, encoder, policy_vs: pvs, policy } =
+        BenchModel::new(model, proprio_dim, action_dim)?;
     // The optimiser training uses: AdamW with layer-wise decay groups.
-    let mut opt = GroupedOptimizer::for_encoder_and_policy(Some((encoder.as_ref(), &vs)), &pvs, &OptimConfig::default())?;
+    let mut opt =
+        GroupedOptimizer::for_encoder_and_policy(Some((encoder.as_ref(), &vs)), &pvs, &OptimConfig::default())?;
     let b = batch as i64;
     let frames = Tensor::randint(256, [3 * b, 256, 256, 3], (Kind::Uint8, Device::Cpu));
     let proprio = Tensor::randn([b, proprio_dim as i64], (Kind::Float, Device::Cpu));
@@ -256,7 +288,8 @@ pub fn bench_train(model: &str, batch: usize, steps: usize, action_dim: usize, p
     .into_iter()
     .flat_map(|(k, v)| [k.to_string(), v])
     .collect();
-    let mut pytorch = ReferenceProcess::start(&script, &args, &[]).context("starting the PyTorch training reference")?;
+    let mut pytorch =
+        ReferenceProcess::start(&script, &args, &[]).context("starting the PyTorch training reference")?;
     let mut pytorch_step = || pytorch.seconds(&serde_json::json!({ "step": true }));
     // Two warm-up steps each, then the sides take turns step by step, the first
     // alternating, so that a drift favours neither.
@@ -328,14 +361,23 @@ const GB: f64 = 1e9;
 /// Writes a store of `frames` frames of `spec`'s shapes, in episodes of `episode_len`,
 /// with seeded random pixels: memory does not depend on what the pixels show, and
 /// rendering gigabytes of real frames would take the benchmark an hour.
-pub fn write_synthetic_store(dir: &std::path::Path, spec: &TaskSpec, frames: usize, episode_len: usize) -> Result<crate::demos::DemoStore> {
+pub fn write_synthetic_store(
+    dir: &std::path::Path,
+    spec: &TaskSpec,
+    frames: usize,
+    episode_len: usize,
+) -> Result<crate::demos::DemoStore> {
     use crate::demos::{DemoMeta, DemoSource, DemoWriter, EpisodeData, ExpertInfo};
     let crop = coinbench_sim::protocol::CROP;
     let meta = DemoMeta::for_task(
         spec,
         crop,
         serde_json::json!({"synthetic": true}),
-        ExpertInfo { name: "none (random pixels, memory benchmark)".into(), quality: serde_json::Value::Null, weights_sha256: None },
+        ExpertInfo {
+            name: "none (random pixels, memory benchmark)".into(),
+            quality: serde_json::Value::Null,
+            weights_sha256: None,
+        },
         DemoSource::Imported { from: "synthetic".into() },
     );
     let mut writer = DemoWriter::create(dir, meta)?;
@@ -344,8 +386,11 @@ pub fn write_synthetic_store(dir: &std::path::Path, spec: &TaskSpec, frames: usi
     let mut seed = 0;
     while written < frames {
         let len = episode_len.min(frames - written);
-        let pixels = Vec::<u8>::try_from(Tensor::randint(256, [(len * crop * crop * 3) as i64], (Kind::Uint8, Device::Cpu)))?;
-        let actions = Vec::<f32>::try_from(Tensor::rand([(len * spec.action_dim) as i64], (Kind::Float, Device::Cpu)) * 2.0 - 1.0)?;
+        let pixels =
+            Vec::<u8>::try_from(Tensor::randint(256, [(len * crop * crop * 3) as i64], (Kind::Uint8, Device::Cpu)))?;
+        let actions = Vec::<f32>::try_from(
+            Tensor::rand([(len * spec.action_dim) as i64], (Kind::Float, Device::Cpu)) * 2.0 - 1.0,
+        )?;
         let proprio = vec![0.0f32; len * spec.proprio.dim];
         writer.push_episode(&EpisodeData {
             seed,
@@ -365,11 +410,18 @@ pub fn write_synthetic_store(dir: &std::path::Path, spec: &TaskSpec, frames: usi
 
 /// The child side of the memory benchmark: `steps` finetuning steps of `model` on the
 /// store at `store_dir` through the real training loop, then this process's peak RSS.
-pub fn train_memory_run(store_dir: &std::path::Path, model: &str, batch: usize, micro_batch: Option<usize>, steps: usize) -> Result<MemoryPoint> {
+pub fn train_memory_run(
+    store_dir: &std::path::Path,
+    model: &str,
+    batch: usize,
+    micro_batch: Option<usize>,
+    steps: usize,
+) -> Result<MemoryPoint> {
     use crate::trainer::{train, Strategy, TrainConfig};
     let started = Instant::now();
     let store = crate::demos::DemoStore::open(store_dir)?;
-    let BenchModel { encoder_vs: vs, encoder, policy_vs: pvs, policy } = BenchModel::new(model, store.proprio_dim(), store.action_dim())?;
+    let BenchModel { encoder_vs: vs, encoder, policy_vs: pvs, policy } =
+        BenchModel::new(model, store.proprio_dim(), store.action_dim())?;
     let cfg = TrainConfig {
         epochs: 1,
         batch_size: batch,
@@ -437,7 +489,11 @@ pub fn bench_train_memory(
     }
     let whole: Vec<&MemoryPoint> = points.iter().filter(|p| p.micro_batch.is_none()).collect();
     let (first, last) = (whole[0], whole[whole.len() - 1]);
-    let growth = if last.store_gb > first.store_gb { (last.peak_rss_gb - first.peak_rss_gb) / (last.store_gb - first.store_gb) } else { 0.0 };
+    let growth = if last.store_gb > first.store_gb {
+        (last.peak_rss_gb - first.peak_rss_gb) / (last.store_gb - first.store_gb)
+    } else {
+        0.0
+    };
     Ok(MemoryBench {
         model: model.into(),
         strategy: "finetune".into(),

@@ -125,10 +125,14 @@ pub fn save(dir: &Path, config: &RunConfig, encoder: WeightsFile, policy: Weight
 pub fn restore(dir: &Path, encoder_vs: &mut VarStore, policy_vs: &mut VarStore) -> Result<RunConfig> {
     let config_path = dir.join("config.json");
     let text = std::fs::read_to_string(&config_path).with_context(|| format!("reading {}", config_path.display()))?;
-    let config: RunConfig =
-        serde_json::from_str(&text).with_context(|| format!("{} is not a valid checkpoint config", config_path.display()))?;
-    encoder_vs.load(dir.join("encoder.safetensors")).with_context(|| format!("restoring the encoder from {}", dir.display()))?;
-    policy_vs.load(dir.join("policy.safetensors")).with_context(|| format!("restoring the policy from {}", dir.display()))?;
+    let config: RunConfig = serde_json::from_str(&text)
+        .with_context(|| format!("{} is not a valid checkpoint config", config_path.display()))?;
+    encoder_vs
+        .load(dir.join("encoder.safetensors"))
+        .with_context(|| format!("restoring the encoder from {}", dir.display()))?;
+    policy_vs
+        .load(dir.join("policy.safetensors"))
+        .with_context(|| format!("restoring the policy from {}", dir.display()))?;
     Ok(config)
 }
 
@@ -152,10 +156,13 @@ pub fn is_checkpoint(dir: &Path) -> bool {
 pub fn load_encoder(dir: &Path, device: Device) -> Result<(RunConfig, Box<dyn Encoder>, VarStore)> {
     let config_path = dir.join("config.json");
     let text = std::fs::read_to_string(&config_path).with_context(|| {
-        format!("{} is not a checkpoint (no config.json); checkpoints are saved under results/checkpoints/", dir.display())
+        format!(
+            "{} is not a checkpoint (no config.json); checkpoints are saved under results/checkpoints/",
+            dir.display()
+        )
     })?;
-    let config: RunConfig =
-        serde_json::from_str(&text).with_context(|| format!("{} is not a valid checkpoint config", config_path.display()))?;
+    let config: RunConfig = serde_json::from_str(&text)
+        .with_context(|| format!("{} is not a valid checkpoint config", config_path.display()))?;
     anyhow::ensure!(
         config.schema == CHECKPOINT_SCHEMA,
         "{}: checkpoint schema `{}`, this coinbench reads `{CHECKPOINT_SCHEMA}`",

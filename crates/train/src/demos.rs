@@ -124,7 +124,16 @@ impl DemoMeta {
         expert: ExpertInfo,
         source: DemoSource,
     ) -> Self {
-        DemoMeta::new(&spec.id, spec.domain.name(), [crop, crop, 3], spec.action_dim, spec.proprio.dim, render, expert, source)
+        DemoMeta::new(
+            &spec.id,
+            spec.domain.name(),
+            [crop, crop, 3],
+            spec.action_dim,
+            spec.proprio.dim,
+            render,
+            expert,
+            source,
+        )
     }
 
     pub fn frame_bytes(&self) -> usize {
@@ -138,11 +147,9 @@ impl DemoMeta {
     /// What to do about a broken or missing store, in words the user can act on.
     fn remedy(&self, dir: &Path) -> String {
         match &self.source {
-            DemoSource::Generated => format!(
-                "remove {} and regenerate it with `coinbench demos generate {}`",
-                dir.display(),
-                self.task
-            ),
+            DemoSource::Generated => {
+                format!("remove {} and regenerate it with `coinbench demos generate {}`", dir.display(), self.task)
+            }
             DemoSource::Imported { from } => format!(
                 "remove {} and re-import it with `coinbench demos import {} {}`",
                 dir.display(),
@@ -242,7 +249,8 @@ impl HashedFile {
     }
 
     fn finish(self) -> Result<(String, FileRecord)> {
-        let file = self.out.into_inner().map_err(|e| e.into_error()).with_context(|| format!("cannot write {}", self.name))?;
+        let file =
+            self.out.into_inner().map_err(|e| e.into_error()).with_context(|| format!("cannot write {}", self.name))?;
         file.sync_all().with_context(|| format!("cannot sync {}", self.name))?;
         let record = FileRecord { bytes: self.bytes, sha256: hex::encode(self.hasher.finalize()) };
         Ok((self.name.to_string(), record))
@@ -274,10 +282,7 @@ impl DemoWriter {
     /// run is discarded.
     pub fn create(dir: &Path, mut meta: DemoMeta) -> Result<Self> {
         if dir.exists() {
-            bail!(
-                "{} already exists: remove it to write a new demo store there",
-                dir.display()
-            );
+            bail!("{} already exists: remove it to write a new demo store there", dir.display());
         }
         if meta.frame_shape[2] != 3 || meta.frame_bytes() == 0 {
             bail!("frame shape {:?} is not H×W×3", meta.frame_shape);
@@ -290,8 +295,7 @@ impl DemoWriter {
             std::fs::remove_dir_all(&partial_dir)
                 .with_context(|| format!("cannot remove the stale {}", partial_dir.display()))?;
         }
-        std::fs::create_dir_all(&partial_dir)
-            .with_context(|| format!("cannot create {}", partial_dir.display()))?;
+        std::fs::create_dir_all(&partial_dir).with_context(|| format!("cannot create {}", partial_dir.display()))?;
         Ok(DemoWriter {
             final_dir: dir.to_path_buf(),
             frames: HashedFile::create(&partial_dir, FRAMES_FILE)?,
@@ -365,9 +369,8 @@ impl DemoWriter {
         let mut file = File::create(&meta_path).with_context(|| format!("cannot create {}", meta_path.display()))?;
         file.write_all(text.as_bytes())?;
         file.sync_all()?;
-        std::fs::rename(&self.partial_dir, &self.final_dir).with_context(|| {
-            format!("cannot rename {} to {}", self.partial_dir.display(), self.final_dir.display())
-        })?;
+        std::fs::rename(&self.partial_dir, &self.final_dir)
+            .with_context(|| format!("cannot rename {} to {}", self.partial_dir.display(), self.final_dir.display()))?;
         if let Some(parent) = self.final_dir.parent() {
             // Persist the rename itself; failure here only weakens crash safety.
             if let Ok(dir) = File::open(parent) {
@@ -431,9 +434,8 @@ fn check_size<'m>(dir: &Path, meta: &'m DemoMeta, name: &str, want_bytes: u64) -
     let Some(record) = meta.files.get(name) else {
         bail!("{} has no checksum record for {name}; {}", dir.join(META_FILE).display(), meta.remedy(dir));
     };
-    let actual = std::fs::metadata(&path)
-        .with_context(|| format!("{} is missing; {}", path.display(), meta.remedy(dir)))?
-        .len();
+    let actual =
+        std::fs::metadata(&path).with_context(|| format!("{} is missing; {}", path.display(), meta.remedy(dir)))?.len();
     if record.bytes != want_bytes || actual != want_bytes {
         bail!(
             "{} has {actual} bytes but {} frames of this store need {want_bytes} (recorded: {}): \
@@ -454,10 +456,7 @@ fn f32s_from_le(bytes: &[u8]) -> Vec<f32> {
 impl DemoStore {
     /// Opens and checks a store: schema, sizes of all files, hashes of the small arrays.
     pub fn open(dir: &Path) -> Result<Self> {
-        let is_partial = dir
-            .file_name()
-            .map(|n| n.to_string_lossy().ends_with(".partial"))
-            .unwrap_or(false);
+        let is_partial = dir.file_name().map(|n| n.to_string_lossy().ends_with(".partial")).unwrap_or(false);
         if is_partial {
             bail!(
                 "{} is an unfinished demo store (its generation or import was interrupted): \
@@ -483,8 +482,8 @@ impl DemoStore {
                 META_FILE
             );
         }
-        let text = std::fs::read_to_string(&meta_path)
-            .with_context(|| format!("cannot read {}", meta_path.display()))?;
+        let text =
+            std::fs::read_to_string(&meta_path).with_context(|| format!("cannot read {}", meta_path.display()))?;
         let meta: DemoMeta = serde_json::from_str(&text).with_context(|| {
             format!(
                 "{} is not a valid demo store header (corrupt or from another program); \
@@ -675,13 +674,18 @@ impl DemoStore {
             differences.push(format!("it was cut at {had}, the run uses horizon {horizon}"));
         }
         if self.meta.keep.is_some_and(|had| had != keep) {
-            differences.push(format!("it kept {:?} episodes, the task's spec keeps {keep:?} ones", self.meta.keep.unwrap()));
+            differences
+                .push(format!("it kept {:?} episodes, the task's spec keeps {keep:?} ones", self.meta.keep.unwrap()));
         }
         if self.meta.expert.name != expert {
             differences.push(format!("its expert is `{}`, the task's is `{expert}`", self.meta.expert.name));
-        } else if let Some(now) = expert_weights.filter(|&now| self.meta.expert.weights_sha256.as_deref() != Some(now)) {
-            let had = self.meta.expert.weights_sha256.as_deref().map_or("unrecorded".to_string(), |h| format!("sha256 {h}"));
-            differences.push(format!("its expert's weights ({had}) are not the task's expert's now (sha256 {now}): the expert was retrained"));
+        } else if let Some(now) = expert_weights.filter(|&now| self.meta.expert.weights_sha256.as_deref() != Some(now))
+        {
+            let had =
+                self.meta.expert.weights_sha256.as_deref().map_or("unrecorded".to_string(), |h| format!("sha256 {h}"));
+            differences.push(format!(
+                "its expert's weights ({had}) are not the task's expert's now (sha256 {now}): the expert was retrained"
+            ));
         }
         if differences.is_empty() {
             return Ok(());
@@ -752,9 +756,8 @@ pub fn gather_frames(store: &DemoStore, indices: &[usize], device: Device) -> Te
     if !indices.is_empty() {
         // SAFETY: `staging` is a fresh contiguous CPU uint8 tensor of exactly
         // indices.len() * frame_bytes bytes, owned here and not aliased while we fill it.
-        let buffer = unsafe {
-            std::slice::from_raw_parts_mut(staging.data_ptr() as *mut u8, indices.len() * frame_bytes)
-        };
+        let buffer =
+            unsafe { std::slice::from_raw_parts_mut(staging.data_ptr() as *mut u8, indices.len() * frame_bytes) };
         // `pread`, not the mapping: mapped pages a process has touched count as its
         // resident memory, so an epoch over the mapping would grow the trainer's RSS to
         // the size of the store. Read pages stay in the page cache, which the kernel reclaims.
@@ -797,9 +800,7 @@ pub fn inspect(store: &DemoStore) -> String {
     let successes = episodes.iter().filter(|e| e.success).count();
     let mean_len = episodes.iter().map(|e| e.len as f64).sum::<f64>() / n;
     let mean_ret = episodes.iter().map(|e| e.ret).sum::<f64>() / n;
-    let (min_len, max_len) = episodes
-        .iter()
-        .fold((usize::MAX, 0), |(lo, hi), e| (lo.min(e.len), hi.max(e.len)));
+    let (min_len, max_len) = episodes.iter().fold((usize::MAX, 0), |(lo, hi), e| (lo.min(e.len), hi.max(e.len)));
     let source = match &meta.source {
         DemoSource::Generated => "generated by the harness's expert".to_string(),
         DemoSource::Imported { from } => format!("imported from {from}"),

@@ -196,8 +196,9 @@ impl Evaluator {
         let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
         let (groups, threads) = pipeline_plan(self.vector.num_envs(), self.setup.placement, cores);
         tch::set_num_threads(self.setup.torch_threads.unwrap_or(threads));
-        let seeds: Vec<u64> =
-            (0..self.setup.episodes).map(|k| self.setup.spec.eval_episode_seed(round.seed, round.evaluation, k)).collect();
+        let seeds: Vec<u64> = (0..self.setup.episodes)
+            .map(|k| self.setup.spec.eval_episode_seed(round.seed, round.evaluation, k))
+            .collect();
         let result = self.run_episodes(&seeds, actor, groups);
         tch::set_num_threads(previous_threads);
         result
@@ -239,7 +240,15 @@ impl Evaluator {
         'outer: loop {
             for g in 0..groups.len() {
                 if pending == Some(g) {
-                    env_steps += self.finish_step(&mut slots, &mut scores, &mut returns, &mut next_episode, episode_seeds, actor, &bar)?;
+                    env_steps += self.finish_step(
+                        &mut slots,
+                        &mut scores,
+                        &mut returns,
+                        &mut next_episode,
+                        episode_seeds,
+                        actor,
+                        &bar,
+                    )?;
                     pending = None;
                 }
                 let active: Vec<usize> = groups[g].iter().copied().filter(|&i| slots[i].episode.is_some()).collect();
@@ -248,10 +257,19 @@ impl Evaluator {
                 }
                 let chosen = self.act(actor, &active)?;
                 if let Some(_other) = pending.take() {
-                    env_steps += self.finish_step(&mut slots, &mut scores, &mut returns, &mut next_episode, episode_seeds, actor, &bar)?;
+                    env_steps += self.finish_step(
+                        &mut slots,
+                        &mut scores,
+                        &mut returns,
+                        &mut next_episode,
+                        episode_seeds,
+                        actor,
+                        &bar,
+                    )?;
                 }
                 for (j, &i) in active.iter().enumerate() {
-                    actions[i * action_dim..(i + 1) * action_dim].copy_from_slice(&chosen[j * action_dim..(j + 1) * action_dim]);
+                    actions[i * action_dim..(i + 1) * action_dim]
+                        .copy_from_slice(&chosen[j * action_dim..(j + 1) * action_dim]);
                 }
                 self.vector.step_async(&actions, Some(&active))?;
                 pending = Some(g);

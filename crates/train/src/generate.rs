@@ -5,9 +5,9 @@
 use std::path::Path;
 
 use anyhow::{Context, Result};
+use coinbench_experts::Expert;
 use coinbench_sim::protocol::{center_crop, CROP};
 use coinbench_sim::{DemoKeep, Placement, RenderSettings, TaskSpec, VecEnv};
-use coinbench_experts::Expert;
 use serde::Serialize;
 
 use crate::demos::{DemoMeta, DemoSource, DemoStore, DemoWriter, EpisodeData, ExpertInfo};

@@ -137,23 +137,28 @@ pub fn import_cortexbench(pickle: &Path, spec: &ImportSpec, out: &Path) -> Resul
                         action_dim,
                         spec.proprio_dim,
                         spec.render.clone(),
-                        ExpertInfo { name: spec.expert_name.clone(), quality: serde_json::Value::Null, weights_sha256: None },
+                        ExpertInfo {
+                            name: spec.expert_name.clone(),
+                            quality: serde_json::Value::Null,
+                            weights_sha256: None,
+                        },
                         DemoSource::Imported { from: pickle_text.clone() },
                     );
                     writer = Some(DemoWriter::create(out, meta)?);
                 }
                 let writer = writer.as_mut().unwrap();
-                writer.push_episode(&EpisodeData {
-                    seed: index as u64,
-                    init_state: &init_state,
-                    frames: &frames,
-                    actions: actions.as_slice().context("actions")?,
-                    proprio: proprio.as_slice().context("proprio")?,
-                    rewards: rewards.as_slice().context("rewards")?,
-                    successes: &successes,
-                    success,
-                })
-                .with_context(|| format!("path {index} of {pickle_text}"))?;
+                writer
+                    .push_episode(&EpisodeData {
+                        seed: index as u64,
+                        init_state: &init_state,
+                        frames: &frames,
+                        actions: actions.as_slice().context("actions")?,
+                        proprio: proprio.as_slice().context("proprio")?,
+                        rewards: rewards.as_slice().context("rewards")?,
+                        successes: &successes,
+                        success,
+                    })
+                    .with_context(|| format!("path {index} of {pickle_text}"))?;
                 successes_kept += success as usize;
                 Ok(())
             })();

@@ -99,8 +99,7 @@ pub struct ParamPlan {
 /// Plans the encoder's trainable parameters (those with `requires_grad`), named as in `vs`.
 pub fn plan_encoder(encoder: &dyn Encoder, vs: &VarStore, cfg: &OptimConfig) -> Vec<(ParamPlan, Tensor)> {
     let depth = encoder.depth();
-    let mut params: Vec<(String, Tensor)> =
-        vs.variables().into_iter().filter(|(_, t)| t.requires_grad()).collect();
+    let mut params: Vec<(String, Tensor)> = vs.variables().into_iter().filter(|(_, t)| t.requires_grad()).collect();
     params.sort_by(|a, b| a.0.cmp(&b.0));
     params
         .into_iter()
@@ -115,8 +114,7 @@ pub fn plan_encoder(encoder: &dyn Encoder, vs: &VarStore, cfg: &OptimConfig) -> 
 
 /// Plans the policy's trainable parameters: `policy_lr`, no weight decay (Adam).
 pub fn plan_policy(vs: &VarStore, cfg: &OptimConfig) -> Vec<(ParamPlan, Tensor)> {
-    let mut params: Vec<(String, Tensor)> =
-        vs.variables().into_iter().filter(|(_, t)| t.requires_grad()).collect();
+    let mut params: Vec<(String, Tensor)> = vs.variables().into_iter().filter(|(_, t)| t.requires_grad()).collect();
     params.sort_by(|a, b| a.0.cmp(&b.0));
     params
         .into_iter()
@@ -162,9 +160,9 @@ impl GroupedOptimizer {
         let mut group_of = HashMap::new();
         let mut params = Vec::with_capacity(plans.len());
         for (plan, tensor) in plans {
-            let found = groups.iter().position(|g| {
-                g.owner == plan.owner && g.peak_lr == plan.lr && g.weight_decay == plan.weight_decay
-            });
+            let found = groups
+                .iter()
+                .position(|g| g.owner == plan.owner && g.peak_lr == plan.lr && g.weight_decay == plan.weight_decay);
             let index = match found {
                 Some(i) => i,
                 None => {

@@ -85,8 +85,11 @@ pub struct Policy {
 impl Policy {
     /// Creates the policy's variables under `path` (`input_norm`, `fc0` … `fcN`).
     pub fn new(path: &nn::Path, config: PolicyConfig) -> Self {
-        let input_norm =
-            nn::batch_norm1d(path / "input_norm", config.input_dim(), coinbench_models::layers::torch_batch_norm_config());
+        let input_norm = nn::batch_norm1d(
+            path / "input_norm",
+            config.input_dim(),
+            coinbench_models::layers::torch_batch_norm_config(),
+        );
         let mut widths = vec![config.input_dim()];
         widths.extend(&config.hidden);
         widths.push(config.action_dim);

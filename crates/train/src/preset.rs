@@ -167,8 +167,9 @@ impl Preset {
 
     fn from_file(name: &str, path: &std::path::Path) -> Result<Self> {
         let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-        let file: PresetFile = serde_json::from_str(&text)
-            .with_context(|| format!("{}: expected {{\"base\": PRESET, \"set\": {{SETTING: VALUE, ...}}}}", path.display()))?;
+        let file: PresetFile = serde_json::from_str(&text).with_context(|| {
+            format!("{}: expected {{\"base\": PRESET, \"set\": {{SETTING: VALUE, ...}}}}", path.display())
+        })?;
         anyhow::ensure!(
             Preset::NAMES.contains(&file.base.as_str()),
             "{}: base `{}` is not a built-in preset ({})",
@@ -189,8 +190,8 @@ impl Preset {
             fields.insert(key.clone(), setting.clone());
         }
         fields.insert("name".into(), name.into());
-        let mut preset: Preset =
-            serde_json::from_value(value).with_context(|| format!("{}: a setting has the wrong type", path.display()))?;
+        let mut preset: Preset = serde_json::from_value(value)
+            .with_context(|| format!("{}: a setting has the wrong type", path.display()))?;
         if !file.set.keys().any(|k| DEMO_SETTINGS.contains(&k.as_str())) {
             preset.demos_from = Some(base.name);
         }
@@ -242,7 +243,17 @@ mod tests {
         let paper = Preset::paper();
         assert_eq!((plain.weight_decay, plain.cosine, plain.layer_decay), (0.0, false, 1.0));
         assert_eq!(plain.name, "paper-ft-plain");
-        assert_eq!(Preset { name: "paper".into(), weight_decay: 0.05, cosine: true, layer_decay: 0.75, demos_from: None, ..plain.clone() }, paper);
+        assert_eq!(
+            Preset {
+                name: "paper".into(),
+                weight_decay: 0.05,
+                cosine: true,
+                layer_decay: 0.75,
+                demos_from: None,
+                ..plain.clone()
+            },
+            paper
+        );
         assert_eq!(plain.demos_name(), "paper", "optimiser settings leave the demos as they are");
         let sweep = Preset::named("tiny-sweep").unwrap();
         assert_eq!(sweep.horizon_cap, Some(110));

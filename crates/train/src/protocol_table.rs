@@ -150,7 +150,13 @@ pub fn harness_encoders() -> Vec<(&'static str, String)> {
     };
     // R3M and VIP: torchvision's ResNet-50 on ImageNet-normalised pixels.
     let resnet = format!("centre {CROP} crop, ImageNet mean/std, {}-d average-pooled map", ResNet50::FEATURE_DIM);
-    vec![("mvp", vit(Flavour::Timm)), ("vc1", vit(Flavour::Timm)), ("clip", vit(Flavour::Clip)), ("r3m", resnet.clone()), ("vip", resnet)]
+    vec![
+        ("mvp", vit(Flavour::Timm)),
+        ("vc1", vit(Flavour::Timm)),
+        ("clip", vit(Flavour::Clip)),
+        ("r3m", resnet.clone()),
+        ("vip", resnet),
+    ]
 }
 
 fn success_rule(rule: SuccessRule) -> String {
@@ -184,7 +190,8 @@ fn policy_init(init: PolicyInit) -> String {
 
 /// "after 6, 11, …, 96, 100": the trained epochs after which the preset evaluates.
 fn eval_epochs(preset: &Preset) -> String {
-    let after: Vec<String> = evaluation_epochs(preset.epochs, preset.eval_every).iter().map(|e| e.to_string()).collect();
+    let after: Vec<String> =
+        evaluation_epochs(preset.epochs, preset.eval_every).iter().map(|e| e.to_string()).collect();
     if after.len() > 4 {
         format!("after {}, {}, …, {}, {}", after[0], after[1], after[after.len() - 2], after[after.len() - 1])
     } else {
@@ -248,7 +255,10 @@ impl ProtocolTable {
                 Standing::Undocumented => "**DIFFERS, undocumented**".into(),
             };
             let cortexbench = row.cortexbench.as_deref().unwrap_or("?");
-            out.push_str(&format!("| {} | {} | {} | {} | {} |\n", row.fact, row.harness, cortexbench, standing, row.source));
+            out.push_str(&format!(
+                "| {} | {} | {} | {} | {} |\n",
+                row.fact, row.harness, cortexbench, standing, row.source
+            ));
         }
         out
     }
@@ -268,7 +278,14 @@ mod tests {
             let silent: Vec<String> = table
                 .undocumented()
                 .iter()
-                .map(|r| format!("{}: harness `{}`, CortexBench `{}`", r.fact, r.harness, r.cortexbench.as_deref().unwrap_or("?")))
+                .map(|r| {
+                    format!(
+                        "{}: harness `{}`, CortexBench `{}`",
+                        r.fact,
+                        r.harness,
+                        r.cortexbench.as_deref().unwrap_or("?")
+                    )
+                })
                 .collect();
             assert!(silent.is_empty(), "{}: silent differences from CortexBench: {silent:#?}", spec.id);
             let matched = table.rows.iter().filter(|r| r.standing == Standing::Matches).count();
@@ -281,7 +298,8 @@ mod tests {
     fn a_spec_that_drifts_from_cortexbench_is_caught() {
         let reference = CortexBench::load().unwrap();
         let spec = TaskSpec::load("metaworld-drawer-open").unwrap();
-        let drifted = TaskSpec { eval_episodes: 10, camera: coinbench_sim::spec::Camera::Name("corner".into()), ..spec };
+        let drifted =
+            TaskSpec { eval_episodes: 10, camera: coinbench_sim::spec::Camera::Name("corner".into()), ..spec };
         let table = ProtocolTable::new(&drifted, &Preset::paper(), &reference);
         let facts: Vec<&str> = table.undocumented().iter().map(|r| r.fact.as_str()).collect();
         assert_eq!(facts, ["camera", "eval_episodes"]);

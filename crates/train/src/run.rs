@@ -78,7 +78,13 @@ pub fn ensure_demos(preset: &Preset, spec: &TaskSpec, show_progress: bool) -> Re
         let (_, quality) = generate(&cfg, &dir)?;
         eprintln!(
             "{}: {} demos kept of {} attempts; expert {} {:.1} over all, {:.1} over kept ({:.0} s)",
-            spec.id, quality.kept, quality.attempts, quality.metric, quality.score_all, quality.score_kept, quality.wall_s
+            spec.id,
+            quality.kept,
+            quality.attempts,
+            quality.metric,
+            quality.score_all,
+            quality.score_kept,
+            quality.wall_s
         );
     }
     let store = DemoStore::open(&dir)?;
@@ -86,10 +92,19 @@ pub fn ensure_demos(preset: &Preset, spec: &TaskSpec, show_progress: bool) -> Re
     // Only a generated store names an expert to compare with: an imported one (pen's
     // CortexBench demos) is used without the task's expert ever being trained here.
     let expert_weights = match (&spec.expert_training, &store.meta().source) {
-        (Some(_), crate::demos::DemoSource::Generated) => Some(coinbench_experts::ExpertFiles::of(&spec.id).weights_sha256()?),
+        (Some(_), crate::demos::DemoSource::Generated) => {
+            Some(coinbench_experts::ExpertFiles::of(&spec.id).weights_sha256()?)
+        }
         _ => None,
     };
-    store.require_generated_like(preset.demos_for(spec), task.horizon, spec.demo_keep, &spec.expert, expert_weights.as_deref(), &preset.name)?;
+    store.require_generated_like(
+        preset.demos_for(spec),
+        task.horizon,
+        spec.demo_keep,
+        &spec.expert,
+        expert_weights.as_deref(),
+        &preset.name,
+    )?;
     Ok(store)
 }
 
@@ -148,14 +163,24 @@ pub fn run_seed(req: &RunRequest) -> Result<RunResult> {
     let mut interrupted = None;
     if let Some(previous) = read_result(&result_path) {
         if previous.status == Status::Complete && !req.force {
-            eprintln!("{}: seed {} already complete ({}); pass --force to rerun", spec.id, req.seed, result_path.display());
+            eprintln!(
+                "{}: seed {} already complete ({}); pass --force to rerun",
+                spec.id,
+                req.seed,
+                result_path.display()
+            );
             return Ok(previous);
         }
         if previous.status != Status::Complete {
             if req.resume && resume_dir.join("config.json").is_file() {
                 interrupted = Some(previous);
             } else if req.resume {
-                eprintln!("{}: seed {}: nothing to resume (no snapshot in {}); starting over", spec.id, req.seed, resume_dir.display());
+                eprintln!(
+                    "{}: seed {}: nothing to resume (no snapshot in {}); starting over",
+                    spec.id,
+                    req.seed,
+                    resume_dir.display()
+                );
             } else {
                 eprintln!(
                     "{}: seed {}: an unfinished run ({}) is started over; pass --resume to continue it instead",
@@ -274,7 +299,8 @@ pub fn run_seed(req: &RunRequest) -> Result<RunResult> {
         }
         Ok(outcome.score)
     };
-    let outcome = train(&train_cfg, encoder.as_ref(), &encoder_vs, &policy, &policy_vs, &store, &mut on_eval, &mut |_| {});
+    let outcome =
+        train(&train_cfg, encoder.as_ref(), &encoder_vs, &policy, &policy_vs, &store, &mut on_eval, &mut |_| {});
     drop(evaluator);
     match outcome {
         Ok(_) => {
@@ -296,7 +322,13 @@ pub fn run_seed(req: &RunRequest) -> Result<RunResult> {
 /// The floor row: uniform random actions, evaluated at every evaluation the preset's
 /// training would make (the same episodes, the same best-of rule), with no demos and
 /// no training, so that a table shows how far above chance each row is.
-fn run_random_actor(req: &RunRequest, task: &TaskSpec, spec: &TaskSpec, mut result: RunResult, started: Instant) -> Result<RunResult> {
+fn run_random_actor(
+    req: &RunRequest,
+    task: &TaskSpec,
+    spec: &TaskSpec,
+    mut result: RunResult,
+    started: Instant,
+) -> Result<RunResult> {
     let preset = &req.preset;
     let mut evaluator = Evaluator::new(eval_setup(preset, task, spec, req.show_progress))?;
     let epochs = coinbench_sim::protocol::evaluation_epochs(preset.epochs, preset.eval_every);
@@ -306,7 +338,15 @@ fn run_random_actor(req: &RunRequest, task: &TaskSpec, spec: &TaskSpec, mut resu
         let outcome = evaluator.run(round, &mut actor)?;
         result.push_evaluation(outcome.evaluation(epoch));
         if req.show_progress {
-            eprintln!("{} [{} preset] seed {} random actions, evaluation {}: {} {:.1}", spec.id, preset.name, req.seed, evaluation + 1, spec.metric.name(), outcome.score);
+            eprintln!(
+                "{} [{} preset] seed {} random actions, evaluation {}: {} {:.1}",
+                spec.id,
+                preset.name,
+                req.seed,
+                evaluation + 1,
+                spec.metric.name(),
+                outcome.score
+            );
         }
     }
     result.finish(Status::Complete, started.elapsed().as_secs_f64());
@@ -334,14 +374,22 @@ fn read_result(path: &Path) -> Option<RunResult> {
 }
 
 /// The trainer's settings under `preset`.
-pub fn train_config(preset: &Preset, strategy: Strategy, id: &ModelId, device: Device, seed: u64, show: bool) -> TrainConfig {
+pub fn train_config(
+    preset: &Preset,
+    strategy: Strategy,
+    id: &ModelId,
+    device: Device,
+    seed: u64,
+    show: bool,
+) -> TrainConfig {
     let mut cfg = TrainConfig::paper(strategy, device, seed, &id.to_string());
     cfg.epochs = preset.epochs;
     cfg.eval_every = preset.eval_every;
     cfg.batch_size = preset.batch_size;
     cfg.micro_batch_size = preset.micro_batch;
     cfg.warmup_epochs = preset.warmup_epochs;
-    cfg.encoder_lr = if id.flavour == coinbench_models::Flavour::Clip { preset.clip_encoder_lr } else { preset.encoder_lr };
+    cfg.encoder_lr =
+        if id.flavour == coinbench_models::Flavour::Clip { preset.clip_encoder_lr } else { preset.encoder_lr };
     cfg.policy_lr = preset.policy_lr;
     cfg.layer_decay = preset.layer_decay;
     cfg.weight_decay = preset.weight_decay;
@@ -353,7 +401,14 @@ pub fn train_config(preset: &Preset, strategy: Strategy, id: &ModelId, device: D
 
 /// Evaluates a saved checkpoint on its own task (or `task`, which must fit it) with
 /// the run's seed, the way training evaluated it.
-pub fn evaluate_checkpoint(dir: &Path, task: Option<&str>, episodes: Option<usize>, seed: Option<u64>, device: Device, show: bool) -> Result<(RunConfig, EvalOutcome)> {
+pub fn evaluate_checkpoint(
+    dir: &Path,
+    task: Option<&str>,
+    episodes: Option<usize>,
+    seed: Option<u64>,
+    device: Device,
+    show: bool,
+) -> Result<(RunConfig, EvalOutcome)> {
     let ckpt = checkpoint::load(dir, device)?;
     let config = ckpt.config.clone();
     let spec = match task {
@@ -389,9 +444,9 @@ pub fn evaluate_checkpoint(dir: &Path, task: Option<&str>, episodes: Option<usiz
     let mut actor = PolicyActor::new(ckpt.encoder.as_ref(), &ckpt.policy, evaluator.setup().envs, crop, device);
     // The episodes of the evaluation that made the checkpoint the best, so that its score
     // is reproduced (tasks whose evaluations draw new initial states differ per evaluation).
-    let evaluation = config.best_epoch.map_or(0, |epoch| {
-        coinbench_sim::protocol::evaluation_index(epoch, preset.epochs, preset.eval_every)
-    });
+    let evaluation = config
+        .best_epoch
+        .map_or(0, |epoch| coinbench_sim::protocol::evaluation_index(epoch, preset.epochs, preset.eval_every));
     let round = EvalRound { seed: seed.unwrap_or(config.seed), evaluation };
     let outcome = evaluator.run(round, &mut actor).context("evaluating the checkpoint")?;
     Ok((config, outcome))

@@ -270,7 +270,13 @@ pub fn encode_frames(encoder: &dyn Encoder, frames_u8: &Tensor, crop: i64, train
 
 /// Actions for a batch of frame histories: `frames_u8_hist` is `N×3×H×W×3` uint8 (oldest
 /// first), `proprio` `N×P` (the current step's). Runs in eval mode without gradients.
-pub fn act(encoder: &dyn Encoder, policy: &Policy, frames_u8_hist: &Tensor, proprio: Option<&Tensor>, crop: i64) -> Tensor {
+pub fn act(
+    encoder: &dyn Encoder,
+    policy: &Policy,
+    frames_u8_hist: &Tensor,
+    proprio: Option<&Tensor>,
+    crop: i64,
+) -> Tensor {
     tch::no_grad(|| {
         let size = frames_u8_hist.size();
         let n = size[0];
@@ -345,7 +351,12 @@ fn read_features(path: &Path, rows: usize, dim: usize) -> Option<Tensor> {
 /// Loads the frozen features for (encoder, weights, store, crop) from the cache, or
 /// computes every frame's feature once and stores them (atomically: a temporary
 /// directory renamed into place).
-pub fn frozen_features(cfg: &TrainConfig, encoder: &dyn Encoder, enc_vs: &VarStore, store: &DemoStore) -> Result<FeatureCache> {
+pub fn frozen_features(
+    cfg: &TrainConfig,
+    encoder: &dyn Encoder,
+    enc_vs: &VarStore,
+    store: &DemoStore,
+) -> Result<FeatureCache> {
     let identity = cache_identity(cfg, encoder, enc_vs, store);
     let key = hex::encode(Sha256::digest(identity.to_string().as_bytes()));
     let dir = cfg.cache_root().join(&key[..32]);
@@ -409,10 +420,7 @@ pub fn frozen_features(cfg: &TrainConfig, encoder: &dyn Encoder, enc_vs: &VarSto
 
 /// Each sample's frame-history rows (3 per sample, flattened), in the order of `samples`.
 fn histories_of(store: &DemoStore, samples: &[usize]) -> Vec<usize> {
-    samples
-        .iter()
-        .flat_map(|&t| history_indices(store.episode_start_of(t), t))
-        .collect()
+    samples.iter().flat_map(|&t| history_indices(store.episode_start_of(t), t)).collect()
 }
 
 /// Actions and proprio of `samples` as tensors on `device`.
@@ -428,7 +436,14 @@ fn targets_of(store: &DemoStore, samples: &[usize], device: Device) -> (Tensor, 
 }
 
 /// Feature histories `N×3×D` for samples, encoding each distinct frame once.
-fn encoded_histories(encoder: &dyn Encoder, store: &DemoStore, samples: &[usize], crop: i64, device: Device, train: bool) -> Tensor {
+fn encoded_histories(
+    encoder: &dyn Encoder,
+    store: &DemoStore,
+    samples: &[usize],
+    crop: i64,
+    device: Device,
+    train: bool,
+) -> Tensor {
     let rows = histories_of(store, samples);
     let mut distinct = rows.clone();
     distinct.sort_unstable();
@@ -449,7 +464,14 @@ fn cached_histories(store: &DemoStore, cache: &Tensor, samples: &[usize]) -> Ten
 }
 
 /// Mean MSE of the policy on every sample of the store, eval mode (a check of the fit).
-pub fn bc_loss(encoder: &dyn Encoder, policy: &Policy, store: &DemoStore, crop: i64, device: Device, batch_size: usize) -> Result<f64> {
+pub fn bc_loss(
+    encoder: &dyn Encoder,
+    policy: &Policy,
+    store: &DemoStore,
+    crop: i64,
+    device: Device,
+    batch_size: usize,
+) -> Result<f64> {
     let samples: Vec<usize> = (0..store.num_frames()).collect();
     let mut total = 0.0;
     tch::no_grad(|| -> Result<()> {
@@ -506,7 +528,11 @@ pub fn train(
     let started = Instant::now();
     check_shapes(encoder, policy, store)?;
     if cfg.epochs == 0 || cfg.batch_size < 2 {
-        bail!("need at least one epoch and batches of at least 2 (BatchNorm), got {} and {}", cfg.epochs, cfg.batch_size);
+        bail!(
+            "need at least one epoch and batches of at least 2 (BatchNorm), got {} and {}",
+            cfg.epochs,
+            cfg.batch_size
+        );
     }
     tch::manual_seed(cfg.seed as i64);
 
@@ -517,16 +543,17 @@ pub fn train(
     };
     let optim_cfg = cfg.optim();
     let encoder_trains = cfg.strategy != Strategy::Frozen;
-    let mut optimizer = GroupedOptimizer::for_encoder_and_policy(
-        encoder_trains.then_some((encoder, enc_vs)),
-        pol_vs,
-        &optim_cfg,
-    )?;
+    let mut optimizer =
+        GroupedOptimizer::for_encoder_and_policy(encoder_trains.then_some((encoder, enc_vs)), pol_vs, &optim_cfg)?;
     if encoder_trains && !optimizer.groups().iter().any(|g| g.owner == Owner::Encoder) {
         bail!(
             "strategy {} trains encoder parameters, but the encoder has none to train{}",
             cfg.strategy,
-            if cfg.strategy == Strategy::Peft { " (no added module: use a model id with +coin or an adapter)" } else { "" }
+            if cfg.strategy == Strategy::Peft {
+                " (no added module: use a model id with +coin or an adapter)"
+            } else {
+                ""
+            }
         );
     }
 
@@ -534,12 +561,8 @@ pub fn train(
     // A last batch of one sample cannot be batch-normalised: it is dropped.
     let steps_per_epoch = num_samples / cfg.batch_size + usize::from(num_samples % cfg.batch_size >= 2);
     let schedule = LrSchedule::new(cfg.warmup_epochs, cfg.epochs, steps_per_epoch, cfg.cosine);
-    let peak_encoder_lr = optimizer
-        .groups()
-        .iter()
-        .filter(|g| g.owner == Owner::Encoder)
-        .map(|g| g.peak_lr)
-        .fold(f64::NAN, f64::max);
+    let peak_encoder_lr =
+        optimizer.groups().iter().filter(|g| g.owner == Owner::Encoder).map(|g| g.peak_lr).fold(f64::NAN, f64::max);
 
     // The epoch and batch bars are drawn together, one above the other.
     let bars = indicatif::MultiProgress::new();

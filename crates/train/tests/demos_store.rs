@@ -172,7 +172,10 @@ fn a_store_of_another_size_horizon_or_expert_is_refused_not_reused() {
     let tmp = tempfile::tempdir().unwrap();
     let store = write_store(&tmp.path().join("demos"), &[2, 3]);
     store.require_generated_like(2, 150, DemoKeep::Successful, "scripted", None, "smoke").unwrap();
-    let err = format!("{:#}", store.require_generated_like(25, 500, DemoKeep::Successful, "sac", Some("b0b0"), "paper").unwrap_err());
+    let err = format!(
+        "{:#}",
+        store.require_generated_like(25, 500, DemoKeep::Successful, "sac", Some("b0b0"), "paper").unwrap_err()
+    );
     assert!(err.contains("holds 2 demos, the run wants 25"), "{err}");
     assert!(err.contains("cut at horizon 150, the run uses horizon 500"), "{err}");
     assert!(err.contains("expert is `scripted`, the task's is `sac`"), "{err}");
@@ -180,7 +183,10 @@ fn a_store_of_another_size_horizon_or_expert_is_refused_not_reused() {
     // A store that kept every episode is not one of successes only (nor the other way).
     let all = write_store_with(&tmp.path().join("all"), &[2, 3], DemoMeta { keep: Some(DemoKeep::All), ..meta() });
     all.require_generated_like(2, 150, DemoKeep::All, "scripted", None, "smoke").unwrap();
-    let err = format!("{:#}", all.require_generated_like(2, 150, DemoKeep::Successful, "scripted", None, "smoke").unwrap_err());
+    let err = format!(
+        "{:#}",
+        all.require_generated_like(2, 150, DemoKeep::Successful, "scripted", None, "smoke").unwrap_err()
+    );
     assert!(err.contains("it kept All episodes, the task's spec keeps Successful ones"), "{err}");
 }
 
@@ -193,12 +199,18 @@ fn a_store_made_before_its_learned_expert_was_retrained_is_refused() {
     };
     let store = write_store_with(&tmp.path().join("demos"), &[2], sac(Some("a1a1")));
     store.require_generated_like(1, 150, DemoKeep::Successful, "sac", Some("a1a1"), "smoke").unwrap();
-    let err = format!("{:#}", store.require_generated_like(1, 150, DemoKeep::Successful, "sac", Some("c2c2"), "smoke").unwrap_err());
+    let err = format!(
+        "{:#}",
+        store.require_generated_like(1, 150, DemoKeep::Successful, "sac", Some("c2c2"), "smoke").unwrap_err()
+    );
     assert!(err.contains("sha256 a1a1") && err.contains("sha256 c2c2") && err.contains("retrained"), "{err}");
     assert!(err.contains("--force"), "the message says how to regenerate: {err}");
     // A store from before weights were recorded cannot show it was made by these weights.
     let old = write_store_with(&tmp.path().join("old"), &[2], sac(None));
-    let err = format!("{:#}", old.require_generated_like(1, 150, DemoKeep::Successful, "sac", Some("c2c2"), "smoke").unwrap_err());
+    let err = format!(
+        "{:#}",
+        old.require_generated_like(1, 150, DemoKeep::Successful, "sac", Some("c2c2"), "smoke").unwrap_err()
+    );
     assert!(err.contains("(unrecorded)"), "{err}");
 }
 
@@ -206,9 +218,7 @@ fn a_store_made_before_its_learned_expert_was_retrained_is_refused() {
 fn render_mismatch_is_refused_naming_the_keys() {
     let tmp = tempfile::tempdir().unwrap();
     let store = write_store(&tmp.path().join("demos"), &[2]);
-    store
-        .require_render(&json!({"camera": "corner", "width": 256.0, "shadowsize": 1024, "offsamples": 0}))
-        .unwrap();
+    store.require_render(&json!({"camera": "corner", "width": 256.0, "shadowsize": 1024, "offsamples": 0})).unwrap();
     let err = format!(
         "{:#}",
         store

@@ -27,7 +27,8 @@ fn each_expert_task_generates_two_demos() {
             workers: 2,
             show_progress: false,
         };
-        let (store, quality) = generate(&cfg, &dir.path().join("store")).unwrap_or_else(|e| panic!("{}: {e:#}", spec.id));
+        let (store, quality) =
+            generate(&cfg, &dir.path().join("store")).unwrap_or_else(|e| panic!("{}: {e:#}", spec.id));
         assert_eq!(store.num_episodes(), 2, "{}", spec.id);
         assert_eq!(store.meta().frame_shape, [224, 224, 3], "{}", spec.id);
         assert_eq!(store.meta().action_dim, spec.action_dim, "{}", spec.id);

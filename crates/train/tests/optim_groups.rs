@@ -2,7 +2,9 @@
 //! libtorch, and the warm-up + cosine schedule.
 
 use coinbench_models::{build_encoder, Encoder, ModelId};
-use coinbench_train::optim::{is_no_decay, plan_encoder, plan_policy, GroupedOptimizer, LrSchedule, OptimConfig, Owner, ParamPlan};
+use coinbench_train::optim::{
+    is_no_decay, plan_encoder, plan_policy, GroupedOptimizer, LrSchedule, OptimConfig, Owner, ParamPlan,
+};
 use coinbench_train::policy::{Policy, PolicyConfig};
 use tch::{nn, Device, Kind, Tensor};
 
@@ -144,9 +146,16 @@ fn weight_decay_is_decoupled_and_per_group() {
     let decayed = scalar_param(&vs, "decayed");
     let exempt = scalar_param(&vs, "exempt");
     let plan = |name: &str, wd, t: &Tensor| {
-        (ParamPlan { owner: Owner::Encoder, name: name.into(), layer_id: None, lr: 0.1, weight_decay: wd }, t.shallow_clone())
+        (
+            ParamPlan { owner: Owner::Encoder, name: name.into(), layer_id: None, lr: 0.1, weight_decay: wd },
+            t.shallow_clone(),
+        )
     };
-    let mut opt = GroupedOptimizer::new(vec![plan("decayed", 0.5, &decayed), plan("exempt", 0.0, &exempt)], &OptimConfig::default()).unwrap();
+    let mut opt = GroupedOptimizer::new(
+        vec![plan("decayed", 0.5, &decayed), plan("exempt", 0.0, &exempt)],
+        &OptimConfig::default(),
+    )
+    .unwrap();
     opt.zero_grad().unwrap();
     // A zero gradient: only weight decay can move a parameter.
     ((&decayed + &exempt) * 0.0).sum(Kind::Float).backward();

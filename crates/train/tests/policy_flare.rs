@@ -21,7 +21,8 @@ fn history_is_clamped_to_the_episode_start() {
 #[test]
 fn flare_fusion_is_differences_then_current_then_proprio() {
     // Two samples, D = 2: e0, e1, e2 per sample.
-    let features = Tensor::from_slice(&[1.0f32, 2.0, 4.0, 7.0, 11.0, 16.0, 0.0, 0.0, 1.0, 1.0, 3.0, 5.0]).view([2, 3, 2]);
+    let features =
+        Tensor::from_slice(&[1.0f32, 2.0, 4.0, 7.0, 11.0, 16.0, 0.0, 0.0, 1.0, 1.0, 3.0, 5.0]).view([2, 3, 2]);
     let proprio = Tensor::from_slice(&[9.0f32, 8.0, 7.0, 6.0]).view([2, 2]);
     let fused = flare_fuse(&features, Some(&proprio));
     assert_eq!(fused.size(), [2, 8]);
@@ -63,17 +64,29 @@ fn policy_is_batchnorm_then_four_linear_layers() {
     let policy = Policy::new(&vs.root(), config);
     let mut names: Vec<(String, Vec<i64>)> = vs.variables().into_iter().map(|(n, t)| (n, t.size())).collect();
     names.sort();
-    let linear: Vec<&(String, Vec<i64>)> = names.iter().filter(|(n, _)| n.ends_with(".weight") && n.starts_with("fc")).collect();
+    let linear: Vec<&(String, Vec<i64>)> =
+        names.iter().filter(|(n, _)| n.ends_with(".weight") && n.starts_with("fc")).collect();
     assert_eq!(
         linear.iter().map(|(n, s)| (n.as_str(), s.clone())).collect::<Vec<_>>(),
-        [("fc0.weight", vec![256, 52]), ("fc1.weight", vec![256, 256]), ("fc2.weight", vec![256, 256]), ("fc3.weight", vec![7, 256])]
+        [
+            ("fc0.weight", vec![256, 52]),
+            ("fc1.weight", vec![256, 256]),
+            ("fc2.weight", vec![256, 256]),
+            ("fc3.weight", vec![7, 256])
+        ]
     );
     assert!(names.iter().any(|(n, s)| n == "input_norm.weight" && s == &vec![52]));
     // PyTorch's nn.Linear initialisation, as CortexBench's policy starts: uniform in
     // ±1/√fan_in, weights and biases (tch's default weights reach √6 times that).
     let vars = vs.variables();
     // (fc3's 7 biases are too few for their maximum to be near the bound every draw.)
-    let fan_ins = [("fc0.weight", 52.0f64), ("fc0.bias", 52.0), ("fc1.weight", 256.0), ("fc1.bias", 256.0), ("fc3.weight", 256.0)];
+    let fan_ins = [
+        ("fc0.weight", 52.0f64),
+        ("fc0.bias", 52.0),
+        ("fc1.weight", 256.0),
+        ("fc1.bias", 256.0),
+        ("fc3.weight", 256.0),
+    ];
     for (name, fan_in) in fan_ins {
         let max = vars[name].abs().max().double_value(&[]);
         let bound = 1.0 / fan_in.sqrt();

@@ -9,9 +9,9 @@ use coinbench_sim::protocol::{center_crop, CROP};
 use coinbench_sim::{RenderSettings, TaskEnv, TaskSpec};
 use coinbench_train::demos::DemoStore;
 use coinbench_train::evaluate::{Actor, EvalRound, Evaluator};
+use coinbench_train::policy::Policy;
 use coinbench_train::preset::Preset;
 use coinbench_train::run::{demos_dir, ensure_demos, eval_setup, evaluate_checkpoint, run_seed, RunRequest};
-use coinbench_train::policy::Policy;
 use coinbench_train::trainer::{bc_loss, Strategy};
 use tch::{Device, Kind, Tensor};
 
@@ -73,8 +73,18 @@ fn bc_fits_the_demos_evaluates_and_the_checkpoint_reproduces_its_score() {
     let mut evaluator = Evaluator::new(eval_setup(&preset, &task, &spec, false)).unwrap();
     let random = evaluator.run(EvalRound::first(100), &mut RandomActor(spec.action_dim)).unwrap();
     drop(evaluator);
-    eprintln!("BC success {:.1}% vs random {:.1}% over {} episodes", best.score, random.score, random.episode_scores.len());
-    assert!(best.score >= 30.0 && best.score >= random.score + 20.0, "BC {:.1}% vs random {:.1}%", best.score, random.score);
+    eprintln!(
+        "BC success {:.1}% vs random {:.1}% over {} episodes",
+        best.score,
+        random.score,
+        random.episode_scores.len()
+    );
+    assert!(
+        best.score >= 30.0 && best.score >= random.score + 20.0,
+        "BC {:.1}% vs random {:.1}%",
+        best.score,
+        random.score
+    );
 
     // The saved policy fits the demos far better than an untrained one.
     let dir = coinbench_train::run::checkpoint_dir_of(&result);
@@ -94,15 +104,25 @@ fn bc_fits_the_demos_evaluates_and_the_checkpoint_reproduces_its_score() {
     assert_eq!(outcome.score, best.score, "re-evaluation {:?}", outcome.episode_scores);
 
     // A checkpoint whose action size does not fit the task is refused by name.
-    let err = evaluate_checkpoint(&dir, Some("dmc-cheetah-run"), Some(1), None, Device::Cpu, false).err().unwrap().to_string();
+    let err = evaluate_checkpoint(&dir, Some("dmc-cheetah-run"), Some(1), None, Device::Cpu, false)
+        .err()
+        .unwrap()
+        .to_string();
     assert!(err.contains("outputs 4 actions but dmc-cheetah-run takes 6"), "{err}");
 
     // The nightly regression's comparison on this real checkpoint: its re-evaluation
     // passes against the recorded scores, a copy with noise on every policy weight is flagged.
     use coinbench_report::regress::{compare, BaselineEntry, Outcome, Thresholds};
     let recorded = result.evaluations.iter().find(|e| e.epoch == best.epoch).unwrap().episode_scores.clone();
-    let entry = BaselineEntry::new(dir.clone(), &spec.id, coinbench_report::schema::Metric::Success, vec![100], recorded.len() as u32, recorded)
-        .unwrap();
+    let entry = BaselineEntry::new(
+        dir.clone(),
+        &spec.id,
+        coinbench_report::schema::Metric::Success,
+        vec![100],
+        recorded.len() as u32,
+        recorded,
+    )
+    .unwrap();
     let unchanged = compare(&entry, &outcome.episode_scores, &Thresholds::default()).unwrap();
     assert_eq!(unchanged.outcome, Outcome::Pass, "{unchanged:?}");
     let degraded = degraded_copy(&dir);

@@ -45,7 +45,8 @@ fn synthetic_store(dir: &Path) -> DemoStore {
             }
         }
         let actions: Vec<f32> = phases.iter().flat_map(|p| [p.sin(), p.cos()]).collect();
-        let proprio: Vec<f32> = phases.iter().enumerate().flat_map(|(t, p)| [p.sin(), 0.1 * t as f32, e as f32]).collect();
+        let proprio: Vec<f32> =
+            phases.iter().enumerate().flat_map(|(t, p)| [p.sin(), 0.1 * t as f32, e as f32]).collect();
         writer
             .push_episode(&EpisodeData {
                 seed: e as u64,
@@ -72,7 +73,8 @@ fn build_vit(id: &str, seed: i64) -> (nn::VarStore, Box<dyn Encoder>) {
 fn policy_for(encoder: &dyn Encoder, seed: i64) -> (nn::VarStore, Policy) {
     tch::manual_seed(seed);
     let vs = nn::VarStore::new(Device::Cpu);
-    let policy = Policy::new(&vs.root(), PolicyConfig::new(encoder.feature_dim(), PROPRIO_DIM as i64, ACTION_DIM as i64));
+    let policy =
+        Policy::new(&vs.root(), PolicyConfig::new(encoder.feature_dim(), PROPRIO_DIM as i64, ACTION_DIM as i64));
     (vs, policy)
 }
 
@@ -94,12 +96,8 @@ fn snapshot(vs: &nn::VarStore) -> HashMap<String, Tensor> {
 }
 
 fn changed(before: &HashMap<String, Tensor>, vs: &nn::VarStore) -> Vec<String> {
-    let mut names: Vec<String> = vs
-        .variables()
-        .into_iter()
-        .filter(|(n, t)| !t.equal(&before[n]))
-        .map(|(n, _)| n)
-        .collect();
+    let mut names: Vec<String> =
+        vs.variables().into_iter().filter(|(n, t)| !t.equal(&before[n])).map(|(n, _)| n).collect();
     names.sort();
     names
 }
@@ -129,7 +127,8 @@ fn frozen_encodes_each_frame_exactly_once_and_keeps_the_encoder() {
     // Another seed reuses the cache: no frame is encoded again.
     let (pol_vs2, policy2) = policy_for(encoder.as_ref(), 3);
     let cfg2 = TrainConfig { seed: 200, ..cfg.clone() };
-    let second = train(&cfg2, encoder.as_ref(), &enc_vs, &policy2, &pol_vs2, &store, &mut no_eval, &mut |_| {}).unwrap();
+    let second =
+        train(&cfg2, encoder.as_ref(), &enc_vs, &policy2, &pol_vs2, &store, &mut no_eval, &mut |_| {}).unwrap();
     assert_eq!(second.frames_encoded_for_cache, 0);
     assert!(second.feature_cache_hit);
     assert_eq!(second.feature_cache, first.feature_cache);
@@ -153,7 +152,8 @@ fn same_seed_same_result() {
     let run = || {
         let (mut pol_vs, policy) = policy_for(encoder.as_ref(), 5);
         pol_vs.copy(&init_vs).unwrap();
-        let summary = train(&cfg, encoder.as_ref(), &enc_vs, &policy, &pol_vs, &store, &mut no_eval, &mut |_| {}).unwrap();
+        let summary =
+            train(&cfg, encoder.as_ref(), &enc_vs, &policy, &pol_vs, &store, &mut no_eval, &mut |_| {}).unwrap();
         (snapshot(&pol_vs), summary.epochs.last().unwrap().mean_loss)
     };
     let (a, loss_a) = run();
@@ -230,7 +230,9 @@ fn evaluation_runs_after_cortexbenchs_epochs_and_at_the_last() {
         })
     };
     let mut seen = Vec::new();
-    let summary = train(&cfg, encoder.as_ref(), &enc_vs, &policy, &pol_vs, &store, &mut eval, &mut |r| seen.push(r.epoch)).unwrap();
+    let summary =
+        train(&cfg, encoder.as_ref(), &enc_vs, &policy, &pol_vs, &store, &mut eval, &mut |r| seen.push(r.epoch))
+            .unwrap();
     // CortexBench's 0-based `epoch % 5 == 0 and epoch > 0`, or the last: after 6, 11 and 12.
     assert_eq!(calls, [6, 11, 12]);
     assert_eq!(seen, (1..=12).collect::<Vec<_>>());
@@ -262,11 +264,14 @@ fn act_runs_encoder_and_policy_on_frame_histories() {
     let (_enc_vs, encoder) = build_vit("vit-ti16", 1);
     let (_pol_vs, policy) = policy_for(encoder.as_ref(), 2);
     let rows = [0usize, 0, 1, 3, 4, 5];
-    let frames = coinbench_train::demos::gather_frames(&store, &rows, Device::Cpu).view([2, 3, SIZE as i64, SIZE as i64, 3]);
+    let frames =
+        coinbench_train::demos::gather_frames(&store, &rows, Device::Cpu).view([2, 3, SIZE as i64, SIZE as i64, 3]);
     let proprio = Tensor::from_slice(&[0.1f32, 0.2, 0.3, 0.4, 0.5, 0.6]).view([2, 3]);
     let actions = act(encoder.as_ref(), &policy, &frames, Some(&proprio), SIZE as i64);
     assert_eq!(actions.size(), [2, ACTION_DIM as i64]);
-    let features = tch::no_grad(|| encode_frames(encoder.as_ref(), &frames.view([6, SIZE as i64, SIZE as i64, 3]), SIZE as i64, false));
+    let features = tch::no_grad(|| {
+        encode_frames(encoder.as_ref(), &frames.view([6, SIZE as i64, SIZE as i64, 3]), SIZE as i64, false)
+    });
     let direct = act_on_features(&policy, &features.view([2, 3, -1]), Some(&proprio));
     assert!(actions.allclose(&direct, 1e-5, 1e-6, false));
     let by_hand = tch::no_grad(|| policy.forward_t(&flare_fuse(&features.view([2, 3, -1]), Some(&proprio)), false));

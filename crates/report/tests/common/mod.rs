@@ -18,11 +18,8 @@ pub struct Spec<'a> {
 
 /// A complete run whose evaluations at epochs 5, 10, 15 end with `best` as the best score.
 pub fn run(spec: &Spec, seed: u64, best: f64) -> RunResult {
-    let weights = spec.weights.map(|kind| Weights {
-        kind: kind.to_string(),
-        path: format!("/weights/{kind}.pth"),
-        sha256: None,
-    });
+    let weights =
+        spec.weights.map(|kind| Weights { kind: kind.to_string(), path: format!("/weights/{kind}.pth"), sha256: None });
     let mut r = RunResult::new(
         spec.task,
         spec.domain,
@@ -60,12 +57,7 @@ pub const MVP_FT: Spec = Spec {
 };
 
 pub fn with_task<'a>(spec: &Spec<'a>, task: &'a str, domain: &'a str, metric: Metric) -> Spec<'a> {
-    Spec {
-        task,
-        domain,
-        metric,
-        ..*spec
-    }
+    Spec { task, domain, metric, ..*spec }
 }
 
 /// Writes the fixture under `root` and returns the paths of the files that must be skipped.
@@ -80,45 +72,23 @@ pub fn write_fixture(root: &Path) -> Vec<PathBuf> {
         save(run(&relocate, seed, s));
     }
     // MVP Finetuned + CoIn: pen, relocate and walker stand complete.
-    let coin = Spec {
-        model: "vit-b16+coin",
-        ..MVP_FT
-    };
+    let coin = Spec { model: "vit-b16+coin", ..MVP_FT };
     for (seed, s) in [(100, 80.0), (200, 80.0), (300, 76.0)] {
         save(run(&coin, seed, s));
     }
     for (seed, s) in [(100, 88.0), (200, 92.0), (300, 84.0)] {
-        save(run(
-            &with_task(&coin, "adroit-relocate", "adroit", Metric::Success),
-            seed,
-            s,
-        ));
+        save(run(&with_task(&coin, "adroit-relocate", "adroit", Metric::Success), seed, s));
     }
     for (seed, s) in [(100, 96.1), (200, 96.5), (300, 96.3)] {
-        save(run(
-            &with_task(&coin, "dmc-walker-stand", "dmc", Metric::NormalizedReturn),
-            seed,
-            s,
-        ));
+        save(run(&with_task(&coin, "dmc-walker-stand", "dmc", Metric::NormalizedReturn), seed, s));
     }
     // A row the paper does not have.
-    let random = Spec {
-        model: "vit-ti16",
-        weights: None,
-        ..MVP_FT
-    };
+    let random = Spec { model: "vit-ti16", weights: None, ..MVP_FT };
     for (seed, s) in [(100, 0.0), (200, 4.0), (300, 8.0)] {
         save(run(&random, seed, s));
     }
     // Another preset: never in the same cell as the paper preset's pen runs.
-    save(run(
-        &Spec {
-            preset: "smoke",
-            ..MVP_FT
-        },
-        100,
-        40.0,
-    ));
+    save(run(&Spec { preset: "smoke", ..MVP_FT }, 100, 40.0));
 
     let row_dir = root.join("paper").join("adroit-pen").join("mvp-finetuned");
     let corrupt = row_dir.join("seed400.json");
