@@ -179,7 +179,7 @@ pub fn run(models: &[AnalysedModel], timing: Timing, out: &Path) -> Result<Vec<P
     let table = markdown(&rows, timing, device);
     let md = stem.with_extension("md");
     std::fs::create_dir_all(out)?;
-    coinbench_report::schema::write_atomic(&md, table.as_bytes())?;
+    coinbench_core::write_atomic(&md, table.as_bytes())?;
     print!("{table}");
     Ok(vec![write_json(&stem, &report)?, md])
 }

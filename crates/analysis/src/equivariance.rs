@@ -7,9 +7,9 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{ensure, Result};
+use coinbench_core::stats::mean;
 use coinbench_models::BlockTrace;
 use coinbench_report::plots::save_figure;
-use coinbench_report::stats::mean;
 use serde::Serialize;
 use serde_json::json;
 use tch::{Kind, Tensor};

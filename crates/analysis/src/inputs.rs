@@ -6,10 +6,10 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
+use coinbench_core::protocol::CROP;
+use coinbench_core::write_atomic;
 use coinbench_models::preprocess::crop_normalize;
 use coinbench_models::{build_encoder, load_weights, Addon, BlockTrace, Encoder, ModelId, Weights};
-use coinbench_report::schema::write_atomic;
-use coinbench_sim::protocol::CROP;
 use coinbench_train::checkpoint;
 use coinbench_train::demos::{gather_frames, DemoStore};
 use coinbench_train::preset::Preset;
@@ -136,7 +136,7 @@ pub fn caveats(models: &[AnalysedModel]) -> Vec<String> {
 /// The demo store of `task` under the preset named `preset`, or an error that
 /// says how to make one.
 pub fn task_store(task: &str, preset: &str) -> Result<PathBuf> {
-    let spec = coinbench_sim::TaskSpec::load(task)?;
+    let spec = coinbench_core::TaskSpec::load(task)?;
     let preset = Preset::named(preset)?;
     let dir = demos_dir(&preset, &spec.id);
     if !dir.join(coinbench_train::demos::META_FILE).is_file() {

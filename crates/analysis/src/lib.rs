@@ -25,5 +25,5 @@ pub mod rollout;
 
 /// Where the analyses write by default: `results/analysis/`.
 pub fn default_out_dir() -> std::path::PathBuf {
-    coinbench_sim::paths::results_dir().join("analysis")
+    coinbench_core::paths::results_dir().join("analysis")
 }

@@ -7,8 +7,8 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{ensure, Result};
+use coinbench_core::protocol::CROP;
 use coinbench_report::plots::save_png;
-use coinbench_sim::protocol::CROP;
 use plotters::prelude::ViridisRGB;
 use serde::Serialize;
 use serde_json::json;

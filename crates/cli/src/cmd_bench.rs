@@ -3,10 +3,10 @@
 
 use anyhow::Result;
 use clap::{Args, Subcommand};
-use coinbench_report::schema::write_atomic;
+use coinbench_core::protocol::FRAME_SIZE;
+use coinbench_core::write_atomic;
+use coinbench_core::{all_tasks, paths, RenderSettings, TaskSpec};
 use coinbench_sim::bench::{bench_task, median};
-use coinbench_sim::protocol::FRAME_SIZE;
-use coinbench_sim::{all_tasks, paths, RenderSettings, TaskSpec};
 
 #[derive(Subcommand)]
 pub enum BenchCommand {

@@ -161,7 +161,7 @@ impl TchModel {
 
 /// The PyTorch side: `ref_bench.py`, answering one JSON line per request.
 fn start_torch(threads: i32, device: Device, malloc: TorchMalloc) -> Result<ReferenceProcess> {
-    let script = coinbench_sim::paths::python_dir().join("tools").join("ref_bench.py");
+    let script = coinbench_core::paths::python_dir().join("tools").join("ref_bench.py");
     let args = [
         "--threads".to_string(),
         threads.max(0).to_string(),
@@ -260,8 +260,8 @@ impl BenchModelArgs {
             "coin_latency_overhead": match (plain, coin) { (Some(p), Some(c)) => json!(c / p - 1.0), _ => serde_json::Value::Null },
         });
         let out =
-            self.out.clone().unwrap_or_else(|| coinbench_sim::paths::results_dir().join("bench").join("model.json"));
-        coinbench_report::schema::write_atomic(&out, serde_json::to_string_pretty(&report)?.as_bytes())?;
+            self.out.clone().unwrap_or_else(|| coinbench_core::paths::results_dir().join("bench").join("model.json"));
+        coinbench_core::write_atomic(&out, serde_json::to_string_pretty(&report)?.as_bytes())?;
         println!("{}", serde_json::to_string_pretty(&report)?);
         eprintln!("wrote {}", out.display());
         Ok(())

@@ -4,8 +4,8 @@ use std::path::PathBuf;
 
 use anyhow::Result;
 use clap::{Args, Subcommand};
+use coinbench_core::{paths, TaskSpec};
 use coinbench_experts::{learn, measure, record, ExpertFiles, LearnConfig};
-use coinbench_sim::{paths, TaskSpec};
 
 #[derive(Subcommand)]
 pub enum ExpertsCommand {

@@ -9,8 +9,8 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use clap::Args;
+use coinbench_core::Metric;
 use coinbench_report::regress::{Baseline, BaselineEntry, Report, Thresholds};
-use coinbench_report::schema::Metric;
 use coinbench_train::run::{default_device, evaluate_checkpoint};
 
 #[derive(Args)]

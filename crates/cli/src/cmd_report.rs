@@ -32,7 +32,7 @@ pub struct TablesArgs {
 impl TablesArgs {
     pub fn run(self) -> anyhow::Result<()> {
         // The results directory of every other command (COINBENCH_RESULTS or ROOT/results).
-        let root = coinbench_sim::paths::results_dir();
+        let root = coinbench_core::paths::results_dir();
         let results = self.results.unwrap_or_else(|| root.join("runs"));
         let out = self.out.unwrap_or_else(|| root.join("tables"));
         let plots_out = self.plots_out.unwrap_or_else(|| root.join("plots"));

@@ -4,8 +4,8 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use clap::{Args, Subcommand};
-use coinbench_report::stats::{mean, sample_std};
-use coinbench_sim::TaskSpec;
+use coinbench_core::stats::{mean, sample_std};
+use coinbench_core::TaskSpec;
 use coinbench_train::demos::{inspect, DemoStore};
 use coinbench_train::preset::Preset;
 use coinbench_train::run::{default_device, demos_dir, ensure_demos, evaluate_checkpoint, run_seed, RunRequest};
@@ -264,7 +264,7 @@ impl ProtocolArgs {
         let reference = CortexBench::load()?;
         let specs = match &self.task {
             Some(task) => vec![TaskSpec::load(task)?],
-            None => coinbench_sim::all_tasks()?,
+            None => coinbench_core::all_tasks()?,
         };
         for spec in &specs {
             let table = ProtocolTable::new(spec, &preset, &reference);

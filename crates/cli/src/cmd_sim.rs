@@ -4,8 +4,9 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use clap::Args;
-use coinbench_sim::protocol::{center_crop, CROP, FRAME_SIZE};
-use coinbench_sim::{all_tasks, RenderSettings, TaskEnv, TaskSpec};
+use coinbench_core::protocol::{center_crop, CROP, FRAME_SIZE};
+use coinbench_core::{all_tasks, RenderSettings, TaskSpec};
+use coinbench_sim::TaskEnv;
 
 /// Lists the 12 tasks with their domain, camera, horizon and metric.
 #[derive(Args)]

@@ -27,17 +27,17 @@ impl Catalogue for Harness {
     }
 
     fn check_task(&self, task: &str) -> Result<()> {
-        coinbench_sim::TaskSpec::load(task)?;
+        coinbench_core::TaskSpec::load(task)?;
         Ok(())
     }
 
     fn all_tasks(&self) -> Result<Vec<String>> {
-        Ok(coinbench_sim::all_tasks()?.into_iter().map(|t| t.id).collect())
+        Ok(coinbench_core::all_tasks()?.into_iter().map(|t| t.id).collect())
     }
 }
 
 fn registry() -> Registry {
-    Registry::new(&coinbench_sim::paths::results_dir(), &runs_dir())
+    Registry::new(&coinbench_core::paths::results_dir(), &runs_dir())
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -141,8 +141,8 @@ fn options(args: &LaunchArgs, launcher: LauncherKind, exe: PathBuf) -> LaunchOpt
         jobs: args.jobs,
         retries: args.retries,
         exe,
-        results_dir: std::path::absolute(coinbench_sim::paths::results_dir())
-            .unwrap_or_else(|_| coinbench_sim::paths::results_dir()),
+        results_dir: std::path::absolute(coinbench_core::paths::results_dir())
+            .unwrap_or_else(|_| coinbench_core::paths::results_dir()),
     }
 }
 

@@ -5,8 +5,8 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::sync::OnceLock;
 
-use coinbench_sim::protocol::FRAME_SIZE;
-use coinbench_sim::{RenderSettings, TaskSpec};
+use coinbench_core::protocol::FRAME_SIZE;
+use coinbench_core::{RenderSettings, TaskSpec};
 use coinbench_train::generate::{generate, GenerateConfig};
 
 fn coinbench() -> Command {

@@ -4,7 +4,7 @@
 
 use std::process::Command;
 
-use coinbench_sim::TaskSpec;
+use coinbench_core::TaskSpec;
 use coinbench_train::bench::write_synthetic_store;
 
 fn peak_rss_gb(store: &std::path::Path, micro_batch: Option<usize>) -> f64 {

@@ -5,9 +5,9 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
-use coinbench_sim::paths;
+use coinbench_core::paths;
+use coinbench_core::TaskSpec;
 use coinbench_sim::python::with_python;
-use coinbench_sim::TaskSpec;
 use pyo3::prelude::*;
 use serde::{Deserialize, Serialize};
 use tch::Tensor;
@@ -73,7 +73,7 @@ impl ExpertFiles {
 
     /// sha256 of the weights file: which training of the expert made a demo store.
     pub fn weights_sha256(&self) -> Result<String> {
-        coinbench_report::schema::sha256_of_file(&self.weights)
+        coinbench_core::sha256_of_file(&self.weights)
     }
 }
 

@@ -9,9 +9,10 @@
 use std::time::Instant;
 
 use anyhow::{Context, Result};
-use coinbench_sim::progress;
-use coinbench_sim::protocol::{EXPERT_SELECT_SEED_BASE, EXPERT_TRAIN_SEED_BASE};
-use coinbench_sim::{StateEnv, TaskSpec};
+use coinbench_core::progress;
+use coinbench_core::protocol::{EXPERT_SELECT_SEED_BASE, EXPERT_TRAIN_SEED_BASE};
+use coinbench_core::TaskSpec;
+use coinbench_sim::StateEnv;
 use tch::Tensor;
 
 use crate::checkpoint::{self, Progress, CHECKPOINT_SCHEMA};
@@ -233,6 +234,6 @@ pub fn learn(spec: &TaskSpec, cfg: &LearnConfig, files: &ExpertFiles) -> Result<
     anyhow::ensure!(!best_actor.is_empty(), "{}: training made no snapshot (0 steps?)", spec.id);
     card.wall_s = wall_before + started.elapsed().as_secs_f64();
     checkpoint::write_tensors_atomic(&files.weights, &best_actor)?;
-    coinbench_report::schema::write_atomic(&files.card, serde_json::to_string_pretty(&card)?.as_bytes())?;
+    coinbench_core::write_atomic(&files.card, serde_json::to_string_pretty(&card)?.as_bytes())?;
     Ok(card)
 }

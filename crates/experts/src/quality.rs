@@ -6,10 +6,11 @@ use std::path::Path;
 use std::time::Instant;
 
 use anyhow::{Context, Result};
-use coinbench_report::schema::write_atomic;
-use coinbench_report::stats::{mean, sample_std};
-use coinbench_sim::protocol::EXPERT_QUALITY_SEED_BASE;
-use coinbench_sim::{StateEnv, TaskSpec};
+use coinbench_core::protocol::EXPERT_QUALITY_SEED_BASE;
+use coinbench_core::stats::{mean, sample_std};
+use coinbench_core::write_atomic;
+use coinbench_core::TaskSpec;
+use coinbench_sim::StateEnv;
 use serde::{Deserialize, Serialize};
 
 use crate::expert::Expert;

@@ -4,8 +4,9 @@
 
 use std::collections::BTreeMap;
 
+use coinbench_core::{all_tasks, paths, TaskSpec};
 use coinbench_experts::{measure, Expert, ExpertCard, ExpertFiles, ExpertQuality, LearnConfig};
-use coinbench_sim::{all_tasks, paths, StateEnv, TaskSpec};
+use coinbench_sim::StateEnv;
 
 /// Tasks whose demos the harness's own committed experts make: scripted ones, and
 /// learned ones whose weights are in envs/experts (MetaWorld's scripted experts are

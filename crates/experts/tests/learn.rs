@@ -2,8 +2,8 @@
 //! run that stops and resumes makes the same expert as one that never stopped: short
 //! SAC runs on the real finger-spin (and cheetah-run) tasks, compared by their weights files.
 
+use coinbench_core::TaskSpec;
 use coinbench_experts::{learn, ExpertCard, ExpertFiles, LearnConfig};
-use coinbench_sim::TaskSpec;
 
 struct Run<'a> {
     task: &'a str,

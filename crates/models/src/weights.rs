@@ -299,8 +299,8 @@ pub fn convert_checkpoint(format: SourceFormat, input: &Path, output: &Path) -> 
         bail!("checkpoint {} does not exist", input.display());
     }
     // The checkout and the venv are resolved in one place, the simulator bridge's paths.
-    let script = coinbench_sim::paths::python_dir().join("tools").join("checkpoints.py");
-    let python = coinbench_sim::paths::venv_python();
+    let script = coinbench_core::paths::python_dir().join("tools").join("checkpoints.py");
+    let python = coinbench_core::paths::venv_python();
     let out = Command::new(&python)
         .arg(&script)
         .args(["convert", "--from", format.name()])

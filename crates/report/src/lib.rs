@@ -7,15 +7,11 @@ pub mod paper;
 pub mod plots;
 pub mod regress;
 pub mod schema;
-pub mod stats;
 pub mod tables;
 pub mod tasks;
 
 pub use paper::{MeanStd, Paper, PaperRow};
 pub use plots::{plot_domain_bars, plot_learning_curves};
 pub use regress::{compare, Baseline, BaselineEntry, Outcome, Report, Thresholds, Verdict};
-pub use schema::{
-    load_runs, write_atomic, Best, Evaluation, Metric, Problem, RowKey, RunResult, Status, Strategy, Warning, Weights,
-    RUN_SCHEMA,
-};
+pub use schema::{load_runs, Best, Evaluation, Problem, RowKey, RunResult, Status, Warning, Weights, RUN_SCHEMA};
 pub use tables::{build_tables, TableOptions, TableSet};

@@ -10,8 +10,10 @@ use plotters::style::text_anchor::{HPos, Pos, VPos};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use crate::schema::{write_atomic, Metric, RunResult};
-use crate::stats::{mean, sample_std};
+use coinbench_core::stats::{mean, sample_std};
+use coinbench_core::{write_atomic, Metric};
+
+use crate::schema::RunResult;
 use crate::tables::TableSet;
 
 /// A figure that can be drawn on any plotters backend.

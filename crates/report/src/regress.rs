@@ -22,8 +22,8 @@ use serde::{Deserialize, Serialize};
 use std::fmt;
 use std::path::{Path, PathBuf};
 
-use crate::schema::{utc_timestamp, write_atomic, Metric};
-use crate::stats::{mean, newcombe_difference_interval, normal_quantile, sample_std};
+use coinbench_core::stats::{mean, newcombe_difference_interval, normal_quantile, sample_std};
+use coinbench_core::{utc_timestamp, write_atomic, Metric};
 
 pub const BASELINE_SCHEMA: &str = "coinbench.baseline/1";
 pub const REPORT_SCHEMA: &str = "coinbench.regress/1";

@@ -13,8 +13,10 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
 use crate::paper::{MeanStd, Paper, PaperRow};
-use crate::schema::{write_atomic, Metric, RowKey, RunResult};
-use crate::stats::{mean, sample_std};
+use coinbench_core::stats::{mean, sample_std};
+use coinbench_core::{write_atomic, Metric};
+
+use crate::schema::{RowKey, RunResult};
 use crate::tasks::{known_domain, known_task, DOMAINS, TASKS};
 
 /// Domain score from its task cells: mean of means ± mean of the stds present.

@@ -5,7 +5,7 @@
 //! domain has, so that a domain with a missing task is shown as incomplete.
 //! Tasks or domains outside it are still reported, after the known ones.
 
-use crate::schema::Metric;
+use coinbench_core::Metric;
 
 /// One of the protocol's tasks.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -1,8 +1,8 @@
 //! The statistics of the nightly regression: unchanged passes, a clear drop is
 //! flagged, a drop within the episodes' noise passes; success rates and returns.
 
+use coinbench_core::Metric;
 use coinbench_report::regress::{compare, Baseline, BaselineEntry, Outcome, Report, Thresholds};
-use coinbench_report::Metric;
 use std::path::PathBuf;
 
 fn successes(k: usize, n: usize) -> Vec<f64> {

@@ -8,10 +8,10 @@ use pyo3::prelude::*;
 use serde::Serialize;
 
 use crate::python::with_python;
-use crate::render::RenderSettings;
-use crate::spec::TaskSpec;
 use crate::vector::{Placement, VecEnv};
 use crate::TaskEnv;
+use coinbench_core::render::RenderSettings;
+use coinbench_core::spec::TaskSpec;
 
 /// The fixed action sequence both sides step with (`coinbench_envs.bench.wave`).
 pub fn wave(action_dim: usize, t: usize) -> Vec<f32> {

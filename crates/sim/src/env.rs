@@ -6,8 +6,8 @@ use pyo3::prelude::*;
 
 use crate::frames::FrameBuffer;
 use crate::python::with_python;
-use crate::render::RenderSettings;
-use crate::spec::TaskSpec;
+use coinbench_core::render::RenderSettings;
+use coinbench_core::spec::TaskSpec;
 
 /// What one step returns besides the observation.
 #[derive(Debug, Clone, Copy, PartialEq)]

@@ -10,7 +10,7 @@ use std::sync::OnceLock;
 use pyo3::prelude::*;
 use pyo3::types::PyTracebackMethods;
 
-use crate::paths;
+use coinbench_core::paths;
 
 /// An error raised by Python code, with its traceback, or a setup problem.
 #[derive(Debug, thiserror::Error)]

@@ -9,7 +9,7 @@ use std::process::{Child, ChildStdin, ChildStdout, Command, Stdio};
 
 use anyhow::{bail, Context, Result};
 
-use crate::paths;
+use coinbench_core::paths;
 
 pub struct ReferenceProcess {
     name: String,

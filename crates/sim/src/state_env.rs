@@ -8,7 +8,7 @@ use pyo3::prelude::*;
 
 use crate::env::check_action;
 use crate::python::with_python;
-use crate::spec::TaskSpec;
+use coinbench_core::spec::TaskSpec;
 
 /// One step of a state-only env.
 #[derive(Debug, Clone)]

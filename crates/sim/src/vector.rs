@@ -11,10 +11,10 @@ use pyo3::types::PyList;
 
 use crate::env::{check_action, StepResult};
 use crate::frames::FrameBuffer;
-use crate::paths;
 use crate::python::with_python;
-use crate::render::RenderSettings;
-use crate::spec::TaskSpec;
+use coinbench_core::paths;
+use coinbench_core::render::RenderSettings;
+use coinbench_core::spec::TaskSpec;
 
 /// Where the envs of a vector run.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

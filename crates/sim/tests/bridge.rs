@@ -1,9 +1,10 @@
 //! The simulator bridge on the real simulators: every task reset, stepped and
 //! rendered from Rust; determinism; the vector against sequential envs; errors.
 
-use coinbench_sim::protocol::{center_crop, CROP, FRAME_SIZE};
+use coinbench_core::protocol::{center_crop, CROP, FRAME_SIZE};
+use coinbench_core::{all_tasks, Domain, Metric, RenderSettings, TaskSpec};
 use coinbench_sim::python::with_python;
-use coinbench_sim::{all_tasks, Domain, Metric, Placement, RenderSettings, TaskEnv, TaskSpec, VecEnv};
+use coinbench_sim::{Placement, TaskEnv, VecEnv};
 use pyo3::prelude::*;
 
 fn fast() -> RenderSettings {
@@ -236,7 +237,7 @@ fn a_crashed_worker_is_reported_and_the_others_shut_down() {
 
 #[test]
 fn metaworld_keeps_its_corner_camera_turned_180_by_name() {
-    use coinbench_sim::spec::Camera;
+    use coinbench_core::spec::Camera;
     let spec = TaskSpec::load("metaworld-drawer-open").unwrap();
     let frame = |camera: &str, rotate_180: bool| {
         let spec = TaskSpec { camera: Camera::Name(camera.into()), rotate_180, ..spec.clone() };
@@ -257,7 +258,7 @@ fn metaworld_keeps_its_corner_camera_turned_180_by_name() {
 
 #[test]
 fn an_unknown_camera_is_refused_naming_the_cameras_there_are() {
-    use coinbench_sim::spec::Camera;
+    use coinbench_core::spec::Camera;
     let spec = TaskSpec { camera: Camera::Name("top_cap3".into()), ..TaskSpec::load("metaworld-hammer").unwrap() };
     let err = TaskEnv::new(&spec, &fast()).err().expect("an unknown camera must fail").to_string();
     assert!(err.contains("no camera 'top_cap3'"), "{err}");

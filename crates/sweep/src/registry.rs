@@ -22,7 +22,8 @@ use std::fs::File;
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
-use coinbench_report::schema::{parse_run, utc_timestamp, write_atomic, RunResult};
+use coinbench_core::{utc_timestamp, write_atomic};
+use coinbench_report::schema::{parse_run, RunResult};
 use serde::{de::DeserializeOwned, Deserialize, Serialize};
 
 use crate::spec::{Run, RunConfig, SweepSpec};

@@ -8,7 +8,8 @@ use std::process::{Command, Stdio};
 use std::time::Instant;
 
 use anyhow::{Context, Result};
-use coinbench_report::schema::{utc_timestamp, RunResult};
+use coinbench_core::utc_timestamp;
+use coinbench_report::schema::RunResult;
 
 use crate::registry::{Attempt, Completion, Outcome, Registry};
 use crate::spec::{Run, SweepSpec};

@@ -7,8 +7,9 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::path::Path;
 
 use anyhow::{bail, Context, Result};
+use coinbench_core::Strategy;
 use coinbench_report::schema::weights_kind;
-use coinbench_report::{RowKey, Strategy};
+use coinbench_report::RowKey;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
@@ -428,7 +429,8 @@ mod tests {
 
     #[test]
     fn the_result_slot_is_where_the_trainer_writes_the_result() {
-        use coinbench_report::{Metric, RunResult, Weights};
+        use coinbench_core::Metric;
+        use coinbench_report::{RunResult, Weights};
         for (model, weights, strategy) in [
             ("vit-b16+coin", "mvp:/w/mvp.pth", Strategy::Finetune),
             ("resnet50", "vip:/w/vip.pt", Strategy::Frozen),

@@ -7,10 +7,11 @@ use std::process::Command;
 use std::time::Instant;
 
 use anyhow::{Context, Result};
+use coinbench_core::{paths, RenderSettings, TaskSpec};
 use coinbench_models::{build_encoder, ModelId};
 use coinbench_sim::bench::{median, wave};
 use coinbench_sim::reference::ReferenceProcess;
-use coinbench_sim::{paths, Placement, RenderSettings, TaskSpec, VecEnv};
+use coinbench_sim::{Placement, VecEnv};
 use serde::Serialize;
 use tch::{nn::VarStore, Device, Kind, Tensor};
 
@@ -368,7 +369,7 @@ pub fn write_synthetic_store(
     episode_len: usize,
 ) -> Result<crate::demos::DemoStore> {
     use crate::demos::{DemoMeta, DemoSource, DemoWriter, EpisodeData, ExpertInfo};
-    let crop = coinbench_sim::protocol::CROP;
+    let crop = coinbench_core::protocol::CROP;
     let meta = DemoMeta::for_task(
         spec,
         crop,

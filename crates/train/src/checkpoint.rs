@@ -12,9 +12,9 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
+use coinbench_core::write_atomic;
+use coinbench_core::{RenderSettings, TaskSpec};
 use coinbench_models::{build_encoder, Encoder, ModelId, Weights};
-use coinbench_report::schema::write_atomic;
-use coinbench_sim::{RenderSettings, TaskSpec};
 use serde::{Deserialize, Serialize};
 use tch::{nn::VarStore, Device};
 

@@ -77,7 +77,7 @@ pub struct DemoMeta {
     /// imported stores and in stores made before it was recorded, which kept what the
     /// specs then said: successes on success-scored tasks, every episode on the others.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub keep: Option<coinbench_sim::DemoKeep>,
+    pub keep: Option<coinbench_core::DemoKeep>,
     /// Filled by the writer, one record per episode in store order.
     #[serde(default)]
     pub episodes: Vec<EpisodeRecord>,
@@ -118,7 +118,7 @@ impl DemoMeta {
 
     /// A header for a new store of `spec`'s task with `crop`×`crop` frames.
     pub fn for_task(
-        spec: &coinbench_sim::TaskSpec,
+        spec: &coinbench_core::TaskSpec,
         crop: usize,
         render: serde_json::Value,
         expert: ExpertInfo,
@@ -632,7 +632,7 @@ impl DemoStore {
                 }
                 hex::encode(hasher.finalize())
             } else {
-                coinbench_report::schema::sha256_of_file(&path)?
+                coinbench_core::sha256_of_file(&path)?
             };
             if digest != record.sha256 {
                 bail!(
@@ -657,7 +657,7 @@ impl DemoStore {
         &self,
         episodes: usize,
         horizon: usize,
-        keep: coinbench_sim::DemoKeep,
+        keep: coinbench_core::DemoKeep,
         expert: &str,
         expert_weights: Option<&str>,
         preset: &str,
@@ -700,7 +700,7 @@ impl DemoStore {
     }
 
     /// Refuses render settings that differ from the ones the demos were made with
-    /// (`render` is [`coinbench_sim::RenderSettings::describe`]: quality, camera and
+    /// (`render` is [`coinbench_core::RenderSettings::describe`]: quality, camera and
     /// orientation), naming each differing key and the command that regenerates the store.
     pub fn require_render(&self, render: &serde_json::Value) -> Result<()> {
         let mut differences = Vec::new();

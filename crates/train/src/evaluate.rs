@@ -10,8 +10,9 @@
 use std::time::Instant;
 
 use anyhow::Result;
+use coinbench_core::{RenderSettings, TaskSpec};
 use coinbench_models::Encoder;
-use coinbench_sim::{Placement, RenderSettings, TaskSpec, VecEnv};
+use coinbench_sim::{Placement, VecEnv};
 use tch::{Device, Kind, Tensor};
 
 use crate::policy::{FrameHistory, Policy};
@@ -70,13 +71,13 @@ pub struct RandomActor {
 
 impl RandomActor {
     pub fn new(action_dim: usize, seed: u64) -> Self {
-        RandomActor { action_dim, seed: coinbench_sim::protocol::splitmix64(seed), drawn: 0 }
+        RandomActor { action_dim, seed: coinbench_core::protocol::splitmix64(seed), drawn: 0 }
     }
 
     /// The next value of the stream, uniform in [−1, 1] (53 random bits).
     fn next(&mut self) -> f32 {
         self.drawn += 1;
-        let bits = coinbench_sim::protocol::splitmix64(self.seed ^ self.drawn) >> 11;
+        let bits = coinbench_core::protocol::splitmix64(self.seed ^ self.drawn) >> 11;
         (bits as f64 / (1u64 << 53) as f64 * 2.0 - 1.0) as f32
     }
 }

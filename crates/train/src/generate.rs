@@ -5,14 +5,15 @@
 use std::path::Path;
 
 use anyhow::{Context, Result};
+use coinbench_core::protocol::{center_crop, CROP};
+use coinbench_core::{DemoKeep, RenderSettings, TaskSpec};
 use coinbench_experts::Expert;
-use coinbench_sim::protocol::{center_crop, CROP};
-use coinbench_sim::{DemoKeep, Placement, RenderSettings, TaskSpec, VecEnv};
+use coinbench_sim::{Placement, VecEnv};
 use serde::Serialize;
 
 use crate::demos::{DemoMeta, DemoSource, DemoStore, DemoWriter, EpisodeData, ExpertInfo};
 
-use coinbench_sim::protocol::DEMO_SEED_BASE;
+use coinbench_core::protocol::DEMO_SEED_BASE;
 
 #[derive(Debug, Clone)]
 pub struct GenerateConfig {

@@ -5,7 +5,7 @@
 use std::path::Path;
 
 use anyhow::{bail, Context, Result};
-use coinbench_sim::{SuccessRule, TaskSpec};
+use coinbench_core::{SuccessRule, TaskSpec};
 
 use crate::demos::{DemoMeta, DemoSource, DemoStore, DemoWriter, EpisodeData, ExpertInfo};
 use crate::preset::Preset;
@@ -25,7 +25,7 @@ pub fn import_demos(preset: &Preset, spec: &TaskSpec, pickle: &Path) -> Result<D
     let import = ImportSpec {
         task: spec.id.clone(),
         domain: spec.domain.name().into(),
-        frame_size: coinbench_sim::protocol::CROP,
+        frame_size: coinbench_core::protocol::CROP,
         proprio,
         proprio_dim: spec.proprio.dim,
         render: preset.render.describe(&task),
@@ -123,7 +123,7 @@ pub fn import_cortexbench(pickle: &Path, spec: &ImportSpec, out: &Path) -> Resul
                     std::borrow::Cow::Owned(
                         frames_all
                             .chunks_exact(frame_bytes)
-                            .flat_map(|frame| coinbench_sim::protocol::center_crop(frame, h, w, size))
+                            .flat_map(|frame| coinbench_core::protocol::center_crop(frame, h, w, size))
                             .collect::<Vec<u8>>(),
                     )
                 };

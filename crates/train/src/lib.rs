@@ -12,6 +12,6 @@ pub mod optim;
 pub mod policy;
 pub mod preset;
 pub mod protocol_table;
-pub use coinbench_sim::progress;
+pub use coinbench_core::progress;
 pub mod run;
 pub mod trainer;

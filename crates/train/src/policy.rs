@@ -21,7 +21,7 @@ use serde::{Deserialize, Serialize};
 use tch::{nn, nn::Module, nn::ModuleT, Tensor};
 
 /// Frames per history.
-pub const HISTORY: usize = coinbench_sim::protocol::HISTORY;
+pub const HISTORY: usize = coinbench_core::protocol::HISTORY;
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct PolicyConfig {

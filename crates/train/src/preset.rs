@@ -10,9 +10,10 @@
 //! the finetuning-strategy ablation and the sweep tests are such files.
 
 use anyhow::{Context, Result};
-use coinbench_sim::paths;
-use coinbench_sim::protocol::{EVAL_EVERY, FRAME_SIZE, SEEDS};
-use coinbench_sim::{Placement, RenderSettings, TaskSpec};
+use coinbench_core::paths;
+use coinbench_core::protocol::{EVAL_EVERY, FRAME_SIZE, SEEDS};
+use coinbench_core::{RenderSettings, TaskSpec};
+use coinbench_sim::Placement;
 use serde::{Deserialize, Serialize};
 
 use crate::policy::PolicyInit;
@@ -206,7 +207,7 @@ impl Preset {
     /// The task as this preset runs it (action repeat and horizon as the preset says).
     pub fn task(&self, spec: &TaskSpec) -> TaskSpec {
         let mut spec = spec.clone();
-        if let Some(repeat) = self.dmc_action_repeat.filter(|_| spec.domain == coinbench_sim::Domain::Dmc) {
+        if let Some(repeat) = self.dmc_action_repeat.filter(|_| spec.domain == coinbench_core::Domain::Dmc) {
             let sim_steps = spec.horizon * spec.action_repeat;
             spec.action_repeat = repeat.max(1);
             spec.horizon = sim_steps.div_ceil(spec.action_repeat);

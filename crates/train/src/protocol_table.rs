@@ -9,8 +9,8 @@
 //! reports and a test refuses.
 
 use anyhow::{Context, Result};
-use coinbench_sim::protocol::{evaluation_epochs, CROP, HISTORY};
-use coinbench_sim::{paths, EvalInitialStates, Metric, SuccessRule, TaskSpec};
+use coinbench_core::protocol::{evaluation_epochs, CROP, HISTORY};
+use coinbench_core::{paths, EvalInitialStates, Metric, SuccessRule, TaskSpec};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 
@@ -273,7 +273,7 @@ mod tests {
     #[test]
     fn every_task_spec_is_held_to_cortexbenchs_protocol() {
         let reference = CortexBench::load().unwrap();
-        for spec in coinbench_sim::all_tasks().unwrap() {
+        for spec in coinbench_core::all_tasks().unwrap() {
             let table = ProtocolTable::new(&spec, &Preset::paper(), &reference);
             let silent: Vec<String> = table
                 .undocumented()
@@ -299,7 +299,7 @@ mod tests {
         let reference = CortexBench::load().unwrap();
         let spec = TaskSpec::load("metaworld-drawer-open").unwrap();
         let drifted =
-            TaskSpec { eval_episodes: 10, camera: coinbench_sim::spec::Camera::Name("corner".into()), ..spec };
+            TaskSpec { eval_episodes: 10, camera: coinbench_core::spec::Camera::Name("corner".into()), ..spec };
         let table = ProtocolTable::new(&drifted, &Preset::paper(), &reference);
         let facts: Vec<&str> = table.undocumented().iter().map(|r| r.fact.as_str()).collect();
         assert_eq!(facts, ["camera", "eval_episodes"]);

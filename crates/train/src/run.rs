@@ -11,9 +11,9 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{Context, Result};
+use coinbench_core::{paths, TaskSpec};
 use coinbench_models::{build_encoder, load_weights, ModelId, Weights};
 use coinbench_report::schema::{RunResult, Status, RANDOM_ACTOR};
-use coinbench_sim::{paths, TaskSpec};
 use tch::{nn::VarStore, Device};
 
 use crate::checkpoint::{self, RunConfig, WeightsFile, CHECKPOINT_SCHEMA, ENCODER_FILE, POLICY_FILE};
@@ -331,7 +331,7 @@ fn run_random_actor(
 ) -> Result<RunResult> {
     let preset = &req.preset;
     let mut evaluator = Evaluator::new(eval_setup(preset, task, spec, req.show_progress))?;
-    let epochs = coinbench_sim::protocol::evaluation_epochs(preset.epochs, preset.eval_every);
+    let epochs = coinbench_core::protocol::evaluation_epochs(preset.epochs, preset.eval_every);
     for (evaluation, &epoch) in epochs.iter().enumerate() {
         let round = EvalRound { seed: req.seed, evaluation };
         let mut actor = RandomActor::new(spec.action_dim, req.seed ^ (evaluation as u64) << 32);
@@ -440,13 +440,13 @@ pub fn evaluate_checkpoint(
         setup.envs = setup.envs.min(n);
     }
     let mut evaluator = Evaluator::new(setup)?;
-    let crop = coinbench_sim::protocol::CROP as i64;
+    let crop = coinbench_core::protocol::CROP as i64;
     let mut actor = PolicyActor::new(ckpt.encoder.as_ref(), &ckpt.policy, evaluator.setup().envs, crop, device);
     // The episodes of the evaluation that made the checkpoint the best, so that its score
     // is reproduced (tasks whose evaluations draw new initial states differ per evaluation).
     let evaluation = config
         .best_epoch
-        .map_or(0, |epoch| coinbench_sim::protocol::evaluation_index(epoch, preset.epochs, preset.eval_every));
+        .map_or(0, |epoch| coinbench_core::protocol::evaluation_index(epoch, preset.epochs, preset.eval_every));
     let round = EvalRound { seed: seed.unwrap_or(config.seed), evaluation };
     let outcome = evaluator.run(round, &mut actor).context("evaluating the checkpoint")?;
     Ok((config, outcome))

@@ -20,7 +20,7 @@
 //! encoded once), moved to the device and cropped/normalised there.
 //!
 //! Evaluation is the caller's: `eval(epoch)` runs after epoch `epoch` (1-based) when
-//! CortexBench's schedule says so ([`coinbench_sim::protocol::evaluates_after`]: after 6, 11, …, 96 and
+//! CortexBench's schedule says so ([`coinbench_core::protocol::evaluates_after`]: after 6, 11, …, 96 and
 //! 100 of 100); the best score (ties: the later) is the run's.
 
 use std::collections::HashMap;
@@ -39,7 +39,7 @@ use crate::optim::{GroupedOptimizer, LrSchedule, OptimConfig, Owner};
 use crate::policy::{flare_fuse, history_indices, Policy, HISTORY};
 
 /// How the encoder is trained (one enum for the trainer and the result files).
-pub use coinbench_report::schema::Strategy;
+pub use coinbench_core::Strategy;
 
 /// Devices as text in configs: `cpu`, `cuda:N`, `mps`.
 mod device_text {
@@ -137,10 +137,10 @@ impl TrainConfig {
             weight_decay: 0.05,
             warmup_epochs: 5,
             cosine: true,
-            eval_every: coinbench_sim::protocol::EVAL_EVERY,
+            eval_every: coinbench_core::protocol::EVAL_EVERY,
             device,
             seed,
-            crop: coinbench_sim::protocol::CROP as i64,
+            crop: coinbench_core::protocol::CROP as i64,
             encoder_label: encoder_label.to_string(),
             feature_cache_dir: None,
             encode_batch_size: 64,
@@ -163,13 +163,13 @@ impl TrainConfig {
 
     /// Whether `eval` runs after epoch `epoch` (1-based) of `self.epochs`.
     pub fn evaluates_after(&self, epoch: usize) -> bool {
-        coinbench_sim::protocol::evaluates_after(epoch, self.epochs, self.eval_every)
+        coinbench_core::protocol::evaluates_after(epoch, self.epochs, self.eval_every)
     }
 
     fn cache_root(&self) -> PathBuf {
         self.feature_cache_dir
             .clone()
-            .unwrap_or_else(|| coinbench_sim::paths::results_dir().join("cache").join("features"))
+            .unwrap_or_else(|| coinbench_core::paths::results_dir().join("cache").join("features"))
     }
 }
 

@@ -4,7 +4,7 @@
 
 use std::path::Path;
 
-use coinbench_sim::{all_tasks, Domain, RenderSettings, TaskSpec};
+use coinbench_core::{all_tasks, Domain, RenderSettings, TaskSpec};
 use coinbench_train::demos::{DemoMeta, DemoSource, DemoStore, DemoWriter, EpisodeData, ExpertInfo};
 use serde_json::json;
 

@@ -3,7 +3,7 @@
 use std::path::Path;
 use std::process::Command;
 
-use coinbench_sim::SuccessRule;
+use coinbench_core::SuccessRule;
 use coinbench_train::demos::{DemoSource, DemoStore};
 use coinbench_train::import::{import_cortexbench, ImportSpec, ProprioSource};
 use serde_json::json;
@@ -39,7 +39,7 @@ for e, T in enumerate(lengths):
 with open(out, "wb") as f:
     pickle.dump(paths, f)
 "#;
-    let status = Command::new(coinbench_sim::paths::venv_python())
+    let status = Command::new(coinbench_core::paths::venv_python())
         .arg("-c")
         .arg(script)
         .arg(path)

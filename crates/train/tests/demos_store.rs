@@ -1,6 +1,6 @@
 //! The demo store: round trip, integrity errors, render checks, interrupted writes.
 
-use coinbench_sim::DemoKeep;
+use coinbench_core::DemoKeep;
 use std::path::Path;
 
 use coinbench_train::demos::{

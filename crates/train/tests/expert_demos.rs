@@ -2,7 +2,8 @@
 //! simulators and EGL: 2 demos per task, rendered and cropped as evaluation sees them,
 //! with the expert's actions replayed bit for bit from the episode's seed.
 
-use coinbench_sim::{all_tasks, Metric, RenderSettings, TaskEnv};
+use coinbench_core::{all_tasks, Metric, RenderSettings};
+use coinbench_sim::TaskEnv;
 use coinbench_train::generate::{generate, GenerateConfig};
 
 #[test]
@@ -46,7 +47,7 @@ fn each_expert_task_generates_two_demos() {
         env.reset(ep.seed).unwrap();
         let dim = spec.action_dim;
         for (t, g) in range.clone().enumerate().take(20) {
-            let crop = coinbench_sim::protocol::center_crop(env.pixels(), 256, 256, 224);
+            let crop = coinbench_core::protocol::center_crop(env.pixels(), 256, 256, 224);
             assert_eq!(crop.as_slice(), store.frame(g), "{}: frame {t} of the replay differs", spec.id);
             let r = env.step(&store.actions()[g * dim..(g + 1) * dim]).unwrap();
             assert_eq!(r.reward as f32, store.rewards()[g], "{}: reward {t}", spec.id);

@@ -5,8 +5,9 @@
 use std::path::PathBuf;
 use std::sync::OnceLock;
 
-use coinbench_sim::protocol::{center_crop, CROP};
-use coinbench_sim::{RenderSettings, TaskEnv, TaskSpec};
+use coinbench_core::protocol::{center_crop, CROP};
+use coinbench_core::{RenderSettings, TaskSpec};
+use coinbench_sim::TaskEnv;
 use coinbench_train::demos::DemoStore;
 use coinbench_train::evaluate::{Actor, EvalRound, Evaluator};
 use coinbench_train::policy::Policy;
@@ -117,7 +118,7 @@ fn bc_fits_the_demos_evaluates_and_the_checkpoint_reproduces_its_score() {
     let entry = BaselineEntry::new(
         dir.clone(),
         &spec.id,
-        coinbench_report::schema::Metric::Success,
+        coinbench_core::Metric::Success,
         vec![100],
         recorded.len() as u32,
         recorded,

@@ -3,7 +3,7 @@
 //! the store. (Mapped pages a process touches count as its RSS; read pages do not.)
 //! Alone in its binary, so that no other test's allocations move the measurement.
 
-use coinbench_sim::TaskSpec;
+use coinbench_core::TaskSpec;
 use coinbench_train::bench::write_synthetic_store;
 use coinbench_train::demos::gather_frames;
 use tch::Device;

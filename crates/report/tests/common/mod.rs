@@ -3,7 +3,8 @@
 
 #![allow(dead_code)]
 
-use coinbench_report::{Evaluation, Metric, RunResult, Status, Strategy, Weights};
+use coinbench_core::{Metric, Strategy};
+use coinbench_report::{Evaluation, RunResult, Status, Weights};
 use std::path::{Path, PathBuf};
 
 pub struct Spec<'a> {

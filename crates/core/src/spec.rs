@@ -7,26 +7,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::paths;
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Domain {
-    Adroit,
-    Metaworld,
-    Dmc,
-}
-
-impl Domain {
-    pub fn name(self) -> &'static str {
-        match self {
-            Domain::Adroit => "adroit",
-            Domain::Metaworld => "metaworld",
-            Domain::Dmc => "dmc",
-        }
-    }
-}
-
-/// How a task is scored, as its spec and its result files name it.
-pub use coinbench_report::schema::Metric;
+pub use crate::vocab::{Domain, Metric};
 
 /// When an episode counts as a success.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]

@@ -1,0 +1,17 @@
+//! The shared core every other crate builds on: what a task is (its spec), the
+//! protocol's constants, where files live, and the words the project uses.
+//! Nothing here knows tch or Python.
+
+pub mod files;
+pub mod paths;
+pub mod progress;
+pub mod protocol;
+pub mod render;
+pub mod spec;
+pub mod stats;
+pub mod vocab;
+
+pub use files::{format_utc, sha256_of_file, slugify, utc_timestamp, write_atomic};
+pub use render::RenderSettings;
+pub use spec::{all_tasks, DemoKeep, EvalInitialStates, SuccessRule, TaskSpec};
+pub use vocab::{Domain, Metric, Strategy};

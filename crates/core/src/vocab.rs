@@ -1,0 +1,109 @@
+//! The project's vocabulary: the three suites, what a score measures, how an
+//! encoder is trained. Specs, result files, demo stores and tables all name them
+//! through these types, so a name is spelled in one place.
+
+use std::fmt;
+
+use serde::{Deserialize, Serialize};
+
+/// A benchmark suite, as specs and result files name it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Domain {
+    Adroit,
+    Metaworld,
+    Dmc,
+}
+
+impl Domain {
+    pub fn name(self) -> &'static str {
+        match self {
+            Domain::Adroit => "adroit",
+            Domain::Metaworld => "metaworld",
+            Domain::Dmc => "dmc",
+        }
+    }
+}
+
+impl Domain {
+    pub const ALL: [Domain; 3] = [Domain::Adroit, Domain::Metaworld, Domain::Dmc];
+
+    /// The suite as the paper's tables name it.
+    pub fn display_name(self) -> &'static str {
+        match self {
+            Domain::Adroit => "Adroit",
+            Domain::Metaworld => "MetaWorld",
+            Domain::Dmc => "DMC",
+        }
+    }
+
+    pub fn parse(name: &str) -> Option<Domain> {
+        Domain::ALL.into_iter().find(|d| d.name() == name)
+    }
+}
+
+/// What a task's score measures.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Metric {
+    /// Success rate in % over the evaluation episodes (Adroit, MetaWorld).
+    Success,
+    /// Return / 1000 × 100, averaged over the evaluation episodes (DMC).
+    NormalizedReturn,
+}
+
+impl Metric {
+    pub fn name(self) -> &'static str {
+        match self {
+            Metric::Success => "success",
+            Metric::NormalizedReturn => "normalized_return",
+        }
+    }
+}
+
+/// How the encoder is trained. The order (frozen, finetune, peft) is the paper's row order.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Strategy {
+    Frozen,
+    Finetune,
+    Peft,
+}
+
+impl Strategy {
+    /// The name users type and files store: `frozen`, `finetune`, `peft`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Strategy::Frozen => "frozen",
+            Strategy::Finetune => "finetune",
+            Strategy::Peft => "peft",
+        }
+    }
+
+    /// The word the paper's row names use.
+    pub fn paper_word(self) -> &'static str {
+        match self {
+            Strategy::Frozen => "Frozen",
+            Strategy::Finetune => "Finetuned",
+            Strategy::Peft => "PEFT",
+        }
+    }
+}
+
+impl fmt::Display for Strategy {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for Strategy {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "frozen" => Ok(Strategy::Frozen),
+            "finetune" => Ok(Strategy::Finetune),
+            "peft" => Ok(Strategy::Peft),
+            other => Err(format!("unknown strategy `{other}`: use frozen, finetune or peft")),
+        }
+    }
+}
