@@ -152,7 +152,7 @@ impl PerfBenchArgs {
             memory.train_peak_rss_gb_micro,
             memory.rss_gb_per_store_gb
         );
-        let out = paths::results_dir().join("bench").join("perf.json");
+        let out = paths::bench_file("perf");
         let json = serde_json::json!({
             "eval_vector_vs_sequential": eval.eval_vector_vs_sequential,
             "eval_vector_vs_python": eval.eval_vector_vs_python,
@@ -235,7 +235,7 @@ impl SimBenchArgs {
             overhead * 100.0
         );
         println!("median 2-worker speed-up over one worker with one render thread: {speedup_one_thread:.2}× (one worker alone rasterises on every core)");
-        let out = paths::results_dir().join("bench").join("sim.json");
+        let out = paths::bench_file("sim");
         let json = serde_json::json!({
             "render": render,
             "steps": self.steps,

@@ -259,8 +259,7 @@ impl BenchModelArgs {
             "models": results,
             "coin_latency_overhead": match (plain, coin) { (Some(p), Some(c)) => json!(c / p - 1.0), _ => serde_json::Value::Null },
         });
-        let out =
-            self.out.clone().unwrap_or_else(|| coinbench_core::paths::results_dir().join("bench").join("model.json"));
+        let out = self.out.clone().unwrap_or_else(|| coinbench_core::paths::bench_file("model"));
         coinbench_core::write_atomic(&out, serde_json::to_string_pretty(&report)?.as_bytes())?;
         println!("{}", serde_json::to_string_pretty(&report)?);
         eprintln!("wrote {}", out.display());

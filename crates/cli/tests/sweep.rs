@@ -276,11 +276,8 @@ fn the_local_launcher_gives_the_same_results_as_slurm() {
         assert_eq!(scores(s), scores(l), "{} seed {}", s.task, s.seed);
         // The trained policy itself, bit for bit: same thread count under both launchers.
         let policy = |root: &Path| {
-            root.join("checkpoints/tiny-sweep")
-                .join(&s.task)
-                .join("random-init-vit-ti-frozen")
-                .join(format!("seed{}", s.seed))
-                .join("policy.safetensors")
+            let slot = coinbench_core::paths::run_slot("tiny-sweep", &s.task, "random-init-vit-ti-frozen", s.seed);
+            root.join("checkpoints").join(slot).join("policy.safetensors")
         };
         assert_eq!(sha256_file(&policy(&sweep.results)), sha256_file(&policy(local)), "{} seed {}", s.task, s.seed);
     }

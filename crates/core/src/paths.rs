@@ -83,3 +83,64 @@ pub fn results_dir() -> PathBuf {
         Err(_) => root().join("results"),
     }
 }
+
+// The results layout: one function per path, so that every writer and reader of a
+// run's files agrees on where they are.
+//
+// results/
+//   demos/<demos-preset>/<task>/                 demo stores
+//   runs/<preset>/<task>/<row>/seed<S>.json      result files
+//   checkpoints/<preset>/<task>/<row>/seed<S>/   best checkpoint (and seed<S>-resume/)
+//   checkpoints/experts/<task>.resume.safetensors
+//   cache/features/                              frozen-encoder feature cache
+//   bench/, analysis/, experts.json
+
+/// One run's place under `runs/` and `checkpoints/`: `<preset>/<task>/<row>/seed<S>`.
+pub fn run_slot(preset: &str, task: &str, row_slug: &str, seed: u64) -> PathBuf {
+    PathBuf::from(preset).join(task).join(row_slug).join(format!("seed{seed}"))
+}
+
+/// `results/demos/<demos-preset>/<task>`: the demo store a preset's runs of a task use.
+pub fn demos_dir(demos_preset: &str, task: &str) -> PathBuf {
+    results_dir().join("demos").join(demos_preset).join(task)
+}
+
+/// `results/runs`: result files, at `run_slot(...)` + `.json`.
+pub fn runs_dir() -> PathBuf {
+    results_dir().join("runs")
+}
+
+/// A result file under `runs_root`: `<runs_root>/<slot>.json`.
+pub fn result_file(runs_root: &Path, preset: &str, task: &str, row_slug: &str, seed: u64) -> PathBuf {
+    runs_root.join(run_slot(preset, task, row_slug, seed).with_extension("json"))
+}
+
+/// `results/checkpoints`.
+pub fn checkpoints_dir() -> PathBuf {
+    results_dir().join("checkpoints")
+}
+
+/// A run's best checkpoint: `results/checkpoints/<slot>`.
+pub fn checkpoint_dir(preset: &str, task: &str, row_slug: &str, seed: u64) -> PathBuf {
+    checkpoints_dir().join(run_slot(preset, task, row_slug, seed))
+}
+
+/// The snapshot an unfinished run resumes from, beside its best checkpoint: `<slot>-resume`.
+pub fn resume_dir(preset: &str, task: &str, row_slug: &str, seed: u64) -> PathBuf {
+    checkpoint_dir(preset, task, row_slug, seed).with_file_name(format!("seed{seed}-resume"))
+}
+
+/// An expert's SAC training snapshot (the replay buffer: large, never committed).
+pub fn expert_resume_file(task: &str) -> PathBuf {
+    checkpoints_dir().join("experts").join(format!("{task}.resume.safetensors"))
+}
+
+/// `results/cache/features`: frozen-encoder features, keyed by encoder and demo store.
+pub fn feature_cache_dir() -> PathBuf {
+    results_dir().join("cache").join("features")
+}
+
+/// `results/bench/<name>.json`.
+pub fn bench_file(name: &str) -> PathBuf {
+    results_dir().join("bench").join(format!("{name}.json"))
+}

@@ -57,7 +57,7 @@ pub struct ExpertFiles {
 impl ExpertFiles {
     pub fn of(task: &str) -> ExpertFiles {
         ExpertFiles {
-            resume: paths::results_dir().join("checkpoints").join("experts").join(format!("{task}.resume.safetensors")),
+            resume: paths::expert_resume_file(task),
             ..Self::in_dir(&paths::envs_dir().join("experts"), task)
         }
     }

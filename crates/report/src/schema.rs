@@ -162,11 +162,7 @@ impl RunResult {
 
     /// `RUNS_ROOT/<preset>/<task>/<row-slug>/seed<S>.json`.
     pub fn path_in(&self, runs_root: &Path) -> PathBuf {
-        runs_root
-            .join(&self.preset)
-            .join(&self.task)
-            .join(self.row_key().slug())
-            .join(format!("seed{}.json", self.seed))
+        coinbench_core::paths::result_file(runs_root, &self.preset, &self.task, &self.row_key().slug(), self.seed)
     }
 
     /// Writes the file atomically at [`RunResult::path_in`] and returns its path.

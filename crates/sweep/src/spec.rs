@@ -130,7 +130,8 @@ impl RunConfig {
     pub fn result_slot(&self) -> String {
         let kind = (self.weights != "none").then(|| weights_kind(&self.weights));
         let row = RowKey::new(kind.as_deref(), &self.model, self.strategy);
-        format!("{}/{}/{}/seed{}.json", self.preset, self.task, row.slug(), self.seed)
+        let slot = coinbench_core::paths::run_slot(&self.preset, &self.task, &row.slug(), self.seed);
+        slot.with_extension("json").to_string_lossy().into_owned()
     }
 
     /// The `coinbench train` arguments that perform this run.

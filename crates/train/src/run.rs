@@ -47,15 +47,7 @@ pub fn default_device() -> Device {
 }
 
 pub fn demos_dir(preset: &Preset, task: &str) -> PathBuf {
-    paths::results_dir().join("demos").join(preset.demos_name()).join(task)
-}
-
-pub fn runs_dir() -> PathBuf {
-    paths::results_dir().join("runs")
-}
-
-pub fn checkpoints_dir() -> PathBuf {
-    paths::results_dir().join("checkpoints")
+    paths::demos_dir(&preset.demos_name(), task)
 }
 
 /// The task's demo store under `preset`, generated with the task's expert if missing.
@@ -158,7 +150,7 @@ pub fn run_seed(req: &RunRequest) -> Result<RunResult> {
         req.seed,
         serde_json::Value::Null,
     );
-    let result_path = result.path_in(&runs_dir());
+    let result_path = result.path_in(&paths::runs_dir());
     let resume_dir = resume_dir_of(&result);
     let mut interrupted = None;
     if let Some(previous) = read_result(&result_path) {
@@ -248,7 +240,7 @@ pub fn run_seed(req: &RunRequest) -> Result<RunResult> {
         saved_epoch: None,
     };
     result.config = serde_json::to_value(&config)?;
-    result.save(&runs_dir())?;
+    result.save(&paths::runs_dir())?;
 
     let mut train_cfg = train_config(&req.preset, req.strategy, &id, req.device, req.seed, req.show_progress);
     train_cfg.resume_after_epoch = resume_after_epoch;
@@ -284,7 +276,7 @@ pub fn run_seed(req: &RunRequest) -> Result<RunResult> {
             frozen_encoder = Some(resume_dir.join(ENCODER_FILE));
         }
         result.config = serde_json::to_value(&config)?;
-        result.save(&runs_dir())?;
+        result.save(&paths::runs_dir())?;
         if req.show_progress {
             eprintln!(
                 "{} [{} preset] seed {} epoch {epoch}: {} {:.1} ({:.0} s, {} env steps)",
@@ -305,7 +297,7 @@ pub fn run_seed(req: &RunRequest) -> Result<RunResult> {
     match outcome {
         Ok(_) => {
             result.finish(Status::Complete, started.elapsed().as_secs_f64());
-            result.save(&runs_dir())?;
+            result.save(&paths::runs_dir())?;
             if resume_dir.exists() {
                 std::fs::remove_dir_all(&resume_dir)?;
             }
@@ -313,7 +305,7 @@ pub fn run_seed(req: &RunRequest) -> Result<RunResult> {
         }
         Err(err) => {
             result.finish(Status::Failed, started.elapsed().as_secs_f64());
-            let _ = result.save(&runs_dir());
+            let _ = result.save(&paths::runs_dir());
             Err(err)
         }
     }
@@ -350,22 +342,18 @@ fn run_random_actor(
         }
     }
     result.finish(Status::Complete, started.elapsed().as_secs_f64());
-    result.save(&runs_dir())?;
+    result.save(&paths::runs_dir())?;
     Ok(result)
 }
 
 /// `results/checkpoints/<preset>/<task>/<row-slug>/seed<S>`.
 pub fn checkpoint_dir_of(result: &RunResult) -> PathBuf {
-    checkpoints_dir()
-        .join(&result.preset)
-        .join(&result.task)
-        .join(result.row_key().slug())
-        .join(format!("seed{}", result.seed))
+    paths::checkpoint_dir(&result.preset, &result.task, &result.row_key().slug(), result.seed)
 }
 
 /// The snapshot of an unfinished run, beside its best checkpoint: `.../seed<S>-resume`.
 pub fn resume_dir_of(result: &RunResult) -> PathBuf {
-    checkpoint_dir_of(result).with_file_name(format!("seed{}-resume", result.seed))
+    paths::resume_dir(&result.preset, &result.task, &result.row_key().slug(), result.seed)
 }
 
 fn read_result(path: &Path) -> Option<RunResult> {
@@ -394,7 +382,7 @@ pub fn train_config(
     cfg.layer_decay = preset.layer_decay;
     cfg.weight_decay = preset.weight_decay;
     cfg.cosine = preset.cosine;
-    cfg.feature_cache_dir = Some(paths::results_dir().join("cache").join("features"));
+    cfg.feature_cache_dir = Some(paths::feature_cache_dir());
     cfg.show_progress = show;
     cfg
 }

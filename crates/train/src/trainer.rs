@@ -167,9 +167,7 @@ impl TrainConfig {
     }
 
     fn cache_root(&self) -> PathBuf {
-        self.feature_cache_dir
-            .clone()
-            .unwrap_or_else(|| coinbench_core::paths::results_dir().join("cache").join("features"))
+        self.feature_cache_dir.clone().unwrap_or_else(coinbench_core::paths::feature_cache_dir)
     }
 }
 
