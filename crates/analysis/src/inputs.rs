@@ -8,10 +8,10 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use coinbench_core::protocol::CROP;
 use coinbench_core::write_atomic;
+use coinbench_demos::store::{gather_frames, DemoStore};
 use coinbench_models::preprocess::crop_normalize;
 use coinbench_models::{build_encoder, load_weights, Addon, BlockTrace, Encoder, ModelId, Weights};
 use coinbench_train::checkpoint;
-use coinbench_train::demos::{gather_frames, DemoStore};
 use coinbench_train::preset::Preset;
 use coinbench_train::run::demos_dir;
 use serde_json::{json, Value};
@@ -139,7 +139,7 @@ pub fn task_store(task: &str, preset: &str) -> Result<PathBuf> {
     let spec = coinbench_core::TaskSpec::load(task)?;
     let preset = Preset::named(preset)?;
     let dir = demos_dir(&preset, &spec.id);
-    if !dir.join(coinbench_train::demos::META_FILE).is_file() {
+    if !dir.join(coinbench_demos::store::META_FILE).is_file() {
         bail!(
             "no demo store for {} under preset {} (looked in {}): make one with `coinbench demos generate {} --preset {}` \
              (MetaWorld) or `coinbench demos import {} FILE.pickle --preset {}`, or name a store with --demos DIR",
@@ -197,7 +197,7 @@ pub fn for_each_batch(
     mut f: impl FnMut(&Tensor) -> Result<()>,
 ) -> Result<()> {
     let total: usize = frames.iter().map(|fr| fr.indices.len().div_ceil(BATCH as usize)).sum();
-    let bar = coinbench_train::progress::bar(true, total, &format!("{what} {}", model.label));
+    let bar = coinbench_core::progress::bar(true, total, &format!("{what} {}", model.label));
     for fr in frames {
         for images in model.policy_view(&fr.pixels).split(BATCH, 0) {
             f(&images)?;

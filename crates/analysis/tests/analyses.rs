@@ -8,8 +8,8 @@ use coinbench_analysis::fourier::{frequencies, log_amplitude_sum, relative_diago
 use coinbench_analysis::inputs::{frames_from_store, load_model};
 use coinbench_analysis::rollout::{keep_top, rollout, Fusion};
 use coinbench_analysis::{equivariance, fourier, rollout as rollout_analysis};
+use coinbench_demos::store::{DemoMeta, DemoSource, DemoWriter, EpisodeData, ExpertInfo};
 use coinbench_models::{build_encoder_with, AddonConfig, EncoderConfig, Flavour, ViTConfig};
-use coinbench_train::demos::{DemoMeta, DemoSource, DemoWriter, EpisodeData, ExpertInfo};
 use tch::nn::{self, Module};
 use tch::{Device, Kind, Tensor};
 

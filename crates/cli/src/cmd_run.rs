@@ -6,7 +6,7 @@ use anyhow::{Context, Result};
 use clap::{Args, Subcommand};
 use coinbench_core::stats::{mean, sample_std};
 use coinbench_core::TaskSpec;
-use coinbench_train::demos::{inspect, DemoStore};
+use coinbench_demos::store::{inspect, DemoStore};
 use coinbench_train::preset::Preset;
 use coinbench_train::run::{default_device, demos_dir, ensure_demos, evaluate_checkpoint, run_seed, RunRequest};
 use coinbench_train::trainer::Strategy;
@@ -225,7 +225,8 @@ impl DemosCommand {
             DemosCommand::Import { task, pickle, preset } => {
                 let preset = Preset::named(&preset)?;
                 let spec = TaskSpec::load(&task)?;
-                let store = coinbench_train::import::import_demos(&preset, &spec, &pickle)?;
+                let dir = demos_dir(&preset, &spec.id);
+                let store = coinbench_demos::import::import_demos(&dir, &preset.task(&spec), &preset.render, &pickle)?;
                 println!("{}", inspect(&store));
             }
             DemosCommand::Inspect { task, preset, verify } => {

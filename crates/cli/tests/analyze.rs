@@ -7,7 +7,7 @@ use std::sync::OnceLock;
 
 use coinbench_core::protocol::FRAME_SIZE;
 use coinbench_core::{RenderSettings, TaskSpec};
-use coinbench_train::generate::{generate, GenerateConfig};
+use coinbench_demos::generate::{generate, GenerateConfig};
 
 fn coinbench() -> Command {
     Command::new(env!("CARGO_BIN_EXE_coinbench"))

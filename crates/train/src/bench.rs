@@ -367,8 +367,8 @@ pub fn write_synthetic_store(
     spec: &TaskSpec,
     frames: usize,
     episode_len: usize,
-) -> Result<crate::demos::DemoStore> {
-    use crate::demos::{DemoMeta, DemoSource, DemoWriter, EpisodeData, ExpertInfo};
+) -> Result<coinbench_demos::store::DemoStore> {
+    use coinbench_demos::store::{DemoMeta, DemoSource, DemoWriter, EpisodeData, ExpertInfo};
     let crop = coinbench_core::protocol::CROP;
     let meta = DemoMeta::for_task(
         spec,
@@ -420,7 +420,7 @@ pub fn train_memory_run(
 ) -> Result<MemoryPoint> {
     use crate::trainer::{train, Strategy, TrainConfig};
     let started = Instant::now();
-    let store = crate::demos::DemoStore::open(store_dir)?;
+    let store = coinbench_demos::store::DemoStore::open(store_dir)?;
     let BenchModel { encoder_vs: vs, encoder, policy_vs: pvs, policy } =
         BenchModel::new(model, store.proprio_dim(), store.action_dim())?;
     let cfg = TrainConfig {
@@ -434,7 +434,7 @@ pub fn train_memory_run(
     };
     train(&cfg, encoder.as_ref(), &vs, &policy, &pvs, &store, &mut |_| Ok(0.0), &mut |_| {})?;
     let peak = peak_rss_bytes().context("reading VmHWM from /proc/self/status")?;
-    let store_bytes = std::fs::metadata(store_dir.join(crate::demos::FRAMES_FILE))?.len();
+    let store_bytes = std::fs::metadata(store_dir.join(coinbench_demos::store::FRAMES_FILE))?.len();
     Ok(MemoryPoint {
         store_frames: store.num_frames(),
         micro_batch,

@@ -210,7 +210,7 @@ impl Evaluator {
         let spec = self.setup.spec.clone();
         let episodes = episode_seeds.len();
         let n = self.vector.num_envs();
-        let bar = crate::progress::bar(self.setup.show_progress, episodes, "eval episodes");
+        let bar = coinbench_core::progress::bar(self.setup.show_progress, episodes, "eval episodes");
 
         let mut slots = vec![Slot { episode: None, ret: 0.0, successes: Vec::new() }; n];
         let mut scores = vec![f64::NAN; episodes];

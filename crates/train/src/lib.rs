@@ -4,14 +4,13 @@
 
 pub mod bench;
 pub mod checkpoint;
-pub mod demos;
+
 pub mod evaluate;
-pub mod generate;
-pub mod import;
+
 pub mod optim;
 pub mod policy;
 pub mod preset;
 pub mod protocol_table;
-pub use coinbench_core::progress;
+
 pub mod run;
 pub mod trainer;

@@ -17,12 +17,12 @@ use coinbench_report::schema::{RunResult, Status, RANDOM_ACTOR};
 use tch::{nn::VarStore, Device};
 
 use crate::checkpoint::{self, RunConfig, WeightsFile, CHECKPOINT_SCHEMA, ENCODER_FILE, POLICY_FILE};
-use crate::demos::DemoStore;
 use crate::evaluate::{EvalOutcome, EvalRound, EvalSetup, Evaluator, PolicyActor, RandomActor};
-use crate::generate::{generate, GenerateConfig};
 use crate::policy::{Policy, PolicyConfig};
 use crate::preset::Preset;
 use crate::trainer::{train, Strategy, TrainConfig};
+use coinbench_demos::generate::{generate, GenerateConfig};
+use coinbench_demos::store::DemoStore;
 
 /// What the command line asks for.
 #[derive(Debug, Clone)]
@@ -84,7 +84,7 @@ pub fn ensure_demos(preset: &Preset, spec: &TaskSpec, show_progress: bool) -> Re
     // Only a generated store names an expert to compare with: an imported one (pen's
     // CortexBench demos) is used without the task's expert ever being trained here.
     let expert_weights = match (&spec.expert_training, &store.meta().source) {
-        (Some(_), crate::demos::DemoSource::Generated) => {
+        (Some(_), coinbench_demos::store::DemoSource::Generated) => {
             Some(coinbench_experts::ExpertFiles::of(&spec.id).weights_sha256()?)
         }
         _ => None,

@@ -34,9 +34,9 @@ use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 use tch::{nn::VarStore, Device, Kind, Reduction, Tensor};
 
-use crate::demos::{gather_frames, DemoStore};
 use crate::optim::{GroupedOptimizer, LrSchedule, OptimConfig, Owner};
 use crate::policy::{flare_fuse, history_indices, Policy, HISTORY};
+use coinbench_demos::store::{gather_frames, DemoStore};
 
 /// How the encoder is trained (one enum for the trainer and the result files).
 pub use coinbench_core::Strategy;
@@ -365,7 +365,7 @@ pub fn frozen_features(
         return Ok(FeatureCache { dir, features: features.to_device(cfg.device), frames_encoded: 0 });
     }
 
-    let bar = crate::progress::bar(cfg.show_progress, rows, "features");
+    let bar = coinbench_core::progress::bar(cfg.show_progress, rows, "features");
     let mut pieces = Vec::new();
     let mut encoded = 0;
     let batch = cfg.encode_batch_size.max(1);
@@ -565,7 +565,7 @@ pub fn train(
     // The epoch and batch bars are drawn together, one above the other.
     let bars = indicatif::MultiProgress::new();
     let shown = |bar: indicatif::ProgressBar| if cfg.show_progress { bars.add(bar) } else { bar };
-    let epochs_bar = shown(crate::progress::bar(cfg.show_progress, cfg.epochs, "epochs"));
+    let epochs_bar = shown(coinbench_core::progress::bar(cfg.show_progress, cfg.epochs, "epochs"));
     let mut reports = Vec::with_capacity(cfg.epochs);
     let mut best: Option<(f64, usize)> = None;
     let mut step = cfg.resume_after_epoch * steps_per_epoch;
@@ -574,7 +574,7 @@ pub fn train(
         let epoch_started = Instant::now();
         let mut order: Vec<usize> = (0..num_samples).collect();
         Shuffler::new(cfg.seed, epoch).shuffle(&mut order);
-        let batches_bar = shown(crate::progress::bar(cfg.show_progress, steps_per_epoch, "batches"));
+        let batches_bar = shown(coinbench_core::progress::bar(cfg.show_progress, steps_per_epoch, "batches"));
         let mut loss_sum = 0.0;
         let mut batches = 0;
         for batch in order.chunks(cfg.batch_size).filter(|b| b.len() >= 2) {

@@ -7,8 +7,8 @@ use std::sync::OnceLock;
 
 use coinbench_core::protocol::{center_crop, CROP};
 use coinbench_core::{RenderSettings, TaskSpec};
+use coinbench_demos::store::DemoStore;
 use coinbench_sim::TaskEnv;
-use coinbench_train::demos::DemoStore;
 use coinbench_train::evaluate::{Actor, EvalRound, Evaluator};
 use coinbench_train::policy::Policy;
 use coinbench_train::preset::Preset;

@@ -4,8 +4,8 @@
 //! Alone in its binary, so that no other test's allocations move the measurement.
 
 use coinbench_core::TaskSpec;
+use coinbench_demos::store::gather_frames;
 use coinbench_train::bench::write_synthetic_store;
-use coinbench_train::demos::gather_frames;
 use tch::Device;
 
 fn rss_bytes() -> u64 {

@@ -5,8 +5,8 @@
 use std::collections::HashMap;
 use std::path::Path;
 
+use coinbench_demos::store::{DemoMeta, DemoSource, DemoStore, DemoWriter, EpisodeData, ExpertInfo};
 use coinbench_models::{build_encoder, Encoder, ModelId};
-use coinbench_train::demos::{DemoMeta, DemoSource, DemoStore, DemoWriter, EpisodeData, ExpertInfo};
 use coinbench_train::policy::{flare_fuse, Policy, PolicyConfig};
 use coinbench_train::trainer::{act, act_on_features, bc_loss, encode_frames, train, Strategy, TrainConfig};
 use tch::{nn, Device, Kind, Tensor};
@@ -265,7 +265,7 @@ fn act_runs_encoder_and_policy_on_frame_histories() {
     let (_pol_vs, policy) = policy_for(encoder.as_ref(), 2);
     let rows = [0usize, 0, 1, 3, 4, 5];
     let frames =
-        coinbench_train::demos::gather_frames(&store, &rows, Device::Cpu).view([2, 3, SIZE as i64, SIZE as i64, 3]);
+        coinbench_demos::store::gather_frames(&store, &rows, Device::Cpu).view([2, 3, SIZE as i64, SIZE as i64, 3]);
     let proprio = Tensor::from_slice(&[0.1f32, 0.2, 0.3, 0.4, 0.5, 0.6]).view([2, 3]);
     let actions = act(encoder.as_ref(), &policy, &frames, Some(&proprio), SIZE as i64);
     assert_eq!(actions.size(), [2, ACTION_DIM as i64]);

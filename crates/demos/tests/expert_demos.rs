@@ -3,8 +3,8 @@
 //! with the expert's actions replayed bit for bit from the episode's seed.
 
 use coinbench_core::{all_tasks, Metric, RenderSettings};
+use coinbench_demos::generate::{generate, GenerateConfig};
 use coinbench_sim::TaskEnv;
-use coinbench_train::generate::{generate, GenerateConfig};
 
 #[test]
 fn each_expert_task_generates_two_demos() {

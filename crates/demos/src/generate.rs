@@ -11,7 +11,7 @@ use coinbench_experts::Expert;
 use coinbench_sim::{Placement, VecEnv};
 use serde::Serialize;
 
-use crate::demos::{DemoMeta, DemoSource, DemoStore, DemoWriter, EpisodeData, ExpertInfo};
+use crate::store::{DemoMeta, DemoSource, DemoStore, DemoWriter, EpisodeData, ExpertInfo};
 
 use coinbench_core::protocol::DEMO_SEED_BASE;
 
@@ -78,7 +78,7 @@ pub fn generate(cfg: &GenerateConfig, out: &Path) -> Result<(DemoStore, ExpertQu
     );
     let meta = DemoMeta { horizon: Some(spec.horizon), keep: Some(spec.demo_keep), ..meta };
     let mut writer = DemoWriter::create(out, meta)?;
-    let bar = crate::progress::bar(cfg.show_progress, cfg.episodes, &format!("demos {}", spec.id));
+    let bar = coinbench_core::progress::bar(cfg.show_progress, cfg.episodes, &format!("demos {}", spec.id));
 
     let mut attempts = 0usize;
     let mut scores_all = Vec::new();

@@ -3,7 +3,7 @@
 use coinbench_core::DemoKeep;
 use std::path::Path;
 
-use coinbench_train::demos::{
+use coinbench_demos::store::{
     gather_frames, inspect, partial_dir_of, DemoMeta, DemoSource, DemoStore, DemoWriter, EpisodeData, ExpertInfo,
 };
 use serde_json::json;

@@ -5,18 +5,15 @@
 use std::path::Path;
 
 use anyhow::{bail, Context, Result};
-use coinbench_core::{SuccessRule, TaskSpec};
+use coinbench_core::{RenderSettings, SuccessRule, TaskSpec};
 
-use crate::demos::{DemoMeta, DemoSource, DemoStore, DemoWriter, EpisodeData, ExpertInfo};
-use crate::preset::Preset;
-use crate::run::demos_dir;
+use crate::store::{DemoMeta, DemoSource, DemoStore, DemoWriter, EpisodeData, ExpertInfo};
 
-/// Imports a CortexBench pickle as the task's demo store under `preset`. The pickle's
-/// images must have been rendered the way the preset evaluates (camera, 256×256).
-pub fn import_demos(preset: &Preset, spec: &TaskSpec, pickle: &Path) -> Result<DemoStore> {
-    let dir = demos_dir(preset, &spec.id);
+/// Imports a CortexBench pickle as the demo store `dir` of `spec` (the task as the
+/// preset runs it). The pickle's images must have been rendered the way the preset
+/// evaluates (camera, 256×256), with `render`.
+pub fn import_demos(dir: &Path, spec: &TaskSpec, render: &RenderSettings, pickle: &Path) -> Result<DemoStore> {
     anyhow::ensure!(!dir.exists(), "{} already exists; remove it to import again", dir.display());
-    let task = preset.task(spec);
     let proprio = match spec.proprio.source.as_str() {
         "hand_qpos" => ProprioSource::EnvInfo("qp".into()),
         "obs_prefix" => ProprioSource::Observations,
@@ -28,12 +25,12 @@ pub fn import_demos(preset: &Preset, spec: &TaskSpec, pickle: &Path) -> Result<D
         frame_size: coinbench_core::protocol::CROP,
         proprio,
         proprio_dim: spec.proprio.dim,
-        render: preset.render.describe(&task),
+        render: render.describe(spec),
         success_rule: spec.success_rule,
         expert_name: "cortexbench".into(),
     };
     std::fs::create_dir_all(dir.parent().context("demo dir has a parent")?)?;
-    import_cortexbench(pickle, &import, &dir)
+    import_cortexbench(pickle, &import, dir)
 }
 
 /// Where a CortexBench path keeps the domain's proprio.

@@ -4,8 +4,8 @@ use std::path::Path;
 use std::process::Command;
 
 use coinbench_core::SuccessRule;
-use coinbench_train::demos::{DemoSource, DemoStore};
-use coinbench_train::import::{import_cortexbench, ImportSpec, ProprioSource};
+use coinbench_demos::import::{import_cortexbench, ImportSpec, ProprioSource};
+use coinbench_demos::store::{DemoSource, DemoStore};
 use serde_json::json;
 
 /// Pixel of image (t, y, x, c) in the pickle, before any crop.

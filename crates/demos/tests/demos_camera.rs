@@ -5,7 +5,7 @@
 use std::path::Path;
 
 use coinbench_core::{all_tasks, Domain, RenderSettings, TaskSpec};
-use coinbench_train::demos::{DemoMeta, DemoSource, DemoStore, DemoWriter, EpisodeData, ExpertInfo};
+use coinbench_demos::store::{DemoMeta, DemoSource, DemoStore, DemoWriter, EpisodeData, ExpertInfo};
 use serde_json::json;
 
 const CROP: usize = 4;
