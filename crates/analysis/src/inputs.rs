@@ -11,9 +11,9 @@ use coinbench_core::write_atomic;
 use coinbench_demos::store::{gather_frames, DemoStore};
 use coinbench_models::preprocess::crop_normalize;
 use coinbench_models::{build_encoder, load_weights, Addon, BlockTrace, Encoder, ModelId, Weights};
-use coinbench_train::checkpoint;
-use coinbench_train::preset::Preset;
-use coinbench_train::run::demos_dir;
+use coinbench_run::checkpoint;
+use coinbench_run::job::demos_dir;
+use coinbench_run::preset::Preset;
 use serde_json::{json, Value};
 use tch::{nn::VarStore, Device, Tensor};
 

@@ -11,7 +11,7 @@ use anyhow::{Context, Result};
 use clap::Args;
 use coinbench_core::Metric;
 use coinbench_report::regress::{Baseline, BaselineEntry, Report, Thresholds};
-use coinbench_train::run::{default_device, evaluate_checkpoint};
+use coinbench_run::job::{default_device, evaluate_checkpoint};
 
 #[derive(Args)]
 pub struct RegressArgs {

@@ -7,8 +7,8 @@ use clap::{Args, Subcommand};
 use coinbench_core::stats::{mean, sample_std};
 use coinbench_core::TaskSpec;
 use coinbench_demos::store::{inspect, DemoStore};
-use coinbench_train::preset::Preset;
-use coinbench_train::run::{default_device, demos_dir, ensure_demos, evaluate_checkpoint, run_seed, RunRequest};
+use coinbench_run::job::{default_device, demos_dir, ensure_demos, evaluate_checkpoint, run_seed, RunRequest};
+use coinbench_run::preset::Preset;
 use coinbench_train::trainer::Strategy;
 
 /// What a training run is: shared by `eval` and `train`.
@@ -260,7 +260,7 @@ pub struct ProtocolArgs {
 
 impl ProtocolArgs {
     pub fn run(self) -> Result<()> {
-        use coinbench_train::protocol_table::{CortexBench, ProtocolTable};
+        use coinbench_run::protocol_table::{CortexBench, ProtocolTable};
         let preset = Preset::named(&self.preset)?;
         let reference = CortexBench::load()?;
         let specs = match &self.task {

@@ -7,8 +7,8 @@ use std::path::PathBuf;
 use anyhow::{Context, Result};
 use clap::{Args, Subcommand, ValueEnum};
 use coinbench_core::paths::runs_dir;
+use coinbench_run::preset::Preset;
 use coinbench_sweep::{run_submission_index, Catalogue, LaunchOptions, LauncherKind, Registry, RunState, Sweep};
-use coinbench_train::preset::Preset;
 
 /// The harness as the sweep sees it.
 struct Harness;

@@ -1,16 +1,9 @@
-//! Training and evaluation: the demo store, the BC policy and its optimiser, the
-//! training loop, evaluation in the simulator, presets, and whole runs.
-//! Depends on the models and the simulator bridge; nothing depends on it but the CLI.
+//! Training and evaluation: the BC policy and its optimiser, the training loop
+//! (frozen features cached, finetuning, PEFT), and evaluation in the simulator.
+//! Reads demo stores and builds models; presets and whole runs sit above it (`run`).
 
 pub mod bench;
-pub mod checkpoint;
-
 pub mod evaluate;
-
 pub mod optim;
 pub mod policy;
-pub mod preset;
-pub mod protocol_table;
-
-pub mod run;
 pub mod trainer;

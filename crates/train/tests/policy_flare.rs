@@ -1,7 +1,6 @@
 //! Flare fusion, history padding at an episode's start, and the policy's shape.
 
 use coinbench_train::policy::{flare_fuse, history_indices, FrameHistory, Policy, PolicyConfig, PolicyInit};
-use coinbench_train::preset::Preset;
 use tch::{nn, Device, Kind, Tensor};
 
 fn values(t: &Tensor) -> Vec<f32> {
@@ -101,10 +100,9 @@ fn policy_is_batchnorm_then_four_linear_layers() {
 
 /// mjrl's BatchNormMLP multiplies `list(model.parameters())[-2:]` by 0.01; those are the
 /// input BatchNorm's weight and bias (registered after `fc_layers`), not the last linear
-/// layer its comment names. The paper preset starts the policy that way.
+/// layer its comment names. The paper preset starts the policy that way (run's preset tests).
 #[test]
 fn the_protocol_policy_starts_as_mjrl_with_the_input_batchnorm_scaled() {
-    assert_eq!(Preset::paper().policy_init, PolicyInit::Mjrl);
     let build = |init: PolicyInit| {
         let vs = nn::VarStore::new(Device::Cpu);
         let _policy = Policy::new(&vs.root(), PolicyConfig::new(16, 4, 7).with_init(init));

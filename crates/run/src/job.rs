@@ -17,12 +17,12 @@ use coinbench_report::schema::{RunResult, Status, RANDOM_ACTOR};
 use tch::{nn::VarStore, Device};
 
 use crate::checkpoint::{self, RunConfig, WeightsFile, CHECKPOINT_SCHEMA, ENCODER_FILE, POLICY_FILE};
-use crate::evaluate::{EvalOutcome, EvalRound, EvalSetup, Evaluator, PolicyActor, RandomActor};
-use crate::policy::{Policy, PolicyConfig};
 use crate::preset::Preset;
-use crate::trainer::{train, Strategy, TrainConfig};
 use coinbench_demos::generate::{generate, GenerateConfig};
 use coinbench_demos::store::DemoStore;
+use coinbench_train::evaluate::{EvalOutcome, EvalRound, EvalSetup, Evaluator, PolicyActor, RandomActor};
+use coinbench_train::policy::{Policy, PolicyConfig};
+use coinbench_train::trainer::{train, Strategy, TrainConfig};
 
 /// What the command line asks for.
 #[derive(Debug, Clone)]

@@ -17,8 +17,8 @@ use std::collections::BTreeMap;
 use coinbench_models::resnet::ResNet50;
 use coinbench_models::{Flavour, Normalization, ViTConfig};
 
-use crate::policy::{PolicyConfig, PolicyInit};
 use crate::preset::Preset;
+use coinbench_train::policy::{PolicyConfig, PolicyInit};
 
 /// `envs/protocol/cortexbench.json`.
 #[derive(Debug, Deserialize)]

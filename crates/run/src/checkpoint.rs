@@ -18,9 +18,9 @@ use coinbench_models::{build_encoder, Encoder, ModelId, Weights};
 use serde::{Deserialize, Serialize};
 use tch::{nn::VarStore, Device};
 
-use crate::policy::{Policy, PolicyConfig};
 use crate::preset::Preset;
-use crate::trainer::Strategy;
+use coinbench_train::policy::{Policy, PolicyConfig};
+use coinbench_train::trainer::Strategy;
 
 pub const CHECKPOINT_SCHEMA: &str = "coinbench.checkpoint/1";
 

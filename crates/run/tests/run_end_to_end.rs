@@ -8,11 +8,11 @@ use std::sync::OnceLock;
 use coinbench_core::protocol::{center_crop, CROP};
 use coinbench_core::{RenderSettings, TaskSpec};
 use coinbench_demos::store::DemoStore;
+use coinbench_run::job::{demos_dir, ensure_demos, eval_setup, evaluate_checkpoint, run_seed, RunRequest};
+use coinbench_run::preset::Preset;
 use coinbench_sim::TaskEnv;
 use coinbench_train::evaluate::{Actor, EvalRound, Evaluator};
 use coinbench_train::policy::Policy;
-use coinbench_train::preset::Preset;
-use coinbench_train::run::{demos_dir, ensure_demos, eval_setup, evaluate_checkpoint, run_seed, RunRequest};
 use coinbench_train::trainer::{bc_loss, Strategy};
 use tch::{Device, Kind, Tensor};
 
@@ -88,8 +88,8 @@ fn bc_fits_the_demos_evaluates_and_the_checkpoint_reproduces_its_score() {
     );
 
     // The saved policy fits the demos far better than an untrained one.
-    let dir = coinbench_train::run::checkpoint_dir_of(&result);
-    let ckpt = coinbench_train::checkpoint::load(&dir, Device::Cpu).unwrap();
+    let dir = coinbench_run::job::checkpoint_dir_of(&result);
+    let ckpt = coinbench_run::checkpoint::load(&dir, Device::Cpu).unwrap();
     let store = DemoStore::open(&ckpt.config.demo_store).unwrap();
     let trained = bc_loss(ckpt.encoder.as_ref(), &ckpt.policy, &store, CROP as i64, Device::Cpu, 64).unwrap();
     let fresh_vs = tch::nn::VarStore::new(Device::Cpu);

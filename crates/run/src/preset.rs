@@ -16,8 +16,8 @@ use coinbench_core::{RenderSettings, TaskSpec};
 use coinbench_sim::Placement;
 use serde::{Deserialize, Serialize};
 
-use crate::policy::PolicyInit;
-use crate::trainer::Strategy;
+use coinbench_train::policy::PolicyInit;
+use coinbench_train::trainer::Strategy;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Preset {
@@ -237,6 +237,11 @@ impl Preset {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_paper_preset_starts_the_policy_as_mjrl() {
+        assert_eq!(Preset::paper().policy_init, PolicyInit::Mjrl);
+    }
 
     #[test]
     fn preset_files_change_a_built_in_preset_and_share_its_demos_where_they_can() {
