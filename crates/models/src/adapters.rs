@@ -7,36 +7,11 @@
 //! the backbone tree (`adapters.{block}.{down,up}`) so that a checkpoint of the
 //! plain ViT loads unchanged.
 
-use tch::nn::{self, Init, Module};
-use tch::Tensor;
+use tch::nn;
 
 use crate::config::{AdapterConfig, AdapterPlacement};
-use crate::layers::{linear_init, torch_linear_init};
+use crate::layers::Bottleneck;
 use crate::vit::MlpAdapter;
-
-/// `up(relu(down(x)))`, no residual of its own.
-#[derive(Debug)]
-pub struct Bottleneck {
-    down: nn::Linear,
-    up: nn::Linear,
-}
-
-impl Bottleneck {
-    pub fn new(p: nn::Path, width: i64, bottleneck: i64) -> Bottleneck {
-        Bottleneck {
-            // AdaptFormer's "lora" init draws the down-projection kaiming_uniform(a=√5):
-            // PyTorch's nn.Linear bound, not tch's ReLU-gain default (√6 times wider).
-            down: linear_init(&p / "down", width, bottleneck, torch_linear_init(width), Init::Const(0.0)),
-            up: linear_init(&p / "up", bottleneck, width, Init::Const(0.0), Init::Const(0.0)),
-        }
-    }
-}
-
-impl Module for Bottleneck {
-    fn forward(&self, x: &Tensor) -> Tensor {
-        self.up.forward(&self.down.forward(x).relu())
-    }
-}
 
 /// One bottleneck per adapted block, indexed by block.
 #[derive(Debug)]

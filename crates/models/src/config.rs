@@ -221,6 +221,20 @@ impl VitAdapterConfig {
     }
 }
 
+/// Where the added modules live, relative to the encoder's root: beside the
+/// backbone's tree, so a checkpoint of the plain backbone loads unchanged and the
+/// loader knows which variables no checkpoint holds.
+pub const COIN_ROOT: &str = "coin";
+pub const ADAPTERS_ROOT: &str = "adapters";
+pub const VIT_ADAPTER_ROOT: &str = "vit_adapter";
+
+/// Whether a variable (named relative to the encoder's root) belongs to an added module.
+pub fn is_added_param(relative_name: &str) -> bool {
+    [COIN_ROOT, ADAPTERS_ROOT, VIT_ADAPTER_ROOT]
+        .iter()
+        .any(|root| relative_name.strip_prefix(root).is_some_and(|rest| rest.starts_with('.')))
+}
+
 /// What is added to the plain ViT.
 #[derive(Debug, Clone, PartialEq)]
 pub enum AddonConfig {
@@ -362,19 +376,6 @@ impl ModelId {
             return Err(invalid());
         }
         Ok(ModelId { backbone, addon, flavour: flavour.unwrap_or(Flavour::Timm), clip_proj })
-    }
-
-    /// The same model in the layout the weights need (CLIP weights → CLIP tree;
-    /// a harness safetensors file records its layout in its metadata).
-    pub fn with_weights(self, weights: &crate::Weights) -> ModelId {
-        if self.backbone == Backbone::ResNet50 {
-            return self;
-        }
-        match crate::weights::weights_flavour(weights) {
-            // Weights of the timm layout drop the CLIP projection with the CLIP tree.
-            Some(flavour) => ModelId { flavour, clip_proj: self.clip_proj && flavour == Flavour::Clip, ..self },
-            None => self,
-        }
     }
 
     /// The variant to build for parameter-efficient finetuning: CoIn gets its

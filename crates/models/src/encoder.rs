@@ -7,7 +7,10 @@ use tch::Tensor;
 
 use crate::adapters::BlockAdapters;
 use crate::coin::Coin;
-use crate::config::{AddonConfig, EncoderConfig, ModelId, Normalization, ViTConfig};
+use crate::config::{
+    is_added_param, AddonConfig, EncoderConfig, ModelId, Normalization, ViTConfig, ADAPTERS_ROOT, COIN_ROOT,
+    VIT_ADAPTER_ROOT,
+};
 use crate::resnet::ResNet50;
 use crate::vit::{MlpAdapter, VisionTransformer};
 use crate::vit_adapter::VitAdapter;
@@ -59,9 +62,6 @@ impl BlockTrace {
     }
 }
 
-/// Root paths of the added modules, relative to the encoder's root.
-pub const ADDED_ROOTS: [&str; 3] = ["coin.", "adapters.", "vit_adapter."];
-
 fn prefix_of(p: &nn::Path) -> String {
     let parts: Vec<&str> = p.components().collect();
     if parts.is_empty() {
@@ -101,12 +101,12 @@ impl VitEncoder {
                         scale: 0.1,
                         blocks: (0..c.peft_blocks.min(depth)).collect(),
                     };
-                    peft_adapters = Some(BlockAdapters::new(&(p / "adapters"), d, depth, &cfg));
+                    peft_adapters = Some(BlockAdapters::new(&(p / ADAPTERS_ROOT), d, depth, &cfg));
                 }
-                VitAddon::Coin(Coin::new(&(p / "coin"), d, c))
+                VitAddon::Coin(Coin::new(&(p / COIN_ROOT), d, c))
             }
-            AddonConfig::Adapters(a) => VitAddon::Adapters(BlockAdapters::new(&(p / "adapters"), d, depth, a)),
-            AddonConfig::VitAdapter(a) => VitAddon::VitAdapter(VitAdapter::new(&(p / "vit_adapter"), d, depth, a)),
+            AddonConfig::Adapters(a) => VitAddon::Adapters(BlockAdapters::new(&(p / ADAPTERS_ROOT), d, depth, a)),
+            AddonConfig::VitAdapter(a) => VitAddon::VitAdapter(VitAdapter::new(&(p / VIT_ADAPTER_ROOT), d, depth, a)),
         };
         VitEncoder { prefix: prefix_of(p), vit, addon, peft_adapters }
     }
@@ -186,7 +186,7 @@ impl Encoder for VitEncoder {
         let depth = self.depth();
         let Some(rel) = self.relative(param_name) else { return depth + 1 };
         let f = self.vit.cfg.flavour;
-        if ADDED_ROOTS.iter().any(|r| rel.starts_with(r)) {
+        if is_added_param(rel) {
             depth + 1
         } else if VisionTransformer::is_embedding_param(f, rel) {
             0
@@ -197,7 +197,7 @@ impl Encoder for VitEncoder {
         }
     }
     fn is_added(&self, param_name: &str) -> bool {
-        self.relative(param_name).is_some_and(|rel| ADDED_ROOTS.iter().any(|r| rel.starts_with(r)))
+        self.relative(param_name).is_some_and(is_added_param)
     }
 }
 
@@ -231,7 +231,7 @@ impl Encoder for ResNetEncoder {
 }
 
 /// Builds the encoder named by `id` under `path` (random initialisation;
-/// [`crate::load_weights`] then fills the backbone).
+/// `weights::load_weights` then fills the backbone).
 pub fn build_encoder(id: &ModelId, path: nn::Path) -> Result<Box<dyn Encoder>> {
     build_encoder_with(&id.config(), path)
 }

@@ -108,3 +108,29 @@ pub fn resample_grid(grid_tokens: &Tensor, old: (i64, i64), new: (i64, i64)) -> 
     let y = x.internal_upsample_bicubic2d_aa([new.0, new.1], false, None, None);
     y.permute([0, 2, 3, 1]).reshape([1, new.0 * new.1, d])
 }
+
+/// A bottleneck MLP (adapters, CoIn's PEFT variant): its up-projection starts at
+/// zero (AdaptFormer's "lora" init), so an adapted ViT starts as the pretrained one.
+/// `up(relu(down(x)))`, no residual of its own.
+#[derive(Debug)]
+pub struct Bottleneck {
+    down: nn::Linear,
+    up: nn::Linear,
+}
+
+impl Bottleneck {
+    pub fn new(p: nn::Path, width: i64, bottleneck: i64) -> Bottleneck {
+        Bottleneck {
+            // AdaptFormer's "lora" init draws the down-projection kaiming_uniform(a=√5):
+            // PyTorch's nn.Linear bound, not tch's ReLU-gain default (√6 times wider).
+            down: linear_init(&p / "down", width, bottleneck, torch_linear_init(width), Init::Const(0.0)),
+            up: linear_init(&p / "up", bottleneck, width, Init::Const(0.0), Init::Const(0.0)),
+        }
+    }
+}
+
+impl Module for Bottleneck {
+    fn forward(&self, x: &Tensor) -> Tensor {
+        self.up.forward(&self.down.forward(x).relu())
+    }
+}

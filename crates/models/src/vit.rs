@@ -9,9 +9,8 @@
 use tch::nn::{self, Init, Module};
 use tch::Tensor;
 
-use crate::adapters::Bottleneck;
 use crate::config::{Flavour, ViTConfig};
-use crate::layers::{layer_norm, linear, quick_gelu, resample_grid, VIT_INIT};
+use crate::layers::{layer_norm, linear, quick_gelu, resample_grid, Bottleneck, VIT_INIT};
 
 /// What a block's MLP branch is combined with (the adapter baselines).
 #[derive(Clone, Copy)]

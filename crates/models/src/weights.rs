@@ -14,8 +14,7 @@ use std::process::Command;
 use anyhow::{anyhow, bail, Context, Result};
 use tch::{nn, Tensor};
 
-use crate::config::{EncoderConfig, Flavour, ModelId};
-use crate::encoder::ADDED_ROOTS;
+use crate::config::{is_added_param, Backbone, EncoderConfig, Flavour, ModelId};
 use crate::layers::resample_grid;
 
 /// Where an encoder's initial weights come from.
@@ -128,6 +127,21 @@ impl std::fmt::Display for Weights {
             (Some(fmt), Some(p)) => write!(f, "{}:{}", fmt.name(), p.display()),
             (None, Some(p)) => write!(f, "{}", p.display()),
             _ => write!(f, "none"),
+        }
+    }
+}
+
+impl ModelId {
+    /// The same model in the layout the weights need (CLIP weights → CLIP tree;
+    /// a harness safetensors file records its layout in its metadata).
+    pub fn with_weights(self, weights: &Weights) -> ModelId {
+        if self.backbone == Backbone::ResNet50 {
+            return self;
+        }
+        match weights_flavour(weights) {
+            // Weights of the timm layout drop the CLIP projection with the CLIP tree.
+            Some(flavour) => ModelId { flavour, clip_proj: self.clip_proj && flavour == Flavour::Clip, ..self },
+            None => self,
         }
     }
 }
@@ -441,7 +455,6 @@ fn load_safetensors(vs: &mut nn::VarStore, cfg: &EncoderConfig, file: &Path) -> 
         .into_iter()
         .filter_map(|(k, v)| Some((k.strip_prefix(prefix.as_str())?.to_string(), v)))
         .collect();
-    let is_added = |k: &str| ADDED_ROOTS.iter().any(|r| k.starts_with(r));
 
     let mut unexpected = Vec::new();
     let mut misshaped = Vec::new();
@@ -461,7 +474,8 @@ fn load_safetensors(vs: &mut nn::VarStore, cfg: &EncoderConfig, file: &Path) -> 
             Some(_) => {}
         }
     }
-    let missing: Vec<&String> = model.keys().filter(|k| !header.shapes.contains_key(*k) && !is_added(k)).collect();
+    let missing: Vec<&String> =
+        model.keys().filter(|k| !header.shapes.contains_key(*k) && !is_added_param(k)).collect();
     if !(unexpected.is_empty() && misshaped.is_empty() && missing.is_empty()) {
         let mut msg = format!(
             "{} does not fit the model: the file holds {}, the model is {}",

@@ -3,6 +3,7 @@
 //! the statistics of the nightly regression. No tch, no Python: it builds fast and
 //! runs anywhere the results are.
 
+pub mod aggregate;
 pub mod paper;
 pub mod plots;
 pub mod regress;

@@ -11,15 +11,9 @@ use serde_json::Value;
 use std::collections::BTreeMap;
 use std::sync::OnceLock;
 
-use crate::tables::{domain_score, overall_mean};
+pub use crate::aggregate::MeanStd;
+use crate::aggregate::{domain_score, overall_mean};
 use crate::tasks::{known_tasks_of, DOMAINS};
-
-/// A mean with its standard deviation where the source gives one.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct MeanStd {
-    pub mean: f64,
-    pub std: Option<f64>,
-}
 
 /// Everything the paper reports for one row.
 #[derive(Debug, Clone, Default, PartialEq)]

@@ -12,24 +12,13 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
-use crate::paper::{MeanStd, Paper, PaperRow};
+use crate::aggregate::{domain_score, overall_mean, MeanStd};
+use crate::paper::{Paper, PaperRow};
 use coinbench_core::stats::{mean, sample_std};
 use coinbench_core::{write_atomic, Metric};
 
 use crate::schema::{RowKey, RunResult};
 use crate::tasks::{known_domain, known_task, DOMAINS, TASKS};
-
-/// Domain score from its task cells: mean of means ± mean of the stds present.
-pub fn domain_score(tasks: &[MeanStd]) -> Option<MeanStd> {
-    let means: Vec<f64> = tasks.iter().map(|t| t.mean).collect();
-    let stds: Vec<f64> = tasks.iter().filter_map(|t| t.std).collect();
-    Some(MeanStd { mean: mean(&means)?, std: mean(&stds) })
-}
-
-/// The Mean column: the mean of the domain scores.
-pub fn overall_mean(domain_means: &[f64]) -> Option<f64> {
-    mean(domain_means)
-}
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct TableOptions {
