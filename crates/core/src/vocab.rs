@@ -25,6 +25,12 @@ impl Domain {
     }
 }
 
+impl fmt::Display for Domain {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
 impl Domain {
     pub const ALL: [Domain; 3] = [Domain::Adroit, Domain::Metaworld, Domain::Dmc];
 

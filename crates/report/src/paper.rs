@@ -13,7 +13,8 @@ use std::sync::OnceLock;
 
 pub use crate::aggregate::MeanStd;
 use crate::aggregate::{domain_score, overall_mean};
-use crate::tasks::{known_tasks_of, DOMAINS};
+use crate::tasks::known_tasks_of;
+use coinbench_core::Domain;
 
 /// Everything the paper reports for one row.
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -106,9 +107,9 @@ impl Paper {
         // The first table that prints a row wins; the tests check that they agree.
         for (label, entry) in printed {
             let row = paper.rows.entry(label).or_default();
-            for domain in DOMAINS {
-                if let Some(v) = entry.get(domain.id).and_then(mean_std) {
-                    row.domains.entry(domain.id.to_string()).or_insert(v);
+            for domain in Domain::ALL {
+                if let Some(v) = entry.get(domain.name()).and_then(mean_std) {
+                    row.domains.entry(domain.name().to_string()).or_insert(v);
                 }
             }
             if row.mean.is_none() {
@@ -139,12 +140,11 @@ impl PaperRow {
     /// three domain scores. `None` where a task is missing.
     pub fn aggregated_from_tasks(&self) -> Option<(BTreeMap<String, MeanStd>, f64)> {
         let mut domains = BTreeMap::new();
-        for domain in DOMAINS {
-            let cells: Option<Vec<MeanStd>> =
-                known_tasks_of(domain.id).map(|t| self.tasks.get(t.id).copied()).collect();
-            domains.insert(domain.id.to_string(), domain_score(&cells?)?);
+        for domain in Domain::ALL {
+            let cells: Option<Vec<MeanStd>> = known_tasks_of(domain).map(|t| self.tasks.get(&t.id).copied()).collect();
+            domains.insert(domain.name().to_string(), domain_score(&cells?)?);
         }
-        let means: Vec<f64> = DOMAINS.iter().map(|d| domains[d.id].mean).collect();
+        let means: Vec<f64> = Domain::ALL.iter().map(|d| domains[d.name()].mean).collect();
         let mean = overall_mean(&means)?;
         Some((domains, mean))
     }

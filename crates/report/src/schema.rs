@@ -184,7 +184,7 @@ impl RunResult {
             }
         }
         if let Some(known) = known_task(&self.task) {
-            if known.domain != self.domain {
+            if known.domain.name() != self.domain {
                 return Err(format!(
                     "task {} belongs to domain {}, the file says {}",
                     self.task, known.domain, self.domain

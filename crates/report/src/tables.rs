@@ -18,7 +18,8 @@ use coinbench_core::stats::{mean, sample_std};
 use coinbench_core::{write_atomic, Metric};
 
 use crate::schema::{RowKey, RunResult};
-use crate::tasks::{known_domain, known_task, DOMAINS, TASKS};
+use crate::tasks::{known_task, known_tasks};
+use coinbench_core::Domain;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct TableOptions {
@@ -112,14 +113,19 @@ pub fn build_tables(runs: &[RunResult], paper: &Paper, options: TableOptions) ->
 }
 
 fn domain_rank(domain: &str) -> usize {
-    DOMAINS.iter().position(|d| d.id == domain).unwrap_or(DOMAINS.len())
+    Domain::ALL.iter().position(|d| d.name() == domain).unwrap_or(Domain::ALL.len())
 }
 
 fn build_table_set(preset: &str, runs: &[&RunResult], paper: &Paper, options: TableOptions) -> TableSet {
     // Columns: the protocol's 12 tasks always (the paper's layout), then any other task found.
-    let mut tasks: Vec<TaskColumn> = TASKS
+    let mut tasks: Vec<TaskColumn> = known_tasks()
         .iter()
-        .map(|t| TaskColumn { id: t.id.into(), domain: t.domain.into(), title: t.paper_name.into(), metric: t.metric })
+        .map(|t| TaskColumn {
+            id: t.id.clone(),
+            domain: t.domain.name().into(),
+            title: t.paper_name.clone(),
+            metric: t.metric,
+        })
         .collect();
     let mut extra: BTreeMap<(usize, String, String), Metric> = BTreeMap::new();
     for r in runs {
@@ -138,9 +144,9 @@ fn build_table_set(preset: &str, runs: &[&RunResult], paper: &Paper, options: Ta
             Some(d) => d.tasks.push(i),
             None => domains.push(DomainColumn {
                 id: t.domain.clone(),
-                title: known_domain(&t.domain).map_or(t.domain.clone(), |d| d.title.to_string()),
+                title: Domain::parse(&t.domain).map_or(t.domain.clone(), |d| d.display_name().to_string()),
                 tasks: vec![i],
-                in_mean: known_domain(&t.domain).is_some(),
+                in_mean: Domain::parse(&t.domain).is_some(),
             }),
         }
     }

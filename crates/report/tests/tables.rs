@@ -12,9 +12,10 @@ const LEGEND: &str =
 A domain is the mean of its tasks ± their mean std; Mean is the mean of Adroit, MetaWorld and DMC. \
 [k/3 seeds] and [incomplete: runs/expected] mark cells short of runs.";
 
-const TASK_HEADER: &str = "| Model | Adroit pen | Adroit relocate | MetaWorld hammer | MetaWorld drawer open | \
-MetaWorld button press | MetaWorld bin picking | MetaWorld assembly | DMC walker stand | DMC walker walk | \
-DMC reacher easy | DMC finger spin | DMC cheetah run |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|\n";
+// Column names are the specs' `paper_name`s.
+const TASK_HEADER: &str = "| Model | Adroit Pen | Adroit Relocate | MetaWorld Hammer | MetaWorld Drawer Open | \
+MetaWorld Button Press | MetaWorld Bin Picking | MetaWorld Assembly | DMC Walker Stand | DMC Walker Walk | \
+DMC Reacher Easy | DMC Finger Spin | DMC Cheetah Run |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|\n";
 
 fn expected_paper_main() -> String {
     format!(

@@ -352,7 +352,7 @@ pub fn canonical_json(value: &serde_json::Value) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use coinbench_report::tasks::{known_task, TASKS};
+    use coinbench_report::tasks::{known_task, known_tasks};
 
     /// The protocol's tasks and presets that are plain JSON, for checking the grid logic.
     struct Known;
@@ -367,7 +367,7 @@ mod tests {
             known_task(task).map(|_| ()).with_context(|| format!("unknown task `{task}`"))
         }
         fn all_tasks(&self) -> Result<Vec<String>> {
-            Ok(TASKS.iter().map(|t| t.id.to_string()).collect())
+            Ok(known_tasks().iter().map(|t| t.id.clone()).collect())
         }
     }
 
