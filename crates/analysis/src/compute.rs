@@ -1,13 +1,15 @@
 //! Parameters, MACs and batch-1 latency of the models given, laid out like the
 //! paper's ViT-Adapter comparison table (its appendix: ViT-B/16 at 224×224,
 //! MACs by ptflops, latency on one RTX 3090). Counts come from
-//! `coinbench_models::counts`; latency is the median of warm runs on this machine.
+//! `crate::counts`; latency is the median of warm runs on this machine.
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::Result;
-use coinbench_models::{count, Addon, Backbone, ModelId};
+use coinbench_models::{Addon, Backbone, ModelId};
+
+use crate::counts::count;
 use coinbench_report::paper::{compute_table, PaperCompute};
 use coinbench_sim::bench::median;
 use serde::Serialize;
@@ -139,7 +141,7 @@ pub fn markdown(rows: &[ComputeRow], timing: Timing, device: Device) -> String {
     }
     s += &format!(
         "\nImage 224×224, batch 1. Latency: median of {} runs after {} warm-up runs on {}; the paper's on one RTX 3090 \
-         (compare ratios, not milliseconds). MACs count what ptflops counts (see coinbench_models::counts).\n",
+         (compare ratios, not milliseconds). MACs count what ptflops counts (see crate::counts).\n",
         timing.runs,
         timing.warmup,
         device_name(device)

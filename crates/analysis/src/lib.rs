@@ -6,6 +6,7 @@
 //! - [`equivariance`]: the Pearson correlation between f₁..ᵢ(T(X)) and T(f₁..ᵢ(X))
 //!   for every layer i under diagonal shifts T by whole patches;
 //! - [`rollout`]: attention rollout (Abnar & Zuidema 2020), overlaid on the frames;
+//! - [`counts`]: parameter and MAC counts of a model, analytically (as ptflops counts);
 //! - [`compute`]: parameters, MACs and batch-1 latency, laid out like the paper's
 //!   ViT-Adapter comparison table.
 //!
@@ -17,6 +18,7 @@
 //! analyses are meant for trained checkpoints ([`inputs::load_model`] reads them).
 
 pub mod compute;
+pub mod counts;
 pub mod equivariance;
 pub mod figure;
 pub mod fourier;

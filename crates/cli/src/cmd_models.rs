@@ -4,9 +4,10 @@ use std::io::BufReader;
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
+use coinbench_analysis::counts::count;
 use coinbench_models::preprocess::crop_normalize;
 use coinbench_models::weights::{convert_checkpoint, SourceFormat};
-use coinbench_models::{build_encoder, count, load_weights, ModelId, Weights};
+use coinbench_models::{build_encoder, load_weights, ModelId, Weights};
 use serde_json::json;
 use tch::{nn, Device, Kind, Tensor};
 

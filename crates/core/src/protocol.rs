@@ -89,6 +89,12 @@ pub fn center_crop(frame: &[u8], height: usize, width: usize, crop: usize) -> Ve
     out
 }
 
+/// Whether an evaluation scoring `score` becomes a run's best, given the best so far:
+/// CortexBench keeps its highest score with `>=`, so a tie goes to the later evaluation.
+pub fn becomes_best(score: f64, best: Option<f64>) -> bool {
+    best.is_none_or(|b| score >= b)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -1,7 +1,7 @@
 //! Encoders for coinbench, in tch: ViT-B/16, L/14, S/16, Ti/16 in the timm/MAE
 //! (MVP, VC-1) and OpenAI CLIP layouts, ResNet-50 (R3M, VIP), the Convolution
 //! Injector (CoIn) and the baselines the paper compares it with (AdaptFormer,
-//! RoboAdapter, ViT-Adapter); checkpoint loading, and parameter / MAC counts.
+//! RoboAdapter, ViT-Adapter); and checkpoint loading (parameter and MAC counts are in `analysis::counts`).
 //!
 //! ```no_run
 //! use coinbench_models::*;
@@ -17,7 +17,6 @@
 pub mod adapters;
 pub mod coin;
 pub mod config;
-pub mod counts;
 pub mod encoder;
 pub mod layers;
 pub mod preprocess;
@@ -30,6 +29,5 @@ pub use config::{
     AdapterConfig, AdapterPlacement, Addon, AddonConfig, Backbone, CoinConfig, EncoderConfig, Flavour, ModelId,
     Normalization, PyramidLevel, ViTConfig, VitAdapterConfig,
 };
-pub use counts::{count, count_config, ModelCounts};
 pub use encoder::{build_encoder, build_encoder_with, BlockTrace, Encoder};
 pub use weights::{load_weights, load_weights_with, Weights};

@@ -7,6 +7,7 @@ use std::collections::BTreeMap;
 use std::fmt;
 use std::path::{Path, PathBuf};
 
+use coinbench_core::protocol::becomes_best;
 use coinbench_core::{slugify, utc_timestamp, write_atomic, Metric, Strategy};
 
 use crate::tasks::known_task;
@@ -249,12 +250,6 @@ pub struct RowKey {
     module: String,
     /// False where the backbone is the one the paper uses for this family (not named in its rows).
     show_backbone: bool,
-}
-
-/// Whether an evaluation scoring `score` becomes a run's best, given the best so far:
-/// CortexBench keeps its highest score with `>=`, so a tie goes to the later evaluation.
-pub fn becomes_best(score: f64, best: Option<f64>) -> bool {
-    best.is_none_or(|b| score >= b)
 }
 
 /// The model id of the floor row: no encoder, no training, uniform random actions.

@@ -256,7 +256,7 @@ pub fn run_seed(req: &RunRequest) -> Result<RunResult> {
         // Kept evaluations of a resumed run count: the index is the evaluation's place in the run.
         let round = EvalRound { seed: req.seed, evaluation: result.evaluations.len() };
         let outcome: EvalOutcome = evaluator.run(round, &mut actor)?;
-        let improved = result.push_evaluation(outcome.evaluation(epoch));
+        let improved = result.push_evaluation(evaluation_record(&outcome, epoch));
         config.saved_epoch = Some(epoch);
         let encoder_file = || frozen_encoder.clone().map_or(WeightsFile::Save(&encoder_vs), WeightsFile::Link);
         if improved {
@@ -328,7 +328,7 @@ fn run_random_actor(
         let round = EvalRound { seed: req.seed, evaluation };
         let mut actor = RandomActor::new(spec.action_dim, req.seed ^ (evaluation as u64) << 32);
         let outcome = evaluator.run(round, &mut actor)?;
-        result.push_evaluation(outcome.evaluation(epoch));
+        result.push_evaluation(evaluation_record(&outcome, epoch));
         if req.show_progress {
             eprintln!(
                 "{} [{} preset] seed {} random actions, evaluation {}: {} {:.1}",
@@ -438,4 +438,16 @@ pub fn evaluate_checkpoint(
     let round = EvalRound { seed: seed.unwrap_or(config.seed), evaluation };
     let outcome = evaluator.run(round, &mut actor).context("evaluating the checkpoint")?;
     Ok((config, outcome))
+}
+
+/// The result file's record of an evaluation made after `epoch` trained epochs.
+fn evaluation_record(outcome: &EvalOutcome, epoch: usize) -> coinbench_report::schema::Evaluation {
+    coinbench_report::schema::Evaluation {
+        epoch: epoch as u32,
+        score: outcome.score,
+        episodes: outcome.episode_scores.len() as u32,
+        episode_scores: outcome.episode_scores.clone(),
+        episode_seeds: outcome.episode_seeds.clone(),
+        wall_s: outcome.wall_s,
+    }
 }

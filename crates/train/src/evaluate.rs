@@ -118,20 +118,6 @@ pub struct EvalOutcome {
     pub wall_s: f64,
 }
 
-impl EvalOutcome {
-    /// The result file's record of this evaluation, made after `epoch` trained epochs.
-    pub fn evaluation(&self, epoch: usize) -> coinbench_report::schema::Evaluation {
-        coinbench_report::schema::Evaluation {
-            epoch: epoch as u32,
-            score: self.score,
-            episodes: self.episode_scores.len() as u32,
-            episode_scores: self.episode_scores.clone(),
-            episode_seeds: self.episode_seeds.clone(),
-            wall_s: self.wall_s,
-        }
-    }
-}
-
 /// How evaluation schedules `envs` envs on `cores` cores: the number of groups and the
 /// libtorch threads of the policy.
 ///

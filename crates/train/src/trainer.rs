@@ -617,7 +617,7 @@ pub fn train(
         let mean_loss = loss_sum / batches.max(1) as f64;
         let score = if cfg.evaluates_after(epoch) {
             let score = eval(epoch).with_context(|| format!("evaluation after epoch {epoch}"))?;
-            if coinbench_report::schema::becomes_best(score, best.map(|(b, _)| b)) {
+            if coinbench_core::protocol::becomes_best(score, best.map(|(b, _)| b)) {
                 best = Some((score, epoch));
             }
             Some(score)

@@ -11,10 +11,10 @@
 
 use serde::Serialize;
 
-use crate::config::{
+use coinbench_models::config::{
     AdapterConfig, AddonConfig, CoinConfig, EncoderConfig, Flavour, ModelId, PyramidLevel, ViTConfig, VitAdapterConfig,
 };
-use crate::resnet::STAGES;
+use coinbench_models::resnet::STAGES;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 pub struct ModelCounts {

@@ -1,6 +1,7 @@
 //! The paper's parameter and MAC counts via `count()`, the analytic counts
 //! against built module trees, model ids, and layer-decay groups.
 
+use coinbench_analysis::counts::{count, count_config, ModelCounts};
 use coinbench_models::*;
 use tch::{nn, Device};
 
