@@ -10,8 +10,10 @@ pub mod render;
 pub mod spec;
 pub mod stats;
 pub mod vocab;
+pub mod weights;
 
 pub use files::{format_utc, sha256_of_file, slugify, utc_timestamp, write_atomic};
 pub use render::RenderSettings;
 pub use spec::{all_tasks, DemoKeep, EvalInitialStates, SuccessRule, TaskSpec};
 pub use vocab::{Domain, Metric, Strategy};
+pub use weights::Weights;

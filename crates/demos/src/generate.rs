@@ -28,9 +28,9 @@ pub struct GenerateConfig {
     pub show_progress: bool,
 }
 
-/// The expert's quality over the kept episodes and over all attempts.
+/// How demo generation went: the expert's score over all attempts and over the kept episodes.
 #[derive(Debug, Clone, Serialize)]
-pub struct ExpertQuality {
+pub struct GenerationReport {
     pub metric: String,
     pub attempts: usize,
     pub kept: usize,
@@ -54,7 +54,7 @@ struct Recording {
 }
 
 /// Generates `cfg.episodes` demos into a new store at `out` (written atomically).
-pub fn generate(cfg: &GenerateConfig, out: &Path) -> Result<(DemoStore, ExpertQuality)> {
+pub fn generate(cfg: &GenerateConfig, out: &Path) -> Result<(DemoStore, GenerationReport)> {
     let started = std::time::Instant::now();
     let spec = &cfg.spec;
     let n = cfg.workers.clamp(1, cfg.episodes.max(1));
@@ -173,7 +173,7 @@ pub fn generate(cfg: &GenerateConfig, out: &Path) -> Result<(DemoStore, ExpertQu
     }
     bar.finish_and_clear();
     let mean = |v: &[f64]| if v.is_empty() { 0.0 } else { v.iter().sum::<f64>() / v.len() as f64 };
-    let quality = ExpertQuality {
+    let quality = GenerationReport {
         metric: spec.metric.name().into(),
         attempts: scores_all.len(),
         kept: scores_kept.len(),

@@ -14,21 +14,10 @@ use std::process::Command;
 use anyhow::{anyhow, bail, Context, Result};
 use tch::{nn, Tensor};
 
+pub use coinbench_core::weights::Weights;
+
 use crate::config::{is_added_param, Backbone, EncoderConfig, Flavour, ModelId};
 use crate::layers::resample_grid;
-
-/// Where an encoder's initial weights come from.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub enum Weights {
-    Random,
-    Clip(PathBuf),
-    Mvp(PathBuf),
-    Vc1(PathBuf),
-    R3m(PathBuf),
-    Vip(PathBuf),
-    /// A file in the harness's own layout (from `coinbench convert` or a saved encoder).
-    Safetensors(PathBuf),
-}
 
 /// The official checkpoint formats the converter reads.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -68,66 +57,16 @@ impl SourceFormat {
     }
 }
 
-impl Weights {
-    /// `clip:PATH`, `mvp:PATH`, `vc1:PATH`, `r3m:PATH`, `vip:PATH`,
-    /// `PATH.safetensors` (or `safetensors:PATH`); `none`, `random` or "" → random.
-    pub fn parse(s: &str) -> Result<Weights> {
-        let s = s.trim();
-        if s.is_empty() || s.eq_ignore_ascii_case("none") || s.eq_ignore_ascii_case("random") {
-            return Ok(Weights::Random);
-        }
-        if let Some((kind, path)) = s.split_once(':') {
-            let p = PathBuf::from(path);
-            match kind.to_ascii_lowercase().as_str() {
-                "clip" => return Ok(Weights::Clip(p)),
-                "mvp" => return Ok(Weights::Mvp(p)),
-                "vc1" | "vc-1" => return Ok(Weights::Vc1(p)),
-                "r3m" => return Ok(Weights::R3m(p)),
-                "vip" => return Ok(Weights::Vip(p)),
-                "safetensors" => return Ok(Weights::Safetensors(p)),
-                _ => {}
-            }
-        }
-        if s.ends_with(".safetensors") {
-            return Ok(Weights::Safetensors(PathBuf::from(s)));
-        }
-        bail!(
-            "cannot tell the format of weights '{s}': use clip:PATH, mvp:PATH, vc1:PATH, r3m:PATH, vip:PATH, \
-             PATH.safetensors, or none"
-        )
-    }
-
-    pub fn path(&self) -> Option<&Path> {
-        match self {
-            Weights::Random => None,
-            Weights::Clip(p)
-            | Weights::Mvp(p)
-            | Weights::Vc1(p)
-            | Weights::R3m(p)
-            | Weights::Vip(p)
-            | Weights::Safetensors(p) => Some(p),
-        }
-    }
-
-    fn source_format(&self) -> Option<SourceFormat> {
-        match self {
-            Weights::Clip(_) => Some(SourceFormat::Clip),
-            Weights::Mvp(_) => Some(SourceFormat::Mvp),
-            Weights::Vc1(_) => Some(SourceFormat::Vc1),
-            Weights::R3m(_) => Some(SourceFormat::R3m),
-            Weights::Vip(_) => Some(SourceFormat::Vip),
-            Weights::Random | Weights::Safetensors(_) => None,
-        }
-    }
-}
-
-impl std::fmt::Display for Weights {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        match (self.source_format(), self.path()) {
-            (Some(fmt), Some(p)) => write!(f, "{}:{}", fmt.name(), p.display()),
-            (None, Some(p)) => write!(f, "{}", p.display()),
-            _ => write!(f, "none"),
-        }
+/// The converter's format for official checkpoints; `None` for random init and
+/// files already in the harness's layout.
+fn source_format(weights: &Weights) -> Option<SourceFormat> {
+    match weights {
+        Weights::Clip(_) => Some(SourceFormat::Clip),
+        Weights::Mvp(_) => Some(SourceFormat::Mvp),
+        Weights::Vc1(_) => Some(SourceFormat::Vc1),
+        Weights::R3m(_) => Some(SourceFormat::R3m),
+        Weights::Vip(_) => Some(SourceFormat::Vip),
+        Weights::Random | Weights::Safetensors(_) => None,
     }
 }
 
@@ -386,7 +325,7 @@ pub fn load_weights(vs: &mut nn::VarStore, id: &ModelId, weights: &Weights) -> R
 pub fn load_weights_with(vs: &mut nn::VarStore, cfg: &EncoderConfig, weights: &Weights) -> Result<()> {
     let Some(path) = weights.path() else { return Ok(()) };
     let model_layout = Layout::of_config(cfg);
-    if let Some(fmt) = weights.source_format() {
+    if let Some(fmt) = source_format(weights) {
         if fmt.is_resnet() != (model_layout == Layout::ResNet50) {
             bail!(
                 "{} weights are for {}, but the model is {}",
@@ -407,7 +346,7 @@ pub fn load_weights_with(vs: &mut nn::VarStore, cfg: &EncoderConfig, weights: &W
     if !path.is_file() {
         bail!("weights file {} does not exist", path.display());
     }
-    let file = match weights.source_format() {
+    let file = match source_format(weights) {
         Some(fmt) => converted(fmt, path)?,
         None => path.to_path_buf(),
     };

@@ -14,5 +14,5 @@ pub mod tasks;
 pub use paper::{MeanStd, Paper, PaperRow};
 pub use plots::{plot_domain_bars, plot_learning_curves};
 pub use regress::{compare, Baseline, BaselineEntry, Outcome, Report, Thresholds, Verdict};
-pub use schema::{load_runs, Best, Evaluation, Problem, RowKey, RunResult, Status, Warning, Weights, RUN_SCHEMA};
+pub use schema::{load_runs, Best, Evaluation, Problem, RowKey, RunResult, Status, Warning, WeightsRecord, RUN_SCHEMA};
 pub use tables::{build_tables, TableOptions, TableSet};

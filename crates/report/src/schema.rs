@@ -26,10 +26,10 @@ pub enum Status {
     Failed,
 }
 
-/// The pretrained weights a run started from.
+/// The pretrained weights a run started from, as its result file records them.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Weights {
-    /// `clip`, `mvp`, `vc1`, `r3m`, `vip`, `timm`, or whatever the loader names a plain safetensors file.
+pub struct WeightsRecord {
+    /// `clip`, `mvp`, `vc1`, `r3m`, `vip` or `safetensors` ([`coinbench_core::Weights::kind`]).
     pub kind: String,
     pub path: String,
     #[serde(default)]
@@ -70,7 +70,7 @@ pub struct RunResult {
     /// Model id, e.g. `vit-b16+coin` or `resnet50`.
     pub model: String,
     /// `None` for random initialisation.
-    pub weights: Option<Weights>,
+    pub weights: Option<WeightsRecord>,
     pub strategy: Strategy,
     pub preset: String,
     pub seed: u64,
@@ -98,7 +98,7 @@ impl RunResult {
         domain: &str,
         metric: Metric,
         model: &str,
-        weights: Option<Weights>,
+        weights: Option<WeightsRecord>,
         strategy: Strategy,
         preset: &str,
         seed: u64,
@@ -227,12 +227,6 @@ impl RunResult {
         }
         Ok(())
     }
-}
-
-/// The weights `kind` a result records for a `--weights` argument given with a
-/// file: its prefix (`mvp:PATH` -> `mvp`), or `safetensors` for a bare path.
-pub fn weights_kind(weights_arg: &str) -> String {
-    weights_arg.split_once(':').map(|(k, _)| k.to_ascii_lowercase()).unwrap_or_else(|| "safetensors".into())
 }
 
 /// The identity of a table row: pretrained weights, backbone, strategy and added module.

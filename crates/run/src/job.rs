@@ -112,10 +112,12 @@ fn lock_beside(dir: &Path) -> Result<std::fs::File> {
     Ok(file)
 }
 
-fn result_weights(weights: &Weights, given: &str) -> Option<coinbench_report::schema::Weights> {
-    let path = weights.path()?;
-    let kind = coinbench_report::schema::weights_kind(given);
-    Some(coinbench_report::schema::Weights { kind, path: path.display().to_string(), sha256: None })
+fn result_weights(weights: &Weights) -> Option<coinbench_report::WeightsRecord> {
+    Some(coinbench_report::WeightsRecord {
+        kind: weights.kind()?.into(),
+        path: weights.path()?.display().to_string(),
+        sha256: None,
+    })
 }
 
 /// The evaluation setup of `task` under `preset`.
@@ -144,7 +146,7 @@ pub fn run_seed(req: &RunRequest) -> Result<RunResult> {
         spec.domain.name(),
         spec.metric,
         &req.model,
-        result_weights(&weights, &req.weights),
+        result_weights(&weights),
         req.strategy,
         &req.preset.name,
         req.seed,

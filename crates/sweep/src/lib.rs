@@ -15,5 +15,5 @@ pub mod status;
 
 pub use launch::{run_submission_index, LaunchOptions, Sweep};
 pub use registry::{LauncherKind, Registry};
-pub use spec::{Catalogue, Run, RunConfig, SweepSpec, SWEEP_SCHEMA};
+pub use spec::{Catalogue, GridRun, Run, SweepSpec, SWEEP_SCHEMA};
 pub use status::{RunState, SweepStatus};

@@ -6,7 +6,7 @@
 //! ```text
 //! results/sweeps/
 //!     runs/<run-id>/                  one per run config (shared by every sweep that has the run)
-//!         run.json                    the RunConfig the id hashes
+//!         run.json                    the GridRun the id hashes
 //!         lock                        held (flock) while an attempt runs
 //!         attempts/<n>.json           written when attempt n starts, rewritten when it ends
 //!         attempts/<n>.log            the trainer's stderr; attempts/<n>.stdout its result JSON
@@ -26,7 +26,7 @@ use coinbench_core::{utc_timestamp, write_atomic};
 use coinbench_report::schema::{parse_run, RunResult};
 use serde::{de::DeserializeOwned, Deserialize, Serialize};
 
-use crate::spec::{Run, RunConfig, SweepSpec};
+use crate::spec::{GridRun, Run, SweepSpec};
 
 /// How an attempt ended.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -226,7 +226,7 @@ impl Registry {
 }
 
 /// A result file holds a run when the fields the sweep sets are the run's.
-fn result_matches(result: &RunResult, config: &RunConfig) -> bool {
+fn result_matches(result: &RunResult, config: &GridRun) -> bool {
     let recorded = |key: &str| result.config.get(key).and_then(|v| v.as_str()).map(str::to_string);
     result.task == config.task
         && result.model == config.model

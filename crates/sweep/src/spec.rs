@@ -8,7 +8,11 @@ use std::path::Path;
 
 use anyhow::{bail, Context, Result};
 use coinbench_core::Strategy;
-use coinbench_report::schema::weights_kind;
+/// The kind a `--weights` argument records (`None`: random init or not parseable; the
+/// check of each row's model and weights reports the latter).
+fn weights_kind(arg: &str) -> Option<&'static str> {
+    coinbench_core::Weights::parse(arg).ok().and_then(|w| w.kind())
+}
 use coinbench_report::RowKey;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
@@ -101,9 +105,9 @@ pub trait Catalogue {
     fn all_tasks(&self) -> Result<Vec<String>>;
 }
 
-/// Everything that defines one run; its hash is the run's id.
+/// One run of a sweep grid: what `coinbench train` is given; its hash is the run's id in the registry.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct RunConfig {
+pub struct GridRun {
     pub task: String,
     pub model: String,
     /// The `--weights` argument, environment variables expanded.
@@ -116,7 +120,7 @@ pub struct RunConfig {
     pub preset_settings: serde_json::Value,
 }
 
-impl RunConfig {
+impl GridRun {
     /// The first 16 hex digits of the SHA-256 of the config as canonical JSON
     /// (object keys sorted, no whitespace).
     pub fn id(&self) -> String {
@@ -128,8 +132,7 @@ impl RunConfig {
     /// Where the trainer writes this run's result, relative to `results/runs/`
     /// (`RunResult::path_in`): preset, task, table row and seed.
     pub fn result_slot(&self) -> String {
-        let kind = (self.weights != "none").then(|| weights_kind(&self.weights));
-        let row = RowKey::new(kind.as_deref(), &self.model, self.strategy);
+        let row = RowKey::new(weights_kind(&self.weights), &self.model, self.strategy);
         let slot = coinbench_core::paths::run_slot(&self.preset, &self.task, &row.slug(), self.seed);
         slot.with_extension("json").to_string_lossy().into_owned()
     }
@@ -166,7 +169,7 @@ pub struct Run {
     pub id: String,
     /// The row's weights name in the sweep file (`mvp`, `none`), for display.
     pub weights_name: String,
-    pub config: RunConfig,
+    pub config: GridRun,
 }
 
 impl Run {
@@ -275,7 +278,7 @@ impl SweepSpec {
             for &strategy in &row.strategies {
                 for task in &tasks {
                     for &seed in &seeds {
-                        let config = RunConfig {
+                        let config = GridRun {
                             task: task.clone(),
                             model: row.model.clone(),
                             weights: weights.clone(),
@@ -297,7 +300,7 @@ impl SweepSpec {
                             bail!(
                                 "rows {other} and {i} both write {slot}: weights of one kind ({}) for one model \
                                  and strategy make one table row; run them under different presets or sweeps",
-                                weights_kind(&weights)
+                                weights_kind(&weights).unwrap_or("none")
                             );
                         }
                         runs.push(Run { index: runs.len(), id, weights_name: row.weights.clone(), config });
@@ -431,14 +434,14 @@ mod tests {
     #[test]
     fn the_result_slot_is_where_the_trainer_writes_the_result() {
         use coinbench_core::Metric;
-        use coinbench_report::{RunResult, Weights};
+        use coinbench_report::{RunResult, WeightsRecord};
         for (model, weights, strategy) in [
             ("vit-b16+coin", "mvp:/w/mvp.pth", Strategy::Finetune),
             ("resnet50", "vip:/w/vip.pt", Strategy::Frozen),
             ("vit-ti16", "none", Strategy::Frozen),
             ("vit-b16", "/w/own.safetensors", Strategy::Peft),
         ] {
-            let config = RunConfig {
+            let config = GridRun {
                 task: "adroit-pen".into(),
                 model: model.into(),
                 weights: weights.into(),
@@ -448,7 +451,7 @@ mod tests {
                 preset_settings: serde_json::Value::Null,
             };
             let recorded =
-                (weights != "none").then(|| Weights { kind: weights_kind(weights), path: "p".into(), sha256: None });
+                weights_kind(weights).map(|kind| WeightsRecord { kind: kind.into(), path: "p".into(), sha256: None });
             let result = RunResult::new(
                 "adroit-pen",
                 "adroit",

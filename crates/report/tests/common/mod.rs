@@ -4,7 +4,7 @@
 #![allow(dead_code)]
 
 use coinbench_core::{Metric, Strategy};
-use coinbench_report::{Evaluation, RunResult, Status, Weights};
+use coinbench_report::{Evaluation, RunResult, Status, WeightsRecord};
 use std::path::{Path, PathBuf};
 
 pub struct Spec<'a> {
@@ -19,8 +19,11 @@ pub struct Spec<'a> {
 
 /// A complete run whose evaluations at epochs 5, 10, 15 end with `best` as the best score.
 pub fn run(spec: &Spec, seed: u64, best: f64) -> RunResult {
-    let weights =
-        spec.weights.map(|kind| Weights { kind: kind.to_string(), path: format!("/weights/{kind}.pth"), sha256: None });
+    let weights = spec.weights.map(|kind| WeightsRecord {
+        kind: kind.to_string(),
+        path: format!("/weights/{kind}.pth"),
+        sha256: None,
+    });
     let mut r = RunResult::new(
         spec.task,
         spec.domain,
