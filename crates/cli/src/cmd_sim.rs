@@ -84,14 +84,12 @@ pub fn write_png(path: &std::path::Path, rgb: &[u8], width: usize, height: usize
     if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
-    let tmp = path.with_extension("png.partial");
-    {
-        let file = std::fs::File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
+    coinbench_core::write_atomic_with(path, false, |tmp| -> Result<()> {
+        let file = std::fs::File::create(tmp).with_context(|| format!("creating {}", path.display()))?;
         let mut encoder = png::Encoder::new(std::io::BufWriter::new(file), width as u32, height as u32);
         encoder.set_color(png::ColorType::Rgb);
         encoder.set_depth(png::BitDepth::Eight);
         encoder.write_header()?.write_image_data(rgb)?;
-    }
-    std::fs::rename(&tmp, path).with_context(|| format!("writing {}", path.display()))?;
-    Ok(())
+        Ok(())
+    })
 }

@@ -22,6 +22,24 @@ pub fn slugify(text: &str) -> String {
 /// Writes `bytes` to `path` so that readers see either the old file or the whole
 /// new one: a temporary file in the same directory, fsync, rename, fsync of the directory.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
+    write_atomic_with(path, false, |tmp| {
+        let mut file = std::fs::File::create(tmp)?;
+        file.write_all(bytes)?;
+        file.sync_all()
+    })
+}
+
+/// Has `write` make the file at a temporary path beside `path`, then renames it over
+/// `path`: readers see the old file or the whole new one, and a failed or interrupted
+/// write leaves `path` as it was. The temporary name starts with a dot and ends in
+/// `.tmp-PID-N` so that no reader picks it up (result files are found by `.json`);
+/// with `keep_extension` it ends in `path`'s extension instead, for writers that
+/// choose the format by the name (the PNG encoder), and stays hidden by the dot.
+pub fn write_atomic_with<E: From<std::io::Error>>(
+    path: &Path,
+    keep_extension: bool,
+    write: impl FnOnce(&Path) -> Result<(), E>,
+) -> Result<(), E> {
     use std::sync::atomic::{AtomicU64, Ordering};
     static COUNTER: AtomicU64 = AtomicU64::new(0);
     let dir = match path.parent() {
@@ -32,19 +50,13 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
     let name = path.file_name().ok_or_else(|| {
         std::io::Error::new(std::io::ErrorKind::InvalidInput, format!("{} has no file name", path.display()))
     })?;
-    // A name that ends in neither `.json` nor anything a reader looks for, so a
-    // crash mid-write leaves nothing that load_runs would pick up.
-    let tmp = dir.join(format!(
-        ".{}.tmp-{}-{}",
-        name.to_string_lossy(),
-        std::process::id(),
-        COUNTER.fetch_add(1, Ordering::Relaxed)
-    ));
-    let result = (|| {
-        let mut file = std::fs::File::create(&tmp)?;
-        file.write_all(bytes)?;
-        file.sync_all()?;
-        drop(file);
+    let mut tmp_name =
+        format!(".{}.tmp-{}-{}", name.to_string_lossy(), std::process::id(), COUNTER.fetch_add(1, Ordering::Relaxed));
+    if let (true, Some(ext)) = (keep_extension, path.extension()) {
+        tmp_name = format!("{tmp_name}.{}", ext.to_string_lossy());
+    }
+    let tmp = dir.join(tmp_name);
+    let result = write(&tmp).and_then(|()| {
         std::fs::rename(&tmp, path)?;
         // The rename itself is durable only once the directory is synced; not every
         // platform lets a directory be opened for that, so a failure here is not an error.
@@ -52,11 +64,16 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
             let _ = d.sync_all();
         }
         Ok(())
-    })();
+    });
     if result.is_err() {
         let _ = std::fs::remove_file(&tmp);
     }
     result
+}
+
+/// Little-endian f32 values (demo stores and the feature cache keep them that way).
+pub fn f32s_from_le(bytes: &[u8]) -> Vec<f32> {
+    bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
 }
 
 /// Now, as `YYYY-MM-DDTHH:MM:SSZ` (UTC).

@@ -12,7 +12,7 @@ pub mod stats;
 pub mod vocab;
 pub mod weights;
 
-pub use files::{format_utc, sha256_of_file, slugify, utc_timestamp, write_atomic};
+pub use files::{f32s_from_le, format_utc, sha256_of_file, slugify, utc_timestamp, write_atomic, write_atomic_with};
 pub use render::RenderSettings;
 pub use spec::{all_tasks, DemoKeep, EvalInitialStates, SuccessRule, TaskSpec};
 pub use vocab::{Domain, Metric, Strategy};

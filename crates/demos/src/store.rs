@@ -35,6 +35,7 @@ use std::ops::Range;
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
+use coinbench_core::f32s_from_le;
 use memmap2::Mmap;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -447,10 +448,6 @@ fn check_size<'m>(dir: &Path, meta: &'m DemoMeta, name: &str, want_bytes: u64) -
         );
     }
     Ok(record)
-}
-
-fn f32s_from_le(bytes: &[u8]) -> Vec<f32> {
-    bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
 }
 
 impl DemoStore {

@@ -44,12 +44,9 @@ pub fn write(path: &Path, progress: &Progress, tensors: Vec<(String, Tensor)>) -
 
 /// Writes a safetensors file beside `path` and renames it over `path` once complete.
 pub fn write_tensors_atomic(path: &Path, tensors: &[(String, Tensor)]) -> Result<()> {
-    let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    std::fs::create_dir_all(dir)?;
-    let partial = path.with_extension("partial");
-    Tensor::write_safetensors(tensors, &partial).with_context(|| format!("writing {}", partial.display()))?;
-    std::fs::rename(&partial, path)?;
-    Ok(())
+    coinbench_core::write_atomic_with(path, false, |tmp| {
+        Tensor::write_safetensors(tensors, tmp).with_context(|| format!("writing {}", path.display()))
+    })
 }
 
 /// The checkpoint at `path`, if there is one.

@@ -11,7 +11,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use coinbench_core::stats::{mean, sample_std};
-use coinbench_core::{write_atomic, Metric};
+use coinbench_core::{write_atomic, write_atomic_with, Metric};
 
 use crate::schema::RunResult;
 use crate::tables::TableSet;
@@ -43,26 +43,16 @@ pub fn save_figure(figure: &impl Figure, stem: &Path) -> anyhow::Result<Vec<Path
 /// Writes `stem.png` alone, complete or not at all (pictures, whose SVG would
 /// hold one element per pixel).
 pub fn save_png(figure: &impl Figure, stem: &Path) -> anyhow::Result<PathBuf> {
-    let dir = stem.parent().unwrap_or(Path::new("."));
-    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    let name = stem.file_name().ok_or_else(|| anyhow!("{} has no file name", stem.display()))?.to_string_lossy();
-
+    stem.file_name().ok_or_else(|| anyhow!("{} has no file name", stem.display()))?;
     // The PNG encoder picks its format from the extension, so the temporary
     // name keeps `.png` at the end; it starts with a dot to stay out of listings.
     let png = stem.with_extension("png");
-    let tmp = dir.join(format!(".tmp-{}-{name}.png", std::process::id()));
-    let drawn = (|| {
-        let area = BitMapBackend::new(&tmp, figure.size()).into_drawing_area();
+    write_atomic_with(&png, true, |tmp| {
+        let area = BitMapBackend::new(tmp, figure.size()).into_drawing_area();
         figure.draw(&area)?;
         area.present().map_err(plot_error)
-    })();
-    match drawn {
-        Ok(()) => std::fs::rename(&tmp, &png).with_context(|| format!("writing {}", png.display()))?,
-        Err(e) => {
-            let _ = std::fs::remove_file(&tmp);
-            return Err(e.context(format!("drawing {}", png.display())));
-        }
-    }
+    })
+    .with_context(|| format!("drawing {}", png.display()))?;
     Ok(png)
 }
 

@@ -342,7 +342,7 @@ fn read_features(path: &Path, rows: usize, dim: usize) -> Option<Tensor> {
     if bytes.len() != rows * dim * 4 {
         return None;
     }
-    let values: Vec<f32> = bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+    let values = coinbench_core::f32s_from_le(&bytes);
     Some(Tensor::from_slice(&values).view([rows as i64, dim as i64]))
 }
 
