@@ -66,6 +66,11 @@ test: .cargo/config.toml
 	  $(CLUSTER) install && $(CLUSTER) up || exit 1; \
 	  status=0; cargo test --release --workspace || status=$$?; $(CLUSTER) down; exit $$status; fi
 
+## lint: the checks CI runs before the tests (one style, no clippy warnings)
+lint:
+	cargo fmt --all -- --check
+	cargo clippy --release --workspace --all-targets -- -D warnings
+
 ## sweep: a grid of runs, e.g. make sweep SPEC=envs/sweeps/main.json LAUNCHER=slurm
 sweep: build
 	@[ -n "$(SPEC)" ] || { echo "make sweep: name a sweep file, e.g. SPEC=envs/sweeps/main.json (LAUNCHER=local|slurm)"; exit 2; }

@@ -124,36 +124,32 @@ fn count_cnn(t: &mut Tally, c: i64, width: i64, levels: &[PyramidLevel], image: 
     [(f1, f1), (f2, f2), (f3, f3)]
 }
 
-fn count_deform_attn(
-    t: &mut Tally,
+/// A multi-scale deformable attention: its widths, heads, levels and points.
+struct DeformAttn {
     width: i64,
     value_width: i64,
     heads: i64,
     levels: i64,
     points: i64,
-    queries: i64,
-    values: i64,
-) {
-    t.linear(queries, width, heads * levels * points * 2);
-    t.linear(queries, width, heads * levels * points);
-    t.linear(values, width, value_width);
-    t.linear(queries, value_width, width);
 }
 
-fn count_injector(
-    t: &mut Tally,
-    width: i64,
-    value_width: i64,
-    heads: i64,
-    levels: i64,
-    points: i64,
-    queries: i64,
-    values: i64,
-) {
-    t.norm(queries * width, width);
-    t.norm(values * width, width);
-    count_deform_attn(t, width, value_width, heads, levels, points, queries, values);
-    t.param(width); // γ
+impl DeformAttn {
+    /// `queries` tokens attending to `values` tokens.
+    fn count(&self, t: &mut Tally, queries: i64, values: i64) {
+        let samples = self.heads * self.levels * self.points;
+        t.linear(queries, self.width, samples * 2);
+        t.linear(queries, self.width, samples);
+        t.linear(values, self.width, self.value_width);
+        t.linear(queries, self.value_width, self.width);
+    }
+
+    /// The injector: both inputs normalised, the attention, and its γ.
+    fn count_injector(&self, t: &mut Tally, queries: i64, values: i64) {
+        t.norm(queries * self.width, self.width);
+        t.norm(values * self.width, self.width);
+        self.count(t, queries, values);
+        t.param(self.width); // γ
+    }
 }
 
 fn count_coin(t: &mut Tally, vit: &ViTConfig, cfg: &CoinConfig, image: i64) {
@@ -174,7 +170,8 @@ fn count_coin(t: &mut Tally, vit: &ViTConfig, cfg: &CoinConfig, image: i64) {
     let levels = cfg.levels.len() as i64;
     t.param(levels * d);
     let g = image / vit.patch_size;
-    count_injector(t, d, cfg.value_width.unwrap_or(d), cfg.heads, levels, cfg.points, g * g, values);
+    DeformAttn { width: d, value_width: cfg.value_width.unwrap_or(d), heads: cfg.heads, levels, points: cfg.points }
+        .count_injector(t, g * g, values);
     if let Some(b) = cfg.peft_bottleneck {
         for _ in 0..cfg.peft_blocks.min(vit.depth) {
             count_bottleneck(t, g * g + 1, d, b);
@@ -208,7 +205,8 @@ fn count_vit_adapter(t: &mut Tally, vit: &ViTConfig, cfg: &VitAdapterConfig, ima
     let extractor = |t: &mut Tally| {
         t.norm(c_tokens * d, d);
         t.norm(patches * d, d);
-        count_deform_attn(t, d, dv, cfg.heads, 1, cfg.points, c_tokens, patches);
+        DeformAttn { width: d, value_width: dv, heads: cfg.heads, levels: 1, points: cfg.points }
+            .count(t, c_tokens, patches);
         t.norm(c_tokens * d, d);
         t.linear(c_tokens, d, hidden);
         t.conv((1, c_tokens), hidden, hidden, 3, hidden, true);
@@ -216,7 +214,8 @@ fn count_vit_adapter(t: &mut Tally, vit: &ViTConfig, cfg: &VitAdapterConfig, ima
         t.linear(c_tokens, hidden, d);
     };
     for _ in &cfg.interactions {
-        count_injector(t, d, dv, cfg.heads, 3, cfg.points, patches, c_tokens);
+        DeformAttn { width: d, value_width: dv, heads: cfg.heads, levels: 3, points: cfg.points }
+            .count_injector(t, patches, c_tokens);
         extractor(t);
     }
     for _ in 0..cfg.extra_extractors {

@@ -336,7 +336,8 @@ fn the_shipped_sweeps_expand_to_the_papers_grids_and_a_dry_run_writes_nothing() 
 fn bad_sweep_files_are_refused_with_the_reason_and_nothing_is_written() {
     let results = fresh_dir("sweep-bad");
     let good: Value = serde_json::from_str(&std::fs::read_to_string(spec()).unwrap()).unwrap();
-    let cases: [(&str, Box<dyn Fn(&mut Value)>); 5] = [
+    type Edit = Box<dyn Fn(&mut Value)>;
+    let cases: [(&str, Edit); 5] = [
         ("unknown task `metaworld-door`", Box::new(|s| s["tasks"][0] = "metaworld-door".into())),
         ("which `weights` does not name", Box::new(|s| s["rows"][0]["weights"] = "mvp".into())),
         (

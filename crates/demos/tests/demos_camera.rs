@@ -20,7 +20,7 @@ fn store_rendered_with(dir: &Path, spec: &TaskSpec, render: serde_json::Value) -
         .push_episode(&EpisodeData {
             seed: 100,
             init_state: &[0.0, 1.0],
-            frames: &vec![7u8; STEPS * CROP * CROP * 3],
+            frames: &[7u8; STEPS * CROP * CROP * 3],
             actions: &vec![0.25f32; STEPS * spec.action_dim],
             proprio: &vec![0.5f32; STEPS * spec.proprio.dim],
             rewards: &[0.0; STEPS],

@@ -88,8 +88,8 @@ fn round_trip_keeps_every_array_and_record() {
         assert_eq!(store.proprio(t), &[t as f32 + 0.5; PROPRIO_DIM]);
         assert_eq!(store.rewards()[t], t as f32 * 0.25);
     }
-    assert_eq!(store.successes()[2], true);
-    assert_eq!(store.successes()[1], false);
+    assert!(store.successes()[2]);
+    assert!(!store.successes()[1]);
     let episodes = &store.meta().episodes;
     assert_eq!(episodes[1].seed, 101);
     assert_eq!(episodes[1].len, 5);

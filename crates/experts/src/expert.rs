@@ -144,6 +144,8 @@ impl LearnedExpert {
     }
 }
 
+// Built once per generation run; boxing the learned expert would only add a deref.
+#[allow(clippy::large_enum_variant)]
 pub enum Expert {
     /// One Python expert object per env slot (scripted experts keep per-episode state).
     Scripted {

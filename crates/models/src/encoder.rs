@@ -71,6 +71,8 @@ fn prefix_of(p: &nn::Path) -> String {
     }
 }
 
+// One per encoder, built once: boxing the larger add-ons would only add a deref.
+#[allow(clippy::large_enum_variant)]
 enum VitAddon {
     None,
     Coin(Coin),

@@ -71,6 +71,7 @@ fn adapters_are_the_identity_at_init() {
 
 /// Bilinear sample of channel-last `map` (h, w, c) at normalised (x, y),
 /// `align_corners=false`, zero outside.
+#[allow(clippy::too_many_arguments)] // the reference loop's own variables, kept flat to read like grid_sample
 fn bilinear(map: &[f64], h: usize, w: usize, c: usize, x: f64, y: f64, out: &mut [f64], weight: f64) {
     let px = x * w as f64 - 0.5;
     let py = y * h as f64 - 0.5;

@@ -47,7 +47,7 @@ pub fn default_device() -> Device {
 }
 
 pub fn demos_dir(preset: &Preset, task: &str) -> PathBuf {
-    paths::demos_dir(&preset.demos_name(), task)
+    paths::demos_dir(preset.demos_name(), task)
 }
 
 /// The task's demo store under `preset`, generated with the task's expert if missing.

@@ -41,12 +41,9 @@ fn every_task_resets_steps_and_renders_deterministically() {
         for t in 0..3 {
             let r = env.step(&wave(spec, t)).unwrap();
             assert!(r.reward.is_finite(), "{}", spec.id);
-            match spec.domain {
+            if spec.domain == Domain::Dmc {
                 // DMC rewards are in [0, 1] per control step, summed over the action repeat.
-                Domain::Dmc => {
-                    assert!((0.0..=spec.action_repeat as f64).contains(&r.reward), "{}: {}", spec.id, r.reward)
-                }
-                _ => {}
+                assert!((0.0..=spec.action_repeat as f64).contains(&r.reward), "{}: {}", spec.id, r.reward)
             }
             assert!(!r.done, "{}: done after {} of {} steps", spec.id, t + 1, spec.horizon);
             if spec.metric == Metric::NormalizedReturn {

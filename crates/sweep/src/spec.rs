@@ -494,9 +494,9 @@ mod tests {
             "resources": {"gpus": 0, "cpus_per_task": 1, "mem": "1G", "time": "1:00:00"}
         }"#;
         assert!(
-            err(&same_row).contains("rows 0 and 1 both write paper/adroit-pen/mvp-finetuned/seed100.json"),
+            err(same_row).contains("rows 0 and 1 both write paper/adroit-pen/mvp-finetuned/seed100.json"),
             "{}",
-            err(&same_row)
+            err(same_row)
         );
         let name = GRID.replace(r#""name": "grid""#, r#""name": "a/b""#);
         assert!(err(&name).contains("names a directory"), "{}", err(&name));

@@ -225,7 +225,7 @@ impl Evaluator {
         let mut actions = vec![0.0f32; n * action_dim];
 
         'outer: loop {
-            for g in 0..groups.len() {
+            for (g, group) in groups.iter().enumerate() {
                 if pending == Some(g) {
                     env_steps += self.finish_step(
                         &mut slots,
@@ -238,7 +238,7 @@ impl Evaluator {
                     )?;
                     pending = None;
                 }
-                let active: Vec<usize> = groups[g].iter().copied().filter(|&i| slots[i].episode.is_some()).collect();
+                let active: Vec<usize> = group.iter().copied().filter(|&i| slots[i].episode.is_some()).collect();
                 if active.is_empty() {
                     continue;
                 }

@@ -54,8 +54,8 @@ fn synthetic_store(dir: &Path) -> DemoStore {
                 frames: &frames,
                 actions: &actions,
                 proprio: &proprio,
-                rewards: &vec![0.0; STEPS],
-                successes: &vec![false; STEPS],
+                rewards: &[0.0; STEPS],
+                successes: &[false; STEPS],
                 success: true,
             })
             .unwrap();
