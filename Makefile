@@ -22,7 +22,7 @@ LAUNCHER ?= local
 # A single-node Slurm cluster on this machine, for the sweep tests.
 CLUSTER  := crates/sweep/slurm/cluster.sh
 
-.PHONY: setup egl venv build eval experts test tables nightly bench analyze sweep slurm-up slurm-down clean-venv
+.PHONY: setup egl venv build eval experts test lint tables nightly bench analyze sweep slurm-up slurm-down clean-venv
 
 ## setup: Debian EGL packages, the venv with pinned simulators and torch, a release build (idempotent)
 setup: egl venv .cargo/config.toml build

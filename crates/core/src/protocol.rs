@@ -1,4 +1,4 @@
-//! The evaluation protocol's constants (DESIGN §3), in one place.
+//! The evaluation protocol's constants, in one place (ARCHITECTURE.md, Protocol).
 //! Per-task values live in `envs/TASK.json`; training hyperparameters in the presets.
 
 /// Frames are rendered at FRAME_SIZE × FRAME_SIZE ...

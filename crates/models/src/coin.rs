@@ -1,6 +1,6 @@
 //! The Convolution Injector (CoIn): a spatial-prior CNN and one Injector whose
 //! multi-scale deformable attention lets every patch token read the CNN's
-//! feature pyramid, added to a ViT without changing it (DESIGN §4).
+//! feature pyramid, added to a ViT without changing it (ARCHITECTURE.md, CoIn).
 //!
 //! ```text
 //! images ─▶ CNN ─▶ F1 (1/8), F2 (1/16), F3 (1/32) ─▶ 1×1 conv to D + level embedding ─▶ flatten, concat

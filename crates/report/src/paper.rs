@@ -1,11 +1,11 @@
-//! The paper's numbers (`data/paper_results.json`, a copy of
-//! `shared/paper/paper_results.json` built into the binary), indexed by the row
+//! The paper's numbers (`data/paper_results.json`, every number of its tables,
+//! built into the binary), indexed by the row
 //! labels of [`crate::schema::RowKey::label`].
 //!
 //! Per-task values come from the paper's per-task table. Domain and Mean values
 //! come from the tables that print them (adapters, scaling, pyramid ablation,
 //! compute); for the other rows they are aggregated from the per-task values with
-//! the rule of DESIGN §3, which reproduces the paper's main table to 0.1.
+//! the rule of `aggregate` (ARCHITECTURE.md, Protocol), which reproduces the paper's main table to 0.1.
 
 use serde_json::Value;
 use std::collections::BTreeMap;
@@ -134,7 +134,7 @@ impl Paper {
 }
 
 impl PaperRow {
-    /// The main-table values aggregated from this row's per-task values (DESIGN §3):
+    /// The main-table values aggregated from this row's per-task values (`aggregate`):
     /// per domain, the mean of the task means ± the mean of the task stds (the
     /// paper's "average standard deviation of each task"); Mean, the mean of the
     /// three domain scores. `None` where a task is missing.

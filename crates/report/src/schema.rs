@@ -53,7 +53,7 @@ pub struct Evaluation {
     pub wall_s: f64,
 }
 
-/// The best evaluation so far: the run's score (DESIGN §3).
+/// The best evaluation so far: the run's score (`protocol::becomes_best`).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Best {
     pub epoch: u32,

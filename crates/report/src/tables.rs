@@ -2,7 +2,7 @@
 //! per-task table (rows model × strategy, one column per task) and the main table
 //! (Adroit, MetaWorld, DMC, Mean), each cell beside the paper's value.
 //!
-//! Aggregation (DESIGN §3): a task cell is the mean ± sample std of the runs'
+//! Aggregation (`aggregate`, ARCHITECTURE.md): a task cell is the mean ± sample std of the runs'
 //! scores over seeds; a domain cell is the mean of its task cells' means ± the mean
 //! of their stds (the paper's "average standard deviation of each task"); Mean is
 //! the mean of the three domain scores. A cell short of seeds, or a domain short

@@ -196,17 +196,3 @@ fn aggregation_reproduces_the_papers_main_table_from_its_per_task_table() {
         assert_eq!(paper.row(label).and_then(|r| r.mean), Some(mean), "{label}");
     }
 }
-
-/// The crate ships a copy of the paper's numbers; it must not drift from the project's.
-#[test]
-fn embedded_paper_numbers_match_the_shared_copy() {
-    let shared = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/paper/paper_results.json");
-    let Ok(text) = std::fs::read_to_string(&shared) else {
-        eprintln!("{} not present; skipped", shared.display());
-        return;
-    };
-    let embedded = include_str!("../data/paper_results.json");
-    let a: serde_json::Value = serde_json::from_str(&text).unwrap();
-    let b: serde_json::Value = serde_json::from_str(embedded).unwrap();
-    assert_eq!(a, b, "crates/report/data/paper_results.json differs from {}", shared.display());
-}

@@ -1,5 +1,5 @@
 //! Presets: the protocol's knobs sized for a machine. `paper` is the full protocol
-//! of DESIGN §3 and §5; `smoke` (the default) fits one task's train-and-evaluate in
+//! of ARCHITECTURE.md (Protocol, Training recipe); `smoke` (the default) fits one task's train-and-evaluate in
 //! minutes on a 2-core CPU; `tiny` is for tests and sweep checks.
 //!
 //! A preset that lowers render quality, horizon or demo count changes what is

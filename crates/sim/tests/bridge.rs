@@ -23,7 +23,7 @@ fn wave(spec: &TaskSpec, t: usize) -> Vec<f32> {
 #[test]
 fn every_task_resets_steps_and_renders_deterministically() {
     let tasks = all_tasks().unwrap();
-    assert_eq!(tasks.len(), 12, "DESIGN §3 has 12 tasks");
+    assert_eq!(tasks.len(), 12, "the protocol has 12 tasks");
     for spec in &tasks {
         let mut env = TaskEnv::new(spec, &RenderSettings::full(FRAME_SIZE)).unwrap();
         env.reset(7).unwrap();

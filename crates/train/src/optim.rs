@@ -43,7 +43,7 @@ pub struct OptimConfig {
 }
 
 impl Default for OptimConfig {
-    /// The paper's values (DESIGN §5): encoder 1e-3 (use 1e-4 for CLIP), decay 0.75, wd 0.05.
+    /// The paper's values (ARCHITECTURE.md, Training recipe): encoder 1e-3 (use 1e-4 for CLIP), decay 0.75, wd 0.05.
     fn default() -> Self {
         OptimConfig {
             encoder_lr: 1e-3,

@@ -124,7 +124,7 @@ pub struct TrainConfig {
 }
 
 impl TrainConfig {
-    /// The paper's protocol (DESIGN §5): 100 epochs of 256, encoder AdamW 1e-3 with layer
+    /// The paper's protocol (ARCHITECTURE.md, Training recipe): 100 epochs of 256, encoder AdamW 1e-3 with layer
     /// decay 0.75 and weight decay 0.05, cosine with 5 warm-up epochs, policy Adam 1e-3.
     pub fn paper(strategy: Strategy, device: Device, seed: u64, encoder_label: &str) -> Self {
         TrainConfig {
