@@ -218,7 +218,7 @@ pub fn run_seed(req: &RunRequest) -> Result<RunResult> {
             "{}: seed {}: resuming after epoch {resume_after_epoch} of {} ({} evaluations kept)",
             spec.id,
             req.seed,
-            req.preset.epochs,
+            req.preset.recipe.epochs,
             result.evaluations.len()
         );
     }
@@ -325,7 +325,7 @@ fn run_random_actor(
 ) -> Result<RunResult> {
     let preset = &req.preset;
     let mut evaluator = Evaluator::new(eval_setup(preset, task, spec, req.show_progress))?;
-    let epochs = coinbench_core::protocol::evaluation_epochs(preset.epochs, preset.eval_every);
+    let epochs = coinbench_core::protocol::evaluation_epochs(preset.recipe.epochs, preset.recipe.eval_every);
     for (evaluation, &epoch) in epochs.iter().enumerate() {
         let round = EvalRound { seed: req.seed, evaluation };
         let mut actor = RandomActor::new(spec.action_dim, req.seed ^ (evaluation as u64) << 32);
@@ -372,18 +372,11 @@ pub fn train_config(
     seed: u64,
     show: bool,
 ) -> TrainConfig {
-    let mut cfg = TrainConfig::paper(strategy, device, seed, &id.to_string());
-    cfg.epochs = preset.epochs;
-    cfg.eval_every = preset.eval_every;
-    cfg.batch_size = preset.batch_size;
-    cfg.micro_batch_size = preset.micro_batch;
-    cfg.warmup_epochs = preset.warmup_epochs;
-    cfg.encoder_lr =
-        if id.flavour == coinbench_models::Flavour::Clip { preset.clip_encoder_lr } else { preset.encoder_lr };
-    cfg.policy_lr = preset.policy_lr;
-    cfg.layer_decay = preset.layer_decay;
-    cfg.weight_decay = preset.weight_decay;
-    cfg.cosine = preset.cosine;
+    let mut recipe = preset.recipe.clone();
+    if id.flavour == coinbench_models::Flavour::Clip {
+        recipe.optim.encoder_lr = preset.clip_encoder_lr;
+    }
+    let mut cfg = TrainConfig::with_recipe(recipe, strategy, device, seed, &id.to_string());
     cfg.feature_cache_dir = Some(paths::feature_cache_dir());
     cfg.show_progress = show;
     cfg
@@ -434,9 +427,9 @@ pub fn evaluate_checkpoint(
     let mut actor = PolicyActor::new(ckpt.encoder.as_ref(), &ckpt.policy, evaluator.setup().envs, crop, device);
     // The episodes of the evaluation that made the checkpoint the best, so that its score
     // is reproduced (tasks whose evaluations draw new initial states differ per evaluation).
-    let evaluation = config
-        .best_epoch
-        .map_or(0, |epoch| coinbench_core::protocol::evaluation_index(epoch, preset.epochs, preset.eval_every));
+    let evaluation = config.best_epoch.map_or(0, |epoch| {
+        coinbench_core::protocol::evaluation_index(epoch, preset.recipe.epochs, preset.recipe.eval_every)
+    });
     let round = EvalRound { seed: seed.unwrap_or(config.seed), evaluation };
     let outcome = evaluator.run(round, &mut actor).context("evaluating the checkpoint")?;
     Ok((config, outcome))

@@ -11,13 +11,13 @@
 
 use anyhow::{Context, Result};
 use coinbench_core::paths;
-use coinbench_core::protocol::{EVAL_EVERY, FRAME_SIZE, SEEDS};
+use coinbench_core::protocol::{FRAME_SIZE, SEEDS};
 use coinbench_core::{RenderSettings, TaskSpec};
 use coinbench_sim::Placement;
 use serde::{Deserialize, Serialize};
 
 use coinbench_train::policy::PolicyInit;
-use coinbench_train::trainer::Strategy;
+use coinbench_train::trainer::{Strategy, TrainRecipe};
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Preset {
@@ -26,27 +26,15 @@ pub struct Preset {
     pub model: String,
     pub strategy: Strategy,
     pub seeds: Vec<u64>,
-    pub epochs: usize,
-    /// Evaluate every this many epochs (and after the last): 5 in the protocol.
-    pub eval_every: usize,
-    pub batch_size: usize,
-    /// Forward/backward each batch in pieces of this many samples, accumulating the
-    /// gradients (one optimiser step per batch): activation memory then scales with
-    /// the piece, not the batch. BatchNorm sees each piece's statistics. None: whole batches.
-    #[serde(default)]
-    pub micro_batch: Option<usize>,
-    pub warmup_epochs: usize,
-    pub encoder_lr: f64,
+    /// Epochs, batch, schedule and optimiser: the trainer's recipe (flat in preset files).
+    #[serde(flatten)]
+    pub recipe: TrainRecipe,
     /// CLIP's encoder is finetuned at a tenth of the others' rate (paper appendix).
     pub clip_encoder_lr: f64,
-    pub policy_lr: f64,
     /// How the BC policy's parameters start: `mjrl` (CortexBench's BatchNormMLP: input
     /// BatchNorm γ = 0.01) or `torch` (PyTorch's defaults).
     #[serde(default)]
     pub policy_init: PolicyInit,
-    pub layer_decay: f64,
-    pub weight_decay: f64,
-    pub cosine: bool,
     /// Demos per task; None keeps the task's own count (100 or 25).
     pub demos: Option<usize>,
     /// Evaluation episodes; None keeps the task's own count (25 or 10).
@@ -88,18 +76,9 @@ impl Preset {
             model: "vit-b16".into(),
             strategy: Strategy::Finetune,
             seeds: SEEDS.to_vec(),
-            epochs: 100,
-            eval_every: EVAL_EVERY,
-            batch_size: 256,
-            micro_batch: None,
-            warmup_epochs: 5,
-            encoder_lr: 1e-3,
+            recipe: TrainRecipe::paper(),
             clip_encoder_lr: 1e-4,
-            policy_lr: 1e-3,
             policy_init: PolicyInit::Mjrl,
-            layer_decay: 0.75,
-            weight_decay: 0.05,
-            cosine: true,
             demos: None,
             eval_episodes: None,
             horizon_cap: None,
@@ -115,9 +94,7 @@ impl Preset {
             name: "smoke".into(),
             model: "vit-ti16".into(),
             strategy: Strategy::Frozen,
-            epochs: 10,
-            batch_size: 32,
-            warmup_epochs: 1,
+            recipe: TrainRecipe { epochs: 10, batch_size: 32, warmup_epochs: 1, ..TrainRecipe::paper() },
             demos: Some(20),
             eval_episodes: Some(10),
             // MetaWorld's scripted experts succeed within 60–130 steps (measured over
@@ -134,9 +111,7 @@ impl Preset {
             seeds: vec![100, 200],
             // Evaluated after epochs 2 and 3 (the protocol never evaluates after the
             // first): two evaluations, so that an interrupted run has something to resume from.
-            epochs: 3,
-            eval_every: 1,
-            batch_size: 16,
+            recipe: TrainRecipe { epochs: 3, eval_every: 1, batch_size: 16, ..Preset::smoke().recipe },
             demos: Some(2),
             eval_episodes: Some(2),
             horizon_cap: Some(24),
@@ -238,6 +213,19 @@ impl Preset {
 mod tests {
     use super::*;
 
+    /// Preset files, result files and the sweep's run ids see one flat object of settings,
+    /// whatever structs hold them; the old checkpoint configs read back.
+    #[test]
+    fn presets_serialise_flat_and_read_back() {
+        let value = serde_json::to_value(Preset::smoke()).unwrap();
+        let keys: Vec<&str> = value.as_object().unwrap().keys().map(|k| k.as_str()).collect();
+        for key in ["epochs", "eval_every", "batch_size", "warmup_epochs", "cosine", "encoder_lr", "policy_lr"] {
+            assert!(keys.contains(&key), "{key} missing from {keys:?}");
+        }
+        assert!(!keys.contains(&"recipe") && !keys.contains(&"optim"), "{keys:?}");
+        assert_eq!(serde_json::from_value::<Preset>(value).unwrap(), Preset::smoke());
+    }
+
     #[test]
     fn the_paper_preset_starts_the_policy_as_mjrl() {
         assert_eq!(Preset::paper().policy_init, PolicyInit::Mjrl);
@@ -247,17 +235,11 @@ mod tests {
     fn preset_files_change_a_built_in_preset_and_share_its_demos_where_they_can() {
         let plain = Preset::named("paper-ft-plain").unwrap();
         let paper = Preset::paper();
-        assert_eq!((plain.weight_decay, plain.cosine, plain.layer_decay), (0.0, false, 1.0));
+        let r = &plain.recipe;
+        assert_eq!((r.optim.weight_decay, r.cosine, r.optim.layer_decay), (0.0, false, 1.0));
         assert_eq!(plain.name, "paper-ft-plain");
         assert_eq!(
-            Preset {
-                name: "paper".into(),
-                weight_decay: 0.05,
-                cosine: true,
-                layer_decay: 0.75,
-                demos_from: None,
-                ..plain.clone()
-            },
+            Preset { name: "paper".into(), recipe: TrainRecipe::paper(), demos_from: None, ..plain.clone() },
             paper
         );
         assert_eq!(plain.demos_name(), "paper", "optimiser settings leave the demos as they are");

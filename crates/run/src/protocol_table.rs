@@ -109,7 +109,7 @@ pub fn harness_facts(spec: &TaskSpec, preset: &Preset) -> Vec<(&'static str, Str
         ("eval_episodes", preset.eval_episodes_for(spec).to_string()),
         ("seeds", preset.seeds.iter().map(u64::to_string).collect::<Vec<_>>().join(", ")),
         ("eval_initial_states", initial_states(task.eval_initial_states)),
-        ("epochs", preset.epochs.to_string()),
+        ("epochs", preset.recipe.epochs.to_string()),
         ("eval_epochs", eval_epochs(preset)),
         ("best", "highest score over the evaluations (ties: the later)".into()),
         ("strategy", preset.strategy.name().into()),
@@ -118,8 +118,8 @@ pub fn harness_facts(spec: &TaskSpec, preset: &Preset) -> Vec<(&'static str, Str
             format!(
                 "BatchNorm1d → {} ReLU → linear, MSE, batch {}, Adam lr {}",
                 hidden.join("-"),
-                preset.batch_size,
-                preset.policy_lr
+                preset.recipe.batch_size,
+                preset.recipe.optim.policy_lr
             ),
         ),
         ("policy_init", policy_init(preset.policy_init)),
@@ -191,7 +191,7 @@ fn policy_init(init: PolicyInit) -> String {
 /// "after 6, 11, …, 96, 100": the trained epochs after which the preset evaluates.
 fn eval_epochs(preset: &Preset) -> String {
     let after: Vec<String> =
-        evaluation_epochs(preset.epochs, preset.eval_every).iter().map(|e| e.to_string()).collect();
+        evaluation_epochs(preset.recipe.epochs, preset.recipe.eval_every).iter().map(|e| e.to_string()).collect();
     if after.len() > 4 {
         format!("after {}, {}, …, {}, {}", after[0], after[1], after[after.len() - 2], after[after.len() - 1])
     } else {

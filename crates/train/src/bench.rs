@@ -418,19 +418,16 @@ pub fn train_memory_run(
     micro_batch: Option<usize>,
     steps: usize,
 ) -> Result<MemoryPoint> {
-    use crate::trainer::{train, Strategy, TrainConfig};
+    use crate::trainer::{train, Strategy, TrainConfig, TrainRecipe};
     let started = Instant::now();
     let store = coinbench_demos::store::DemoStore::open(store_dir)?;
     let BenchModel { encoder_vs: vs, encoder, policy_vs: pvs, policy } =
         BenchModel::new(model, store.proprio_dim(), store.action_dim())?;
+    let recipe = TrainRecipe { epochs: 1, batch_size: batch, warmup_epochs: 0, micro_batch, ..TrainRecipe::paper() };
     let cfg = TrainConfig {
-        epochs: 1,
-        batch_size: batch,
-        warmup_epochs: 0,
-        micro_batch_size: micro_batch,
         max_steps: Some(steps),
         show_progress: false,
-        ..TrainConfig::paper(Strategy::Finetune, Device::Cpu, 0, model)
+        ..TrainConfig::with_recipe(recipe, Strategy::Finetune, Device::Cpu, 0, model)
     };
     train(&cfg, encoder.as_ref(), &vs, &policy, &pvs, &store, &mut |_| Ok(0.0), &mut |_| {})?;
     let peak = peak_rss_bytes().context("reading VmHWM from /proc/self/status")?;

@@ -33,27 +33,29 @@ use tch::{nn::VarStore, COptimizer, Tensor};
 /// (`weight_decay` 0, `cosine` off, `layer_decay` 1.0 = off).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct OptimConfig {
+    /// Peak encoder rate (the paper's 1e-3; CLIP is finetuned at 1e-4, `Preset::clip_encoder_lr`).
     pub encoder_lr: f64,
     pub policy_lr: f64,
+    /// 1.0 switches layer-wise decay off.
     pub layer_decay: f64,
     pub weight_decay: f64,
-    pub beta1: f64,
-    pub beta2: f64,
-    pub eps: f64,
+}
+
+/// Adam's β and ε for encoder and policy alike: the paper's (PyTorch's defaults).
+const BETAS: (f64, f64) = (0.9, 0.999);
+const EPS: f64 = 1e-8;
+
+impl OptimConfig {
+    /// The paper's values (ARCHITECTURE.md, Training recipe): encoder 1e-3, layer decay
+    /// 0.75, weight decay 0.05; policy 1e-3. The one place they are written.
+    pub fn paper() -> Self {
+        OptimConfig { encoder_lr: 1e-3, policy_lr: 1e-3, layer_decay: 0.75, weight_decay: 0.05 }
+    }
 }
 
 impl Default for OptimConfig {
-    /// The paper's values (ARCHITECTURE.md, Training recipe): encoder 1e-3 (use 1e-4 for CLIP), decay 0.75, wd 0.05.
     fn default() -> Self {
-        OptimConfig {
-            encoder_lr: 1e-3,
-            policy_lr: 1e-3,
-            layer_decay: 0.75,
-            weight_decay: 0.05,
-            beta1: 0.9,
-            beta2: 0.999,
-            eps: 1e-8,
-        }
+        Self::paper()
     }
 }
 
@@ -155,7 +157,7 @@ impl GroupedOptimizer {
         if plans.is_empty() {
             bail!("nothing to optimise: no trainable parameters");
         }
-        let mut opt = COptimizer::adamw(cfg.policy_lr, cfg.beta1, cfg.beta2, 0.0, cfg.eps, false)?;
+        let mut opt = COptimizer::adamw(cfg.policy_lr, BETAS.0, BETAS.1, 0.0, EPS, false)?;
         let mut groups: Vec<OptimGroup> = Vec::new();
         let mut group_of = HashMap::new();
         let mut params = Vec::with_capacity(plans.len());

@@ -81,22 +81,48 @@ mod device_text {
 
 pub use device_text::{from_text as parse_device, to_text as device_name};
 
-/// Every setting of a training run (serialisable: it is saved beside checkpoints).
+/// The schedule and optimiser settings a preset chooses: the paper's recipe, or a
+/// machine-sized one. Serialised flat (a preset file sets `epochs`, `encoder_lr`, … by name).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct TrainConfig {
-    pub strategy: Strategy,
+pub struct TrainRecipe {
     pub epochs: usize,
+    /// Evaluate every this many epochs (and after the last): 5 in the protocol.
+    pub eval_every: usize,
     pub batch_size: usize,
-    /// Peak encoder rate (1e-3; CLIP 1e-4).
-    pub encoder_lr: f64,
-    pub policy_lr: f64,
-    /// 1.0 switches layer-wise decay off.
-    pub layer_decay: f64,
-    pub weight_decay: f64,
+    /// Forward/backward each batch in pieces of this many samples, accumulating the
+    /// gradients (one optimiser step per batch): activation memory then scales with
+    /// the piece, not the batch. BatchNorm sees each piece's statistics. None: whole batches.
+    #[serde(default)]
+    pub micro_batch: Option<usize>,
     pub warmup_epochs: usize,
     /// Off: a constant encoder rate after warm-up.
     pub cosine: bool,
-    pub eval_every: usize,
+    #[serde(flatten)]
+    pub optim: OptimConfig,
+}
+
+impl TrainRecipe {
+    /// The paper's recipe (ARCHITECTURE.md, Training recipe): 100 epochs of 256, evaluated
+    /// every 5, cosine after 5 warm-up epochs, and the paper's optimiser settings.
+    pub fn paper() -> Self {
+        TrainRecipe {
+            epochs: 100,
+            eval_every: coinbench_core::protocol::EVAL_EVERY,
+            batch_size: 256,
+            micro_batch: None,
+            warmup_epochs: 5,
+            cosine: true,
+            optim: OptimConfig::paper(),
+        }
+    }
+}
+
+/// Every setting of a training run: the recipe, and what this run adds to it.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TrainConfig {
+    pub strategy: Strategy,
+    #[serde(flatten)]
+    pub recipe: TrainRecipe,
     #[serde(with = "device_text")]
     pub device: Device,
     pub seed: u64,
@@ -108,9 +134,6 @@ pub struct TrainConfig {
     pub feature_cache_dir: Option<PathBuf>,
     /// Frames per encoder forward when filling the feature cache.
     pub encode_batch_size: usize,
-    /// Split each batch into pieces of this many samples for the forward/backward pass
-    /// (gradients accumulate, one optimiser step per batch) to bound activation memory.
-    pub micro_batch_size: Option<usize>,
     /// Epochs already done by an interrupted run whose weights were restored: training
     /// goes on from the next one, with the same data order and learning-rate schedule
     /// (the optimiser's moments start afresh).
@@ -124,46 +147,36 @@ pub struct TrainConfig {
 }
 
 impl TrainConfig {
-    /// The paper's protocol (ARCHITECTURE.md, Training recipe): 100 epochs of 256, encoder AdamW 1e-3 with layer
-    /// decay 0.75 and weight decay 0.05, cosine with 5 warm-up epochs, policy Adam 1e-3.
+    /// The paper's recipe for one run.
     pub fn paper(strategy: Strategy, device: Device, seed: u64, encoder_label: &str) -> Self {
+        Self::with_recipe(TrainRecipe::paper(), strategy, device, seed, encoder_label)
+    }
+
+    pub fn with_recipe(
+        recipe: TrainRecipe,
+        strategy: Strategy,
+        device: Device,
+        seed: u64,
+        encoder_label: &str,
+    ) -> Self {
         TrainConfig {
             strategy,
-            epochs: 100,
-            batch_size: 256,
-            encoder_lr: 1e-3,
-            policy_lr: 1e-3,
-            layer_decay: 0.75,
-            weight_decay: 0.05,
-            warmup_epochs: 5,
-            cosine: true,
-            eval_every: coinbench_core::protocol::EVAL_EVERY,
+            recipe,
             device,
             seed,
             crop: coinbench_core::protocol::CROP as i64,
             encoder_label: encoder_label.to_string(),
             feature_cache_dir: None,
             encode_batch_size: 64,
-            micro_batch_size: None,
             resume_after_epoch: 0,
             max_steps: None,
             show_progress: true,
         }
     }
 
-    pub fn optim(&self) -> OptimConfig {
-        OptimConfig {
-            encoder_lr: self.encoder_lr,
-            policy_lr: self.policy_lr,
-            layer_decay: self.layer_decay,
-            weight_decay: self.weight_decay,
-            ..OptimConfig::default()
-        }
-    }
-
     /// Whether `eval` runs after epoch `epoch` (1-based) of `self.epochs`.
     pub fn evaluates_after(&self, epoch: usize) -> bool {
-        coinbench_core::protocol::evaluates_after(epoch, self.epochs, self.eval_every)
+        coinbench_core::protocol::evaluates_after(epoch, self.recipe.epochs, self.recipe.eval_every)
     }
 
     fn cache_root(&self) -> PathBuf {
@@ -525,11 +538,11 @@ pub fn train(
 ) -> Result<TrainSummary> {
     let started = Instant::now();
     check_shapes(encoder, policy, store)?;
-    if cfg.epochs == 0 || cfg.batch_size < 2 {
+    if cfg.recipe.epochs == 0 || cfg.recipe.batch_size < 2 {
         bail!(
             "need at least one epoch and batches of at least 2 (BatchNorm), got {} and {}",
-            cfg.epochs,
-            cfg.batch_size
+            cfg.recipe.epochs,
+            cfg.recipe.batch_size
         );
     }
     tch::manual_seed(cfg.seed as i64);
@@ -539,7 +552,7 @@ pub fn train(
         Strategy::Frozen => Some(frozen_features(cfg, encoder, enc_vs, store)?),
         Strategy::Finetune | Strategy::Peft => None,
     };
-    let optim_cfg = cfg.optim();
+    let optim_cfg = cfg.recipe.optim.clone();
     let encoder_trains = cfg.strategy != Strategy::Frozen;
     let mut optimizer =
         GroupedOptimizer::for_encoder_and_policy(encoder_trains.then_some((encoder, enc_vs)), pol_vs, &optim_cfg)?;
@@ -557,27 +570,27 @@ pub fn train(
 
     let num_samples = store.num_frames();
     // A last batch of one sample cannot be batch-normalised: it is dropped.
-    let steps_per_epoch = num_samples / cfg.batch_size + usize::from(num_samples % cfg.batch_size >= 2);
-    let schedule = LrSchedule::new(cfg.warmup_epochs, cfg.epochs, steps_per_epoch, cfg.cosine);
+    let steps_per_epoch = num_samples / cfg.recipe.batch_size + usize::from(num_samples % cfg.recipe.batch_size >= 2);
+    let schedule = LrSchedule::new(cfg.recipe.warmup_epochs, cfg.recipe.epochs, steps_per_epoch, cfg.recipe.cosine);
     let peak_encoder_lr =
         optimizer.groups().iter().filter(|g| g.owner == Owner::Encoder).map(|g| g.peak_lr).fold(f64::NAN, f64::max);
 
     // The epoch and batch bars are drawn together, one above the other.
     let bars = indicatif::MultiProgress::new();
     let shown = |bar: indicatif::ProgressBar| if cfg.show_progress { bars.add(bar) } else { bar };
-    let epochs_bar = shown(coinbench_core::progress::bar(cfg.show_progress, cfg.epochs, "epochs"));
-    let mut reports = Vec::with_capacity(cfg.epochs);
+    let epochs_bar = shown(coinbench_core::progress::bar(cfg.show_progress, cfg.recipe.epochs, "epochs"));
+    let mut reports = Vec::with_capacity(cfg.recipe.epochs);
     let mut best: Option<(f64, usize)> = None;
     let mut step = cfg.resume_after_epoch * steps_per_epoch;
     epochs_bar.set_position(cfg.resume_after_epoch as u64);
-    for epoch in cfg.resume_after_epoch + 1..=cfg.epochs {
+    for epoch in cfg.resume_after_epoch + 1..=cfg.recipe.epochs {
         let epoch_started = Instant::now();
         let mut order: Vec<usize> = (0..num_samples).collect();
         Shuffler::new(cfg.seed, epoch).shuffle(&mut order);
         let batches_bar = shown(coinbench_core::progress::bar(cfg.show_progress, steps_per_epoch, "batches"));
         let mut loss_sum = 0.0;
         let mut batches = 0;
-        for batch in order.chunks(cfg.batch_size).filter(|b| b.len() >= 2) {
+        for batch in order.chunks(cfg.recipe.batch_size).filter(|b| b.len() >= 2) {
             if cfg.max_steps.is_some_and(|m| step >= m) {
                 break;
             }
@@ -585,7 +598,7 @@ pub fn train(
                 optimizer.set_lr_factor(Owner::Encoder, schedule.factor(step))?;
             }
             optimizer.zero_grad()?;
-            let pieces: Vec<&[usize]> = match cfg.micro_batch_size {
+            let pieces: Vec<&[usize]> = match cfg.recipe.micro_batch {
                 Some(m) if m >= 2 && m < batch.len() => batch.chunks(m).filter(|p| p.len() >= 2).collect(),
                 _ => vec![batch],
             };

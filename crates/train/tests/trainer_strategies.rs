@@ -8,7 +8,9 @@ use std::path::Path;
 use coinbench_demos::store::{DemoMeta, DemoSource, DemoStore, DemoWriter, EpisodeData, ExpertInfo};
 use coinbench_models::{build_encoder, Encoder, ModelId};
 use coinbench_train::policy::{flare_fuse, Policy, PolicyConfig};
-use coinbench_train::trainer::{act, act_on_features, bc_loss, encode_frames, train, Strategy, TrainConfig};
+use coinbench_train::trainer::{
+    act, act_on_features, bc_loss, encode_frames, train, Strategy, TrainConfig, TrainRecipe,
+};
 use tch::{nn, Device, Kind, Tensor};
 
 const SIZE: usize = 32;
@@ -79,15 +81,13 @@ fn policy_for(encoder: &dyn Encoder, seed: i64) -> (nn::VarStore, Policy) {
 }
 
 fn config(strategy: Strategy, cache: &Path, epochs: usize) -> TrainConfig {
+    let recipe = TrainRecipe { epochs, batch_size: 8, warmup_epochs: 1, ..TrainRecipe::paper() };
     TrainConfig {
-        epochs,
-        batch_size: 8,
-        warmup_epochs: 1,
         crop: SIZE as i64,
         feature_cache_dir: Some(cache.to_path_buf()),
         encode_batch_size: 16,
         show_progress: false,
-        ..TrainConfig::paper(strategy, Device::Cpu, 100, "vit-ti16 random")
+        ..TrainConfig::with_recipe(recipe, strategy, Device::Cpu, 100, "vit-ti16 random")
     }
 }
 
@@ -183,7 +183,7 @@ fn finetune_changes_the_encoder() {
 
     // Micro-batches accumulate gradients into one step per batch.
     let before = snapshot(&enc_vs);
-    let cfg = TrainConfig { micro_batch_size: Some(4), ..cfg };
+    let cfg = TrainConfig { recipe: TrainRecipe { micro_batch: Some(4), ..cfg.recipe.clone() }, ..cfg };
     train(&cfg, encoder.as_ref(), &enc_vs, &policy, &pol_vs, &store, &mut no_eval, &mut |_| {}).unwrap();
     assert!(!changed(&before, &enc_vs).is_empty());
 }
