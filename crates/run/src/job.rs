@@ -134,14 +134,188 @@ pub fn eval_setup(preset: &Preset, task: &TaskSpec, spec: &TaskSpec, show_progre
     }
 }
 
+/// What an earlier run of the same slot left.
+enum Earlier {
+    /// Nothing to reuse: start from scratch.
+    Nothing,
+    /// Complete, and not forced: it is the answer.
+    Complete(RunResult),
+    /// Interrupted, with a snapshot to continue from (`--resume`).
+    Resumable(RunResult),
+}
+
+/// Reads the slot's result file and decides what to do with it, saying why on stderr.
+fn earlier_run(req: &RunRequest, result_path: &Path, resume_dir: &Path) -> Earlier {
+    let Some(previous) = read_result(result_path) else { return Earlier::Nothing };
+    let (task, seed) = (&req.task, req.seed);
+    if previous.status == Status::Complete {
+        if req.force {
+            return Earlier::Nothing;
+        }
+        eprintln!("{task}: seed {seed} already complete ({}); pass --force to rerun", result_path.display());
+        return Earlier::Complete(previous);
+    }
+    if req.resume && resume_dir.join("config.json").is_file() {
+        return Earlier::Resumable(previous);
+    }
+    if req.resume {
+        eprintln!("{task}: seed {seed}: nothing to resume (no snapshot in {}); starting over", resume_dir.display());
+    } else {
+        eprintln!(
+            "{task}: seed {seed}: an unfinished run ({}) is started over; pass --resume to continue it instead",
+            result_path.display()
+        );
+    }
+    Earlier::Nothing
+}
+
+/// The encoder (with its weights loaded) and the freshly initialised policy of a run.
+struct Models {
+    id: ModelId,
+    encoder_vs: VarStore,
+    encoder: Box<dyn coinbench_models::Encoder>,
+    policy_vs: VarStore,
+    policy: Policy,
+    policy_cfg: PolicyConfig,
+}
+
+impl Models {
+    /// The model a run trains: PEFT freezes the backbone, and CoIn's PEFT variant adds
+    /// its bottlenecks. Parsed before any demos are made, so a bad id costs nothing.
+    fn id_for(req: &RunRequest, weights: &Weights) -> Result<ModelId> {
+        let id = ModelId::parse(&req.model)?.with_weights(weights);
+        Ok(if req.strategy == Strategy::Peft { id.peft_variant() } else { id })
+    }
+
+    fn build(req: &RunRequest, id: ModelId, spec: &TaskSpec, weights: &Weights) -> Result<Models> {
+        tch::manual_seed(req.seed as i64);
+        let mut encoder_vs = VarStore::new(req.device);
+        let encoder = build_encoder(&id, encoder_vs.root() / "encoder")?;
+        load_weights(&mut encoder_vs, &id, weights)?;
+        let policy_vs = VarStore::new(req.device);
+        let policy_cfg = PolicyConfig::new(encoder.feature_dim(), spec.proprio.dim as i64, spec.action_dim as i64)
+            .with_init(req.preset.policy_init);
+        let policy = Policy::new(&(policy_vs.root() / "policy"), policy_cfg.clone());
+        Ok(Models { id, encoder_vs, encoder, policy_vs, policy, policy_cfg })
+    }
+}
+
+/// A training run in progress: its result file and checkpoint config, kept on disk
+/// after every evaluation.
+struct SeedRun<'a> {
+    req: &'a RunRequest,
+    spec: TaskSpec,
+    result: RunResult,
+    config: RunConfig,
+    checkpoint_dir: PathBuf,
+    resume_dir: PathBuf,
+    /// A frozen encoder's weights never change: once this run has written them, later
+    /// saves link that file. (Only this run's file: an older checkpoint at the same
+    /// place may hold other weights.)
+    frozen_encoder: Option<PathBuf>,
+    started: Instant,
+}
+
+impl SeedRun<'_> {
+    /// Takes back the snapshot's weights and the evaluations up to its epoch (a kill
+    /// between an evaluation and its snapshot loses that evaluation, which is redone);
+    /// returns the epoch training goes on after.
+    fn resume(&mut self, previous: RunResult, models: &mut Models) -> Result<usize> {
+        let saved = checkpoint::restore(&self.resume_dir, &mut models.encoder_vs, &mut models.policy_vs)?;
+        let after = saved.saved_epoch.unwrap_or(0);
+        for evaluation in previous.evaluations.into_iter().filter(|e| e.epoch as usize <= after) {
+            self.result.push_evaluation(evaluation);
+        }
+        eprintln!(
+            "{}: seed {}: resuming after epoch {after} of {} ({} evaluations kept)",
+            self.spec.id,
+            self.req.seed,
+            self.req.preset.recipe.epochs,
+            self.result.evaluations.len()
+        );
+        Ok(after)
+    }
+
+    fn save_result(&mut self) -> Result<()> {
+        self.result.config = serde_json::to_value(&self.config)?;
+        self.result.save(&paths::runs_dir())?;
+        Ok(())
+    }
+
+    /// Evaluates the policy after `epoch` trained epochs, keeps the best checkpoint
+    /// and the resume snapshot, and rewrites the result file.
+    fn on_eval(&mut self, epoch: usize, models: &Models, evaluator: &mut Evaluator, crop: i64) -> Result<f64> {
+        let req = self.req;
+        let mut actor =
+            PolicyActor::new(models.encoder.as_ref(), &models.policy, evaluator.setup().envs, crop, req.device);
+        // Kept evaluations of a resumed run count: the index is the evaluation's place in the run.
+        let round = EvalRound { seed: req.seed, evaluation: self.result.evaluations.len() };
+        let outcome: EvalOutcome = evaluator.run(round, &mut actor)?;
+        let improved = self.result.push_evaluation(evaluation_record(&outcome, epoch));
+        self.config.saved_epoch = Some(epoch);
+        let frozen = self.frozen_encoder.clone();
+        let encoder_file = || frozen.clone().map_or(WeightsFile::Save(&models.encoder_vs), WeightsFile::Link);
+        if improved {
+            self.config.best_epoch = Some(epoch);
+            self.config.best_score = Some(outcome.score);
+            checkpoint::save(&self.checkpoint_dir, &self.config, encoder_file(), WeightsFile::Save(&models.policy_vs))?;
+        }
+        // The snapshot `--resume` continues from, saved before the result that refers to it;
+        // after an improvement it holds the best checkpoint's weights, linked, not rewritten.
+        let (encoder, policy) = if improved {
+            let best = &self.checkpoint_dir;
+            (WeightsFile::Link(best.join(ENCODER_FILE)), WeightsFile::Link(best.join(POLICY_FILE)))
+        } else {
+            (encoder_file(), WeightsFile::Save(&models.policy_vs))
+        };
+        checkpoint::save(&self.resume_dir, &self.config, encoder, policy)?;
+        if req.strategy == Strategy::Frozen {
+            self.frozen_encoder = Some(self.resume_dir.join(ENCODER_FILE));
+        }
+        self.save_result()?;
+        if req.show_progress {
+            eprintln!(
+                "{} [{} preset] seed {} epoch {epoch}: {} {:.1} ({:.0} s, {} env steps)",
+                self.spec.id,
+                req.preset.name,
+                req.seed,
+                self.spec.metric.name(),
+                outcome.score,
+                outcome.wall_s,
+                outcome.env_steps
+            );
+        }
+        Ok(outcome.score)
+    }
+
+    /// Marks the result complete (the resume snapshot is no longer needed) or failed.
+    fn finish(mut self, trained: Result<()>) -> Result<RunResult> {
+        let elapsed = self.started.elapsed().as_secs_f64();
+        match trained {
+            Ok(()) => {
+                self.result.finish(Status::Complete, elapsed);
+                self.result.save(&paths::runs_dir())?;
+                if self.resume_dir.exists() {
+                    std::fs::remove_dir_all(&self.resume_dir)?;
+                }
+                Ok(self.result)
+            }
+            Err(err) => {
+                self.result.finish(Status::Failed, elapsed);
+                let _ = self.result.save(&paths::runs_dir());
+                Err(err)
+            }
+        }
+    }
+}
+
 /// Trains and evaluates one seed; returns its result (also written under results/runs).
 pub fn run_seed(req: &RunRequest) -> Result<RunResult> {
     let started = Instant::now();
     let spec = TaskSpec::load(&req.task)?;
     let task = req.preset.task(&spec);
     let weights = Weights::parse(&req.weights)?;
-
-    let mut result = RunResult::new(
+    let result = RunResult::new(
         &spec.id,
         spec.domain.name(),
         spec.metric,
@@ -152,78 +326,18 @@ pub fn run_seed(req: &RunRequest) -> Result<RunResult> {
         req.seed,
         serde_json::Value::Null,
     );
-    let result_path = result.path_in(&paths::runs_dir());
     let resume_dir = resume_dir_of(&result);
-    let mut interrupted = None;
-    if let Some(previous) = read_result(&result_path) {
-        if previous.status == Status::Complete && !req.force {
-            eprintln!(
-                "{}: seed {} already complete ({}); pass --force to rerun",
-                spec.id,
-                req.seed,
-                result_path.display()
-            );
-            return Ok(previous);
-        }
-        if previous.status != Status::Complete {
-            if req.resume && resume_dir.join("config.json").is_file() {
-                interrupted = Some(previous);
-            } else if req.resume {
-                eprintln!(
-                    "{}: seed {}: nothing to resume (no snapshot in {}); starting over",
-                    spec.id,
-                    req.seed,
-                    resume_dir.display()
-                );
-            } else {
-                eprintln!(
-                    "{}: seed {}: an unfinished run ({}) is started over; pass --resume to continue it instead",
-                    spec.id,
-                    req.seed,
-                    result_path.display()
-                );
-            }
-        }
+    let earlier = earlier_run(req, &result.path_in(&paths::runs_dir()), &resume_dir);
+    if let Earlier::Complete(previous) = earlier {
+        return Ok(previous);
     }
-
     if req.model == RANDOM_ACTOR {
         return run_random_actor(req, &task, &spec, result, started);
     }
-    let mut id = ModelId::parse(&req.model)?.with_weights(&weights);
-    if req.strategy == Strategy::Peft {
-        // PEFT freezes the backbone; CoIn's PEFT variant adds its bottlenecks.
-        id = id.peft_variant();
-    }
+    let id = Models::id_for(req, &weights)?;
     let store = ensure_demos(&req.preset, &spec, req.show_progress)?;
-
-    tch::manual_seed(req.seed as i64);
-    let mut encoder_vs = VarStore::new(req.device);
-    let encoder = build_encoder(&id, encoder_vs.root() / "encoder")?;
-    load_weights(&mut encoder_vs, &id, &weights)?;
-    let mut policy_vs = VarStore::new(req.device);
-    let policy_cfg = PolicyConfig::new(encoder.feature_dim(), spec.proprio.dim as i64, spec.action_dim as i64)
-        .with_init(req.preset.policy_init);
-    let policy = Policy::new(&(policy_vs.root() / "policy"), policy_cfg.clone());
-
-    // Resuming: the snapshot's weights, and the evaluations up to its epoch (a kill
-    // between an evaluation and its snapshot loses that evaluation, which is redone).
-    let mut resume_after_epoch = 0;
-    if let Some(previous) = interrupted {
-        let saved = checkpoint::restore(&resume_dir, &mut encoder_vs, &mut policy_vs)?;
-        resume_after_epoch = saved.saved_epoch.unwrap_or(0);
-        for evaluation in previous.evaluations.into_iter().filter(|e| e.epoch as usize <= resume_after_epoch) {
-            result.push_evaluation(evaluation);
-        }
-        eprintln!(
-            "{}: seed {}: resuming after epoch {resume_after_epoch} of {} ({} evaluations kept)",
-            spec.id,
-            req.seed,
-            req.preset.recipe.epochs,
-            result.evaluations.len()
-        );
-    }
-
-    let mut config = RunConfig {
+    let mut models = Models::build(req, id, &spec, &weights)?;
+    let config = RunConfig {
         schema: CHECKPOINT_SCHEMA.into(),
         task: task.clone(),
         preset: req.preset.clone(),
@@ -236,81 +350,37 @@ pub fn run_seed(req: &RunRequest) -> Result<RunResult> {
         demos: store.num_episodes(),
         demo_store: store.dir().to_path_buf(),
         demo_frames_sha256: store.frames_sha256().to_string(),
-        policy: policy_cfg,
-        best_epoch: result.best.map(|b| b.epoch as usize),
-        best_score: result.best.map(|b| b.score),
+        policy: models.policy_cfg.clone(),
+        best_epoch: None,
+        best_score: None,
         saved_epoch: None,
     };
-    result.config = serde_json::to_value(&config)?;
-    result.save(&paths::runs_dir())?;
-
-    let mut train_cfg = train_config(&req.preset, req.strategy, &id, req.device, req.seed, req.show_progress);
-    train_cfg.resume_after_epoch = resume_after_epoch;
     let checkpoint_dir = checkpoint_dir_of(&result);
-    let mut evaluator = Evaluator::new(eval_setup(&req.preset, &task, &spec, req.show_progress))?;
-
-    // A frozen encoder's weights never change: once this run has written them, later
-    // saves link that file. (Only this run's file: an older checkpoint at the same
-    // place may hold other weights.)
-    let mut frozen_encoder: Option<PathBuf> = None;
-    let mut on_eval = |epoch: usize| -> Result<f64> {
-        let mut actor = PolicyActor::new(encoder.as_ref(), &policy, evaluator.setup().envs, train_cfg.crop, req.device);
-        // Kept evaluations of a resumed run count: the index is the evaluation's place in the run.
-        let round = EvalRound { seed: req.seed, evaluation: result.evaluations.len() };
-        let outcome: EvalOutcome = evaluator.run(round, &mut actor)?;
-        let improved = result.push_evaluation(evaluation_record(&outcome, epoch));
-        config.saved_epoch = Some(epoch);
-        let encoder_file = || frozen_encoder.clone().map_or(WeightsFile::Save(&encoder_vs), WeightsFile::Link);
-        if improved {
-            config.best_epoch = Some(epoch);
-            config.best_score = Some(outcome.score);
-            checkpoint::save(&checkpoint_dir, &config, encoder_file(), WeightsFile::Save(&policy_vs))?;
-        }
-        // The snapshot `--resume` continues from, saved before the result that refers to it;
-        // after an improvement it holds the best checkpoint's weights, linked, not rewritten.
-        let (encoder, policy) = if improved {
-            (WeightsFile::Link(checkpoint_dir.join(ENCODER_FILE)), WeightsFile::Link(checkpoint_dir.join(POLICY_FILE)))
-        } else {
-            (encoder_file(), WeightsFile::Save(&policy_vs))
-        };
-        checkpoint::save(&resume_dir, &config, encoder, policy)?;
-        if req.strategy == Strategy::Frozen {
-            frozen_encoder = Some(resume_dir.join(ENCODER_FILE));
-        }
-        result.config = serde_json::to_value(&config)?;
-        result.save(&paths::runs_dir())?;
-        if req.show_progress {
-            eprintln!(
-                "{} [{} preset] seed {} epoch {epoch}: {} {:.1} ({:.0} s, {} env steps)",
-                spec.id,
-                req.preset.name,
-                req.seed,
-                spec.metric.name(),
-                outcome.score,
-                outcome.wall_s,
-                outcome.env_steps
-            );
-        }
-        Ok(outcome.score)
+    let mut run = SeedRun { req, spec, result, config, checkpoint_dir, resume_dir, frozen_encoder: None, started };
+    let resume_after_epoch = match earlier {
+        Earlier::Resumable(previous) => run.resume(previous, &mut models)?,
+        _ => 0,
     };
-    let outcome =
-        train(&train_cfg, encoder.as_ref(), &encoder_vs, &policy, &policy_vs, &store, &mut on_eval, &mut |_| {});
+    run.config.best_epoch = run.result.best.map(|b| b.epoch as usize);
+    run.config.best_score = run.result.best.map(|b| b.score);
+    run.save_result()?;
+
+    let mut train_cfg = train_config(&req.preset, req.strategy, &models.id, req.device, req.seed, req.show_progress);
+    train_cfg.resume_after_epoch = resume_after_epoch;
+    let mut evaluator = Evaluator::new(eval_setup(&req.preset, &task, &run.spec, req.show_progress))?;
+    let m = &models;
+    let trained = train(
+        &train_cfg,
+        m.encoder.as_ref(),
+        &m.encoder_vs,
+        &m.policy,
+        &m.policy_vs,
+        &store,
+        &mut |epoch| run.on_eval(epoch, m, &mut evaluator, train_cfg.crop),
+        &mut |_| {},
+    );
     drop(evaluator);
-    match outcome {
-        Ok(_) => {
-            result.finish(Status::Complete, started.elapsed().as_secs_f64());
-            result.save(&paths::runs_dir())?;
-            if resume_dir.exists() {
-                std::fs::remove_dir_all(&resume_dir)?;
-            }
-            Ok(result)
-        }
-        Err(err) => {
-            result.finish(Status::Failed, started.elapsed().as_secs_f64());
-            let _ = result.save(&paths::runs_dir());
-            Err(err)
-        }
-    }
+    run.finish(trained.map(|_| ()))
 }
 
 /// The floor row: uniform random actions, evaluated at every evaluation the preset's
