@@ -53,6 +53,76 @@ struct Recording {
     successes: Vec<bool>,
 }
 
+/// The vector of envs playing the expert's episodes, each recorded as it goes.
+struct Players<'a> {
+    cfg: &'a GenerateConfig,
+    vector: VecEnv,
+    expert: Expert,
+    recordings: Vec<Recording>,
+    active: Vec<bool>,
+    attempts: usize,
+    next_seed: u64,
+    crop: usize,
+}
+
+impl Players<'_> {
+    /// Starts the next attempt in each env of `envs`, while attempts are left; the
+    /// expert forgets the env's last episode (a fresh expert has none).
+    fn start(&mut self, envs: &[usize], reset_expert: bool) -> Result<()> {
+        let mut seeds = vec![None; self.active.len()];
+        for &i in envs {
+            self.active[i] = self.attempts < self.cfg.max_attempts;
+            if self.active[i] {
+                seeds[i] = Some(self.next_seed);
+                self.next_seed += 1;
+                self.attempts += 1;
+            }
+        }
+        if seeds.iter().all(Option::is_none) {
+            return Ok(());
+        }
+        self.vector.reset(&seeds)?;
+        for (i, seed) in seeds.into_iter().enumerate() {
+            if let Some(seed) = seed {
+                if reset_expert {
+                    self.expert.reset(i)?;
+                }
+                self.recordings[i] =
+                    Recording { seed, init_state: self.vector.physics_state(i)?, ..Default::default() };
+            }
+        }
+        Ok(())
+    }
+
+    /// Records each active env's observation, lets the expert act on it and steps;
+    /// returns the envs that stepped.
+    fn step(&mut self) -> Result<Vec<usize>> {
+        let (n, dim) = (self.active.len(), self.cfg.spec.action_dim);
+        let (h, w) = (self.cfg.render.height, self.cfg.render.width);
+        let idx: Vec<usize> = (0..n).filter(|&i| self.active[i]).collect();
+        let mut states = Vec::with_capacity(idx.len());
+        for &i in &idx {
+            let rec = &mut self.recordings[i];
+            rec.frames.extend_from_slice(&center_crop(self.vector.frame(i), h, w, self.crop));
+            rec.proprio.extend_from_slice(self.vector.proprio(i));
+            states.push(self.vector.state(i)?);
+        }
+        let chosen = self.expert.act(&idx, &states)?;
+        let mut actions = vec![0.0f32; n * dim];
+        for (j, &i) in idx.iter().enumerate() {
+            actions[i * dim..(i + 1) * dim].copy_from_slice(&chosen[j]);
+            self.recordings[i].actions.extend_from_slice(&chosen[j]);
+        }
+        self.vector.step(&actions, Some(&idx))?;
+        for &i in &idx {
+            let r = self.vector.result(i);
+            self.recordings[i].rewards.push(r.reward as f32);
+            self.recordings[i].successes.push(r.success);
+        }
+        Ok(idx)
+    }
+}
+
 /// Generates `cfg.episodes` demos into a new store at `out` (written atomically).
 pub fn generate(cfg: &GenerateConfig, out: &Path) -> Result<(DemoStore, GenerationReport)> {
     let started = std::time::Instant::now();
@@ -60,9 +130,8 @@ pub fn generate(cfg: &GenerateConfig, out: &Path) -> Result<(DemoStore, Generati
     let n = cfg.workers.clamp(1, cfg.episodes.max(1));
     let placement = if n > 1 { Placement::Workers } else { Placement::InProcess };
     let expert = Expert::for_task(spec, n)?;
-    let mut vector = VecEnv::new(spec, &cfg.render, n, placement)?;
-    let (h, w) = (cfg.render.height, cfg.render.width);
-    let crop = CROP.min(h).min(w);
+    let vector = VecEnv::new(spec, &cfg.render, n, placement)?;
+    let crop = CROP.min(cfg.render.height).min(cfg.render.width);
 
     let expert_name = expert.name().to_string();
     let meta = DemoMeta::for_task(
@@ -80,69 +149,30 @@ pub fn generate(cfg: &GenerateConfig, out: &Path) -> Result<(DemoStore, Generati
     let mut writer = DemoWriter::create(out, meta)?;
     let bar = coinbench_core::progress::bar(cfg.show_progress, cfg.episodes, &format!("demos {}", spec.id));
 
-    let mut attempts = 0usize;
-    let mut scores_all = Vec::new();
-    let mut scores_kept = Vec::new();
-    let mut recordings: Vec<Recording> = (0..n).map(|_| Recording::default()).collect();
-    let mut active = vec![false; n];
-
-    // Hands env i its next episode seed; returns false when no attempts are left.
-    let mut next_seed = DEMO_SEED_BASE;
-    let mut start = |i: usize, seeds: &mut Vec<Option<u64>>, active: &mut Vec<bool>, attempts: &mut usize| {
-        if *attempts >= cfg.max_attempts {
-            active[i] = false;
-            return;
-        }
-        seeds[i] = Some(next_seed);
-        next_seed += 1;
-        *attempts += 1;
-        active[i] = true;
+    let mut players = Players {
+        cfg,
+        vector,
+        expert,
+        recordings: (0..n).map(|_| Recording::default()).collect(),
+        active: vec![false; n],
+        attempts: 0,
+        next_seed: DEMO_SEED_BASE,
+        crop,
     };
-    let mut seeds = vec![None; n];
-    for i in 0..n {
-        start(i, &mut seeds, &mut active, &mut attempts);
-    }
-    vector.reset(&seeds)?;
-    for i in 0..n {
-        if let Some(seed) = seeds[i] {
-            recordings[i] = Recording { seed, init_state: vector.physics_state(i)?, ..Default::default() };
-        }
-    }
-
-    while writer.num_episodes() < cfg.episodes && active.iter().any(|&a| a) {
-        // Record the observations the actions are taken from, then act.
-        let idx: Vec<usize> = (0..n).filter(|&i| active[i]).collect();
-        let mut states = Vec::with_capacity(idx.len());
-        for &i in &idx {
-            let rec = &mut recordings[i];
-            rec.frames.extend_from_slice(&center_crop(vector.frame(i), h, w, crop));
-            rec.proprio.extend_from_slice(vector.proprio(i));
-            states.push(vector.state(i)?);
-        }
-        let chosen = expert.act(&idx, &states)?;
-        let mut actions = vec![0.0f32; n * spec.action_dim];
-        for (j, &i) in idx.iter().enumerate() {
-            actions[i * spec.action_dim..(i + 1) * spec.action_dim].copy_from_slice(&chosen[j]);
-            recordings[i].actions.extend_from_slice(&chosen[j]);
-        }
-        vector.step(&actions, Some(&idx))?;
-
-        let mut seeds = vec![None; n];
-        let mut any_reset = false;
-        for &i in &idx {
-            let r = vector.result(i);
-            let rec = &mut recordings[i];
-            rec.rewards.push(r.reward as f32);
-            rec.successes.push(r.success);
-            if !r.done {
+    let (mut scores_all, mut scores_kept) = (Vec::new(), Vec::new());
+    players.start(&(0..n).collect::<Vec<_>>(), false)?;
+    while writer.num_episodes() < cfg.episodes && players.active.iter().any(|&a| a) {
+        let mut ended = Vec::new();
+        for i in players.step()? {
+            if !players.vector.result(i).done {
                 continue;
             }
+            let rec = &players.recordings[i];
             let ret: f64 = rec.rewards.iter().map(|&x| x as f64).sum();
             let score = spec.episode_score(ret, &rec.successes);
             let success = spec.episode_succeeded(&rec.successes);
             scores_all.push(score);
-            let keep = spec.demo_keep == DemoKeep::All || success;
-            if keep && writer.num_episodes() < cfg.episodes {
+            if (spec.demo_keep == DemoKeep::All || success) && writer.num_episodes() < cfg.episodes {
                 writer
                     .push_episode(&EpisodeData {
                         seed: rec.seed,
@@ -158,18 +188,9 @@ pub fn generate(cfg: &GenerateConfig, out: &Path) -> Result<(DemoStore, Generati
                 scores_kept.push(score);
                 bar.inc(1);
             }
-            start(i, &mut seeds, &mut active, &mut attempts);
-            any_reset |= seeds[i].is_some();
+            ended.push(i);
         }
-        if any_reset {
-            vector.reset(&seeds)?;
-            for i in 0..n {
-                if let Some(seed) = seeds[i] {
-                    expert.reset(i)?;
-                    recordings[i] = Recording { seed, init_state: vector.physics_state(i)?, ..Default::default() };
-                }
-            }
-        }
+        players.start(&ended, true)?;
     }
     bar.finish_and_clear();
     let mean = |v: &[f64]| if v.is_empty() { 0.0 } else { v.iter().sum::<f64>() / v.len() as f64 };
