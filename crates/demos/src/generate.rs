@@ -123,6 +123,18 @@ impl Players<'_> {
     }
 }
 
+/// What a generated store records of how it was made (its expert's quality is added at the end).
+fn generated_meta(cfg: &GenerateConfig, expert: &Expert, crop: usize) -> DemoMeta {
+    let spec = &cfg.spec;
+    let expert = ExpertInfo {
+        name: expert.name().to_string(),
+        quality: serde_json::Value::Null,
+        weights_sha256: expert.weights_sha256().map(String::from),
+    };
+    let meta = DemoMeta::for_task(spec, crop, cfg.render.describe(spec), expert, DemoSource::Generated);
+    DemoMeta { horizon: Some(spec.horizon), keep: Some(spec.demo_keep), ..meta }
+}
+
 /// Generates `cfg.episodes` demos into a new store at `out` (written atomically).
 pub fn generate(cfg: &GenerateConfig, out: &Path) -> Result<(DemoStore, GenerationReport)> {
     let started = std::time::Instant::now();
@@ -134,19 +146,7 @@ pub fn generate(cfg: &GenerateConfig, out: &Path) -> Result<(DemoStore, Generati
     let crop = CROP.min(cfg.render.height).min(cfg.render.width);
 
     let expert_name = expert.name().to_string();
-    let meta = DemoMeta::for_task(
-        spec,
-        crop,
-        cfg.render.describe(spec),
-        ExpertInfo {
-            name: expert_name.clone(),
-            quality: serde_json::Value::Null,
-            weights_sha256: expert.weights_sha256().map(String::from),
-        },
-        DemoSource::Generated,
-    );
-    let meta = DemoMeta { horizon: Some(spec.horizon), keep: Some(spec.demo_keep), ..meta };
-    let mut writer = DemoWriter::create(out, meta)?;
+    let mut writer = DemoWriter::create(out, generated_meta(cfg, &expert, crop))?;
     let bar = coinbench_core::progress::bar(cfg.show_progress, cfg.episodes, &format!("demos {}", spec.id));
 
     let mut players = Players {

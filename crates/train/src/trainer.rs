@@ -526,6 +526,64 @@ fn check_shapes(encoder: &dyn Encoder, policy: &Policy, store: &DemoStore) -> Re
 /// after the epochs [`TrainConfig::evaluates_after`] names and `on_epoch` after every
 /// epoch. The variables live in `enc_vs` and `pol_vs` on `cfg.device`.
 #[allow(clippy::too_many_arguments)]
+/// One AdamW over the policy and, unless the encoder is frozen, its trainable parameters.
+fn build_optimizer(
+    cfg: &TrainConfig,
+    encoder: &dyn Encoder,
+    enc_vs: &VarStore,
+    pol_vs: &VarStore,
+) -> Result<GroupedOptimizer> {
+    let encoder_trains = cfg.strategy != Strategy::Frozen;
+    let optimizer = GroupedOptimizer::for_encoder_and_policy(
+        encoder_trains.then_some((encoder, enc_vs)),
+        pol_vs,
+        &cfg.recipe.optim,
+    )?;
+    if encoder_trains && !optimizer.groups().iter().any(|g| g.owner == Owner::Encoder) {
+        bail!(
+            "strategy {} trains encoder parameters, but the encoder has none to train{}",
+            cfg.strategy,
+            if cfg.strategy == Strategy::Peft {
+                " (no added module: use a model id with +coin or an adapter)"
+            } else {
+                ""
+            }
+        );
+    }
+    Ok(optimizer)
+}
+
+/// The BC loss of one batch, its gradients accumulated (in micro-batches when the
+/// recipe says so, each weighted by its share of the batch); returns the loss.
+fn backward_batch(
+    cfg: &TrainConfig,
+    encoder: &dyn Encoder,
+    policy: &Policy,
+    store: &DemoStore,
+    cache: Option<&FeatureCache>,
+    batch: &[usize],
+) -> f64 {
+    let pieces: Vec<&[usize]> = match cfg.recipe.micro_batch {
+        Some(m) if m >= 2 && m < batch.len() => batch.chunks(m).filter(|p| p.len() >= 2).collect(),
+        _ => vec![batch],
+    };
+    let used: usize = pieces.iter().map(|p| p.len()).sum();
+    let mut batch_loss = 0.0;
+    for piece in pieces {
+        let features = match cache {
+            Some(cache) => cached_histories(store, &cache.features, piece),
+            None => encoded_histories(encoder, store, piece, cfg.crop, cfg.device, true),
+        };
+        let (actions, proprio) = targets_of(store, piece, cfg.device);
+        let predicted = policy.forward_t(&flare_fuse(&features, proprio.as_ref()), true);
+        let weight = piece.len() as f64 / used as f64;
+        let loss = predicted.mse_loss(&actions, Reduction::Mean) * weight;
+        loss.backward();
+        batch_loss += loss.double_value(&[]);
+    }
+    batch_loss
+}
+
 pub fn train(
     cfg: &TrainConfig,
     encoder: &dyn Encoder,
@@ -552,21 +610,8 @@ pub fn train(
         Strategy::Frozen => Some(frozen_features(cfg, encoder, enc_vs, store)?),
         Strategy::Finetune | Strategy::Peft => None,
     };
-    let optim_cfg = cfg.recipe.optim.clone();
     let encoder_trains = cfg.strategy != Strategy::Frozen;
-    let mut optimizer =
-        GroupedOptimizer::for_encoder_and_policy(encoder_trains.then_some((encoder, enc_vs)), pol_vs, &optim_cfg)?;
-    if encoder_trains && !optimizer.groups().iter().any(|g| g.owner == Owner::Encoder) {
-        bail!(
-            "strategy {} trains encoder parameters, but the encoder has none to train{}",
-            cfg.strategy,
-            if cfg.strategy == Strategy::Peft {
-                " (no added module: use a model id with +coin or an adapter)"
-            } else {
-                ""
-            }
-        );
-    }
+    let mut optimizer = build_optimizer(cfg, encoder, enc_vs, pol_vs)?;
 
     let num_samples = store.num_frames();
     // A last batch of one sample cannot be batch-normalised: it is dropped.
@@ -598,24 +643,7 @@ pub fn train(
                 optimizer.set_lr_factor(Owner::Encoder, schedule.factor(step))?;
             }
             optimizer.zero_grad()?;
-            let pieces: Vec<&[usize]> = match cfg.recipe.micro_batch {
-                Some(m) if m >= 2 && m < batch.len() => batch.chunks(m).filter(|p| p.len() >= 2).collect(),
-                _ => vec![batch],
-            };
-            let used: usize = pieces.iter().map(|p| p.len()).sum();
-            let mut batch_loss = 0.0;
-            for piece in pieces {
-                let features = match &cache {
-                    Some(cache) => cached_histories(store, &cache.features, piece),
-                    None => encoded_histories(encoder, store, piece, cfg.crop, cfg.device, true),
-                };
-                let (actions, proprio) = targets_of(store, piece, cfg.device);
-                let predicted = policy.forward_t(&flare_fuse(&features, proprio.as_ref()), true);
-                let weight = piece.len() as f64 / used as f64;
-                let loss = predicted.mse_loss(&actions, Reduction::Mean) * weight;
-                loss.backward();
-                batch_loss += loss.double_value(&[]);
-            }
+            let batch_loss = backward_batch(cfg, encoder, policy, store, cache.as_ref(), batch);
             if !batch_loss.is_finite() {
                 bail!("the training loss became {batch_loss} at epoch {epoch}: lower the learning rates");
             }
