@@ -105,6 +105,88 @@ fn sorted(vars: impl IntoIterator<Item = (String, Tensor)>) -> Vec<(String, Tens
     out
 }
 
+/// Where training starts: a fresh card, or what the resume checkpoint holds.
+struct Resumed {
+    card: ExpertCard,
+    /// The best snapshot's actor variables, written out when training ends.
+    best_actor: Vec<(String, Tensor)>,
+    step: usize,
+    episode: u64,
+    last_return: f64,
+}
+
+/// Restores the agent and replay buffer from `files.resume` when it holds a checkpoint
+/// of this recipe (and `--fresh` was not given); refuses one of another recipe.
+fn resume(
+    spec: &TaskSpec,
+    cfg: &LearnConfig,
+    files: &ExpertFiles,
+    state_dim: usize,
+    agent: &mut Sac,
+    buffer: &mut ReplayBuffer,
+) -> Result<Resumed> {
+    let card = ExpertCard {
+        schema: CARD_SCHEMA.into(),
+        task: spec.id.clone(),
+        algorithm: "sac".into(),
+        trainer: TRAINER.into(),
+        state_dim,
+        action_dim: spec.action_dim,
+        seed: cfg.seed,
+        steps: cfg.steps,
+        sac: cfg.sac.clone(),
+        best_step: 0,
+        best_select_score: f64::NEG_INFINITY,
+        curve: Vec::new(),
+        wall_s: 0.0,
+    };
+    let fresh = Resumed { card, best_actor: Vec::new(), step: 0, episode: 0, last_return: f64::NAN };
+    let Some(ck) = (if cfg.fresh { None } else { checkpoint::read(&files.resume)? }) else { return Ok(fresh) };
+    let p = ck.progress;
+    if let Some(why) = mismatch(&p.card, spec, cfg, state_dim, p.step) {
+        anyhow::bail!(
+            "{} holds a checkpoint this training cannot resume: {why}. Pass --fresh to start over (the checkpoint \
+             is replaced), train into another --out-dir, or ask for the checkpoint's settings",
+            files.resume.display()
+        );
+    }
+    agent.restore(&ck.tensors)?;
+    buffer.restore(&ck.tensors)?;
+    let best_actor = sorted(
+        ck.tensors.iter().filter_map(|(k, t)| Some((k.strip_prefix("best_actor/")?.to_string(), t.shallow_clone()))),
+    );
+    if cfg.show_progress || p.step < cfg.steps {
+        eprintln!("{}: resuming from the checkpoint of step {} ({})", spec.id, p.step, files.resume.display());
+    }
+    // Checkpoints exist since trainer /2 (a trainer whose results differ must bump
+    // CHECKPOINT_SCHEMA); the first ones did not name it.
+    let card = ExpertCard { steps: cfg.steps, trainer: TRAINER.into(), ..p.card };
+    Ok(Resumed { card, best_actor, step: p.step, episode: p.episode, last_return: p.last_return })
+}
+
+/// Scores the live actor on the selection episodes after `step` steps, records it in the
+/// card's curve and keeps a copy of the actor when it is the best so far.
+fn select(
+    env: &mut StateEnv,
+    agent: &Sac,
+    cfg: &LearnConfig,
+    step: usize,
+    card: &mut ExpertCard,
+    best_actor: &mut Vec<(String, Tensor)>,
+) -> Result<f64> {
+    let actor = &agent.actor;
+    let scores = score_episodes(env, |s, _| actor.act_one(s), EXPERT_SELECT_SEED_BASE, cfg.sac.select_episodes)?;
+    let score = scores.iter().sum::<f64>() / scores.len() as f64;
+    card.curve.push((step, score));
+    if score > card.best_select_score {
+        card.best_select_score = score;
+        card.best_step = step;
+        // Copies: the live variables go on training.
+        *best_actor = sorted(agent.actor.vs.variables().into_iter().map(|(k, t)| (k, t.detach().copy())));
+    }
+    Ok(score)
+}
+
 /// Trains (resuming from `files.resume` where a checkpoint of this recipe is), then
 /// writes the best snapshot's weights and card to `files` (each atomically).
 pub fn learn(spec: &TaskSpec, cfg: &LearnConfig, files: &ExpertFiles) -> Result<ExpertCard> {
@@ -118,49 +200,8 @@ pub fn learn(spec: &TaskSpec, cfg: &LearnConfig, files: &ExpertFiles) -> Result<
     let mut agent = Sac::new(state_dim as i64, action_dim as i64, &cfg.sac)?;
     let mut buffer = ReplayBuffer::new(cfg.steps, state_dim, action_dim, cfg.sac.n_step, cfg.sac.gamma);
 
-    let mut card = ExpertCard {
-        schema: CARD_SCHEMA.into(),
-        task: spec.id.clone(),
-        algorithm: "sac".into(),
-        trainer: TRAINER.into(),
-        state_dim,
-        action_dim,
-        seed: cfg.seed,
-        steps: cfg.steps,
-        sac: cfg.sac.clone(),
-        best_step: 0,
-        best_select_score: f64::NEG_INFINITY,
-        curve: Vec::new(),
-        wall_s: 0.0,
-    };
-    // The best snapshot's actor variables, written out when training ends.
-    let mut best_actor: Vec<(String, Tensor)> = Vec::new();
-    let (mut done_steps, mut episode, mut last_return) = (0, 0u64, f64::NAN);
-    let resumed = if cfg.fresh { None } else { checkpoint::read(&files.resume)? };
-    if let Some(ck) = resumed {
-        let p = ck.progress;
-        if let Some(why) = mismatch(&p.card, spec, cfg, state_dim, p.step) {
-            anyhow::bail!(
-                "{} holds a checkpoint this training cannot resume: {why}. Pass --fresh to start over (the checkpoint \
-                 is replaced), train into another --out-dir, or ask for the checkpoint's settings",
-                files.resume.display()
-            );
-        }
-        agent.restore(&ck.tensors)?;
-        buffer.restore(&ck.tensors)?;
-        best_actor = sorted(
-            ck.tensors
-                .iter()
-                .filter_map(|(k, t)| Some((k.strip_prefix("best_actor/")?.to_string(), t.shallow_clone()))),
-        );
-        (done_steps, episode, last_return) = (p.step, p.episode, p.last_return);
-        // Checkpoints exist since trainer /2 (a trainer whose results differ must bump
-        // CHECKPOINT_SCHEMA); the first ones did not name it.
-        card = ExpertCard { steps: cfg.steps, trainer: TRAINER.into(), ..p.card };
-        if cfg.show_progress || done_steps < cfg.steps {
-            eprintln!("{}: resuming from the checkpoint of step {done_steps} ({})", spec.id, files.resume.display());
-        }
-    }
+    let Resumed { mut card, mut best_actor, step: done_steps, mut episode, mut last_return } =
+        resume(spec, cfg, files, state_dim, &mut agent, &mut buffer)?;
     let wall_before = card.wall_s;
     let mut last_checkpoint = done_steps;
     let bar = progress::bar(cfg.show_progress, cfg.steps, &format!("expert {}", spec.id));
@@ -185,21 +226,7 @@ pub fn learn(spec: &TaskSpec, cfg: &LearnConfig, files: &ExpertFiles) -> Result<
             stats = agent.update(&buffer.sample(cfg.sac.batch));
         }
         if step % cfg.sac.select_every == 0 || step == cfg.steps {
-            let actor = &agent.actor;
-            let scores = score_episodes(
-                &mut select_env,
-                |s, _| actor.act_one(s),
-                EXPERT_SELECT_SEED_BASE,
-                cfg.sac.select_episodes,
-            )?;
-            let score = scores.iter().sum::<f64>() / scores.len() as f64;
-            card.curve.push((step, score));
-            if score > card.best_select_score {
-                card.best_select_score = score;
-                card.best_step = step;
-                // Copies: the live variables go on training.
-                best_actor = sorted(agent.actor.vs.variables().into_iter().map(|(k, t)| (k, t.detach().copy())));
-            }
+            let score = select(&mut select_env, &agent, cfg, step, &mut card, &mut best_actor)?;
             // `suspend` rather than `println`: the line must reach logs too, where the bar is hidden.
             bar.suspend(|| eprintln!(
                 "{} step {step}: selection score {score:.1} (best {:.1} at {}), last train return {last_return:.1}, \
