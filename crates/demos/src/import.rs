@@ -2,9 +2,11 @@
 //! into a demo store, for users who have the pickles; the harness makes its own demos
 //! otherwise.
 
+use std::borrow::Cow;
 use std::path::Path;
 
 use anyhow::{bail, Context, Result};
+use coinbench_core::protocol::center_crop;
 use coinbench_core::{RenderSettings, SuccessRule, TaskSpec};
 
 use crate::store::{DemoMeta, DemoSource, DemoStore, DemoWriter, EpisodeData, ExpertInfo};
@@ -61,6 +63,40 @@ pub struct ImportSpec {
     pub expert_name: String,
 }
 
+/// A path's T×H×W×3 images as `size`×`size` frames: as they are, or centre-cropped
+/// when larger and square (the crop generated demos and evaluation frames get).
+fn frames_at_size<'a>(images: &'a [u8], shape: &[usize], size: usize, path: &str) -> Result<Cow<'a, [u8]>> {
+    let (h, w) = (shape[1], shape[2]);
+    if shape[3] != 3 {
+        bail!("{path}: images are {shape:?}, not T×H×W×3");
+    }
+    if h < size || w < size || (h > size) != (w > size) {
+        bail!("{path}: images are {h}×{w}; the store needs {size}×{size} (larger square images are centre-cropped)");
+    }
+    if h == size && w == size {
+        return Ok(Cow::Borrowed(images));
+    }
+    let frames = images.chunks_exact(h * w * 3).flat_map(|frame| center_crop(frame, h, w, size));
+    Ok(Cow::Owned(frames.collect()))
+}
+
+/// What an imported store records: CortexBench's expert, the pickle it came from.
+fn imported_meta(spec: &ImportSpec, pickle: &str, action_dim: usize) -> DemoMeta {
+    let size = spec.frame_size;
+    let expert = ExpertInfo { name: spec.expert_name.clone(), quality: serde_json::Value::Null, weights_sha256: None };
+    let source = DemoSource::Imported { from: pickle.to_string() };
+    DemoMeta::new(
+        &spec.task,
+        &spec.domain,
+        [size, size, 3],
+        action_dim,
+        spec.proprio_dim,
+        spec.render.clone(),
+        expert,
+        source,
+    )
+}
+
 /// Reads a CortexBench pickle (a list of path dicts: `images` T×H×W×3 uint8, `actions`,
 /// `rewards`, `observations`, `env_infos`) into a new store at `out`.
 ///
@@ -99,49 +135,15 @@ pub fn import_cortexbench(pickle: &Path, spec: &ImportSpec, out: &Path) -> Resul
             let flags: PyReadonlyArray1<bool> = episode.get_item("success")?.extract()?;
             let init_state: Vec<f64> = episode.get_item("init_state")?.extract()?;
             let shape = images.shape().to_vec();
-            let (h, w) = (shape[1], shape[2]);
             let action_dim = actions.shape()[1];
             let result = (|| -> Result<()> {
-                if shape[3] != 3 {
-                    bail!("path {index} of {pickle_text}: images are {shape:?}, not T×H×W×3");
-                }
-                if h < size || w < size || (h > size) != (w > size) {
-                    bail!(
-                        "path {index} of {pickle_text}: images are {h}×{w}; the store needs \
-                         {size}×{size} (larger square images are centre-cropped)"
-                    );
-                }
+                let where_ = format!("path {index} of {pickle_text}");
                 let frames_all = images.as_slice().context("images are not contiguous")?;
-                let frames = if h == size && w == size {
-                    std::borrow::Cow::Borrowed(frames_all)
-                } else {
-                    // The same crop as generated demos and evaluation frames get.
-                    let frame_bytes = h * w * 3;
-                    std::borrow::Cow::Owned(
-                        frames_all
-                            .chunks_exact(frame_bytes)
-                            .flat_map(|frame| coinbench_core::protocol::center_crop(frame, h, w, size))
-                            .collect::<Vec<u8>>(),
-                    )
-                };
+                let frames = frames_at_size(frames_all, &shape, size, &where_)?;
                 let successes: Vec<bool> = flags.as_slice().context("success flags")?.to_vec();
                 let success = spec.success_rule.episode_succeeded(&successes);
                 if writer.is_none() {
-                    let meta = DemoMeta::new(
-                        &spec.task,
-                        &spec.domain,
-                        [size, size, 3],
-                        action_dim,
-                        spec.proprio_dim,
-                        spec.render.clone(),
-                        ExpertInfo {
-                            name: spec.expert_name.clone(),
-                            quality: serde_json::Value::Null,
-                            weights_sha256: None,
-                        },
-                        DemoSource::Imported { from: pickle_text.clone() },
-                    );
-                    writer = Some(DemoWriter::create(out, meta)?);
+                    writer = Some(DemoWriter::create(out, imported_meta(spec, &pickle_text, action_dim))?);
                 }
                 let writer = writer.as_mut().unwrap();
                 writer
