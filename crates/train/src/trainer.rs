@@ -30,6 +30,7 @@ use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use coinbench_models::{preprocess, Encoder};
+use indicatif::ProgressBar;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 use tch::{nn::VarStore, Device, Kind, Reduction, Tensor};
@@ -526,6 +527,34 @@ fn check_shapes(encoder: &dyn Encoder, policy: &Policy, store: &DemoStore) -> Re
 /// after the epochs [`TrainConfig::evaluates_after`] names and `on_epoch` after every
 /// epoch. The variables live in `enc_vs` and `pol_vs` on `cfg.device`.
 #[allow(clippy::too_many_arguments)]
+fn check_recipe(recipe: &TrainRecipe) -> Result<()> {
+    if recipe.epochs == 0 || recipe.batch_size < 2 {
+        bail!(
+            "need at least one epoch and batches of at least 2 (BatchNorm), got {} and {}",
+            recipe.epochs,
+            recipe.batch_size
+        );
+    }
+    Ok(())
+}
+
+/// Evaluates after `epoch` when the schedule says so, keeping the best (score, epoch).
+fn evaluate_if_due(
+    cfg: &TrainConfig,
+    epoch: usize,
+    eval: &mut dyn FnMut(usize) -> Result<f64>,
+    best: &mut Option<(f64, usize)>,
+) -> Result<Option<f64>> {
+    if !cfg.evaluates_after(epoch) {
+        return Ok(None);
+    }
+    let score = eval(epoch).with_context(|| format!("evaluation after epoch {epoch}"))?;
+    if coinbench_core::protocol::becomes_best(score, best.map(|(b, _)| b)) {
+        *best = Some((score, epoch));
+    }
+    Ok(Some(score))
+}
+
 /// One AdamW over the policy and, unless the encoder is frozen, its trainable parameters.
 fn build_optimizer(
     cfg: &TrainConfig,
@@ -596,13 +625,7 @@ pub fn train(
 ) -> Result<TrainSummary> {
     let started = Instant::now();
     check_shapes(encoder, policy, store)?;
-    if cfg.recipe.epochs == 0 || cfg.recipe.batch_size < 2 {
-        bail!(
-            "need at least one epoch and batches of at least 2 (BatchNorm), got {} and {}",
-            cfg.recipe.epochs,
-            cfg.recipe.batch_size
-        );
-    }
+    check_recipe(&cfg.recipe)?;
     tch::manual_seed(cfg.seed as i64);
 
     let flags = TrainableFlags::apply(cfg.strategy, encoder, enc_vs);
@@ -630,41 +653,11 @@ pub fn train(
     epochs_bar.set_position(cfg.resume_after_epoch as u64);
     for epoch in cfg.resume_after_epoch + 1..=cfg.recipe.epochs {
         let epoch_started = Instant::now();
-        let mut order: Vec<usize> = (0..num_samples).collect();
-        Shuffler::new(cfg.seed, epoch).shuffle(&mut order);
         let batches_bar = shown(coinbench_core::progress::bar(cfg.show_progress, steps_per_epoch, "batches"));
-        let mut loss_sum = 0.0;
-        let mut batches = 0;
-        for batch in order.chunks(cfg.recipe.batch_size).filter(|b| b.len() >= 2) {
-            if cfg.max_steps.is_some_and(|m| step >= m) {
-                break;
-            }
-            if encoder_trains {
-                optimizer.set_lr_factor(Owner::Encoder, schedule.factor(step))?;
-            }
-            optimizer.zero_grad()?;
-            let batch_loss = backward_batch(cfg, encoder, policy, store, cache.as_ref(), batch);
-            if !batch_loss.is_finite() {
-                bail!("the training loss became {batch_loss} at epoch {epoch}: lower the learning rates");
-            }
-            optimizer.step()?;
-            step += 1;
-            loss_sum += batch_loss;
-            batches += 1;
-            batches_bar.inc(1);
-            batches_bar.set_message(format!("loss {batch_loss:.4}"));
-        }
+        let pass = EpochPass { cfg, encoder, policy, store, cache: cache.as_ref(), schedule: &schedule };
+        let mean_loss = pass.run(epoch, &mut optimizer, &mut step, &batches_bar)?;
         batches_bar.finish_and_clear();
-        let mean_loss = loss_sum / batches.max(1) as f64;
-        let score = if cfg.evaluates_after(epoch) {
-            let score = eval(epoch).with_context(|| format!("evaluation after epoch {epoch}"))?;
-            if coinbench_core::protocol::becomes_best(score, best.map(|(b, _)| b)) {
-                best = Some((score, epoch));
-            }
-            Some(score)
-        } else {
-            None
-        };
+        let score = evaluate_if_due(cfg, epoch, eval, &mut best)?;
         let report = EpochReport {
             epoch,
             mean_loss,
@@ -673,10 +666,8 @@ pub fn train(
             seconds: epoch_started.elapsed().as_secs_f64(),
         };
         epochs_bar.inc(1);
-        epochs_bar.set_message(match score {
-            Some(s) => format!("loss {mean_loss:.4} score {s:.1}"),
-            None => format!("loss {mean_loss:.4}"),
-        });
+        epochs_bar
+            .set_message(format!("loss {mean_loss:.4}") + &score.map_or(String::new(), |s| format!(" score {s:.1}")));
         on_epoch(&report);
         reports.push(report);
     }
@@ -691,4 +682,61 @@ pub fn train(
         feature_cache: cache.map(|c| c.dir),
         seconds: started.elapsed().as_secs_f64(),
     })
+}
+
+/// One epoch over the demos in the seed's shuffled order.
+struct EpochPass<'a> {
+    cfg: &'a TrainConfig,
+    encoder: &'a dyn Encoder,
+    policy: &'a Policy,
+    store: &'a DemoStore,
+    cache: Option<&'a FeatureCache>,
+    schedule: &'a LrSchedule,
+}
+
+impl EpochPass<'_> {
+    /// Steps through the epoch's batches (a last one of a single sample is dropped:
+    /// BatchNorm cannot normalise it), counting `step`; returns the mean batch loss.
+    fn run(&self, epoch: usize, optimizer: &mut GroupedOptimizer, step: &mut usize, bar: &ProgressBar) -> Result<f64> {
+        let cfg = self.cfg;
+        let mut order: Vec<usize> = (0..self.store.num_frames()).collect();
+        Shuffler::new(cfg.seed, epoch).shuffle(&mut order);
+        let (mut loss_sum, mut batches) = (0.0, 0);
+        for batch in order.chunks(cfg.recipe.batch_size).filter(|b| b.len() >= 2) {
+            if cfg.max_steps.is_some_and(|m| *step >= m) {
+                break;
+            }
+            let encoder_lr_factor = (cfg.strategy != Strategy::Frozen).then(|| self.schedule.factor(*step));
+            let batch_loss = step_on_batch(optimizer, encoder_lr_factor, epoch, || {
+                backward_batch(cfg, self.encoder, self.policy, self.store, self.cache, batch)
+            })?;
+            *step += 1;
+            loss_sum += batch_loss;
+            batches += 1;
+            bar.inc(1);
+            bar.set_message(format!("loss {batch_loss:.4}"));
+        }
+        Ok(loss_sum / batches.max(1) as f64)
+    }
+}
+
+/// One optimiser step: the encoder's rate from the schedule (when it trains), the
+/// gradients `backward` accumulates, the step. Returns the batch's loss; a loss that is
+/// no longer finite stops training with the remedy.
+fn step_on_batch(
+    optimizer: &mut GroupedOptimizer,
+    encoder_lr_factor: Option<f64>,
+    epoch: usize,
+    backward: impl FnOnce() -> f64,
+) -> Result<f64> {
+    if let Some(factor) = encoder_lr_factor {
+        optimizer.set_lr_factor(Owner::Encoder, factor)?;
+    }
+    optimizer.zero_grad()?;
+    let loss = backward();
+    if !loss.is_finite() {
+        bail!("the training loss became {loss} at epoch {epoch}: lower the learning rates");
+    }
+    optimizer.step()?;
+    Ok(loss)
 }
