@@ -85,73 +85,78 @@ impl Sweep {
         }
         let frozen = self.spec.with_env_expanded()?;
         match options.launcher {
-            LauncherKind::Local => {
-                let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
-                let gpus = visible_gpus().len();
-                let width = options.jobs.unwrap_or_else(|| default_width(&frozen.resources, cores, gpus));
-                if frozen.resources.gpus > 0 && gpus < frozen.resources.gpus as usize {
-                    eprintln!(
-                        "warning: each run asks for {} GPU(s) and this machine shows {gpus}: the runs go on the CPU",
-                        frozen.resources.gpus
-                    );
-                }
-                if options.dry_run {
-                    println!("local launcher: {width} runs at a time ({cores} cores, {gpus} GPUs)");
-                    return Ok(());
-                }
-                let (dir, _) = self.registry.new_submission(&frozen, LauncherKind::Local, &pending)?;
-                let summary = run_pool(&self.registry, &pending, width, &frozen.resources, &options.exe, &dir)?;
-                if !summary.failed.is_empty() {
-                    bail!(
-                        "{} of {} runs did not complete (indices {:?}); see `coinbench sweep status`",
-                        summary.failed.len(),
-                        pending.len(),
-                        summary.failed
-                    );
-                }
-                eprintln!("sweep {}: {} runs complete", self.spec.name, summary.complete);
-                Ok(())
-            }
-            LauncherKind::Slurm => {
-                let indices: Vec<usize> = pending.iter().map(|r| r.index).collect();
-                let next = self.registry.submissions(&self.spec.name).last().map_or(1, |(_, s)| s.number + 1);
-                let planned_dir =
-                    self.registry.sweep_dir(&self.spec.name).join("submissions").join(format!("{next:03}"));
-                let script_for = |dir: &Path| {
-                    array_script(&ScriptInput {
-                        job_name: &format!("coinbench-{}", self.spec.name),
-                        indices: &indices,
-                        resources: &frozen.resources,
-                        exe: &options.exe,
-                        submission_dir: dir,
-                        results_dir: &options.results_dir,
-                    })
-                };
-                if options.dry_run {
-                    println!("{}", script_for(&absolute(&planned_dir)));
-                    return Ok(());
-                }
-                let (dir, mut submission) = self.registry.new_submission(&frozen, LauncherKind::Slurm, &pending)?;
-                let script_path = dir.join("array.sbatch");
-                std::fs::write(&script_path, script_for(&absolute(&dir)))?;
-                let job = match submit(&script_path) {
-                    Ok(job) => job,
-                    Err(err) => {
-                        // Nothing was queued: leave no submission that status would wait on.
-                        let _ = std::fs::remove_dir_all(&dir);
-                        return Err(err);
-                    }
-                };
-                submission.slurm_job = Some(job.clone());
-                self.registry.save_submission(&dir, &submission)?;
-                println!(
-                    "submitted job {job}: {} array tasks ({}); follow with `coinbench sweep status`",
-                    indices.len(),
-                    dir.display()
-                );
-                Ok(())
-            }
+            LauncherKind::Local => self.launch_local(&frozen, &pending, options),
+            LauncherKind::Slurm => self.launch_slurm(&frozen, &pending, options),
         }
+    }
+
+    /// Runs `pending` on this machine, as many at a time as the resources allow.
+    fn launch_local(&self, frozen: &SweepSpec, pending: &[&Run], options: &LaunchOptions) -> Result<()> {
+        let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+        let gpus = visible_gpus().len();
+        let width = options.jobs.unwrap_or_else(|| default_width(&frozen.resources, cores, gpus));
+        if frozen.resources.gpus > 0 && gpus < frozen.resources.gpus as usize {
+            eprintln!(
+                "warning: each run asks for {} GPU(s) and this machine shows {gpus}: the runs go on the CPU",
+                frozen.resources.gpus
+            );
+        }
+        if options.dry_run {
+            println!("local launcher: {width} runs at a time ({cores} cores, {gpus} GPUs)");
+            return Ok(());
+        }
+        let (dir, _) = self.registry.new_submission(frozen, LauncherKind::Local, pending)?;
+        let summary = run_pool(&self.registry, pending, width, &frozen.resources, &options.exe, &dir)?;
+        if !summary.failed.is_empty() {
+            bail!(
+                "{} of {} runs did not complete (indices {:?}); see `coinbench sweep status`",
+                summary.failed.len(),
+                pending.len(),
+                summary.failed
+            );
+        }
+        eprintln!("sweep {}: {} runs complete", self.spec.name, summary.complete);
+        Ok(())
+    }
+
+    /// Submits `pending` as one Slurm job array.
+    fn launch_slurm(&self, frozen: &SweepSpec, pending: &[&Run], options: &LaunchOptions) -> Result<()> {
+        let indices: Vec<usize> = pending.iter().map(|r| r.index).collect();
+        let next = self.registry.submissions(&self.spec.name).last().map_or(1, |(_, s)| s.number + 1);
+        let planned_dir = self.registry.sweep_dir(&self.spec.name).join("submissions").join(format!("{next:03}"));
+        let script_for = |dir: &Path| {
+            array_script(&ScriptInput {
+                job_name: &format!("coinbench-{}", self.spec.name),
+                indices: &indices,
+                resources: &frozen.resources,
+                exe: &options.exe,
+                submission_dir: dir,
+                results_dir: &options.results_dir,
+            })
+        };
+        if options.dry_run {
+            println!("{}", script_for(&absolute(&planned_dir)));
+            return Ok(());
+        }
+        let (dir, mut submission) = self.registry.new_submission(frozen, LauncherKind::Slurm, pending)?;
+        let script_path = dir.join("array.sbatch");
+        std::fs::write(&script_path, script_for(&absolute(&dir)))?;
+        let job = match submit(&script_path) {
+            Ok(job) => job,
+            Err(err) => {
+                // Nothing was queued: leave no submission that status would wait on.
+                let _ = std::fs::remove_dir_all(&dir);
+                return Err(err);
+            }
+        };
+        submission.slurm_job = Some(job.clone());
+        self.registry.save_submission(&dir, &submission)?;
+        println!(
+            "submitted job {job}: {} array tasks ({}); follow with `coinbench sweep status`",
+            indices.len(),
+            dir.display()
+        );
+        Ok(())
     }
 }
 
