@@ -144,6 +144,31 @@ fn sim_round_s(vector: &mut VecEnv, steps: usize) -> Result<f64> {
     Ok(median(times))
 }
 
+/// Seconds (median of 3) of one evaluation step's model work on `threads` libtorch
+/// threads: encode every env's frame, fuse a 3-frame history, run the policy.
+fn policy_step_s(
+    encoder: &dyn coinbench_models::Encoder,
+    policy: &Policy,
+    frames: &Tensor,
+    proprio: Option<&Tensor>,
+    threads: usize,
+) -> f64 {
+    let previous = tch::get_num_threads();
+    tch::set_num_threads(threads as i32);
+    let mut times = Vec::new();
+    for _ in 0..3 {
+        let start = Instant::now();
+        tch::no_grad(|| {
+            let f = encode_frames(encoder, frames, 224, false);
+            let hist = Tensor::stack(&[&f, &f, &f], 1);
+            let _ = policy.forward_t(&flare_fuse(&hist, proprio), false);
+        });
+        times.push(start.elapsed().as_secs_f64());
+    }
+    tch::set_num_threads(previous);
+    median(times)
+}
+
 /// Evaluation throughput of the three loops and the bound from the parts. Each repeat
 /// measures every loop and part once, in turn, and every ratio is the median of the
 /// repeats' ratios: measured as blocks, one loop after another, the machine's drift
@@ -177,24 +202,9 @@ pub fn bench_eval(
         [episodes as i64, render.height as i64, render.width as i64, 3],
         (Kind::Uint8, Device::Cpu),
     );
-    let proprio = Tensor::zeros([episodes as i64, spec.proprio.dim as i64], (Kind::Float, Device::Cpu));
-    let model_time = |threads: usize| {
-        let previous = tch::get_num_threads();
-        tch::set_num_threads(threads as i32);
-        let mut times = Vec::new();
-        for _ in 0..3 {
-            let start = Instant::now();
-            tch::no_grad(|| {
-                let f = encode_frames(encoder.as_ref(), &frames, 224, false);
-                let hist = Tensor::stack(&[&f, &f, &f], 1);
-                let p = (spec.proprio.dim > 0).then(|| proprio.shallow_clone());
-                let _ = policy.forward_t(&flare_fuse(&hist, p.as_ref()), false);
-            });
-            times.push(start.elapsed().as_secs_f64());
-        }
-        tch::set_num_threads(previous);
-        median(times)
-    };
+    let proprio = (spec.proprio.dim > 0)
+        .then(|| Tensor::zeros([episodes as i64, spec.proprio.dim as i64], (Kind::Float, Device::Cpu)));
+    let model_time = |threads: usize| policy_step_s(encoder.as_ref(), &policy, &frames, proprio.as_ref(), threads);
 
     let mut rounds: Vec<EvalRound> = Vec::with_capacity(repeats);
     for r in 0..repeats.max(1) {
