@@ -116,8 +116,9 @@ fn domain_rank(domain: &str) -> usize {
     Domain::ALL.iter().position(|d| d.name() == domain).unwrap_or(Domain::ALL.len())
 }
 
-fn build_table_set(preset: &str, runs: &[&RunResult], paper: &Paper, options: TableOptions) -> TableSet {
-    // Columns: the protocol's 12 tasks always (the paper's layout), then any other task found.
+/// Columns: the protocol's 12 tasks always (the paper's layout), then any other task
+/// the runs hold; and the domains they group into, in the paper's order.
+fn columns(runs: &[&RunResult]) -> (Vec<TaskColumn>, Vec<DomainColumn>) {
     let mut tasks: Vec<TaskColumn> = known_tasks()
         .iter()
         .map(|t| TaskColumn {
@@ -150,6 +151,11 @@ fn build_table_set(preset: &str, runs: &[&RunResult], paper: &Paper, options: Ta
             }),
         }
     }
+    (tasks, domains)
+}
+
+fn build_table_set(preset: &str, runs: &[&RunResult], paper: &Paper, options: TableOptions) -> TableSet {
+    let (tasks, domains) = columns(runs);
 
     // Row → task → (seed, score) of each run.
     type SeedScores = Vec<(u64, f64)>;
