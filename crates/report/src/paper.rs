@@ -33,6 +33,58 @@ pub struct Paper {
 
 const EMBEDDED: &str = include_str!("../data/paper_results.json");
 
+/// The rows of the tables that print domain scores (adapters, feature-pyramid
+/// ablation, scaling, compute), each entry under the label of its per-task row.
+fn printed_domain_rows(root: &Value) -> Vec<(String, &Value)> {
+    // Tables that print domain scores: (table, how its keys name a row).
+    let by_family = |table: &str, name: fn(&str, &str) -> Option<String>| -> Vec<(String, &Value)> {
+        let mut out = Vec::new();
+        for (family, modules) in root.get(table).and_then(Value::as_object).into_iter().flatten() {
+            for (module, entry) in modules.as_object().into_iter().flatten() {
+                if let Some(label) = name(family, module) {
+                    out.push((label, entry));
+                }
+            }
+        }
+        out
+    };
+    let mut printed: Vec<(String, &Value)> = Vec::new();
+    printed.extend(by_family("adapters_full_finetune", |family, module| {
+        Some(match module {
+            "none" => format!("{family} Finetuned"),
+            m => format!("{family} Finetuned + {m}"),
+        })
+    }));
+    printed.extend(by_family("adapters_peft_frozen_backbone", |family, module| {
+        Some(match module {
+            "none" => format!("{family} Frozen"),
+            m => format!("{family} PEFT + {m}"),
+        })
+    }));
+    printed.extend(by_family("feature_pyramid_ablation_finetuned", |family, module| match module {
+        "none" => Some(format!("{family} Finetuned")),
+        "F2 only" => Some(format!("{family} Finetuned + CoIn (F2 only)")),
+        "F1,F2,F3" => Some(format!("{family} Finetuned + CoIn")),
+        _ => None,
+    }));
+    for (scale, entry) in root.get("scaling_vc1_finetuned").and_then(Value::as_object).into_iter().flatten() {
+        let label = match scale.as_str() {
+            "ViT-B" => "VC-1 Finetuned",
+            "ViT-B + CoIn" => "VC-1 Finetuned + CoIn",
+            "ViT-L" => "VC-1 ViT-L Finetuned",
+            "ViT-L + CoIn" => "VC-1 ViT-L Finetuned + CoIn",
+            _ => continue,
+        };
+        printed.push((label.to_string(), entry));
+    }
+    if let Some(entry) =
+        root.get("compute_vitb16_224_batch1").and_then(|c| c.get("VC-1 + ViT-Adapter (injector and extractor)"))
+    {
+        printed.push(("VC-1 Finetuned + ViT-Adapter".to_string(), entry));
+    }
+    printed
+}
+
 impl Paper {
     /// The paper's numbers as shipped with the crate.
     pub fn embedded() -> &'static Paper {
@@ -57,52 +109,7 @@ impl Paper {
             }
         }
 
-        // Tables that print domain scores: (table, how its keys name a row).
-        let by_family = |table: &str, name: fn(&str, &str) -> Option<String>| -> Vec<(String, &Value)> {
-            let mut out = Vec::new();
-            for (family, modules) in root.get(table).and_then(Value::as_object).into_iter().flatten() {
-                for (module, entry) in modules.as_object().into_iter().flatten() {
-                    if let Some(label) = name(family, module) {
-                        out.push((label, entry));
-                    }
-                }
-            }
-            out
-        };
-        let mut printed: Vec<(String, &Value)> = Vec::new();
-        printed.extend(by_family("adapters_full_finetune", |family, module| {
-            Some(match module {
-                "none" => format!("{family} Finetuned"),
-                m => format!("{family} Finetuned + {m}"),
-            })
-        }));
-        printed.extend(by_family("adapters_peft_frozen_backbone", |family, module| {
-            Some(match module {
-                "none" => format!("{family} Frozen"),
-                m => format!("{family} PEFT + {m}"),
-            })
-        }));
-        printed.extend(by_family("feature_pyramid_ablation_finetuned", |family, module| match module {
-            "none" => Some(format!("{family} Finetuned")),
-            "F2 only" => Some(format!("{family} Finetuned + CoIn (F2 only)")),
-            "F1,F2,F3" => Some(format!("{family} Finetuned + CoIn")),
-            _ => None,
-        }));
-        for (scale, entry) in root.get("scaling_vc1_finetuned").and_then(Value::as_object).into_iter().flatten() {
-            let label = match scale.as_str() {
-                "ViT-B" => "VC-1 Finetuned",
-                "ViT-B + CoIn" => "VC-1 Finetuned + CoIn",
-                "ViT-L" => "VC-1 ViT-L Finetuned",
-                "ViT-L + CoIn" => "VC-1 ViT-L Finetuned + CoIn",
-                _ => continue,
-            };
-            printed.push((label.to_string(), entry));
-        }
-        if let Some(entry) =
-            root.get("compute_vitb16_224_batch1").and_then(|c| c.get("VC-1 + ViT-Adapter (injector and extractor)"))
-        {
-            printed.push(("VC-1 Finetuned + ViT-Adapter".to_string(), entry));
-        }
+        let printed = printed_domain_rows(&root);
 
         // The first table that prints a row wins; the tests check that they agree.
         for (label, entry) in printed {
