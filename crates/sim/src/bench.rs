@@ -96,28 +96,7 @@ pub fn bench_task(spec: &TaskSpec, render: &RenderSettings, steps: usize, repeat
     );
     let bridge = median(bridge_runs);
 
-    // Each rate is the median of `repeats` runs of `steps` lockstep steps, in one vector.
-    let vector_rate = |n: usize| -> Result<f64> {
-        let mut v = VecEnv::new(spec, render, n, Placement::Workers)?;
-        v.reset(&(0..n).map(|i| Some(i as u64 + 1)).collect::<Vec<_>>())?;
-        let mut rates = Vec::with_capacity(repeats);
-        for _ in 0..repeats.max(1) {
-            let warm = 3;
-            let mut start = Instant::now();
-            for t in 0..steps + warm {
-                if t == warm {
-                    start = Instant::now();
-                }
-                let actions: Vec<f32> = (0..n).flat_map(|_| wave(spec.action_dim, t)).collect();
-                v.step(&actions, None)?;
-                if v.result(0).done {
-                    v.reset(&(0..n).map(|i| Some(i as u64 + 1)).collect::<Vec<_>>())?;
-                }
-            }
-            rates.push((steps * n) as f64 / start.elapsed().as_secs_f64());
-        }
-        Ok(median(rates))
-    };
+    let vector_rate = |n: usize| vector_steps_per_s(spec, render, n, steps, repeats);
     let v1 = vector_rate(1)?;
     let v2 = vector_rate(2)?;
     // A lone worker gets every core's llvmpipe thread (vector.py), so part of what 2
@@ -138,6 +117,31 @@ pub fn bench_task(spec: &TaskSpec, render: &RenderSettings, steps: usize, repeat
         vector1_one_render_thread_steps_per_s: v1_one_thread,
         vector2_vs_vector1_one_render_thread: v2 / v1_one_thread,
     })
+}
+
+/// Env steps per second of a vector of `n` workers: the median of `repeats` runs of
+/// `steps` lockstep steps (after 3 warm-up steps), in one vector.
+fn vector_steps_per_s(spec: &TaskSpec, render: &RenderSettings, n: usize, steps: usize, repeats: usize) -> Result<f64> {
+    let mut v = VecEnv::new(spec, render, n, Placement::Workers)?;
+    let seeds: Vec<Option<u64>> = (0..n).map(|i| Some(i as u64 + 1)).collect();
+    v.reset(&seeds)?;
+    let mut rates = Vec::with_capacity(repeats);
+    for _ in 0..repeats.max(1) {
+        let warm = 3;
+        let mut start = Instant::now();
+        for t in 0..steps + warm {
+            if t == warm {
+                start = Instant::now();
+            }
+            let actions: Vec<f32> = (0..n).flat_map(|_| wave(spec.action_dim, t)).collect();
+            v.step(&actions, None)?;
+            if v.result(0).done {
+                v.reset(&seeds)?;
+            }
+        }
+        rates.push((steps * n) as f64 / start.elapsed().as_secs_f64());
+    }
+    Ok(median(rates))
 }
 
 /// Runs `f` with `LP_NUM_THREADS` set in the embedded interpreter's environment (which

@@ -53,6 +53,25 @@ struct Slot {
 
 /// Runs `runs` (of the submission in `submission_dir`) `width` at a time; each
 /// child's output goes to `logs/<index>.log` of the submission.
+/// Starts `coinbench sweep run-one` for `run`, its output in the submission's log of
+/// the run, on the given GPUs when there are any.
+fn start_run(exe: &Path, submission_dir: &Path, run: &Run, gpus: Option<&Vec<String>>) -> Result<Child> {
+    let log = submission_dir.join("logs").join(format!("{}.log", run.index));
+    let out = std::fs::File::create(&log).with_context(|| format!("creating {}", log.display()))?;
+    let mut command = Command::new(exe);
+    command
+        .args(["sweep", "run-one"])
+        .arg(submission_dir)
+        .args(["--index", &run.index.to_string()])
+        .stdin(Stdio::null())
+        .stdout(out.try_clone()?)
+        .stderr(out);
+    if let Some(gpus) = gpus {
+        command.env("CUDA_VISIBLE_DEVICES", gpus.join(","));
+    }
+    command.spawn().with_context(|| format!("starting {}", exe.display()))
+}
+
 pub fn run_pool(
     registry: &Registry,
     runs: &[&Run],
@@ -75,20 +94,7 @@ pub fn run_pool(
         while slots.len() < width.max(1) {
             let Some(run) = queue.pop() else { break };
             let gpus: Vec<String> = if use_gpus { free_gpus.drain(..gpus_per_run).collect() } else { Vec::new() };
-            let log = submission_dir.join("logs").join(format!("{}.log", run.index));
-            let out = std::fs::File::create(&log).with_context(|| format!("creating {}", log.display()))?;
-            let mut command = Command::new(exe);
-            command
-                .args(["sweep", "run-one"])
-                .arg(submission_dir)
-                .args(["--index", &run.index.to_string()])
-                .stdin(Stdio::null())
-                .stdout(out.try_clone()?)
-                .stderr(out);
-            if use_gpus {
-                command.env("CUDA_VISIBLE_DEVICES", gpus.join(","));
-            }
-            let child = command.spawn().with_context(|| format!("starting {}", exe.display()))?;
+            let child = start_run(exe, submission_dir, run, use_gpus.then_some(&gpus))?;
             eprintln!(
                 "[{}/{total} done] started run {} ({}): {}",
                 summary.complete + summary.failed.len(),
