@@ -22,7 +22,7 @@ use coinbench_demos::generate::{generate, GenerateConfig};
 use coinbench_demos::store::DemoStore;
 use coinbench_train::evaluate::{EvalOutcome, EvalRound, EvalSetup, Evaluator, PolicyActor, RandomActor};
 use coinbench_train::policy::{Policy, PolicyConfig};
-use coinbench_train::trainer::{train, Strategy, TrainConfig};
+use coinbench_train::trainer::{train, Learner, Strategy, TrainConfig};
 
 /// What the command line asks for.
 #[derive(Debug, Clone)]
@@ -369,12 +369,11 @@ pub fn run_seed(req: &RunRequest) -> Result<RunResult> {
     train_cfg.resume_after_epoch = resume_after_epoch;
     let mut evaluator = Evaluator::new(eval_setup(&req.preset, &task, &run.spec, req.show_progress))?;
     let m = &models;
+    let learner =
+        Learner { encoder: m.encoder.as_ref(), encoder_vs: &m.encoder_vs, policy: &m.policy, policy_vs: &m.policy_vs };
     let trained = train(
         &train_cfg,
-        m.encoder.as_ref(),
-        &m.encoder_vs,
-        &m.policy,
-        &m.policy_vs,
+        learner,
         &store,
         &mut |epoch| run.on_eval(epoch, m, &mut evaluator, train_cfg.crop),
         &mut |_| {},

@@ -428,7 +428,7 @@ pub fn train_memory_run(
     micro_batch: Option<usize>,
     steps: usize,
 ) -> Result<MemoryPoint> {
-    use crate::trainer::{train, Strategy, TrainConfig, TrainRecipe};
+    use crate::trainer::{train, Learner, Strategy, TrainConfig, TrainRecipe};
     let started = Instant::now();
     let store = coinbench_demos::store::DemoStore::open(store_dir)?;
     let BenchModel { encoder_vs: vs, encoder, policy_vs: pvs, policy } =
@@ -439,7 +439,13 @@ pub fn train_memory_run(
         show_progress: false,
         ..TrainConfig::with_recipe(recipe, Strategy::Finetune, Device::Cpu, 0, model)
     };
-    train(&cfg, encoder.as_ref(), &vs, &policy, &pvs, &store, &mut |_| Ok(0.0), &mut |_| {})?;
+    train(
+        &cfg,
+        Learner { encoder: encoder.as_ref(), encoder_vs: &vs, policy: &policy, policy_vs: &pvs },
+        &store,
+        &mut |_| Ok(0.0),
+        &mut |_| {},
+    )?;
     let peak = peak_rss_bytes().context("reading VmHWM from /proc/self/status")?;
     let store_bytes = std::fs::metadata(store_dir.join(coinbench_demos::store::FRAMES_FILE))?.len();
     Ok(MemoryPoint {

@@ -145,6 +145,15 @@ struct Slot {
     successes: Vec<bool>,
 }
 
+/// The evaluation's episodes: which env plays which, their scores so far, the next to start.
+struct Episodes<'a> {
+    slots: Vec<Slot>,
+    scores: Vec<f64>,
+    returns: Vec<f64>,
+    next: usize,
+    seeds: &'a [u64],
+}
+
 /// Which episodes an evaluation runs: those of evaluation `evaluation` (0-based) of a
 /// run with seed `seed` ([`TaskSpec::eval_episode_seed`]).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -198,17 +207,20 @@ impl Evaluator {
         let n = self.vector.num_envs();
         let bar = coinbench_core::progress::bar(self.setup.show_progress, episodes, "eval episodes");
 
-        let mut slots = vec![Slot { episode: None, ret: 0.0, successes: Vec::new() }; n];
-        let mut scores = vec![f64::NAN; episodes];
-        let mut returns = vec![f64::NAN; episodes];
-        let mut next_episode = 0;
+        let mut book = Episodes {
+            slots: vec![Slot { episode: None, ret: 0.0, successes: Vec::new() }; n],
+            scores: vec![f64::NAN; episodes],
+            returns: vec![f64::NAN; episodes],
+            next: 0,
+            seeds: episode_seeds,
+        };
         let mut seeds = vec![None; n];
-        for (i, slot) in slots.iter_mut().enumerate() {
-            if next_episode < episodes {
-                slot.episode = Some(next_episode);
-                seeds[i] = Some(episode_seeds[next_episode]);
+        for (i, slot) in book.slots.iter_mut().enumerate() {
+            if book.next < episodes {
+                slot.episode = Some(book.next);
+                seeds[i] = Some(episode_seeds[book.next]);
                 actor.reset(i);
-                next_episode += 1;
+                book.next += 1;
             }
         }
         self.vector.reset(&seeds)?;
@@ -227,32 +239,16 @@ impl Evaluator {
         'outer: loop {
             for (g, group) in groups.iter().enumerate() {
                 if pending == Some(g) {
-                    env_steps += self.finish_step(
-                        &mut slots,
-                        &mut scores,
-                        &mut returns,
-                        &mut next_episode,
-                        episode_seeds,
-                        actor,
-                        &bar,
-                    )?;
+                    env_steps += self.finish_step(&mut book, actor, &bar)?;
                     pending = None;
                 }
-                let active: Vec<usize> = group.iter().copied().filter(|&i| slots[i].episode.is_some()).collect();
+                let active: Vec<usize> = group.iter().copied().filter(|&i| book.slots[i].episode.is_some()).collect();
                 if active.is_empty() {
                     continue;
                 }
                 let chosen = self.act(actor, &active)?;
                 if let Some(_other) = pending.take() {
-                    env_steps += self.finish_step(
-                        &mut slots,
-                        &mut scores,
-                        &mut returns,
-                        &mut next_episode,
-                        episode_seeds,
-                        actor,
-                        &bar,
-                    )?;
+                    env_steps += self.finish_step(&mut book, actor, &bar)?;
                 }
                 for (j, &i) in active.iter().enumerate() {
                     actions[i * action_dim..(i + 1) * action_dim]
@@ -261,16 +257,16 @@ impl Evaluator {
                 self.vector.step_async(&actions, Some(&active))?;
                 pending = Some(g);
             }
-            if pending.is_none() && slots.iter().all(|s| s.episode.is_none()) {
+            if pending.is_none() && book.slots.iter().all(|s| s.episode.is_none()) {
                 break 'outer;
             }
         }
         bar.finish_and_clear();
-        let score = scores.iter().sum::<f64>() / episodes.max(1) as f64;
+        let score = book.scores.iter().sum::<f64>() / episodes.max(1) as f64;
         Ok(EvalOutcome {
             score,
-            episode_scores: scores,
-            episode_returns: returns,
+            episode_scores: book.scores,
+            episode_returns: book.returns,
             episode_seeds: episode_seeds.to_vec(),
             env_steps,
             wall_s: started.elapsed().as_secs_f64(),
@@ -308,14 +304,11 @@ impl Evaluator {
     #[allow(clippy::too_many_arguments)]
     fn finish_step(
         &mut self,
-        slots: &mut [Slot],
-        scores: &mut [f64],
-        returns: &mut [f64],
-        next_episode: &mut usize,
-        episode_seeds: &[u64],
+        book: &mut Episodes,
         actor: &mut dyn Actor,
         bar: &indicatif::ProgressBar,
     ) -> Result<usize> {
+        let Episodes { slots, scores, returns, next: next_episode, seeds: episode_seeds } = book;
         let stepped = self.vector.step_wait()?;
         let mut resets = vec![None; self.vector.num_envs()];
         let mut any_reset = false;

@@ -523,10 +523,6 @@ fn check_shapes(encoder: &dyn Encoder, policy: &Policy, store: &DemoStore) -> Re
     Ok(())
 }
 
-/// Trains `policy` (and, for finetune/peft, `encoder`) on `store`, calling `eval(epoch)`
-/// after the epochs [`TrainConfig::evaluates_after`] names and `on_epoch` after every
-/// epoch. The variables live in `enc_vs` and `pol_vs` on `cfg.device`.
-#[allow(clippy::too_many_arguments)]
 fn check_recipe(recipe: &TrainRecipe) -> Result<()> {
     if recipe.epochs == 0 || recipe.batch_size < 2 {
         bail!(
@@ -613,16 +609,27 @@ fn backward_batch(
     batch_loss
 }
 
+/// What training fits: the encoder and the policy, with the variable stores that hold
+/// their parameters (on `TrainConfig::device`).
+#[derive(Clone, Copy)]
+pub struct Learner<'a> {
+    pub encoder: &'a dyn Encoder,
+    pub encoder_vs: &'a VarStore,
+    pub policy: &'a Policy,
+    pub policy_vs: &'a VarStore,
+}
+
+/// Trains the learner's policy (and, for finetune/peft, its encoder) on `store`, calling
+/// `eval(epoch)` after the epochs [`TrainConfig::evaluates_after`] names and `on_epoch`
+/// after every epoch.
 pub fn train(
     cfg: &TrainConfig,
-    encoder: &dyn Encoder,
-    enc_vs: &VarStore,
-    policy: &Policy,
-    pol_vs: &VarStore,
+    learner: Learner,
     store: &DemoStore,
     eval: &mut dyn FnMut(usize) -> Result<f64>,
     on_epoch: &mut dyn FnMut(&EpochReport),
 ) -> Result<TrainSummary> {
+    let Learner { encoder, encoder_vs: enc_vs, policy, policy_vs: pol_vs } = learner;
     let started = Instant::now();
     check_shapes(encoder, policy, store)?;
     check_recipe(&cfg.recipe)?;
