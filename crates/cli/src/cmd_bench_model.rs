@@ -175,6 +175,21 @@ fn start_torch(threads: i32, device: Device, malloc: TorchMalloc) -> Result<Refe
     ReferenceProcess::start(&script, &args, &env)
 }
 
+/// One model's speeds on each side and, with PyTorch measured, tch time / PyTorch time
+/// as the median of the rounds' ratios (≤ 1: tch is no slower).
+fn model_entry(tch_rounds: &[Times], torch_rounds: &[Times], round: &Round) -> serde_json::Value {
+    let mut entry = json!({ "tch": Speeds::from_median_times(tch_rounds, round) });
+    if !torch_rounds.is_empty() {
+        let ratios: Vec<Times> =
+            tch_rounds.iter().zip(torch_rounds).map(|(o, t)| [o[0] / t[0], o[1] / t[1], o[2] / t[2]]).collect();
+        let r = |i: usize| median(ratios.iter().map(|x| x[i]).collect());
+        entry["torch"] = json!(Speeds::from_median_times(torch_rounds, round));
+        entry["time_ratio"] = json!({ "latency": r(0), "throughput": r(1), "train": r(2) });
+        entry["time_ratio_by_round"] = json!(ratios);
+    }
+    entry
+}
+
 impl BenchModelArgs {
     pub fn run(self) -> Result<()> {
         let rounds = if self.quick { 1 } else { self.rounds.max(1) };
@@ -221,19 +236,7 @@ impl BenchModelArgs {
                     torch_rounds.push(theirs);
                 }
             }
-            let mut entry = json!({ "tch": Speeds::from_median_times(&tch_rounds, &round) });
-            if !torch_rounds.is_empty() {
-                let ratios: Vec<Times> = tch_rounds
-                    .iter()
-                    .zip(&torch_rounds)
-                    .map(|(o, t)| [o[0] / t[0], o[1] / t[1], o[2] / t[2]])
-                    .collect();
-                let r = |i: usize| median(ratios.iter().map(|x| x[i]).collect());
-                entry["torch"] = json!(Speeds::from_median_times(&torch_rounds, &round));
-                // tch time / PyTorch time, the median of the rounds' ratios: ≤ 1 means tch is no slower.
-                entry["time_ratio"] = json!({ "latency": r(0), "throughput": r(1), "train": r(2) });
-                entry["time_ratio_by_round"] = json!(ratios);
-            }
+            let entry = model_entry(&tch_rounds, &torch_rounds, &round);
             println!("{m}: {}", serde_json::to_string(&entry)?);
             results.insert(m.to_string(), entry);
         }

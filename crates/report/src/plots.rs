@@ -275,9 +275,14 @@ impl Figure for BarsFigure {
             .collect();
         let has_paper = !paper_ticks.is_empty();
         chart.draw_series(paper_ticks).map_err(plot_error)?;
+        self.draw_legend(area, has_paper)
+    }
+}
 
-        // The legend sits in the margin right of the plot; plotters' own series
-        // labels are clipped there, so it is drawn on the whole area.
+impl BarsFigure {
+    /// The legend sits in the margin right of the plot; plotters' own series labels
+    /// are clipped there, so it is drawn on the whole area.
+    fn draw_legend<DB: DrawingBackend>(&self, area: &DrawingArea<DB, Shift>, has_paper: bool) -> anyhow::Result<()> {
         let (area_width, _) = area.dim_in_pixel();
         let x = area_width as i32 - LEGEND_WIDTH as i32 + 16;
         let label_style = TextStyle::from(("sans-serif", 14).into_font()).pos(Pos::new(HPos::Left, VPos::Center));
