@@ -417,14 +417,7 @@ fn read_checked(dir: &Path, meta: &DemoMeta, name: &str, want_bytes: u64) -> Res
         .with_context(|| format!("cannot read {}", path.display()))?;
     let digest = hex::encode(Sha256::digest(&data));
     if digest != record.sha256 {
-        bail!(
-            "{} is corrupt: its sha256 {} differs from the {} recorded in {}; {}",
-            path.display(),
-            digest,
-            record.sha256,
-            META_FILE,
-            meta.remedy(dir)
-        );
+        return Err(corrupt(&path, &digest, &record.sha256, &meta.remedy(dir)));
     }
     Ok(data)
 }
@@ -448,6 +441,14 @@ fn check_size<'m>(dir: &Path, meta: &'m DemoMeta, name: &str, want_bytes: u64) -
         );
     }
     Ok(record)
+}
+
+/// The error for a store file whose bytes do not hash to what the store recorded.
+fn corrupt(path: &Path, digest: &str, recorded: &str, remedy: &str) -> anyhow::Error {
+    anyhow::anyhow!(
+        "{} is corrupt: its sha256 {digest} differs from the {recorded} recorded in {META_FILE}; {remedy}",
+        path.display()
+    )
 }
 
 impl DemoStore {
@@ -632,14 +633,7 @@ impl DemoStore {
                 coinbench_core::sha256_of_file(&path)?
             };
             if digest != record.sha256 {
-                bail!(
-                    "{} is corrupt: its sha256 {} differs from the {} recorded in {}; {}",
-                    path.display(),
-                    digest,
-                    record.sha256,
-                    META_FILE,
-                    self.meta.remedy(&self.dir)
-                );
+                return Err(corrupt(&path, &digest, &record.sha256, &self.meta.remedy(&self.dir)));
             }
         }
         Ok(())

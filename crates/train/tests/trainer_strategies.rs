@@ -102,6 +102,25 @@ fn changed(before: &HashMap<String, Tensor>, vs: &nn::VarStore) -> Vec<String> {
     names
 }
 
+/// The learner of a test: an encoder and a policy with their variable stores.
+fn learner<'a>(
+    encoder: &'a dyn Encoder,
+    enc_vs: &'a nn::VarStore,
+    policy: &'a Policy,
+    pol_vs: &'a nn::VarStore,
+) -> Learner<'a> {
+    Learner { encoder, encoder_vs: enc_vs, policy, policy_vs: pol_vs }
+}
+
+/// `train` without evaluations or an epoch callback.
+fn fit(
+    cfg: &TrainConfig,
+    learner: Learner,
+    store: &DemoStore,
+) -> anyhow::Result<coinbench_train::trainer::TrainSummary> {
+    train(cfg, learner, store, &mut no_eval, &mut |_| {})
+}
+
 fn no_eval(_: usize) -> anyhow::Result<f64> {
     Ok(0.0)
 }
@@ -117,14 +136,7 @@ fn frozen_encodes_each_frame_exactly_once_and_keeps_the_encoder() {
     let (pol_vs, policy) = policy_for(encoder.as_ref(), 2);
     let policy_before = snapshot(&pol_vs);
     let cfg = config(Strategy::Frozen, &cache, 2);
-    let first = train(
-        &cfg,
-        Learner { encoder: encoder.as_ref(), encoder_vs: &enc_vs, policy: &policy, policy_vs: &pol_vs },
-        &store,
-        &mut no_eval,
-        &mut |_| {},
-    )
-    .unwrap();
+    let first = fit(&cfg, learner(encoder.as_ref(), &enc_vs, &policy, &pol_vs), &store).unwrap();
     assert_eq!(first.frames_encoded_for_cache, EPISODES * STEPS, "every demo frame encoded once");
     assert!(!first.feature_cache_hit);
     assert!(changed(&before, &enc_vs).is_empty(), "frozen must not change the encoder");
@@ -134,28 +146,14 @@ fn frozen_encodes_each_frame_exactly_once_and_keeps_the_encoder() {
     // Another seed reuses the cache: no frame is encoded again.
     let (pol_vs2, policy2) = policy_for(encoder.as_ref(), 3);
     let cfg2 = TrainConfig { seed: 200, ..cfg.clone() };
-    let second = train(
-        &cfg2,
-        Learner { encoder: encoder.as_ref(), encoder_vs: &enc_vs, policy: &policy2, policy_vs: &pol_vs2 },
-        &store,
-        &mut no_eval,
-        &mut |_| {},
-    )
-    .unwrap();
+    let second = fit(&cfg2, learner(encoder.as_ref(), &enc_vs, &policy2, &pol_vs2), &store).unwrap();
     assert_eq!(second.frames_encoded_for_cache, 0);
     assert!(second.feature_cache_hit);
     assert_eq!(second.feature_cache, first.feature_cache);
 
     // Other weights are another cache entry.
     let (other_vs, other) = build_vit("vit-ti16", 7);
-    let third = train(
-        &cfg,
-        Learner { encoder: other.as_ref(), encoder_vs: &other_vs, policy: &policy2, policy_vs: &pol_vs2 },
-        &store,
-        &mut no_eval,
-        &mut |_| {},
-    )
-    .unwrap();
+    let third = fit(&cfg, learner(other.as_ref(), &other_vs, &policy2, &pol_vs2), &store).unwrap();
     assert_eq!(third.frames_encoded_for_cache, EPISODES * STEPS);
     assert_ne!(third.feature_cache, first.feature_cache);
 }
@@ -172,14 +170,7 @@ fn same_seed_same_result() {
     let run = || {
         let (mut pol_vs, policy) = policy_for(encoder.as_ref(), 5);
         pol_vs.copy(&init_vs).unwrap();
-        let summary = train(
-            &cfg,
-            Learner { encoder: encoder.as_ref(), encoder_vs: &enc_vs, policy: &policy, policy_vs: &pol_vs },
-            &store,
-            &mut no_eval,
-            &mut |_| {},
-        )
-        .unwrap();
+        let summary = fit(&cfg, learner(encoder.as_ref(), &enc_vs, &policy, &pol_vs), &store).unwrap();
         (snapshot(&pol_vs), summary.epochs.last().unwrap().mean_loss)
     };
     let (a, loss_a) = run();
@@ -198,14 +189,7 @@ fn finetune_changes_the_encoder() {
     let before = snapshot(&enc_vs);
     let (pol_vs, policy) = policy_for(encoder.as_ref(), 2);
     let cfg = config(Strategy::Finetune, &tmp.path().join("cache"), 1);
-    let summary = train(
-        &cfg,
-        Learner { encoder: encoder.as_ref(), encoder_vs: &enc_vs, policy: &policy, policy_vs: &pol_vs },
-        &store,
-        &mut no_eval,
-        &mut |_| {},
-    )
-    .unwrap();
+    let summary = fit(&cfg, learner(encoder.as_ref(), &enc_vs, &policy, &pol_vs), &store).unwrap();
     assert_eq!(summary.frames_encoded_for_cache, 0);
     assert!(summary.feature_cache.is_none());
     let moved = changed(&before, &enc_vs);
@@ -217,14 +201,7 @@ fn finetune_changes_the_encoder() {
     // Micro-batches accumulate gradients into one step per batch.
     let before = snapshot(&enc_vs);
     let cfg = TrainConfig { recipe: TrainRecipe { micro_batch: Some(4), ..cfg.recipe.clone() }, ..cfg };
-    train(
-        &cfg,
-        Learner { encoder: encoder.as_ref(), encoder_vs: &enc_vs, policy: &policy, policy_vs: &pol_vs },
-        &store,
-        &mut no_eval,
-        &mut |_| {},
-    )
-    .unwrap();
+    fit(&cfg, learner(encoder.as_ref(), &enc_vs, &policy, &pol_vs), &store).unwrap();
     assert!(!changed(&before, &enc_vs).is_empty());
 }
 
@@ -237,14 +214,7 @@ fn peft_changes_only_the_added_parameters() {
     let before = snapshot(&enc_vs);
     let (pol_vs, policy) = policy_for(encoder.as_ref(), 2);
     let cfg = config(Strategy::Peft, &tmp.path().join("cache"), 1);
-    train(
-        &cfg,
-        Learner { encoder: encoder.as_ref(), encoder_vs: &enc_vs, policy: &policy, policy_vs: &pol_vs },
-        &store,
-        &mut no_eval,
-        &mut |_| {},
-    )
-    .unwrap();
+    fit(&cfg, learner(encoder.as_ref(), &enc_vs, &policy, &pol_vs), &store).unwrap();
     let moved = changed(&before, &enc_vs);
     assert!(!moved.is_empty());
     for name in &moved {
@@ -256,14 +226,7 @@ fn peft_changes_only_the_added_parameters() {
     // Without added parameters peft has nothing to train in the encoder: a clear error.
     let (plain_vs, plain) = build_vit("vit-ti16", 1);
     let (pol_vs, policy) = policy_for(plain.as_ref(), 2);
-    let err = train(
-        &cfg,
-        Learner { encoder: plain.as_ref(), encoder_vs: &plain_vs, policy: &policy, policy_vs: &pol_vs },
-        &store,
-        &mut no_eval,
-        &mut |_| {},
-    )
-    .unwrap_err();
+    let err = fit(&cfg, learner(plain.as_ref(), &plain_vs, &policy, &pol_vs), &store).unwrap_err();
     assert!(err.to_string().contains("peft"), "{err}");
 }
 
@@ -309,14 +272,7 @@ fn behaviour_cloning_fits_the_demos() {
     let (pol_vs, policy) = policy_for(encoder.as_ref(), 2);
     let initial = bc_loss(encoder.as_ref(), &policy, &store, SIZE as i64, Device::Cpu, 16).unwrap();
     let cfg = config(Strategy::Frozen, &tmp.path().join("cache"), 80);
-    let summary = train(
-        &cfg,
-        Learner { encoder: encoder.as_ref(), encoder_vs: &enc_vs, policy: &policy, policy_vs: &pol_vs },
-        &store,
-        &mut no_eval,
-        &mut |_| {},
-    )
-    .unwrap();
+    let summary = fit(&cfg, learner(encoder.as_ref(), &enc_vs, &policy, &pol_vs), &store).unwrap();
     let fitted = bc_loss(encoder.as_ref(), &policy, &store, SIZE as i64, Device::Cpu, 16).unwrap();
     eprintln!("BC loss on the demos: {initial:.4} before, {fitted:.4} after training");
     assert!(fitted < 0.1 * initial, "loss {initial} → {fitted}");
@@ -353,13 +309,6 @@ fn a_policy_that_does_not_fit_the_demos_is_refused() {
     let pol_vs = nn::VarStore::new(Device::Cpu);
     let policy = Policy::new(&pol_vs.root(), PolicyConfig::new(encoder.feature_dim(), PROPRIO_DIM as i64, 5));
     let cfg = config(Strategy::Frozen, &tmp.path().join("cache"), 1);
-    let err = train(
-        &cfg,
-        Learner { encoder: encoder.as_ref(), encoder_vs: &enc_vs, policy: &policy, policy_vs: &pol_vs },
-        &store,
-        &mut no_eval,
-        &mut |_| {},
-    )
-    .unwrap_err();
+    let err = fit(&cfg, learner(encoder.as_ref(), &enc_vs, &policy, &pol_vs), &store).unwrap_err();
     assert!(err.to_string().contains("5 actions") && err.to_string().contains("have 2"), "{err}");
 }
