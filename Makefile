@@ -67,7 +67,7 @@ test: .cargo/config.toml
 	  status=0; cargo test --release --workspace || status=$$?; $(CLUSTER) down; exit $$status; fi
 
 ## lint: the checks CI runs before the tests (one style, no clippy warnings)
-lint:
+lint: .cargo/config.toml
 	cargo fmt --all -- --check
 	cargo clippy --release --workspace --all-targets -- -D warnings
 
