@@ -29,9 +29,11 @@ from coinbench_envs import experts, make  # noqa: E402
 TRAIN_SEEDS, SELECT_SEEDS, QUALITY_SEEDS = 1_000_000, 30_000, 20_000
 
 
-def rollout(env, teacher, horizon, seed, learner=None, beta=1.0, rng=None):
+def rollout(env, teacher, horizon, seed, learner=None, beta=1.0, rng=None, noise=0.0):
     """One episode driven by `learner` (or the teacher, with probability `beta` per
-    step); every observation is labelled with the teacher's action."""
+    step); every observation is labelled with the teacher's action. With `noise`, the
+    env executes the chosen action plus Gaussian noise of that std (DART), so that the
+    labelled states include the ones a slightly wrong policy reaches."""
     obs = env.reset(seed)
     teacher.reset()
     inputs, labels, success, q_prev = [], [], [], None
@@ -43,6 +45,8 @@ def rollout(env, teacher, horizon, seed, learner=None, beta=1.0, rng=None):
         act = label if learner is None or (beta > 0 and rng.random() < beta) else learner(x)
         inputs.append(x)
         labels.append(label)
+        if noise:
+            act = np.clip(np.asarray(act) + noise * rng.standard_normal(len(act)), -1, 1)
         obs, _, done, info = env.step(np.asarray(act, np.float32))
         success.append(info["success"])
         if done:
@@ -101,6 +105,8 @@ def main():
     ap.add_argument("--lr", type=float, default=1e-3)
     ap.add_argument("--select-episodes", type=int, default=20)
     ap.add_argument("--quality-episodes", type=int, default=100)
+    ap.add_argument("--noise", type=float, default=0.0,
+                    help="std of the noise on the executed actions while collecting labels (DART); 0: plain DAgger")
     ap.add_argument("--out", default=os.path.join(ROOT, "envs", "experts", "adroit-relocate"))
     args = ap.parse_args()
     torch.manual_seed(args.seed)
@@ -111,7 +117,7 @@ def main():
     teacher = experts.RelocateScripted(spec)
     started = time.time()
 
-    data = [rollout(env, teacher, horizon, TRAIN_SEEDS + k) for k in range(args.initial)]
+    data = [rollout(env, teacher, horizon, TRAIN_SEEDS + k, rng=rng, noise=args.noise) for k in range(args.initial)]
     inputs, labels = np.concatenate([d[0] for d in data]), np.concatenate([d[1] for d in data])
     # The input scaling is fixed by the teacher's own episodes, so that every fit (and
     # the expert at run time) normalises alike.
@@ -128,7 +134,8 @@ def main():
             best = (score, net, it)
         beta = 0.5 ** (it + 1)
         policy = lambda x: net(torch.tensor(x, dtype=torch.float32)[None]).detach().numpy()[0].clip(-1, 1)  # noqa: E731
-        new = [rollout(env, teacher, horizon, next_seed + k, policy, beta, rng) for k in range(args.per_iteration)]
+        new = [rollout(env, teacher, horizon, next_seed + k, policy, beta, rng, args.noise)
+               for k in range(args.per_iteration)]
         next_seed += args.per_iteration
         inputs = np.concatenate([inputs] + [d[0] for d in new])
         labels = np.concatenate([labels] + [d[1] for d in new])
