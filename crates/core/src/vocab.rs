@@ -86,6 +86,11 @@ impl Strategy {
         }
     }
 
+    /// Whether the encoder has parameters to train (finetune, and PEFT's added modules).
+    pub fn trains_encoder(self) -> bool {
+        self != Strategy::Frozen
+    }
+
     /// The word the paper's row names use.
     pub fn paper_word(self) -> &'static str {
         match self {

@@ -558,7 +558,7 @@ fn build_optimizer(
     enc_vs: &VarStore,
     pol_vs: &VarStore,
 ) -> Result<GroupedOptimizer> {
-    let encoder_trains = cfg.strategy != Strategy::Frozen;
+    let encoder_trains = cfg.strategy.trains_encoder();
     let optimizer = GroupedOptimizer::for_encoder_and_policy(
         encoder_trains.then_some((encoder, enc_vs)),
         pol_vs,
@@ -640,7 +640,7 @@ pub fn train(
         Strategy::Frozen => Some(frozen_features(cfg, encoder, enc_vs, store)?),
         Strategy::Finetune | Strategy::Peft => None,
     };
-    let encoder_trains = cfg.strategy != Strategy::Frozen;
+    let encoder_trains = cfg.strategy.trains_encoder();
     let mut optimizer = build_optimizer(cfg, encoder, enc_vs, pol_vs)?;
 
     let num_samples = store.num_frames();
@@ -713,7 +713,7 @@ impl EpochPass<'_> {
             if cfg.max_steps.is_some_and(|m| *step >= m) {
                 break;
             }
-            let encoder_lr_factor = (cfg.strategy != Strategy::Frozen).then(|| self.schedule.factor(*step));
+            let encoder_lr_factor = cfg.strategy.trains_encoder().then(|| self.schedule.factor(*step));
             let batch_loss = step_on_batch(optimizer, encoder_lr_factor, epoch, || {
                 backward_batch(cfg, self.encoder, self.policy, self.store, self.cache, batch)
             })?;
