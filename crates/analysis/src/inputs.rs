@@ -158,7 +158,7 @@ pub fn task_store(task: &str, preset: &str) -> Result<PathBuf> {
 /// Frames of one task's demo store.
 pub struct Frames {
     pub task: String,
-    pub domain: String,
+    pub domain: coinbench_core::Domain,
     pub store: PathBuf,
     pub frames_sha256: String,
     /// Global row indices in the store.
@@ -180,7 +180,7 @@ pub fn frames_from_store(dir: &Path, count: usize) -> Result<Frames> {
     let meta = store.meta();
     Ok(Frames {
         task: meta.task.clone(),
-        domain: meta.domain.clone(),
+        domain: meta.domain,
         store: dir.to_path_buf(),
         frames_sha256: store.frames_sha256().to_string(),
         pixels: gather_frames(&store, &indices, Device::Cpu),

@@ -28,8 +28,8 @@ pub enum Fusion {
 
 impl Fusion {
     /// The paper's choice: the head with the maximum weight, the minimum for DMC.
-    pub fn for_domain(domain: &str) -> Fusion {
-        if domain == "dmc" {
+    pub fn for_domain(domain: coinbench_core::Domain) -> Fusion {
+        if domain == coinbench_core::Domain::Dmc {
             Fusion::Min
         } else {
             Fusion::Max
@@ -119,7 +119,7 @@ pub fn run(
     ensure!(keep > 0.0 && keep <= 1.0, "--keep {keep} is not a fraction in (0, 1]");
     let mut written = Vec::new();
     for f in frames {
-        let fusion = fusion.unwrap_or_else(|| Fusion::for_domain(&f.domain));
+        let fusion = fusion.unwrap_or_else(|| Fusion::for_domain(f.domain));
         let (n, h, w, _) = f.pixels.size4().unwrap();
         ensure!(
             h == CROP as i64 && w == CROP as i64,

@@ -122,7 +122,7 @@ fn identity_attention_rolls_out_to_the_identity() {
 fn write_store(dir: &Path) {
     let meta = DemoMeta::new(
         "metaworld-drawer-open",
-        "metaworld",
+        coinbench_core::Domain::Metaworld,
         [224, 224, 3],
         4,
         4,

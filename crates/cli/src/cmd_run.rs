@@ -31,8 +31,8 @@ pub struct RunArgs {
     /// Rerun seeds whose result is already complete.
     #[arg(long)]
     pub force: bool,
-    /// Continue an interrupted run from its last evaluation (the weights then, the
-    /// evaluations so far, the same data order and schedule; the optimiser restarts).
+    /// Continue an interrupted run from its last evaluation (the weights and the
+    /// optimiser's state then, the evaluations so far, the same data order and schedule).
     #[arg(long)]
     pub resume: bool,
     /// No progress bars.
@@ -225,6 +225,7 @@ impl DemosCommand {
             DemosCommand::Import { task, pickle, preset } => {
                 let preset = Preset::named(&preset)?;
                 let spec = TaskSpec::load(&task)?;
+                let preset = preset.for_task(&spec)?;
                 let dir = demos_dir(&preset, &spec.id);
                 let store = coinbench_demos::import::import_demos(&dir, &preset.task(&spec), &preset.render, &pickle)?;
                 println!("{}", inspect(&store));
@@ -268,7 +269,7 @@ impl ProtocolArgs {
             None => coinbench_core::all_tasks()?,
         };
         for spec in &specs {
-            let table = ProtocolTable::new(spec, &preset, &reference);
+            let table = ProtocolTable::new(spec, &preset.for_task(spec)?, &reference);
             if self.json {
                 println!("{}", serde_json::to_string(&table)?);
             } else {

@@ -1,5 +1,7 @@
 //! An interrupted run, killed for real: its result never reads as complete, and
-//! `--resume` finishes it from its last evaluation without redoing that one.
+//! `--resume` finishes it from its last evaluation without redoing that one, with the
+//! optimiser's state (that this equals an unbroken run bit for bit is
+//! `train/tests/trainer_strategies.rs::a_resumed_run_equals_an_unbroken_one_bit_for_bit`).
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -62,11 +64,13 @@ fn a_killed_run_reads_as_unfinished_and_resume_completes_it() {
         let inode = |dir: &Path| std::os::unix::fs::MetadataExt::ino(&std::fs::metadata(dir.join(file)).unwrap());
         assert_eq!(inode(&best), inode(&snapshot), "{file} of the snapshot is not the best checkpoint's");
     }
+    assert!(snapshot.join("optimizer.safetensors").is_file(), "the snapshot keeps the optimiser's moments");
 
     let out = coinbench(results.path()).args(TRAIN).arg("--resume").output().unwrap();
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "{stderr}");
     assert!(stderr.contains("resuming after epoch 2 of 3 (1 evaluations kept)"), "{stderr}");
+    assert!(!stderr.contains("moments restart"), "the optimiser state was not taken back: {stderr}");
     let done = read(&path);
     assert_eq!(done["status"], "complete", "{done}");
     let epochs: Vec<u64> =

@@ -121,6 +121,16 @@ pub struct TaskSpec {
     /// How a learned expert is trained (only for `expert: "sac"`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub expert_training: Option<ExpertTraining>,
+    /// Std of the Gaussian noise added to the actions the env executes while demos are
+    /// recorded; the demo stores the expert's clean action (DART). The demos then show the
+    /// expert recovering from small errors, the errors a BC policy makes. 0 (the default)
+    /// records the expert as it acts. See the README's Experts section for why relocate needs it.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub demo_action_noise: f64,
+}
+
+fn is_zero(x: &f64) -> bool {
+    *x == 0.0
 }
 
 /// The recipe of a learned expert: enough to retrain it reproducibly.
@@ -165,6 +175,12 @@ impl TaskSpec {
         }
         if spec.demo_keep == DemoKeep::Successful && spec.metric != Metric::Success {
             return Err(invalid("`demo_keep: successful` needs a success-scored task (metric `success`)".into()));
+        }
+        if !(spec.demo_action_noise.is_finite() && (0.0..1.0).contains(&spec.demo_action_noise)) {
+            return Err(invalid(format!(
+                "`demo_action_noise` is {}: it is a std of noise on actions in [-1, 1], in [0, 1)",
+                spec.demo_action_noise
+            )));
         }
         let stem = path.file_stem().map(|s| s.to_string_lossy().to_string()).unwrap_or_default();
         if stem != spec.id {

@@ -1,6 +1,8 @@
 //! Demo generation: the task's expert drives a vector of worker envs, every frame
 //! goes through the same renderer and centre crop as evaluation, and (for tasks
-//! scored by success) only successful episodes are kept.
+//! scored by success) only successful episodes are kept. Where the spec asks for it
+//! (`demo_action_noise`), the env executes the expert's action plus Gaussian noise while
+//! the clean action is recorded (DART), drawn from a stream seeded by the episode's seed.
 
 use std::path::Path;
 
@@ -9,6 +11,9 @@ use coinbench_core::protocol::{center_crop, CROP};
 use coinbench_core::{DemoKeep, RenderSettings, TaskSpec};
 use coinbench_experts::Expert;
 use coinbench_sim::{Placement, VecEnv};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, StandardNormal};
 use serde::Serialize;
 
 use crate::store::{DemoMeta, DemoSource, DemoStore, DemoWriter, EpisodeData, ExpertInfo};
@@ -51,7 +56,12 @@ struct Recording {
     proprio: Vec<f32>,
     rewards: Vec<f32>,
     successes: Vec<bool>,
+    /// The stream of the executed actions' noise (None without noise).
+    noise: Option<ChaCha8Rng>,
 }
+
+/// Keeps the noise stream of an episode apart from anything else seeded by its env seed.
+const NOISE_STREAM: u64 = 0x6e6f_6973_6521;
 
 /// The vector of envs playing the expert's episodes, each recorded as it goes.
 struct Players<'a> {
@@ -87,15 +97,18 @@ impl Players<'_> {
                 if reset_expert {
                     self.expert.reset(i)?;
                 }
+                let noise =
+                    (self.cfg.spec.demo_action_noise > 0.0).then(|| ChaCha8Rng::seed_from_u64(seed ^ NOISE_STREAM));
                 self.recordings[i] =
-                    Recording { seed, init_state: self.vector.physics_state(i)?, ..Default::default() };
+                    Recording { seed, init_state: self.vector.physics_state(i)?, noise, ..Default::default() };
             }
         }
         Ok(())
     }
 
-    /// Records each active env's observation, lets the expert act on it and steps;
-    /// returns the envs that stepped.
+    /// Records each active env's observation, lets the expert act on it and steps (with
+    /// the spec's noise on the executed action; the clean one is recorded); returns the
+    /// envs that stepped.
     fn step(&mut self) -> Result<Vec<usize>> {
         let (n, dim) = (self.active.len(), self.cfg.spec.action_dim);
         let (h, w) = (self.cfg.render.height, self.cfg.render.width);
@@ -109,8 +122,16 @@ impl Players<'_> {
         }
         let chosen = self.expert.act(&idx, &states)?;
         let mut actions = vec![0.0f32; n * dim];
+        let std = self.cfg.spec.demo_action_noise as f32;
         for (j, &i) in idx.iter().enumerate() {
-            actions[i * dim..(i + 1) * dim].copy_from_slice(&chosen[j]);
+            let executed = &mut actions[i * dim..(i + 1) * dim];
+            executed.copy_from_slice(&chosen[j]);
+            if let Some(rng) = self.recordings[i].noise.as_mut() {
+                for a in executed.iter_mut() {
+                    let z: f32 = StandardNormal.sample(rng);
+                    *a += std * z;
+                }
+            }
             self.recordings[i].actions.extend_from_slice(&chosen[j]);
         }
         self.vector.step(&actions, Some(&idx))?;
@@ -132,7 +153,12 @@ fn generated_meta(cfg: &GenerateConfig, expert: &Expert, crop: usize) -> DemoMet
         weights_sha256: expert.weights_sha256().map(String::from),
     };
     let meta = DemoMeta::for_task(spec, crop, cfg.render.describe(spec), expert, DemoSource::Generated);
-    DemoMeta { horizon: Some(spec.horizon), keep: Some(spec.demo_keep), ..meta }
+    DemoMeta {
+        horizon: Some(spec.horizon),
+        keep: Some(spec.demo_keep),
+        action_noise: Some(spec.demo_action_noise),
+        ..meta
+    }
 }
 
 /// Generates `cfg.episodes` demos into a new store at `out` (written atomically).

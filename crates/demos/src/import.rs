@@ -23,7 +23,7 @@ pub fn import_demos(dir: &Path, spec: &TaskSpec, render: &RenderSettings, pickle
     };
     let import = ImportSpec {
         task: spec.id.clone(),
-        domain: spec.domain.name().into(),
+        domain: spec.domain,
         frame_size: coinbench_core::protocol::CROP,
         proprio,
         proprio_dim: spec.proprio.dim,
@@ -50,7 +50,7 @@ pub enum ProprioSource {
 #[derive(Clone, Debug)]
 pub struct ImportSpec {
     pub task: String,
-    pub domain: String,
+    pub domain: coinbench_core::Domain,
     /// Stored frames are `frame_size × frame_size × 3`; larger images are centre-cropped.
     pub frame_size: usize,
     pub proprio: ProprioSource,
@@ -87,7 +87,7 @@ fn imported_meta(spec: &ImportSpec, pickle: &str, action_dim: usize) -> DemoMeta
     let source = DemoSource::Imported { from: pickle.to_string() };
     DemoMeta::new(
         &spec.task,
-        &spec.domain,
+        spec.domain,
         [size, size, 3],
         action_dim,
         spec.proprio_dim,

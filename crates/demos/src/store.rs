@@ -52,14 +52,28 @@ pub const PROPRIO_FILE: &str = "proprio.f32";
 pub const REWARDS_FILE: &str = "rewards.f32";
 pub const SUCCESS_FILE: &str = "success.u8";
 
+/// How a run wants its generated demos made: what [`DemoStore::require_generated_like`]
+/// compares a store's record with.
+#[derive(Clone, Copy, Debug)]
+pub struct DemoRecipe<'a> {
+    pub episodes: usize,
+    /// The horizon the run's episodes are cut at.
+    pub horizon: usize,
+    pub keep: coinbench_core::DemoKeep,
+    pub expert: &'a str,
+    /// sha256 of the task's learned expert's weights now (None: a scripted expert).
+    pub expert_weights: Option<&'a str>,
+    /// The spec's `demo_action_noise`.
+    pub action_noise: f64,
+}
+
 /// Everything `meta.json` holds.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct DemoMeta {
     pub schema_version: u32,
     /// Task id, e.g. `metaworld-drawer-open`.
     pub task: String,
-    /// `adroit`, `metaworld` or `dmc`.
-    pub domain: String,
+    pub domain: coinbench_core::Domain,
     /// `[H, W, 3]` of every stored frame (224×224×3 in practice: already centre-cropped).
     pub frame_shape: [usize; 3],
     pub action_dim: usize,
@@ -79,6 +93,11 @@ pub struct DemoMeta {
     /// specs then said: successes on success-scored tasks, every episode on the others.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub keep: Option<coinbench_core::DemoKeep>,
+    /// Std of the noise on the executed actions while the demos were recorded (the spec's
+    /// `demo_action_noise`; the stored actions are the expert's clean ones). Absent in
+    /// imported stores and in stores made before it was recorded, which had none.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub action_noise: Option<f64>,
     /// Filled by the writer, one record per episode in store order.
     #[serde(default)]
     pub episodes: Vec<EpisodeRecord>,
@@ -92,7 +111,7 @@ impl DemoMeta {
     #[allow(clippy::too_many_arguments)]
     pub fn new(
         task: &str,
-        domain: &str,
+        domain: coinbench_core::Domain,
         frame_shape: [usize; 3],
         action_dim: usize,
         proprio_dim: usize,
@@ -103,7 +122,7 @@ impl DemoMeta {
         DemoMeta {
             schema_version: SCHEMA_VERSION,
             task: task.to_string(),
-            domain: domain.to_string(),
+            domain,
             frame_shape,
             action_dim,
             proprio_dim,
@@ -112,6 +131,7 @@ impl DemoMeta {
             source,
             horizon: None,
             keep: None,
+            action_noise: None,
             episodes: Vec::new(),
             files: BTreeMap::new(),
         }
@@ -125,16 +145,7 @@ impl DemoMeta {
         expert: ExpertInfo,
         source: DemoSource,
     ) -> Self {
-        DemoMeta::new(
-            &spec.id,
-            spec.domain.name(),
-            [crop, crop, 3],
-            spec.action_dim,
-            spec.proprio.dim,
-            render,
-            expert,
-            source,
-        )
+        DemoMeta::new(&spec.id, spec.domain, [crop, crop, 3], spec.action_dim, spec.proprio.dim, render, expert, source)
     }
 
     pub fn frame_bytes(&self) -> usize {
@@ -640,22 +651,13 @@ impl DemoStore {
     }
 
     /// Checks that a generated store is the one a run asks for: as many episodes, the
-    /// same horizon and the same expert. A store left by another preset or an older
+    /// same horizon, expert and action noise. A store left by another preset or an older
     /// spec is named, never silently reused. Imported stores are taken as they are.
-    /// `expert_weights`: sha256 of the task's learned expert's weights now (None: scripted).
-    #[allow(clippy::too_many_arguments)]
-    pub fn require_generated_like(
-        &self,
-        episodes: usize,
-        horizon: usize,
-        keep: coinbench_core::DemoKeep,
-        expert: &str,
-        expert_weights: Option<&str>,
-        preset: &str,
-    ) -> Result<()> {
+    pub fn require_generated_like(&self, wanted: &DemoRecipe, preset: &str) -> Result<()> {
         if self.meta.source != DemoSource::Generated {
             return Ok(());
         }
+        let DemoRecipe { episodes, horizon, keep, expert, expert_weights, action_noise } = *wanted;
         let mut differences = Vec::new();
         if self.num_episodes() != episodes {
             differences.push(format!("it holds {} demos, the run wants {episodes}", self.num_episodes()));
@@ -667,6 +669,12 @@ impl DemoStore {
         if self.meta.keep.is_some_and(|had| had != keep) {
             differences
                 .push(format!("it kept {:?} episodes, the task's spec keeps {keep:?} ones", self.meta.keep.unwrap()));
+        }
+        let noise_had = self.meta.action_noise.unwrap_or(0.0);
+        if noise_had != action_noise {
+            differences.push(format!(
+                "its demos were recorded with action noise {noise_had}, the task's spec says {action_noise}"
+            ));
         }
         if self.meta.expert.name != expert {
             differences.push(format!("its expert is `{}`, the task's is `{expert}`", self.meta.expert.name));
@@ -805,6 +813,9 @@ pub fn inspect(store: &DemoStore) -> String {
     line(format!("task         {} ({})", meta.task, meta.domain));
     line(format!("source       {source}"));
     line(format!("expert       {}  quality: {}", meta.expert.name, meta.expert.quality));
+    if let Some(noise) = meta.action_noise.filter(|&n| n > 0.0) {
+        line(format!("recorded     under action noise std {noise} (DART: the clean actions are stored)"));
+    }
     line(format!(
         "episodes     {}  ({} successful, {:.1}%)  length mean {:.1} (min {}, max {})  return mean {:.2}",
         episodes.len(),

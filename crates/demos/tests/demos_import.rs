@@ -54,7 +54,7 @@ with open(out, "wb") as f:
 fn spec(frame_size: usize, proprio: ProprioSource, proprio_dim: usize, rule: SuccessRule) -> ImportSpec {
     ImportSpec {
         task: "adroit-pen".into(),
-        domain: "adroit".into(),
+        domain: coinbench_core::Domain::Adroit,
         frame_size,
         proprio,
         proprio_dim,
@@ -112,7 +112,7 @@ fn metaworld_pickle_takes_proprio_from_observations() {
     let out = tmp.path().join("store");
     let mut spec = spec(8, ProprioSource::Observations, 4, SuccessRule::FinalStep);
     spec.task = "metaworld-drawer-open".into();
-    spec.domain = "metaworld".into();
+    spec.domain = coinbench_core::Domain::Metaworld;
     let store = import_cortexbench(&pickle, &spec, &out).unwrap();
     assert_eq!(store.proprio(2), &[2.0, 3.0, 4.0, 5.0]);
     assert!(store.meta().episodes[0].success);

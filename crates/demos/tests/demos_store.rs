@@ -4,7 +4,8 @@ use coinbench_core::DemoKeep;
 use std::path::Path;
 
 use coinbench_demos::store::{
-    gather_frames, inspect, partial_dir_of, DemoMeta, DemoSource, DemoStore, DemoWriter, EpisodeData, ExpertInfo,
+    gather_frames, inspect, partial_dir_of, DemoMeta, DemoRecipe, DemoSource, DemoStore, DemoWriter, EpisodeData,
+    ExpertInfo,
 };
 use serde_json::json;
 use tch::Device;
@@ -17,7 +18,7 @@ const PROPRIO_DIM: usize = 3;
 fn meta() -> DemoMeta {
     let meta = DemoMeta::new(
         "metaworld-drawer-open",
-        "metaworld",
+        coinbench_core::Domain::Metaworld,
         [H, W, 3],
         ACTION_DIM,
         PROPRIO_DIM,
@@ -167,14 +168,38 @@ fn missing_or_broken_meta_gives_a_clear_error() {
     assert!(err.contains("meta.json"), "{err}");
 }
 
+/// A run's wanted demos, without action noise.
+fn recipe<'a>(
+    episodes: usize,
+    horizon: usize,
+    keep: DemoKeep,
+    expert: &'a str,
+    weights: Option<&'a str>,
+) -> DemoRecipe<'a> {
+    DemoRecipe { episodes, horizon, keep, expert, expert_weights: weights, action_noise: 0.0 }
+}
+
+#[test]
+fn a_store_recorded_with_other_action_noise_is_refused() {
+    let tmp = tempfile::tempdir().unwrap();
+    // A store from before the noise was recorded had none.
+    let plain = write_store(&tmp.path().join("plain"), &[2]);
+    plain.require_generated_like(&recipe(1, 150, DemoKeep::Successful, "scripted", None), "smoke").unwrap();
+    let noisy = DemoRecipe { action_noise: 0.03, ..recipe(1, 150, DemoKeep::Successful, "scripted", None) };
+    let err = format!("{:#}", plain.require_generated_like(&noisy, "smoke").unwrap_err());
+    assert!(err.contains("recorded with action noise 0, the task's spec says 0.03"), "{err}");
+    let dart = write_store_with(&tmp.path().join("dart"), &[2], DemoMeta { action_noise: Some(0.03), ..meta() });
+    dart.require_generated_like(&noisy, "smoke").unwrap();
+}
+
 #[test]
 fn a_store_of_another_size_horizon_or_expert_is_refused_not_reused() {
     let tmp = tempfile::tempdir().unwrap();
     let store = write_store(&tmp.path().join("demos"), &[2, 3]);
-    store.require_generated_like(2, 150, DemoKeep::Successful, "scripted", None, "smoke").unwrap();
+    store.require_generated_like(&recipe(2, 150, DemoKeep::Successful, "scripted", None), "smoke").unwrap();
     let err = format!(
         "{:#}",
-        store.require_generated_like(25, 500, DemoKeep::Successful, "sac", Some("b0b0"), "paper").unwrap_err()
+        store.require_generated_like(&recipe(25, 500, DemoKeep::Successful, "sac", Some("b0b0")), "paper").unwrap_err()
     );
     assert!(err.contains("holds 2 demos, the run wants 25"), "{err}");
     assert!(err.contains("cut at horizon 150, the run uses horizon 500"), "{err}");
@@ -182,10 +207,10 @@ fn a_store_of_another_size_horizon_or_expert_is_refused_not_reused() {
     assert!(err.contains("--preset paper --force"), "{err}");
     // A store that kept every episode is not one of successes only (nor the other way).
     let all = write_store_with(&tmp.path().join("all"), &[2, 3], DemoMeta { keep: Some(DemoKeep::All), ..meta() });
-    all.require_generated_like(2, 150, DemoKeep::All, "scripted", None, "smoke").unwrap();
+    all.require_generated_like(&recipe(2, 150, DemoKeep::All, "scripted", None), "smoke").unwrap();
     let err = format!(
         "{:#}",
-        all.require_generated_like(2, 150, DemoKeep::Successful, "scripted", None, "smoke").unwrap_err()
+        all.require_generated_like(&recipe(2, 150, DemoKeep::Successful, "scripted", None), "smoke").unwrap_err()
     );
     assert!(err.contains("it kept All episodes, the task's spec keeps Successful ones"), "{err}");
 }
@@ -198,10 +223,10 @@ fn a_store_made_before_its_learned_expert_was_retrained_is_refused() {
         ..meta()
     };
     let store = write_store_with(&tmp.path().join("demos"), &[2], sac(Some("a1a1")));
-    store.require_generated_like(1, 150, DemoKeep::Successful, "sac", Some("a1a1"), "smoke").unwrap();
+    store.require_generated_like(&recipe(1, 150, DemoKeep::Successful, "sac", Some("a1a1")), "smoke").unwrap();
     let err = format!(
         "{:#}",
-        store.require_generated_like(1, 150, DemoKeep::Successful, "sac", Some("c2c2"), "smoke").unwrap_err()
+        store.require_generated_like(&recipe(1, 150, DemoKeep::Successful, "sac", Some("c2c2")), "smoke").unwrap_err()
     );
     assert!(err.contains("sha256 a1a1") && err.contains("sha256 c2c2") && err.contains("retrained"), "{err}");
     assert!(err.contains("--force"), "the message says how to regenerate: {err}");
@@ -209,7 +234,7 @@ fn a_store_made_before_its_learned_expert_was_retrained_is_refused() {
     let old = write_store_with(&tmp.path().join("old"), &[2], sac(None));
     let err = format!(
         "{:#}",
-        old.require_generated_like(1, 150, DemoKeep::Successful, "sac", Some("c2c2"), "smoke").unwrap_err()
+        old.require_generated_like(&recipe(1, 150, DemoKeep::Successful, "sac", Some("c2c2")), "smoke").unwrap_err()
     );
     assert!(err.contains("(unrecorded)"), "{err}");
 }

@@ -4,7 +4,6 @@
 //! Depends on the simulator bridge (and the models crate's layer initialisations); demo
 //! generation (train) uses it.
 
-pub mod adam;
 pub mod checkpoint;
 pub mod expert;
 pub mod learn;

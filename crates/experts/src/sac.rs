@@ -9,8 +9,8 @@ use serde::{Deserialize, Serialize};
 use tch::nn::{self, Module};
 use tch::{Device, Kind, Tensor};
 
-use crate::adam::Adam;
 use crate::replay::Batch;
+use coinbench_models::adam::Adam;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -241,9 +241,9 @@ impl Sac {
         let alpha_vs = nn::VarStore::new(Device::Cpu);
         let log_alpha = alpha_vs.root().var("log_alpha", &[1], nn::Init::Const(cfg.init_temperature.ln()));
         Ok(Sac {
-            actor_opt: Adam::new(&actor.vs, cfg.lr),
-            critic_opt: Adam::new(&critic.vs, cfg.lr),
-            alpha_opt: Adam::new(&alpha_vs, cfg.lr),
+            actor_opt: Adam::of_var_store(&actor.vs, cfg.lr),
+            critic_opt: Adam::of_var_store(&critic.vs, cfg.lr),
+            alpha_opt: Adam::of_var_store(&alpha_vs, cfg.lr),
             actor,
             critic,
             critic_target,

@@ -14,6 +14,7 @@
 //! # anyhow::Ok(())
 //! ```
 
+pub mod adam;
 pub mod adapters;
 pub mod coin;
 pub mod config;

@@ -328,7 +328,7 @@ pub fn plot_domain_bars(set: &TableSet, out: &Path) -> anyhow::Result<Vec<PathBu
                     })
                     .collect();
                 values.push(row.domains[d].as_ref().map(|cell| {
-                    let p = paper.and_then(|p| p.domains.get(&domain.id)).map(|v| v.mean);
+                    let p = paper.and_then(|p| p.domains.get(domain.id.name())).map(|v| v.mean);
                     BarValue { mean: cell.value.mean, std: cell.value.std, paper: p }
                 }));
                 BarSeries { label: row.label.clone(), values }
@@ -337,7 +337,7 @@ pub fn plot_domain_bars(set: &TableSet, out: &Path) -> anyhow::Result<Vec<PathBu
         let metric = set.tasks[domain.tasks[0]].metric;
         let figure =
             BarsFigure { title: format!("{} (preset {})", domain.title, set.preset), metric, categories, series };
-        written.extend(save_figure(&figure, &out.join(&set.preset).join("bars").join(&domain.id))?);
+        written.extend(save_figure(&figure, &out.join(&set.preset).join("bars").join(domain.id.name()))?);
     }
     Ok(written)
 }

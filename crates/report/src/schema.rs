@@ -8,7 +8,7 @@ use std::fmt;
 use std::path::{Path, PathBuf};
 
 use coinbench_core::protocol::becomes_best;
-use coinbench_core::{slugify, utc_timestamp, write_atomic, Metric, Strategy};
+use coinbench_core::{slugify, utc_timestamp, write_atomic, Domain, Metric, Strategy};
 
 use crate::tasks::known_task;
 
@@ -65,7 +65,7 @@ pub struct Best {
 pub struct RunResult {
     pub schema: String,
     pub task: String,
-    pub domain: String,
+    pub domain: Domain,
     pub metric: Metric,
     /// Model id, e.g. `vit-b16+coin` or `resnet50`.
     pub model: String,
@@ -95,7 +95,7 @@ impl RunResult {
     #[allow(clippy::too_many_arguments)]
     pub fn new(
         task: &str,
-        domain: &str,
+        domain: Domain,
         metric: Metric,
         model: &str,
         weights: Option<WeightsRecord>,
@@ -107,7 +107,7 @@ impl RunResult {
         RunResult {
             schema: RUN_SCHEMA.to_string(),
             task: task.to_string(),
-            domain: domain.to_string(),
+            domain,
             metric,
             model: model.to_string(),
             weights,
@@ -177,15 +177,13 @@ impl RunResult {
 
     /// Why a complete run cannot be used in a table, if it cannot.
     pub fn validate(&self) -> Result<(), String> {
-        for (name, value) in
-            [("task", &self.task), ("domain", &self.domain), ("preset", &self.preset), ("model", &self.model)]
-        {
+        for (name, value) in [("task", &self.task), ("preset", &self.preset), ("model", &self.model)] {
             if value.trim().is_empty() {
                 return Err(format!("empty `{name}`"));
             }
         }
         if let Some(known) = known_task(&self.task) {
-            if known.domain.name() != self.domain {
+            if known.domain != self.domain {
                 return Err(format!(
                     "task {} belongs to domain {}, the file says {}",
                     self.task, known.domain, self.domain

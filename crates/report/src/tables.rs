@@ -36,7 +36,7 @@ impl Default for TableOptions {
 #[derive(Debug, Clone, PartialEq)]
 pub struct TaskColumn {
     pub id: String,
-    pub domain: String,
+    pub domain: Domain,
     /// The paper's column name for a known task, the id otherwise.
     pub title: String,
     pub metric: Metric,
@@ -44,12 +44,10 @@ pub struct TaskColumn {
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct DomainColumn {
-    pub id: String,
+    pub id: Domain,
     pub title: String,
     /// Indices into [`TableSet::tasks`].
     pub tasks: Vec<usize>,
-    /// Whether it counts towards Mean (the paper's three domains do).
-    pub in_mean: bool,
 }
 
 /// One row's results for one task.
@@ -112,43 +110,29 @@ pub fn build_tables(runs: &[RunResult], paper: &Paper, options: TableOptions) ->
         .collect()
 }
 
-fn domain_rank(domain: &str) -> usize {
-    Domain::ALL.iter().position(|d| d.name() == domain).unwrap_or(Domain::ALL.len())
-}
-
 /// Columns: the protocol's 12 tasks always (the paper's layout), then any other task
 /// the runs hold; and the domains they group into, in the paper's order.
 fn columns(runs: &[&RunResult]) -> (Vec<TaskColumn>, Vec<DomainColumn>) {
     let mut tasks: Vec<TaskColumn> = known_tasks()
         .iter()
-        .map(|t| TaskColumn {
-            id: t.id.clone(),
-            domain: t.domain.name().into(),
-            title: t.paper_name.clone(),
-            metric: t.metric,
-        })
+        .map(|t| TaskColumn { id: t.id.clone(), domain: t.domain, title: t.paper_name.clone(), metric: t.metric })
         .collect();
-    let mut extra: BTreeMap<(usize, String, String), Metric> = BTreeMap::new();
+    let mut extra: BTreeMap<(Domain, String), Metric> = BTreeMap::new();
     for r in runs {
         if known_task(&r.task).is_none() {
-            extra.insert((domain_rank(&r.domain), r.domain.clone(), r.task.clone()), r.metric);
+            extra.insert((r.domain, r.task.clone()), r.metric);
         }
     }
-    for ((_, domain, id), metric) in extra {
+    for ((domain, id), metric) in extra {
         tasks.push(TaskColumn { title: id.clone(), id, domain, metric });
     }
-    tasks.sort_by_key(|t| domain_rank(&t.domain)); // stable: keeps the order within a domain
+    tasks.sort_by_key(|t| t.domain); // stable: keeps the order within a domain
 
     let mut domains: Vec<DomainColumn> = Vec::new();
     for (i, t) in tasks.iter().enumerate() {
         match domains.iter_mut().find(|d| d.id == t.domain) {
             Some(d) => d.tasks.push(i),
-            None => domains.push(DomainColumn {
-                id: t.domain.clone(),
-                title: Domain::parse(&t.domain).map_or(t.domain.clone(), |d| d.display_name().to_string()),
-                tasks: vec![i],
-                in_mean: Domain::parse(&t.domain).is_some(),
-            }),
+            None => domains.push(DomainColumn { id: t.domain, title: t.domain.display_name().into(), tasks: vec![i] }),
         }
     }
     (tasks, domains)
@@ -195,8 +179,7 @@ fn build_table_set(preset: &str, runs: &[&RunResult], paper: &Paper, options: Ta
                 })
                 .collect();
             let mean_cell = {
-                let counted: Vec<(&DomainColumn, &Option<AggregateCell>)> =
-                    domains.iter().zip(&domain_cells).filter(|(d, _)| d.in_mean).collect();
+                let counted: Vec<(&DomainColumn, &Option<AggregateCell>)> = domains.iter().zip(&domain_cells).collect();
                 let present: Vec<&AggregateCell> = counted.iter().filter_map(|(_, c)| c.as_ref()).collect();
                 let means: Vec<f64> = present.iter().map(|c| c.value.mean).collect();
                 overall_mean(&means).map(|m| AggregateCell {
@@ -321,14 +304,7 @@ fn latex_escape(text: &str) -> String {
 
 impl TableSet {
     fn column_titles(&self) -> Vec<String> {
-        self.tasks
-            .iter()
-            .map(|t| {
-                let domain =
-                    self.domains.iter().find(|d| d.id == t.domain).map_or(t.domain.as_str(), |d| d.title.as_str());
-                format!("{domain} {}", t.title)
-            })
-            .collect()
+        self.tasks.iter().map(|t| format!("{} {}", t.domain.display_name(), t.title)).collect()
     }
 
     fn paper_task(row: &Row, task: &TaskColumn) -> Option<MeanStd> {
@@ -336,7 +312,7 @@ impl TableSet {
     }
 
     fn paper_domain(row: &Row, domain: &DomainColumn) -> Option<MeanStd> {
-        row.paper.as_ref()?.domains.get(&domain.id).copied()
+        row.paper.as_ref()?.domains.get(domain.id.name()).copied()
     }
 
     fn paper_mean(row: &Row) -> Option<MeanStd> {

@@ -7,6 +7,7 @@
 //!     config.json           RunConfig (+ the best epoch and score)
 //!     encoder.safetensors   every encoder variable (also the frozen / random-init ones)
 //!     policy.safetensors    the BC policy, BatchNorm statistics included
+//!     optimizer.safetensors the optimiser's moments and step count (resume snapshots only)
 //! ```
 
 use std::path::{Path, PathBuf};
@@ -19,6 +20,7 @@ use serde::{Deserialize, Serialize};
 use tch::{nn::VarStore, Device};
 
 use crate::preset::Preset;
+use coinbench_train::optim::GroupedOptimizer;
 use coinbench_train::policy::{Policy, PolicyConfig};
 use coinbench_train::trainer::Strategy;
 
@@ -92,10 +94,18 @@ impl WeightsFile<'_> {
 
 pub const ENCODER_FILE: &str = "encoder.safetensors";
 pub const POLICY_FILE: &str = "policy.safetensors";
+pub const OPTIMIZER_FILE: &str = "optimizer.safetensors";
 
-/// Saves the encoder, the policy and `config` into `dir`, replacing what was there;
-/// each weights file is either serialised or linked from another checkpoint.
-pub fn save(dir: &Path, config: &RunConfig, encoder: WeightsFile, policy: WeightsFile) -> Result<()> {
+/// Saves the encoder, the policy, `config` and (for a resume snapshot) the optimiser's
+/// state into `dir`, replacing what was there; each weights file is either serialised
+/// or linked from another checkpoint.
+pub fn save(
+    dir: &Path,
+    config: &RunConfig,
+    encoder: WeightsFile,
+    policy: WeightsFile,
+    optimizer: Option<&GroupedOptimizer>,
+) -> Result<()> {
     let parent = dir.parent().context("checkpoint dir has no parent")?;
     std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
     let tmp = parent.join(format!(".{}.partial", dir.file_name().unwrap_or_default().to_string_lossy()));
@@ -105,6 +115,9 @@ pub fn save(dir: &Path, config: &RunConfig, encoder: WeightsFile, policy: Weight
     std::fs::create_dir_all(&tmp)?;
     encoder.write(&tmp.join(ENCODER_FILE)).context("writing the encoder")?;
     policy.write(&tmp.join(POLICY_FILE)).context("writing the policy")?;
+    if let Some(optimizer) = optimizer {
+        optimizer.save_state(&tmp.join(OPTIMIZER_FILE)).context("writing the optimiser state")?;
+    }
     write_atomic(&tmp.join("config.json"), serde_json::to_string_pretty(config)?.as_bytes())?;
     if dir.exists() {
         let old = parent.join(format!(".{}.old", dir.file_name().unwrap_or_default().to_string_lossy()));

@@ -16,11 +16,12 @@ use coinbench_models::{build_encoder, load_weights, ModelId, Weights};
 use coinbench_report::schema::{RunResult, Status, RANDOM_ACTOR};
 use tch::{nn::VarStore, Device};
 
-use crate::checkpoint::{self, RunConfig, WeightsFile, CHECKPOINT_SCHEMA, ENCODER_FILE, POLICY_FILE};
+use crate::checkpoint::{self, RunConfig, WeightsFile, CHECKPOINT_SCHEMA, ENCODER_FILE, OPTIMIZER_FILE, POLICY_FILE};
 use crate::preset::Preset;
 use coinbench_demos::generate::{generate, GenerateConfig};
-use coinbench_demos::store::DemoStore;
+use coinbench_demos::store::{DemoRecipe, DemoStore};
 use coinbench_train::evaluate::{EvalOutcome, EvalRound, EvalSetup, Evaluator, PolicyActor, RandomActor};
+use coinbench_train::optim::GroupedOptimizer;
 use coinbench_train::policy::{Policy, PolicyConfig};
 use coinbench_train::trainer::{train, Learner, Strategy, TrainConfig};
 
@@ -52,6 +53,7 @@ pub fn demos_dir(preset: &Preset, task: &str) -> PathBuf {
 
 /// The task's demo store under `preset`, generated with the task's expert if missing.
 pub fn ensure_demos(preset: &Preset, spec: &TaskSpec, show_progress: bool) -> Result<DemoStore> {
+    let preset = &preset.for_task(spec)?;
     let task = preset.task(spec);
     let dir = demos_dir(preset, &spec.id);
     // Runs of one task started together (a sweep's array tasks) would otherwise all
@@ -89,14 +91,15 @@ pub fn ensure_demos(preset: &Preset, spec: &TaskSpec, show_progress: bool) -> Re
         }
         _ => None,
     };
-    store.require_generated_like(
-        preset.demos_for(spec),
-        task.horizon,
-        spec.demo_keep,
-        &spec.expert,
-        expert_weights.as_deref(),
-        &preset.name,
-    )?;
+    let recipe = DemoRecipe {
+        episodes: preset.demos_for(spec),
+        horizon: task.horizon,
+        keep: spec.demo_keep,
+        expert: &spec.expert,
+        expert_weights: expert_weights.as_deref(),
+        action_noise: spec.demo_action_noise,
+    };
+    store.require_generated_like(&recipe, &preset.name)?;
     Ok(store)
 }
 
@@ -219,10 +222,18 @@ struct SeedRun<'a> {
 impl SeedRun<'_> {
     /// Takes back the snapshot's weights and the evaluations up to its epoch (a kill
     /// between an evaluation and its snapshot loses that evaluation, which is redone);
-    /// returns the epoch training goes on after.
-    fn resume(&mut self, previous: RunResult, models: &mut Models) -> Result<usize> {
+    /// returns the epoch training goes on after and the optimiser state to go on with
+    /// (none in a snapshot from before coinbench saved it: the moments then restart).
+    fn resume(&mut self, previous: RunResult, models: &mut Models) -> Result<(usize, Option<PathBuf>)> {
         let saved = checkpoint::restore(&self.resume_dir, &mut models.encoder_vs, &mut models.policy_vs)?;
         let after = saved.saved_epoch.unwrap_or(0);
+        let optimizer = Some(self.resume_dir.join(OPTIMIZER_FILE)).filter(|p| p.is_file());
+        if optimizer.is_none() {
+            eprintln!(
+                "{}: seed {}: the snapshot has no optimiser state; its moments restart",
+                self.spec.id, self.req.seed
+            );
+        }
         for evaluation in previous.evaluations.into_iter().filter(|e| e.epoch as usize <= after) {
             self.result.push_evaluation(evaluation);
         }
@@ -233,7 +244,7 @@ impl SeedRun<'_> {
             self.req.preset.recipe.epochs,
             self.result.evaluations.len()
         );
-        Ok(after)
+        Ok((after, optimizer))
     }
 
     fn save_result(&mut self) -> Result<()> {
@@ -244,7 +255,14 @@ impl SeedRun<'_> {
 
     /// Evaluates the policy after `epoch` trained epochs, keeps the best checkpoint
     /// and the resume snapshot, and rewrites the result file.
-    fn on_eval(&mut self, epoch: usize, models: &Models, evaluator: &mut Evaluator, crop: i64) -> Result<f64> {
+    fn on_eval(
+        &mut self,
+        epoch: usize,
+        optimizer: &GroupedOptimizer,
+        models: &Models,
+        evaluator: &mut Evaluator,
+        crop: i64,
+    ) -> Result<f64> {
         let req = self.req;
         let mut actor =
             PolicyActor::new(models.encoder.as_ref(), &models.policy, evaluator.setup().envs, crop, req.device);
@@ -258,7 +276,8 @@ impl SeedRun<'_> {
         if improved {
             self.config.best_epoch = Some(epoch);
             self.config.best_score = Some(outcome.score);
-            checkpoint::save(&self.checkpoint_dir, &self.config, encoder_file(), WeightsFile::Save(&models.policy_vs))?;
+            let policy = WeightsFile::Save(&models.policy_vs);
+            checkpoint::save(&self.checkpoint_dir, &self.config, encoder_file(), policy, None)?;
         }
         // The snapshot `--resume` continues from, saved before the result that refers to it;
         // after an improvement it holds the best checkpoint's weights, linked, not rewritten.
@@ -268,7 +287,7 @@ impl SeedRun<'_> {
         } else {
             (encoder_file(), WeightsFile::Save(&models.policy_vs))
         };
-        checkpoint::save(&self.resume_dir, &self.config, encoder, policy)?;
+        checkpoint::save(&self.resume_dir, &self.config, encoder, policy, Some(optimizer))?;
         if req.strategy == Strategy::Frozen {
             self.frozen_encoder = Some(self.resume_dir.join(ENCODER_FILE));
         }
@@ -313,11 +332,13 @@ impl SeedRun<'_> {
 pub fn run_seed(req: &RunRequest) -> Result<RunResult> {
     let started = Instant::now();
     let spec = TaskSpec::load(&req.task)?;
+    // Everything below sees the preset as it runs this task (its per-task settings applied).
+    let req = &RunRequest { preset: req.preset.for_task(&spec)?, ..req.clone() };
     let task = req.preset.task(&spec);
     let weights = Weights::parse(&req.weights)?;
     let result = RunResult::new(
         &spec.id,
-        spec.domain.name(),
+        spec.domain,
         spec.metric,
         &req.model,
         result_weights(&weights),
@@ -357,9 +378,9 @@ pub fn run_seed(req: &RunRequest) -> Result<RunResult> {
     };
     let checkpoint_dir = checkpoint_dir_of(&result);
     let mut run = SeedRun { req, spec, result, config, checkpoint_dir, resume_dir, frozen_encoder: None, started };
-    let resume_after_epoch = match earlier {
+    let (resume_after_epoch, resume_optimizer) = match earlier {
         Earlier::Resumable(previous) => run.resume(previous, &mut models)?,
-        _ => 0,
+        _ => (0, None),
     };
     run.config.best_epoch = run.result.best.map(|b| b.epoch as usize);
     run.config.best_score = run.result.best.map(|b| b.score);
@@ -367,6 +388,7 @@ pub fn run_seed(req: &RunRequest) -> Result<RunResult> {
 
     let mut train_cfg = train_config(&req.preset, req.strategy, &models.id, req.device, req.seed, req.show_progress);
     train_cfg.resume_after_epoch = resume_after_epoch;
+    train_cfg.resume_optimizer = resume_optimizer;
     let mut evaluator = Evaluator::new(eval_setup(&req.preset, &task, &run.spec, req.show_progress))?;
     let m = &models;
     let learner =
@@ -375,7 +397,7 @@ pub fn run_seed(req: &RunRequest) -> Result<RunResult> {
         &train_cfg,
         learner,
         &store,
-        &mut |epoch| run.on_eval(epoch, m, &mut evaluator, train_cfg.crop),
+        &mut |epoch, optimizer| run.on_eval(epoch, optimizer, m, &mut evaluator, train_cfg.crop),
         &mut |_| {},
     );
     drop(evaluator);

@@ -9,6 +9,8 @@
 //! built-in one with some settings changed (`{"base": "paper", "set": {"cosine": false}}`):
 //! the finetuning-strategy ablation and the sweep tests are such files.
 
+use std::collections::BTreeMap;
+
 use anyhow::{Context, Result};
 use coinbench_core::paths;
 use coinbench_core::protocol::{FRAME_SIZE, SEEDS};
@@ -53,7 +55,19 @@ pub struct Preset {
     /// nothing the demos depend on shares its base's demos.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub demos_from: Option<String>,
+    /// Settings that differ for some suites or tasks, keyed by domain name or task id
+    /// (`{"adroit-relocate": {"horizon_cap": 200, "demos": 50}}`), in the form of a preset
+    /// file's `set`; a task's own entry applies after its domain's. [`Preset::for_task`]
+    /// applies them, and a run records the preset as applied.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub per_task: BTreeMap<String, Settings>,
 }
+
+/// Preset settings by name, as a preset file's `set` writes them.
+pub type Settings = serde_json::Map<String, serde_json::Value>;
+
+/// Settings a preset file or a per-task entry cannot change.
+const FIXED_SETTINGS: [&str; 3] = ["name", "demos_from", "per_task"];
 
 /// `envs/presets/NAME.json`: a built-in preset with some of its settings changed.
 #[derive(Deserialize)]
@@ -63,7 +77,11 @@ struct PresetFile {
     #[serde(default)]
     about: String,
     base: String,
-    set: serde_json::Map<String, serde_json::Value>,
+    set: Settings,
+}
+
+fn settable_fields(fields: &serde_json::Map<String, serde_json::Value>) -> Vec<String> {
+    fields.keys().filter(|k| !FIXED_SETTINGS.contains(&k.as_str())).cloned().collect()
 }
 
 /// Settings the demo store is made with: changing one gives a preset its own demos.
@@ -86,6 +104,7 @@ impl Preset {
             render: RenderSettings::full(FRAME_SIZE),
             eval_envs: None,
             demos_from: None,
+            per_task: BTreeMap::new(),
         }
     }
 
@@ -115,6 +134,8 @@ impl Preset {
             demos: Some(2),
             eval_episodes: Some(2),
             horizon_cap: Some(24),
+            // The same small run for every task: the tests' sizes, not smoke's per-task ones.
+            per_task: BTreeMap::new(),
             ..Preset::smoke()
         }
     }
@@ -154,22 +175,60 @@ impl Preset {
             Preset::NAMES.join(", ")
         );
         let base = Preset::named(&file.base)?;
-        let mut value = serde_json::to_value(&base)?;
+        let mut set = file.set.clone();
+        let per_task = set.remove("per_task");
+        let mut preset = base.with_settings(&set, &path.display().to_string())?;
+        preset.name = name.into();
+        if let Some(per_task) = per_task {
+            preset.per_task = serde_json::from_value(per_task)
+                .with_context(|| format!("{}: `per_task` maps a domain or task id to settings", path.display()))?;
+            preset.check_per_task().with_context(|| path.display().to_string())?;
+        }
+        // Per-task settings may change the demos: such a preset makes its own.
+        if !file.set.keys().any(|k| DEMO_SETTINGS.contains(&k.as_str()) || k == "per_task") {
+            preset.demos_from = Some(base.name);
+        }
+        Ok(preset)
+    }
+
+    /// This preset with `set` applied (`origin` names where the settings come from, for errors).
+    fn with_settings(&self, set: &Settings, origin: &str) -> Result<Preset> {
+        let mut value = serde_json::to_value(self)?;
         let fields = value.as_object_mut().context("a preset serialises to an object")?;
-        for (key, setting) in &file.set {
+        for (key, setting) in set {
             anyhow::ensure!(
-                key != "name" && key != "demos_from" && fields.contains_key(key),
-                "{}: `{key}` is not a preset setting; settings: {}",
-                path.display(),
-                fields.keys().filter(|k| *k != "name").cloned().collect::<Vec<_>>().join(", ")
+                !FIXED_SETTINGS.contains(&key.as_str()) && fields.contains_key(key),
+                "{origin}: `{key}` is not a preset setting; settings: {}",
+                settable_fields(fields).join(", ")
             );
             fields.insert(key.clone(), setting.clone());
         }
-        fields.insert("name".into(), name.into());
-        let mut preset: Preset = serde_json::from_value(value)
-            .with_context(|| format!("{}: a setting has the wrong type", path.display()))?;
-        if !file.set.keys().any(|k| DEMO_SETTINGS.contains(&k.as_str())) {
-            preset.demos_from = Some(base.name);
+        serde_json::from_value(value).with_context(|| format!("{origin}: a setting has the wrong type"))
+    }
+
+    /// Refuses per-task entries for tasks or suites that do not exist.
+    fn check_per_task(&self) -> Result<()> {
+        let tasks: Vec<String> = coinbench_core::spec::all_tasks()?.into_iter().map(|t| t.id).collect();
+        for key in self.per_task.keys() {
+            anyhow::ensure!(
+                coinbench_core::Domain::parse(key).is_some() || tasks.contains(key),
+                "preset `{}`: per-task settings for `{key}`, which is neither a suite ({}) nor a task ({})",
+                self.name,
+                coinbench_core::Domain::ALL.map(|d| d.name()).join(", "),
+                tasks.join(", ")
+            );
+        }
+        Ok(())
+    }
+
+    /// The preset as it runs `spec`'s task: its suite's and then its own per-task settings
+    /// applied (none left over, so applying it again changes nothing).
+    pub fn for_task(&self, spec: &TaskSpec) -> Result<Preset> {
+        let mut preset = Preset { per_task: BTreeMap::new(), ..self.clone() };
+        for key in [spec.domain.name(), spec.id.as_str()] {
+            if let Some(set) = self.per_task.get(key) {
+                preset = preset.with_settings(set, &format!("preset `{}`, settings for `{key}`", self.name))?;
+            }
         }
         Ok(preset)
     }
@@ -269,5 +328,35 @@ mod tests {
         assert!(format!("{:#}", Preset::from_file("typo", &path).unwrap_err()).contains("wrong type"));
         let err = Preset::named("no-such-preset").unwrap_err().to_string();
         assert!(err.contains("unknown preset `no-such-preset`") && err.contains("paper, smoke, tiny"), "{err}");
+        std::fs::write(&path, r#"{"base": "smoke", "set": {"per_task": {"adroit-relocat": {"demos": 5}}}}"#).unwrap();
+        let err = format!("{:#}", Preset::from_file("typo", &path).unwrap_err());
+        assert!(err.contains("`adroit-relocat`, which is neither a suite") && err.contains("adroit-relocate"), "{err}");
+    }
+
+    #[test]
+    fn per_task_settings_apply_the_suites_then_the_tasks_own_once() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("mixed.json");
+        let file = r#"{"base": "smoke", "set": {"demos": 7, "per_task": {
+            "adroit": {"demos": 30, "epochs": 4}, "adroit-relocate": {"demos": 50}}}}"#;
+        std::fs::write(&path, file).unwrap();
+        let preset = Preset::from_file("mixed", &path).unwrap();
+        assert_eq!(preset.demos_name(), "mixed", "per-task settings may change the demos");
+        let relocate = TaskSpec::load("adroit-relocate").unwrap();
+        let pen = TaskSpec::load("adroit-pen").unwrap();
+        let drawer = TaskSpec::load("metaworld-drawer-open").unwrap();
+        let for_relocate = preset.for_task(&relocate).unwrap();
+        assert_eq!((for_relocate.demos, for_relocate.recipe.epochs), (Some(50), 4), "the task's own entry wins");
+        assert_eq!(for_relocate.name, "mixed", "results still name the preset");
+        assert!(for_relocate.per_task.is_empty());
+        assert_eq!(for_relocate.for_task(&relocate).unwrap(), for_relocate, "applying it again changes nothing");
+        assert_eq!(preset.for_task(&pen).unwrap().demos, Some(30));
+        assert_eq!(preset.for_task(&drawer).unwrap().demos, Some(7));
+        let bad = Preset {
+            per_task: [("adroit".into(), Settings::from_iter([("epocs".into(), 3.into())]))].into(),
+            ..preset
+        };
+        let err = format!("{:#}", bad.for_task(&pen).unwrap_err());
+        assert!(err.contains("settings for `adroit`: `epocs` is not a preset setting"), "{err}");
     }
 }

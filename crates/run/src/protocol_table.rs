@@ -200,7 +200,7 @@ fn eval_epochs(preset: &Preset) -> String {
 }
 
 impl ProtocolTable {
-    /// The table of `spec` under `preset`.
+    /// The table of `spec` under `preset` (as it runs the task: [`Preset::for_task`]).
     pub fn new(spec: &TaskSpec, preset: &Preset, reference: &CortexBench) -> Self {
         let paper: BTreeMap<&str, String> = harness_facts(spec, &Preset::paper()).into_iter().collect();
         let mut rows = Vec::new();

@@ -454,7 +454,7 @@ mod tests {
                 weights_kind(weights).map(|kind| WeightsRecord { kind: kind.into(), path: "p".into(), sha256: None });
             let result = RunResult::new(
                 "adroit-pen",
-                "adroit",
+                coinbench_core::Domain::Adroit,
                 Metric::Success,
                 model,
                 recorded,

@@ -284,9 +284,9 @@ pub fn bench_train(
         let f = encode_frames(encoder.as_ref(), &frames, 224, true).view([b, 3, -1]);
         let p = (proprio_dim > 0).then(|| proprio.shallow_clone());
         let loss = policy.forward_t(&flare_fuse(&f, p.as_ref()), true).mse_loss(&target, tch::Reduction::Mean);
-        opt.zero_grad()?;
+        opt.zero_grad();
         loss.backward();
-        opt.step()?;
+        opt.step();
         Ok(start.elapsed().as_secs_f64())
     };
     let script = paths::python_dir().join("tools").join("bench_python_train.py");
@@ -443,7 +443,7 @@ pub fn train_memory_run(
         &cfg,
         Learner { encoder: encoder.as_ref(), encoder_vs: &vs, policy: &policy, policy_vs: &pvs },
         &store,
-        &mut |_| Ok(0.0),
+        &mut |_, _| Ok(0.0),
         &mut |_| {},
     )?;
     let peak = peak_rss_bytes().context("reading VmHWM from /proc/self/status")?;

@@ -1,7 +1,8 @@
 //! Parameter groups, layer-wise learning-rate decay, AdamW/Adam and the LR schedule.
 //!
-//! One libtorch AdamW optimiser holds every trainable parameter of the encoder and the
-//! policy, each in a group with its own learning rate and weight decay:
+//! One AdamW ([`coinbench_models::adam::Adam`], whose moments a resume snapshot saves)
+//! holds every trainable parameter of the encoder and the policy, each in a group with
+//! its own learning rate and weight decay:
 //!
 //! * encoder parameter with layer id `l` (0 embeddings, `i + 1` block `i`, `depth + 1`
 //!   the rest, as the encoder reports): `lr = encoder_lr · layer_decay^(depth + 1 − l)`,
@@ -12,10 +13,8 @@
 //! * policy parameters: `policy_lr`, weight decay 0. AdamW with zero weight decay is
 //!   exactly Adam, which is what the paper uses for the policy.
 //!
-//! tch's `Optimizer` takes groups from `nn::Path::set_group` at variable creation, which
-//! the encoder's builder knows nothing about, and its `set_lr` overwrites every group.
-//! So groups are assigned here from the parameter names, on a `tch::COptimizer` built
-//! directly, and learning rates are only ever set per group.
+//! Groups are assigned here from the encoder's layer ids and the parameters' ranks and
+//! names, and learning rates are only ever set per group.
 //!
 //! The schedule ([`LrSchedule`]) is per optimiser step: linear warm-up over
 //! `warmup_epochs` epochs' worth of steps, then a cosine decay to 0 at the last step
@@ -23,11 +22,13 @@
 //! policy's Adam keeps its constant rate (the paper schedules the encoder).
 
 use std::collections::HashMap;
+use std::path::Path;
 
-use anyhow::{bail, Result};
+use anyhow::{bail, Context, Result};
+use coinbench_models::adam::{Adam, AdamGroup};
 use coinbench_models::Encoder;
 use serde::{Deserialize, Serialize};
-use tch::{nn::VarStore, COptimizer, Tensor};
+use tch::{nn::VarStore, Tensor};
 
 /// Every knob of the optimiser, including the paper's finetuning ablation
 /// (`weight_decay` 0, `cosine` off, `layer_decay` 1.0 = off).
@@ -40,10 +41,6 @@ pub struct OptimConfig {
     pub layer_decay: f64,
     pub weight_decay: f64,
 }
-
-/// Adam's β and ε for encoder and policy alike: the paper's (PyTorch's defaults).
-const BETAS: (f64, f64) = (0.9, 0.999);
-const EPS: f64 = 1e-8;
 
 impl OptimConfig {
     /// The paper's values (ARCHITECTURE.md, Training recipe): encoder 1e-3, layer decay
@@ -64,6 +61,15 @@ impl Default for OptimConfig {
 pub enum Owner {
     Encoder,
     Policy,
+}
+
+impl Owner {
+    pub fn name(self) -> &'static str {
+        match self {
+            Owner::Encoder => "encoder",
+            Owner::Policy => "policy",
+        }
+    }
 }
 
 /// Name fragments of parameters that are embeddings or scales and get no weight decay
@@ -126,7 +132,7 @@ pub fn plan_policy(vs: &VarStore, cfg: &OptimConfig) -> Vec<(ParamPlan, Tensor)>
         .collect()
 }
 
-/// One libtorch parameter group.
+/// One parameter group.
 #[derive(Clone, Debug, PartialEq)]
 pub struct OptimGroup {
     pub owner: Owner,
@@ -139,10 +145,9 @@ pub struct OptimGroup {
 
 /// AdamW over parameter groups whose rates are set per group.
 pub struct GroupedOptimizer {
-    opt: COptimizer,
+    adam: Adam,
     groups: Vec<OptimGroup>,
     group_of: HashMap<(Owner, String), usize>,
-    params: Vec<Tensor>,
 }
 
 impl std::fmt::Debug for GroupedOptimizer {
@@ -153,11 +158,10 @@ impl std::fmt::Debug for GroupedOptimizer {
 
 impl GroupedOptimizer {
     /// Puts each planned parameter into the group of its (owner, lr, weight decay).
-    pub fn new(plans: Vec<(ParamPlan, Tensor)>, cfg: &OptimConfig) -> Result<Self> {
+    pub fn new(plans: Vec<(ParamPlan, Tensor)>) -> Result<Self> {
         if plans.is_empty() {
             bail!("nothing to optimise: no trainable parameters");
         }
-        let mut opt = COptimizer::adamw(cfg.policy_lr, BETAS.0, BETAS.1, 0.0, EPS, false)?;
         let mut groups: Vec<OptimGroup> = Vec::new();
         let mut group_of = HashMap::new();
         let mut params = Vec::with_capacity(plans.len());
@@ -178,16 +182,14 @@ impl GroupedOptimizer {
                     groups.len() - 1
                 }
             };
-            opt.add_parameters(&tensor, index)?;
             groups[index].names.push(plan.name.clone());
+            // Owners' parameters may share a name (`encoder.x`, `policy.x` never clash, but
+            // the state's keys carry the owner anyway).
+            params.push((format!("{}.{}", plan.owner.name(), plan.name), tensor, index));
             group_of.insert((plan.owner, plan.name), index);
-            params.push(tensor);
         }
-        for (i, g) in groups.iter().enumerate() {
-            opt.set_learning_rate_group(i, g.lr)?;
-            opt.set_weight_decay_group(i, g.weight_decay)?;
-        }
-        Ok(GroupedOptimizer { opt, groups, group_of, params })
+        let adam_groups = groups.iter().map(|g| AdamGroup { lr: g.lr, weight_decay: g.weight_decay }).collect();
+        Ok(GroupedOptimizer { adam: Adam::new(adam_groups, params)?, groups, group_of })
     }
 
     /// The optimiser for an encoder (its trainable parameters; `None` when it is frozen)
@@ -202,7 +204,7 @@ impl GroupedOptimizer {
             plans.extend(plan_encoder(encoder, vs, cfg));
         }
         plans.extend(plan_policy(policy_vs, cfg));
-        Self::new(plans, cfg)
+        Self::new(plans)
     }
 
     pub fn groups(&self) -> &[OptimGroup] {
@@ -223,27 +225,56 @@ impl GroupedOptimizer {
         for (i, g) in self.groups.iter_mut().enumerate() {
             if g.owner == owner {
                 g.lr = g.peak_lr * factor;
-                self.opt.set_learning_rate_group(i, g.lr)?;
+                self.adam.set_lr(i, g.lr);
             }
         }
         Ok(())
     }
 
-    pub fn zero_grad(&mut self) -> Result<()> {
-        self.opt.zero_grad()?;
-        Ok(())
+    pub fn zero_grad(&mut self) {
+        self.adam.zero_grad();
     }
 
-    pub fn step(&mut self) -> Result<()> {
-        self.opt.step()?;
-        Ok(())
+    pub fn step(&mut self) {
+        self.adam.step();
     }
 
     /// Number of parameter tensors optimised.
     pub fn num_params(&self) -> usize {
-        self.params.len()
+        self.group_of.len()
+    }
+
+    /// Optimiser steps taken since the run began (a restored state's count included).
+    pub fn steps(&self) -> i64 {
+        self.adam.steps()
+    }
+
+    /// Writes the moments and step count to `path` (safetensors), for a resume snapshot.
+    pub fn save_state(&self, path: &Path) -> Result<()> {
+        let state = self.adam.state(STATE_PREFIX);
+        Tensor::write_safetensors(&state, path).with_context(|| format!("writing {}", path.display()))
+    }
+
+    /// Takes back the state [`GroupedOptimizer::save_state`] wrote; a state of other
+    /// parameters (another model, another strategy) is refused by name.
+    pub fn load_state(&mut self, path: &Path) -> Result<()> {
+        let saved: HashMap<String, Tensor> = Tensor::read_safetensors(path)
+            .with_context(|| format!("reading the optimiser state {}", path.display()))?
+            .into_iter()
+            .collect();
+        let expected = 1 + 2 * self.num_params();
+        anyhow::ensure!(
+            saved.len() == expected,
+            "{}: the optimiser state holds {} tensors, this run's optimiser {expected}",
+            path.display(),
+            saved.len()
+        );
+        self.adam.restore(&saved, STATE_PREFIX).with_context(|| format!("restoring {}", path.display()))
     }
 }
+
+/// The prefix of the optimiser's tensors in its state file.
+const STATE_PREFIX: &str = "adamw";
 
 /// Learning-rate factor per optimiser step: linear warm-up then cosine decay to 0
 /// (or constant when `cosine` is off).

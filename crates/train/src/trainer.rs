@@ -136,10 +136,15 @@ pub struct TrainConfig {
     /// Frames per encoder forward when filling the feature cache.
     pub encode_batch_size: usize,
     /// Epochs already done by an interrupted run whose weights were restored: training
-    /// goes on from the next one, with the same data order and learning-rate schedule
-    /// (the optimiser's moments start afresh).
+    /// goes on from the next one, with the same data order and learning-rate schedule.
     #[serde(default)]
     pub resume_after_epoch: usize,
+    /// The optimiser state saved with the restored weights
+    /// ([`GroupedOptimizer::save_state`]): the moments go on too, so that a resumed run
+    /// equals an unbroken one bit for bit. `None` with `resume_after_epoch > 0`: the
+    /// moments start afresh.
+    #[serde(default)]
+    pub resume_optimizer: Option<PathBuf>,
     /// Stop after this many optimiser steps in all (the memory benchmark trains a few
     /// steps on stores of several sizes); `None`: every batch of every epoch.
     #[serde(default)]
@@ -170,6 +175,7 @@ impl TrainConfig {
             feature_cache_dir: None,
             encode_batch_size: 64,
             resume_after_epoch: 0,
+            resume_optimizer: None,
             max_steps: None,
             show_progress: true,
         }
@@ -538,13 +544,14 @@ fn check_recipe(recipe: &TrainRecipe) -> Result<()> {
 fn evaluate_if_due(
     cfg: &TrainConfig,
     epoch: usize,
-    eval: &mut dyn FnMut(usize) -> Result<f64>,
+    optimizer: &GroupedOptimizer,
+    eval: &mut EvalFn,
     best: &mut Option<(f64, usize)>,
 ) -> Result<Option<f64>> {
     if !cfg.evaluates_after(epoch) {
         return Ok(None);
     }
-    let score = eval(epoch).with_context(|| format!("evaluation after epoch {epoch}"))?;
+    let score = eval(epoch, optimizer).with_context(|| format!("evaluation after epoch {epoch}"))?;
     if coinbench_core::protocol::becomes_best(score, best.map(|(b, _)| b)) {
         *best = Some((score, epoch));
     }
@@ -619,14 +626,18 @@ pub struct Learner<'a> {
     pub policy_vs: &'a VarStore,
 }
 
+/// The evaluation callback: the score after `epoch` trained epochs. It sees the optimiser
+/// so that a resume snapshot can save its state with the weights.
+pub type EvalFn<'a> = dyn FnMut(usize, &GroupedOptimizer) -> Result<f64> + 'a;
+
 /// Trains the learner's policy (and, for finetune/peft, its encoder) on `store`, calling
-/// `eval(epoch)` after the epochs [`TrainConfig::evaluates_after`] names and `on_epoch`
-/// after every epoch.
+/// `eval(epoch, optimizer)` after the epochs [`TrainConfig::evaluates_after`] names and
+/// `on_epoch` after every epoch.
 pub fn train(
     cfg: &TrainConfig,
     learner: Learner,
     store: &DemoStore,
-    eval: &mut dyn FnMut(usize) -> Result<f64>,
+    eval: &mut EvalFn,
     on_epoch: &mut dyn FnMut(&EpochReport),
 ) -> Result<TrainSummary> {
     let Learner { encoder, encoder_vs: enc_vs, policy, policy_vs: pol_vs } = learner;
@@ -642,6 +653,9 @@ pub fn train(
     };
     let encoder_trains = cfg.strategy.trains_encoder();
     let mut optimizer = build_optimizer(cfg, encoder, enc_vs, pol_vs)?;
+    if let Some(state) = &cfg.resume_optimizer {
+        optimizer.load_state(state)?;
+    }
 
     let num_samples = store.num_frames();
     // A last batch of one sample cannot be batch-normalised: it is dropped.
@@ -664,7 +678,7 @@ pub fn train(
         let pass = EpochPass { cfg, encoder, policy, store, cache: cache.as_ref(), schedule: &schedule };
         let mean_loss = pass.run(epoch, &mut optimizer, &mut step, &batches_bar)?;
         batches_bar.finish_and_clear();
-        let score = evaluate_if_due(cfg, epoch, eval, &mut best)?;
+        let score = evaluate_if_due(cfg, epoch, &optimizer, eval, &mut best)?;
         let report = EpochReport {
             epoch,
             mean_loss,
@@ -739,11 +753,11 @@ fn step_on_batch(
     if let Some(factor) = encoder_lr_factor {
         optimizer.set_lr_factor(Owner::Encoder, factor)?;
     }
-    optimizer.zero_grad()?;
+    optimizer.zero_grad();
     let loss = backward();
     if !loss.is_finite() {
         bail!("the training loss became {loss} at epoch {epoch}: lower the learning rates");
     }
-    optimizer.step()?;
+    optimizer.step();
     Ok(loss)
 }

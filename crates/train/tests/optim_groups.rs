@@ -107,7 +107,7 @@ fn scalar_param(vs: &nn::VarStore, name: &str) -> Tensor {
 }
 
 #[test]
-fn libtorch_applies_each_groups_rate_and_the_schedule_scales_only_the_encoder() {
+fn each_group_gets_its_rate_and_the_schedule_scales_only_the_encoder() {
     let enc_vs = nn::VarStore::new(Device::Cpu);
     let pol_vs = nn::VarStore::new(Device::Cpu);
     let fast = scalar_param(&enc_vs, "fast");
@@ -116,24 +116,20 @@ fn libtorch_applies_each_groups_rate_and_the_schedule_scales_only_the_encoder() 
     let plan = |owner, name: &str, lr, t: &Tensor| {
         (ParamPlan { owner, name: name.into(), layer_id: None, lr, weight_decay: 0.0 }, t.shallow_clone())
     };
-    let cfg = OptimConfig::default();
-    let mut opt = GroupedOptimizer::new(
-        vec![
-            plan(Owner::Encoder, "fast", 1e-2, &fast),
-            plan(Owner::Encoder, "slow", 1e-4, &slow),
-            plan(Owner::Policy, "w", 1e-3, &policy),
-        ],
-        &cfg,
-    )
+    let mut opt = GroupedOptimizer::new(vec![
+        plan(Owner::Encoder, "fast", 1e-2, &fast),
+        plan(Owner::Encoder, "slow", 1e-4, &slow),
+        plan(Owner::Policy, "w", 1e-3, &policy),
+    ])
     .unwrap();
     assert_eq!(opt.groups().len(), 3);
     opt.set_lr_factor(Owner::Encoder, 0.5).unwrap();
     assert_eq!(opt.lr_of(Owner::Encoder, "fast"), Some(5e-3));
     assert_eq!(opt.lr_of(Owner::Policy, "w"), Some(1e-3));
-    opt.zero_grad().unwrap();
+    opt.zero_grad();
     let loss = (&fast + &slow + &policy).sum(Kind::Float);
     loss.backward();
-    opt.step().unwrap();
+    opt.step();
     let moved = |t: &Tensor| 1.0 - t.double_value(&[0]);
     assert!((moved(&fast) - 5e-3).abs() < 1e-6, "{}", moved(&fast));
     assert!((moved(&slow) - 5e-5).abs() < 1e-8, "{}", moved(&slow));
@@ -151,17 +147,91 @@ fn weight_decay_is_decoupled_and_per_group() {
             t.shallow_clone(),
         )
     };
-    let mut opt = GroupedOptimizer::new(
-        vec![plan("decayed", 0.5, &decayed), plan("exempt", 0.0, &exempt)],
-        &OptimConfig::default(),
-    )
-    .unwrap();
-    opt.zero_grad().unwrap();
+    let mut opt = GroupedOptimizer::new(vec![plan("decayed", 0.5, &decayed), plan("exempt", 0.0, &exempt)]).unwrap();
+    opt.zero_grad();
     // A zero gradient: only weight decay can move a parameter.
     ((&decayed + &exempt) * 0.0).sum(Kind::Float).backward();
-    opt.step().unwrap();
+    opt.step();
     assert!((decayed.double_value(&[0]) - (1.0 - 0.1 * 0.5)).abs() < 1e-6);
     assert_eq!(exempt.double_value(&[0]), 1.0);
+}
+
+/// A policy of two parameter groups and its optimiser, stepped on a fixed loss.
+struct Stepper {
+    w: Tensor,
+    b: Tensor,
+    opt: GroupedOptimizer,
+}
+
+impl Stepper {
+    fn new() -> Stepper {
+        let vs = nn::VarStore::new(Device::Cpu);
+        let w = vs.root().var_copy("w", &Tensor::from_slice(&[0.3f32, -1.2, 2.0]));
+        let b = vs.root().var_copy("b", &Tensor::from_slice(&[0.1f32]));
+        let plan = |name: &str, wd, t: &Tensor| {
+            (
+                ParamPlan { owner: Owner::Encoder, name: name.into(), layer_id: None, lr: 0.05, weight_decay: wd },
+                t.shallow_clone(),
+            )
+        };
+        let opt = GroupedOptimizer::new(vec![plan("w", 0.05, &w), plan("b", 0.0, &b)]).unwrap();
+        Stepper { w, b, opt }
+    }
+
+    fn step(&mut self, k: usize) {
+        self.opt.set_lr_factor(Owner::Encoder, 1.0 / (1 + k) as f64).unwrap();
+        self.opt.zero_grad();
+        let x = Tensor::from_slice(&[1.0f32, 2.0, -0.5]) * (k as f64 + 1.0).sin();
+        ((&self.w * x).sum(Kind::Float) + &self.b).square().backward();
+        self.opt.step();
+    }
+
+    fn params(&self) -> Vec<f32> {
+        let mut v = Vec::<f32>::try_from(&self.w).unwrap();
+        v.extend(Vec::<f32>::try_from(&self.b).unwrap());
+        v
+    }
+
+    fn load_from(&mut self, other: &Stepper) {
+        tch::no_grad(|| {
+            self.w.copy_(&other.w);
+            self.b.copy_(&other.b);
+        });
+    }
+}
+
+#[test]
+fn a_restored_optimiser_state_continues_bit_for_bit() {
+    let dir = tempfile::tempdir().unwrap();
+    let state = dir.path().join("optimizer.safetensors");
+    let mut unbroken = Stepper::new();
+    for k in 0..3 {
+        unbroken.step(k);
+    }
+    unbroken.opt.save_state(&state).unwrap();
+    // The weights and the moments taken back: the next steps are the unbroken run's.
+    let mut resumed = Stepper::new();
+    resumed.load_from(&unbroken);
+    resumed.opt.load_state(&state).unwrap();
+    assert_eq!(resumed.opt.steps(), 3);
+    // The weights alone, moments restarted: Adam's next steps differ.
+    let mut restarted = Stepper::new();
+    restarted.load_from(&unbroken);
+    for k in 3..6 {
+        unbroken.step(k);
+        resumed.step(k);
+        restarted.step(k);
+    }
+    assert_eq!(resumed.params(), unbroken.params());
+    assert_ne!(restarted.params(), unbroken.params(), "restarting the moments should change the steps");
+
+    // A state saved for other parameters is refused, naming what is missing.
+    let vs = nn::VarStore::new(Device::Cpu);
+    let other = vs.root().var("v", &[2], nn::Init::Const(0.0));
+    let plan = ParamPlan { owner: Owner::Policy, name: "v".into(), layer_id: None, lr: 0.1, weight_decay: 0.0 };
+    let mut wrong = GroupedOptimizer::new(vec![(plan, other)]).unwrap();
+    let err = format!("{:#}", wrong.load_state(&state).unwrap_err());
+    assert!(err.contains("holds 5 tensors, this run's optimiser 3"), "{err}");
 }
 
 #[test]

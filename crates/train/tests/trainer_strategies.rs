@@ -24,7 +24,7 @@ const PROPRIO_DIM: usize = 3;
 fn synthetic_store(dir: &Path) -> DemoStore {
     let meta = DemoMeta::new(
         "metaworld-drawer-open",
-        "metaworld",
+        coinbench_core::Domain::Metaworld,
         [SIZE, SIZE, 3],
         ACTION_DIM,
         PROPRIO_DIM,
@@ -121,7 +121,7 @@ fn fit(
     train(cfg, learner, store, &mut no_eval, &mut |_| {})
 }
 
-fn no_eval(_: usize) -> anyhow::Result<f64> {
+fn no_eval(_: usize, _: &coinbench_train::optim::GroupedOptimizer) -> anyhow::Result<f64> {
     Ok(0.0)
 }
 
@@ -238,7 +238,7 @@ fn evaluation_runs_after_cortexbenchs_epochs_and_at_the_last() {
     let (pol_vs, policy) = policy_for(encoder.as_ref(), 2);
     let cfg = config(Strategy::Frozen, &tmp.path().join("cache"), 12);
     let mut calls = Vec::new();
-    let mut eval = |epoch: usize| -> anyhow::Result<f64> {
+    let mut eval = |epoch: usize, _: &coinbench_train::optim::GroupedOptimizer| -> anyhow::Result<f64> {
         calls.push(epoch);
         Ok(match epoch {
             6 => 80.0,
@@ -311,4 +311,56 @@ fn a_policy_that_does_not_fit_the_demos_is_refused() {
     let cfg = config(Strategy::Frozen, &tmp.path().join("cache"), 1);
     let err = fit(&cfg, learner(encoder.as_ref(), &enc_vs, &policy, &pol_vs), &store).unwrap_err();
     assert!(err.to_string().contains("5 actions") && err.to_string().contains("have 2"), "{err}");
+}
+
+/// Finetunes a fresh ViT-Ti and policy for 4 epochs, resuming after `resume` (the weights
+/// and, when `with_optimizer`, the optimiser state of epoch 2 from `dir`); returns every
+/// variable at the end. The unbroken run (`resume` None) writes that epoch-2 snapshot.
+fn finetune_four_epochs(
+    dir: &Path,
+    store: &DemoStore,
+    resume: Option<bool>,
+) -> (HashMap<String, Tensor>, HashMap<String, Tensor>) {
+    let (mut enc_vs, encoder) = build_vit("vit-ti16", 1);
+    let (mut pol_vs, policy) = policy_for(encoder.as_ref(), 2);
+    let mut cfg = config(Strategy::Finetune, &dir.join("cache"), 4);
+    cfg.recipe.eval_every = 1;
+    let state = dir.join("optimizer.safetensors");
+    if let Some(with_optimizer) = resume {
+        tch::no_grad(|| {
+            enc_vs.load(dir.join("encoder.safetensors")).unwrap();
+            pol_vs.load(dir.join("policy.safetensors")).unwrap();
+        });
+        cfg.resume_after_epoch = 2;
+        cfg.resume_optimizer = with_optimizer.then(|| state.clone());
+    }
+    let mut eval = |epoch: usize, optimizer: &coinbench_train::optim::GroupedOptimizer| -> anyhow::Result<f64> {
+        if epoch == 2 && resume.is_none() {
+            enc_vs.save(dir.join("encoder.safetensors"))?;
+            pol_vs.save(dir.join("policy.safetensors"))?;
+            optimizer.save_state(&state)?;
+        }
+        Ok(0.0)
+    };
+    let learner = learner(encoder.as_ref(), &enc_vs, &policy, &pol_vs);
+    train(&cfg, learner, store, &mut eval, &mut |_| {}).unwrap();
+    (snapshot(&enc_vs), snapshot(&pol_vs))
+}
+
+#[test]
+fn a_resumed_run_equals_an_unbroken_one_bit_for_bit() {
+    let tmp = tempfile::tempdir().unwrap();
+    let store = synthetic_store(&tmp.path().join("demos"));
+    let unbroken = finetune_four_epochs(tmp.path(), &store, None);
+    let resumed = finetune_four_epochs(tmp.path(), &store, Some(true));
+    let restarted = finetune_four_epochs(tmp.path(), &store, Some(false));
+    let differing = |a: &HashMap<String, Tensor>, b: &HashMap<String, Tensor>| {
+        let mut names: Vec<&String> = a.keys().filter(|n| !a[*n].equal(&b[*n])).collect();
+        names.sort();
+        names.into_iter().cloned().collect::<Vec<_>>()
+    };
+    assert!(differing(&unbroken.0, &resumed.0).is_empty(), "encoder: {:?}", differing(&unbroken.0, &resumed.0));
+    assert!(differing(&unbroken.1, &resumed.1).is_empty(), "policy: {:?}", differing(&unbroken.1, &resumed.1));
+    // Without the optimiser's moments the same weights and data order give other steps.
+    assert!(!differing(&unbroken.1, &restarted.1).is_empty(), "restarting Adam's moments changed nothing");
 }

@@ -3,13 +3,13 @@
 
 #![allow(dead_code)]
 
-use coinbench_core::{Metric, Strategy};
+use coinbench_core::{Domain, Metric, Strategy};
 use coinbench_report::{Evaluation, RunResult, Status, WeightsRecord};
 use std::path::{Path, PathBuf};
 
 pub struct Spec<'a> {
     pub task: &'a str,
-    pub domain: &'a str,
+    pub domain: Domain,
     pub metric: Metric,
     pub model: &'a str,
     pub weights: Option<&'a str>,
@@ -52,7 +52,7 @@ pub fn run(spec: &Spec, seed: u64, best: f64) -> RunResult {
 
 pub const MVP_FT: Spec = Spec {
     task: "adroit-pen",
-    domain: "adroit",
+    domain: Domain::Adroit,
     metric: Metric::Success,
     model: "vit-b16",
     weights: Some("mvp"),
@@ -60,7 +60,7 @@ pub const MVP_FT: Spec = Spec {
     preset: "paper",
 };
 
-pub fn with_task<'a>(spec: &Spec<'a>, task: &'a str, domain: &'a str, metric: Metric) -> Spec<'a> {
+pub fn with_task<'a>(spec: &Spec<'a>, task: &'a str, domain: Domain, metric: Metric) -> Spec<'a> {
     Spec { task, domain, metric, ..*spec }
 }
 
@@ -71,7 +71,7 @@ pub fn write_fixture(root: &Path) -> Vec<PathBuf> {
     for (seed, s) in [(100, 76.0), (200, 80.0), (300, 84.0)] {
         save(run(&MVP_FT, seed, s));
     }
-    let relocate = with_task(&MVP_FT, "adroit-relocate", "adroit", Metric::Success);
+    let relocate = with_task(&MVP_FT, "adroit-relocate", Domain::Adroit, Metric::Success);
     for (seed, s) in [(100, 80.0), (200, 88.0)] {
         save(run(&relocate, seed, s));
     }
@@ -81,10 +81,10 @@ pub fn write_fixture(root: &Path) -> Vec<PathBuf> {
         save(run(&coin, seed, s));
     }
     for (seed, s) in [(100, 88.0), (200, 92.0), (300, 84.0)] {
-        save(run(&with_task(&coin, "adroit-relocate", "adroit", Metric::Success), seed, s));
+        save(run(&with_task(&coin, "adroit-relocate", Domain::Adroit, Metric::Success), seed, s));
     }
     for (seed, s) in [(100, 96.1), (200, 96.5), (300, 96.3)] {
-        save(run(&with_task(&coin, "dmc-walker-stand", "dmc", Metric::NormalizedReturn), seed, s));
+        save(run(&with_task(&coin, "dmc-walker-stand", Domain::Dmc, Metric::NormalizedReturn), seed, s));
     }
     // A row the paper does not have.
     let random = Spec { model: "vit-ti16", weights: None, ..MVP_FT };
