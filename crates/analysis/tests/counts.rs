@@ -2,6 +2,7 @@
 //! against built module trees, model ids, and layer-decay groups.
 
 use coinbench_analysis::counts::{count, count_config, ModelCounts};
+use coinbench_models::roles::{roles_of, ParamKind};
 use coinbench_models::*;
 use tch::{nn, Device};
 
@@ -149,16 +150,22 @@ fn layer_groups_and_added_modules() {
     let vs = nn::VarStore::new(Device::Cpu);
     let enc = build_encoder_with(&cfg, vs.root() / "encoder").unwrap();
     assert_eq!(enc.depth(), 3);
-    assert_eq!(enc.layer_id("encoder.cls_token"), 0);
-    assert_eq!(enc.layer_id("encoder.patch_embed.proj.weight"), 0);
-    assert_eq!(enc.layer_id("encoder.blocks.0.attn.qkv.weight"), 1);
-    assert_eq!(enc.layer_id("encoder.blocks.2.mlp.fc2.bias"), 3);
-    assert_eq!(enc.layer_id("encoder.norm.weight"), 4);
-    assert_eq!(enc.layer_id("encoder.coin.injector.gamma"), 4);
+    let roles = roles_of(&vs);
+    assert_eq!(roles.len(), vs.trainable_variables().len(), "every trainable variable has its role");
+    let layer = |name: &str| roles[name].layer_id(enc.depth());
+    assert_eq!(layer("encoder.cls_token"), 0);
+    assert_eq!(layer("encoder.patch_embed.proj.weight"), 0);
+    assert_eq!(layer("encoder.blocks.0.attn.qkv.weight"), 1);
+    assert_eq!(layer("encoder.blocks.2.mlp.fc2.bias"), 3);
+    assert_eq!(layer("encoder.norm.weight"), 4);
+    assert_eq!(layer("encoder.coin.injector.gamma"), 4);
+    assert_eq!(roles["encoder.pos_embed"].kind, ParamKind::Positional);
+    assert_eq!(roles["encoder.cls_token"].kind, ParamKind::Table);
+    assert_eq!(roles["encoder.coin.injector.gamma"].kind, ParamKind::Table);
+    assert_eq!(roles["encoder.blocks.0.attn.qkv.weight"].kind, ParamKind::Weight);
     assert!(enc.is_added("encoder.coin.cnn.stem.0.weight"));
     assert!(!enc.is_added("encoder.blocks.0.norm1.weight"));
     for name in vs.variables().keys() {
-        assert!(enc.layer_id(name) <= enc.depth() + 1);
         assert_eq!(enc.is_added(name), name.starts_with("encoder.coin."), "{name}");
     }
 
@@ -167,10 +174,14 @@ fn layer_groups_and_added_modules() {
         EncoderConfig::Vit { addon: coinbench_models::config::addon_config(Addon::AdaptFormer(64), &clip), vit: clip };
     let vs = nn::VarStore::new(Device::Cpu);
     let enc = build_encoder_with(&cfg, vs.root()).unwrap();
-    assert_eq!(enc.layer_id("class_embedding"), 0);
-    assert_eq!(enc.layer_id("ln_pre.weight"), 0);
-    assert_eq!(enc.layer_id("transformer.resblocks.1.attn.in_proj_weight"), 2);
-    assert_eq!(enc.layer_id("ln_post.bias"), 4);
+    let roles = roles_of(&vs);
+    let layer = |name: &str| roles[name].layer_id(enc.depth());
+    assert_eq!(layer("class_embedding"), 0);
+    assert_eq!(layer("ln_pre.weight"), 0);
+    assert_eq!(layer("transformer.resblocks.1.attn.in_proj_weight"), 2);
+    assert_eq!(layer("ln_post.bias"), 4);
+    assert_eq!(layer("adapters.1.down.weight"), 4, "added modules sit at the top");
+    assert_eq!(roles["positional_embedding"].kind, ParamKind::Positional);
     assert!(enc.is_added("adapters.1.down.weight"));
     assert_eq!(enc.normalization(), Normalization::CLIP);
 }

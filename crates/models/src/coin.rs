@@ -15,6 +15,7 @@ use tch::{Kind, Tensor};
 
 use crate::config::{CoinConfig, PyramidLevel};
 use crate::layers::{conv, layer_norm, linear_init, xavier_uniform, ConvBnRelu};
+use crate::roles::{ParamKind, ParamRole};
 
 /// Spatial-prior CNN (ViT-Adapter's): ResNet-style stem to 1/4, then three
 /// stride-2 3×3 convolutions to F1 (2c ch), F2 (4c) and F3 (4c), each
@@ -230,7 +231,7 @@ impl Injector {
             query_norm: layer_norm(p / "query_norm", width, 1e-6),
             feat_norm: layer_norm(p / "feat_norm", width, 1e-6),
             attn: MsDeformAttn::new(&(p / "attn"), width, value_width, heads, levels, points),
-            gamma: p.var("gamma", &[width], Init::Const(0.0)),
+            gamma: ParamRole::top(ParamKind::Table).on(p).var("gamma", &[width], Init::Const(0.0)),
         }
     }
 
@@ -270,7 +271,11 @@ impl Coin {
         let levels = cfg.levels.len() as i64;
         Coin {
             cnn: SpatialPriorCnn::new(&(p / "cnn"), cfg.cnn_channels, width, &cfg.levels, false),
-            level_embed: p.var("level_embed", &[levels, width], Init::Randn { mean: 0.0, stdev: 1.0 }),
+            level_embed: ParamRole::top(ParamKind::Table).on(p).var(
+                "level_embed",
+                &[levels, width],
+                Init::Randn { mean: 0.0, stdev: 1.0 },
+            ),
             injector: Injector::new(
                 &(p / "injector"),
                 width,

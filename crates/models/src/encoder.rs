@@ -21,11 +21,9 @@ pub trait Encoder: Send {
     fn feature_dim(&self) -> i64;
     /// The normalisation the encoder's inputs must have (applied to [0, 1] pixels).
     fn normalization(&self) -> Normalization;
-    /// Number of transformer blocks (0 for ResNet: no layer-wise decay).
+    /// Number of transformer blocks (0 for ResNet: no layer-wise decay). Each
+    /// parameter's layer is in its role ([`crate::roles::roles_of`]).
     fn depth(&self) -> usize;
-    /// Layer-decay group of a VarStore variable: 0 embeddings, i+1 block i,
-    /// depth+1 everything else (final norm, added modules, other variables).
-    fn layer_id(&self, param_name: &str) -> usize;
     /// Whether a VarStore variable belongs to a module added to the pretrained
     /// backbone (trained under `peft`).
     fn is_added(&self, param_name: &str) -> bool;
@@ -184,20 +182,6 @@ impl Encoder for VitEncoder {
     fn depth(&self) -> usize {
         self.vit.cfg.depth
     }
-    fn layer_id(&self, param_name: &str) -> usize {
-        let depth = self.depth();
-        let Some(rel) = self.relative(param_name) else { return depth + 1 };
-        let f = self.vit.cfg.flavour;
-        if is_added_param(rel) {
-            depth + 1
-        } else if VisionTransformer::is_embedding_param(f, rel) {
-            0
-        } else if let Some(b) = VisionTransformer::block_of_param(f, rel) {
-            b + 1
-        } else {
-            depth + 1
-        }
-    }
     fn is_added(&self, param_name: &str) -> bool {
         self.relative(param_name).is_some_and(is_added_param)
     }
@@ -222,9 +206,6 @@ impl Encoder for ResNetEncoder {
     }
     fn depth(&self) -> usize {
         0
-    }
-    fn layer_id(&self, _param_name: &str) -> usize {
-        1
     }
     fn is_added(&self, param_name: &str) -> bool {
         let _ = (&self.prefix, param_name);

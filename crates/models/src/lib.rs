@@ -22,6 +22,7 @@ pub mod encoder;
 pub mod layers;
 pub mod preprocess;
 pub mod resnet;
+pub mod roles;
 pub mod vit;
 pub mod vit_adapter;
 pub mod weights;

@@ -11,6 +11,7 @@ use tch::Tensor;
 
 use crate::config::{Flavour, ViTConfig};
 use crate::layers::{layer_norm, linear, quick_gelu, resample_grid, Bottleneck, VIT_INIT};
+use crate::roles::{ParamKind, ParamRole};
 
 /// What a block's MLP branch is combined with (the adapter baselines).
 #[derive(Clone, Copy)]
@@ -134,14 +135,19 @@ impl VisionTransformer {
         let tokens = cfg.grid() * cfg.grid() + 1;
         let ps = cfg.patch_size;
         let conv_cfg = |bias| nn::ConvConfig { stride: ps, bias, ws_init: VIT_INIT, ..Default::default() };
+        // The optimiser's roles, recorded on the paths the parameters are built under.
+        let embeddings = ParamRole::embeddings(ParamKind::Weight).on(p);
+        let token = ParamRole::embeddings(ParamKind::Table).on(p);
+        let positional = ParamRole::embeddings(ParamKind::Positional).on(p);
+        let block = |path: nn::Path, i: usize| Block::new(ParamRole::block(i).on(&path), cfg);
         match cfg.flavour {
             Flavour::Timm => VisionTransformer {
                 cfg: cfg.clone(),
-                patch_embed: nn::conv2d(p / "patch_embed" / "proj", 3, d, ps, conv_cfg(true)),
-                cls_token: p.var("cls_token", &[1, 1, d], Init::Randn { mean: 0.0, stdev: 1e-6 }),
-                pos_embed: p.var("pos_embed", &[1, tokens, d], VIT_INIT),
+                patch_embed: nn::conv2d(&embeddings / "patch_embed" / "proj", 3, d, ps, conv_cfg(true)),
+                cls_token: token.var("cls_token", &[1, 1, d], Init::Randn { mean: 0.0, stdev: 1e-6 }),
+                pos_embed: positional.var("pos_embed", &[1, tokens, d], VIT_INIT),
                 ln_pre: None,
-                blocks: (0..cfg.depth).map(|i| Block::new(p / "blocks" / i, cfg)).collect(),
+                blocks: (0..cfg.depth).map(|i| block(p / "blocks" / i, i)).collect(),
                 norm: layer_norm(p / "norm", d, cfg.norm_eps),
                 proj: None,
             },
@@ -149,11 +155,15 @@ impl VisionTransformer {
                 let scale = (d as f64).powf(-0.5);
                 VisionTransformer {
                     cfg: cfg.clone(),
-                    patch_embed: nn::conv2d(p / "conv1", 3, d, ps, conv_cfg(false)),
-                    cls_token: p.var("class_embedding", &[d], Init::Randn { mean: 0.0, stdev: scale }),
-                    pos_embed: p.var("positional_embedding", &[tokens, d], Init::Randn { mean: 0.0, stdev: scale }),
-                    ln_pre: Some(layer_norm(p / "ln_pre", d, cfg.norm_eps)),
-                    blocks: (0..cfg.depth).map(|i| Block::new(p / "transformer" / "resblocks" / i, cfg)).collect(),
+                    patch_embed: nn::conv2d(&embeddings / "conv1", 3, d, ps, conv_cfg(false)),
+                    cls_token: token.var("class_embedding", &[d], Init::Randn { mean: 0.0, stdev: scale }),
+                    pos_embed: positional.var(
+                        "positional_embedding",
+                        &[tokens, d],
+                        Init::Randn { mean: 0.0, stdev: scale },
+                    ),
+                    ln_pre: Some(layer_norm(&embeddings / "ln_pre", d, cfg.norm_eps)),
+                    blocks: (0..cfg.depth).map(|i| block(p / "transformer" / "resblocks" / i, i)).collect(),
                     norm: layer_norm(p / "ln_post", d, cfg.norm_eps),
                     proj: cfg.output_proj.map(|e| p.var("proj", &[d, e], Init::Randn { mean: 0.0, stdev: scale })),
                 }
@@ -210,27 +220,5 @@ impl VisionTransformer {
             x = blk.forward(&x, MlpAdapter::None);
         }
         self.feature(&x)
-    }
-
-    /// Variable names (relative to the ViT root) that belong to the embedding stage.
-    pub fn is_embedding_param(flavour: Flavour, name: &str) -> bool {
-        match flavour {
-            Flavour::Timm => name.starts_with("patch_embed.") || name == "cls_token" || name == "pos_embed",
-            Flavour::Clip => {
-                name.starts_with("conv1.")
-                    || name == "class_embedding"
-                    || name == "positional_embedding"
-                    || name.starts_with("ln_pre.")
-            }
-        }
-    }
-
-    /// The block index a variable belongs to, if it is inside a block.
-    pub fn block_of_param(flavour: Flavour, name: &str) -> Option<usize> {
-        let rest = match flavour {
-            Flavour::Timm => name.strip_prefix("blocks.")?,
-            Flavour::Clip => name.strip_prefix("transformer.resblocks.")?,
-        };
-        rest.split('.').next()?.parse().ok()
     }
 }

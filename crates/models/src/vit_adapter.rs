@@ -15,6 +15,7 @@ use tch::Tensor;
 use crate::coin::{flatten_levels, grid_centres, Injector, MsDeformAttn, SpatialPriorCnn};
 use crate::config::{PyramidLevel, VitAdapterConfig};
 use crate::layers::{layer_norm, linear};
+use crate::roles::{ParamKind, ParamRole};
 
 /// ViT-Adapter's ConvFFN: fc1 → 3×3 depth-wise conv on each level's map → GELU → fc2.
 #[derive(Debug)]
@@ -134,7 +135,11 @@ impl VitAdapter {
             .collect();
         VitAdapter {
             cnn: SpatialPriorCnn::new(&(p / "cnn"), cfg.cnn_channels, width, &levels, false),
-            level_embed: p.var("level_embed", &[3, width], Init::Randn { mean: 0.0, stdev: 1.0 }),
+            level_embed: ParamRole::top(ParamKind::Table).on(p).var(
+                "level_embed",
+                &[3, width],
+                Init::Randn { mean: 0.0, stdev: 1.0 },
+            ),
             interactions,
             extra_extractors: (0..cfg.extra_extractors)
                 .map(|i| Extractor::new(&(p / "extra_extractors" / i), width, cfg))

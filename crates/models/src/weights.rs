@@ -18,6 +18,7 @@ pub use coinbench_core::weights::Weights;
 
 use crate::config::{is_added_param, Backbone, EncoderConfig, Flavour, ModelId};
 use crate::layers::resample_grid;
+use crate::roles::{roles_of, ParamKind};
 
 /// The official checkpoint formats the converter reads.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -389,6 +390,7 @@ fn load_safetensors(vs: &mut nn::VarStore, cfg: &EncoderConfig, file: &Path) -> 
         bail!("{} holds {}, but the model is {}", file.display(), file_layout.describe(), model_layout.describe());
     }
     let prefix = find_prefix(vs, model_layout)?;
+    let roles = roles_of(vs);
     let model: BTreeMap<String, Tensor> = vs
         .variables()
         .into_iter()
@@ -404,7 +406,8 @@ fn load_safetensors(vs: &mut nn::VarStore, cfg: &EncoderConfig, file: &Path) -> 
             None if is_clip_projection(file_layout, k) => {}
             None => unexpected.push(k.clone()),
             Some(v) if v.size() != *shape => {
-                if is_positional(k) && shape.len() == v.dim() && shape.last() == v.size().last() {
+                let positional = roles.get(&format!("{prefix}{k}")).is_some_and(|r| r.kind == ParamKind::Positional);
+                if positional && shape.len() == v.dim() && shape.last() == v.size().last() {
                     resample.push(k.clone());
                 } else {
                     misshaped.push(format!("{k}: file {shape:?}, model {:?}", v.size()));
@@ -452,10 +455,6 @@ fn load_safetensors(vs: &mut nn::VarStore, cfg: &EncoderConfig, file: &Path) -> 
 
 fn is_clip_projection(layout: Layout, key: &str) -> bool {
     layout == Layout::VitClip && key == "proj"
-}
-
-fn is_positional(key: &str) -> bool {
-    key == "pos_embed" || key == "positional_embedding"
 }
 
 /// A checkpoint's positional embedding laid out for another image size →

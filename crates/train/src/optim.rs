@@ -5,16 +5,17 @@
 //! its own learning rate and weight decay:
 //!
 //! * encoder parameter with layer id `l` (0 embeddings, `i + 1` block `i`, `depth + 1`
-//!   the rest, as the encoder reports): `lr = encoder_lr · layer_decay^(depth + 1 − l)`,
-//!   so block `i` gets `encoder_lr · layer_decay^(depth − i)`;
-//! * weight decay `weight_decay` for encoder weights, 0 for norms, biases, embeddings
-//!   (class/positional/mask tokens, level embeddings) and CoIn's γ: every tensor of
-//!   rank ≤ 1 and every tensor whose name marks it as an embedding;
+//!   the rest, from the role the encoder's builder recorded: `coinbench_models::roles`):
+//!   `lr = encoder_lr · layer_decay^(depth + 1 − l)`, so block `i` gets
+//!   `encoder_lr · layer_decay^(depth − i)`;
+//! * weight decay `weight_decay` for encoder weights, 0 for norms and biases (rank ≤ 1)
+//!   and for the tables the builder marks (class and positional embeddings, level
+//!   embeddings, CoIn's γ);
 //! * policy parameters: `policy_lr`, weight decay 0. AdamW with zero weight decay is
 //!   exactly Adam, which is what the paper uses for the policy.
 //!
-//! Groups are assigned here from the encoder's layer ids and the parameters' ranks and
-//! names, and learning rates are only ever set per group.
+//! Groups are assigned here from those roles and the parameters' ranks, and learning
+//! rates are only ever set per group.
 //!
 //! The schedule ([`LrSchedule`]) is per optimiser step: linear warm-up over
 //! `warmup_epochs` epochs' worth of steps, then a cosine decay to 0 at the last step
@@ -26,6 +27,7 @@ use std::path::Path;
 
 use anyhow::{bail, Context, Result};
 use coinbench_models::adam::{Adam, AdamGroup};
+use coinbench_models::roles::{roles_of, ParamRole};
 use coinbench_models::Encoder;
 use serde::{Deserialize, Serialize};
 use tch::{nn::VarStore, Tensor};
@@ -72,26 +74,6 @@ impl Owner {
     }
 }
 
-/// Name fragments of parameters that are embeddings or scales and get no weight decay
-/// whatever their rank.
-const NO_DECAY_NAMES: [&str; 8] = [
-    "pos_embed",
-    "positional_embedding",
-    "cls_token",
-    "class_embedding",
-    "mask_token",
-    "level_embed",
-    "token",
-    "gamma",
-];
-
-/// Whether a parameter is exempt from weight decay: norms, biases, γ (all rank ≤ 1) and
-/// embeddings (by name).
-pub fn is_no_decay(name: &str, rank: usize) -> bool {
-    let leaf = name.rsplit('.').next().unwrap_or(name);
-    rank <= 1 || leaf == "bias" || NO_DECAY_NAMES.iter().any(|k| name.contains(k))
-}
-
 /// The learning rate and weight decay planned for one parameter.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ParamPlan {
@@ -107,14 +89,16 @@ pub struct ParamPlan {
 /// Plans the encoder's trainable parameters (those with `requires_grad`), named as in `vs`.
 pub fn plan_encoder(encoder: &dyn Encoder, vs: &VarStore, cfg: &OptimConfig) -> Vec<(ParamPlan, Tensor)> {
     let depth = encoder.depth();
+    let roles = roles_of(vs);
     let mut params: Vec<(String, Tensor)> = vs.variables().into_iter().filter(|(_, t)| t.requires_grad()).collect();
     params.sort_by(|a, b| a.0.cmp(&b.0));
     params
         .into_iter()
         .map(|(name, tensor)| {
-            let layer_id = encoder.layer_id(&name).min(depth + 1);
+            let role = roles.get(&name).copied().unwrap_or(ParamRole::TOP);
+            let layer_id = role.layer_id(depth);
             let lr = cfg.encoder_lr * cfg.layer_decay.powi((depth + 1 - layer_id) as i32);
-            let wd = if is_no_decay(&name, tensor.dim()) { 0.0 } else { cfg.weight_decay };
+            let wd = if role.decays(tensor.dim()) { cfg.weight_decay } else { 0.0 };
             (ParamPlan { owner: Owner::Encoder, name, layer_id: Some(layer_id), lr, weight_decay: wd }, tensor)
         })
         .collect()

@@ -1,10 +1,9 @@
-//! Parameter groups: layer-wise decay, weight-decay exemptions, per-group rates in
-//! libtorch, and the warm-up + cosine schedule.
+//! Parameter groups: layer-wise decay, weight-decay exemptions, per-group rates, the
+//! optimiser state a resume takes back, and the warm-up + cosine schedule.
 
-use coinbench_models::{build_encoder, Encoder, ModelId};
-use coinbench_train::optim::{
-    is_no_decay, plan_encoder, plan_policy, GroupedOptimizer, LrSchedule, OptimConfig, Owner, ParamPlan,
-};
+use coinbench_models::config::addon_config;
+use coinbench_models::{build_encoder, build_encoder_with, Addon, Encoder, EncoderConfig, Flavour, ModelId, ViTConfig};
+use coinbench_train::optim::{plan_encoder, plan_policy, GroupedOptimizer, LrSchedule, OptimConfig, Owner, ParamPlan};
 use coinbench_train::policy::{Policy, PolicyConfig};
 use tch::{nn, Device, Kind, Tensor};
 
@@ -80,12 +79,23 @@ fn norms_biases_and_embeddings_get_no_weight_decay() {
     for n in names.iter().filter(|n| n.contains("pos_embed") || n.contains("cls_token") || n.contains("norm")) {
         assert_eq!(plan_of(&plans, n).weight_decay, 0.0, "{n}");
     }
-    // The rule itself, on the names of CLIP and CoIn.
-    assert!(is_no_decay("visual.positional_embedding", 2));
-    assert!(is_no_decay("coin.level_embed", 2));
-    assert!(is_no_decay("coin.injector.gamma", 1));
-    assert!(is_no_decay("visual.conv1.bias", 1));
-    assert!(!is_no_decay("visual.transformer.resblocks.0.mlp.c_fc.weight", 2));
+    // CLIP's tables and CoIn's, exempt by the roles their builders record.
+    let vit = ViTConfig::custom(Flavour::Clip, 64, 2, 2, 16);
+    let clip_cfg = EncoderConfig::Vit { addon: addon_config(Addon::Coin, &vit), vit };
+    let clip_vs = nn::VarStore::new(Device::Cpu);
+    let clip = build_encoder_with(&clip_cfg, clip_vs.root() / "visual").unwrap();
+    let clip_plans = plan_encoder(clip.as_ref(), &clip_vs, &OptimConfig::default());
+    let decay_of = |suffix: &str| {
+        let found: Vec<f64> =
+            clip_plans.iter().filter(|(p, _)| p.name.ends_with(suffix)).map(|(p, _)| p.weight_decay).collect();
+        assert!(!found.is_empty(), "no parameter ends with {suffix}");
+        found
+    };
+    for table in ["positional_embedding", "class_embedding", "level_embed", "gamma", "conv1.weight"] {
+        let expected = if table == "conv1.weight" { 0.05 } else { 0.0 };
+        assert!(decay_of(table).iter().all(|&wd| wd == expected), "{table}: {:?}", decay_of(table));
+    }
+    assert!(decay_of("mlp.c_fc.weight").iter().all(|&wd| wd == 0.05));
     // Weight decay 0 (the ablation) gives 0 everywhere.
     let none = plan_encoder(encoder.as_ref(), &vs, &OptimConfig { weight_decay: 0.0, ..OptimConfig::default() });
     assert!(none.iter().all(|(p, _)| p.weight_decay == 0.0));
