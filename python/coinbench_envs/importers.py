@@ -6,8 +6,9 @@ A CortexBench pickle is a list of path dicts, one per episode:
   rewards       T
   observations  T x S (the task's full state vector)
   env_infos     a dict of per-step arrays (or a list of per-step dicts), carrying the
-                domain's proprio key (Adroit: 'qp') and success flags
-                ('goal_achieved' for Adroit, 'success' for MetaWorld) where the domain has them.
+                suite's proprio under CortexBench's `proprio_key` (Adroit: 'proprio',
+                MetaWorld: 'gripper_proprio'; older Adroit pickles: 'qp') and success flags
+                ('goal_achieved' for Adroit, 'success' for MetaWorld) where the suite has them.
 
 This module only converts one path at a time into contiguous numpy arrays of fixed
 dtypes; the store itself (cropping, checks, checksums) is written by the Rust side.
@@ -51,9 +52,32 @@ def _env_info(path, key, steps):
     return values
 
 
-def episode_arrays(path, proprio_kind, proprio_key, proprio_dim, index):
+def _proprio(path, sources, proprio_dim, observations, steps, index):
+    """The first of `sources` ((kind, key) pairs) the path holds, cut to `proprio_dim`
+    columns, and a description of where it came from."""
+    tried = []
+    for kind, key in sources:
+        if kind == "none":
+            return np.zeros((steps, 0), dtype=np.float32), "none"
+        if kind == "env_info":
+            source, where = _env_info(path, key, steps), f"env_infos['{key}']"
+        elif kind == "observations":
+            source, where = observations, "observations"
+        else:
+            raise ValueError(f"unknown proprio source {kind!r}")
+        if source is None:
+            tried.append(where)
+            continue
+        source = np.asarray(source).reshape(steps, -1)
+        if source.shape[1] < proprio_dim:
+            raise ValueError(f"path {index}: {where} has {source.shape[1]} columns, need {proprio_dim}")
+        return np.ascontiguousarray(source[:, :proprio_dim], dtype=np.float32), where
+    raise KeyError(f"path {index} has no proprio: tried {', '.join(tried)}")
+
+
+def episode_arrays(path, proprio_sources, proprio_dim, index):
     """One path dict as contiguous arrays: images u8, actions/proprio/rewards f32,
-    success bool (per step) and init_state (a list of floats)."""
+    success bool (per step), init_state (a list of floats) and where the proprio came from."""
     for key in ("images", "actions", "rewards", "observations"):
         if key not in path:
             raise KeyError(f"path {index} has no '{key}' (keys: {sorted(path)})")
@@ -62,24 +86,7 @@ def episode_arrays(path, proprio_kind, proprio_key, proprio_dim, index):
     actions = np.ascontiguousarray(path["actions"], dtype=np.float32).reshape(steps, -1)
     rewards = np.ascontiguousarray(path["rewards"], dtype=np.float32).reshape(steps)
     observations = np.asarray(path["observations"], dtype=np.float64).reshape(steps, -1)
-
-    if proprio_kind == "none":
-        proprio = np.zeros((steps, 0), dtype=np.float32)
-    else:
-        if proprio_kind == "env_info":
-            source = _env_info(path, proprio_key, steps)
-            if source is None:
-                raise KeyError(f"path {index} has no env_infos['{proprio_key}'] for the proprio")
-        elif proprio_kind == "observations":
-            source = observations
-        else:
-            raise ValueError(f"unknown proprio source {proprio_kind!r}")
-        source = np.asarray(source).reshape(steps, -1)
-        if source.shape[1] < proprio_dim:
-            raise ValueError(
-                f"path {index}: proprio source has {source.shape[1]} columns, need {proprio_dim}"
-            )
-        proprio = np.ascontiguousarray(source[:, :proprio_dim], dtype=np.float32)
+    proprio, proprio_source = _proprio(path, proprio_sources, proprio_dim, observations, steps, index)
 
     success = np.zeros(steps, dtype=bool)
     for key in SUCCESS_KEYS:
@@ -95,4 +102,5 @@ def episode_arrays(path, proprio_kind, proprio_key, proprio_dim, index):
         "rewards": rewards,
         "success": success,
         "init_state": [float(v) for v in observations[0]],
+        "proprio_source": proprio_source,
     }

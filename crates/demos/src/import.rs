@@ -7,7 +7,7 @@ use std::path::Path;
 
 use anyhow::{bail, Context, Result};
 use coinbench_core::protocol::center_crop;
-use coinbench_core::{RenderSettings, SuccessRule, TaskSpec};
+use coinbench_core::{Domain, RenderSettings, SuccessRule, TaskSpec};
 
 use crate::store::{DemoMeta, DemoSource, DemoStore, DemoWriter, EpisodeData, ExpertInfo};
 
@@ -16,16 +16,12 @@ use crate::store::{DemoMeta, DemoSource, DemoStore, DemoWriter, EpisodeData, Exp
 /// evaluates (camera, 256×256), with `render`.
 pub fn import_demos(dir: &Path, spec: &TaskSpec, render: &RenderSettings, pickle: &Path) -> Result<DemoStore> {
     anyhow::ensure!(!dir.exists(), "{} already exists; remove it to import again", dir.display());
-    let proprio = match spec.proprio.source.as_str() {
-        "hand_qpos" => ProprioSource::EnvInfo("qp".into()),
-        "obs_prefix" => ProprioSource::Observations,
-        _ => ProprioSource::None,
-    };
     let import = ImportSpec {
         task: spec.id.clone(),
         domain: spec.domain,
         frame_size: coinbench_core::protocol::CROP,
-        proprio,
+        proprio: ProprioSource::cortexbench(spec.domain),
+        action_dim: spec.action_dim,
         proprio_dim: spec.proprio.dim,
         render: render.describe(spec),
         success_rule: spec.success_rule,
@@ -40,10 +36,35 @@ pub fn import_demos(dir: &Path, spec: &TaskSpec, render: &RenderSettings, pickle
 pub enum ProprioSource {
     /// The domain has none (DMC).
     None,
-    /// The first `proprio_dim` columns of `env_infos[key]` (Adroit: `qp`, the hand qpos).
+    /// The first `proprio_dim` columns of `env_infos[key]`.
     EnvInfo(String),
-    /// The first `proprio_dim` columns of `observations` (MetaWorld: hand xyz + gripper).
+    /// The first `proprio_dim` columns of `observations` (MetaWorld's state starts with
+    /// hand xyz + gripper, what `gripper_proprio` holds).
     Observations,
+}
+
+impl ProprioSource {
+    /// Where CortexBench's `train_loop.py` reads the proprio of a suite's pickles
+    /// (`env_infos[proprio_key]`, `proprio_key` from `{Adroit,Metaworld,DMC}_BC_config.yaml`:
+    /// `proprio`, `gripper_proprio`, none), then what older pickles of the suite hold
+    /// instead (mjrl's Adroit paths: `qp`, the hand qpos; MetaWorld: the observation's
+    /// first columns). The first one a path has is used.
+    pub fn cortexbench(domain: Domain) -> Vec<ProprioSource> {
+        match domain {
+            Domain::Adroit => vec![ProprioSource::EnvInfo("proprio".into()), ProprioSource::EnvInfo("qp".into())],
+            Domain::Metaworld => vec![ProprioSource::EnvInfo("gripper_proprio".into()), ProprioSource::Observations],
+            Domain::Dmc => vec![ProprioSource::None],
+        }
+    }
+
+    /// `(kind, key)` as the Python reader takes it.
+    fn as_pair(&self) -> (&'static str, &str) {
+        match self {
+            ProprioSource::None => ("none", ""),
+            ProprioSource::EnvInfo(key) => ("env_info", key.as_str()),
+            ProprioSource::Observations => ("observations", ""),
+        }
+    }
 }
 
 /// What the importer needs to know about the task beyond the pickle itself.
@@ -53,8 +74,11 @@ pub struct ImportSpec {
     pub domain: coinbench_core::Domain,
     /// Stored frames are `frame_size × frame_size × 3`; larger images are centre-cropped.
     pub frame_size: usize,
-    pub proprio: ProprioSource,
+    /// Where to read the proprio, in order of preference ([`ProprioSource::cortexbench`]).
+    pub proprio: Vec<ProprioSource>,
     pub proprio_dim: usize,
+    /// The task's action size, which every path's actions must have.
+    pub action_dim: usize,
     /// Render settings the pickle's images correspond to (the task's evaluation settings).
     pub render: serde_json::Value,
     /// How an episode's success follows from its per-step flags (the task's rule; a
@@ -111,11 +135,7 @@ pub fn import_cortexbench(pickle: &Path, spec: &ImportSpec, out: &Path) -> Resul
     if !pickle.is_file() {
         bail!("CortexBench pickle {pickle_text} not found");
     }
-    let (proprio_kind, proprio_key) = match &spec.proprio {
-        ProprioSource::None => ("none", String::new()),
-        ProprioSource::EnvInfo(key) => ("env_info", key.clone()),
-        ProprioSource::Observations => ("observations", String::new()),
-    };
+    let proprio_sources: Vec<(&str, &str)> = spec.proprio.iter().map(ProprioSource::as_pair).collect();
     let size = spec.frame_size;
     let imported = coinbench_sim::python::with_python(|py| -> PyResult<Result<DemoStore>> {
         let module = py.import("coinbench_envs.importers")?;
@@ -123,10 +143,11 @@ pub fn import_cortexbench(pickle: &Path, spec: &ImportSpec, out: &Path) -> Resul
         let count: usize = paths.len()?;
         let mut writer: Option<DemoWriter> = None;
         let mut successes_kept = 0usize;
+        let mut proprio_read_from = std::collections::BTreeSet::new();
         for index in 0..count {
             let episode = module.call_method1(
                 "episode_arrays",
-                (paths.get_item(index)?, proprio_kind, proprio_key.as_str(), spec.proprio_dim, index),
+                (paths.get_item(index)?, proprio_sources.clone(), spec.proprio_dim, index),
             )?;
             let images: PyReadonlyArray4<u8> = episode.get_item("images")?.extract()?;
             let actions: PyReadonlyArray2<f32> = episode.get_item("actions")?.extract()?;
@@ -134,10 +155,18 @@ pub fn import_cortexbench(pickle: &Path, spec: &ImportSpec, out: &Path) -> Resul
             let rewards: PyReadonlyArray1<f32> = episode.get_item("rewards")?.extract()?;
             let flags: PyReadonlyArray1<bool> = episode.get_item("success")?.extract()?;
             let init_state: Vec<f64> = episode.get_item("init_state")?.extract()?;
+            let source: String = episode.get_item("proprio_source")?.extract()?;
+            proprio_read_from.insert(source);
             let shape = images.shape().to_vec();
             let action_dim = actions.shape()[1];
             let result = (|| -> Result<()> {
                 let where_ = format!("path {index} of {pickle_text}");
+                anyhow::ensure!(
+                    action_dim == spec.action_dim,
+                    "{where_}: its actions have {action_dim} values, the task `{}` takes {}: is the pickle of another task?",
+                    spec.task,
+                    spec.action_dim
+                );
                 let frames_all = images.as_slice().context("images are not contiguous")?;
                 let frames = frames_at_size(frames_all, &shape, size, &where_)?;
                 let successes: Vec<bool> = flags.as_slice().context("success flags")?.to_vec();
@@ -173,6 +202,7 @@ pub fn import_cortexbench(pickle: &Path, spec: &ImportSpec, out: &Path) -> Resul
             "successful": successes_kept,
             "success_rate": successes_kept as f64 / count as f64,
             "seeds": "episode index in the pickle (CortexBench records none)",
+            "proprio": proprio_read_from.into_iter().collect::<Vec<_>>(),
         }));
         Ok(writer.finish())
     })?;

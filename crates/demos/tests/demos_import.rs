@@ -3,7 +3,7 @@
 use std::path::Path;
 use std::process::Command;
 
-use coinbench_core::SuccessRule;
+use coinbench_core::{Domain, SuccessRule};
 use coinbench_demos::import::{import_cortexbench, ImportSpec, ProprioSource};
 use coinbench_demos::store::{DemoSource, DemoStore};
 use serde_json::json;
@@ -13,14 +13,17 @@ fn pixel(t: usize, y: usize, x: usize, c: usize) -> u8 {
     ((t * 7 + y * 3 + x * 5 + c * 11) % 256) as u8
 }
 
-/// Writes a pickle of `lengths.len()` paths with `size × size` images. `env_infos` is a
-/// dict of arrays (Adroit, mjrl's stacked layout) or a list of dicts (MetaWorld).
-fn write_pickle(path: &Path, lengths: &[usize], size: usize, env_infos_as_list: bool) {
+/// Writes a pickle of `lengths.len()` paths with `size × size` images, as CortexBench's
+/// `train_loop.py` reads them: `images`, `actions`, `rewards`, `observations`, and
+/// `env_infos` holding the proprio under `proprio_key` ("-": none), success flags and
+/// DMC's `internal_state`. `env_infos` is a dict of arrays (mjrl's stacked layout) or a
+/// list of per-step dicts.
+fn write_pickle(path: &Path, lengths: &[usize], size: usize, env_infos_as_list: bool, proprio_key: &str) {
     let script = r#"
 import pickle, sys
 import numpy as np
-out, size, as_list = sys.argv[1], int(sys.argv[2]), sys.argv[3] == "1"
-lengths = [int(v) for v in sys.argv[4:]]
+out, size, as_list, key = sys.argv[1], int(sys.argv[2]), sys.argv[3] == "1", sys.argv[4]
+lengths = [int(v) for v in sys.argv[5:]]
 paths = []
 for e, T in enumerate(lengths):
     t, y, x, c = np.meshgrid(np.arange(T), np.arange(size), np.arange(size), np.arange(3), indexing="ij")
@@ -31,11 +34,19 @@ for e, T in enumerate(lengths):
     qp = np.tile(np.arange(30, dtype=np.float64), (T, 1)) * 0.1 + np.arange(T)[:, None]
     goal = np.arange(T) >= T - 3
     if as_list:
-        env_infos = [{"success": float(goal[i]), "qp": qp[i]} for i in range(T)]
+        env_infos = [{"success": float(goal[i]), "internal_state": observations[i]} for i in range(T)]
+        if key != "-":
+            for i in range(T):
+                env_infos[i][key] = qp[i]
     else:
-        env_infos = {"goal_achieved": goal, "qp": qp}
-    paths.append({"images": images, "actions": actions, "rewards": rewards,
-                  "observations": observations, "env_infos": env_infos})
+        env_infos = {"goal_achieved": goal, "internal_state": observations}
+        if key != "-":
+            env_infos[key] = qp
+    path = {"images": images, "actions": actions, "rewards": rewards,
+            "observations": observations, "env_infos": env_infos}
+    if not as_list:
+        path["init_state_dict"] = {"qpos": observations[0, :30], "qvel": np.zeros(30)}
+    paths.append(path)
 with open(out, "wb") as f:
     pickle.dump(paths, f)
 "#;
@@ -45,19 +56,21 @@ with open(out, "wb") as f:
         .arg(path)
         .arg(size.to_string())
         .arg(if env_infos_as_list { "1" } else { "0" })
+        .arg(proprio_key)
         .args(lengths.iter().map(|l| l.to_string()))
         .status()
         .expect("the venv's python runs");
     assert!(status.success());
 }
 
-fn spec(frame_size: usize, proprio: ProprioSource, proprio_dim: usize, rule: SuccessRule) -> ImportSpec {
+fn spec(frame_size: usize, domain: Domain, proprio_dim: usize, rule: SuccessRule) -> ImportSpec {
     ImportSpec {
         task: "adroit-pen".into(),
-        domain: coinbench_core::Domain::Adroit,
+        domain,
         frame_size,
-        proprio,
+        proprio: ProprioSource::cortexbench(domain),
         proprio_dim,
+        action_dim: 2,
         render: json!({"camera": "vil_camera", "width": 256}),
         success_rule: rule,
         expert_name: "cortexbench".into(),
@@ -65,12 +78,12 @@ fn spec(frame_size: usize, proprio: ProprioSource, proprio_dim: usize, rule: Suc
 }
 
 #[test]
-fn adroit_pickle_imports_with_centre_crop_and_hand_qpos() {
+fn adroit_pickle_imports_with_centre_crop_and_cortexbenchs_proprio_key() {
     let tmp = tempfile::tempdir().unwrap();
     let pickle = tmp.path().join("pen.pickle");
-    write_pickle(&pickle, &[5, 4], 12, false);
+    write_pickle(&pickle, &[5, 4], 12, false, "proprio");
     let out = tmp.path().join("store");
-    let spec = spec(8, ProprioSource::EnvInfo("qp".into()), 24, SuccessRule::GoalSteps { more_than: 2 });
+    let spec = spec(8, Domain::Adroit, 24, SuccessRule::GoalSteps { more_than: 2 });
     import_cortexbench(&pickle, &spec, &out).unwrap();
 
     let store = DemoStore::open(&out).unwrap();
@@ -102,18 +115,59 @@ fn adroit_pickle_imports_with_centre_crop_and_hand_qpos() {
     assert_eq!(proprio.len(), 24);
     assert!((proprio[3] - (0.3 + 1.0)).abs() < 1e-6);
     assert_eq!(store.successes()[..5], [false, false, true, true, true]);
+    assert_eq!(meta.expert.quality["proprio"], json!(["env_infos['proprio']"]), "the store says where it read it");
+
+    // An older pickle keeps the hand qpos under mjrl's `qp`: read from there, and said so.
+    let legacy = tmp.path().join("legacy.pickle");
+    write_pickle(&legacy, &[3], 8, false, "qp");
+    let store = import_cortexbench(&legacy, &spec, &tmp.path().join("legacy")).unwrap();
+    assert!((store.proprio(1)[3] - 1.3).abs() < 1e-6);
+    assert_eq!(store.meta().expert.quality["proprio"], json!(["env_infos['qp']"]));
+    // Neither: the error names what was tried.
+    let bare = tmp.path().join("bare.pickle");
+    write_pickle(&bare, &[3], 8, false, "-");
+    let err = format!("{:#}", import_cortexbench(&bare, &spec, &tmp.path().join("bare")).unwrap_err());
+    assert!(err.contains("no proprio: tried env_infos['proprio'], env_infos['qp']"), "{err}");
 }
 
 #[test]
-fn metaworld_pickle_takes_proprio_from_observations() {
+fn a_pickle_of_another_action_size_is_refused() {
+    let tmp = tempfile::tempdir().unwrap();
+    let pickle = tmp.path().join("pen.pickle");
+    write_pickle(&pickle, &[3], 8, false, "proprio");
+    let spec = ImportSpec { action_dim: 24, ..spec(8, Domain::Adroit, 24, SuccessRule::None) };
+    let err = format!("{:#}", import_cortexbench(&pickle, &spec, &tmp.path().join("store")).unwrap_err());
+    assert!(err.contains("actions have 2 values, the task `adroit-pen` takes 24"), "{err}");
+    assert!(DemoStore::open(&tmp.path().join("store")).is_err(), "no store is left behind");
+}
+
+#[test]
+fn dmc_pickle_has_no_proprio() {
+    let tmp = tempfile::tempdir().unwrap();
+    let pickle = tmp.path().join("walker.pickle");
+    write_pickle(&pickle, &[4], 8, false, "-");
+    let spec = ImportSpec { task: "dmc-walker-walk".into(), ..spec(8, Domain::Dmc, 0, SuccessRule::None) };
+    let store = import_cortexbench(&pickle, &spec, &tmp.path().join("store")).unwrap();
+    assert_eq!(store.meta().proprio_dim, 0);
+    assert_eq!(store.num_frames(), 4);
+    assert!(store.proprio(2).is_empty());
+}
+
+#[test]
+fn metaworld_pickle_takes_cortexbenchs_gripper_proprio_or_the_observation() {
     let tmp = tempfile::tempdir().unwrap();
     let pickle = tmp.path().join("drawer.pickle");
-    write_pickle(&pickle, &[3], 8, true);
-    let out = tmp.path().join("store");
-    let mut spec = spec(8, ProprioSource::Observations, 4, SuccessRule::FinalStep);
+    write_pickle(&pickle, &[3], 8, true, "gripper_proprio");
+    let mut spec = spec(8, Domain::Metaworld, 4, SuccessRule::FinalStep);
     spec.task = "metaworld-drawer-open".into();
-    spec.domain = coinbench_core::Domain::Metaworld;
-    let store = import_cortexbench(&pickle, &spec, &out).unwrap();
+    let store = import_cortexbench(&pickle, &spec, &tmp.path().join("store")).unwrap();
+    // CortexBench's `gripper_proprio` (here the qp rows, 0.1·i + t), not the observation.
+    let expected = [2.0f32, 2.1, 2.2, 2.3];
+    assert!(store.proprio(2).iter().zip(expected).all(|(a, b)| (a - b).abs() < 1e-6), "{:?}", store.proprio(2));
+    // A pickle without it: the observation's first columns (hand xyz + gripper).
+    let plain = tmp.path().join("plain.pickle");
+    write_pickle(&plain, &[3], 8, true, "-");
+    let store = import_cortexbench(&plain, &spec, &tmp.path().join("plain")).unwrap();
     assert_eq!(store.proprio(2), &[2.0, 3.0, 4.0, 5.0]);
     assert!(store.meta().episodes[0].success);
     assert_eq!(store.frame(0)[..3], [pixel(0, 0, 0, 0), pixel(0, 0, 0, 1), pixel(0, 0, 0, 2)]);
@@ -123,9 +177,9 @@ fn metaworld_pickle_takes_proprio_from_observations() {
 fn images_smaller_than_the_store_are_refused() {
     let tmp = tempfile::tempdir().unwrap();
     let pickle = tmp.path().join("small.pickle");
-    write_pickle(&pickle, &[2], 6, false);
+    write_pickle(&pickle, &[2], 6, false, "-");
     let out = tmp.path().join("store");
-    let spec = spec(8, ProprioSource::None, 0, SuccessRule::None);
+    let spec = spec(8, Domain::Dmc, 0, SuccessRule::None);
     let err = format!("{:#}", import_cortexbench(&pickle, &spec, &out).unwrap_err());
     assert!(err.contains("6×6") && err.contains("8×8"), "{err}");
     assert!(DemoStore::open(&out).is_err(), "no store is left behind");
