@@ -10,7 +10,7 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use anyhow::{Context, Result};
+use anyhow::{bail, Context, Result};
 use coinbench_core::{paths, TaskSpec};
 use coinbench_models::{build_encoder, load_weights, ModelId, Weights};
 use coinbench_report::schema::{RunResult, Status, RANDOM_ACTOR};
@@ -147,19 +147,74 @@ enum Earlier {
     Resumable(RunResult),
 }
 
-/// Reads the slot's result file and decides what to do with it, saying why on stderr.
-fn earlier_run(req: &RunRequest, result_path: &Path, resume_dir: &Path) -> Earlier {
-    let Some(previous) = read_result(result_path) else { return Earlier::Nothing };
-    let (task, seed) = (&req.task, req.seed);
-    if previous.status == Status::Complete {
-        if req.force {
-            return Earlier::Nothing;
+/// The settings of [`RunConfig`] that decide a run's numbers and are known before it
+/// starts: what a complete result in the same slot is compared with before it is reused.
+fn run_identity(req: &RunRequest, task: &TaskSpec) -> Result<serde_json::Value> {
+    Ok(serde_json::json!({
+        "task": task,
+        "preset": req.preset,
+        "model": req.model,
+        "weights": req.weights,
+        "strategy": req.strategy,
+        "seed": req.seed,
+        "render": req.preset.render,
+        "eval_episodes": req.preset.eval_episodes_for(task),
+    }))
+}
+
+/// Where `had` and `now` differ, as `key.sub: had → now` (at most a few, the first found).
+fn differences(prefix: &str, had: &serde_json::Value, now: &serde_json::Value, out: &mut Vec<String>) {
+    use serde_json::Value;
+    match (had, now) {
+        (Value::Object(a), Value::Object(b)) => {
+            let keys: std::collections::BTreeSet<&String> = a.keys().chain(b.keys()).collect();
+            for key in keys {
+                let (x, y) = (a.get(key).unwrap_or(&Value::Null), b.get(key).unwrap_or(&Value::Null));
+                let name = if prefix.is_empty() { key.clone() } else { format!("{prefix}.{key}") };
+                differences(&name, x, y, out);
+            }
         }
+        _ if had != now => out.push(format!("{prefix}: {had} → {now}")),
+        _ => {}
+    }
+}
+
+/// Reads the slot's result file and decides what to do with it, saying why on stderr. A
+/// complete result made with other settings (another weights file, an edited preset or
+/// spec) is refused, naming what differs, rather than reprinted as this run's.
+fn earlier_run(
+    req: &RunRequest,
+    identity: &serde_json::Value,
+    result_path: &Path,
+    resume_dir: &Path,
+) -> Result<Earlier> {
+    let Some(previous) = read_result(result_path) else { return Ok(Earlier::Nothing) };
+    let (task, seed) = (&req.task, req.seed);
+    if req.force {
+        return Ok(Earlier::Nothing);
+    }
+    let mut changed = Vec::new();
+    for key in identity.as_object().expect("the identity is an object").keys() {
+        let had = previous.config.get(key).unwrap_or(&serde_json::Value::Null);
+        differences(key, had, &identity[key], &mut changed);
+    }
+    // An unfinished run that is not resumed is started over whatever its settings were.
+    let reused = previous.status == Status::Complete || req.resume;
+    if reused && !changed.is_empty() {
+        let shown = changed.iter().take(6).cloned().collect::<Vec<_>>().join("; ");
+        let more = if changed.len() > 6 { format!(" and {} more", changed.len() - 6) } else { String::new() };
+        bail!(
+            "{task}: seed {seed}: the result {} was made with other settings ({shown}{more}); pass --force to \
+             redo it (the old result is replaced), or give the changed settings a preset of their own name",
+            result_path.display()
+        );
+    }
+    if previous.status == Status::Complete {
         eprintln!("{task}: seed {seed} already complete ({}); pass --force to rerun", result_path.display());
-        return Earlier::Complete(previous);
+        return Ok(Earlier::Complete(previous));
     }
     if req.resume && resume_dir.join("config.json").is_file() {
-        return Earlier::Resumable(previous);
+        return Ok(Earlier::Resumable(previous));
     }
     if req.resume {
         eprintln!("{task}: seed {seed}: nothing to resume (no snapshot in {}); starting over", resume_dir.display());
@@ -169,7 +224,7 @@ fn earlier_run(req: &RunRequest, result_path: &Path, resume_dir: &Path) -> Earli
             result_path.display()
         );
     }
-    Earlier::Nothing
+    Ok(Earlier::Nothing)
 }
 
 /// The encoder (with its weights loaded) and the freshly initialised policy of a run.
@@ -348,11 +403,13 @@ pub fn run_seed(req: &RunRequest) -> Result<RunResult> {
         serde_json::Value::Null,
     );
     let resume_dir = resume_dir_of(&result);
-    let earlier = earlier_run(req, &result.path_in(&paths::runs_dir()), &resume_dir);
+    let identity = run_identity(req, &task)?;
+    let earlier = earlier_run(req, &identity, &result.path_in(&paths::runs_dir()), &resume_dir)?;
     if let Earlier::Complete(previous) = earlier {
         return Ok(previous);
     }
     if req.model == RANDOM_ACTOR {
+        let result = RunResult { config: identity, ..result };
         return run_random_actor(req, &task, &spec, result, started);
     }
     let id = Models::id_for(req, &weights)?;
@@ -535,5 +592,68 @@ fn evaluation_record(outcome: &EvalOutcome, epoch: usize) -> coinbench_report::s
         episode_scores: outcome.episode_scores.clone(),
         episode_seeds: outcome.episode_seeds.clone(),
         wall_s: outcome.wall_s,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn request(preset: Preset, weights: &str) -> RunRequest {
+        RunRequest {
+            task: "metaworld-drawer-open".into(),
+            model: preset.model.clone(),
+            strategy: preset.strategy,
+            preset,
+            weights: weights.into(),
+            seed: 100,
+            device: Device::Cpu,
+            force: false,
+            resume: false,
+            show_progress: false,
+        }
+    }
+
+    /// A complete result of `req` in `runs`, as a run leaves it.
+    fn complete_result(req: &RunRequest, runs: &Path) -> PathBuf {
+        let spec = TaskSpec::load(&req.task).unwrap();
+        let task = req.preset.task(&spec);
+        let mut result = RunResult::new(
+            &spec.id,
+            spec.domain,
+            spec.metric,
+            &req.model,
+            None,
+            req.strategy,
+            &req.preset.name,
+            req.seed,
+            run_identity(req, &task).unwrap(),
+        );
+        result.finish(Status::Complete, 1.0);
+        result.save(runs).unwrap()
+    }
+
+    #[test]
+    fn a_complete_result_of_other_settings_is_refused_naming_them() {
+        let tmp = tempfile::tempdir().unwrap();
+        let req = request(Preset::tiny(), "none");
+        let path = complete_result(&req, tmp.path());
+        let task = req.preset.task(&TaskSpec::load(&req.task).unwrap());
+        let same = earlier_run(&req, &run_identity(&req, &task).unwrap(), &path, tmp.path()).unwrap();
+        assert!(matches!(same, Earlier::Complete(_)), "the same settings reuse the result");
+
+        // The preset edited under the same name: the slot is the same, the numbers are not.
+        let mut edited = Preset::tiny();
+        edited.recipe.epochs = 7;
+        edited.recipe.optim.policy_lr = 3e-4;
+        let changed = request(edited, "none");
+        let err = earlier_run(&changed, &run_identity(&changed, &task).unwrap(), &path, tmp.path()).err().unwrap();
+        let err = err.to_string();
+        assert!(err.contains("preset.epochs: 3 → 7") && err.contains("preset.policy_lr: 0.001 → 0.0003"), "{err}");
+        assert!(err.contains("--force"), "{err}");
+        // Forced, it is redone.
+        let forced = RunRequest { force: true, ..changed };
+        let redo = earlier_run(&forced, &run_identity(&forced, &task).unwrap(), &path, tmp.path()).unwrap();
+        assert!(matches!(redo, Earlier::Nothing));
     }
 }

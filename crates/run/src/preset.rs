@@ -120,6 +120,13 @@ impl Preset {
             // 5 seeds of each task), so 150 leaves every MetaWorld task solvable.
             horizon_cap: Some(150),
             render: RenderSettings::fast(FRAME_SIZE),
+            per_task: BTreeMap::from([(
+                // Relocate's expert first reaches the goal at step 112 (median of 50 demos),
+                // 132 at the latest, and success needs more than 25 steps there: at 150 a
+                // policy a few steps slower than the expert cannot succeed. Its own 200.
+                "adroit-relocate".to_string(),
+                Settings::from_iter([("horizon_cap".to_string(), 200.into())]),
+            )]),
             ..Preset::paper()
         }
     }
