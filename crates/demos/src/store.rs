@@ -51,6 +51,8 @@ pub const ACTIONS_FILE: &str = "actions.f32";
 pub const PROPRIO_FILE: &str = "proprio.f32";
 pub const REWARDS_FILE: &str = "rewards.f32";
 pub const SUCCESS_FILE: &str = "success.u8";
+/// The stamp of [`DemoStore::verify_once`].
+pub const VERIFIED_FILE: &str = ".verified.json";
 
 /// How a run wants its generated demos made: what [`DemoStore::require_generated_like`]
 /// compares a store's record with.
@@ -625,8 +627,40 @@ impl DemoStore {
     }
 
     /// sha256 of `frames.u8` as recorded (the store's identity for caches).
+    /// The frames' sha256 as `meta.json` records it; [`DemoStore::verify_once`] checks it
+    /// against the bytes.
     pub fn frames_sha256(&self) -> &str {
         &self.meta.files[FRAMES_FILE].sha256
+    }
+
+    /// [`DemoStore::verify`], once for each state of the files: a stamp beside them
+    /// (`VERIFIED_FILE`) records the size and modification time of every file that last
+    /// verified, and a store whose files still have them is not hashed again. Training
+    /// calls it, so a store corrupted after it was written is refused, not trained on.
+    pub fn verify_once(&self) -> Result<()> {
+        let now = self.file_states()?;
+        let stamp = self.dir.join(VERIFIED_FILE);
+        let recorded: Option<BTreeMap<String, (u64, u128)>> =
+            std::fs::read(&stamp).ok().and_then(|bytes| serde_json::from_slice(&bytes).ok());
+        if recorded.as_ref() == Some(&now) {
+            return Ok(());
+        }
+        self.verify()?;
+        // A store on a read-only disk is verified at every run instead.
+        let _ = coinbench_core::write_atomic(&stamp, &serde_json::to_vec(&now)?);
+        Ok(())
+    }
+
+    /// Byte count and modification time (ns since the epoch) of every array file.
+    fn file_states(&self) -> Result<BTreeMap<String, (u64, u128)>> {
+        let mut states = BTreeMap::new();
+        for name in self.meta.files.keys() {
+            let path = self.dir.join(name);
+            let meta = std::fs::metadata(&path).with_context(|| format!("reading {}", path.display()))?;
+            let mtime = meta.modified()?.duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos());
+            states.insert(name.clone(), (meta.len(), mtime));
+        }
+        Ok(states)
     }
 
     /// Re-hashes every file on disk (frames included) against `meta.json`.

@@ -5,7 +5,7 @@ use std::path::Path;
 
 use coinbench_demos::store::{
     gather_frames, inspect, partial_dir_of, DemoMeta, DemoRecipe, DemoSource, DemoStore, DemoWriter, EpisodeData,
-    ExpertInfo,
+    ExpertInfo, VERIFIED_FILE,
 };
 use serde_json::json;
 use tch::Device;
@@ -153,6 +153,29 @@ fn corrupt_frames_are_caught_by_verify_and_inspect() {
     let err = format!("{:#}", store.verify().unwrap_err());
     assert!(err.contains("frames.u8") && err.contains("corrupt"), "{err}");
     assert!(inspect(&store).contains("checksums    FAILED"));
+}
+
+#[test]
+fn frames_are_verified_once_per_state_of_the_files() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("demos");
+    write_store(&dir, &[4]);
+    let store = DemoStore::open(&dir).unwrap();
+    store.verify_once().unwrap();
+    assert!(dir.join(VERIFIED_FILE).is_file(), "a verified store is stamped");
+    // A flipped byte, same size: the next run's check hashes again and refuses it.
+    let path = dir.join("frames.u8");
+    let mut bytes = std::fs::read(&path).unwrap();
+    let mtime = std::fs::metadata(&path).unwrap().modified().unwrap();
+    bytes[17] ^= 0x01;
+    std::fs::write(&path, &bytes).unwrap();
+    let store = DemoStore::open(&dir).unwrap();
+    let err = format!("{:#}", store.verify_once().unwrap_err());
+    assert!(err.contains("frames.u8") && err.contains("corrupt"), "{err}");
+    // The stamp is what saves the hashing: with the old size and time put back, the
+    // change is not looked for (the stamp trusts size + mtime, as make does).
+    std::fs::File::options().write(true).open(&path).unwrap().set_modified(mtime).unwrap();
+    DemoStore::open(&dir).unwrap().verify_once().unwrap();
 }
 
 #[test]

@@ -82,6 +82,7 @@ pub fn ensure_demos(preset: &Preset, spec: &TaskSpec, show_progress: bool) -> Re
         );
     }
     let store = DemoStore::open(&dir)?;
+    store.verify_once()?;
     store.require_render(&preset.render.describe(&task))?;
     // Only a generated store names an expert to compare with: an imported one (pen's
     // CortexBench demos) is used without the task's expert ever being trained here.
