@@ -214,6 +214,7 @@ fn earlier_run(
         eprintln!("{task}: seed {seed} already complete ({}); pass --force to rerun", result_path.display());
         return Ok(Earlier::Complete(previous));
     }
+    checkpoint::recover(resume_dir)?;
     if req.resume && resume_dir.join("config.json").is_file() {
         return Ok(Earlier::Resumable(previous));
     }
