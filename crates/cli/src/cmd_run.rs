@@ -7,7 +7,7 @@ use clap::{Args, Subcommand};
 use coinbench_core::stats::{mean, sample_std};
 use coinbench_core::TaskSpec;
 use coinbench_demos::store::{inspect, DemoStore};
-use coinbench_run::job::{default_device, demos_dir, ensure_demos, evaluate_checkpoint, run_seed, RunRequest};
+use coinbench_run::job::{default_device, demos_dir, evaluate_checkpoint, generate_demos, run_seed, RunRequest};
 use coinbench_run::preset::Preset;
 use coinbench_train::trainer::Strategy;
 
@@ -197,30 +197,8 @@ impl DemosCommand {
             DemosCommand::Generate { task, preset, force, quiet } => {
                 let preset = Preset::named(&preset)?;
                 let spec = TaskSpec::load(&task)?;
-                let dir = demos_dir(&preset, &spec.id);
-                if dir.exists() && !force {
-                    anyhow::bail!("{} already exists; pass --force to regenerate it", dir.display());
-                }
-                // The old store steps aside and comes back if generation fails.
-                let aside = dir.with_extension(format!("replaced-{}", std::process::id()));
-                if dir.exists() {
-                    std::fs::rename(&dir, &aside)?;
-                }
-                match ensure_demos(&preset, &spec, !quiet) {
-                    Ok(store) => {
-                        if aside.exists() {
-                            std::fs::remove_dir_all(&aside)?;
-                        }
-                        println!("{}", inspect(&store));
-                    }
-                    Err(err) => {
-                        if aside.exists() {
-                            let _ = std::fs::remove_dir_all(&dir);
-                            std::fs::rename(&aside, &dir)?;
-                        }
-                        return Err(err);
-                    }
-                }
+                let store = generate_demos(&preset, &spec, force, !quiet)?;
+                println!("{}", inspect(&store));
             }
             DemosCommand::Import { task, pickle, preset } => {
                 let preset = Preset::named(&preset)?;

@@ -51,6 +51,69 @@ pub fn demos_dir(preset: &Preset, task: &str) -> PathBuf {
     paths::demos_dir(preset.demos_name(), task)
 }
 
+/// `demos generate`: the task's demo store made anew (`force`) or for the first time.
+/// The old store steps aside as `<dir>.replaced-<pid>` and comes back if generation
+/// fails, or, if the process is killed, at the next use of the store.
+pub fn generate_demos(preset: &Preset, spec: &TaskSpec, force: bool, show_progress: bool) -> Result<DemoStore> {
+    let dir = demos_dir(preset, &spec.id);
+    restore_set_aside(&dir)?;
+    if dir.exists() && !force {
+        bail!("{} already exists; pass --force to regenerate it", dir.display());
+    }
+    let aside = set_aside_path(&dir, std::process::id());
+    if dir.exists() {
+        std::fs::rename(&dir, &aside)?;
+    }
+    match ensure_demos(preset, spec, show_progress) {
+        Ok(store) => {
+            if aside.exists() {
+                std::fs::remove_dir_all(&aside)?;
+            }
+            Ok(store)
+        }
+        Err(err) => {
+            if aside.exists() {
+                let _ = std::fs::remove_dir_all(&dir);
+                std::fs::rename(&aside, &dir)?;
+            }
+            Err(err)
+        }
+    }
+}
+
+fn set_aside_path(dir: &Path, pid: u32) -> PathBuf {
+    let mut name = dir.file_name().unwrap_or_default().to_os_string();
+    name.push(format!(".replaced-{pid}"));
+    dir.with_file_name(name)
+}
+
+/// A store set aside by a `demos generate --force` that is no longer running: it comes
+/// back where no new store took its place, and goes where one did.
+pub fn restore_set_aside(dir: &Path) -> Result<()> {
+    let (Some(parent), Some(name)) = (dir.parent(), dir.file_name()) else { return Ok(()) };
+    let prefix = format!("{}.replaced-", name.to_string_lossy());
+    let Ok(entries) = std::fs::read_dir(parent) else { return Ok(()) };
+    for entry in entries.flatten() {
+        let file_name = entry.file_name().to_string_lossy().to_string();
+        let Some(pid) = file_name.strip_prefix(&prefix).and_then(|p| p.parse::<u32>().ok()) else { continue };
+        let running = pid == std::process::id() || Path::new(&format!("/proc/{pid}")).exists();
+        if running {
+            continue;
+        }
+        let aside = entry.path();
+        if dir.exists() {
+            std::fs::remove_dir_all(&aside)?;
+        } else {
+            std::fs::rename(&aside, dir)?;
+            eprintln!(
+                "{}: restored the demo store an interrupted `demos generate --force` had set aside",
+                dir.display()
+            );
+        }
+    }
+    Ok(())
+}
+
 /// The task's demo store under `preset`, generated with the task's expert if missing.
 pub fn ensure_demos(preset: &Preset, spec: &TaskSpec, show_progress: bool) -> Result<DemoStore> {
     let preset = &preset.for_task(spec)?;
@@ -59,6 +122,7 @@ pub fn ensure_demos(preset: &Preset, spec: &TaskSpec, show_progress: bool) -> Re
     // Runs of one task started together (a sweep's array tasks) would otherwise all
     // generate the same store: the first makes it under the lock, the others wait and open it.
     let _generating = lock_beside(&dir)?;
+    restore_set_aside(&dir)?;
     if !dir.exists() {
         let cfg = GenerateConfig {
             spec: task.clone(),
@@ -633,6 +697,28 @@ mod tests {
         );
         result.finish(Status::Complete, 1.0);
         result.save(runs).unwrap()
+    }
+
+    #[test]
+    fn a_store_set_aside_by_a_killed_regeneration_comes_back_or_goes() {
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = tmp.path().join("metaworld-drawer-open");
+        // No process has this pid: the generation that set the store aside is gone.
+        let dead = set_aside_path(&dir, u32::MAX - 1);
+        std::fs::create_dir_all(&dead).unwrap();
+        std::fs::write(dead.join("meta.json"), "old").unwrap();
+        restore_set_aside(&dir).unwrap();
+        assert_eq!(std::fs::read_to_string(dir.join("meta.json")).unwrap(), "old", "no new store: the old one is back");
+        assert!(!dead.exists());
+        // A new store took its place: the old one goes.
+        std::fs::create_dir_all(&dead).unwrap();
+        restore_set_aside(&dir).unwrap();
+        assert!(!dead.exists() && dir.join("meta.json").is_file());
+        // A running generation's (this process's) is left alone.
+        let live = set_aside_path(&dir, std::process::id());
+        std::fs::create_dir_all(&live).unwrap();
+        restore_set_aside(&dir).unwrap();
+        assert!(live.exists());
     }
 
     #[test]

@@ -13,7 +13,7 @@ use std::collections::BTreeMap;
 
 use anyhow::{Context, Result};
 use coinbench_core::paths;
-use coinbench_core::protocol::{FRAME_SIZE, SEEDS};
+use coinbench_core::protocol::{CROP, FRAME_SIZE, SEEDS};
 use coinbench_core::{RenderSettings, TaskSpec};
 use coinbench_sim::Placement;
 use serde::{Deserialize, Serialize};
@@ -210,7 +210,27 @@ impl Preset {
             );
             fields.insert(key.clone(), setting.clone());
         }
-        serde_json::from_value(value).with_context(|| format!("{origin}: a setting has the wrong type"))
+        let preset: Preset =
+            serde_json::from_value(value).with_context(|| format!("{origin}: a setting has the wrong type"))?;
+        preset.check().with_context(|| origin.to_string())?;
+        Ok(preset)
+    }
+
+    /// Refuses settings no run can use, naming the fix.
+    fn check(&self) -> Result<()> {
+        let RenderSettings { width, height, .. } = self.render;
+        anyhow::ensure!(
+            width >= CROP && height >= CROP,
+            "render {width}×{height} is smaller than the {CROP}×{CROP} centre crop the encoders take: render at \
+             least {CROP} (the protocol renders {FRAME_SIZE})"
+        );
+        anyhow::ensure!(self.demos != Some(0), "`demos` is 0: a run needs at least one demo");
+        anyhow::ensure!(
+            self.eval_episodes != Some(0),
+            "`eval_episodes` is 0: an evaluation needs at least one episode"
+        );
+        anyhow::ensure!(!self.seeds.is_empty(), "`seeds` is empty: give at least one seed");
+        Ok(())
     }
 
     /// Refuses per-task entries for tasks or suites that do not exist.
@@ -331,6 +351,14 @@ mod tests {
         std::fs::write(&path, r#"{"base": "paper", "set": {"weigth_decay": 0}}"#).unwrap();
         let err = format!("{:#}", Preset::from_file("typo", &path).unwrap_err());
         assert!(err.contains("`weigth_decay` is not a preset setting") && err.contains("weight_decay"), "{err}");
+        std::fs::write(
+            &path,
+            r#"{"base": "paper", "set": {"render": {"width": 128, "height": 128,
+            "shadows": true, "reflections": true, "shadow_size": null, "offsamples": null}}}"#,
+        )
+        .unwrap();
+        let err = format!("{:#}", Preset::from_file("typo", &path).unwrap_err());
+        assert!(err.contains("render 128×128 is smaller than the 224×224 centre crop"), "{err}");
         std::fs::write(&path, r#"{"base": "paper", "set": {"cosine": 3}}"#).unwrap();
         assert!(format!("{:#}", Preset::from_file("typo", &path).unwrap_err()).contains("wrong type"));
         let err = Preset::named("no-such-preset").unwrap_err().to_string();

@@ -177,6 +177,11 @@ pub struct Evaluator {
 
 impl Evaluator {
     pub fn new(setup: EvalSetup) -> Result<Self> {
+        anyhow::ensure!(
+            setup.episodes > 0,
+            "{}: an evaluation of 0 episodes has no score: ask for 1 or more (--episodes, or the preset's eval_episodes)",
+            setup.spec.id
+        );
         let envs = setup.envs.clamp(1, setup.episodes.max(1));
         let vector = VecEnv::new(&setup.spec, &setup.render, envs, setup.placement)?;
         Ok(Evaluator { setup, vector })
@@ -337,5 +342,25 @@ impl Evaluator {
             self.vector.reset(&resets)?;
         }
         Ok(stepped.len())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn an_evaluation_of_no_episodes_is_refused() {
+        let setup = EvalSetup {
+            spec: TaskSpec::load("metaworld-drawer-open").unwrap(),
+            render: RenderSettings::fast(256),
+            episodes: 0,
+            envs: 1,
+            placement: Placement::InProcess,
+            torch_threads: None,
+            show_progress: false,
+        };
+        let err = Evaluator::new(setup).err().unwrap().to_string();
+        assert!(err.contains("0 episodes has no score") && err.contains("--episodes"), "{err}");
     }
 }
