@@ -7,6 +7,7 @@ pub mod paths;
 pub mod progress;
 pub mod protocol;
 pub mod render;
+pub mod settings_diff;
 pub mod spec;
 pub mod stats;
 pub mod vocab;

@@ -203,6 +203,21 @@ fn recipe<'a>(
 }
 
 #[test]
+fn an_imported_store_with_fewer_episodes_than_the_run_asks_for_is_refused() {
+    let tmp = tempfile::tempdir().unwrap();
+    let imported = DemoMeta { source: DemoSource::Imported { from: "/data/pen.pickle".into() }, ..meta() };
+    let store = write_store_with(&tmp.path().join("demos"), &[2, 3, 2], imported);
+    // Its expert and horizon are CortexBench's: not compared. Its size is.
+    store.require_generated_like(&recipe(3, 500, DemoKeep::Successful, "sac", None), "paper").unwrap();
+    let err = format!(
+        "{:#}",
+        store.require_generated_like(&recipe(25, 500, DemoKeep::Successful, "sac", None), "paper").unwrap_err()
+    );
+    assert!(err.contains("holds 3 episodes imported from /data/pen.pickle, the preset `paper` asks for 25"), "{err}");
+    assert!(inspect(&store).contains("CortexBench's renderer"), "{}", inspect(&store));
+}
+
+#[test]
 fn a_store_recorded_with_other_action_noise_is_refused() {
     let tmp = tempfile::tempdir().unwrap();
     // A store from before the noise was recorded had none.
