@@ -248,6 +248,14 @@ impl Format {
         }
     }
 
+    /// A row's label as this format writes text.
+    fn text(self, text: &str) -> String {
+        match self {
+            Format::Markdown => text.to_string(),
+            Format::Latex => latex_escape(text),
+        }
+    }
+
     fn versus_paper(self, ours: f64, paper: Option<MeanStd>) -> String {
         let Some(p) = paper else { return String::new() };
         let delta = signed(ours - p.mean);
@@ -345,23 +353,43 @@ impl TableSet {
         out
     }
 
-    /// The main table (domains and Mean) in Markdown.
-    pub fn main_markdown(&self) -> String {
+    /// The main table's header (model, each domain, Mean) and rows, spelled in `format`.
+    fn main_cells(&self, format: Format) -> (Vec<String>, Vec<Vec<String>>) {
         let mut header = vec!["Model".to_string()];
         header.extend(self.domains.iter().map(|d| d.title.clone()));
         header.push("Mean".to_string());
-        let rows: Vec<Vec<String>> = self
+        let rows = self
             .rows
             .iter()
             .map(|row| {
-                let mut cells = vec![row.label.clone()];
+                let mut cells = vec![format.text(&row.label)];
                 for (d, cell) in self.domains.iter().zip(&row.domains) {
-                    cells.push(MARKDOWN.aggregate_cell(cell.as_ref(), Self::paper_domain(row, d)));
+                    cells.push(format.aggregate_cell(cell.as_ref(), Self::paper_domain(row, d)));
                 }
-                cells.push(MARKDOWN.aggregate_cell(row.mean.as_ref(), Self::paper_mean(row)));
+                cells.push(format.aggregate_cell(row.mean.as_ref(), Self::paper_mean(row)));
                 cells
             })
             .collect();
+        (header, rows)
+    }
+
+    /// The per-task table's rows (model, then each task), spelled in `format`.
+    fn per_task_rows(&self, format: Format) -> Vec<Vec<String>> {
+        self.rows
+            .iter()
+            .map(|row| {
+                let mut cells = vec![format.text(&row.label)];
+                for (t, cell) in self.tasks.iter().zip(&row.tasks) {
+                    cells.push(format.task_cell(cell.as_ref(), Self::paper_task(row, t), self.expected_seeds));
+                }
+                cells
+            })
+            .collect()
+    }
+
+    /// The main table (domains and Mean) in Markdown.
+    pub fn main_markdown(&self) -> String {
+        let (header, rows) = self.main_cells(MARKDOWN);
         format!(
             "## Main table — preset `{}` ({})\n\n{}\n\n{}",
             self.preset,
@@ -375,17 +403,7 @@ impl TableSet {
     pub fn per_task_markdown(&self) -> String {
         let mut header = vec!["Model".to_string()];
         header.extend(self.column_titles());
-        let rows: Vec<Vec<String>> = self
-            .rows
-            .iter()
-            .map(|row| {
-                let mut cells = vec![row.label.clone()];
-                for (t, cell) in self.tasks.iter().zip(&row.tasks) {
-                    cells.push(MARKDOWN.task_cell(cell.as_ref(), Self::paper_task(row, t), self.expected_seeds));
-                }
-                cells
-            })
-            .collect();
+        let rows = self.per_task_rows(MARKDOWN);
         format!(
             "## Per-task table — preset `{}` ({})\n\n{}\n\n{}",
             self.preset,
@@ -426,21 +444,7 @@ impl TableSet {
 
     /// The main table as a LaTeX `tabular` (booktabs).
     pub fn main_latex(&self) -> String {
-        let mut header = vec!["Model".to_string()];
-        header.extend(self.domains.iter().map(|d| d.title.clone()));
-        header.push("Mean".to_string());
-        let rows: Vec<Vec<String>> = self
-            .rows
-            .iter()
-            .map(|row| {
-                let mut cells = vec![latex_escape(&row.label)];
-                for (d, cell) in self.domains.iter().zip(&row.domains) {
-                    cells.push(LATEX.aggregate_cell(cell.as_ref(), Self::paper_domain(row, d)));
-                }
-                cells.push(LATEX.aggregate_cell(row.mean.as_ref(), Self::paper_mean(row)));
-                cells
-            })
-            .collect();
+        let (header, rows) = self.main_cells(LATEX);
         let spec = format!("l{}", "c".repeat(self.domains.len() + 1));
         self.latex_table(&format!("Main results, preset {}", self.preset), &spec, None, &header, &rows)
     }
@@ -449,17 +453,7 @@ impl TableSet {
     pub fn per_task_latex(&self) -> String {
         let mut header = vec!["Model".to_string()];
         header.extend(self.tasks.iter().map(|t| t.title.clone()));
-        let rows: Vec<Vec<String>> = self
-            .rows
-            .iter()
-            .map(|row| {
-                let mut cells = vec![latex_escape(&row.label)];
-                for (t, cell) in self.tasks.iter().zip(&row.tasks) {
-                    cells.push(LATEX.task_cell(cell.as_ref(), Self::paper_task(row, t), self.expected_seeds));
-                }
-                cells
-            })
-            .collect();
+        let rows = self.per_task_rows(LATEX);
         let spec =
             format!("l|{}", self.domains.iter().map(|d| "c".repeat(d.tasks.len())).collect::<Vec<_>>().join("|"));
         let last = self.domains.len().saturating_sub(1);

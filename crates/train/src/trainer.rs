@@ -510,21 +510,14 @@ fn check_shapes(encoder: &dyn Encoder, policy: &Policy, store: &DemoStore) -> Re
     if pc.feature_dim != encoder.feature_dim() {
         bail!("the policy expects {}-d features, the encoder gives {}", pc.feature_dim, encoder.feature_dim());
     }
-    if pc.action_dim as usize != store.action_dim() {
-        bail!(
-            "the policy outputs {} actions, the demos of {} have {}",
-            pc.action_dim,
-            store.meta().task,
-            store.action_dim()
-        );
-    }
-    if pc.proprio_dim as usize != store.proprio_dim() {
-        bail!(
-            "the policy takes {} proprio values, the demos of {} have {}",
-            pc.proprio_dim,
-            store.meta().task,
-            store.proprio_dim()
-        );
+    let sizes = [
+        ("outputs", "actions", pc.action_dim as usize, store.action_dim()),
+        ("takes", "proprio values", pc.proprio_dim as usize, store.proprio_dim()),
+    ];
+    for (verb, what, policy, demos) in sizes {
+        if policy != demos {
+            bail!("the policy {verb} {policy} {what}, the demos of {} have {demos}", store.meta().task);
+        }
     }
     Ok(())
 }
