@@ -258,7 +258,7 @@ mod tests {
     fn store(vars: &[(&str, i64, Kind)]) -> VarStore {
         let vs = VarStore::new(Device::Cpu);
         for &(name, n, kind) in vars {
-            vs.root().add(name, Tensor::arange(n, (kind, Device::Cpu)), true);
+            let _ = vs.root().add(name, Tensor::arange(n, (kind, Device::Cpu)), true);
         }
         vs
     }
@@ -270,7 +270,7 @@ mod tests {
         store(&[("a", 2, Kind::Float), ("b", 3, Kind::Float)]).save(&file).unwrap();
         let mut same = store(&[("a", 2, Kind::Float), ("b", 3, Kind::Float)]);
         let mut vars = same.variables();
-        tch::no_grad(|| vars.get_mut("a").unwrap().zero_());
+        let _ = tch::no_grad(|| vars.get_mut("a").unwrap().zero_());
         load_strictly(&mut same, &file).unwrap();
         assert_eq!(Vec::<f32>::try_from(&same.variables()["a"]).unwrap(), [0.0, 1.0]);
 
