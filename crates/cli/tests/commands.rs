@@ -1,0 +1,192 @@
+//! Every user-facing command run as the built binary: a small real input that it must
+//! handle (checked by its output and exit code), and a bad one it must refuse with a
+//! message that names the problem.
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+fn coinbench(results: &Path) -> Command {
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_coinbench"));
+    cmd.env("COINBENCH_RESULTS", results);
+    cmd
+}
+
+/// stdout of a run that must succeed.
+fn ok(out: Output, what: &str) -> String {
+    assert!(out.status.success(), "{what} failed: {}", String::from_utf8_lossy(&out.stderr));
+    String::from_utf8(out.stdout).unwrap()
+}
+
+/// stderr of a run that must fail.
+fn refused(out: Output, what: &str) -> String {
+    assert!(!out.status.success(), "{what} should have failed: {}", String::from_utf8_lossy(&out.stdout));
+    String::from_utf8(out.stderr).unwrap()
+}
+
+#[test]
+fn info_counts_a_model_and_names_the_ids_for_a_typo() {
+    let tmp = tempfile::tempdir().unwrap();
+    let json: serde_json::Value =
+        serde_json::from_str(&ok(coinbench(tmp.path()).args(["info", "vit-ti16+coin"]).output().unwrap(), "info"))
+            .unwrap();
+    let (params, added) = (json["params"].as_u64().unwrap(), json["added_params"].as_u64().unwrap());
+    assert!(params > added && added > 0 && json["macs"].as_u64().unwrap() > params, "{json}");
+    let err = refused(coinbench(tmp.path()).args(["info", "vit-tiny16"]).output().unwrap(), "info typo");
+    assert!(err.contains("unknown model id 'vit-tiny16'") && err.contains("vit-ti16"), "{err}");
+}
+
+#[test]
+fn protocol_prints_the_preset_as_it_runs_the_task() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = coinbench(tmp.path()).args(["protocol", "adroit-relocate", "--preset", "smoke", "--json"]).output();
+    let table: serde_json::Value = serde_json::from_str(ok(out.unwrap(), "protocol").trim()).unwrap();
+    let horizon = table["rows"].as_array().unwrap().iter().find(|r| r["fact"] == "horizon").expect("a horizon row");
+    assert_eq!(horizon["harness"], "200", "smoke's per-task setting for relocate: {horizon}");
+    let err = refused(coinbench(tmp.path()).args(["protocol", "adroit-door"]).output().unwrap(), "protocol");
+    assert!(err.contains("unknown task `adroit-door`") && err.contains("adroit-relocate"), "{err}");
+}
+
+#[test]
+fn experts_eval_scores_a_scripted_expert_into_the_file_it_names() {
+    let tmp = tempfile::tempdir().unwrap();
+    let file = tmp.path().join("experts.json");
+    let out = coinbench(tmp.path())
+        .args(["experts", "eval", "dmc-reacher-easy", "--episodes", "2", "--out"])
+        .arg(&file)
+        .output()
+        .unwrap();
+    ok(out, "experts eval");
+    let written: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&file).unwrap()).unwrap();
+    assert!(written.to_string().contains("dmc-reacher-easy"), "{written}");
+    let err = refused(coinbench(tmp.path()).args(["experts", "eval", "adroit-door"]).output().unwrap(), "experts");
+    assert!(err.contains("unknown task `adroit-door`"), "{err}");
+}
+
+/// An official-format checkpoint (MVP's `{'model': state_dict}` of a timm ViT-Ti/16, random
+/// weights) converted, then used to embed a rendered frame.
+#[test]
+fn convert_then_embed_a_rendered_frame() {
+    let tmp = tempfile::tempdir().unwrap();
+    let script = coinbench_core::paths::python_dir().join("tools").join("ref_models.py");
+    let made = Command::new(coinbench_core::paths::venv_python())
+        .arg(&script)
+        .args(["mae"])
+        .arg(tmp.path())
+        .args(["--width", "192", "--depth", "2", "--heads", "3", "--sizes", "224", "--batch", "1"])
+        .output()
+        .unwrap();
+    assert!(made.status.success(), "{}", String::from_utf8_lossy(&made.stderr));
+    let converted = tmp.path().join("vit.safetensors");
+    let out = coinbench(tmp.path())
+        .args(["convert", "--from", "mvp"])
+        .arg(tmp.path().join("checkpoint.pth"))
+        .arg(&converted)
+        .output()
+        .unwrap();
+    ok(out, "convert");
+    let err = refused(
+        coinbench(tmp.path()).args(["convert", "--from", "mvp", "/no/such.pth"]).arg(&converted).output().unwrap(),
+        "convert of a missing file",
+    );
+    assert!(err.contains("/no/such.pth does not exist"), "{err}");
+
+    let frame = tmp.path().join("frame.png");
+    ok(
+        coinbench(tmp.path())
+            .args(["render", "metaworld-drawer-open", "--fast", "--out"])
+            .arg(&frame)
+            .output()
+            .unwrap(),
+        "render",
+    );
+    // The converted file is a 2-block ViT-Ti: the embedding needs a model of its shape.
+    let err = refused(
+        coinbench(tmp.path())
+            .args(["embed", "vit-ti16", "--weights"])
+            .arg(&converted)
+            .arg("--image")
+            .arg(&frame)
+            .output()
+            .unwrap(),
+        "embed with weights of another depth",
+    );
+    assert!(err.contains("does not fit the model") || err.contains("blocks"), "{err}");
+    let features = tmp.path().join("features.safetensors");
+    let out =
+        coinbench(tmp.path()).args(["embed", "vit-ti16", "--image"]).arg(&frame).arg("--out").arg(&features).output();
+    ok(out.unwrap(), "embed");
+    let bytes = std::fs::read(&features).unwrap();
+    let header_len = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+    let header: serde_json::Value = serde_json::from_slice(&bytes[8..8 + header_len]).unwrap();
+    assert_eq!(header["features"]["shape"], serde_json::json!([1, 192]), "{header}");
+    let err = refused(
+        coinbench(tmp.path()).args(["embed", "vit-ti16", "--image", "/no/such.png"]).output().unwrap(),
+        "embed of a missing image",
+    );
+    assert!(err.contains("cannot open image /no/such.png"), "{err}");
+}
+
+/// The daily loop on the tiny preset: `eval` (demos, training, evaluations, the scores),
+/// `demos inspect`, `evaluate` of the checkpoint it kept, and `regress` against a
+/// baseline recorded from it; each with a bad input.
+#[test]
+fn eval_inspect_evaluate_and_regress_a_tiny_run() {
+    let tmp = tempfile::tempdir().unwrap();
+    let results = tmp.path();
+    let task = "dmc-reacher-easy";
+    let out = coinbench(results).args(["eval", task, "--preset", "tiny", "--seeds", "100", "--quiet"]).output();
+    let printed = ok(out.unwrap(), "eval");
+    assert!(printed.contains("seed 100: best normalized_return") || printed.contains("seed 100: best"), "{printed}");
+    assert!(printed.contains("[tiny preset]") && printed.contains("over seeds [100]"), "{printed}");
+    let err = refused(coinbench(results).args(["eval", "adroit-door", "--preset", "tiny"]).output().unwrap(), "eval");
+    assert!(err.contains("unknown task `adroit-door`"), "{err}");
+
+    let shown = ok(
+        coinbench(results).args(["demos", "inspect", task, "--preset", "tiny", "--verify"]).output().unwrap(),
+        "inspect",
+    );
+    assert!(shown.contains("demo store") && shown.contains("generated by the harness's expert"), "{shown}");
+    let err =
+        refused(coinbench(results).args(["demos", "inspect", task, "--preset", "paper"]).output().unwrap(), "inspect");
+    assert!(err.contains("no demo store") && err.contains("coinbench demos generate"), "{err}");
+    let err = refused(
+        coinbench(results).args(["demos", "import", task, "/no/such.pickle", "--preset", "paper"]).output().unwrap(),
+        "import",
+    );
+    assert!(err.contains("/no/such.pickle not found"), "{err}");
+
+    let checkpoints = results.join("checkpoints/tiny").join(task);
+    let row = std::fs::read_dir(&checkpoints).unwrap().next().unwrap().unwrap().path();
+    let ckpt = row.join("seed100");
+    let printed = ok(
+        coinbench(results).arg("evaluate").arg(&ckpt).args(["--episodes", "1", "--quiet"]).output().unwrap(),
+        "evaluate",
+    );
+    assert!(printed.contains("over 1 episodes (recorded at training:"), "{printed}");
+    let err =
+        refused(coinbench(results).arg("evaluate").arg(&ckpt).args(["--episodes", "0"]).output().unwrap(), "evaluate");
+    assert!(err.contains("0 episodes has no score"), "{err}");
+
+    let baseline = results.join("baseline.json");
+    let add = coinbench(results)
+        .args(["regress", "--baseline"])
+        .arg(&baseline)
+        .arg("--add")
+        .arg(&ckpt)
+        .args(["--seeds", "100", "--episodes", "1", "--quiet"])
+        .output()
+        .unwrap();
+    ok(add, "regress --add");
+    let check = coinbench(results).args(["regress", "--baseline"]).arg(&baseline).arg("--quiet").output().unwrap();
+    assert!(
+        check.status.success(),
+        "the same checkpoint against its own baseline: {}",
+        String::from_utf8_lossy(&check.stderr)
+    );
+    assert!(results.join("baseline.report.json").is_file(), "the report is written beside the baseline");
+    let err = refused(
+        coinbench(results).args(["regress", "--baseline"]).arg(results.join("none.json")).output().unwrap(),
+        "regress",
+    );
+    assert!(err.contains("there is no baseline") && err.contains("--add"), "{err}");
+}
