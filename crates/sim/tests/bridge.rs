@@ -261,3 +261,58 @@ fn an_unknown_camera_is_refused_naming_the_cameras_there_are() {
     assert!(err.contains("no camera 'top_cap3'"), "{err}");
     assert!(err.contains("top_cap2") && err.contains("corner"), "the message lists the cameras: {err}");
 }
+
+/// Per episode (seeds 500 + k), a fingerprint of every frame and the return, with a
+/// fixed action sequence of the episode, run `n_envs` at a time under `placement`.
+fn whole_episodes(spec: &TaskSpec, episodes: usize, n_envs: usize, placement: Placement) -> Vec<(Vec<u64>, f64)> {
+    use std::hash::{Hash, Hasher};
+    let mut vector = VecEnv::new(spec, &fast(), n_envs, placement).unwrap();
+    let mut out = vec![(Vec::new(), 0.0); episodes];
+    for first in (0..episodes).step_by(n_envs) {
+        let round: Vec<usize> = (first..(first + n_envs).min(episodes)).collect();
+        let seeds: Vec<Option<u64>> = (0..n_envs).map(|i| round.get(i).map(|&k| 500 + k as u64)).collect();
+        vector.reset(&seeds).unwrap();
+        let fingerprint = |frame: &[u8]| {
+            let mut h = std::collections::hash_map::DefaultHasher::new();
+            frame.hash(&mut h);
+            h.finish()
+        };
+        for (i, &k) in round.iter().enumerate() {
+            out[k].0.push(fingerprint(vector.frame(i)));
+        }
+        let active: Vec<usize> = (0..round.len()).collect();
+        for t in 0..spec.horizon {
+            let mut actions = vec![0.0f32; n_envs * spec.action_dim];
+            for (i, &k) in round.iter().enumerate() {
+                let a = wave(spec, t + 7 * k);
+                actions[i * spec.action_dim..(i + 1) * spec.action_dim].copy_from_slice(&a);
+            }
+            vector.step(&actions, Some(&active)).unwrap();
+            for (i, &k) in round.iter().enumerate() {
+                out[k].0.push(fingerprint(vector.frame(i)));
+                out[k].1 += vector.result(i).reward;
+            }
+        }
+        assert!(active.iter().all(|&i| vector.result(i).done), "the episodes end at the horizon");
+    }
+    out
+}
+
+/// Whole short episodes, one task per suite: the same seeds and actions give the same
+/// frames (bit for bit) and returns in this process and in 1, 2 and 4 worker processes.
+#[test]
+fn whole_episodes_are_bit_identical_in_process_and_across_1_2_and_4_workers() {
+    for id in ["adroit-relocate", "metaworld-drawer-open", "dmc-reacher-easy"] {
+        let spec = TaskSpec { horizon: 20, ..TaskSpec::load(id).unwrap() };
+        let reference = whole_episodes(&spec, 4, 1, Placement::InProcess);
+        assert!(reference.iter().all(|(frames, _)| frames.len() == spec.horizon + 1));
+        assert!(reference[0].0 != reference[1].0, "{id}: two seeds gave the same frames");
+        for workers in [1, 2, 4] {
+            let other = whole_episodes(&spec, 4, workers, Placement::Workers);
+            for (k, (a, b)) in reference.iter().zip(&other).enumerate() {
+                assert!(a.0 == b.0, "{id}: episode {k}'s frames differ with {workers} workers");
+                assert_eq!(a.1.to_bits(), b.1.to_bits(), "{id}: episode {k}'s return differs with {workers} workers");
+            }
+        }
+    }
+}
