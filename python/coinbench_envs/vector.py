@@ -75,9 +75,15 @@ def _worker_main(index, spec, render, shm_name, conn, render_threads):
         frames = np.ndarray((index + 1, height, width, 3), dtype=np.uint8, buffer=shm.buf)
         slot = frames[index]
         conn.send(("ready", env.proprio_dim, env.action_dim))
+        fault = None  # a test hook's fault for the next step
         while True:
             command, payload = _recv_soon(conn)
             try:
+                if command == "step" and fault == "raise_on_step":
+                    fault = None
+                    raise RuntimeError("injected fault: the simulator raised on this step")
+                if command == "step" and fault == "hang_on_step":
+                    time.sleep(3600)
                 if command == "reset":
                     obs = env.reset(payload)
                     np.copyto(slot, obs["pixels"])
@@ -91,6 +97,10 @@ def _worker_main(index, spec, render, shm_name, conn, render_threads):
                 elif command == "crash":
                     # Test hook: die the way a segfaulting simulator does, without a word.
                     os._exit(11)
+                elif command == "fault":
+                    # Test hook: the next step raises, or never answers, as a broken simulator's.
+                    fault = payload
+                    conn.send(("ok",))
                 elif command == "close":
                     conn.send(("ok",))
                     return
@@ -125,6 +135,11 @@ class VectorEnv:
         self._procs, self._conns, self._envs = [], [], []
         self._shm = None
         self._pending = None
+        # Seconds a worker may take to answer a reset or step before it is called hung;
+        # None waits forever. Set from Rust (`VecEnv::new`: COINBENCH_WORKER_TIMEOUT_S).
+        self.step_timeout = None
+        self._seeds = [None] * self.num_envs
+        self._steps = [0] * self.num_envs
         if workers:
             if workers != self.num_envs:
                 raise ValueError(f"one worker per env: got {workers} workers for {self.num_envs} envs")
@@ -161,12 +176,23 @@ class VectorEnv:
         self.proprio = np.zeros((self.num_envs, self.proprio_dim), dtype=np.float32)
 
     # -- worker plumbing -------------------------------------------------------------
+    def _last_command(self, i):
+        if self._seeds[i] is None:
+            return "its start"
+        if self._steps[i] == 0:
+            return f"reset with seed {self._seeds[i]}"
+        return f"step {self._steps[i]} of the episode from seed {self._seeds[i]}"
+
     def _recv(self, i, timeout=None):
         conn, proc = self._conns[i], self._procs[i]
         ready = connection.wait([conn, proc.sentinel], timeout=timeout)
         if not ready:
+            pid, last = proc.pid, self._last_command(i)
             self.close()
-            raise WorkerCrashed(f"worker {i} did not answer within {timeout} s")
+            raise WorkerCrashed(
+                f"worker {i} (pid {pid}) did not answer within {timeout:g} s to {last}; the workers were shut "
+                "down (COINBENCH_WORKER_TIMEOUT_S sets how long a worker may take)"
+            )
         if conn in ready:
             try:
                 reply = conn.recv()
@@ -180,6 +206,18 @@ class VectorEnv:
         code = proc.exitcode
         self.close()
         raise WorkerCrashed(f"worker {i} (pid {proc.pid}) died with exit code {code}; the other workers were shut down")
+
+    def _gather(self, indices):
+        """Every reply of the workers in `indices`, all read even when one of them reports
+        an error, so that the next command reads its own replies; then the first error."""
+        failure = None
+        for i in indices:
+            try:
+                self._store(i, self._recv(i, timeout=self.step_timeout))
+            except SimulatorError as e:
+                failure = failure or e
+        if failure is not None:
+            raise failure
 
     def _store(self, i, reply):
         _, proprio, state, reward, done, success = reply
@@ -205,10 +243,9 @@ class VectorEnv:
             return
         for i, seed in enumerate(seeds):
             if seed is not None:
+                self._seeds[i], self._steps[i] = int(seed), 0
                 self._conns[i].send(("reset", int(seed)))
-        for i, seed in enumerate(seeds):
-            if seed is not None:
-                self._store(i, self._recv(i))
+        self._gather([i for i, seed in enumerate(seeds) if seed is not None])
 
     def step_async(self, actions, active=None):
         """Sends actions[i] to env i (for the envs in `active`, all by default)."""
@@ -218,6 +255,7 @@ class VectorEnv:
             self._pending = (actions, active)
             return
         for i in active:
+            self._steps[i] += 1
             self._conns[i].send(("step", actions[i]))
         self._pending = (None, active)
 
@@ -230,8 +268,7 @@ class VectorEnv:
                 np.copyto(self.frames[i], obs["pixels"])
                 self._store(i, ("ok", obs["proprio"], obs["state"], reward, done, info["success"]))
             return
-        for i in active:
-            self._store(i, self._recv(i))
+        self._gather(active)
 
     def step(self, actions, active=None):
         self.step_async(actions, active)
@@ -243,9 +280,14 @@ class VectorEnv:
         self._conns[i].send(("physics_state", None))
         return self._recv(i)[1]
 
-    def crash_worker(self, i):
-        """Test hook: makes worker i die abruptly."""
-        self._conns[i].send(("crash", None))
+    def inject_fault(self, i, fault):
+        """Test hook: worker i dies abruptly now (`crash`), or its next step raises
+        (`raise_on_step`) or never answers (`hang_on_step`)."""
+        if fault == "crash":
+            self._conns[i].send(("crash", None))
+        else:
+            self._conns[i].send(("fault", fault))
+            self._recv(i)
 
     def worker_pids(self):
         return [p.pid for p in self._procs]

@@ -11,4 +11,4 @@ pub mod vector;
 
 pub use env::{check_action, StepResult, TaskEnv};
 pub use state_env::{StateEnv, StateStep};
-pub use vector::{Placement, VecEnv};
+pub use vector::{Placement, VecEnv, WorkerFault, WORKER_TIMEOUT_S};

@@ -16,6 +16,21 @@ use coinbench_core::paths;
 use coinbench_core::render::RenderSettings;
 use coinbench_core::spec::TaskSpec;
 
+/// A worker's default answer limit ([`VecEnv::set_worker_timeout`]): a step of any task
+/// takes well under a second, a reset a few; `COINBENCH_WORKER_TIMEOUT_S` overrides it.
+pub const WORKER_TIMEOUT_S: f64 = 600.0;
+
+/// What [`VecEnv::inject_fault`] breaks in a worker (tests).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum WorkerFault {
+    /// Dies at once without a word, as a segfaulting simulator.
+    Crash,
+    /// Its next step raises.
+    RaiseOnStep,
+    /// Its next step never answers.
+    HangOnStep,
+}
+
 /// Where the envs of a vector run.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Placement {
@@ -56,7 +71,8 @@ impl VecEnv {
             let frames = FrameBuffer::new(&vector.getattr("frames")?)?;
             Ok((vector.unbind(), frames))
         })?;
-        Ok(VecEnv {
+        let timeout = std::env::var("COINBENCH_WORKER_TIMEOUT_S").ok().and_then(|v| v.parse::<f64>().ok());
+        let vec_env = VecEnv {
             spec: spec.clone(),
             render: render.clone(),
             num_envs,
@@ -68,7 +84,9 @@ impl VecEnv {
             dones: vec![false; num_envs],
             successes: vec![false; num_envs],
             pending: None,
-        })
+        };
+        vec_env.set_worker_timeout(timeout.unwrap_or(WORKER_TIMEOUT_S))?;
+        Ok(vec_env)
     }
 
     pub fn spec(&self) -> &TaskSpec {
@@ -200,9 +218,20 @@ impl VecEnv {
         Ok(with_python(|py| self.vector.bind(py).call_method0("worker_pids")?.extract())?)
     }
 
-    /// Test hook: makes worker i die abruptly, as a segfaulting simulator would.
-    pub fn crash_worker(&self, i: usize) -> Result<()> {
-        Ok(with_python(|py| self.vector.bind(py).call_method1("crash_worker", (i,)).map(|_| ()))?)
+    /// Test hook: a broken simulator in worker `i` (not in process).
+    pub fn inject_fault(&self, i: usize, fault: WorkerFault) -> Result<()> {
+        let name = match fault {
+            WorkerFault::Crash => "crash",
+            WorkerFault::RaiseOnStep => "raise_on_step",
+            WorkerFault::HangOnStep => "hang_on_step",
+        };
+        Ok(with_python(|py| self.vector.bind(py).call_method1("inject_fault", (i, name)).map(|_| ()))?)
+    }
+
+    /// How long a worker may take to answer a reset or a step before the vector calls it
+    /// hung, names it and its last command, and shuts the workers down.
+    pub fn set_worker_timeout(&self, seconds: f64) -> Result<()> {
+        Ok(with_python(|py| self.vector.bind(py).setattr("step_timeout", seconds))?)
     }
 
     /// Shuts the workers down (also done on drop).

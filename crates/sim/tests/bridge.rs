@@ -4,7 +4,7 @@
 use coinbench_core::protocol::{center_crop, CROP, FRAME_SIZE};
 use coinbench_core::{all_tasks, Domain, Metric, RenderSettings, TaskSpec};
 use coinbench_sim::python::with_python;
-use coinbench_sim::{Placement, TaskEnv, VecEnv};
+use coinbench_sim::{Placement, TaskEnv, VecEnv, WorkerFault};
 use pyo3::prelude::*;
 
 fn fast() -> RenderSettings {
@@ -223,13 +223,49 @@ fn a_crashed_worker_is_reported_and_the_others_shut_down() {
     let mut vector = VecEnv::new(&spec, &fast(), 2, Placement::Workers).unwrap();
     vector.reset(&[Some(1), Some(2)]).unwrap();
     let pids = vector.worker_pids().unwrap();
-    vector.crash_worker(1).unwrap();
+    vector.inject_fault(1, WorkerFault::Crash).unwrap();
     let err = vector.step(&[0.0; 4], None).unwrap_err().to_string();
     assert!(err.contains("worker 1") && err.contains("died with exit code 11"), "{err}");
     for pid in pids {
         let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap_or_default();
         assert!(status.is_empty() || status.contains("State:\tZ"), "worker {pid} is still running");
     }
+}
+
+#[test]
+fn after_one_workers_error_the_vector_stays_in_step() {
+    // Dense rewards and a moving hand: a reply of the wrong step shows.
+    let spec = TaskSpec::load("metaworld-drawer-open").unwrap();
+    let mut vector = VecEnv::new(&spec, &fast(), 2, Placement::Workers).unwrap();
+    let mut reference = VecEnv::new(&spec, &fast(), 2, Placement::Workers).unwrap();
+    for v in [&mut vector, &mut reference] {
+        v.reset(&[Some(1), Some(2)]).unwrap();
+    }
+    let actions: Vec<f32> = [wave(&spec, 0), wave(&spec, 1)].concat();
+    vector.inject_fault(0, WorkerFault::RaiseOnStep).unwrap();
+    let err = format!("{:#}", vector.step(&actions, None).unwrap_err());
+    assert!(err.contains("worker 0 raised") && err.contains("injected fault"), "{err}");
+    reference.step(&actions, None).unwrap();
+    // Worker 1's reply to the failed step was read with it: the next step's replies are
+    // the next step's (worker 1 is one step ahead of the reference, worker 0 is not).
+    reference.step(&actions, Some(&[1])).unwrap();
+    vector.step(&actions, Some(&[1])).unwrap();
+    assert_eq!(vector.proprio(1), reference.proprio(1), "worker 1's reply belongs to its own step");
+    assert_eq!(vector.result(1).reward.to_bits(), reference.result(1).reward.to_bits());
+    assert_eq!(vector.frame(1), reference.frame(1));
+}
+
+#[test]
+fn a_hung_worker_is_named_with_its_last_command() {
+    let spec = TaskSpec::load("dmc-reacher-easy").unwrap();
+    let mut vector = VecEnv::new(&spec, &fast(), 2, Placement::Workers).unwrap();
+    vector.reset(&[Some(5), Some(6)]).unwrap();
+    vector.set_worker_timeout(3.0).unwrap();
+    vector.step(&[0.0; 4], None).unwrap();
+    vector.inject_fault(1, WorkerFault::HangOnStep).unwrap();
+    let err = format!("{:#}", vector.step(&[0.0; 4], None).unwrap_err());
+    assert!(err.contains("worker 1") && err.contains("did not answer within 3 s"), "{err}");
+    assert!(err.contains("step 2 of the episode from seed 6") && err.contains("COINBENCH_WORKER_TIMEOUT_S"), "{err}");
 }
 
 #[test]
