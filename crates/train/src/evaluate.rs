@@ -51,7 +51,10 @@ impl Actor for PolicyActor<'_> {
 
     fn act(&mut self, envs: &[usize], frames: &Tensor, proprio: &Tensor) -> Result<Tensor> {
         tch::no_grad(|| {
-            let features = encode_frames(self.encoder, &frames.to_device(self.device), self.crop, false);
+            let lower = format!("lower the preset's `eval_envs` ({} episodes in flight now)", envs.len());
+            let features = crate::guard::libtorch("encoding an evaluation step's frames", &lower, || {
+                encode_frames(self.encoder, &frames.to_device(self.device), self.crop, false)
+            })?;
             let histories: Vec<Tensor> =
                 envs.iter().enumerate().map(|(j, &env)| self.history.push(env, &features.get(j as i64))).collect();
             let histories = Tensor::stack(&histories, 0);

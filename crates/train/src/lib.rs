@@ -4,6 +4,7 @@
 
 pub mod bench;
 pub mod evaluate;
+pub mod guard;
 pub mod optim;
 pub mod policy;
 pub mod trainer;

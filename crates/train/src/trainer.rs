@@ -391,9 +391,11 @@ pub fn frozen_features(
     let batch = cfg.encode_batch_size.max(1);
     tch::no_grad(|| -> Result<()> {
         let indices: Vec<usize> = (0..rows).collect();
+        let lower = format!("lower `encode_batch_size` ({batch})");
         for chunk in indices.chunks(batch) {
-            let frames = gather_frames(store, chunk, cfg.device);
-            let features = encode_frames(encoder, &frames, cfg.crop, false);
+            let features = crate::guard::libtorch("encoding the demos' frames", &lower, || {
+                encode_frames(encoder, &gather_frames(store, chunk, cfg.device), cfg.crop, false)
+            })?;
             if features.size() != [chunk.len() as i64, dim as i64] {
                 bail!("encoder returned features of shape {:?} for {} frames", features.size(), chunk.len());
             }
@@ -721,8 +723,16 @@ impl EpochPass<'_> {
                 break;
             }
             let encoder_lr_factor = cfg.strategy.trains_encoder().then(|| self.schedule.factor(*step));
+            let lower = match cfg.recipe.micro_batch {
+                Some(m) => {
+                    format!("lower the preset's `micro_batch` ({m}) or `batch_size` ({})", cfg.recipe.batch_size)
+                }
+                None => format!("lower the preset's `batch_size` ({}) or set `micro_batch`", cfg.recipe.batch_size),
+            };
             let batch_loss = step_on_batch(optimizer, encoder_lr_factor, epoch, || {
-                backward_batch(cfg, self.encoder, self.policy, self.store, self.cache, batch)
+                crate::guard::libtorch(&format!("the training step of epoch {epoch}"), &lower, || {
+                    backward_batch(cfg, self.encoder, self.policy, self.store, self.cache, batch)
+                })
             })?;
             *step += 1;
             loss_sum += batch_loss;
@@ -741,13 +751,13 @@ fn step_on_batch(
     optimizer: &mut GroupedOptimizer,
     encoder_lr_factor: Option<f64>,
     epoch: usize,
-    backward: impl FnOnce() -> f64,
+    backward: impl FnOnce() -> Result<f64>,
 ) -> Result<f64> {
     if let Some(factor) = encoder_lr_factor {
         optimizer.set_lr_factor(Owner::Encoder, factor)?;
     }
     optimizer.zero_grad();
-    let loss = backward();
+    let loss = backward()?;
     if !loss.is_finite() {
         bail!("the training loss became {loss} at epoch {epoch}: lower the learning rates");
     }
