@@ -190,3 +190,48 @@ fn eval_inspect_evaluate_and_regress_a_tiny_run() {
     );
     assert!(err.contains("there is no baseline") && err.contains("--add"), "{err}");
 }
+
+#[test]
+fn experts_train_writes_weights_and_card_and_says_a_scripted_expert_has_nothing_to_train() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out_dir = tmp.path().join("experts");
+    let out = coinbench(tmp.path())
+        .args(["experts", "train", "dmc-walker-stand", "--steps", "300", "--checkpoint-every", "100", "--out-dir"])
+        .arg(&out_dir)
+        .output()
+        .unwrap();
+    ok(out, "experts train");
+    let card: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out_dir.join("dmc-walker-stand.json")).unwrap()).unwrap();
+    assert!(out_dir.join("dmc-walker-stand.safetensors").is_file() && card.is_object(), "{card}");
+    // A scripted expert has nothing to train: said, and nothing written (`make experts` runs for any task).
+    let said = ok(coinbench(tmp.path()).args(["experts", "train", "dmc-reacher-easy"]).output().unwrap(), "train");
+    assert!(said.contains("`reacher-scripted` is scripted; there is nothing to train"), "{said}");
+    let err = refused(coinbench(tmp.path()).args(["experts", "train", "adroit-door"]).output().unwrap(), "train");
+    assert!(err.contains("unknown task `adroit-door`"), "{err}");
+}
+
+#[test]
+fn bench_sim_and_model_write_their_reports() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = coinbench(tmp.path())
+        .args(["bench", "sim", "--tasks", "dmc-reacher-easy", "--steps", "5", "--repeats", "1"])
+        .output()
+        .unwrap();
+    let printed = ok(out, "bench sim");
+    assert!(printed.contains("2-worker speed-up"), "{printed}");
+    let sim: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(tmp.path().join("bench/sim.json")).unwrap()).unwrap();
+    assert!(sim.to_string().contains("dmc-reacher-easy"), "{sim}");
+    let err = refused(coinbench(tmp.path()).args(["bench", "sim", "--tasks", "adroit-door"]).output().unwrap(), "sim");
+    assert!(err.contains("unknown task `adroit-door`"), "{err}");
+
+    ok(
+        coinbench(tmp.path()).args(["bench", "model", "--quick", "--models", "vit-ti16"]).output().unwrap(),
+        "bench model",
+    );
+    assert!(tmp.path().join("bench/model.json").is_file());
+    let err =
+        refused(coinbench(tmp.path()).args(["bench", "model", "--models", "vit-tiny16"]).output().unwrap(), "model");
+    assert!(err.contains("unknown model id 'vit-tiny16'"), "{err}");
+}
