@@ -16,9 +16,18 @@ use coinbench_train::trainer::Strategy;
 pub struct RunArgs {
     /// Task id (see `coinbench tasks`).
     pub task: String,
-    /// Preset: paper (the full protocol), smoke (minutes on a CPU), tiny (tests).
+    /// Preset: paper (the full protocol), smoke (minutes on a CPU), tiny (tests), a file
+    /// envs/presets/NAME.json, or a path to a preset file.
     #[arg(long, default_value = "smoke")]
     pub preset: String,
+    /// A preset setting changed for this run: KEY=VALUE (VALUE read as JSON, else as a
+    /// string; dotted keys reach into tables), repeatable: `--set epochs=20 --set
+    /// render.shadows=false`. The run's preset is then named `<preset>+<hash>`.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub set: Vec<String>,
+    /// Print the preset as the run applies it (overrides and per-task settings) and exit.
+    #[arg(long)]
+    pub print_config: bool,
     /// Model id, e.g. vit-b16, vit-b16+coin, resnet50 (default: the preset's).
     #[arg(long)]
     pub model: Option<String>,
@@ -41,8 +50,21 @@ pub struct RunArgs {
 }
 
 impl RunArgs {
+    fn preset(&self) -> Result<Preset> {
+        Preset::named(&self.preset)?.with_overrides(&self.set)
+    }
+
+    /// With `--print-config`: prints the preset as it runs the task; true when it did.
+    fn printed_config(&self) -> Result<bool> {
+        if self.print_config {
+            let preset = self.preset()?.for_task(&TaskSpec::load(&self.task)?)?;
+            println!("{}", serde_json::to_string_pretty(&preset)?);
+        }
+        Ok(self.print_config)
+    }
+
     fn request(&self, seed: u64) -> Result<RunRequest> {
-        let preset = Preset::named(&self.preset)?;
+        let preset = self.preset()?;
         Ok(RunRequest {
             task: self.task.clone(),
             model: self.model.clone().unwrap_or_else(|| preset.model.clone()),
@@ -71,7 +93,10 @@ pub struct EvalArgs {
 impl EvalArgs {
     pub fn run(self) -> Result<()> {
         let started = std::time::Instant::now();
-        let preset = Preset::named(&self.run.preset)?;
+        if self.run.printed_config()? {
+            return Ok(());
+        }
+        let preset = self.run.preset()?;
         let spec = TaskSpec::load(&self.run.task)?;
         let seeds = self.seeds.clone().unwrap_or_else(|| preset.seeds.clone());
         let mut scores = Vec::new();
@@ -116,6 +141,9 @@ pub struct TrainArgs {
 
 impl TrainArgs {
     pub fn run(self) -> Result<()> {
+        if self.run.printed_config()? {
+            return Ok(());
+        }
         let result = run_seed(&self.run.request(self.seed)?)?;
         println!("{}", serde_json::to_string_pretty(&result)?);
         Ok(())

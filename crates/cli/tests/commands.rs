@@ -235,3 +235,26 @@ fn bench_sim_and_model_write_their_reports() {
         refused(coinbench(tmp.path()).args(["bench", "model", "--models", "vit-tiny16"]).output().unwrap(), "model");
     assert!(err.contains("unknown model id 'vit-tiny16'"), "{err}");
 }
+
+#[test]
+fn set_overrides_a_setting_and_print_config_shows_the_run_s_preset() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = coinbench(tmp.path())
+        .args(["train", "adroit-relocate", "--set", "epochs=7", "--set", "render.shadows=true", "--print-config"])
+        .output()
+        .unwrap();
+    let preset: serde_json::Value = serde_json::from_str(&ok(out, "--print-config")).unwrap();
+    assert_eq!(preset["epochs"], 7);
+    assert_eq!(preset["render"]["shadows"], true);
+    assert_eq!(preset["horizon_cap"], 200, "the per-task setting is applied: {preset}");
+    assert!(preset["name"].as_str().unwrap().starts_with("smoke+"), "{preset}");
+    assert!(!tmp.path().join("runs").exists(), "--print-config runs nothing");
+    let err = refused(
+        coinbench(tmp.path())
+            .args(["eval", "adroit-relocate", "--set", "epochs=many", "--print-config"])
+            .output()
+            .unwrap(),
+        "a mistyped override",
+    );
+    assert!(err.contains("the setting `epochs` has the wrong type"), "{err}");
+}

@@ -99,6 +99,12 @@ pub fn format_utc(secs: i64) -> String {
     format!("{year:04}-{month:02}-{day:02}T{:02}:{:02}:{:02}Z", rem / 3600, rem / 60 % 60, rem % 60)
 }
 
+/// sha256 of `bytes`, as lowercase hex.
+pub fn sha256_hex(bytes: &[u8]) -> String {
+    use sha2::Digest;
+    hex::encode(sha2::Sha256::digest(bytes))
+}
+
 /// sha256 of a file read in 8 MB pieces.
 pub fn sha256_of_file(path: &Path) -> anyhow::Result<String> {
     use anyhow::Context;

@@ -428,7 +428,7 @@ fn read_checked(dir: &Path, meta: &DemoMeta, name: &str, want_bytes: u64) -> Res
     File::open(&path)
         .and_then(|mut f| f.read_to_end(&mut data))
         .with_context(|| format!("cannot read {}", path.display()))?;
-    let digest = hex::encode(Sha256::digest(&data));
+    let digest = coinbench_core::files::sha256_hex(&data);
     if digest != record.sha256 {
         return Err(corrupt(&path, &digest, &record.sha256, &meta.remedy(dir)));
     }

@@ -80,6 +80,24 @@ struct PresetFile {
     set: Settings,
 }
 
+/// `setting` laid over `value`: tables merge key by key (`{"render": {"shadows": false}}`
+/// changes one render setting), anything else replaces.
+fn merge(value: &mut serde_json::Value, setting: &serde_json::Value) {
+    match (value, setting) {
+        (serde_json::Value::Object(old), serde_json::Value::Object(new)) => {
+            for (key, v) in new {
+                match old.get_mut(key) {
+                    Some(slot) => merge(slot, v),
+                    None => {
+                        old.insert(key.clone(), v.clone());
+                    }
+                }
+            }
+        }
+        (slot, v) => *slot = v.clone(),
+    }
+}
+
 fn settable_fields(fields: &serde_json::Map<String, serde_json::Value>) -> Vec<String> {
     fields.keys().filter(|k| !FIXED_SETTINGS.contains(&k.as_str())).cloned().collect()
 }
@@ -149,39 +167,54 @@ impl Preset {
 
     pub const NAMES: [&'static str; 3] = ["paper", "smoke", "tiny"];
 
-    /// A built-in preset, or the preset file `envs/presets/NAME.json`.
+    /// A built-in preset, the preset file `envs/presets/NAME.json`, or a preset file at
+    /// any path (`exp/lr.json`: a name ending in `.json` or holding a `/`).
     pub fn named(name: &str) -> Result<Self> {
-        match name {
-            "paper" => Ok(Preset::paper()),
-            "smoke" => Ok(Preset::smoke()),
-            "tiny" => Ok(Preset::tiny()),
-            other => {
-                let path = paths::envs_dir().join("presets").join(format!("{other}.json"));
-                if !path.is_file() {
-                    anyhow::bail!(
-                        "unknown preset `{other}`; presets: {}, or a file {}",
-                        Preset::NAMES.join(", "),
-                        path.display()
-                    );
-                }
-                Preset::from_file(other, &path)
-            }
-        }
+        Preset::resolve(name, std::path::Path::new("."), &mut Vec::new())
     }
 
-    fn from_file(name: &str, path: &std::path::Path) -> Result<Self> {
+    /// [`Preset::named`], with a relative file path read from `dir` (a base named by a
+    /// preset file is read beside it) and `chain` the files already on the way (a cycle
+    /// is refused).
+    fn resolve(name: &str, dir: &std::path::Path, chain: &mut Vec<std::path::PathBuf>) -> Result<Self> {
+        match name {
+            "paper" => return Ok(Preset::paper()),
+            "smoke" => return Ok(Preset::smoke()),
+            "tiny" => return Ok(Preset::tiny()),
+            _ => {}
+        }
+        let (path, preset_name) = if name.ends_with(".json") || name.contains('/') {
+            let path = dir.join(name);
+            let stem = path.file_stem().map(|s| s.to_string_lossy().to_string()).unwrap_or_default();
+            (path, stem)
+        } else {
+            (paths::envs_dir().join("presets").join(format!("{name}.json")), name.to_string())
+        };
+        if !path.is_file() {
+            anyhow::bail!(
+                "unknown preset `{name}`; presets: {}, a file envs/presets/NAME.json, or a path to a preset file \
+                 ({} not found)",
+                Preset::NAMES.join(", "),
+                path.display()
+            );
+        }
+        let canonical = path.canonicalize().unwrap_or_else(|_| path.clone());
+        if chain.contains(&canonical) {
+            let names: Vec<String> = chain.iter().chain([&canonical]).map(|p| p.display().to_string()).collect();
+            anyhow::bail!("preset files form a cycle of bases: {}", names.join(" → "));
+        }
+        chain.push(canonical);
+        Preset::from_file(&preset_name, &path, chain)
+    }
+
+    fn from_file(name: &str, path: &std::path::Path, chain: &mut Vec<std::path::PathBuf>) -> Result<Self> {
         let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
         let file: PresetFile = serde_json::from_str(&text).with_context(|| {
             format!("{}: expected {{\"base\": PRESET, \"set\": {{SETTING: VALUE, ...}}}}", path.display())
         })?;
-        anyhow::ensure!(
-            Preset::NAMES.contains(&file.base.as_str()),
-            "{}: base `{}` is not a built-in preset ({})",
-            path.display(),
-            file.base,
-            Preset::NAMES.join(", ")
-        );
-        let base = Preset::named(&file.base)?;
+        let dir = path.parent().unwrap_or(std::path::Path::new("."));
+        let base =
+            Preset::resolve(&file.base, dir, chain).with_context(|| format!("the base of {}", path.display()))?;
         let mut set = file.set.clone();
         let per_task = set.remove("per_task");
         let mut preset = base.with_settings(&set, &path.display().to_string())?;
@@ -193,7 +226,42 @@ impl Preset {
         }
         // Per-task settings may change the demos: such a preset makes its own.
         if !file.set.keys().any(|k| DEMO_SETTINGS.contains(&k.as_str()) || k == "per_task") {
-            preset.demos_from = Some(base.name);
+            preset.demos_from = Some(base.demos_name().to_string());
+        }
+        Ok(preset)
+    }
+
+    /// This preset with `--set key.path=value` overrides (a value is read as JSON, else
+    /// as a string), under a name of its own (`<name>+<hash of the overrides>`) so that its
+    /// results never share a slot with the plain preset's; its demos are the plain
+    /// preset's unless an override changes what they are made with.
+    pub fn with_overrides(&self, overrides: &[String]) -> Result<Preset> {
+        if overrides.is_empty() {
+            return Ok(self.clone());
+        }
+        let mut set = Settings::new();
+        for item in overrides {
+            let (key, raw) = item.split_once('=').with_context(|| {
+                format!("--set `{item}`: expected KEY=VALUE, e.g. --set epochs=20 or --set render.shadows=false")
+            })?;
+            let value = serde_json::from_str(raw).unwrap_or_else(|_| serde_json::Value::String(raw.to_string()));
+            let mut parts: Vec<&str> = key.split('.').collect();
+            let leaf = parts.pop().unwrap_or_default();
+            let mut node = &mut set;
+            for part in parts {
+                node = node
+                    .entry(part.to_string())
+                    .or_insert_with(|| serde_json::Value::Object(Settings::new()))
+                    .as_object_mut()
+                    .with_context(|| format!("--set `{item}`: `{part}` is set to a value and a table at once"))?;
+            }
+            node.insert(leaf.to_string(), value);
+        }
+        let mut preset = self.with_settings(&set, "--set")?;
+        let digest = coinbench_core::files::sha256_hex(serde_json::to_string(&set)?.as_bytes());
+        preset.name = format!("{}+{}", self.name, &digest[..8]);
+        if !set.keys().any(|k| DEMO_SETTINGS.contains(&k.as_str())) {
+            preset.demos_from = Some(self.demos_name().to_string());
         }
         Ok(preset)
     }
@@ -208,12 +276,25 @@ impl Preset {
                 "{origin}: `{key}` is not a preset setting; settings: {}",
                 settable_fields(fields).join(", ")
             );
-            fields.insert(key.clone(), setting.clone());
+            merge(fields.get_mut(key).expect("checked above"), setting);
         }
-        let preset: Preset =
-            serde_json::from_value(value).with_context(|| format!("{origin}: a setting has the wrong type"))?;
+        let preset: Preset = serde_path_to_error::deserialize(value).map_err(|e| {
+            // Through the flattened recipe the path is lost: find the setting by trying each alone.
+            let path = e.path().to_string();
+            let key = if path != "." { path } else { self.first_mistyped(set).unwrap_or(path) };
+            anyhow::anyhow!("{origin}: the setting `{key}` has the wrong type: {}", e.inner())
+        })?;
         preset.check().with_context(|| origin.to_string())?;
         Ok(preset)
+    }
+
+    /// The first of `set`'s settings that does not deserialise on its own.
+    fn first_mistyped(&self, set: &Settings) -> Option<String> {
+        set.iter().find_map(|(key, setting)| {
+            let mut value = serde_json::to_value(self).ok()?;
+            merge(value.as_object_mut()?.get_mut(key)?, setting);
+            serde_json::from_value::<Preset>(value).is_err().then(|| key.clone())
+        })
     }
 
     /// Refuses settings no run can use, naming the fix.
@@ -349,7 +430,7 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("typo.json");
         std::fs::write(&path, r#"{"base": "paper", "set": {"weigth_decay": 0}}"#).unwrap();
-        let err = format!("{:#}", Preset::from_file("typo", &path).unwrap_err());
+        let err = format!("{:#}", Preset::named(path.to_str().unwrap()).unwrap_err());
         assert!(err.contains("`weigth_decay` is not a preset setting") && err.contains("weight_decay"), "{err}");
         std::fs::write(
             &path,
@@ -357,15 +438,57 @@ mod tests {
             "shadows": true, "reflections": true, "shadow_size": null, "offsamples": null}}}"#,
         )
         .unwrap();
-        let err = format!("{:#}", Preset::from_file("typo", &path).unwrap_err());
+        let err = format!("{:#}", Preset::named(path.to_str().unwrap()).unwrap_err());
         assert!(err.contains("render 128×128 is smaller than the 224×224 centre crop"), "{err}");
         std::fs::write(&path, r#"{"base": "paper", "set": {"cosine": 3}}"#).unwrap();
-        assert!(format!("{:#}", Preset::from_file("typo", &path).unwrap_err()).contains("wrong type"));
+        assert!(format!("{:#}", Preset::named(path.to_str().unwrap()).unwrap_err()).contains("wrong type"));
         let err = Preset::named("no-such-preset").unwrap_err().to_string();
         assert!(err.contains("unknown preset `no-such-preset`") && err.contains("paper, smoke, tiny"), "{err}");
         std::fs::write(&path, r#"{"base": "smoke", "set": {"per_task": {"adroit-relocat": {"demos": 5}}}}"#).unwrap();
-        let err = format!("{:#}", Preset::from_file("typo", &path).unwrap_err());
+        let err = format!("{:#}", Preset::named(path.to_str().unwrap()).unwrap_err());
         assert!(err.contains("`adroit-relocat`, which is neither a suite") && err.contains("adroit-relocate"), "{err}");
+    }
+
+    #[test]
+    fn preset_files_anywhere_chain_their_bases_and_merge_tables() {
+        let dir = tempfile::tempdir().unwrap();
+        let exp = dir.path().join("exp");
+        std::fs::create_dir_all(&exp).unwrap();
+        std::fs::write(exp.join("shadowless.json"), r#"{"base": "paper", "set": {"render": {"shadows": false}}}"#)
+            .unwrap();
+        std::fs::write(exp.join("lr.json"), r#"{"base": "shadowless.json", "set": {"policy_lr": 3e-4}}"#).unwrap();
+        let lr = Preset::named(exp.join("lr.json").to_str().unwrap()).unwrap();
+        assert_eq!(lr.name, "lr");
+        assert_eq!(lr.recipe.optim.policy_lr, 3e-4);
+        assert!(!lr.render.shadows && lr.render.reflections && lr.render.width == 256, "one render key changed");
+        assert_eq!(lr.demos_name(), "shadowless", "the optimiser leaves the demos of its base");
+
+        std::fs::write(exp.join("a.json"), r#"{"base": "b.json", "set": {}}"#).unwrap();
+        std::fs::write(exp.join("b.json"), r#"{"base": "a.json", "set": {}}"#).unwrap();
+        let err = format!("{:#}", Preset::named(exp.join("a.json").to_str().unwrap()).unwrap_err());
+        assert!(err.contains("preset files form a cycle of bases"), "{err}");
+        std::fs::write(exp.join("typed.json"), r#"{"base": "paper", "set": {"render": {"width": "wide"}}}"#).unwrap();
+        let err = format!("{:#}", Preset::named(exp.join("typed.json").to_str().unwrap()).unwrap_err());
+        assert!(err.contains("the setting `render.width` has the wrong type"), "{err}");
+    }
+
+    #[test]
+    fn overrides_change_settings_under_a_name_of_their_own() {
+        let smoke = Preset::smoke();
+        let set = |items: &[&str]| smoke.with_overrides(&items.iter().map(|s| s.to_string()).collect::<Vec<_>>());
+        let run = set(&["epochs=20", "policy_lr=3e-4", "render.shadows=true"]).unwrap();
+        assert_eq!((run.recipe.epochs, run.recipe.optim.policy_lr, run.render.shadows), (20, 3e-4, true));
+        assert!(run.name.starts_with("smoke+") && run.name.len() == "smoke+".len() + 8, "{}", run.name);
+        assert_eq!(run.demos_name(), run.name, "a render override makes its own demos");
+        let lr = set(&["policy_lr=3e-4"]).unwrap();
+        assert_ne!(lr.name, run.name);
+        assert_eq!(lr.demos_name(), "smoke", "an optimiser override keeps the preset's demos");
+        assert_eq!(set(&["policy_lr=3e-4"]).unwrap().name, lr.name, "the same overrides, the same name");
+        assert_eq!(set(&[]).unwrap(), smoke);
+        let err = format!("{:#}", set(&["epochs"]).unwrap_err());
+        assert!(err.contains("expected KEY=VALUE"), "{err}");
+        let err = format!("{:#}", set(&["epocs=3"]).unwrap_err());
+        assert!(err.contains("`epocs` is not a preset setting"), "{err}");
     }
 
     #[test]
@@ -375,7 +498,7 @@ mod tests {
         let file = r#"{"base": "smoke", "set": {"demos": 7, "per_task": {
             "adroit": {"demos": 30, "epochs": 4}, "adroit-relocate": {"demos": 50}}}}"#;
         std::fs::write(&path, file).unwrap();
-        let preset = Preset::from_file("mixed", &path).unwrap();
+        let preset = Preset::named(path.to_str().unwrap()).unwrap();
         assert_eq!(preset.demos_name(), "mixed", "per-task settings may change the demos");
         let relocate = TaskSpec::load("adroit-relocate").unwrap();
         let pen = TaskSpec::load("adroit-pen").unwrap();

@@ -376,7 +376,7 @@ pub fn frozen_features(
     store: &DemoStore,
 ) -> Result<FeatureCache> {
     let identity = cache_identity(cfg, encoder, enc_vs, store);
-    let key = hex::encode(Sha256::digest(identity.to_string().as_bytes()));
+    let key = coinbench_core::files::sha256_hex(identity.to_string().as_bytes());
     let dir = cfg.cache_root().join(&key[..32]);
     let features_path = dir.join("features.f32");
     let rows = store.num_frames();
