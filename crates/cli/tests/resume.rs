@@ -78,6 +78,15 @@ fn a_killed_run_reads_as_unfinished_and_resume_completes_it() {
     assert_eq!(epochs, [2, 3]);
     // The first evaluation is the interrupted run's, not a new one.
     assert_eq!(done["evaluations"][0], first["evaluations"][0]);
+    // The metrics log: one line per trained epoch, none twice (a kill right after an
+    // evaluation may lose that epoch's line), each with its loss, rates, time and memory.
+    let log = std::fs::read_to_string(path.with_extension("metrics.jsonl")).unwrap();
+    let lines: Vec<serde_json::Value> = log.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let logged: Vec<u64> = lines.iter().map(|l| l["epoch"].as_u64().unwrap()).collect();
+    assert!(logged.windows(2).all(|w| w[0] < w[1]) && logged.last() == Some(&3), "{log}");
+    let last = lines.last().unwrap();
+    assert!(last["mean_loss"].as_f64().unwrap() > 0.0 && last["samples_per_s"].as_f64().unwrap() > 0.0, "{last}");
+    assert_eq!(last["score"], done["evaluations"][1]["score"], "{last}");
     let resume_dirs: Vec<_> =
         walk(&results.path().join("checkpoints")).into_iter().filter(|p| p.ends_with("seed100-resume")).collect();
     assert!(resume_dirs.is_empty(), "the snapshot is removed once the run is complete: {resume_dirs:?}");

@@ -298,6 +298,45 @@ fn earlier_run(
     Ok(Earlier::Nothing)
 }
 
+/// `seed<S>.metrics.jsonl` beside a run's result: one line per trained epoch (loss, rates,
+/// time, samples/s, peak memory: [`coinbench_train::trainer::EpochReport`]), appended
+/// as training goes; a resumed run keeps the lines up to the epoch it resumes after.
+pub struct MetricsLog {
+    path: PathBuf,
+}
+
+impl MetricsLog {
+    pub fn path_of(result_path: &Path) -> PathBuf {
+        result_path.with_extension("metrics.jsonl")
+    }
+
+    /// The log of the run whose result is at `result_path`, holding the epochs up to `after`.
+    pub fn open(result_path: &Path, after: usize) -> Result<MetricsLog> {
+        let path = Self::path_of(result_path);
+        let kept: Vec<String> = std::fs::read_to_string(&path)
+            .unwrap_or_default()
+            .lines()
+            .filter(|line| {
+                let epoch = serde_json::from_str::<serde_json::Value>(line).ok().and_then(|v| v["epoch"].as_u64());
+                epoch.is_some_and(|e| e as usize <= after)
+            })
+            .map(|line| format!("{line}\n"))
+            .collect();
+        if let Some(dir) = path.parent() {
+            std::fs::create_dir_all(dir)?;
+        }
+        coinbench_core::write_atomic(&path, kept.concat().as_bytes())?;
+        Ok(MetricsLog { path })
+    }
+
+    pub fn append(&self, report: &coinbench_train::trainer::EpochReport) -> Result<()> {
+        use std::io::Write;
+        let mut file = std::fs::OpenOptions::new().append(true).create(true).open(&self.path)?;
+        writeln!(file, "{}", serde_json::to_string(report)?)?;
+        Ok(())
+    }
+}
+
 /// The encoder (with its weights loaded) and the freshly initialised policy of a run.
 struct Models {
     id: ModelId,
@@ -518,6 +557,7 @@ pub fn run_seed(req: &RunRequest) -> Result<RunResult> {
     let mut train_cfg = train_config(&req.preset, req.strategy, &models.id, req.device, req.seed, req.show_progress);
     train_cfg.resume_after_epoch = resume_after_epoch;
     train_cfg.resume_optimizer = resume_optimizer;
+    let metrics = MetricsLog::open(&run.result.path_in(&paths::runs_dir()), resume_after_epoch)?;
     let mut evaluator = Evaluator::new(eval_setup(&req.preset, &task, &run.spec, req.show_progress))?;
     let m = &models;
     let learner =
@@ -527,7 +567,11 @@ pub fn run_seed(req: &RunRequest) -> Result<RunResult> {
         learner,
         &store,
         &mut |epoch, optimizer| run.on_eval(epoch, optimizer, m, &mut evaluator, train_cfg.crop),
-        &mut |_| {},
+        &mut |report| {
+            if let Err(e) = metrics.append(report) {
+                eprintln!("{}: could not append to the metrics log: {e:#}", task.id);
+            }
+        },
     );
     drop(evaluator);
     run.finish(trained.map(|_| ()))

@@ -201,7 +201,18 @@ pub struct EpochReport {
     pub score: Option<f64>,
     /// Encoder peak-group rate at the epoch's last step (None when the encoder is frozen).
     pub encoder_lr: Option<f64>,
+    /// The policy's rate (constant: the schedule scales the encoder only).
+    #[serde(default)]
+    pub policy_lr: f64,
+    /// The whole epoch, its evaluation included.
     pub seconds: f64,
+    /// Training samples (3-frame histories: optimiser steps × batch size) per second of
+    /// the epoch's training.
+    #[serde(default)]
+    pub samples_per_s: f64,
+    /// Peak resident memory of the process so far (VmHWM), in MB, where the OS says.
+    #[serde(default)]
+    pub peak_rss_mb: Option<f64>,
 }
 
 /// What a run did.
@@ -671,7 +682,9 @@ pub fn train(
         let epoch_started = Instant::now();
         let batches_bar = shown(coinbench_core::progress::bar(cfg.show_progress, steps_per_epoch, "batches"));
         let pass = EpochPass { cfg, encoder, policy, store, cache: cache.as_ref(), schedule: &schedule };
+        let steps_before = step;
         let mean_loss = pass.run(epoch, &mut optimizer, &mut step, &batches_bar)?;
+        let train_seconds = epoch_started.elapsed().as_secs_f64();
         batches_bar.finish_and_clear();
         let score = evaluate_if_due(cfg, epoch, &optimizer, eval, &mut best)?;
         let report = EpochReport {
@@ -679,7 +692,10 @@ pub fn train(
             mean_loss,
             score,
             encoder_lr: encoder_trains.then(|| peak_encoder_lr * schedule.factor(step.saturating_sub(1))),
+            policy_lr: cfg.recipe.optim.policy_lr,
             seconds: epoch_started.elapsed().as_secs_f64(),
+            samples_per_s: ((step - steps_before) * cfg.recipe.batch_size) as f64 / train_seconds.max(1e-9),
+            peak_rss_mb: crate::bench::peak_rss_bytes().map(|b| b as f64 / 1e6),
         };
         epochs_bar.inc(1);
         epochs_bar
