@@ -56,6 +56,9 @@ pub struct RunConfig {
     /// The epoch after which these weights were saved.
     #[serde(default)]
     pub saved_epoch: Option<usize>,
+    /// Command line, code, libraries, host and device of the run.
+    #[serde(default)]
+    pub provenance: crate::provenance::Provenance,
 }
 
 impl RunConfig {

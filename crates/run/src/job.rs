@@ -200,7 +200,8 @@ fn result_weights(weights: &Weights) -> Option<coinbench_report::WeightsRecord> 
     Some(coinbench_report::WeightsRecord {
         kind: weights.kind()?.into(),
         path: weights.path()?.display().to_string(),
-        sha256: None,
+        // The file's bytes, not its name, are what the run used.
+        sha256: weights.path().filter(|p| p.is_file()).and_then(|p| coinbench_core::sha256_of_file(p).ok()),
     })
 }
 
@@ -543,6 +544,7 @@ pub fn run_seed(req: &RunRequest) -> Result<RunResult> {
         best_epoch: None,
         best_score: None,
         saved_epoch: None,
+        provenance: crate::provenance::Provenance::now(req.device),
     };
     let checkpoint_dir = checkpoint_dir_of(&result);
     let mut run = SeedRun { req, spec, result, config, checkpoint_dir, resume_dir, frozen_encoder: None, started };

@@ -6,6 +6,7 @@ pub mod checkpoint;
 pub mod job;
 pub mod preset;
 pub mod protocol_table;
+pub mod provenance;
 
 pub use job::{ensure_demos, run_seed, RunRequest};
 pub use preset::Preset;

@@ -75,3 +75,19 @@ where
     READY.get_or_init(initialise).clone().map_err(PyBridgeError::Setup)?;
     Python::attach(|py| f(py).map_err(|e| describe(py, e)))
 }
+
+/// The installed versions of the Python packages `names` (`importlib.metadata`); a
+/// package that is not installed, or an interpreter that cannot start, is left out.
+pub fn package_versions(names: &[&str]) -> std::collections::BTreeMap<String, String> {
+    let versions = with_python(|py| -> PyResult<std::collections::BTreeMap<String, String>> {
+        let metadata = py.import("importlib.metadata")?;
+        let mut versions = std::collections::BTreeMap::new();
+        for name in names {
+            if let Ok(version) = metadata.call_method1("version", (name.replace('_', "-"),)) {
+                versions.insert(name.to_string(), version.extract()?);
+            }
+        }
+        Ok(versions)
+    });
+    versions.unwrap_or_default()
+}

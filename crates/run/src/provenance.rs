@@ -1,0 +1,52 @@
+//! Where a run's numbers came from: the command line, the code (git commit and whether
+//! the tree was dirty), the libraries (from the venv the simulators run in), the host and
+//! the device. Every result and checkpoint config records it; the stale-result check does
+//! not compare it (a rerun elsewhere with the same settings is the same run).
+
+use std::collections::BTreeMap;
+use std::process::Command;
+
+use serde::{Deserialize, Serialize};
+
+/// The Python packages whose versions decide a run's numbers.
+const LIBRARIES: [&str; 7] = ["torch", "mujoco", "dm_control", "metaworld", "gymnasium_robotics", "gymnasium", "numpy"];
+
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct Provenance {
+    pub command: Vec<String>,
+    pub coinbench: String,
+    /// None where the checkout is not a git work tree (or git is missing).
+    pub git_commit: Option<String>,
+    pub git_dirty: Option<bool>,
+    /// Package → version; a package that is not installed is absent.
+    pub libraries: BTreeMap<String, String>,
+    pub host: String,
+    pub device: String,
+    /// libtorch's intra-op threads.
+    pub torch_threads: i32,
+}
+
+impl Provenance {
+    /// This process, now, running on `device`.
+    pub fn now(device: tch::Device) -> Provenance {
+        let root = coinbench_core::paths::root();
+        let git = |args: &[&str]| {
+            let out = Command::new("git").arg("-C").arg(root).args(args).output().ok()?;
+            out.status.success().then(|| String::from_utf8_lossy(&out.stdout).trim().to_string())
+        };
+        let git_commit = git(&["rev-parse", "HEAD"]);
+        let git_dirty = git_commit.as_ref().and_then(|_| git(&["status", "--porcelain", "--untracked-files=no"]));
+        Provenance {
+            command: std::env::args().collect(),
+            coinbench: env!("CARGO_PKG_VERSION").to_string(),
+            git_dirty: git_dirty.map(|changes| !changes.is_empty()),
+            git_commit,
+            libraries: coinbench_sim::python::package_versions(&LIBRARIES),
+            host: std::fs::read_to_string("/proc/sys/kernel/hostname")
+                .map(|h| h.trim().to_string())
+                .unwrap_or_default(),
+            device: format!("{device:?}"),
+            torch_threads: tch::get_num_threads(),
+        }
+    }
+}
