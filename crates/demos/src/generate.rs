@@ -57,11 +57,37 @@ struct Recording {
     rewards: Vec<f32>,
     successes: Vec<bool>,
     /// The stream of the executed actions' noise (None without noise).
-    noise: Option<ChaCha8Rng>,
+    noise: Option<ActionNoise>,
 }
 
 /// Keeps the noise stream of an episode apart from anything else seeded by its env seed.
 const NOISE_STREAM: u64 = 0x6e6f_6973_6521;
+
+/// The noise a demo episode's executed actions carry (the spec's `demo_action_noise`):
+/// Gaussian, from a stream seeded by the episode's env seed, so that the executed
+/// actions follow from the stored ones and the seed (a replay adds the same noise).
+pub struct ActionNoise {
+    std: f32,
+    rng: ChaCha8Rng,
+}
+
+impl ActionNoise {
+    /// The episode's noise, or None where the spec asks for none.
+    pub fn for_episode(spec: &TaskSpec, seed: u64) -> Option<ActionNoise> {
+        (spec.demo_action_noise > 0.0).then(|| ActionNoise {
+            std: spec.demo_action_noise as f32,
+            rng: ChaCha8Rng::seed_from_u64(seed ^ NOISE_STREAM),
+        })
+    }
+
+    /// Adds the next step's noise to `action` (the env clips to its range).
+    pub fn apply(&mut self, action: &mut [f32]) {
+        for a in action.iter_mut() {
+            let z: f32 = StandardNormal.sample(&mut self.rng);
+            *a += self.std * z;
+        }
+    }
+}
 
 /// The vector of envs playing the expert's episodes, each recorded as it goes.
 struct Players<'a> {
@@ -97,8 +123,7 @@ impl Players<'_> {
                 if reset_expert {
                     self.expert.reset(i)?;
                 }
-                let noise =
-                    (self.cfg.spec.demo_action_noise > 0.0).then(|| ChaCha8Rng::seed_from_u64(seed ^ NOISE_STREAM));
+                let noise = ActionNoise::for_episode(&self.cfg.spec, seed);
                 self.recordings[i] =
                     Recording { seed, init_state: self.vector.physics_state(i)?, noise, ..Default::default() };
             }
@@ -122,15 +147,11 @@ impl Players<'_> {
         }
         let chosen = self.expert.act(&idx, &states)?;
         let mut actions = vec![0.0f32; n * dim];
-        let std = self.cfg.spec.demo_action_noise as f32;
         for (j, &i) in idx.iter().enumerate() {
             let executed = &mut actions[i * dim..(i + 1) * dim];
             executed.copy_from_slice(&chosen[j]);
-            if let Some(rng) = self.recordings[i].noise.as_mut() {
-                for a in executed.iter_mut() {
-                    let z: f32 = StandardNormal.sample(rng);
-                    *a += std * z;
-                }
+            if let Some(noise) = self.recordings[i].noise.as_mut() {
+                noise.apply(executed);
             }
             self.recordings[i].actions.extend_from_slice(&chosen[j]);
         }

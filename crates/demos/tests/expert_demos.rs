@@ -3,7 +3,7 @@
 //! with the expert's actions replayed bit for bit from the episode's seed.
 
 use coinbench_core::{all_tasks, Metric, RenderSettings};
-use coinbench_demos::generate::{generate, GenerateConfig};
+use coinbench_demos::generate::{generate, ActionNoise, GenerateConfig};
 use coinbench_sim::TaskEnv;
 
 #[test]
@@ -46,10 +46,16 @@ fn each_expert_task_generates_two_demos() {
         let mut env = TaskEnv::new(&spec, &cfg.render).unwrap();
         env.reset(ep.seed).unwrap();
         let dim = spec.action_dim;
+        // Relocate's demos were recorded under action noise: the replay adds the same.
+        let mut noise = ActionNoise::for_episode(&spec, ep.seed);
         for (t, g) in range.clone().enumerate().take(20) {
             let crop = coinbench_core::protocol::center_crop(env.pixels(), 256, 256, 224);
             assert_eq!(crop.as_slice(), store.frame(g), "{}: frame {t} of the replay differs", spec.id);
-            let r = env.step(&store.actions()[g * dim..(g + 1) * dim]).unwrap();
+            let mut executed = store.actions()[g * dim..(g + 1) * dim].to_vec();
+            if let Some(noise) = noise.as_mut() {
+                noise.apply(&mut executed);
+            }
+            let r = env.step(&executed).unwrap();
             assert_eq!(r.reward as f32, store.rewards()[g], "{}: reward {t}", spec.id);
         }
     }
