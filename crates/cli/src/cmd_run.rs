@@ -28,6 +28,10 @@ pub struct RunArgs {
     /// Print the preset as the run applies it (overrides and per-task settings) and exit.
     #[arg(long)]
     pub print_config: bool,
+    /// Train on this demo store (e.g. an imported one with fewer episodes than the preset
+    /// asks for) instead of the preset's.
+    #[arg(long, value_name = "DIR")]
+    pub demos: Option<PathBuf>,
     /// Model id, e.g. vit-b16, vit-b16+coin, resnet50 (default: the preset's).
     #[arg(long)]
     pub model: Option<String>,
@@ -76,6 +80,7 @@ impl RunArgs {
             force: self.force,
             resume: self.resume,
             show_progress: !self.quiet,
+            demos: self.demos.clone(),
         })
     }
 }

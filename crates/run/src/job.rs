@@ -40,6 +40,9 @@ pub struct RunRequest {
     /// Continue an interrupted run from its last evaluation instead of starting over.
     pub resume: bool,
     pub show_progress: bool,
+    /// A demo store named by the user (`--demos DIR`) instead of the preset's: used as it
+    /// is, whatever its episode count (it must be of the task, and rendered as evaluation renders).
+    pub demos: Option<PathBuf>,
 }
 
 /// The device training and evaluation run on: CUDA when present.
@@ -169,6 +172,24 @@ pub fn ensure_demos(preset: &Preset, spec: &TaskSpec, show_progress: bool) -> Re
     Ok(store)
 }
 
+/// A demo store the user named: verified, of the task, rendered as the run evaluates.
+fn named_demos(dir: &Path, preset: &Preset, spec: &TaskSpec, show_progress: bool) -> Result<DemoStore> {
+    let store = DemoStore::open(dir)?;
+    store.verify_once()?;
+    anyhow::ensure!(
+        store.meta().task == spec.id,
+        "--demos {}: the store is of `{}`, the run of `{}`",
+        dir.display(),
+        store.meta().task,
+        spec.id
+    );
+    store.require_render(&preset.render.describe(&preset.task(spec)))?;
+    if show_progress {
+        eprintln!("{}: training on {} (named with --demos)", spec.id, demo_provenance(&store));
+    }
+    Ok(store)
+}
+
 /// Which demos a run uses, as its result records them: how many, generated or imported.
 pub fn demo_provenance(store: &DemoStore) -> String {
     let meta = store.meta();
@@ -241,6 +262,7 @@ fn run_identity(req: &RunRequest, task: &TaskSpec) -> Result<serde_json::Value> 
         "seed": req.seed,
         "render": req.preset.render,
         "eval_episodes": req.preset.eval_episodes_for(task),
+        "demos_named": req.demos,
     }))
 }
 
@@ -524,7 +546,10 @@ pub fn run_seed(req: &RunRequest) -> Result<RunResult> {
         return run_random_actor(req, &task, &spec, result, started);
     }
     let id = Models::id_for(req, &weights)?;
-    let store = ensure_demos(&req.preset, &spec, req.show_progress)?;
+    let store = match &req.demos {
+        Some(dir) => named_demos(dir, &req.preset, &spec, req.show_progress)?,
+        None => ensure_demos(&req.preset, &spec, req.show_progress)?,
+    };
     let mut models = Models::build(req, id, &spec, &weights)?;
     let config = RunConfig {
         schema: CHECKPOINT_SCHEMA.into(),
@@ -539,6 +564,7 @@ pub fn run_seed(req: &RunRequest) -> Result<RunResult> {
         demos: store.num_episodes(),
         demo_store: store.dir().to_path_buf(),
         demo_source: demo_provenance(&store),
+        demos_named: req.demos.clone(),
         demo_frames_sha256: store.frames_sha256().to_string(),
         policy: models.policy_cfg.clone(),
         best_epoch: None,
@@ -729,6 +755,7 @@ mod tests {
             force: false,
             resume: false,
             show_progress: false,
+            demos: None,
         }
     }
 

@@ -45,6 +45,7 @@ fn request(preset: &Preset, strategy: Strategy) -> RunRequest {
         force: true,
         resume: false,
         show_progress: false,
+        demos: None,
     }
 }
 
