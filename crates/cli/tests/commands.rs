@@ -244,7 +244,7 @@ fn experts_train_writes_weights_and_card_and_says_a_scripted_expert_has_nothing_
 }
 
 #[test]
-fn bench_sim_and_model_write_their_reports() {
+fn bench_sim_writes_its_report_and_bench_model_refuses_an_unknown_model() {
     let tmp = tempfile::tempdir().unwrap();
     let out = coinbench(tmp.path())
         .args(["bench", "sim", "--tasks", "dmc-reacher-easy", "--steps", "5", "--repeats", "1"])
@@ -258,11 +258,7 @@ fn bench_sim_and_model_write_their_reports() {
     let err = refused(coinbench(tmp.path()).args(["bench", "sim", "--tasks", "adroit-door"]).output().unwrap(), "sim");
     assert!(err.contains("unknown task `adroit-door`"), "{err}");
 
-    ok(
-        coinbench(tmp.path()).args(["bench", "model", "--quick", "--models", "vit-ti16"]).output().unwrap(),
-        "bench model",
-    );
-    assert!(tmp.path().join("bench/model.json").is_file());
+    // `bench model` itself runs in `make bench` (a minute even with --quick); its input is checked here.
     let err =
         refused(coinbench(tmp.path()).args(["bench", "model", "--models", "vit-tiny16"]).output().unwrap(), "model");
     assert!(err.contains("unknown model id 'vit-tiny16'"), "{err}");
