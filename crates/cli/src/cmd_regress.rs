@@ -13,6 +13,10 @@ use coinbench_core::Metric;
 use coinbench_report::regress::{Baseline, BaselineEntry, Report, Thresholds};
 use coinbench_run::job::{default_device, evaluate_checkpoint};
 
+/// The exit code of a detected regression (or a checkpoint that could not be evaluated):
+/// apart from an error (1) and a bad command line (2, clap's), so a nightly job can tell them apart.
+pub const REGRESSION_EXIT_CODE: i32 = 3;
+
 #[derive(Args)]
 pub struct RegressArgs {
     /// The baseline file (coinbench.baseline/1).
@@ -100,7 +104,7 @@ impl RegressArgs {
         report.save_json(&out)?;
         println!("report written to {}", out.display());
         if report.failed() {
-            std::process::exit(2);
+            std::process::exit(REGRESSION_EXIT_CODE);
         }
         Ok(())
     }

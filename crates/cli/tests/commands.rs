@@ -216,6 +216,15 @@ fn eval_inspect_evaluate_and_regress_a_tiny_run() {
         String::from_utf8_lossy(&check.stderr)
     );
     assert!(results.join("baseline.report.json").is_file(), "the report is written beside the baseline");
+    // A baseline entry that can no longer be evaluated fails the nightly with its own code.
+    let mut broken: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&baseline).unwrap()).unwrap();
+    broken["entries"][0]["checkpoint"] = "/no/such/checkpoint".into();
+    let broken_path = results.join("broken.json");
+    std::fs::write(&broken_path, serde_json::to_string(&broken).unwrap()).unwrap();
+    let failed = coinbench(results).args(["regress", "--quiet", "--baseline"]).arg(&broken_path).output().unwrap();
+    assert_eq!(failed.status.code(), Some(3), "{}", String::from_utf8_lossy(&failed.stdout));
+    let usage = coinbench(results).args(["regress", "--no-such-flag"]).output().unwrap();
+    assert_eq!(usage.status.code(), Some(2), "a bad command line is clap's 2");
     let err = refused(
         coinbench(results).args(["regress", "--baseline"]).arg(results.join("none.json")).output().unwrap(),
         "regress",
