@@ -121,6 +121,18 @@ fn imported_meta(spec: &ImportSpec, pickle: &str, action_dim: usize) -> DemoMeta
     )
 }
 
+/// What an import records in place of an expert's quality: the pickle's episodes, how
+/// many succeeded, and where their proprio was read.
+fn import_record(episodes: usize, successful: usize, proprio: std::collections::BTreeSet<String>) -> serde_json::Value {
+    serde_json::json!({
+        "episodes": episodes,
+        "successful": successful,
+        "success_rate": successful as f64 / episodes as f64,
+        "seeds": "episode index in the pickle (CortexBench records none)",
+        "proprio": proprio.into_iter().collect::<Vec<_>>(),
+    })
+}
+
 /// Reads a CortexBench pickle (a list of path dicts: `images` T×H×W×3 uint8, `actions`,
 /// `rewards`, `observations`, `env_infos`) into a new store at `out`.
 ///
@@ -197,13 +209,7 @@ pub fn import_cortexbench(pickle: &Path, spec: &ImportSpec, out: &Path) -> Resul
         let Some(mut writer) = writer else {
             return Ok(Err(anyhow::anyhow!("{pickle_text} holds no paths")));
         };
-        writer.set_expert_quality(serde_json::json!({
-            "episodes": count,
-            "successful": successes_kept,
-            "success_rate": successes_kept as f64 / count as f64,
-            "seeds": "episode index in the pickle (CortexBench records none)",
-            "proprio": proprio_read_from.into_iter().collect::<Vec<_>>(),
-        }));
+        writer.set_expert_quality(import_record(count, successes_kept, proprio_read_from));
         Ok(writer.finish())
     })?;
     imported

@@ -551,27 +551,7 @@ pub fn run_seed(req: &RunRequest) -> Result<RunResult> {
         None => ensure_demos(&req.preset, &spec, req.show_progress)?,
     };
     let mut models = Models::build(req, id, &spec, &weights)?;
-    let config = RunConfig {
-        schema: CHECKPOINT_SCHEMA.into(),
-        task: task.clone(),
-        preset: req.preset.clone(),
-        model: req.model.clone(),
-        weights: req.weights.clone(),
-        strategy: req.strategy,
-        seed: req.seed,
-        render: req.preset.render.clone(),
-        eval_episodes: req.preset.eval_episodes_for(&spec),
-        demos: store.num_episodes(),
-        demo_store: store.dir().to_path_buf(),
-        demo_source: demo_provenance(&store),
-        demos_named: req.demos.clone(),
-        demo_frames_sha256: store.frames_sha256().to_string(),
-        policy: models.policy_cfg.clone(),
-        best_epoch: None,
-        best_score: None,
-        saved_epoch: None,
-        provenance: crate::provenance::Provenance::now(req.device),
-    };
+    let config = run_config(req, &task, &store, &models);
     let checkpoint_dir = checkpoint_dir_of(&result);
     let mut run = SeedRun { req, spec, result, config, checkpoint_dir, resume_dir, frozen_encoder: None, started };
     let (resume_after_epoch, resume_optimizer) = match earlier {
@@ -603,6 +583,31 @@ pub fn run_seed(req: &RunRequest) -> Result<RunResult> {
     );
     drop(evaluator);
     run.finish(trained.map(|_| ()))
+}
+
+/// The config a run records before it trains (its best epoch and score are added as it goes).
+fn run_config(req: &RunRequest, task: &TaskSpec, store: &DemoStore, models: &Models) -> RunConfig {
+    RunConfig {
+        schema: CHECKPOINT_SCHEMA.into(),
+        task: task.clone(),
+        preset: req.preset.clone(),
+        model: req.model.clone(),
+        weights: req.weights.clone(),
+        strategy: req.strategy,
+        seed: req.seed,
+        render: req.preset.render.clone(),
+        eval_episodes: req.preset.eval_episodes_for(task),
+        demos: store.num_episodes(),
+        demo_store: store.dir().to_path_buf(),
+        demo_source: demo_provenance(store),
+        demos_named: req.demos.clone(),
+        demo_frames_sha256: store.frames_sha256().to_string(),
+        policy: models.policy_cfg.clone(),
+        best_epoch: None,
+        best_score: None,
+        saved_epoch: None,
+        provenance: crate::provenance::Provenance::now(req.device),
+    }
 }
 
 /// The floor row: uniform random actions, evaluated at every evaluation the preset's

@@ -329,14 +329,6 @@ pub fn bench_train(
     })
 }
 
-/// Peak resident memory of this process so far, in bytes (VmHWM).
-pub fn peak_rss_bytes() -> Option<u64> {
-    let status = std::fs::read_to_string("/proc/self/status").ok()?;
-    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
-    let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
-    Some(kb * 1024)
-}
-
 /// One training run of the memory benchmark.
 #[derive(Debug, Clone, Serialize, serde::Deserialize)]
 pub struct MemoryPoint {
@@ -446,7 +438,7 @@ pub fn train_memory_run(
         &mut |_, _| Ok(0.0),
         &mut |_| {},
     )?;
-    let peak = peak_rss_bytes().context("reading VmHWM from /proc/self/status")?;
+    let peak = coinbench_core::files::peak_rss_bytes().context("reading VmHWM from /proc/self/status")?;
     let store_bytes = std::fs::metadata(store_dir.join(coinbench_demos::store::FRAMES_FILE))?.len();
     Ok(MemoryPoint {
         store_frames: store.num_frames(),

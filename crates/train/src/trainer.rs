@@ -695,7 +695,7 @@ pub fn train(
             policy_lr: cfg.recipe.optim.policy_lr,
             seconds: epoch_started.elapsed().as_secs_f64(),
             samples_per_s: ((step - steps_before) * cfg.recipe.batch_size) as f64 / train_seconds.max(1e-9),
-            peak_rss_mb: crate::bench::peak_rss_bytes().map(|b| b as f64 / 1e6),
+            peak_rss_mb: coinbench_core::files::peak_rss_bytes().map(|b| b as f64 / 1e6),
         };
         epochs_bar.inc(1);
         epochs_bar
