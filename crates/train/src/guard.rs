@@ -27,7 +27,7 @@ fn install_quiet_hook() {
     });
 }
 
-/// The panic's message, and whether it is libtorch's (tch's `TchError::Torch`).
+/// The panic's message (tch's `TchError::Torch` for a libtorch failure).
 fn message(payload: &(dyn std::any::Any + Send)) -> String {
     payload
         .downcast_ref::<String>()
