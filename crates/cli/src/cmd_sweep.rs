@@ -14,8 +14,8 @@ use coinbench_sweep::{run_submission_index, Catalogue, LaunchOptions, LauncherKi
 struct Harness;
 
 impl Catalogue for Harness {
-    fn preset(&self, name: &str) -> Result<serde_json::Value> {
-        Ok(serde_json::to_value(Preset::named(name)?)?)
+    fn preset(&self, name: &str, overrides: &[String]) -> Result<serde_json::Value> {
+        Ok(serde_json::to_value(Preset::named(name)?.with_overrides(overrides)?)?)
     }
 
     fn check_model(&self, model: &str, weights: &str) -> Result<()> {
@@ -73,6 +73,15 @@ struct LaunchArgs {
     retries: Option<u32>,
 }
 
+/// Settings changed for every run of the sweep; `status` and `resume` need the same ones.
+#[derive(Args)]
+struct SweepOverrides {
+    /// A preset setting changed for every run: KEY=VALUE, as `train --set` reads it
+    /// (repeatable). The sweep is then recorded as `<name>+<hash>`.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    set: Vec<String>,
+}
+
 /// Runs a sweep file's grid (envs/sweeps/*.json): every run not yet complete.
 #[derive(Args)]
 #[command(args_conflicts_with_subcommands = true)]
@@ -83,6 +92,8 @@ pub struct SweepArgs {
     spec: Option<PathBuf>,
     #[command(flatten)]
     launch: LaunchArgs,
+    #[command(flatten)]
+    overrides: SweepOverrides,
 }
 
 #[derive(Subcommand)]
@@ -93,12 +104,16 @@ enum SweepCommand {
         /// Every run as JSON.
         #[arg(long)]
         json: bool,
+        #[command(flatten)]
+        overrides: SweepOverrides,
     },
     /// Launch again only the runs that are missing, interrupted or failed (launcher: the last one used).
     Resume {
         spec: PathBuf,
         #[command(flatten)]
         launch: LaunchArgs,
+        #[command(flatten)]
+        overrides: SweepOverrides,
     },
     /// One run of a submission: what each Slurm array task and local pool slot runs.
     #[command(hide = true)]
@@ -113,9 +128,9 @@ impl SweepArgs {
     pub fn run(self) -> Result<()> {
         let exe = std::env::current_exe().context("locating the coinbench binary")?;
         match self.command {
-            Some(SweepCommand::Status { spec, json }) => status(&spec, json),
-            Some(SweepCommand::Resume { spec, launch }) => {
-                let sweep = Sweep::load(&spec, &Harness, registry())?;
+            Some(SweepCommand::Status { spec, json, overrides }) => status(&spec, &overrides.set, json),
+            Some(SweepCommand::Resume { spec, launch, overrides }) => {
+                let sweep = Sweep::load(&spec, &overrides.set, &Harness, registry())?;
                 let last = sweep.last_launcher().with_context(|| {
                     format!("{} was never launched; start it with `coinbench sweep {}`", spec.display(), spec.display())
                 })?;
@@ -128,7 +143,8 @@ impl SweepArgs {
             None => {
                 let spec = self.spec.context("name a sweep file, e.g. `coinbench sweep envs/sweeps/main.json`")?;
                 let launcher = self.launch.launcher.map_or(LauncherKind::Local, LauncherKind::from);
-                Sweep::load(&spec, &Harness, registry())?.launch(&options(&self.launch, launcher, exe))
+                Sweep::load(&spec, &self.overrides.set, &Harness, registry())?
+                    .launch(&options(&self.launch, launcher, exe))
             }
         }
     }
@@ -146,8 +162,8 @@ fn options(args: &LaunchArgs, launcher: LauncherKind, exe: PathBuf) -> LaunchOpt
     }
 }
 
-fn status(spec: &std::path::Path, json: bool) -> Result<()> {
-    let sweep = Sweep::load(spec, &Harness, registry())?;
+fn status(spec: &std::path::Path, overrides: &[String], json: bool) -> Result<()> {
+    let sweep = Sweep::load(spec, overrides, &Harness, registry())?;
     let status = sweep.status();
     if json {
         println!("{}", serde_json::to_string_pretty(&status)?);

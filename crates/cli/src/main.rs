@@ -66,8 +66,30 @@ enum Command {
     Bench(cmd_bench::BenchCommand),
 }
 
+/// `coinbench tasks --json | head -1`: when the reader closes the pipe, stop quietly with
+/// the status a shell gives a tool that SIGPIPE ended (128 + 13). Rust ignores SIGPIPE,
+/// so the write fails and `println!` panics; the signal is not restored to its default
+/// instead, because the simulator workers' pipes are written from this process too and
+/// a dead worker must be reported, not end the process silently.
+fn exit_quietly_on_a_closed_stdout() {
+    let default_hook = std::panic::take_hook();
+    std::panic::set_hook(Box::new(move |info| {
+        let message = info
+            .payload()
+            .downcast_ref::<String>()
+            .map(String::as_str)
+            .or_else(|| info.payload().downcast_ref::<&str>().copied())
+            .unwrap_or("");
+        if message.starts_with("failed printing to stdout") && message.contains("Broken pipe") {
+            std::process::exit(141);
+        }
+        default_hook(info)
+    }));
+}
+
 fn main() {
     malloc::keep_freed_memory();
+    exit_quietly_on_a_closed_stdout();
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Tasks(a) => a.run(),

@@ -295,3 +295,21 @@ fn set_overrides_a_setting_and_print_config_shows_the_run_s_preset() {
     );
     assert!(err.contains("the setting `epochs` has the wrong type"), "{err}");
 }
+
+#[test]
+fn a_reader_that_closes_the_pipe_ends_a_listing_quietly() {
+    use std::process::Stdio;
+    let tmp = tempfile::tempdir().unwrap();
+    // `coinbench tasks --json | head -0`: the reading end is closed before anything is written.
+    let mut child = coinbench(tmp.path())
+        .args(["tasks", "--json"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    drop(child.stdout.take());
+    let out = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    assert_eq!(out.status.code(), Some(141), "the status a shell gives a tool ended by SIGPIPE: {stderr}");
+}

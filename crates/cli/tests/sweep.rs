@@ -329,6 +329,19 @@ fn the_shipped_sweeps_expand_to_the_papers_grids_and_a_dry_run_writes_nothing() 
     for preset in ["[paper]", "[paper-ft-plain]", "[paper-ft-wd]", "[paper-ft-wd-cosine]"] {
         assert!(stdout.lines().filter(|l| l.ends_with(preset)).count() >= 36, "{preset}:\n{stdout}");
     }
+    // A learning-rate sweep is one file: the `set` axis, each value passed to `train --set`;
+    // `--set` on the command line changes every run and names the sweep's record apart.
+    let lr = root().join("envs/sweeps/smoke-policy-lr.json");
+    let stdout = ok(coinbench(&results).arg("sweep").arg(&lr).arg("--dry-run").output().unwrap(), "lr");
+    for rate in ["0.003", "0.001", "0.0003"] {
+        let with_rate = format!("[smoke --set policy_lr={rate}]");
+        assert_eq!(stdout.lines().filter(|l| l.ends_with(&with_rate)).count(), 3, "{rate}:\n{stdout}");
+    }
+    let args = ["sweep", "status", lr.to_str().unwrap(), "--set", "epochs=5", "--json"];
+    let status: Value = serde_json::from_str(&ok(coinbench(&results).args(args).output().unwrap(), "--set")).unwrap();
+    let runs = status["runs"].as_array().unwrap();
+    assert_eq!(runs.len(), 9);
+    assert!(runs.iter().all(|r| r["run"].as_str().unwrap().contains("--set epochs=5 --set policy_lr=")), "{status}");
     assert!(!results.join("sweeps").exists(), "a dry run writes nothing");
 }
 

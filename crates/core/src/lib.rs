@@ -3,6 +3,7 @@
 //! Nothing here knows tch or Python.
 
 pub mod files;
+pub mod overrides;
 pub mod paths;
 pub mod progress;
 pub mod protocol;

@@ -239,24 +239,7 @@ impl Preset {
         if overrides.is_empty() {
             return Ok(self.clone());
         }
-        let mut set = Settings::new();
-        for item in overrides {
-            let (key, raw) = item.split_once('=').with_context(|| {
-                format!("--set `{item}`: expected KEY=VALUE, e.g. --set epochs=20 or --set render.shadows=false")
-            })?;
-            let value = serde_json::from_str(raw).unwrap_or_else(|_| serde_json::Value::String(raw.to_string()));
-            let mut parts: Vec<&str> = key.split('.').collect();
-            let leaf = parts.pop().unwrap_or_default();
-            let mut node = &mut set;
-            for part in parts {
-                node = node
-                    .entry(part.to_string())
-                    .or_insert_with(|| serde_json::Value::Object(Settings::new()))
-                    .as_object_mut()
-                    .with_context(|| format!("--set `{item}`: `{part}` is set to a value and a table at once"))?;
-            }
-            node.insert(leaf.to_string(), value);
-        }
+        let set: Settings = coinbench_core::overrides::to_table(overrides)?;
         let mut preset = self.with_settings(&set, "--set")?;
         let digest = coinbench_core::files::sha256_hex(serde_json::to_string(&set)?.as_bytes());
         preset.name = format!("{}+{}", self.name, &digest[..8]);

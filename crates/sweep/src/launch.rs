@@ -38,8 +38,10 @@ pub struct Sweep {
 }
 
 impl Sweep {
-    pub fn load(path: &Path, catalogue: &dyn Catalogue, registry: Registry) -> Result<Self> {
-        let spec = SweepSpec::load(path)?;
+    /// The sweep file at `path`, with `--set KEY=VALUE` overrides for every run
+    /// ([`SweepSpec::with_overrides`]), expanded into its runs.
+    pub fn load(path: &Path, overrides: &[String], catalogue: &dyn Catalogue, registry: Registry) -> Result<Self> {
+        let spec = SweepSpec::load(path)?.with_overrides(overrides)?;
         let runs = spec.expand(catalogue).with_context(|| format!("expanding {}", path.display()))?;
         Ok(Sweep { spec, runs, registry })
     }

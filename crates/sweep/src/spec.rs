@@ -38,6 +38,12 @@ pub struct SweepSpec {
     #[serde(default)]
     pub weights: BTreeMap<String, String>,
     pub rows: Vec<RowSpec>,
+    /// Settings swept as axes of the grid: each key a preset setting as `--set` names it
+    /// (`policy_lr`, `render.shadows`), each value the list of values to run, e.g.
+    /// `{"policy_lr": [1e-3, 1e-4]}`. Every combination runs under the preset with those
+    /// overrides, whose results are filed under `<preset>+<hash>` as `train --set` files them.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub set: BTreeMap<String, Vec<serde_json::Value>>,
     pub resources: Resources,
     /// A failed run is tried again up to this many times.
     #[serde(default = "default_retries")]
@@ -95,8 +101,9 @@ pub struct Resources {
 /// What the sweep needs to know from the rest of the harness (presets, models,
 /// tasks); the command line supplies it, so this crate links no training code.
 pub trait Catalogue {
-    /// The preset's full settings, as JSON: part of every run's identity.
-    fn preset(&self, name: &str) -> Result<serde_json::Value>;
+    /// The preset's full settings with the `KEY=VALUE` overrides applied, as JSON: part of
+    /// every run's identity. Its `name` is the one the run's results are filed under.
+    fn preset(&self, name: &str, overrides: &[String]) -> Result<serde_json::Value>;
     /// Fails with the reason when `model` cannot be built with `weights`.
     fn check_model(&self, model: &str, weights: &str) -> Result<()>;
     /// Fails with the reason when `task` is not a task.
@@ -115,8 +122,11 @@ pub struct GridRun {
     pub strategy: Strategy,
     pub seed: u64,
     pub preset: String,
-    /// The preset's settings as the trainer resolves them: a preset whose code or
-    /// file changes gives new runs rather than reusing the old results.
+    /// `KEY=VALUE` overrides of the preset (one combination of the sweep's `set` axes).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub set: Vec<String>,
+    /// The preset's settings as the trainer resolves them (overrides applied): a preset
+    /// whose code or file changes gives new runs rather than reusing the old results.
     pub preset_settings: serde_json::Value,
 }
 
@@ -133,12 +143,19 @@ impl GridRun {
     /// (`RunResult::path_in`): preset, task, table row and seed.
     pub fn result_slot(&self) -> String {
         let row = RowKey::new(weights_kind(&self.weights), &self.model, self.strategy);
-        let slot = coinbench_core::paths::run_slot(&self.preset, &self.task, &row.slug(), self.seed);
+        let slot = coinbench_core::paths::run_slot(self.results_preset(), &self.task, &row.slug(), self.seed);
         slot.with_extension("json").to_string_lossy().into_owned()
+    }
+
+    /// The preset name the run's results are filed under: the preset's own, or with
+    /// overrides `<preset>+<hash>`, as the catalogue resolved it.
+    pub fn results_preset(&self) -> &str {
+        self.preset_settings.get("name").and_then(|n| n.as_str()).unwrap_or(&self.preset)
     }
 
     /// The `coinbench train` arguments that perform this run.
     pub fn train_args(&self) -> Vec<String> {
+        let overrides = self.set.iter().flat_map(|item| ["--set".to_string(), item.clone()]);
         [
             "train",
             &self.task,
@@ -158,6 +175,7 @@ impl GridRun {
         ]
         .iter()
         .map(|s| s.to_string())
+        .chain(overrides)
         .collect()
     }
 }
@@ -176,7 +194,8 @@ impl Run {
     /// `task model weights strategy seed`, for listings.
     pub fn describe(&self) -> String {
         let c = &self.config;
-        format!("{} {} {} {} seed {} [{}]", c.task, c.model, self.weights_name, c.strategy, c.seed, c.preset)
+        let set = if c.set.is_empty() { String::new() } else { format!(" --set {}", c.set.join(" --set ")) };
+        format!("{} {} {} {} seed {} [{}{set}]", c.task, c.model, self.weights_name, c.strategy, c.seed, c.preset)
     }
 }
 
@@ -220,6 +239,9 @@ impl SweepSpec {
                 );
             }
         }
+        if let Some((key, _)) = self.set.iter().find(|(_, values)| values.is_empty()) {
+            bail!("`set.{key}` lists no values; give at least one, or leave the key out");
+        }
         let r = &self.resources;
         if r.cpus_per_task == 0 {
             bail!("`resources.cpus_per_task` must be at least 1");
@@ -240,29 +262,62 @@ impl SweepSpec {
         Ok(spec)
     }
 
-    /// Every run, in a fixed order: rows × strategies × tasks × seeds.
+    /// The spec with `--set KEY=VALUE` overrides for every run: each becomes an axis of
+    /// one value (replacing an axis of that key), and the sweep's name gains the
+    /// overrides' hash (`<name>+<hash>`) so that its record is its own.
+    pub fn with_overrides(&self, overrides: &[String]) -> Result<SweepSpec> {
+        if overrides.is_empty() {
+            return Ok(self.clone());
+        }
+        let mut spec = self.clone();
+        for item in overrides {
+            let (key, value) = coinbench_core::overrides::parse(item)?;
+            spec.set.insert(key, vec![value]);
+        }
+        let digest = coinbench_core::files::sha256_hex(overrides.join("\n").as_bytes());
+        spec.name = format!("{}+{}", self.name, &digest[..8]);
+        Ok(spec)
+    }
+
+    /// Every combination of the `set` axes as `KEY=VALUE` overrides, in key order and
+    /// then value order; one empty combination where nothing is swept.
+    fn set_combinations(&self) -> Vec<Vec<String>> {
+        let mut combinations = vec![Vec::new()];
+        for (key, values) in &self.set {
+            combinations = combinations
+                .iter()
+                .flat_map(|done| {
+                    values.iter().map(move |value| {
+                        let mut next = done.clone();
+                        next.push(coinbench_core::overrides::format(key, value));
+                        next
+                    })
+                })
+                .collect();
+        }
+        combinations
+    }
+
+    fn tasks(&self, catalogue: &dyn Catalogue) -> Result<Vec<String>> {
+        if self.tasks.iter().any(|t| t == "all") {
+            anyhow::ensure!(self.tasks.len() == 1, "`tasks`: `all` stands alone");
+            return catalogue.all_tasks();
+        }
+        for task in &self.tasks {
+            catalogue.check_task(task).with_context(|| format!("`tasks`: {task}"))?;
+        }
+        Ok(self.tasks.clone())
+    }
+
+    /// Every run, in a fixed order: rows × strategies × `set` combinations × tasks × seeds.
     pub fn expand(&self, catalogue: &dyn Catalogue) -> Result<Vec<Run>> {
         let spec = self.with_env_expanded()?;
-        let tasks = if spec.tasks.iter().any(|t| t == "all") {
-            anyhow::ensure!(spec.tasks.len() == 1, "`tasks`: `all` stands alone");
-            catalogue.all_tasks()?
-        } else {
-            for task in &spec.tasks {
-                catalogue.check_task(task).with_context(|| format!("`tasks`: {task}"))?;
-            }
-            spec.tasks.clone()
-        };
-        let mut presets: BTreeMap<String, serde_json::Value> = BTreeMap::new();
-        let mut runs = Vec::new();
-        let mut seen = BTreeSet::new();
-        let mut slots: BTreeMap<String, usize> = BTreeMap::new();
+        let tasks = spec.tasks(catalogue)?;
+        let combinations = spec.set_combinations();
+        let mut presets: BTreeMap<(String, Vec<String>), serde_json::Value> = BTreeMap::new();
+        let mut grid = Vec::new();
         for (i, row) in spec.rows.iter().enumerate() {
             let preset = row.preset.clone().unwrap_or_else(|| spec.preset.clone());
-            if !presets.contains_key(&preset) {
-                let settings = catalogue.preset(&preset).with_context(|| format!("row {i}: preset `{preset}`"))?;
-                presets.insert(preset.clone(), settings);
-            }
-            let settings = &presets[&preset];
             let weights = match row.weights.as_str() {
                 "none" => "none".to_string(),
                 name => spec.weights[name].clone(),
@@ -270,46 +325,71 @@ impl SweepSpec {
             catalogue
                 .check_model(&row.model, &weights)
                 .with_context(|| format!("row {i}: model `{}` with weights `{}`", row.model, row.weights))?;
-            let seeds = match &spec.seeds {
-                Some(seeds) => seeds.clone(),
-                None => serde_json::from_value(settings.get("seeds").cloned().unwrap_or_default())
-                    .with_context(|| format!("preset `{preset}` names no seeds; give `seeds` in the sweep file"))?,
-            };
             for &strategy in &row.strategies {
-                for task in &tasks {
-                    for &seed in &seeds {
-                        let config = GridRun {
-                            task: task.clone(),
-                            model: row.model.clone(),
-                            weights: weights.clone(),
-                            strategy,
-                            seed,
-                            preset: preset.clone(),
-                            preset_settings: settings.clone(),
-                        };
-                        let id = config.id();
-                        if !seen.insert(id.clone()) {
-                            bail!(
-                                "row {i} repeats a run of an earlier row: {task} {} {strategy} seed {seed}",
-                                row.model
-                            );
+                for set in &combinations {
+                    let key = (preset.clone(), set.clone());
+                    if !presets.contains_key(&key) {
+                        let settings = catalogue
+                            .preset(&preset, set)
+                            .with_context(|| format!("row {i}: preset `{preset}` {}", set.join(" ")))?;
+                        presets.insert(key.clone(), settings);
+                    }
+                    let settings = &presets[&key];
+                    let seeds = spec.seeds_of(&preset, settings)?;
+                    for task in &tasks {
+                        for &seed in &seeds {
+                            let config = GridRun {
+                                task: task.clone(),
+                                model: row.model.clone(),
+                                weights: weights.clone(),
+                                strategy,
+                                seed,
+                                preset: preset.clone(),
+                                set: set.clone(),
+                                preset_settings: settings.clone(),
+                            };
+                            grid.push((i, row.weights.clone(), config));
                         }
-                        // Two runs with one result file would overwrite each other's results.
-                        let slot = config.result_slot();
-                        if let Some(other) = slots.insert(slot.clone(), i) {
-                            bail!(
-                                "rows {other} and {i} both write {slot}: weights of one kind ({}) for one model \
-                                 and strategy make one table row; run them under different presets or sweeps",
-                                weights_kind(&weights).unwrap_or("none")
-                            );
-                        }
-                        runs.push(Run { index: runs.len(), id, weights_name: row.weights.clone(), config });
                     }
                 }
             }
         }
-        Ok(runs)
+        number_runs(grid)
     }
+
+    fn seeds_of(&self, preset: &str, settings: &serde_json::Value) -> Result<Vec<u64>> {
+        match &self.seeds {
+            Some(seeds) => Ok(seeds.clone()),
+            None => serde_json::from_value(settings.get("seeds").cloned().unwrap_or_default())
+                .with_context(|| format!("preset `{preset}` names no seeds; give `seeds` in the sweep file")),
+        }
+    }
+}
+
+/// The grid's runs (row index, weights name, config) numbered in order, refusing two
+/// runs of one config or two runs writing one result file.
+fn number_runs(grid: Vec<(usize, String, GridRun)>) -> Result<Vec<Run>> {
+    let mut seen = BTreeSet::new();
+    let mut slots: BTreeMap<String, usize> = BTreeMap::new();
+    let mut runs = Vec::new();
+    for (i, weights_name, config) in grid {
+        let id = config.id();
+        let (task, seed, strategy) = (&config.task, config.seed, config.strategy);
+        if !seen.insert(id.clone()) {
+            bail!("row {i} repeats a run of an earlier row: {task} {} {strategy} seed {seed}", config.model);
+        }
+        // Two runs with one result file would overwrite each other's results.
+        let slot = config.result_slot();
+        if let Some(other) = slots.insert(slot.clone(), i) {
+            bail!(
+                "rows {other} and {i} both write {slot}: weights of one kind ({}) for one model \
+                 and strategy make one table row; run them under different presets or sweeps",
+                weights_kind(&config.weights).unwrap_or("none")
+            );
+        }
+        runs.push(Run { index: runs.len(), id, weights_name, config });
+    }
+    Ok(runs)
 }
 
 /// Replaces each `${NAME}` with the environment variable's value; an unset one is an error.
@@ -360,7 +440,9 @@ mod tests {
     /// The protocol's tasks and presets that are plain JSON, for checking the grid logic.
     struct Known;
     impl Catalogue for Known {
-        fn preset(&self, name: &str) -> Result<serde_json::Value> {
+        fn preset(&self, name: &str, overrides: &[String]) -> Result<serde_json::Value> {
+            // Named as the harness names a preset with overrides: its own name where there are none.
+            let name = if overrides.is_empty() { name.to_string() } else { format!("{name}+{}", overrides.join(",")) };
             Ok(serde_json::json!({ "name": name, "seeds": [100, 200, 300], "epochs": 100 }))
         }
         fn check_model(&self, _model: &str, _weights: &str) -> Result<()> {
@@ -448,6 +530,7 @@ mod tests {
                 strategy,
                 seed: 200,
                 preset: "paper".into(),
+                set: vec![],
                 preset_settings: serde_json::Value::Null,
             };
             let recorded =
@@ -500,6 +583,37 @@ mod tests {
         );
         let name = GRID.replace(r#""name": "grid""#, r#""name": "a/b""#);
         assert!(err(&name).contains("names a directory"), "{}", err(&name));
+    }
+
+    #[test]
+    fn set_axes_multiply_the_grid_and_each_combination_files_its_own_results() {
+        let text = GRID.replace(
+            r#""resources""#,
+            r#""set": {"policy_lr": [1e-3, 1e-4], "render.shadows": [false]}, "resources""#,
+        );
+        let runs = spec(&text).expand(&Known).unwrap();
+        assert_eq!(runs.len(), 2 * 3 * 12 * 3, "two learning rates × one shadows value");
+        let first = &runs[0].config;
+        assert_eq!(first.set, ["policy_lr=0.001", "render.shadows=false"], "keys in order, values as JSON");
+        assert_eq!(runs[36].config.set[0], "policy_lr=0.0001", "the second value after all tasks × seeds of the first");
+        let args = first.train_args();
+        assert_eq!(&args[args.len() - 4..], ["--set", "policy_lr=0.001", "--set", "render.shadows=false"]);
+        assert_ne!(runs[0].config.result_slot(), runs[36].config.result_slot(), "each combination, its own slot");
+        assert!(runs[0].config.result_slot().starts_with("paper+policy_lr=0.001"), "{}", runs[0].config.result_slot());
+        let ids: BTreeSet<&str> = runs.iter().map(|r| r.id.as_str()).collect();
+        assert_eq!(ids.len(), runs.len());
+        // Without axes nothing changes: the ids of an existing sweep stay the same.
+        let plain = spec(GRID).expand(&Known).unwrap();
+        assert!(plain[0].config.set.is_empty() && !serde_json::to_string(&plain[0].config).unwrap().contains("\"set\""));
+
+        // `--set` on the command line: an axis of one value, under a sweep name of its own.
+        let overridden = spec(&text).with_overrides(&["policy_lr=3e-4".into()]).unwrap();
+        assert_eq!(overridden.set["policy_lr"], [serde_json::json!(3e-4)]);
+        assert!(overridden.name.starts_with("grid+") && overridden.name.len() == "grid+".len() + 8);
+        assert_eq!(overridden.expand(&Known).unwrap().len(), 3 * 12 * 3);
+        let empty = text.replace("[1e-3, 1e-4]", "[]");
+        let spec: SweepSpec = serde_json::from_str(&empty).unwrap();
+        assert!(spec.check().unwrap_err().to_string().contains("`set.policy_lr` lists no values"));
     }
 
     #[test]
