@@ -76,7 +76,7 @@ impl TablesArgs {
         if !self.no_plots {
             // The tables are on disk by now, so a plotting failure (for example no
             // fonts on the machine) loses nothing but the figures; it still fails the command.
-            let mut figures = plot_learning_curves(&runs, &plots_out).context("drawing learning curves")?;
+            let mut figures = plot_learning_curves(&runs, &results, &plots_out).context("drawing learning curves")?;
             for set in &sets {
                 figures.extend(plot_domain_bars(set, &plots_out).context("drawing bar charts")?);
             }

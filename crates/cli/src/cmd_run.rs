@@ -8,6 +8,7 @@ use coinbench_core::stats::{mean, sample_std};
 use coinbench_core::TaskSpec;
 use coinbench_demos::store::{inspect, DemoStore};
 use coinbench_run::job::{default_device, demos_dir, evaluate_checkpoint, generate_demos, run_seed, RunRequest};
+use coinbench_run::metrics::Mirror;
 use coinbench_run::preset::Preset;
 use coinbench_train::trainer::Strategy;
 
@@ -48,6 +49,10 @@ pub struct RunArgs {
     /// optimiser's state then, the evaluations so far, the same data order and schedule).
     #[arg(long)]
     pub resume: bool,
+    /// Mirror the per-epoch metrics (seed<S>.metrics.jsonl) to TensorBoard event files
+    /// and/or an offline W&B run beside the result: `--log tensorboard,wandb`.
+    #[arg(long, value_delimiter = ',', value_name = "tensorboard,wandb")]
+    pub log: Vec<Mirror>,
     /// No progress bars.
     #[arg(long)]
     pub quiet: bool,
@@ -81,6 +86,7 @@ impl RunArgs {
             resume: self.resume,
             show_progress: !self.quiet,
             demos: self.demos.clone(),
+            log: self.log.clone(),
         })
     }
 }

@@ -143,8 +143,11 @@ impl SweepArgs {
             None => {
                 let spec = self.spec.context("name a sweep file, e.g. `coinbench sweep envs/sweeps/main.json`")?;
                 let launcher = self.launch.launcher.map_or(LauncherKind::Local, LauncherKind::from);
-                Sweep::load(&spec, &self.overrides.set, &Harness, registry())?
-                    .launch(&options(&self.launch, launcher, exe))
+                Sweep::load(&spec, &self.overrides.set, &Harness, registry())?.launch(&options(
+                    &self.launch,
+                    launcher,
+                    exe,
+                ))
             }
         }
     }

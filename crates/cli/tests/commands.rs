@@ -301,12 +301,8 @@ fn a_reader_that_closes_the_pipe_ends_a_listing_quietly() {
     use std::process::Stdio;
     let tmp = tempfile::tempdir().unwrap();
     // `coinbench tasks --json | head -0`: the reading end is closed before anything is written.
-    let mut child = coinbench(tmp.path())
-        .args(["tasks", "--json"])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
+    let mut child =
+        coinbench(tmp.path()).args(["tasks", "--json"]).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
     drop(child.stdout.take());
     let out = child.wait_with_output().unwrap();
     let stderr = String::from_utf8_lossy(&out.stderr);

@@ -100,6 +100,18 @@ pub fn run_slot(preset: &str, task: &str, row_slug: &str, seed: u64) -> PathBuf 
     PathBuf::from(preset).join(task).join(row_slug).join(format!("seed{seed}"))
 }
 
+/// The per-epoch metrics log beside a run's result file (`seed<S>.json` →
+/// `seed<S>.metrics.jsonl`): written by the run, read by the learning-curve plots.
+pub fn metrics_log_of(result_file: &Path) -> PathBuf {
+    result_file.with_extension("metrics.jsonl")
+}
+
+/// `results/logs/<preset>/<task>/<row>/seed<S>/`: a run's TensorBoard and W&B mirrors
+/// of its metrics (`--log`), outside `runs/` so that the result files stay alone there.
+pub fn logs_dir_of(slot: &Path) -> PathBuf {
+    results_dir().join("logs").join(slot)
+}
+
 /// `results/demos/<demos-preset>/<task>`: the demo store a preset's runs of a task use.
 pub fn demos_dir(demos_preset: &str, task: &str) -> PathBuf {
     results_dir().join("demos").join(demos_preset).join(task)

@@ -1,5 +1,6 @@
 //! Figures, each written as PNG and SVG: a learning curve per preset, task and row
-//! (every seed's evaluation scores against epoch, and their mean with a ±std band),
+//! (every seed's evaluation scores against epoch, and their mean with a ±std band;
+//! below it each seed's training loss and the learning rates, from the runs' metrics logs),
 //! and a bar chart per preset and domain comparing the rows (task scores and the
 //! domain score, with error bars and the paper's value as a tick).
 
@@ -68,6 +69,36 @@ pub fn colour(i: usize) -> RGBAColor {
     Palette99::pick(i).to_rgba()
 }
 
+/// One trained epoch of a run's metrics log (`seed<S>.metrics.jsonl`).
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct EpochMetrics {
+    epoch: f64,
+    loss: f64,
+    policy_lr: f64,
+    /// None while the encoder is frozen.
+    encoder_lr: Option<f64>,
+}
+
+/// The epochs of the metrics log at `path`, in epoch order; none where there is no log
+/// (runs made before there were logs) or a line is not an epoch's.
+fn read_metrics(path: &Path) -> Vec<EpochMetrics> {
+    let text = std::fs::read_to_string(path).unwrap_or_default();
+    let mut epochs: Vec<EpochMetrics> = text
+        .lines()
+        .filter_map(|line| {
+            let v: serde_json::Value = serde_json::from_str(line).ok()?;
+            Some(EpochMetrics {
+                epoch: v.get("epoch")?.as_f64()?,
+                loss: v.get("mean_loss")?.as_f64()?,
+                policy_lr: v.get("policy_lr").and_then(|x| x.as_f64()).unwrap_or(0.0),
+                encoder_lr: v.get("encoder_lr").and_then(|x| x.as_f64()),
+            })
+        })
+        .collect();
+    epochs.sort_by(|a, b| a.epoch.total_cmp(&b.epoch));
+    epochs
+}
+
 struct CurveFigure {
     title: String,
     metric: Metric,
@@ -75,10 +106,13 @@ struct CurveFigure {
     seeds: Vec<(u64, Vec<(f64, f64)>)>,
     /// Per epoch evaluated by any seed: (epoch, mean, sample std where two or more seeds have it).
     mean: Vec<(f64, f64, Option<f64>)>,
+    /// Per seed with a metrics log: its trained epochs.
+    training: Vec<(u64, Vec<EpochMetrics>)>,
 }
 
 impl CurveFigure {
-    fn new(title: String, runs: &[&RunResult]) -> Self {
+    /// The curve of `runs` (one row's seeds), their metrics logs read from under `runs_dir`.
+    fn new(title: String, runs: &[&RunResult], runs_dir: &Path) -> Self {
         let mut seeds: Vec<(u64, Vec<(f64, f64)>)> = runs
             .iter()
             .map(|r| {
@@ -98,17 +132,40 @@ impl CurveFigure {
             .into_iter()
             .filter_map(|(epoch, scores)| Some((f64::from(epoch), mean(&scores)?, sample_std(&scores))))
             .collect();
-        CurveFigure { title, metric: runs[0].metric, seeds, mean }
+        let mut training: Vec<(u64, Vec<EpochMetrics>)> = runs
+            .iter()
+            .map(|r| (r.seed, read_metrics(&coinbench_core::paths::metrics_log_of(&r.path_in(runs_dir)))))
+            .filter(|(_, epochs)| !epochs.is_empty())
+            .collect();
+        training.sort_by_key(|t| t.0);
+        CurveFigure { title, metric: runs[0].metric, seeds, mean, training }
     }
 }
 
+/// Height of the score panel; the loss and learning-rate panels below it take [`TRAINING_PANEL`].
+const SCORE_PANEL: u32 = 500;
+const TRAINING_PANEL: u32 = 300;
+
 impl Figure for CurveFigure {
     fn size(&self) -> (u32, u32) {
-        (800, 500)
+        (800, if self.training.is_empty() { SCORE_PANEL } else { SCORE_PANEL + TRAINING_PANEL })
     }
 
     fn draw<DB: DrawingBackend>(&self, area: &DrawingArea<DB, Shift>) -> anyhow::Result<()> {
         area.fill(&WHITE).map_err(plot_error)?;
+        if self.training.is_empty() {
+            return self.draw_scores(area);
+        }
+        let (scores, training) = area.split_vertically(SCORE_PANEL);
+        self.draw_scores(&scores)?;
+        let (loss, rates) = training.split_horizontally(400);
+        self.draw_loss(&loss)?;
+        self.draw_rates(&rates)
+    }
+}
+
+impl CurveFigure {
+    fn draw_scores<DB: DrawingBackend>(&self, area: &DrawingArea<DB, Shift>) -> anyhow::Result<()> {
         let x_max = self.mean.iter().map(|m| m.0).fold(1.0, f64::max);
         let y_top = self.mean.iter().map(|m| m.1 + m.2.unwrap_or(0.0)).fold(100.0, f64::max);
         let y_max = self.seeds.iter().flat_map(|s| s.1.iter().map(|p| p.1)).fold(y_top, f64::max);
@@ -158,11 +215,78 @@ impl Figure for CurveFigure {
             .map_err(plot_error)?;
         Ok(())
     }
+
+    /// Each seed's mean training loss per epoch, on a log scale.
+    fn draw_loss<DB: DrawingBackend>(&self, area: &DrawingArea<DB, Shift>) -> anyhow::Result<()> {
+        let losses = || self.training.iter().flat_map(|(_, e)| e.iter().map(|m| m.loss)).filter(|l| *l > 0.0);
+        let low = losses().fold(f64::INFINITY, f64::min).min(1.0);
+        let high = losses().fold(0.0, f64::max).max(low * 10.0);
+        let x_max = self.training.iter().flat_map(|(_, e)| e.iter().map(|m| m.epoch)).fold(1.0, f64::max);
+        let mut chart = ChartBuilder::on(area)
+            .caption("training loss (MSE)", ("sans-serif", 16))
+            .margin(12)
+            .x_label_area_size(35)
+            .y_label_area_size(60)
+            .build_cartesian_2d(0f64..x_max, (low * 0.8..high * 1.25).log_scale())
+            .map_err(plot_error)?;
+        chart.configure_mesh().x_desc("epoch").y_label_formatter(&|y| format!("{y:.0e}")).draw().map_err(plot_error)?;
+        for (i, (seed, epochs)) in self.training.iter().enumerate() {
+            let c = colour(self.seed_colour(*seed, i));
+            let points = epochs.iter().filter(|m| m.loss > 0.0).map(|m| (m.epoch, m.loss));
+            chart.draw_series(LineSeries::new(points, c.stroke_width(2))).map_err(plot_error)?;
+        }
+        Ok(())
+    }
+
+    /// The policy's and the encoder's (peak-group) learning rate per epoch, of the first
+    /// seed with a log: the schedule is the preset's, the same for every seed.
+    fn draw_rates<DB: DrawingBackend>(&self, area: &DrawingArea<DB, Shift>) -> anyhow::Result<()> {
+        let epochs = &self.training[0].1;
+        let rates = || epochs.iter().flat_map(|m| [Some(m.policy_lr), m.encoder_lr]).flatten();
+        let high = rates().fold(0.0, f64::max).max(1e-12);
+        let x_max = epochs.iter().map(|m| m.epoch).fold(1.0, f64::max);
+        let mut chart = ChartBuilder::on(area)
+            .caption("learning rate", ("sans-serif", 16))
+            .margin(12)
+            .x_label_area_size(35)
+            .y_label_area_size(60)
+            .build_cartesian_2d(0f64..x_max, 0f64..high * 1.1)
+            .map_err(plot_error)?;
+        chart.configure_mesh().x_desc("epoch").y_label_formatter(&|y| format!("{y:.0e}")).draw().map_err(plot_error)?;
+        let policy = RGBAColor(20, 20, 120, 1.0);
+        chart
+            .draw_series(LineSeries::new(epochs.iter().map(|m| (m.epoch, m.policy_lr)), policy.stroke_width(2)))
+            .map_err(plot_error)?
+            .label("policy")
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], policy.stroke_width(2)));
+        if epochs.iter().any(|m| m.encoder_lr.is_some()) {
+            let encoder = RGBAColor(200, 80, 20, 1.0);
+            let points = epochs.iter().filter_map(|m| Some((m.epoch, m.encoder_lr?)));
+            chart
+                .draw_series(LineSeries::new(points, encoder.stroke_width(2)))
+                .map_err(plot_error)?
+                .label("encoder")
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], encoder.stroke_width(2)));
+        }
+        chart
+            .configure_series_labels()
+            .background_style(WHITE.mix(0.85))
+            .border_style(BLACK)
+            .draw()
+            .map_err(plot_error)?;
+        Ok(())
+    }
+
+    /// The palette index of `seed`: the one its score line has.
+    fn seed_colour(&self, seed: u64, fallback: usize) -> usize {
+        self.seeds.iter().position(|(s, _)| *s == seed).unwrap_or(fallback) + 1
+    }
 }
 
 /// One learning curve per preset, task and row, at
-/// `out/<preset>/curves/<task>/<row-slug>.{png,svg}`. Returns the files written.
-pub fn plot_learning_curves(runs: &[RunResult], out: &Path) -> anyhow::Result<Vec<PathBuf>> {
+/// `out/<preset>/curves/<task>/<row-slug>.{png,svg}`, with the runs' metrics logs read
+/// from beside their result files under `runs_dir`. Returns the files written.
+pub fn plot_learning_curves(runs: &[RunResult], runs_dir: &Path, out: &Path) -> anyhow::Result<Vec<PathBuf>> {
     let mut groups: BTreeMap<(String, String, String), Vec<&RunResult>> = BTreeMap::new();
     for r in runs {
         groups.entry((r.preset.clone(), r.task.clone(), r.row_key().slug())).or_default().push(r);
@@ -170,7 +294,7 @@ pub fn plot_learning_curves(runs: &[RunResult], out: &Path) -> anyhow::Result<Ve
     let mut written = Vec::new();
     for ((preset, task, slug), group) in groups {
         let title = format!("{task}: {} (preset {preset})", group[0].row_label());
-        let figure = CurveFigure::new(title, &group);
+        let figure = CurveFigure::new(title, &group, runs_dir);
         let stem = out.join(&preset).join("curves").join(&task).join(&slug);
         written.extend(save_figure(&figure, &stem)?);
     }

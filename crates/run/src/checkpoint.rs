@@ -12,6 +12,7 @@
 //!     optimizer.safetensors the optimiser's moments and step count (resume snapshots only)
 //! ```
 
+use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
@@ -93,14 +94,82 @@ pub enum WeightsFile<'a> {
 }
 
 impl WeightsFile<'_> {
-    fn write(&self, to: &Path) -> Result<()> {
+    fn write(&self, to: &Path, metadata: &HashMap<String, String>) -> Result<()> {
         match self {
-            WeightsFile::Save(vs) => vs.save(to).with_context(|| format!("saving {}", to.display())),
+            WeightsFile::Save(vs) => {
+                save_with_metadata(vs, metadata, to).with_context(|| format!("saving {}", to.display()))
+            }
             WeightsFile::Link(from) => std::fs::hard_link(from, to)
                 .or_else(|_| std::fs::copy(from, to).map(|_| ()))
                 .with_context(|| format!("linking {} to {}", from.display(), to.display())),
         }
     }
+}
+
+/// The variables of `vs` as a safetensors file under their var-store names (what
+/// `VarStore::save` writes), with `metadata` in its header: a weights file copied out of
+/// its checkpoint still says which run made it.
+fn save_with_metadata(vs: &VarStore, metadata: &HashMap<String, String>, to: &Path) -> Result<()> {
+    let mut variables: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
+    variables.sort_by(|a, b| a.0.cmp(&b.0));
+    let mut buffers = Vec::with_capacity(variables.len());
+    for (name, tensor) in &variables {
+        let tensor = tensor.to_device(Device::Cpu).contiguous();
+        let dtype = match tensor.kind() {
+            tch::Kind::Float => safetensors::Dtype::F32,
+            tch::Kind::Double => safetensors::Dtype::F64,
+            tch::Kind::Half => safetensors::Dtype::F16,
+            tch::Kind::BFloat16 => safetensors::Dtype::BF16,
+            tch::Kind::Int64 => safetensors::Dtype::I64,
+            tch::Kind::Int => safetensors::Dtype::I32,
+            tch::Kind::Uint8 => safetensors::Dtype::U8,
+            other => anyhow::bail!("{name}: a {other:?} tensor has no safetensors type here"),
+        };
+        let numel = tensor.numel();
+        let mut bytes = vec![0u8; numel * tensor.kind().elt_size_in_bytes()];
+        tensor.f_copy_data_u8(&mut bytes, numel)?;
+        let shape: Vec<usize> = tensor.size().iter().map(|&d| d as usize).collect();
+        buffers.push((name.clone(), dtype, shape, bytes));
+    }
+    let views = buffers
+        .iter()
+        .map(|(name, dtype, shape, bytes)| {
+            Ok((name.as_str(), safetensors::tensor::TensorView::new(*dtype, shape.clone(), bytes)?))
+        })
+        .collect::<Result<Vec<_>, safetensors::SafeTensorError>>()?;
+    safetensors::serialize_to_file(views, Some(metadata.clone()), to)?;
+    Ok(())
+}
+
+/// The metadata in a checkpoint weights file's header (empty for files written before
+/// checkpoints carried it).
+pub fn read_metadata(file: &Path) -> Result<HashMap<String, String>> {
+    use std::io::Read;
+    let mut reader = std::fs::File::open(file).with_context(|| format!("opening {}", file.display()))?;
+    let mut len = [0u8; 8];
+    reader.read_exact(&mut len).with_context(|| format!("{} is not a safetensors file", file.display()))?;
+    let mut header = vec![0u8; u64::from_le_bytes(len).min(100 << 20) as usize];
+    reader.read_exact(&mut header).with_context(|| format!("{}: truncated header", file.display()))?;
+    let header: serde_json::Value = serde_json::from_slice(&header)
+        .with_context(|| format!("{}: the safetensors header is not JSON", file.display()))?;
+    Ok(serde_json::from_value(header.get("__metadata__").cloned().unwrap_or(serde_json::json!({})))?)
+}
+
+/// What each weights file's header says of its run: the schema, the run's identity and
+/// its provenance (command line, commit, libraries, host, device) as JSON.
+fn metadata_of(config: &RunConfig) -> Result<HashMap<String, String>> {
+    let metadata = HashMap::from([
+        ("schema".to_string(), CHECKPOINT_SCHEMA.to_string()),
+        ("task".to_string(), config.task.id.clone()),
+        ("model".to_string(), config.model.clone()),
+        ("weights".to_string(), config.weights.clone()),
+        ("strategy".to_string(), config.strategy.name().to_string()),
+        ("preset".to_string(), config.preset.name.clone()),
+        ("seed".to_string(), config.seed.to_string()),
+        ("provenance".to_string(), serde_json::to_string(&config.provenance)?),
+    ]);
+    // No epoch: a frozen encoder's file is linked unchanged from one best checkpoint to the next.
+    Ok(metadata)
 }
 
 pub const ENCODER_FILE: &str = "encoder.safetensors";
@@ -125,8 +194,9 @@ pub fn save(
         std::fs::remove_dir_all(&tmp)?;
     }
     std::fs::create_dir_all(&tmp)?;
-    encoder.write(&tmp.join(ENCODER_FILE)).context("writing the encoder")?;
-    policy.write(&tmp.join(POLICY_FILE)).context("writing the policy")?;
+    let metadata = metadata_of(config)?;
+    encoder.write(&tmp.join(ENCODER_FILE), &metadata).context("writing the encoder")?;
+    policy.write(&tmp.join(POLICY_FILE), &metadata).context("writing the policy")?;
     if let Some(optimizer) = optimizer {
         optimizer.save_state(&tmp.join(OPTIMIZER_FILE)).context("writing the optimiser state")?;
     }
@@ -267,6 +337,31 @@ mod tests {
             let _ = vs.root().add(name, Tensor::arange(n, (kind, Device::Cpu)), true);
         }
         vs
+    }
+
+    #[test]
+    fn weights_files_carry_metadata_and_read_back_as_var_store_save_writes_them() {
+        let tmp = tempfile::tempdir().unwrap();
+        let (ours, tchs) = (tmp.path().join("ours.safetensors"), tmp.path().join("tch.safetensors"));
+        let vs = store(&[("w", 6, Kind::Float), ("h", 3, Kind::Half)]);
+        let _ = vs.root().add("steps", Tensor::arange(2, (Kind::Int64, Device::Cpu)), false);
+        let metadata = HashMap::from([("task".to_string(), "adroit-pen".to_string())]);
+        save_with_metadata(&vs, &metadata, &ours).unwrap();
+        vs.save(&tchs).unwrap();
+        let read = |f: &Path| -> Vec<(String, Tensor)> {
+            let mut t = Tensor::read_safetensors(f).unwrap();
+            t.sort_by(|a, b| a.0.cmp(&b.0));
+            t
+        };
+        let (a, b) = (read(&ours), read(&tchs));
+        assert_eq!(a.len(), 3);
+        for ((na, ta), (nb, tb)) in a.iter().zip(&b) {
+            assert_eq!(na, nb);
+            assert_eq!((ta.kind(), ta.size()), (tb.kind(), tb.size()), "{na}");
+            assert!(ta.equal(tb), "{na}");
+        }
+        assert_eq!(read_metadata(&ours).unwrap(), metadata);
+        assert!(read_metadata(&tchs).unwrap().is_empty(), "a file without metadata reads as none");
     }
 
     #[test]

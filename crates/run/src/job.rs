@@ -17,6 +17,7 @@ use coinbench_report::schema::{RunResult, Status, RANDOM_ACTOR};
 use tch::{nn::VarStore, Device};
 
 use crate::checkpoint::{self, RunConfig, WeightsFile, CHECKPOINT_SCHEMA, ENCODER_FILE, OPTIMIZER_FILE, POLICY_FILE};
+use crate::metrics::{MetricsLog, Mirror};
 use crate::preset::Preset;
 use coinbench_demos::generate::{generate, GenerateConfig};
 use coinbench_demos::store::{DemoRecipe, DemoSource, DemoStore};
@@ -43,6 +44,8 @@ pub struct RunRequest {
     /// A demo store named by the user (`--demos DIR`) instead of the preset's: used as it
     /// is, whatever its episode count (it must be of the task, and rendered as evaluation renders).
     pub demos: Option<PathBuf>,
+    /// Where the per-epoch metrics are mirrored besides `seed<S>.metrics.jsonl` (`--log`).
+    pub log: Vec<Mirror>,
 }
 
 /// The device training and evaluation run on: CUDA when present.
@@ -321,45 +324,6 @@ fn earlier_run(
     Ok(Earlier::Nothing)
 }
 
-/// `seed<S>.metrics.jsonl` beside a run's result: one line per trained epoch (loss, rates,
-/// time, samples/s, peak memory: [`coinbench_train::trainer::EpochReport`]), appended
-/// as training goes; a resumed run keeps the lines up to the epoch it resumes after.
-pub struct MetricsLog {
-    path: PathBuf,
-}
-
-impl MetricsLog {
-    pub fn path_of(result_path: &Path) -> PathBuf {
-        result_path.with_extension("metrics.jsonl")
-    }
-
-    /// The log of the run whose result is at `result_path`, holding the epochs up to `after`.
-    pub fn open(result_path: &Path, after: usize) -> Result<MetricsLog> {
-        let path = Self::path_of(result_path);
-        let kept: Vec<String> = std::fs::read_to_string(&path)
-            .unwrap_or_default()
-            .lines()
-            .filter(|line| {
-                let epoch = serde_json::from_str::<serde_json::Value>(line).ok().and_then(|v| v["epoch"].as_u64());
-                epoch.is_some_and(|e| e as usize <= after)
-            })
-            .map(|line| format!("{line}\n"))
-            .collect();
-        if let Some(dir) = path.parent() {
-            std::fs::create_dir_all(dir)?;
-        }
-        coinbench_core::write_atomic(&path, kept.concat().as_bytes())?;
-        Ok(MetricsLog { path })
-    }
-
-    pub fn append(&self, report: &coinbench_train::trainer::EpochReport) -> Result<()> {
-        use std::io::Write;
-        let mut file = std::fs::OpenOptions::new().append(true).create(true).open(&self.path)?;
-        writeln!(file, "{}", serde_json::to_string(report)?)?;
-        Ok(())
-    }
-}
-
 /// The encoder (with its weights loaded) and the freshly initialised policy of a run.
 struct Models {
     id: ModelId,
@@ -565,7 +529,16 @@ pub fn run_seed(req: &RunRequest) -> Result<RunResult> {
     let mut train_cfg = train_config(&req.preset, req.strategy, &models.id, req.device, req.seed, req.show_progress);
     train_cfg.resume_after_epoch = resume_after_epoch;
     train_cfg.resume_optimizer = resume_optimizer;
-    let metrics = MetricsLog::open(&run.result.path_in(&paths::runs_dir()), resume_after_epoch)?;
+    let run_name = format!("{} {} {} seed {}", task.id, req.model, req.strategy, req.seed);
+    let slot = run.result.path_in(Path::new("")).with_extension("");
+    let metrics = MetricsLog::open(
+        &run.result.path_in(&paths::runs_dir()),
+        resume_after_epoch,
+        &req.log,
+        &paths::logs_dir_of(&slot),
+        &run_name,
+        &serde_json::to_value(&run.config)?,
+    )?;
     let mut evaluator = Evaluator::new(eval_setup(&req.preset, &task, &run.spec, req.show_progress))?;
     let m = &models;
     let learner =
@@ -761,6 +734,7 @@ mod tests {
             resume: false,
             show_progress: false,
             demos: None,
+            log: vec![],
         }
     }
 

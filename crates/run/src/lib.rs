@@ -4,6 +4,7 @@
 
 pub mod checkpoint;
 pub mod job;
+pub mod metrics;
 pub mod preset;
 pub mod protocol_table;
 pub mod provenance;

@@ -46,6 +46,7 @@ fn request(preset: &Preset, strategy: Strategy) -> RunRequest {
         resume: false,
         show_progress: false,
         demos: None,
+        log: vec![],
     }
 }
 
@@ -98,6 +99,14 @@ fn bc_fits_the_demos_evaluates_and_the_checkpoint_reproduces_its_score() {
     let untrained = bc_loss(ckpt.encoder.as_ref(), &fresh, &store, CROP as i64, Device::Cpu, 64).unwrap();
     eprintln!("BC loss on the demos: trained {trained:.4}, untrained {untrained:.4}");
     assert!(trained < 0.5 * untrained, "trained loss {trained} vs untrained {untrained}");
+    // Each weights file says which run made it, in its safetensors header.
+    for file in [coinbench_run::checkpoint::ENCODER_FILE, coinbench_run::checkpoint::POLICY_FILE] {
+        let meta = coinbench_run::checkpoint::read_metadata(&dir.join(file)).unwrap();
+        assert_eq!((meta["task"].as_str(), meta["seed"].as_str()), (ckpt.config.task.id.as_str(), "100"), "{file}");
+        let provenance: coinbench_run::provenance::Provenance = serde_json::from_str(&meta["provenance"]).unwrap();
+        assert_eq!(provenance, ckpt.config.provenance, "{file}");
+        assert!(provenance.libraries.contains_key("torch") && !provenance.command.is_empty(), "{provenance:?}");
+    }
     drop(ckpt);
 
     // The saved checkpoint gives the recorded score on the same seeds.

@@ -587,10 +587,8 @@ mod tests {
 
     #[test]
     fn set_axes_multiply_the_grid_and_each_combination_files_its_own_results() {
-        let text = GRID.replace(
-            r#""resources""#,
-            r#""set": {"policy_lr": [1e-3, 1e-4], "render.shadows": [false]}, "resources""#,
-        );
+        let text = GRID
+            .replace(r#""resources""#, r#""set": {"policy_lr": [1e-3, 1e-4], "render.shadows": [false]}, "resources""#);
         let runs = spec(&text).expand(&Known).unwrap();
         assert_eq!(runs.len(), 2 * 3 * 12 * 3, "two learning rates × one shadows value");
         let first = &runs[0].config;
@@ -604,7 +602,9 @@ mod tests {
         assert_eq!(ids.len(), runs.len());
         // Without axes nothing changes: the ids of an existing sweep stay the same.
         let plain = spec(GRID).expand(&Known).unwrap();
-        assert!(plain[0].config.set.is_empty() && !serde_json::to_string(&plain[0].config).unwrap().contains("\"set\""));
+        assert!(
+            plain[0].config.set.is_empty() && !serde_json::to_string(&plain[0].config).unwrap().contains("\"set\"")
+        );
 
         // `--set` on the command line: an axis of one value, under a sweep name of its own.
         let overridden = spec(&text).with_overrides(&["policy_lr=3e-4".into()]).unwrap();
