@@ -7,8 +7,11 @@ use clap::{Args, Subcommand};
 use coinbench_core::stats::{mean, sample_std};
 use coinbench_core::TaskSpec;
 use coinbench_demos::store::{inspect, DemoStore};
-use coinbench_run::job::{default_device, demos_dir, evaluate_checkpoint, generate_demos, run_seed, RunRequest};
+use coinbench_run::job::{
+    default_device, demos_dir, evaluate_checkpoint_recording, generate_demos, run_seed, RunRequest,
+};
 use coinbench_run::preset::Preset;
+use coinbench_train::recording::Recorder;
 use coinbench_train::trainer::Strategy;
 
 /// What a training run is: shared by `eval` and `train`.
@@ -168,20 +171,50 @@ pub struct EvaluateArgs {
     /// Seed of the evaluation episodes (default: the run's; episode k uses seed + k).
     #[arg(long)]
     seed: Option<u64>,
+    /// Write every evaluated episode into DIR (made if missing) as an animated PNG of the
+    /// frames the policy saw, one per step (the 224×224 centre crop the encoder gets),
+    /// named by episode, seed and score: `episode03_seed103_success.apng`.
+    #[arg(long, value_name = "DIR")]
+    video: Option<PathBuf>,
     #[arg(long)]
     quiet: bool,
 }
 
 impl EvaluateArgs {
     pub fn run(self) -> Result<()> {
-        let (config, outcome) = evaluate_checkpoint(
+        if let Some(dir) = &self.video {
+            make_video_dir(dir)?;
+        }
+        let mut written = Vec::new();
+        let mut recorder = self.video.as_ref().map(|dir| {
+            // Every episode of the evaluation (`--episodes` says how many).
+            Recorder::new(usize::MAX, |episode| {
+                let path = dir.join(episode.file_name());
+                episode.write_apng(&path)?;
+                written.push(format!(
+                    "{}: {} frames of {}×{}",
+                    path.display(),
+                    episode.num_frames(),
+                    episode.width,
+                    episode.height
+                ));
+                Ok(())
+            })
+        });
+        let (config, outcome) = evaluate_checkpoint_recording(
             &self.checkpoint,
             self.task.as_deref(),
             self.episodes,
             self.seed,
             default_device(),
             !self.quiet,
+            recorder.as_mut(),
         )?;
+        drop(recorder);
+        written.sort();
+        for line in &written {
+            println!("{line}");
+        }
         let recorded = config.best_score.map(|s| format!("{s:.1}")).unwrap_or_else(|| "-".into());
         println!(
             "{}: {} {:.1} over {} episodes (recorded at training: {recorded})",
@@ -192,6 +225,19 @@ impl EvaluateArgs {
         );
         Ok(())
     }
+}
+
+/// `--video DIR`: made if missing, before anything runs; a path that is not a directory
+/// is refused.
+fn make_video_dir(dir: &std::path::Path) -> Result<()> {
+    anyhow::ensure!(
+        !dir.exists() || dir.is_dir(),
+        "--video {}: that is a file, not a directory; name a directory to write the episodes into (it is made \
+         if missing), e.g. --video {}",
+        dir.display(),
+        dir.parent().unwrap_or(std::path::Path::new("")).join("videos").display()
+    );
+    std::fs::create_dir_all(dir).with_context(|| format!("creating --video directory {}", dir.display()))
 }
 
 #[derive(Subcommand)]

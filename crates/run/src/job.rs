@@ -23,6 +23,7 @@ use coinbench_demos::store::{DemoRecipe, DemoSource, DemoStore};
 use coinbench_train::evaluate::{EvalOutcome, EvalRound, EvalSetup, Evaluator, PolicyActor, RandomActor};
 use coinbench_train::optim::GroupedOptimizer;
 use coinbench_train::policy::{Policy, PolicyConfig};
+use coinbench_train::recording::Recorder;
 use coinbench_train::trainer::{train, Learner, Strategy, TrainConfig};
 
 /// What the command line asks for.
@@ -689,6 +690,20 @@ pub fn evaluate_checkpoint(
     device: Device,
     show: bool,
 ) -> Result<(RunConfig, EvalOutcome)> {
+    evaluate_checkpoint_recording(dir, task, episodes, seed, device, show, None)
+}
+
+/// [`evaluate_checkpoint`], with the episodes `recorder` asks for recorded as the policy
+/// saw them.
+pub fn evaluate_checkpoint_recording(
+    dir: &Path,
+    task: Option<&str>,
+    episodes: Option<usize>,
+    seed: Option<u64>,
+    device: Device,
+    show: bool,
+    recorder: Option<&mut Recorder>,
+) -> Result<(RunConfig, EvalOutcome)> {
     let ckpt = checkpoint::load(dir, device)?;
     let config = ckpt.config.clone();
     let spec = match task {
@@ -728,7 +743,7 @@ pub fn evaluate_checkpoint(
         coinbench_core::protocol::evaluation_index(epoch, preset.recipe.epochs, preset.recipe.eval_every)
     });
     let round = EvalRound { seed: seed.unwrap_or(config.seed), evaluation };
-    let outcome = evaluator.run(round, &mut actor).context("evaluating the checkpoint")?;
+    let outcome = evaluator.run_recording(round, &mut actor, recorder).context("evaluating the checkpoint")?;
     Ok((config, outcome))
 }
 

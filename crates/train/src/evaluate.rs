@@ -16,6 +16,7 @@ use coinbench_sim::{Placement, VecEnv};
 use tch::{Device, Kind, Tensor};
 
 use crate::policy::{FrameHistory, Policy};
+use crate::recording::Recorder;
 use crate::trainer::{act_on_features, encode_frames};
 
 /// Chooses actions for some envs of a vector from their newest frames.
@@ -25,6 +26,12 @@ pub trait Actor {
     /// Actions for `envs`: `frames` is `len×H×W×3` uint8 (row j for `envs[j]`),
     /// `proprio` `len×P`. Returns `len×A` float actions.
     fn act(&mut self, envs: &[usize], frames: &Tensor, proprio: &Tensor) -> Result<Tensor>;
+    /// The part of `frames` (`len×H×W×3` uint8, as [`Actor::act`] gets them) that this
+    /// actor looks at, `len×h×w×3` uint8: what a recording of its episodes shows. The
+    /// whole frame unless the actor crops.
+    fn seen(&self, frames: &Tensor) -> Tensor {
+        frames.shallow_clone()
+    }
 }
 
 /// The trained encoder and BC policy as an [`Actor`], with per-env feature histories.
@@ -61,6 +68,11 @@ impl Actor for PolicyActor<'_> {
             let proprio = self.uses_proprio.then(|| proprio.to_device(self.device));
             Ok(act_on_features(self.policy, &histories, proprio.as_ref()).to_device(Device::Cpu).to_kind(Kind::Float))
         })
+    }
+
+    /// The centre crop the encoder gets ([`encode_frames`] crops with the same function).
+    fn seen(&self, frames: &Tensor) -> Tensor {
+        coinbench_models::preprocess::center_crop(frames, self.crop)
     }
 }
 
@@ -148,13 +160,15 @@ struct Slot {
     successes: Vec<bool>,
 }
 
-/// The evaluation's episodes: which env plays which, their scores so far, the next to start.
-struct Episodes<'a> {
+/// The evaluation's episodes: which env plays which, their scores so far, the next to
+/// start, and the recorder that keeps their frames, if any.
+struct Episodes<'a, 'r> {
     slots: Vec<Slot>,
     scores: Vec<f64>,
     returns: Vec<f64>,
     next: usize,
     seeds: &'a [u64],
+    recorder: Option<&'a mut Recorder<'r>>,
 }
 
 /// Which episodes an evaluation runs: those of evaluation `evaluation` (0-based) of a
@@ -196,6 +210,17 @@ impl Evaluator {
 
     /// Runs the setup's episodes of `round`.
     pub fn run(&mut self, round: EvalRound, actor: &mut dyn Actor) -> Result<EvalOutcome> {
+        self.run_recording(round, actor, None)
+    }
+
+    /// [`Evaluator::run`], with the frames `actor` saw of the episodes `recorder` asks
+    /// for handed to it as they end.
+    pub fn run_recording(
+        &mut self,
+        round: EvalRound,
+        actor: &mut dyn Actor,
+        recorder: Option<&mut Recorder>,
+    ) -> Result<EvalOutcome> {
         let previous_threads = tch::get_num_threads();
         let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
         let (groups, threads) = pipeline_plan(self.vector.num_envs(), self.setup.placement, cores);
@@ -203,12 +228,18 @@ impl Evaluator {
         let seeds: Vec<u64> = (0..self.setup.episodes)
             .map(|k| self.setup.spec.eval_episode_seed(round.seed, round.evaluation, k))
             .collect();
-        let result = self.run_episodes(&seeds, actor, groups);
+        let result = self.run_episodes(&seeds, actor, groups, recorder);
         tch::set_num_threads(previous_threads);
         result
     }
 
-    fn run_episodes(&mut self, episode_seeds: &[u64], actor: &mut dyn Actor, groups: usize) -> Result<EvalOutcome> {
+    fn run_episodes(
+        &mut self,
+        episode_seeds: &[u64],
+        actor: &mut dyn Actor,
+        groups: usize,
+        recorder: Option<&mut Recorder>,
+    ) -> Result<EvalOutcome> {
         let started = Instant::now();
         let spec = self.setup.spec.clone();
         let episodes = episode_seeds.len();
@@ -221,6 +252,7 @@ impl Evaluator {
             returns: vec![f64::NAN; episodes],
             next: 0,
             seeds: episode_seeds,
+            recorder,
         };
         let mut seeds = vec![None; n];
         for (i, slot) in book.slots.iter_mut().enumerate() {
@@ -254,7 +286,7 @@ impl Evaluator {
                 if active.is_empty() {
                     continue;
                 }
-                let chosen = self.act(actor, &active)?;
+                let chosen = self.act(actor, &active, &mut book)?;
                 if let Some(_other) = pending.take() {
                     env_steps += self.finish_step(&mut book, actor, &bar)?;
                 }
@@ -281,8 +313,9 @@ impl Evaluator {
         })
     }
 
-    /// Actions for `active` envs from their current frames and proprio.
-    fn act(&self, actor: &mut dyn Actor, active: &[usize]) -> Result<Vec<f32>> {
+    /// Actions for `active` envs from their current frames and proprio (what the actor
+    /// saw of the frames goes to the recorder).
+    fn act(&self, actor: &mut dyn Actor, active: &[usize], book: &mut Episodes) -> Result<Vec<f32>> {
         let [h, w] = [self.setup.render.height as i64, self.setup.render.width as i64];
         let n = self.vector.num_envs() as i64;
         let all = self.vector.frames();
@@ -291,6 +324,9 @@ impl Evaluator {
         let frames = unsafe { Tensor::from_blob(all.as_ptr(), &[n, h, w, 3], &[], Kind::Uint8, Device::Cpu) };
         let index = Tensor::from_slice(&active.iter().map(|&i| i as i64).collect::<Vec<_>>());
         let frames = frames.index_select(0, &index);
+        if let Some(recorder) = book.recorder.as_deref_mut() {
+            recorder.capture(&actor.seen(&frames), active.iter().map(|&i| book.slots[i].episode))?;
+        }
         let p = self.setup.spec.proprio.dim;
         let proprio: Vec<f32> = active.iter().flat_map(|&i| self.vector.proprio(i).to_vec()).collect();
         let proprio = Tensor::from_slice(&proprio).view([active.len() as i64, p as i64]);
@@ -316,7 +352,7 @@ impl Evaluator {
         actor: &mut dyn Actor,
         bar: &indicatif::ProgressBar,
     ) -> Result<usize> {
-        let Episodes { slots, scores, returns, next: next_episode, seeds: episode_seeds } = book;
+        let Episodes { slots, scores, returns, next: next_episode, seeds: episode_seeds, recorder } = book;
         let stepped = self.vector.step_wait()?;
         let mut resets = vec![None; self.vector.num_envs()];
         let mut any_reset = false;
@@ -329,6 +365,9 @@ impl Evaluator {
                 let k = slot.episode.take().expect("a stepped env has an episode");
                 scores[k] = self.setup.spec.episode_score(slot.ret, &slot.successes);
                 returns[k] = slot.ret;
+                if let Some(recorder) = recorder.as_deref_mut() {
+                    recorder.finish(k, episode_seeds[k], scores[k], self.setup.spec.metric)?;
+                }
                 slot.ret = 0.0;
                 slot.successes.clear();
                 bar.inc(1);

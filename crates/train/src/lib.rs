@@ -7,4 +7,5 @@ pub mod evaluate;
 pub mod guard;
 pub mod optim;
 pub mod policy;
+pub mod recording;
 pub mod trainer;
