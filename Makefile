@@ -50,7 +50,7 @@ build: .cargo/config.toml
 eval: build
 	$(BIN) eval $(TASK) --preset $(PRESET) \
 	  $(if $(MODEL),--model $(MODEL)) $(if $(STRATEGY),--strategy $(STRATEGY)) \
-	  $(if $(SEEDS),--seeds $(SEEDS)) $(if $(WEIGHTS),--weights $(WEIGHTS))
+	  $(if $(SEEDS),--seeds $(SEEDS)) $(if $(WEIGHTS),--weights $(WEIGHTS)) $(if $(VIDEO),--video)
 
 ## experts: train TASK's SAC expert from its spec's seed (envs/experts/), then score it (results/experts.json)
 experts: build

@@ -51,6 +51,10 @@ pub struct RunArgs {
     /// optimiser's state then, the evaluations so far, the same data order and schedule).
     #[arg(long)]
     pub resume: bool,
+    /// Keep the best evaluation's first episode beside the result, as the frames the policy
+    /// saw (`seed<S>.best.apng`, replaced when a later evaluation becomes the best).
+    #[arg(long)]
+    pub video: bool,
     /// No progress bars.
     #[arg(long)]
     pub quiet: bool,
@@ -84,6 +88,7 @@ impl RunArgs {
             resume: self.resume,
             show_progress: !self.quiet,
             demos: self.demos.clone(),
+            video: self.video,
         })
     }
 }

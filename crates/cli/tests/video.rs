@@ -1,4 +1,4 @@
-//! `coinbench evaluate --video DIR`, run as the built binary on a tiny trained checkpoint:
+//! `coinbench evaluate --video DIR` (and `train --video`), run as the built binary on a tiny trained checkpoint:
 //! one APNG per episode, a frame per policy step, each the 224×224 crop the policy saw
 //! (the first compared byte for byte with `coinbench render`'s), and a file named as
 //! the directory refused.
@@ -42,14 +42,49 @@ fn evaluate_writes_each_episode_as_the_frames_the_policy_saw() {
     let results = tmp.path();
     let task = "dmc-reacher-easy";
     // The tiny preset: 2 demos, 3 epochs, 24-step episodes rendered with the fast settings.
-    let train = coinbench(results).args(["train", task, "--preset", "tiny", "--seed", "100", "--quiet"]).output();
-    ok(train.unwrap(), "train");
+    let train =
+        coinbench(results).args(["train", task, "--preset", "tiny", "--seed", "100", "--quiet", "--video"]).output();
+    let result: serde_json::Value = serde_json::from_str(&ok(train.unwrap(), "train --video")).unwrap();
     let row = std::fs::read_dir(results.join("checkpoints/tiny").join(task)).unwrap().next().unwrap().unwrap().path();
     let checkpoint = row.join("seed100");
     let config: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(checkpoint.join("config.json")).unwrap()).unwrap();
     let horizon = config["task"]["horizon"].as_u64().unwrap() as usize;
     assert_eq!(horizon, 24, "the tiny preset caps the horizon");
+    // `render --fast` renders the first observation after reset(seed) with the tiny
+    // preset's render settings and crops it as the policy sees it.
+    assert_eq!(
+        config["render"],
+        serde_json::json!({"width": 256, "height": 256, "shadows": false, "reflections": false,
+                           "shadow_size": null, "offsamples": 0}),
+        "the preset renders as `render --fast` does"
+    );
+    let first_observation = |seed: u64, name: &str| -> Vec<u8> {
+        let path = results.join(format!("{name}.png"));
+        let render = coinbench(results)
+            .args(["render", task, "--fast", "--seed", &seed.to_string(), "--out"])
+            .arg(&path)
+            .output();
+        ok(render.unwrap(), "render");
+        let mut reader =
+            png::Decoder::new(std::io::BufReader::new(std::fs::File::open(&path).unwrap())).read_info().unwrap();
+        let mut rendered = vec![0; reader.output_buffer_size().unwrap()];
+        let out = reader.next_frame(&mut rendered).unwrap();
+        rendered.truncate(out.buffer_size());
+        rendered
+    };
+
+    // `train --video`: the best evaluation's first episode beside the result (DMC
+    // evaluations draw new episodes, so its seed says which evaluation it is).
+    let best = result["best"]["epoch"].as_u64().unwrap();
+    let evaluations = result["evaluations"].as_array().unwrap();
+    assert_eq!(evaluations.len(), 2, "{result}");
+    let best_evaluation = evaluations.iter().find(|e| e["epoch"].as_u64() == Some(best)).unwrap();
+    let best_seed = best_evaluation["episode_seeds"][0].as_u64().unwrap();
+    let runs = results.join("runs/tiny").join(task).join(row.file_name().unwrap());
+    let (frames, size, _) = decode_apng(&runs.join("seed100.best.apng"));
+    assert_eq!((frames.len(), size), (horizon, (224, 224)), "the best evaluation's first episode");
+    assert!(frames[0] == first_observation(best_seed, "best"), "seed100.best.apng is not episode 0 of epoch {best}");
 
     let videos = results.join("videos");
     let evaluate = coinbench(results)
@@ -80,26 +115,7 @@ fn evaluate_writes_each_episode_as_the_frames_the_policy_saw() {
         assert_eq!((frames.len(), announced as usize), (horizon, horizon), "{name}: a frame per policy step");
         assert_eq!(size, (224, 224), "{name}: the crop, not the 256×256 render");
 
-        // `render --fast` renders the first observation after reset(seed) with the tiny
-        // preset's render settings and crops it as the policy sees it.
-        assert_eq!(
-            config["render"],
-            serde_json::json!({"width": 256, "height": 256, "shadows": false, "reflections": false,
-                               "shadow_size": null, "offsamples": 0}),
-            "the preset renders as `render --fast` does"
-        );
-        let first = results.join(format!("first{k}.png"));
-        let render = coinbench(results)
-            .args(["render", task, "--fast", "--seed", &seed.to_string(), "--out"])
-            .arg(&first)
-            .output();
-        ok(render.unwrap(), "render");
-        let mut reader =
-            png::Decoder::new(std::io::BufReader::new(std::fs::File::open(&first).unwrap())).read_info().unwrap();
-        let mut rendered = vec![0; reader.output_buffer_size().unwrap()];
-        let out = reader.next_frame(&mut rendered).unwrap();
-        rendered.truncate(out.buffer_size());
-        assert!(frames[0] == rendered, "{name}: the first frame is not the policy's first observation");
+        assert!(frames[0] == first_observation(seed, &name), "{name}: the first frame is not the policy's first one");
         // ... and the match says something: the episode's frames are not all that one.
         assert!(frames.iter().any(|frame| *frame != frames[0]), "{name}: the arm never moves");
     }

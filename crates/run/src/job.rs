@@ -23,7 +23,7 @@ use coinbench_demos::store::{DemoRecipe, DemoSource, DemoStore};
 use coinbench_train::evaluate::{EvalOutcome, EvalRound, EvalSetup, Evaluator, PolicyActor, RandomActor};
 use coinbench_train::optim::GroupedOptimizer;
 use coinbench_train::policy::{Policy, PolicyConfig};
-use coinbench_train::recording::Recorder;
+use coinbench_train::recording::{EpisodeRecording, Recorder};
 use coinbench_train::trainer::{train, Learner, Strategy, TrainConfig};
 
 /// What the command line asks for.
@@ -44,6 +44,8 @@ pub struct RunRequest {
     /// A demo store named by the user (`--demos DIR`) instead of the preset's: used as it
     /// is, whatever its episode count (it must be of the task, and rendered as evaluation renders).
     pub demos: Option<PathBuf>,
+    /// Keep the best evaluation's first episode as the policy saw it ([`best_video_path`]).
+    pub video: bool,
 }
 
 /// The device training and evaluation run on: CUDA when present.
@@ -361,6 +363,14 @@ impl MetricsLog {
     }
 }
 
+/// `seed<S>.best.apng` beside a run's result: the first episode of the evaluation that
+/// made the best checkpoint, as the policy saw it (`--video`). Replaced when a later
+/// evaluation becomes the best, and removed then by a run without `--video`, so that it
+/// never shows another checkpoint than the best.
+pub fn best_video_path(result_path: &Path) -> PathBuf {
+    result_path.with_extension(format!("best.{}", coinbench_train::recording::VIDEO_EXTENSION))
+}
+
 /// The encoder (with its weights loaded) and the freshly initialised policy of a run.
 struct Models {
     id: ModelId,
@@ -457,7 +467,15 @@ impl SeedRun<'_> {
             PolicyActor::new(models.encoder.as_ref(), &models.policy, evaluator.setup().envs, crop, req.device);
         // Kept evaluations of a resumed run count: the index is the evaluation's place in the run.
         let round = EvalRound { seed: req.seed, evaluation: self.result.evaluations.len() };
-        let outcome: EvalOutcome = evaluator.run(round, &mut actor)?;
+        let mut first_episode = None;
+        let mut recorder = req.video.then(|| {
+            Recorder::new(1, |episode| {
+                first_episode = Some(episode);
+                Ok(())
+            })
+        });
+        let outcome: EvalOutcome = evaluator.run_recording(round, &mut actor, recorder.as_mut())?;
+        drop(recorder);
         let improved = self.result.push_evaluation(evaluation_record(&outcome, epoch));
         self.config.saved_epoch = Some(epoch);
         let frozen = self.frozen_encoder.clone();
@@ -467,6 +485,7 @@ impl SeedRun<'_> {
             self.config.best_score = Some(outcome.score);
             let policy = WeightsFile::Save(&models.policy_vs);
             checkpoint::save(&self.checkpoint_dir, &self.config, encoder_file(), policy, None)?;
+            self.keep_best_video(first_episode)?;
         }
         // The snapshot `--resume` continues from, saved before the result that refers to it;
         // after an improvement it holds the best checkpoint's weights, linked, not rewritten.
@@ -494,6 +513,19 @@ impl SeedRun<'_> {
             );
         }
         Ok(outcome.score)
+    }
+
+    /// Writes the new best evaluation's first episode over [`best_video_path`], or removes
+    /// an older one there when this run records none.
+    fn keep_best_video(&self, episode: Option<EpisodeRecording>) -> Result<()> {
+        let path = best_video_path(&self.result.path_in(&paths::runs_dir()));
+        match episode {
+            Some(episode) => episode.write_apng(&path),
+            None if path.exists() => {
+                std::fs::remove_file(&path).with_context(|| format!("removing the outdated {}", path.display()))
+            }
+            None => Ok(()),
+        }
     }
 
     /// Marks the result complete (the resume snapshot is no longer needed) or failed.
@@ -776,6 +808,7 @@ mod tests {
             resume: false,
             show_progress: false,
             demos: None,
+            video: false,
         }
     }
 

@@ -46,6 +46,7 @@ fn request(preset: &Preset, strategy: Strategy) -> RunRequest {
         resume: false,
         show_progress: false,
         demos: None,
+        video: false,
     }
 }
 
