@@ -24,6 +24,7 @@ use coinbench_demos::store::{DemoRecipe, DemoSource, DemoStore};
 use coinbench_train::evaluate::{EvalOutcome, EvalRound, EvalSetup, Evaluator, PolicyActor, RandomActor};
 use coinbench_train::optim::GroupedOptimizer;
 use coinbench_train::policy::{Policy, PolicyConfig};
+use coinbench_train::recording::{EpisodeRecording, Recorder};
 use coinbench_train::trainer::{train, Learner, Strategy, TrainConfig};
 
 /// What the command line asks for.
@@ -46,6 +47,8 @@ pub struct RunRequest {
     pub demos: Option<PathBuf>,
     /// Where the per-epoch metrics are mirrored besides `seed<S>.metrics.jsonl` (`--log`).
     pub log: Vec<Mirror>,
+    /// Keep the best evaluation's first episode as the policy saw it ([`best_video_path`]).
+    pub video: bool,
 }
 
 /// The device training and evaluation run on: CUDA when present.
@@ -324,6 +327,14 @@ fn earlier_run(
     Ok(Earlier::Nothing)
 }
 
+/// `seed<S>.best.apng` beside a run's result: the first episode of the evaluation that
+/// made the best checkpoint, as the policy saw it (`--video`). Replaced when a later
+/// evaluation becomes the best, and removed then by a run without `--video`, so that it
+/// never shows another checkpoint than the best.
+pub fn best_video_path(result_path: &Path) -> PathBuf {
+    result_path.with_extension(format!("best.{}", coinbench_train::recording::VIDEO_EXTENSION))
+}
+
 /// The encoder (with its weights loaded) and the freshly initialised policy of a run.
 struct Models {
     id: ModelId,
@@ -420,7 +431,15 @@ impl SeedRun<'_> {
             PolicyActor::new(models.encoder.as_ref(), &models.policy, evaluator.setup().envs, crop, req.device);
         // Kept evaluations of a resumed run count: the index is the evaluation's place in the run.
         let round = EvalRound { seed: req.seed, evaluation: self.result.evaluations.len() };
-        let outcome: EvalOutcome = evaluator.run(round, &mut actor)?;
+        let mut first_episode = None;
+        let mut recorder = req.video.then(|| {
+            Recorder::new(1, |episode| {
+                first_episode = Some(episode);
+                Ok(())
+            })
+        });
+        let outcome: EvalOutcome = evaluator.run_recording(round, &mut actor, recorder.as_mut())?;
+        drop(recorder);
         let improved = self.result.push_evaluation(evaluation_record(&outcome, epoch));
         self.config.saved_epoch = Some(epoch);
         let frozen = self.frozen_encoder.clone();
@@ -430,6 +449,7 @@ impl SeedRun<'_> {
             self.config.best_score = Some(outcome.score);
             let policy = WeightsFile::Save(&models.policy_vs);
             checkpoint::save(&self.checkpoint_dir, &self.config, encoder_file(), policy, None)?;
+            self.keep_best_video(first_episode)?;
         }
         // The snapshot `--resume` continues from, saved before the result that refers to it;
         // after an improvement it holds the best checkpoint's weights, linked, not rewritten.
@@ -457,6 +477,19 @@ impl SeedRun<'_> {
             );
         }
         Ok(outcome.score)
+    }
+
+    /// Writes the new best evaluation's first episode over [`best_video_path`], or removes
+    /// an older one there when this run records none.
+    fn keep_best_video(&self, episode: Option<EpisodeRecording>) -> Result<()> {
+        let path = best_video_path(&self.result.path_in(&paths::runs_dir()));
+        match episode {
+            Some(episode) => episode.write_apng(&path),
+            None if path.exists() => {
+                std::fs::remove_file(&path).with_context(|| format!("removing the outdated {}", path.display()))
+            }
+            None => Ok(()),
+        }
     }
 
     /// Marks the result complete (the resume snapshot is no longer needed) or failed.
@@ -662,6 +695,20 @@ pub fn evaluate_checkpoint(
     device: Device,
     show: bool,
 ) -> Result<(RunConfig, EvalOutcome)> {
+    evaluate_checkpoint_recording(dir, task, episodes, seed, device, show, None)
+}
+
+/// [`evaluate_checkpoint`], with the episodes `recorder` asks for recorded as the policy
+/// saw them.
+pub fn evaluate_checkpoint_recording(
+    dir: &Path,
+    task: Option<&str>,
+    episodes: Option<usize>,
+    seed: Option<u64>,
+    device: Device,
+    show: bool,
+    recorder: Option<&mut Recorder>,
+) -> Result<(RunConfig, EvalOutcome)> {
     let ckpt = checkpoint::load(dir, device)?;
     let config = ckpt.config.clone();
     let spec = match task {
@@ -701,7 +748,7 @@ pub fn evaluate_checkpoint(
         coinbench_core::protocol::evaluation_index(epoch, preset.recipe.epochs, preset.recipe.eval_every)
     });
     let round = EvalRound { seed: seed.unwrap_or(config.seed), evaluation };
-    let outcome = evaluator.run(round, &mut actor).context("evaluating the checkpoint")?;
+    let outcome = evaluator.run_recording(round, &mut actor, recorder).context("evaluating the checkpoint")?;
     Ok((config, outcome))
 }
 
@@ -735,6 +782,7 @@ mod tests {
             show_progress: false,
             demos: None,
             log: vec![],
+            video: false,
         }
     }
 

@@ -47,6 +47,7 @@ fn request(preset: &Preset, strategy: Strategy) -> RunRequest {
         show_progress: false,
         demos: None,
         log: vec![],
+        video: false,
     }
 }
 
