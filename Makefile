@@ -24,7 +24,7 @@ CLUSTER  := crates/sweep/slurm/cluster.sh
 
 .PHONY: setup egl venv build eval experts test lint tables nightly bench analyze sweep slurm-up slurm-down clean-venv
 
-## setup: Debian EGL packages, the venv with pinned simulators and torch, a release build (idempotent)
+## setup: Debian EGL packages, the venv with pinned simulators, torch and python/ (editable), a release build (idempotent)
 setup: egl venv .cargo/config.toml build
 
 egl:
@@ -34,10 +34,13 @@ egl:
 
 venv: $(VENV)/.installed
 
-$(VENV)/.installed: python/requirements.txt python/requirements-test.txt python/constraints.txt
+# The pinned requirements, then python/ as the `coinbench` package (checkpoint loader,
+# encoders, envs), editable: the venv runs the checkout's code.
+$(VENV)/.installed: python/requirements.txt python/requirements-test.txt python/constraints.txt python/pyproject.toml
 	@[ -x $(PY) ] || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q -c python/constraints.txt -r python/requirements.txt -r python/requirements-test.txt
+	$(PY) -m pip install -q --no-deps -e python/
 	@touch $@
 
 .cargo/config.toml: $(VENV)/.installed python/tools/cargo_config.py
