@@ -144,3 +144,25 @@ def make(spec, render):
         raise ValueError(f"unknown domain {domain!r}; known: {sorted(DOMAINS)}")
     module = importlib.import_module(DOMAINS[domain])
     return module.Env(spec, render)
+
+
+def gl_info():
+    """The OpenGL context MuJoCo renders with here: vendor, renderer and version as the
+    driver names them ("llvmpipe" is Mesa's CPU rasteriser, "NVIDIA ..." a GPU), and the
+    MUJOCO_GL backend and EGL device asked for."""
+    import os
+
+    import mujoco
+
+    context = mujoco.GLContext(16, 16)
+    context.make_current()
+    try:
+        from OpenGL import GL
+
+        names = {"vendor": GL.GL_VENDOR, "renderer": GL.GL_RENDERER, "version": GL.GL_VERSION}
+        info = {key: GL.glGetString(name).decode() for key, name in names.items()}
+    finally:
+        context.free()
+    info["backend"] = os.environ.get("MUJOCO_GL", "")
+    info["egl_device"] = os.environ.get("MUJOCO_EGL_DEVICE_ID")
+    return info

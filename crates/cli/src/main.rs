@@ -6,6 +6,7 @@ use clap::{Parser, Subcommand};
 mod cmd_analyze;
 mod cmd_bench;
 mod cmd_bench_model;
+mod cmd_doctor;
 mod cmd_experts;
 mod cmd_models;
 mod cmd_regress;
@@ -28,6 +29,8 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Check this machine first: versions, CUDA, the renderer, threads, one env per domain, disk.
+    Doctor(cmd_doctor::DoctorArgs),
     /// List the 12 tasks.
     Tasks(cmd_sim::TasksArgs),
     /// Render a task's first observation after reset(seed), as the policy sees it.
@@ -92,6 +95,7 @@ fn main() {
     exit_quietly_on_a_closed_stdout();
     let cli = Cli::parse();
     let result = match cli.command {
+        Command::Doctor(a) => a.run(),
         Command::Tasks(a) => a.run(),
         Command::Render(a) => a.run(),
         Command::Protocol(a) => a.run(),

@@ -309,3 +309,28 @@ fn a_reader_that_closes_the_pipe_ends_a_listing_quietly() {
     assert!(!stderr.contains("panicked"), "{stderr}");
     assert_eq!(out.status.code(), Some(141), "the status a shell gives a tool ended by SIGPIPE: {stderr}");
 }
+
+#[test]
+fn doctor_checks_every_part_and_a_missing_venv_is_a_problem_with_its_fix() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = coinbench(tmp.path()).args(["doctor", "--json"]).output().unwrap();
+    let checks: serde_json::Value = serde_json::from_str(&ok(out, "doctor")).unwrap();
+    let names: Vec<&str> = checks.as_array().unwrap().iter().map(|c| c["name"].as_str().unwrap()).collect();
+    for name in ["versions", "cuda", "renderer", "threads", "env adroit-pen", "env metaworld-drawer-open"] {
+        assert!(names.contains(&name), "{name} missing: {names:?}");
+    }
+    let renderer = checks.as_array().unwrap().iter().find(|c| c["name"] == "renderer").unwrap();
+    assert!(renderer["detail"].as_str().unwrap().contains("egl"), "MuJoCo renders with EGL here: {renderer}");
+    assert!(checks.as_array().unwrap().iter().all(|c| c["ok"] == true), "this machine is set up: {checks}");
+
+    // Without the venv every Python-backed line is a problem naming `make setup`, and the status says so.
+    let out = coinbench(tmp.path())
+        .env_remove("COINBENCH_SITE_PACKAGES")
+        .env("COINBENCH_VENV", tmp.path().join("no-venv"))
+        .arg("doctor")
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(1));
+    let printed = String::from_utf8_lossy(&out.stdout);
+    assert!(printed.contains("PROBLEM versions") && printed.contains("fix: run `make setup`"), "{printed}");
+}

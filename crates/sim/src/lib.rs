@@ -6,6 +6,7 @@ pub mod env;
 pub mod frames;
 pub mod python;
 pub mod reference;
+pub mod renderer;
 pub mod state_env;
 pub mod vector;
 

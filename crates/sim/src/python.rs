@@ -91,3 +91,17 @@ pub fn package_versions(names: &[&str]) -> std::collections::BTreeMap<String, St
     });
     versions.unwrap_or_default()
 }
+
+/// What the venv's PyTorch (whose libtorch coinbench links) sees of CUDA: the CUDA
+/// version it was built for (None for a CPU-only build) and each visible GPU's name.
+pub fn torch_cuda() -> Result<(Option<String>, Vec<String>), PyBridgeError> {
+    with_python(|py| {
+        let torch = py.import("torch")?;
+        let built: Option<String> = torch.getattr("version")?.getattr("cuda")?.extract()?;
+        let cuda = torch.getattr("cuda")?;
+        let count: i64 = cuda.call_method0("device_count")?.extract()?;
+        let names =
+            (0..count).map(|i| cuda.call_method1("get_device_name", (i,))?.extract()).collect::<PyResult<_>>()?;
+        Ok((built, names))
+    })
+}
