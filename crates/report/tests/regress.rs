@@ -137,6 +137,11 @@ fn the_shipped_example_baseline_loads() {
     let baseline = Baseline::load(&path).unwrap();
     assert_eq!(baseline.entries.len(), 2);
     assert_eq!(baseline.entries[0].total_episodes(), 25);
+    // A checkpoint is a directory (config.json, encoder and policy safetensors), named as runs name it.
+    for entry in &baseline.entries {
+        let slot = entry.checkpoint.strip_prefix("results/checkpoints").expect("under results/checkpoints/");
+        assert!(slot.extension().is_none() && slot.ends_with("seed100"), "{}", entry.checkpoint.display());
+    }
 }
 
 #[test]
