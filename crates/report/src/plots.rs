@@ -229,7 +229,14 @@ impl CurveFigure {
             .y_label_area_size(60)
             .build_cartesian_2d(0f64..x_max, (low * 0.8..high * 1.25).log_scale())
             .map_err(plot_error)?;
-        chart.configure_mesh().x_desc("epoch").y_label_formatter(&|y| format!("{y:.0e}")).draw().map_err(plot_error)?;
+        chart
+            .configure_mesh()
+            .x_desc("epoch")
+            .y_labels(5)
+            .light_line_style(WHITE)
+            .y_label_formatter(&|y| format!("{y:.0e}"))
+            .draw()
+            .map_err(plot_error)?;
         for (i, (seed, epochs)) in self.training.iter().enumerate() {
             let c = colour(self.seed_colour(*seed, i));
             let points = epochs.iter().filter(|m| m.loss > 0.0).map(|m| (m.epoch, m.loss));
