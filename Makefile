@@ -101,7 +101,7 @@ bench: build
 ## analyze: Fourier amplitude, equivariance and attention rollout on TASK's demo frames, and the compute table (results/analysis/)
 analyze: build
 	@for a in fourier equivariance rollout; do \
-	  $(BIN) analyze $$a $(MODELS) --task $(TASK) --preset $(PRESET) $(if $(WEIGHTS),--weights $(WEIGHTS)) || exit 1; done
+	  $(BIN) analyze $$a $(MODELS) --tasks $(TASK) --preset $(PRESET) $(if $(WEIGHTS),--weights $(WEIGHTS)) || exit 1; done
 	$(BIN) analyze compute $(MODELS) $(if $(WEIGHTS),--weights $(WEIGHTS))
 
 clean-venv:

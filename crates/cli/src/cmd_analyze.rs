@@ -57,22 +57,23 @@ impl AnalyzeCommand {
 pub struct ModelArgs {
     /// Model ids (vit-b16, vit-b16+coin, …) or checkpoint directories saved by training
     /// (results/checkpoints/…), which bring their own model and trained weights.
-    #[arg(required = true)]
+    #[arg(required = true, value_name = "MODEL")]
     models: Vec<String>,
     /// Weights of the model ids: clip:PATH, mvp:PATH, vc1:PATH, PATH.safetensors (from
     /// `coinbench convert`), or none (random initialisation, seed 0: the results then say
     /// nothing about pretrained models).
     #[arg(long, default_value = "none")]
     weights: String,
-    /// Output directory (default: results/analysis).
-    #[arg(long)]
-    out: Option<PathBuf>,
+    /// Output directory (default: RESULTS/analysis).
+    #[arg(long, value_name = "DIR")]
+    out_dir: Option<PathBuf>,
 }
 
 impl ModelArgs {
     fn load(&self) -> Result<Vec<AnalysedModel>> {
         let device = Device::cuda_if_available();
         let models = self.models.iter().map(|m| load_model(m, &self.weights, device)).collect::<Result<Vec<_>>>()?;
+        // Caveats are warnings about what the numbers mean: printed even with --quiet.
         for note in caveats(&models) {
             eprintln!("note: {note}");
         }
@@ -80,7 +81,7 @@ impl ModelArgs {
     }
 
     fn out_dir(&self) -> PathBuf {
-        self.out.clone().unwrap_or_else(default_out_dir)
+        self.out_dir.clone().unwrap_or_else(default_out_dir)
     }
 }
 
@@ -90,13 +91,13 @@ pub struct ImageArgs {
     #[command(flatten)]
     models: ModelArgs,
     /// Tasks whose demo frames are used (comma-separated; results are averaged over them).
-    #[arg(long = "task", value_delimiter = ',', default_value = "metaworld-drawer-open")]
+    #[arg(long, value_delimiter = ',', default_value = "metaworld-drawer-open")]
     tasks: Vec<String>,
     /// The preset whose demo stores are read.
     #[arg(long, default_value = "smoke")]
     preset: String,
     /// Demo store directories to read instead of the tasks' stores (comma-separated).
-    #[arg(long, value_delimiter = ',')]
+    #[arg(long, value_delimiter = ',', value_name = "DIR")]
     demos: Vec<PathBuf>,
     /// Frames per task, spread evenly over the store (default: 16; rollout 4).
     #[arg(long)]
@@ -116,6 +117,7 @@ impl ImageArgs {
     }
 }
 
+/// `analyze fourier`: the models and frames only.
 #[derive(Args)]
 pub struct FourierArgs {
     #[command(flatten)]

@@ -24,14 +24,19 @@ pub enum BenchCommand {
 
 #[derive(Args)]
 pub struct TrainMemoryArgs {
-    #[arg(long)]
+    /// The demo store trained on.
+    #[arg(long, value_name = "DIR")]
     store: std::path::PathBuf,
+    /// Model id finetuned.
     #[arg(long)]
     model: String,
+    /// Samples per optimiser step.
     #[arg(long)]
     batch: usize,
+    /// Samples per forward/backward piece (default: whole batches).
     #[arg(long)]
     micro_batch: Option<usize>,
+    /// Optimiser steps.
     #[arg(long)]
     steps: usize,
 }
@@ -66,8 +71,10 @@ impl BenchCommand {
 /// images/s against PyTorch eager, and the training run's peak memory.
 #[derive(Args)]
 pub struct PerfBenchArgs {
+    /// The task whose envs are evaluated and whose spec sizes the policy.
     #[arg(long, default_value = "metaworld-drawer-open")]
     task: String,
+    /// Model id of the encoder.
     #[arg(long, default_value = "vit-ti16")]
     model: String,
     /// Episodes in flight (one worker each).
@@ -172,7 +179,7 @@ impl PerfBenchArgs {
 
 #[derive(Args)]
 pub struct SimBenchArgs {
-    /// Tasks to measure (default: all 12).
+    /// Tasks to measure, comma-separated (default: all 12).
     #[arg(long, value_delimiter = ',')]
     tasks: Option<Vec<String>>,
     /// Steps per measurement.

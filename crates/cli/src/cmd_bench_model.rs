@@ -39,8 +39,8 @@ pub struct BenchModelArgs {
     /// Rounds per model: in each, tch and PyTorch measure once each, in turn.
     #[arg(long, default_value_t = 5)]
     pub rounds: usize,
-    /// Output file [default: RESULTS/bench/model.json, like the other benchmarks].
-    #[arg(long)]
+    /// Output file (default: RESULTS/bench/model.json, like the other benchmarks).
+    #[arg(long, value_name = "FILE")]
     pub out: Option<PathBuf>,
     /// Skip the PyTorch side (no ratios).
     #[arg(long)]

@@ -18,11 +18,13 @@ pub enum ExpertsCommand {
 
 #[derive(Args)]
 pub struct TrainExpertArgs {
+    /// Task id whose spec holds the expert's recipe (`expert_training`).
+    #[arg(value_name = "TASK")]
     task: String,
-    /// Policy steps instead of the spec's.
+    /// Policy steps (default: the spec's).
     #[arg(long)]
     steps: Option<usize>,
-    /// Seed instead of the spec's.
+    /// Seed of the training (default: the spec's).
     #[arg(long)]
     seed: Option<u64>,
     /// SAC settings over the spec's, as JSON, e.g. '{"n_step": 3}' (for trying a recipe;
@@ -31,7 +33,7 @@ pub struct TrainExpertArgs {
     sac: Option<serde_json::Map<String, serde_json::Value>>,
     /// Directory of the weights, card and checkpoint (default: envs/experts, where demo
     /// generation looks, with the checkpoint in results/checkpoints/experts).
-    #[arg(long)]
+    #[arg(long, value_name = "DIR")]
     out_dir: Option<PathBuf>,
     /// Policy steps between checkpoints (each at an episode's end).
     #[arg(long, default_value_t = coinbench_experts::CHECKPOINT_EVERY)]
@@ -39,8 +41,6 @@ pub struct TrainExpertArgs {
     /// Start over even where a checkpoint of this training exists (it is replaced).
     #[arg(long)]
     fresh: bool,
-    #[arg(long)]
-    quiet: bool,
 }
 
 fn parse_settings(text: &str) -> Result<serde_json::Map<String, serde_json::Value>, String> {
@@ -49,11 +49,14 @@ fn parse_settings(text: &str) -> Result<serde_json::Map<String, serde_json::Valu
 
 #[derive(Args)]
 pub struct EvalExpertArgs {
+    /// Task id whose expert is scored.
+    #[arg(value_name = "TASK")]
     task: String,
+    /// Held-out episodes (seeds 20000 + k).
     #[arg(long, default_value_t = 20)]
     episodes: usize,
-    /// The experts file to add this task's entry to.
-    #[arg(long)]
+    /// The experts file to add this task's entry to (default: RESULTS/experts.json).
+    #[arg(long, value_name = "FILE")]
     out: Option<PathBuf>,
 }
 
@@ -72,7 +75,7 @@ impl ExpertsCommand {
                 if let Some(settings) = &a.sac {
                     cfg.sac = cfg.sac.with(settings)?;
                 }
-                cfg.show_progress = !a.quiet;
+                cfg.show_progress = coinbench_core::progress::show_bars();
                 (cfg.checkpoint_every, cfg.fresh) = (a.checkpoint_every, a.fresh);
                 let files = match &a.out_dir {
                     Some(dir) => ExpertFiles::in_dir(dir, &spec.id),

@@ -15,6 +15,7 @@ use tch::{nn, Device, Kind, Tensor};
 #[derive(clap::Args, Debug)]
 pub struct InfoArgs {
     /// Model id, e.g. vit-b16, vit-b16+coin, vit-l14+coin-f2, resnet50.
+    #[arg(value_name = "MODEL")]
     pub model: String,
 }
 
@@ -42,8 +43,10 @@ pub struct ConvertArgs {
     #[arg(long = "from")]
     pub from: String,
     /// The official checkpoint.
+    #[arg(value_name = "INPUT")]
     pub input: PathBuf,
     /// Output .safetensors file.
+    #[arg(value_name = "OUTPUT")]
     pub output: PathBuf,
 }
 
@@ -68,15 +71,16 @@ impl ConvertArgs {
 #[derive(clap::Args, Debug)]
 pub struct EmbedArgs {
     /// Model id, e.g. vit-b16+coin.
+    #[arg(value_name = "MODEL")]
     pub model: String,
     /// clip:PATH | mvp:PATH | vc1:PATH | r3m:PATH | vip:PATH | PATH.safetensors | none.
     #[arg(long, default_value = "none")]
     pub weights: String,
-    /// PNG images.
-    #[arg(long = "image", required = true, num_args = 1..)]
+    /// PNG images (one or more).
+    #[arg(long = "image", value_name = "PNG", required = true, num_args = 1..)]
     pub images: Vec<PathBuf>,
     /// Write the features (N×D, key `features`) to this safetensors file instead of printing them.
-    #[arg(long)]
+    #[arg(long, value_name = "FILE")]
     pub out: Option<PathBuf>,
 }
 
@@ -135,7 +139,9 @@ impl EmbedArgs {
             Some(out) => {
                 Tensor::write_safetensors(&[("features", &feats)], out)
                     .with_context(|| format!("cannot write {}", out.display()))?;
-                eprintln!("wrote {} features of {} to {}", feats.size()[0], feats.size()[1], out.display());
+                if coinbench_core::progress::show_bars() {
+                    eprintln!("wrote {} features of {} to {}", feats.size()[0], feats.size()[1], out.display());
+                }
             }
             None => {
                 for (i, p) in self.images.iter().enumerate() {

@@ -9,7 +9,7 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use clap::Args;
-use coinbench_core::Metric;
+use coinbench_core::{progress, Metric};
 use coinbench_report::regress::{Baseline, BaselineEntry, Report, Thresholds};
 use coinbench_run::job::{default_device, evaluate_checkpoint};
 
@@ -26,20 +26,20 @@ pub struct RegressArgs {
     #[arg(long)]
     update: bool,
     /// Add a checkpoint to the baseline (with --seeds and --episodes), evaluated now.
-    #[arg(long)]
+    #[arg(long, value_name = "CHECKPOINT")]
     add: Option<PathBuf>,
+    /// Comma-separated seeds the added checkpoint is evaluated on (episode k of seed s uses s + k).
     #[arg(long, value_delimiter = ',', default_value = "100")]
     seeds: Vec<u64>,
+    /// Episodes per seed of the added checkpoint (default: its run's evaluation episodes).
     #[arg(long)]
     episodes: Option<u32>,
     /// Where the JSON report goes (default: beside the baseline, `<name>.report.json`).
-    #[arg(long)]
+    #[arg(long, value_name = "FILE")]
     report: Option<PathBuf>,
     /// One-sided confidence of a flagged regression.
     #[arg(long, default_value_t = 0.95)]
     confidence: f64,
-    #[arg(long)]
-    quiet: bool,
 }
 
 /// Per-episode scores of `checkpoint` over `seeds` × `episodes` (seed-major).
@@ -47,13 +47,18 @@ fn evaluate(
     checkpoint: &std::path::Path,
     seeds: &[u64],
     episodes: Option<u32>,
-    quiet: bool,
 ) -> Result<(String, Metric, u32, Vec<f64>)> {
     let mut scores = Vec::new();
     let mut info = None;
     for &seed in seeds {
-        let (config, outcome) =
-            evaluate_checkpoint(checkpoint, None, episodes.map(|e| e as usize), Some(seed), default_device(), !quiet)?;
+        let (config, outcome) = evaluate_checkpoint(
+            checkpoint,
+            None,
+            episodes.map(|e| e as usize),
+            Some(seed),
+            default_device(),
+            progress::show_bars(),
+        )?;
         let metric = config.task.metric;
         info = Some((config.task.id.clone(), metric, outcome.episode_scores.len() as u32));
         scores.extend(outcome.episode_scores);
@@ -67,7 +72,7 @@ impl RegressArgs {
         if let Some(checkpoint) = &self.add {
             let mut baseline =
                 if self.baseline.exists() { Baseline::load(&self.baseline)? } else { Baseline::new(Vec::new()) };
-            let (task, metric, episodes, scores) = evaluate(checkpoint, &self.seeds, self.episodes, self.quiet)?;
+            let (task, metric, episodes, scores) = evaluate(checkpoint, &self.seeds, self.episodes)?;
             let entry = BaselineEntry::new(checkpoint.clone(), &task, metric, self.seeds.clone(), episodes, scores)?;
             println!(
                 "added {} ({task}): {:.1} over {} episodes",
@@ -85,7 +90,7 @@ impl RegressArgs {
             .entries
             .iter()
             .map(|e| {
-                evaluate(&e.checkpoint, &e.seeds, Some(e.episodes), self.quiet)
+                evaluate(&e.checkpoint, &e.seeds, Some(e.episodes))
                     .map(|(_, _, _, scores)| scores)
                     .map_err(|err| format!("{err:#}"))
             })

@@ -9,18 +9,18 @@ use coinbench_report::{build_tables, load_runs, plot_domain_bars, plot_learning_
 /// beside the paper's numbers, and the learning curves and bar charts.
 #[derive(clap::Args, Debug, Clone)]
 pub struct TablesArgs {
-    /// Directory of run results, searched recursively [default: RESULTS/runs, RESULTS = $COINBENCH_RESULTS or ROOT/results].
-    #[arg(long)]
+    /// Directory of run results, searched recursively (default: RESULTS/runs, RESULTS = $COINBENCH_RESULTS or ROOT/results).
+    #[arg(long, value_name = "DIR")]
     pub results: Option<PathBuf>,
-    /// Only this preset [default: one table set per preset found].
+    /// Only this preset (default: one table set per preset found).
     #[arg(long)]
     pub preset: Option<String>,
-    /// Where the tables go, under one folder per preset [default: RESULTS/tables].
-    #[arg(long)]
-    pub out: Option<PathBuf>,
-    /// Where the plots go, under one folder per preset [default: RESULTS/plots].
-    #[arg(long)]
-    pub plots_out: Option<PathBuf>,
+    /// Where the tables go, under one folder per preset (default: RESULTS/tables).
+    #[arg(long, value_name = "DIR")]
+    pub out_dir: Option<PathBuf>,
+    /// Where the plots go, under one folder per preset (default: RESULTS/plots).
+    #[arg(long, value_name = "DIR")]
+    pub plots_dir: Option<PathBuf>,
     /// Skip the plots.
     #[arg(long)]
     pub no_plots: bool,
@@ -34,8 +34,8 @@ impl TablesArgs {
         // The results directory of every other command (COINBENCH_RESULTS or ROOT/results).
         let root = coinbench_core::paths::results_dir();
         let results = self.results.unwrap_or_else(|| root.join("runs"));
-        let out = self.out.unwrap_or_else(|| root.join("tables"));
-        let plots_out = self.plots_out.unwrap_or_else(|| root.join("plots"));
+        let out = self.out_dir.unwrap_or_else(|| root.join("tables"));
+        let plots_out = self.plots_dir.unwrap_or_else(|| root.join("plots"));
         if self.expected_seeds == 0 {
             bail!("--expected-seeds must be at least 1");
         }

@@ -4,14 +4,17 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use clap::{Args, Subcommand};
+use coinbench_core::progress;
 use coinbench_core::stats::{mean, sample_std};
-use coinbench_core::TaskSpec;
-use coinbench_demos::store::{inspect, DemoStore};
+use coinbench_core::{Metric, TaskSpec};
+use coinbench_demos::store::{inspect, inspect_json, DemoStore};
+use coinbench_report::schema::RunResult;
 use coinbench_run::job::{
     default_device, demos_dir, evaluate_checkpoint_recording, generate_demos, run_seed, RunRequest,
 };
 use coinbench_run::metrics::Mirror;
 use coinbench_run::preset::Preset;
+use coinbench_train::evaluate::EvalOutcome;
 use coinbench_train::recording::Recorder;
 use coinbench_train::trainer::Strategy;
 
@@ -19,6 +22,7 @@ use coinbench_train::trainer::Strategy;
 #[derive(Args, Clone)]
 pub struct RunArgs {
     /// Task id (see `coinbench tasks`).
+    #[arg(value_name = "TASK")]
     pub task: String,
     /// Preset: paper (the full protocol), smoke (minutes on a CPU), tiny (tests), a file
     /// envs/presets/NAME.json, or a path to a preset file.
@@ -36,7 +40,8 @@ pub struct RunArgs {
     /// asks for) instead of the preset's.
     #[arg(long, value_name = "DIR")]
     pub demos: Option<PathBuf>,
-    /// Model id, e.g. vit-b16, vit-b16+coin, resnet50 (default: the preset's).
+    /// Model id, e.g. vit-b16, vit-b16+coin, resnet50, or `random` for uniform random
+    /// actions (default: the preset's).
     #[arg(long)]
     pub model: Option<String>,
     /// frozen, finetune or peft (default: the preset's).
@@ -60,9 +65,6 @@ pub struct RunArgs {
     /// saw (`seed<S>.best.apng`, replaced when a later evaluation becomes the best).
     #[arg(long)]
     pub video: bool,
-    /// No progress bars.
-    #[arg(long)]
-    pub quiet: bool,
 }
 
 impl RunArgs {
@@ -71,7 +73,11 @@ impl RunArgs {
     }
 
     /// With `--print-config`: prints the preset as it runs the task; true when it did.
+    /// A mistyped `--model` is refused here, before anything is printed or run.
     fn printed_config(&self) -> Result<bool> {
+        if let Some(model) = self.model.as_deref().filter(|&m| m != coinbench_report::schema::RANDOM_ACTOR) {
+            coinbench_models::ModelId::parse(model)?;
+        }
         if self.print_config {
             let preset = self.preset()?.for_task(&TaskSpec::load(&self.task)?)?;
             println!("{}", serde_json::to_string_pretty(&preset)?);
@@ -91,7 +97,7 @@ impl RunArgs {
             device: default_device(),
             force: self.force,
             resume: self.resume,
-            show_progress: !self.quiet,
+            show_progress: progress::show_bars(),
             demos: self.demos.clone(),
             log: self.log.clone(),
             video: self.video,
@@ -104,9 +110,13 @@ impl RunArgs {
 pub struct EvalArgs {
     #[command(flatten)]
     run: RunArgs,
-    /// Comma-separated seeds (default: the preset's, 100,200,300).
+    /// Comma-separated seeds, one run each (default: the preset's, 100,200,300).
     #[arg(long, value_delimiter = ',')]
     seeds: Option<Vec<u64>>,
+    /// Print one JSON object (the preset as applied; per seed its best score and epoch and
+    /// every evaluation; the mean and std) instead of the lines, which go to stderr.
+    #[arg(long)]
+    json: bool,
 }
 
 impl EvalArgs {
@@ -118,12 +128,12 @@ impl EvalArgs {
         let preset = self.run.preset()?;
         let spec = TaskSpec::load(&self.run.task)?;
         let seeds = self.seeds.clone().unwrap_or_else(|| preset.seeds.clone());
-        let mut scores = Vec::new();
+        let mut results = Vec::new();
         for &seed in &seeds {
             let req = self.run.request(seed)?;
             let result = run_seed(&req)?;
             let best = result.best.context("the run finished without an evaluation")?;
-            println!(
+            let line = format!(
                 "{} {} {} seed {seed}: best {} {:.1} at epoch {}",
                 spec.id,
                 req.model,
@@ -132,28 +142,80 @@ impl EvalArgs {
                 best.score,
                 best.epoch
             );
-            scores.push(best.score);
+            self.say(line);
+            results.push(result);
         }
         // The tables' own statistics: mean and sample std over seeds.
+        let scores: Vec<f64> = results.iter().filter_map(|r| r.best).map(|b| b.score).collect();
         let mean = mean(&scores).unwrap_or(f64::NAN);
         let std = sample_std(&scores).unwrap_or(0.0);
+        let seconds = started.elapsed().as_secs_f64();
+        if self.json {
+            let preset = preset.for_task(&spec)?;
+            println!("{}", serde_json::to_string_pretty(&eval_json(&spec, &preset, &results, mean, std, seconds))?);
+            return Ok(());
+        }
         println!(
-            "{} [{} preset]: {} {mean:.1} ± {std:.1} over seeds {:?} ({:.0} s)",
+            "{} [{} preset]: {} {mean:.1} ± {std:.1} over seeds {:?} ({seconds:.0} s)",
             spec.id,
             preset.name,
             spec.metric.name(),
-            seeds,
-            started.elapsed().as_secs_f64()
+            seeds
         );
         Ok(())
     }
+
+    /// A line of the human-readable answer: on stdout, or with `--json` on stderr (unless `--quiet`).
+    fn say(&self, line: String) {
+        if !self.json {
+            println!("{line}");
+        } else if progress::show_bars() {
+            eprintln!("{line}");
+        }
+    }
+}
+
+/// `eval --json`: the job's answer as one object.
+fn eval_json(
+    spec: &TaskSpec,
+    preset: &Preset,
+    results: &[RunResult],
+    mean: f64,
+    std: f64,
+    seconds: f64,
+) -> serde_json::Value {
+    let seeds: Vec<serde_json::Value> = results
+        .iter()
+        .map(|r| {
+            serde_json::json!({
+                "seed": r.seed,
+                "best_score": r.best.map(|b| b.score),
+                "best_epoch": r.best.map(|b| b.epoch),
+                "evaluations": r.evaluations,
+            })
+        })
+        .collect();
+    let first = results.first();
+    serde_json::json!({
+        "task": spec.id,
+        "metric": spec.metric.name(),
+        "model": first.map(|r| r.model.clone()),
+        "strategy": first.map(|r| r.strategy),
+        "preset": preset,
+        "seeds": seeds,
+        "mean": mean,
+        "std": std,
+        "seconds": seconds,
+    })
 }
 
 /// Train one seed (BC, evaluated on CortexBench's schedule: after 6, 11, …, 96 and 100 of 100 epochs).
+/// Prints the run's result as JSON (what `results/runs/…/seed<S>.json` holds).
 #[derive(Args)]
 pub struct TrainArgs {
     #[command(flatten)]
     run: RunArgs,
+    /// The run's seed: the policy's initialisation, the data order and the evaluation episodes.
     #[arg(long, default_value_t = 100)]
     seed: u64,
 }
@@ -172,11 +234,14 @@ impl TrainArgs {
 /// Evaluate a saved checkpoint (a directory under results/checkpoints/).
 #[derive(Args)]
 pub struct EvaluateArgs {
+    /// The checkpoint directory (results/checkpoints/<preset>/<task>/<row>/seed<S>).
+    #[arg(value_name = "CHECKPOINT")]
     checkpoint: PathBuf,
     /// Evaluation episodes (default: the run's).
     #[arg(long)]
     episodes: Option<usize>,
-    /// Evaluate on another task (its action and proprio sizes must fit the checkpoint).
+    /// Evaluate on another task (its action and proprio sizes must fit the checkpoint)
+    /// (default: the checkpoint's task).
     #[arg(long)]
     task: Option<String>,
     /// Seed of the evaluation episodes (default: the run's; episode k uses seed + k).
@@ -187,8 +252,10 @@ pub struct EvaluateArgs {
     /// named by episode, seed and score: `episode03_seed103_success.apng`.
     #[arg(long, value_name = "DIR")]
     video: Option<PathBuf>,
+    /// Print one JSON object (checkpoint, task, metric, score and every episode's seed,
+    /// score, return, success and steps) instead of the summary line.
     #[arg(long)]
-    quiet: bool,
+    json: bool,
 }
 
 impl EvaluateArgs {
@@ -202,13 +269,7 @@ impl EvaluateArgs {
             Recorder::new(usize::MAX, |episode| {
                 let path = dir.join(episode.file_name());
                 episode.write_apng(&path)?;
-                written.push(format!(
-                    "{}: {} frames of {}×{}",
-                    path.display(),
-                    episode.num_frames(),
-                    episode.width,
-                    episode.height
-                ));
+                written.push((path, episode.num_frames(), episode.width, episode.height));
                 Ok(())
             })
         });
@@ -218,13 +279,20 @@ impl EvaluateArgs {
             self.episodes,
             self.seed,
             default_device(),
-            !self.quiet,
+            progress::show_bars(),
             recorder.as_mut(),
         )?;
         drop(recorder);
         written.sort();
-        for line in &written {
-            println!("{line}");
+        if self.json {
+            let videos: Vec<&PathBuf> = written.iter().map(|(path, ..)| path).collect();
+            let task = self.task.clone().unwrap_or_else(|| config.task.id.clone());
+            let json = evaluate_json(&self.checkpoint, &task, config.task.metric, &outcome, config.best_score, &videos);
+            println!("{}", serde_json::to_string_pretty(&json)?);
+            return Ok(());
+        }
+        for (path, frames, width, height) in &written {
+            println!("{}: {frames} frames of {width}×{height}", path.display());
         }
         let recorded = config.best_score.map(|s| format!("{s:.1}")).unwrap_or_else(|| "-".into());
         println!(
@@ -236,6 +304,41 @@ impl EvaluateArgs {
         );
         Ok(())
     }
+}
+
+/// `evaluate --json`: the evaluation and each of its episodes. `success` is null where the
+/// task is scored by return.
+fn evaluate_json(
+    checkpoint: &std::path::Path,
+    task: &str,
+    metric: Metric,
+    outcome: &EvalOutcome,
+    recorded_score: Option<f64>,
+    videos: &[&PathBuf],
+) -> serde_json::Value {
+    let episodes: Vec<serde_json::Value> = (0..outcome.episode_scores.len())
+        .map(|k| {
+            let score = outcome.episode_scores[k];
+            serde_json::json!({
+                "seed": outcome.episode_seeds[k],
+                "score": score,
+                "return": outcome.episode_returns[k],
+                "success": (metric == Metric::Success).then_some(score > 0.0),
+                "steps": outcome.episode_steps[k],
+            })
+        })
+        .collect();
+    serde_json::json!({
+        "checkpoint": checkpoint,
+        "task": task,
+        "metric": metric.name(),
+        "score": outcome.score,
+        "recorded_score": recorded_score,
+        "episodes": episodes,
+        "env_steps": outcome.env_steps,
+        "wall_s": outcome.wall_s,
+        "videos": videos,
+    })
 }
 
 /// `--video DIR`: made if missing, before anything runs; a path that is not a directory
@@ -251,54 +354,71 @@ fn make_video_dir(dir: &std::path::Path) -> Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating --video directory {}", dir.display()))
 }
 
+/// The demo store a `demos` command works on: the task's, under a preset.
+#[derive(Args)]
+pub struct StoreArgs {
+    /// Task id (see `coinbench tasks`).
+    #[arg(value_name = "TASK")]
+    task: String,
+    /// The preset whose store it is (its demo count, horizon and render settings).
+    #[arg(long, default_value = "smoke")]
+    preset: String,
+}
+
 #[derive(Subcommand)]
 pub enum DemosCommand {
     /// Make demos with the task's expert (only successful episodes are kept).
     Generate {
-        task: String,
-        #[arg(long, default_value = "smoke")]
-        preset: String,
+        #[command(flatten)]
+        store: StoreArgs,
         /// Replace an existing store (kept until the new one is complete).
         #[arg(long)]
         force: bool,
-        #[arg(long)]
-        quiet: bool,
     },
     /// Import a CortexBench pickle (a list of path dicts).
     Import {
-        task: String,
+        #[command(flatten)]
+        store: StoreArgs,
+        /// The CortexBench pickle file (a list of path dicts with images, actions and proprio).
+        #[arg(value_name = "PICKLE")]
         pickle: PathBuf,
-        #[arg(long, default_value = "smoke")]
-        preset: String,
     },
     /// Show what a store holds; --verify checks every checksum.
     Inspect {
+        /// Task id (its store under the preset), or a store directory.
+        #[arg(value_name = "TASK")]
         task: String,
+        /// The preset whose store is shown.
         #[arg(long, default_value = "smoke")]
         preset: String,
+        /// Re-hash every file and fail if a checksum does not match.
         #[arg(long)]
         verify: bool,
+        /// Print one JSON object (the store's header and every episode's seed, steps,
+        /// return and success) instead of the summary.
+        #[arg(long)]
+        json: bool,
     },
 }
 
 impl DemosCommand {
     pub fn run(self) -> Result<()> {
         match self {
-            DemosCommand::Generate { task, preset, force, quiet } => {
-                let preset = Preset::named(&preset)?;
-                let spec = TaskSpec::load(&task)?;
-                let store = generate_demos(&preset, &spec, force, !quiet)?;
+            DemosCommand::Generate { store, force } => {
+                let preset = Preset::named(&store.preset)?;
+                let spec = TaskSpec::load(&store.task)?;
+                let store = generate_demos(&preset, &spec, force, progress::show_bars())?;
                 println!("{}", inspect(&store));
             }
-            DemosCommand::Import { task, pickle, preset } => {
-                let preset = Preset::named(&preset)?;
-                let spec = TaskSpec::load(&task)?;
+            DemosCommand::Import { store, pickle } => {
+                let preset = Preset::named(&store.preset)?;
+                let spec = TaskSpec::load(&store.task)?;
                 let preset = preset.for_task(&spec)?;
                 let dir = demos_dir(&preset, &spec.id);
                 let store = coinbench_demos::import::import_demos(&dir, &preset.task(&spec), &preset.render, &pickle)?;
                 println!("{}", inspect(&store));
             }
-            DemosCommand::Inspect { task, preset, verify } => {
+            DemosCommand::Inspect { task, preset, verify, json } => {
                 let preset = Preset::named(&preset)?;
                 let dir =
                     if std::path::Path::new(&task).is_dir() { PathBuf::from(&task) } else { demos_dir(&preset, &task) };
@@ -306,7 +426,11 @@ impl DemosCommand {
                 if verify {
                     store.verify()?;
                 }
-                println!("{}", inspect(&store));
+                if json {
+                    println!("{}", serde_json::to_string_pretty(&inspect_json(&store))?);
+                } else {
+                    println!("{}", inspect(&store));
+                }
             }
         }
         Ok(())
@@ -318,6 +442,7 @@ impl DemosCommand {
 #[derive(Args)]
 pub struct ProtocolArgs {
     /// Task id (see `coinbench tasks`); all tasks when omitted.
+    #[arg(value_name = "TASK")]
     task: Option<String>,
     /// Preset whose values are shown (its own changes are marked as the preset's).
     #[arg(long, default_value = "paper")]

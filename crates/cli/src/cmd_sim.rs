@@ -49,10 +49,13 @@ impl TasksArgs {
 #[derive(Args)]
 pub struct RenderArgs {
     /// Task id (see `coinbench tasks`).
+    #[arg(value_name = "TASK")]
     task: String,
+    /// The seed the env is reset with.
     #[arg(long, default_value_t = 100)]
     seed: u64,
-    #[arg(long)]
+    /// The PNG file to write.
+    #[arg(long, value_name = "FILE")]
     out: PathBuf,
     /// Shadows, reflections and multisampling off (the smoke preset's settings).
     #[arg(long)]

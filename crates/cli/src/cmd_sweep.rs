@@ -59,13 +59,13 @@ impl From<Launcher> for LauncherKind {
 
 #[derive(Args)]
 struct LaunchArgs {
-    /// Where the runs go.
+    /// Where the runs go (default: local; `resume`: the launcher last used).
     #[arg(long, value_enum)]
     launcher: Option<Launcher>,
     /// Print the runs (and the sbatch script) and start nothing.
     #[arg(long)]
     dry_run: bool,
-    /// Runs at once with the local launcher [default: from the cores, or GPUs where runs need them].
+    /// Runs at once with the local launcher (default: from the cores, or GPUs where runs need them).
     #[arg(long)]
     jobs: Option<usize>,
     /// Tries after a failure, instead of the sweep file's `retries`.
@@ -89,6 +89,7 @@ pub struct SweepArgs {
     #[command(subcommand)]
     command: Option<SweepCommand>,
     /// The sweep file.
+    #[arg(value_name = "SPEC")]
     spec: Option<PathBuf>,
     #[command(flatten)]
     launch: LaunchArgs,
@@ -100,6 +101,8 @@ pub struct SweepArgs {
 enum SweepCommand {
     /// Progress of each run, from the results and from squeue/sacct.
     Status {
+        /// The sweep file.
+        #[arg(value_name = "SPEC")]
         spec: PathBuf,
         /// Every run as JSON.
         #[arg(long)]
@@ -109,6 +112,8 @@ enum SweepCommand {
     },
     /// Launch again only the runs that are missing, interrupted or failed (launcher: the last one used).
     Resume {
+        /// The sweep file.
+        #[arg(value_name = "SPEC")]
         spec: PathBuf,
         #[command(flatten)]
         launch: LaunchArgs,
@@ -118,7 +123,10 @@ enum SweepCommand {
     /// One run of a submission: what each Slurm array task and local pool slot runs.
     #[command(hide = true)]
     RunOne {
+        /// The submission file the launcher wrote (the runs, in array order).
+        #[arg(value_name = "SUBMISSION")]
         submission: PathBuf,
+        /// The run's place in the submission (the Slurm array index).
         #[arg(long)]
         index: usize,
     },

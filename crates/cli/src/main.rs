@@ -2,6 +2,7 @@
 //! its concern; this file only dispatches.
 
 use clap::{Parser, Subcommand};
+use coinbench_core::progress;
 
 mod cmd_analyze;
 mod cmd_bench;
@@ -24,6 +25,30 @@ mod malloc;
 struct Cli {
     #[command(subcommand)]
     command: Command,
+    #[command(flatten)]
+    verbosity: Verbosity,
+}
+
+/// How much every command says on stderr; given anywhere on the command line.
+#[derive(clap::Args)]
+struct Verbosity {
+    /// No progress bars and no informational lines on stderr (errors and warnings still print).
+    #[arg(long, short, global = true, conflicts_with = "verbose")]
+    quiet: bool,
+    /// Besides the progress bars, a line per trained epoch (loss, learning rates, seconds,
+    /// samples/s), per evaluated episode (seed, score, return, steps) and per demo episode.
+    #[arg(long, short, global = true)]
+    verbose: bool,
+}
+
+impl Verbosity {
+    fn level(&self) -> progress::Level {
+        match (self.quiet, self.verbose) {
+            (true, _) => progress::Level::Quiet,
+            (_, true) => progress::Level::Verbose,
+            _ => progress::Level::Normal,
+        }
+    }
 }
 
 #[derive(Subcommand)]
@@ -81,7 +106,7 @@ fn exit_quietly_on_a_closed_stdout() {
             .or_else(|| info.payload().downcast_ref::<&str>().copied())
             .unwrap_or("");
         if message.starts_with("failed printing to stdout") && message.contains("Broken pipe") {
-            std::process::exit(141);
+            std::process::exit(CLOSED_STDOUT_EXIT_CODE);
         }
         default_hook(info)
     }));
@@ -91,6 +116,7 @@ fn main() {
     malloc::keep_freed_memory();
     exit_quietly_on_a_closed_stdout();
     let cli = Cli::parse();
+    progress::set_level(cli.verbosity.level());
     let result = match cli.command {
         Command::Tasks(a) => a.run(),
         Command::Render(a) => a.run(),
@@ -111,6 +137,55 @@ fn main() {
     };
     if let Err(err) = result {
         eprintln!("error: {err:#}");
-        std::process::exit(1);
+        std::process::exit(ERROR_EXIT_CODE);
+    }
+}
+
+/// The exit code of a command that failed with an error. The others: 2, a bad command
+/// line (clap's); [`cmd_regress::REGRESSION_EXIT_CODE`]; [`CLOSED_STDOUT_EXIT_CODE`].
+const ERROR_EXIT_CODE: i32 = 1;
+
+/// The status a shell gives a tool that SIGPIPE ended (128 + 13).
+const CLOSED_STDOUT_EXIT_CODE: i32 = 141;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::CommandFactory;
+
+    /// Every argument of every command, hidden ones included, with the path to it, that
+    /// has no help line (clap's own --help and --version aside).
+    fn undocumented(command: &clap::Command, path: &str, found: &mut Vec<String>) {
+        let path = format!("{path} {}", command.get_name());
+        for arg in command.get_arguments() {
+            let own = ["help", "version"].contains(&arg.get_id().as_str());
+            if !own && arg.get_help().is_none() {
+                found.push(format!("{path} {}", arg.get_id()));
+            }
+        }
+        for sub in command.get_subcommands().filter(|s| s.get_name() != "help") {
+            if sub.get_about().is_none() {
+                found.push(format!("{path} {} (the command itself)", sub.get_name()));
+            }
+            undocumented(sub, &path, found);
+        }
+    }
+
+    #[test]
+    fn every_argument_of_every_command_has_a_help_line() {
+        Cli::command().debug_assert();
+        let mut found = Vec::new();
+        undocumented(&Cli::command(), "", &mut found);
+        assert!(found.is_empty(), "arguments without a help line:\n{}", found.join("\n"));
+    }
+
+    #[test]
+    fn quiet_and_verbose_reach_every_command_and_exclude_each_other() {
+        let cli = Cli::try_parse_from(["coinbench", "tasks", "--quiet"]).unwrap();
+        assert_eq!(cli.verbosity.level(), progress::Level::Quiet);
+        let cli = Cli::try_parse_from(["coinbench", "-v", "demos", "inspect", "dmc-reacher-easy"]).unwrap();
+        assert_eq!(cli.verbosity.level(), progress::Level::Verbose);
+        let both = Cli::try_parse_from(["coinbench", "eval", "dmc-reacher-easy", "-q", "-v"]);
+        assert_eq!(both.err().map(|e| e.exit_code()), Some(2));
     }
 }

@@ -34,7 +34,7 @@ fn store() -> &'static PathBuf {
 }
 
 fn analyze(args: &[&str], out: &Path) -> String {
-    let output = coinbench().arg("analyze").args(args).arg("--out").arg(out).output().unwrap();
+    let output = coinbench().arg("analyze").args(args).arg("--out-dir").arg(out).output().unwrap();
     let stderr = String::from_utf8_lossy(&output.stderr).into_owned();
     assert!(output.status.success(), "coinbench analyze {args:?} failed:\n{stderr}");
     String::from_utf8_lossy(&output.stdout).into_owned() + &stderr
@@ -92,7 +92,7 @@ fn a_missing_store_says_how_to_make_one() {
     let results = tempfile::tempdir().unwrap();
     let output = coinbench()
         .env("COINBENCH_RESULTS", results.path())
-        .args(["analyze", "equivariance", "vit-ti16", "--task", "metaworld-hammer"])
+        .args(["analyze", "equivariance", "vit-ti16", "--tasks", "metaworld-hammer"])
         .output()
         .unwrap();
     assert!(!output.status.success());

@@ -1,6 +1,47 @@
-//! Progress bars for long work (demo generation, epochs, evaluation episodes).
+//! Progress bars for long work (demo generation, epochs, evaluation episodes), and the
+//! process's verbosity (`--quiet`, `--verbose`), set once by the command line.
 
-use indicatif::{ProgressBar, ProgressStyle};
+use std::sync::atomic::{AtomicU8, Ordering};
+
+pub use indicatif::ProgressBar;
+use indicatif::ProgressStyle;
+
+/// How much a command says on stderr besides its errors and warnings.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+pub enum Level {
+    /// `--quiet`: no progress bars, no informational lines.
+    Quiet = 0,
+    /// The default: progress bars and a line per evaluation.
+    Normal = 1,
+    /// `--verbose`: also a line per trained epoch and per evaluated episode.
+    Verbose = 2,
+}
+
+/// The process-wide level: one setting the whole command reads, so that a flag given
+/// once on the command line reaches the trainer and the evaluator without being passed down.
+static LEVEL: AtomicU8 = AtomicU8::new(Level::Normal as u8);
+
+pub fn set_level(level: Level) {
+    LEVEL.store(level as u8, Ordering::Relaxed);
+}
+
+pub fn level() -> Level {
+    match LEVEL.load(Ordering::Relaxed) {
+        0 => Level::Quiet,
+        1 => Level::Normal,
+        _ => Level::Verbose,
+    }
+}
+
+/// Whether progress bars and informational lines are shown (everything but `--quiet`).
+pub fn show_bars() -> bool {
+    level() >= Level::Normal
+}
+
+/// Whether the per-epoch and per-episode lines are printed (`--verbose`).
+pub fn verbose() -> bool {
+    level() == Level::Verbose
+}
 
 /// A bar of `len` steps labelled `what`, or a hidden one when `show` is false
 /// (tests, or output that is not a terminal the user watches).

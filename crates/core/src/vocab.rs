@@ -118,3 +118,45 @@ impl std::str::FromStr for Strategy {
         }
     }
 }
+
+/// The candidate closest to a mistyped `given` (fewest single-character edits, case
+/// ignored), if it is close enough to be what was meant: at most a third of its length away.
+pub fn nearest<'a, S: AsRef<str>>(given: &str, candidates: &'a [S]) -> Option<&'a str> {
+    let given = given.to_ascii_lowercase();
+    candidates
+        .iter()
+        .map(|c| (edit_distance(&given, &c.as_ref().to_ascii_lowercase()), c.as_ref()))
+        .min_by_key(|(distance, _)| *distance)
+        .filter(|(distance, candidate)| *distance > 0 && *distance * 3 <= candidate.chars().count().max(3))
+        .map(|(_, candidate)| candidate)
+}
+
+/// Levenshtein distance between `a` and `b`, in characters.
+fn edit_distance(a: &str, b: &str) -> usize {
+    let b: Vec<char> = b.chars().collect();
+    let mut row: Vec<usize> = (0..=b.len()).collect();
+    for (i, ca) in a.chars().enumerate() {
+        let mut diagonal = row[0];
+        row[0] = i + 1;
+        for (j, &cb) in b.iter().enumerate() {
+            let substituted = diagonal + usize::from(ca != cb);
+            diagonal = row[j + 1];
+            row[j + 1] = substituted.min(row[j] + 1).min(diagonal + 1);
+        }
+    }
+    row[b.len()]
+}
+
+#[cfg(test)]
+mod nearest_tests {
+    use super::nearest;
+
+    #[test]
+    fn a_typo_finds_the_id_it_meant_and_nonsense_finds_none() {
+        let ids = ["vit-ti16", "vit-b16", "vit-b16+coin", "resnet50"];
+        assert_eq!(nearest("vit-tiny16", &ids), Some("vit-ti16"));
+        assert_eq!(nearest("VIT-B16+COIN", &ids), None, "an exact match (case aside) is no typo");
+        assert_eq!(nearest("resnet-50", &ids), Some("resnet50"));
+        assert_eq!(nearest("alexnet", &ids), None);
+    }
+}

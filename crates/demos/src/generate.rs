@@ -101,7 +101,22 @@ struct Players<'a> {
     crop: usize,
 }
 
-impl Players<'_> {
+impl<'a> Players<'a> {
+    /// One player per env of `vector`, none playing yet.
+    fn new(cfg: &'a GenerateConfig, vector: VecEnv, expert: Expert, crop: usize) -> Self {
+        let n = vector.num_envs();
+        Players {
+            cfg,
+            vector,
+            expert,
+            recordings: (0..n).map(|_| Recording::default()).collect(),
+            active: vec![false; n],
+            attempts: 0,
+            next_seed: DEMO_SEED_BASE,
+            crop,
+        }
+    }
+
     /// Starts the next attempt in each env of `envs`, while attempts are left; the
     /// expert forgets the env's last episode (a fresh expert has none).
     fn start(&mut self, envs: &[usize], reset_expert: bool) -> Result<()> {
@@ -182,6 +197,18 @@ fn generated_meta(cfg: &GenerateConfig, expert: &Expert, crop: usize) -> DemoMet
     }
 }
 
+/// `--verbose`'s line for an expert episode that ended, kept in the store or not.
+fn say_episode(bar: &coinbench_core::progress::ProgressBar, spec: &TaskSpec, rec: &Recording, score: f64, kept: bool) {
+    if coinbench_core::progress::verbose() {
+        let ret: f64 = rec.rewards.iter().map(|&x| x as f64).sum();
+        let (seed, steps, metric) = (rec.seed, rec.successes.len(), spec.metric.name());
+        let fate = if kept { "kept" } else { "dropped" };
+        bar.suspend(|| {
+            eprintln!("{} demo seed {seed}: {metric} {score:.1}, return {ret:.2}, {steps} steps, {fate}", spec.id)
+        });
+    }
+}
+
 /// Generates `cfg.episodes` demos into a new store at `out` (written atomically).
 pub fn generate(cfg: &GenerateConfig, out: &Path) -> Result<(DemoStore, GenerationReport)> {
     let started = std::time::Instant::now();
@@ -196,16 +223,7 @@ pub fn generate(cfg: &GenerateConfig, out: &Path) -> Result<(DemoStore, Generati
     let mut writer = DemoWriter::create(out, generated_meta(cfg, &expert, crop))?;
     let bar = coinbench_core::progress::bar(cfg.show_progress, cfg.episodes, &format!("demos {}", spec.id));
 
-    let mut players = Players {
-        cfg,
-        vector,
-        expert,
-        recordings: (0..n).map(|_| Recording::default()).collect(),
-        active: vec![false; n],
-        attempts: 0,
-        next_seed: DEMO_SEED_BASE,
-        crop,
-    };
+    let mut players = Players::new(cfg, vector, expert, crop);
     let (mut scores_all, mut scores_kept) = (Vec::new(), Vec::new());
     players.start(&(0..n).collect::<Vec<_>>(), false)?;
     while writer.num_episodes() < cfg.episodes && players.active.iter().any(|&a| a) {
@@ -219,7 +237,9 @@ pub fn generate(cfg: &GenerateConfig, out: &Path) -> Result<(DemoStore, Generati
             let score = spec.episode_score(ret, &rec.successes);
             let success = spec.episode_succeeded(&rec.successes);
             scores_all.push(score);
-            if (spec.demo_keep == DemoKeep::All || success) && writer.num_episodes() < cfg.episodes {
+            let kept = (spec.demo_keep == DemoKeep::All || success) && writer.num_episodes() < cfg.episodes;
+            say_episode(&bar, spec, rec, score, kept);
+            if kept {
                 writer
                     .push_episode(&EpisodeData {
                         seed: rec.seed,

@@ -867,3 +867,39 @@ pub fn inspect(store: &DemoStore) -> String {
     line(format!("seeds        {}{more}", seeds.join(", ")));
     out
 }
+
+/// What [`inspect`] shows, as one JSON object for `demos inspect --json`: the store's
+/// header (task, source, expert, render, files), whether its checksums hold, and every
+/// episode's seed, length, return and success (not its initial state).
+pub fn inspect_json(store: &DemoStore) -> serde_json::Value {
+    let meta = store.meta();
+    let episodes: Vec<serde_json::Value> = meta
+        .episodes
+        .iter()
+        .map(|e| serde_json::json!({ "seed": e.seed, "steps": e.len, "return": e.ret, "success": e.success }))
+        .collect();
+    let checksums = match store.verify() {
+        Ok(()) => "ok".to_string(),
+        Err(e) => format!("FAILED: {e:#}"),
+    };
+    serde_json::json!({
+        "dir": store.dir(),
+        "task": meta.task,
+        "domain": meta.domain,
+        "source": meta.source,
+        "expert": meta.expert,
+        "action_noise": meta.action_noise,
+        "horizon": meta.horizon,
+        "keep": meta.keep,
+        "frames": store.num_frames(),
+        "frame_shape": meta.frame_shape,
+        "action_dim": meta.action_dim,
+        "proprio_dim": meta.proprio_dim,
+        "render": meta.render,
+        "files": meta.files,
+        "checksums": checksums,
+        "num_episodes": episodes.len(),
+        "successes": meta.episodes.iter().filter(|e| e.success).count(),
+        "episodes": episodes,
+    })
+}

@@ -361,9 +361,13 @@ impl ModelId {
             None => (body, None),
         };
         let invalid = || {
+            let ids = Self::valid_ids();
+            let nearest = coinbench_core::vocab::nearest(body, &ids)
+                .map(|id| format!("did you mean '{id}'? "))
+                .unwrap_or_default();
             anyhow::anyhow!(
-                "unknown model id '{s}'; valid ids: {} (optionally with @clip, @clip-proj or @timm)",
-                Self::valid_ids().join(", ")
+                "unknown model id '{s}'; {nearest}valid ids: {} (optionally with @clip, @clip-proj or @timm)",
+                ids.join(", ")
             )
         };
         let backbone =

@@ -143,16 +143,18 @@ pub fn ensure_demos(preset: &Preset, spec: &TaskSpec, show_progress: bool) -> Re
             show_progress,
         };
         let (_, quality) = generate(&cfg, &dir)?;
-        eprintln!(
-            "{}: {} demos kept of {} attempts; expert {} {:.1} over all, {:.1} over kept ({:.0} s)",
-            spec.id,
-            quality.kept,
-            quality.attempts,
-            quality.metric,
-            quality.score_all,
-            quality.score_kept,
-            quality.wall_s
-        );
+        if show_progress {
+            eprintln!(
+                "{}: {} demos kept of {} attempts; expert {} {:.1} over all, {:.1} over kept ({:.0} s)",
+                spec.id,
+                quality.kept,
+                quality.attempts,
+                quality.metric,
+                quality.score_all,
+                quality.score_kept,
+                quality.wall_s
+            );
+        }
     }
     let store = DemoStore::open(&dir)?;
     store.verify_once()?;
@@ -582,6 +584,9 @@ pub fn run_seed(req: &RunRequest) -> Result<RunResult> {
         &store,
         &mut |epoch, optimizer| run.on_eval(epoch, optimizer, m, &mut evaluator, train_cfg.crop),
         &mut |report| {
+            if coinbench_core::progress::verbose() {
+                eprintln!("{run_name}: {}", epoch_line(report));
+            }
             if let Err(e) = metrics.append(report) {
                 eprintln!("{}: could not append to the metrics log: {e:#}", task.id);
             }
@@ -589,6 +594,15 @@ pub fn run_seed(req: &RunRequest) -> Result<RunResult> {
     );
     drop(evaluator);
     run.finish(trained.map(|_| ()))
+}
+
+/// `--verbose`'s line for a trained epoch: what the metrics log records of it.
+fn epoch_line(report: &coinbench_train::trainer::EpochReport) -> String {
+    let encoder_lr = report.encoder_lr.map_or("frozen".to_string(), |lr| format!("{lr:.2e}"));
+    format!(
+        "epoch {} loss {:.5}, encoder lr {encoder_lr}, policy lr {:.2e}, {:.1} s, {:.1} samples/s",
+        report.epoch, report.mean_loss, report.policy_lr, report.seconds, report.samples_per_s
+    )
 }
 
 /// The config a run records before it trains (its best epoch and score are added as it goes).

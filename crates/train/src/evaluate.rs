@@ -129,6 +129,8 @@ pub struct EvalOutcome {
     pub episode_scores: Vec<f64>,
     pub episode_returns: Vec<f64>,
     pub episode_seeds: Vec<u64>,
+    /// Policy steps each episode ran (its horizon, or fewer where the env ended it).
+    pub episode_steps: Vec<usize>,
     pub env_steps: usize,
     pub wall_s: f64,
 }
@@ -166,9 +168,25 @@ struct Episodes<'a, 'r> {
     slots: Vec<Slot>,
     scores: Vec<f64>,
     returns: Vec<f64>,
+    steps: Vec<usize>,
     next: usize,
     seeds: &'a [u64],
     recorder: Option<&'a mut Recorder<'r>>,
+}
+
+impl<'a, 'r> Episodes<'a, 'r> {
+    /// `seeds.len()` episodes to play on `envs` envs, none started.
+    fn new(envs: usize, seeds: &'a [u64], recorder: Option<&'a mut Recorder<'r>>) -> Self {
+        Episodes {
+            slots: vec![Slot { episode: None, ret: 0.0, successes: Vec::new() }; envs],
+            scores: vec![f64::NAN; seeds.len()],
+            returns: vec![f64::NAN; seeds.len()],
+            steps: vec![0; seeds.len()],
+            next: 0,
+            seeds,
+            recorder,
+        }
+    }
 }
 
 /// Which episodes an evaluation runs: those of evaluation `evaluation` (0-based) of a
@@ -246,14 +264,7 @@ impl Evaluator {
         let n = self.vector.num_envs();
         let bar = coinbench_core::progress::bar(self.setup.show_progress, episodes, "eval episodes");
 
-        let mut book = Episodes {
-            slots: vec![Slot { episode: None, ret: 0.0, successes: Vec::new() }; n],
-            scores: vec![f64::NAN; episodes],
-            returns: vec![f64::NAN; episodes],
-            next: 0,
-            seeds: episode_seeds,
-            recorder,
-        };
+        let mut book = Episodes::new(n, episode_seeds, recorder);
         let mut seeds = vec![None; n];
         for (i, slot) in book.slots.iter_mut().enumerate() {
             if book.next < episodes {
@@ -308,6 +319,7 @@ impl Evaluator {
             episode_scores: book.scores,
             episode_returns: book.returns,
             episode_seeds: episode_seeds.to_vec(),
+            episode_steps: book.steps,
             env_steps,
             wall_s: started.elapsed().as_secs_f64(),
         })
@@ -352,7 +364,7 @@ impl Evaluator {
         actor: &mut dyn Actor,
         bar: &indicatif::ProgressBar,
     ) -> Result<usize> {
-        let Episodes { slots, scores, returns, next: next_episode, seeds: episode_seeds, recorder } = book;
+        let Episodes { slots, scores, returns, steps, next: next_episode, seeds: episode_seeds, recorder } = book;
         let stepped = self.vector.step_wait()?;
         let mut resets = vec![None; self.vector.num_envs()];
         let mut any_reset = false;
@@ -365,6 +377,16 @@ impl Evaluator {
                 let k = slot.episode.take().expect("a stepped env has an episode");
                 scores[k] = self.setup.spec.episode_score(slot.ret, &slot.successes);
                 returns[k] = slot.ret;
+                steps[k] = slot.successes.len();
+                if coinbench_core::progress::verbose() {
+                    let metric = self.setup.spec.metric.name();
+                    bar.suspend(|| {
+                        eprintln!(
+                            "{} episode {k} seed {}: {metric} {:.1}, return {:.2}, {} steps",
+                            self.setup.spec.id, episode_seeds[k], scores[k], slot.ret, steps[k]
+                        )
+                    });
+                }
                 if let Some(recorder) = recorder.as_deref_mut() {
                     recorder.finish(k, episode_seeds[k], scores[k], self.setup.spec.metric)?;
                 }
