@@ -3,6 +3,7 @@
 use anyhow::{bail, Context};
 use std::path::PathBuf;
 
+use coinbench_core::progress;
 use coinbench_report::{build_tables, load_runs, plot_domain_bars, plot_learning_curves, Paper, TableOptions};
 
 /// Builds the per-task and main tables (Markdown and LaTeX, one set per preset)
@@ -68,8 +69,10 @@ impl TablesArgs {
         for set in &sets {
             let written = set.write(&out).with_context(|| format!("writing tables under {}", out.display()))?;
             println!("{}\n{}", set.main_markdown(), set.per_task_markdown());
-            for path in written {
-                eprintln!("wrote {}", path.display());
+            if progress::show_bars() {
+                for path in written {
+                    eprintln!("wrote {}", path.display());
+                }
             }
         }
 
@@ -80,7 +83,9 @@ impl TablesArgs {
             for set in &sets {
                 figures.extend(plot_domain_bars(set, &plots_out).context("drawing bar charts")?);
             }
-            eprintln!("wrote {} plot files under {}", figures.len(), plots_out.display());
+            if progress::show_bars() {
+                eprintln!("wrote {} plot files under {}", figures.len(), plots_out.display());
+            }
         }
         if !warnings.is_empty() {
             eprintln!("{} result files skipped (see the warnings above)", warnings.len());
