@@ -22,7 +22,7 @@ LAUNCHER ?= local
 # A single-node Slurm cluster on this machine, for the sweep tests.
 CLUSTER  := crates/sweep/slurm/cluster.sh
 
-.PHONY: setup egl venv build doctor eval experts test lint tables nightly bench analyze sweep slurm-up slurm-down clean-venv
+.PHONY: setup egl venv build doctor gpu-check eval experts test lint tables nightly bench analyze sweep slurm-up slurm-down clean-venv
 
 ## setup: Debian EGL packages, the venv with pinned simulators, torch and python/ (editable), a release build (idempotent)
 setup: egl venv .cargo/config.toml build
@@ -52,6 +52,10 @@ build: .cargo/config.toml
 ## doctor: run first on a new machine: versions, CUDA, the renderer, threads, one env per domain, disk
 doctor: build
 	$(BIN) doctor
+
+## gpu-check: the checks that need a GPU (under 10 minutes on one) -> results/bench/gpu.json; says so without one
+gpu-check: build
+	$(BIN) bench gpu
 
 ## eval: demos if missing, then train and evaluate each seed; prints each seed's best score and mean ± std
 eval: build

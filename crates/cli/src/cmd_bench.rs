@@ -16,6 +16,9 @@ pub enum BenchCommand {
     Model(crate::cmd_bench_model::BenchModelArgs),
     /// Evaluation and training throughput against the sequential and Python ways.
     Perf(PerfBenchArgs),
+    /// The GPU check (`make gpu-check`): CUDA parity of every encoder, training on CUDA,
+    /// tch against PyTorch on CUDA, CoIn's latency, evaluation scaling; says so without a GPU.
+    Gpu(crate::cmd_bench_gpu::GpuArgs),
     /// The child process of `bench perf`'s memory measurement: a few finetuning steps
     /// on a store, then one JSON line with this process's peak RSS.
     #[command(hide = true)]
@@ -60,6 +63,7 @@ impl BenchCommand {
         match self {
             BenchCommand::Sim(a) => a.run(),
             BenchCommand::Perf(a) => a.run(),
+            BenchCommand::Gpu(a) => a.run(),
             BenchCommand::Model(a) => a.run(),
             BenchCommand::TrainMemory(a) => a.run(),
         }

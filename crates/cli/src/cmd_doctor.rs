@@ -102,7 +102,7 @@ fn versions() -> Check {
     let missing: Vec<String> =
         PACKAGES.iter().filter(|(n, _)| !found.contains_key(*n)).map(|(n, what)| format!("{n} ({what})")).collect();
     let listed: Vec<String> = found.iter().map(|(n, v)| format!("{n} {v}")).collect();
-    let tch = tch_version().map(|v| format!("tch {v}, ")).unwrap_or_default();
+    let tch = coinbench_run::provenance::tch_version().map(|v| format!("tch {v}, ")).unwrap_or_default();
     let detail = format!("coinbench {}, {tch}{}", env!("CARGO_PKG_VERSION"), listed.join(", "));
     if missing.is_empty() {
         Check::ok("versions", detail)
@@ -113,18 +113,6 @@ fn versions() -> Check {
             format!("run `make setup` in {} (the venv with the pinned packages)", paths::root().display()),
         )
     }
-}
-
-/// The tch crate's version as the checkout's Cargo.lock pins it.
-fn tch_version() -> Option<String> {
-    let lock = std::fs::read_to_string(paths::root().join("Cargo.lock")).ok()?;
-    let mut lines = lock.lines();
-    while let Some(line) = lines.next() {
-        if line == "name = \"tch\"" {
-            return lines.next()?.strip_prefix("version = \"")?.strip_suffix('"').map(str::to_string);
-        }
-    }
-    None
 }
 
 /// What libtorch (through tch) and the venv's PyTorch see of CUDA.

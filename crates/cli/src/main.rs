@@ -6,6 +6,7 @@ use coinbench_core::progress;
 
 mod cmd_analyze;
 mod cmd_bench;
+mod cmd_bench_gpu;
 mod cmd_bench_model;
 mod cmd_doctor;
 mod cmd_experts;

@@ -180,7 +180,7 @@ fn eval_inspect_evaluate_and_regress_a_tiny_run() {
         serde_json::from_str(&std::fs::read_to_string(row.join("seed100.json")).unwrap()).unwrap();
     let provenance = &result["config"]["provenance"];
     assert!(provenance["command"].as_array().unwrap().iter().any(|a| a == "eval"), "{provenance}");
-    for library in ["torch", "mujoco", "dm_control"] {
+    for library in ["torch", "tch", "mujoco", "dm_control"] {
         assert!(provenance["libraries"][library].is_string(), "{library} missing: {provenance}");
     }
     assert_eq!(provenance["device"], "Cpu");
@@ -399,4 +399,16 @@ fn one_spelling_per_flag_and_a_nearest_match_for_a_mistyped_model() {
     );
     assert!(err.contains("unknown model id 'vit-tiny16'; did you mean 'vit-ti16'?"), "{err}");
     assert!(!tmp.path().join("runs").exists(), "nothing ran");
+}
+
+#[test]
+fn the_gpu_check_says_there_is_no_gpu_and_writes_nothing() {
+    if tch::Cuda::is_available() {
+        eprintln!("skipped: a GPU is present; `make gpu-check` measures it");
+        return;
+    }
+    let tmp = tempfile::tempdir().unwrap();
+    let printed = ok(coinbench(tmp.path()).args(["bench", "gpu"]).output().unwrap(), "bench gpu");
+    assert!(printed.contains("no CUDA device is visible") && printed.contains("nothing was measured"), "{printed}");
+    assert!(!tmp.path().join("bench").exists(), "no gpu.json without a GPU");
 }

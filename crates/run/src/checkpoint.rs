@@ -141,9 +141,14 @@ fn save_with_metadata(vs: &VarStore, metadata: &HashMap<String, String>, to: &Pa
     Ok(())
 }
 
-/// The metadata in a checkpoint weights file's header (empty for files written before
-/// checkpoints carried it).
-pub fn read_metadata(file: &Path) -> Result<HashMap<String, String>> {
+/// The safetensors metadata key holding what [`metadata_of`] records, as one JSON
+/// object: one key, because the header's metadata is a hash map written in no fixed
+/// order, and a run's weights files must be the same bytes whenever it is repeated.
+pub const METADATA_KEY: &str = "coinbench";
+
+/// What a checkpoint weights file's header says of its run (`None` for files written
+/// before checkpoints carried it, or by something else).
+pub fn read_metadata(file: &Path) -> Result<Option<serde_json::Value>> {
     use std::io::Read;
     let mut reader = std::fs::File::open(file).with_context(|| format!("opening {}", file.display()))?;
     let mut len = [0u8; 8];
@@ -152,24 +157,27 @@ pub fn read_metadata(file: &Path) -> Result<HashMap<String, String>> {
     reader.read_exact(&mut header).with_context(|| format!("{}: truncated header", file.display()))?;
     let header: serde_json::Value = serde_json::from_slice(&header)
         .with_context(|| format!("{}: the safetensors header is not JSON", file.display()))?;
-    Ok(serde_json::from_value(header.get("__metadata__").cloned().unwrap_or(serde_json::json!({})))?)
+    match header["__metadata__"][METADATA_KEY].as_str() {
+        Some(text) => Ok(Some(serde_json::from_str(text).with_context(|| format!("{}: metadata", file.display()))?)),
+        None => Ok(None),
+    }
 }
 
 /// What each weights file's header says of its run: the schema, the run's identity and
-/// its provenance (command line, commit, libraries, host, device) as JSON.
+/// its provenance (command line, commit, libraries, host, device).
 fn metadata_of(config: &RunConfig) -> Result<HashMap<String, String>> {
-    let metadata = HashMap::from([
-        ("schema".to_string(), CHECKPOINT_SCHEMA.to_string()),
-        ("task".to_string(), config.task.id.clone()),
-        ("model".to_string(), config.model.clone()),
-        ("weights".to_string(), config.weights.clone()),
-        ("strategy".to_string(), config.strategy.name().to_string()),
-        ("preset".to_string(), config.preset.name.clone()),
-        ("seed".to_string(), config.seed.to_string()),
-        ("provenance".to_string(), serde_json::to_string(&config.provenance)?),
-    ]);
+    let record = serde_json::json!({
+        "schema": CHECKPOINT_SCHEMA,
+        "task": config.task.id,
+        "model": config.model,
+        "weights": config.weights,
+        "strategy": config.strategy.name(),
+        "preset": config.preset.name,
+        "seed": config.seed,
+        "provenance": config.provenance,
+    });
     // No epoch: a frozen encoder's file is linked unchanged from one best checkpoint to the next.
-    Ok(metadata)
+    Ok(HashMap::from([(METADATA_KEY.to_string(), serde_json::to_string(&record)?)]))
 }
 
 pub const ENCODER_FILE: &str = "encoder.safetensors";
@@ -345,7 +353,8 @@ mod tests {
         let (ours, tchs) = (tmp.path().join("ours.safetensors"), tmp.path().join("tch.safetensors"));
         let vs = store(&[("w", 6, Kind::Float), ("h", 3, Kind::Half)]);
         let _ = vs.root().add("steps", Tensor::arange(2, (Kind::Int64, Device::Cpu)), false);
-        let metadata = HashMap::from([("task".to_string(), "adroit-pen".to_string())]);
+        let record = serde_json::json!({"task": "adroit-pen", "seed": 100});
+        let metadata = HashMap::from([(METADATA_KEY.to_string(), record.to_string())]);
         save_with_metadata(&vs, &metadata, &ours).unwrap();
         vs.save(&tchs).unwrap();
         let read = |f: &Path| -> Vec<(String, Tensor)> {
@@ -360,8 +369,8 @@ mod tests {
             assert_eq!((ta.kind(), ta.size()), (tb.kind(), tb.size()), "{na}");
             assert!(ta.equal(tb), "{na}");
         }
-        assert_eq!(read_metadata(&ours).unwrap(), metadata);
-        assert!(read_metadata(&tchs).unwrap().is_empty(), "a file without metadata reads as none");
+        assert_eq!(read_metadata(&ours).unwrap(), Some(record));
+        assert_eq!(read_metadata(&tchs).unwrap(), None, "a file without metadata reads as none");
     }
 
     #[test]

@@ -26,6 +26,19 @@ pub struct Provenance {
     pub torch_threads: i32,
 }
 
+/// The tch crate's version, as the checkout's Cargo.lock pins it (the binary links the
+/// libtorch of the venv's `torch`, recorded beside it).
+pub fn tch_version() -> Option<String> {
+    let lock = std::fs::read_to_string(coinbench_core::paths::root().join("Cargo.lock")).ok()?;
+    let mut lines = lock.lines();
+    while let Some(line) = lines.next() {
+        if line == "name = \"tch\"" {
+            return lines.next()?.strip_prefix("version = \"")?.strip_suffix('"').map(str::to_string);
+        }
+    }
+    None
+}
+
 impl Provenance {
     /// This process, now, running on `device`.
     pub fn now(device: tch::Device) -> Provenance {
@@ -41,7 +54,11 @@ impl Provenance {
             coinbench: env!("CARGO_PKG_VERSION").to_string(),
             git_dirty: git_dirty.map(|changes| !changes.is_empty()),
             git_commit,
-            libraries: coinbench_sim::python::package_versions(&LIBRARIES),
+            libraries: {
+                let mut libraries = coinbench_sim::python::package_versions(&LIBRARIES);
+                libraries.extend(tch_version().map(|v| ("tch".to_string(), v)));
+                libraries
+            },
             host: std::fs::read_to_string("/proc/sys/kernel/hostname")
                 .map(|h| h.trim().to_string())
                 .unwrap_or_default(),

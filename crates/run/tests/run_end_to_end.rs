@@ -102,9 +102,14 @@ fn bc_fits_the_demos_evaluates_and_the_checkpoint_reproduces_its_score() {
     assert!(trained < 0.5 * untrained, "trained loss {trained} vs untrained {untrained}");
     // Each weights file says which run made it, in its safetensors header.
     for file in [coinbench_run::checkpoint::ENCODER_FILE, coinbench_run::checkpoint::POLICY_FILE] {
-        let meta = coinbench_run::checkpoint::read_metadata(&dir.join(file)).unwrap();
-        assert_eq!((meta["task"].as_str(), meta["seed"].as_str()), (ckpt.config.task.id.as_str(), "100"), "{file}");
-        let provenance: coinbench_run::provenance::Provenance = serde_json::from_str(&meta["provenance"]).unwrap();
+        let meta = coinbench_run::checkpoint::read_metadata(&dir.join(file)).unwrap().expect("metadata");
+        assert_eq!(
+            (meta["task"].as_str(), meta["seed"].as_u64()),
+            (Some(ckpt.config.task.id.as_str()), Some(100)),
+            "{file}"
+        );
+        let provenance: coinbench_run::provenance::Provenance =
+            serde_json::from_value(meta["provenance"].clone()).unwrap();
         assert_eq!(provenance, ckpt.config.provenance, "{file}");
         assert!(provenance.libraries.contains_key("torch") && !provenance.command.is_empty(), "{provenance:?}");
     }

@@ -42,11 +42,15 @@ struct BenchModel {
 
 impl BenchModel {
     fn new(model: &str, proprio_dim: usize, action_dim: usize) -> Result<BenchModel> {
+        BenchModel::on(model, proprio_dim, action_dim, Device::Cpu)
+    }
+
+    fn on(model: &str, proprio_dim: usize, action_dim: usize, device: Device) -> Result<BenchModel> {
         let id = ModelId::parse(model)?;
         tch::manual_seed(0);
-        let encoder_vs = VarStore::new(Device::Cpu);
+        let encoder_vs = VarStore::new(device);
         let encoder = build_encoder(&id, encoder_vs.root() / "encoder")?;
-        let policy_vs = VarStore::new(Device::Cpu);
+        let policy_vs = VarStore::new(device);
         let config = PolicyConfig::new(encoder.feature_dim(), proprio_dim as i64, action_dim as i64);
         let policy = Policy::new(&(policy_vs.root() / "policy"), config);
         Ok(BenchModel { encoder_vs, encoder, policy_vs, policy })
@@ -103,8 +107,9 @@ fn eval_rate(
     encoder: &dyn coinbench_models::Encoder,
     policy: &Policy,
     seed: u64,
+    device: Device,
 ) -> Result<f64> {
-    let mut actor = PolicyActor::new(encoder, policy, evaluator.setup().envs, 224, Device::Cpu);
+    let mut actor = PolicyActor::new(encoder, policy, evaluator.setup().envs, 224, device);
     let out = evaluator.run(crate::evaluate::EvalRound::first(seed), &mut actor)?;
     Ok(out.env_steps as f64 / out.wall_s)
 }
@@ -163,6 +168,10 @@ fn policy_step_s(
             let hist = Tensor::stack(&[&f, &f, &f], 1);
             let _ = policy.forward_t(&flare_fuse(&hist, proprio), false);
         });
+        // CUDA kernels run asynchronously: the time is the kernels', not their launches'.
+        if let Device::Cuda(i) = frames.device() {
+            tch::Cuda::synchronize(i as i64);
+        }
         times.push(start.elapsed().as_secs_f64());
     }
     tch::set_num_threads(previous);
@@ -209,8 +218,8 @@ pub fn bench_eval(
     let mut rounds: Vec<EvalRound> = Vec::with_capacity(repeats);
     for r in 0..repeats.max(1) {
         let seed = 100 + r as u64 * 1000;
-        let sequential = eval_rate(&mut sequential_eval, encoder.as_ref(), &policy, seed)?;
-        let vector = eval_rate(&mut vector_eval, encoder.as_ref(), &policy, seed)?;
+        let sequential = eval_rate(&mut sequential_eval, encoder.as_ref(), &policy, seed, Device::Cpu)?;
+        let vector = eval_rate(&mut vector_eval, encoder.as_ref(), &policy, seed, Device::Cpu)?;
         let python = python_rate(spec, render, model, episodes, seed)?;
         let sim_round = sim_round_s(&mut sim_vector, spec.horizon.min(40))?;
         let (model_one, model_all) = (model_time(1), model_time(cores));
@@ -250,6 +259,63 @@ pub fn bench_eval(
         repeats,
         rounds,
     })
+}
+
+/// The evaluation at one worker count, with the policy on the device asked for.
+#[derive(Debug, Clone, Serialize)]
+pub struct ScalingPoint {
+    pub workers: usize,
+    /// Env-steps per second of the vector's evaluation (one episode per worker).
+    pub steps_per_s: f64,
+    /// Seconds per lockstep of the workers' simulation and rendering alone.
+    pub sim_round_s: f64,
+    /// Seconds per batched encoder + policy forward over the workers' frames.
+    pub model_batch_s: f64,
+    /// The bound from the parts: the slower of the two, each perfect and overlapped.
+    pub bound_steps_per_s: f64,
+    pub fraction_of_bound: f64,
+}
+
+/// How the evaluation scales with its workers (1, 2, 4, … as given) with the policy on
+/// `device`: where a GPU takes the policy, the workers' simulation is the whole cost.
+pub fn eval_scaling(
+    spec: &TaskSpec,
+    render: &RenderSettings,
+    model: &str,
+    workers: &[usize],
+    device: Device,
+) -> Result<Vec<ScalingPoint>> {
+    let BenchModel { encoder, policy, .. } = BenchModel::on(model, spec.proprio.dim, spec.action_dim, device)?;
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let mut points = Vec::new();
+    for &w in workers {
+        let setup = EvalSetup {
+            spec: spec.clone(),
+            render: render.clone(),
+            episodes: w,
+            envs: w,
+            placement: Placement::Workers,
+            torch_threads: None,
+            show_progress: false,
+        };
+        let steps_per_s = eval_rate(&mut Evaluator::new(setup)?, encoder.as_ref(), &policy, 100, device)?;
+        let sim_round = sim_round_s(&mut VecEnv::new(spec, render, w, Placement::Workers)?, spec.horizon.min(40))?;
+        let frames =
+            Tensor::randint(256, [w as i64, render.height as i64, render.width as i64, 3], (Kind::Uint8, device));
+        let proprio =
+            (spec.proprio.dim > 0).then(|| Tensor::zeros([w as i64, spec.proprio.dim as i64], (Kind::Float, device)));
+        let model_batch = policy_step_s(encoder.as_ref(), &policy, &frames, proprio.as_ref(), cores);
+        let bound = w as f64 / sim_round.max(model_batch);
+        points.push(ScalingPoint {
+            workers: w,
+            steps_per_s,
+            sim_round_s: sim_round,
+            model_batch_s: model_batch,
+            bound_steps_per_s: bound,
+            fraction_of_bound: steps_per_s / bound,
+        });
+    }
+    Ok(points)
 }
 
 #[derive(Debug, Clone, Serialize)]

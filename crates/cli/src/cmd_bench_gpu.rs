@@ -1,0 +1,208 @@
+//! `coinbench bench gpu` (`make gpu-check`): the checks only a GPU can run, prepared to
+//! take under 10 minutes on one, written to `results/bench/gpu.json`:
+//!
+//! 1. every encoder family's CUDA output against its CPU output, in fp32 with TF32 off
+//!    (relative error ≤ 1e-4 passes), and the error with cuDNN's default TF32
+//!    convolutions, reported;
+//! 2. one finetune and one PEFT training on CUDA (the tiny preset: a few steps) with an
+//!    evaluation of 4 envs, the policy on the GPU (`coinbench train`, which runs on
+//!    CUDA wherever libtorch sees a GPU);
+//! 3. `bench model` on CUDA against PyTorch eager on CUDA (tch's time over PyTorch's),
+//!    with CoIn's batch-1 latency overhead over ViT-B beside the paper's RTX-3090
+//!    figures (6.04 ms → 8.78 ms, +45%);
+//! 4. evaluation env-steps/s with the policy on the GPU at 1, 2, 4, … workers up to the
+//!    cores, with the fraction of the bound from the parts.
+//!
+//! Without a GPU it says so and exits 0; it exits 1 only when a check fails.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use anyhow::{Context, Result};
+use clap::Args;
+use coinbench_core::{paths, RenderSettings, TaskSpec};
+use coinbench_models::{build_encoder, ModelId};
+use serde_json::{json, Value};
+use tch::{nn::VarStore, Device, Kind, Tensor};
+
+/// Every encoder family the harness builds, at the paper's sizes.
+const PARITY_MODELS: [&str; 10] = [
+    "vit-b16",
+    "vit-b16@clip-proj",
+    "vit-b16+coin",
+    "vit-b16+coin-f2",
+    "vit-b16+vitadapter",
+    "vit-b16+adaptformer64",
+    "vit-b16+roboadapter64",
+    "vit-l14",
+    "vit-l14+coin",
+    "resnet50",
+];
+
+/// The largest relative error (max |Δ| / max |CPU|) a CUDA fp32 output may have.
+const PARITY_TOLERANCE: f64 = 1e-4;
+
+/// The paper's batch-1 latency of ViT-B and ViT-B + CoIn on an RTX 3090 (ms).
+const PAPER_LATENCY_MS: (f64, f64) = (6.04, 8.78);
+
+/// The GPU check: parity, training steps, tch against PyTorch, CoIn's latency, scaling.
+#[derive(Args)]
+pub struct GpuArgs {
+    /// Output file (default: RESULTS/bench/gpu.json).
+    #[arg(long)]
+    out: Option<PathBuf>,
+}
+
+impl GpuArgs {
+    pub fn run(self) -> Result<()> {
+        if !tch::Cuda::is_available() {
+            println!(
+                "gpu-check: no CUDA device is visible to libtorch on this machine (`coinbench doctor` says what it \
+                 sees); nothing was measured and {} was not written. Run it on a machine with an NVIDIA GPU.",
+                self.out_file().display()
+            );
+            return Ok(());
+        }
+        let device = Device::Cuda(0);
+        let work = paths::results_dir().join("bench").join("gpu-work");
+        std::fs::create_dir_all(&work)?;
+        eprintln!("gpu-check: encoder parity (CPU against CUDA)");
+        let parity: Vec<Value> = PARITY_MODELS.iter().map(|m| parity(m, device)).collect::<Result<_>>()?;
+        eprintln!("gpu-check: a finetune and a PEFT training on CUDA (tiny preset, 4 evaluation envs)");
+        let training = [("finetune", "vit-ti16"), ("peft", "vit-ti16+coin")]
+            .iter()
+            .map(|(strategy, model)| training_run(&work, model, strategy))
+            .collect::<Result<Vec<_>>>()?;
+        eprintln!("gpu-check: bench model on CUDA against PyTorch eager on CUDA");
+        let models = bench_model(&work)?;
+        eprintln!("gpu-check: evaluation scaling with workers, the policy on the GPU");
+        let scaling = scaling(device)?;
+        let failures = failures(&parity, &training, &models);
+        let report = json!({
+            "device": coinbench_sim::python::torch_cuda().map(|(_, names)| names).unwrap_or_default(),
+            "parity": {"tolerance": PARITY_TOLERANCE, "models": parity},
+            "training": training,
+            "bench_model": models,
+            "coin_latency": coin_latency(&models),
+            "eval_scaling": scaling,
+            "failures": failures,
+        });
+        let out = self.out_file();
+        coinbench_core::write_atomic(&out, serde_json::to_string_pretty(&report)?.as_bytes())?;
+        std::fs::remove_dir_all(&work).ok();
+        println!("{}", serde_json::to_string_pretty(&report["coin_latency"])?);
+        println!("wrote {}", out.display());
+        anyhow::ensure!(failures.is_empty(), "gpu-check failed: {}", failures.join("; "));
+        Ok(())
+    }
+
+    fn out_file(&self) -> PathBuf {
+        self.out.clone().unwrap_or_else(|| paths::results_dir().join("bench").join("gpu.json"))
+    }
+}
+
+/// `model`'s features for two random images on the CPU and on `device`, from the same
+/// weights: the relative error in fp32 with TF32 off, and with cuDNN's TF32 convolutions.
+fn parity(model: &str, device: Device) -> Result<Value> {
+    let id = ModelId::parse(model)?;
+    tch::manual_seed(0);
+    let cpu_vs = VarStore::new(Device::Cpu);
+    let cpu = build_encoder(&id, cpu_vs.root() / "encoder")?;
+    let mut gpu_vs = VarStore::new(device);
+    let gpu = build_encoder(&id, gpu_vs.root() / "encoder")?;
+    gpu_vs.copy(&cpu_vs)?;
+    let images = Tensor::randn([2, 3, 224, 224], (Kind::Float, Device::Cpu));
+    let want = tch::no_grad(|| cpu.forward_t(&images, false));
+    let on_gpu = |matmul_tf32: bool, cudnn_tf32: bool| -> Result<f64> {
+        coinbench_sim::python::set_torch_tf32(matmul_tf32, cudnn_tf32)?;
+        let got = tch::no_grad(|| gpu.forward_t(&images.to_device(device), false)).to_device(Device::Cpu);
+        let scale = want.abs().max().double_value(&[]).max(1e-12);
+        Ok((&got - &want).abs().max().double_value(&[]) / scale)
+    };
+    let fp32 = on_gpu(false, false)?;
+    let tf32_convolutions = on_gpu(false, true)?;
+    coinbench_sim::python::set_torch_tf32(false, false)?;
+    eprintln!("  {model}: fp32 {fp32:.2e}, TF32 convolutions {tf32_convolutions:.2e}");
+    Ok(json!({"model": model, "rel_err_fp32": fp32, "rel_err_tf32_convolutions": tf32_convolutions,
+              "pass": fp32 <= PARITY_TOLERANCE}))
+}
+
+/// A child `coinbench` with its results under `work`.
+fn coinbench(work: &Path) -> Result<Command> {
+    let mut cmd = Command::new(std::env::current_exe().context("locating the coinbench binary")?);
+    cmd.env("COINBENCH_RESULTS", work);
+    Ok(cmd)
+}
+
+/// A tiny training of `model` under `strategy` on DMC reacher, evaluated on 4 envs.
+fn training_run(work: &Path, model: &str, strategy: &str) -> Result<Value> {
+    let out = coinbench(work)?
+        .args(["train", "dmc-reacher-easy", "--preset", "tiny", "--seed", "100", "--force", "--quiet"])
+        .args(["--model", model, "--strategy", strategy, "--set", "eval_envs=4", "--set", "eval_episodes=4"])
+        .output()?;
+    anyhow::ensure!(out.status.success(), "train {model} {strategy}: {}", String::from_utf8_lossy(&out.stderr));
+    let result: Value = serde_json::from_slice(&out.stdout).context("train prints its result")?;
+    Ok(json!({"model": model, "strategy": strategy,
+              "device": result["config"]["provenance"]["device"],
+              "best": result["best"], "wall_s": result["wall_s"]}))
+}
+
+/// `bench model` (its default models: ViT-B, + CoIn, + ViT-Adapter) on CUDA with PyTorch eager on CUDA.
+fn bench_model(work: &Path) -> Result<Value> {
+    let file = work.join("model.json");
+    let out = coinbench(work)?.args(["bench", "model", "--out"]).arg(&file).output()?;
+    anyhow::ensure!(out.status.success(), "bench model: {}", String::from_utf8_lossy(&out.stderr));
+    Ok(serde_json::from_str(&std::fs::read_to_string(&file)?)?)
+}
+
+/// CoIn's batch-1 latency over ViT-B's, tch and PyTorch, beside the paper's.
+fn coin_latency(models: &Value) -> Value {
+    let latency = |model: &str, side: &str| models["models"][model][side]["latency_ms"].as_f64();
+    let overhead = |side: &str| Some(latency("vit-b16+coin", side)? / latency("vit-b16", side)? - 1.0);
+    json!({
+        "vit_b16_ms": {"tch": latency("vit-b16", "tch"), "torch": latency("vit-b16", "torch"), "paper_rtx3090": PAPER_LATENCY_MS.0},
+        "vit_b16_coin_ms": {"tch": latency("vit-b16+coin", "tch"), "torch": latency("vit-b16+coin", "torch"),
+                            "paper_rtx3090": PAPER_LATENCY_MS.1},
+        "overhead": {"tch": overhead("tch"), "torch": overhead("torch"),
+                     "paper_rtx3090": PAPER_LATENCY_MS.1 / PAPER_LATENCY_MS.0 - 1.0},
+    })
+}
+
+/// Workers 1, 2, 4, … up to the cores (and the cores themselves), on MetaWorld drawer-open.
+fn scaling(device: Device) -> Result<Value> {
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let mut workers: Vec<usize> =
+        std::iter::successors(Some(1usize), |w| Some(w * 2)).take_while(|w| *w <= cores).collect();
+    if workers.last() != Some(&cores) {
+        workers.push(cores);
+    }
+    let mut spec = TaskSpec::load("metaworld-drawer-open")?;
+    spec.horizon = spec.horizon.min(60);
+    let render = RenderSettings::fast(coinbench_core::protocol::FRAME_SIZE);
+    let points = coinbench_train::bench::eval_scaling(&spec, &render, "vit-b16", &workers, device)?;
+    Ok(json!({"task": spec.id, "model": "vit-b16", "horizon": spec.horizon, "points": points}))
+}
+
+/// What failed: an encoder out of tolerance, a training not on CUDA, tch slower than PyTorch.
+fn failures(parity: &[Value], training: &[Value], models: &Value) -> Vec<String> {
+    let mut failed: Vec<String> = parity
+        .iter()
+        .filter(|p| p["pass"] != true)
+        .map(|p| {
+            format!("{} differs on CUDA by {:.2e} (fp32)", p["model"], p["rel_err_fp32"].as_f64().unwrap_or(f64::NAN))
+        })
+        .collect();
+    for t in training {
+        if !t["device"].as_str().is_some_and(|d| d.starts_with("Cuda")) {
+            failed.push(format!("the {} training ran on {}", t["strategy"], t["device"]));
+        }
+    }
+    if let Some(rows) = models["models"].as_object() {
+        for (model, row) in rows {
+            if let Some(ratio) = row["time_ratio"]["latency"].as_f64().filter(|r| *r > 1.0) {
+                failed.push(format!("{model}: tch's batch-1 latency is {ratio:.2}× PyTorch's on CUDA"));
+            }
+        }
+    }
+    failed
+}
