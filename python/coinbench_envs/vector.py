@@ -14,6 +14,7 @@ success) is small and goes through the worker's pipe.
 for the sequential baseline.
 """
 
+import glob
 import multiprocessing as mp
 import os
 import time
@@ -59,6 +60,31 @@ def _recv_soon(conn, spin_s=0.001):
             break
         os.sched_yield()
     return conn.recv()
+
+
+def _egl_device_of(index):
+    """The EGL device worker `index` renders on: one GPU per worker in turn where the
+    machine has several NVIDIA GPUs (counted from /dev/nvidiaN, without importing
+    torch), unless the user chose one with MUJOCO_EGL_DEVICE_ID or another MUJOCO_GL.
+    None leaves MuJoCo's choice (the first device; llvmpipe where there is no GPU)."""
+    if os.environ.get("MUJOCO_GL", "egl") != "egl" or "MUJOCO_EGL_DEVICE_ID" in os.environ:
+        return None
+    gpus = len(glob.glob("/dev/nvidia[0-9]*"))
+    return str(index % gpus) if gpus > 1 else None
+
+
+def _start_with_egl_device(proc, egl_device):
+    """Starts `proc` with MUJOCO_EGL_DEVICE_ID set to `egl_device` in its environment:
+    a spawned process copies the parent's environment when it starts, and MuJoCo reads
+    the variable when it is imported, before any of the worker's code could set it."""
+    if egl_device is None:
+        proc.start()
+        return
+    os.environ["MUJOCO_EGL_DEVICE_ID"] = egl_device
+    try:
+        proc.start()
+    finally:
+        del os.environ["MUJOCO_EGL_DEVICE_ID"]
 
 
 def _worker_main(index, spec, render, shm_name, conn, render_threads):
@@ -159,7 +185,7 @@ class VectorEnv:
                         daemon=True,
                         name=f"coinbench-worker-{i}",
                     )
-                    proc.start()
+                    _start_with_egl_device(proc, _egl_device_of(i))
                     child.close()
                     self._procs.append(proc)
                     self._conns.append(parent)

@@ -9,7 +9,6 @@ use coinbench_analysis::equivariance::ShiftMode;
 use coinbench_analysis::inputs::{caveats, frames_from_store, load_model, task_store, AnalysedModel, Frames};
 use coinbench_analysis::rollout::Fusion;
 use coinbench_analysis::{compute, default_out_dir, equivariance, fourier, rollout};
-use tch::Device;
 
 #[derive(Subcommand)]
 pub enum AnalyzeCommand {
@@ -71,7 +70,7 @@ pub struct ModelArgs {
 
 impl ModelArgs {
     fn load(&self) -> Result<Vec<AnalysedModel>> {
-        let device = Device::cuda_if_available();
+        let device = coinbench_run::job::default_device();
         let models = self.models.iter().map(|m| load_model(m, &self.weights, device)).collect::<Result<Vec<_>>>()?;
         // Caveats are warnings about what the numbers mean: printed even with --quiet.
         for note in caveats(&models) {

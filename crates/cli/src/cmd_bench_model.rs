@@ -198,7 +198,7 @@ impl BenchModelArgs {
         if self.threads > 0 {
             tch::set_num_threads(self.threads);
         }
-        let device = Device::cuda_if_available();
+        let device = coinbench_run::job::default_device();
         let models: Vec<ModelId> = self.models.split(',').map(ModelId::parse).collect::<Result<_>>()?;
         for m in &models {
             if m.flavour != coinbench_models::Flavour::Timm || !m.is_vit() {

@@ -124,7 +124,7 @@ impl EmbedArgs {
     pub fn run(self) -> Result<()> {
         let weights = Weights::parse(&self.weights)?;
         let id = ModelId::parse(&self.model)?.with_weights(&weights);
-        let mut vs = nn::VarStore::new(Device::cuda_if_available());
+        let mut vs = nn::VarStore::new(coinbench_run::job::default_device());
         let enc = build_encoder(&id, vs.root() / "encoder")?;
         load_weights(&mut vs, &id, &weights)?;
         let mut frames = Vec::new();

@@ -29,6 +29,10 @@ struct Cli {
     command: Command,
     #[command(flatten)]
     verbosity: Verbosity,
+    /// Where models are built: auto (CUDA device 0 when libtorch sees one, else the CPU),
+    /// cpu, cuda or cuda:N; given anywhere on the command line.
+    #[arg(long, global = true, default_value = "auto", value_name = "auto|cpu|cuda[:N]")]
+    device: String,
 }
 
 /// How much every command says on stderr; given anywhere on the command line.
@@ -121,6 +125,10 @@ fn main() {
     exit_quietly_on_a_closed_stdout();
     let cli = Cli::parse();
     progress::set_level(cli.verbosity.level());
+    if let Err(err) = coinbench_run::job::choose_device(&cli.device) {
+        eprintln!("error: {err:#}");
+        std::process::exit(1);
+    }
     let result = match cli.command {
         Command::Doctor(a) => a.run(),
         Command::Tasks(a) => a.run(),

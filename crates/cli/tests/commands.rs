@@ -412,3 +412,20 @@ fn the_gpu_check_says_there_is_no_gpu_and_writes_nothing() {
     assert!(printed.contains("no CUDA device is visible") && printed.contains("nothing was measured"), "{printed}");
     assert!(!tmp.path().join("bench").exists(), "no gpu.json without a GPU");
 }
+
+#[test]
+fn device_is_chosen_once_for_every_command_and_a_missing_gpu_is_refused_up_front() {
+    let tmp = tempfile::tempdir().unwrap();
+    let info = ok(coinbench(tmp.path()).args(["--device", "cpu", "info", "vit-ti16"]).output().unwrap(), "cpu");
+    assert!(info.contains("params"), "{info}");
+    let err = refused(coinbench(tmp.path()).args(["info", "vit-ti16", "--device", "tpu"]).output().unwrap(), "tpu");
+    assert!(err.contains("--device tpu: unknown device `tpu`") && err.contains("auto, cpu, cuda or cuda:N"), "{err}");
+    let visible = tch::Cuda::device_count();
+    let past_the_last = format!("cuda:{visible}");
+    let err = refused(
+        coinbench(tmp.path()).args(["train", "dmc-reacher-easy", "--device", &past_the_last]).output().unwrap(),
+        "a CUDA device that is not there",
+    );
+    assert!(err.contains(&format!("libtorch sees {visible} CUDA device(s)")) && err.contains("--device cpu"), "{err}");
+    assert!(!tmp.path().join("demos").exists(), "refused before any work");
+}

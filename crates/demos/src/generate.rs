@@ -193,6 +193,8 @@ fn generated_meta(cfg: &GenerateConfig, expert: &Expert, crop: usize) -> DemoMet
         horizon: Some(spec.horizon),
         keep: Some(spec.demo_keep),
         action_noise: Some(spec.demo_action_noise),
+        // Where the context cannot be queried the frames are still good: the store says nothing.
+        renderer: coinbench_sim::renderer::RendererInfo::current().ok(),
         ..meta
     }
 }

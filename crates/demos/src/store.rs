@@ -100,6 +100,11 @@ pub struct DemoMeta {
     /// imported stores and in stores made before it was recorded, which had none.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub action_noise: Option<f64>,
+    /// The OpenGL implementation that rasterised the frames (Mesa's llvmpipe, or a GPU's
+    /// driver): not bit for bit the same frames. Absent in imported stores and in stores
+    /// made before it was recorded (llvmpipe, on the machines that made them).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub renderer: Option<coinbench_sim::renderer::RendererInfo>,
     /// Filled by the writer, one record per episode in store order.
     #[serde(default)]
     pub episodes: Vec<EpisodeRecord>,
@@ -134,6 +139,7 @@ impl DemoMeta {
             horizon: None,
             keep: None,
             action_noise: None,
+            renderer: None,
             episodes: Vec::new(),
             files: BTreeMap::new(),
         }

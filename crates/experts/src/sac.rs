@@ -137,6 +137,9 @@ pub struct Actor {
 
 impl Actor {
     pub fn new(state_dim: i64, action_dim: i64, cfg: &SacConfig) -> Actor {
+        // The CPU, whatever --device says: the SAC nets are MLPs of a few hundred units
+        // fed a batch of 256 states (or one, acting), where a GPU's kernel launches and
+        // copies cost more than the arithmetic; the envs they act in run on the CPU too.
         let vs = nn::VarStore::new(Device::Cpu);
         let net = mlp(vs.root() / "actor", state_dim, cfg.hidden, 2 * action_dim, cfg.init);
         Actor { vs, net, action_dim, log_std_range: (cfg.log_std_min, cfg.log_std_max) }

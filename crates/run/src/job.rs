@@ -51,9 +51,34 @@ pub struct RunRequest {
     pub video: bool,
 }
 
-/// The device training and evaluation run on: CUDA when present.
+static DEVICE: std::sync::OnceLock<Device> = std::sync::OnceLock::new();
+
+/// The device models are built on, from `--device`: `auto` (CUDA device 0 when libtorch
+/// sees one, else the CPU), `cpu`, `cuda` or `cuda:N`. A CUDA device that is not there
+/// is refused here, before any work, rather than failing inside libtorch later.
+pub fn choose_device(choice: &str) -> Result<Device> {
+    let device = match choice {
+        "auto" => Device::cuda_if_available(),
+        other => coinbench_train::trainer::parse_device(other)
+            .map_err(|e| anyhow::anyhow!("--device {other}: {e}; choose auto, cpu, cuda or cuda:N"))?,
+    };
+    if let Device::Cuda(i) = device {
+        let count = tch::Cuda::device_count();
+        anyhow::ensure!(
+            (i as i64) < count,
+            "--device {choice}: libtorch sees {count} CUDA device(s){}; `coinbench doctor` says what this \
+             machine has, and --device cpu (or auto) runs without one",
+            if count > 0 { format!(" (cuda:0 … cuda:{})", count - 1) } else { String::new() }
+        );
+    }
+    let _ = DEVICE.set(device);
+    Ok(device)
+}
+
+/// The device training, evaluation, analysis and benchmarks build their models on: the
+/// one `--device` chose ([`choose_device`]), else CUDA when present.
 pub fn default_device() -> Device {
-    Device::cuda_if_available()
+    *DEVICE.get_or_init(Device::cuda_if_available)
 }
 
 pub fn demos_dir(preset: &Preset, task: &str) -> PathBuf {
