@@ -5,7 +5,9 @@ histories.
     python bench_python_train.py --model vit_tiny_patch16_224 --batch 16 --action-dim 4 --proprio-dim 4
 It stays up so that the Rust side can take turns with it: its first line is
 {"torch_threads"}; then each request line {"step": true} is answered by one line
-{"seconds"}, the time of one training step.
+{"seconds", "parts"}, the time of one training step and of its parts (crop and
+normalisation, the forward pass with the loss, the backward pass, the optimiser's step),
+timed as the Rust side times them.
 """
 
 import argparse
@@ -14,6 +16,9 @@ import sys
 import time
 
 import torch
+
+# The parts of a step, in order; the Rust side (crates/train/src/bench.rs) names them alike.
+PARTS = ("preprocess", "forward", "backward", "optimizer")
 
 
 def main():
@@ -48,20 +53,27 @@ def main():
     top = (256 - c) // 2
 
     def step():
-        start = time.perf_counter()
+        marks = [time.perf_counter()]
         x = frames[:, top : top + c, top : top + c].permute(0, 3, 1, 2).float() / 255.0
-        feats = encoder((x - mean) / std).view(b, 3, dim)
+        images = (x - mean) / std
+        marks.append(time.perf_counter())
+        feats = encoder(images).view(b, 3, dim)
         fused = torch.cat([feats[:, 1] - feats[:, 0], feats[:, 2] - feats[:, 1], feats[:, 2], proprio], 1)
         loss = torch.nn.functional.mse_loss(policy(fused), target)
+        marks.append(time.perf_counter())
         optim.zero_grad()
         loss.backward()
+        marks.append(time.perf_counter())
         optim.step()
-        return time.perf_counter() - start
+        marks.append(time.perf_counter())
+        parts = {name: marks[i + 1] - marks[i] for i, name in enumerate(PARTS)}
+        return marks[-1] - marks[0], parts
 
     print(json.dumps({"torch_threads": torch.get_num_threads()}), flush=True)
     for line in sys.stdin:
         json.loads(line)
-        print(json.dumps({"seconds": step()}), flush=True)
+        seconds, parts = step()
+        print(json.dumps({"seconds": seconds, "parts": parts}), flush=True)
 
 
 if __name__ == "__main__":

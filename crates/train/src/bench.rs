@@ -8,7 +8,7 @@ use std::time::Instant;
 
 use anyhow::{Context, Result};
 use coinbench_core::{paths, RenderSettings, TaskSpec};
-use coinbench_models::{build_encoder, ModelId};
+use coinbench_models::{build_encoder, preprocess, ModelId};
 use coinbench_sim::bench::{median, wave};
 use coinbench_sim::reference::ReferenceProcess;
 use coinbench_sim::{Placement, VecEnv};
@@ -325,6 +325,36 @@ pub struct TrainBench {
     pub rust_images_per_s: f64,
     pub pytorch_images_per_s: f64,
     pub train_vs_pytorch: f64,
+    /// Where a step's time goes on each side: the median seconds of each part.
+    pub parts: Vec<StepPart>,
+}
+
+/// The parts of a training step, in order, as both sides time them.
+pub const STEP_PARTS: [&str; 4] = ["preprocess", "forward", "backward", "optimizer"];
+
+/// One part of a training step on both sides (median seconds over the timed steps).
+#[derive(Debug, Clone, Serialize)]
+pub struct StepPart {
+    pub part: String,
+    pub tch_s: f64,
+    pub pytorch_s: f64,
+    /// PyTorch's time over tch's: above 1, tch is faster at this part.
+    pub pytorch_over_tch: f64,
+}
+
+/// A step's total and its parts' seconds, [`STEP_PARTS`] order.
+type StepTimes = (f64, [f64; 4]);
+
+fn step_parts(rust: &[StepTimes], torch: &[StepTimes]) -> Vec<StepPart> {
+    STEP_PARTS
+        .iter()
+        .enumerate()
+        .map(|(i, part)| {
+            let (tch_s, pytorch_s) =
+                (median(rust.iter().map(|s| s.1[i]).collect()), median(torch.iter().map(|s| s.1[i]).collect()));
+            StepPart { part: part.to_string(), tch_s, pytorch_s, pytorch_over_tch: pytorch_s / tch_s.max(1e-12) }
+        })
+        .collect()
 }
 
 /// Finetuning steps (encoder + policy, AdamW) on random frame histories, against the
@@ -345,15 +375,21 @@ pub fn bench_train(
     let frames = Tensor::randint(256, [3 * b, 256, 256, 3], (Kind::Uint8, Device::Cpu));
     let proprio = Tensor::randn([b, proprio_dim as i64], (Kind::Float, Device::Cpu));
     let target = Tensor::randn([b, action_dim as i64], (Kind::Float, Device::Cpu));
-    let mut rust_step = || -> Result<f64> {
-        let start = Instant::now();
-        let f = encode_frames(encoder.as_ref(), &frames, 224, true).view([b, 3, -1]);
+    let mut rust_step = || -> Result<StepTimes> {
+        let mut marks = vec![Instant::now()];
+        let images = preprocess::crop_normalize(&frames, 224, &encoder.normalization());
+        marks.push(Instant::now());
+        let f = encoder.forward_t(&images, true).view([b, 3, -1]);
         let p = (proprio_dim > 0).then(|| proprio.shallow_clone());
         let loss = policy.forward_t(&flare_fuse(&f, p.as_ref()), true).mse_loss(&target, tch::Reduction::Mean);
+        marks.push(Instant::now());
         opt.zero_grad();
         loss.backward();
+        marks.push(Instant::now());
         opt.step();
-        Ok(start.elapsed().as_secs_f64())
+        marks.push(Instant::now());
+        let part = |i: usize| (marks[i + 1] - marks[i]).as_secs_f64();
+        Ok(((marks[4] - marks[0]).as_secs_f64(), [part(0), part(1), part(2), part(3)]))
     };
     let script = paths::python_dir().join("tools").join("bench_python_train.py");
     let args: Vec<String> = [
@@ -367,7 +403,15 @@ pub fn bench_train(
     .collect();
     let mut pytorch =
         ReferenceProcess::start(&script, &args, &[]).context("starting the PyTorch training reference")?;
-    let mut pytorch_step = || pytorch.seconds(&serde_json::json!({ "step": true }));
+    let mut pytorch_step = || -> Result<StepTimes> {
+        let reply = pytorch.ask(&serde_json::json!({ "step": true }))?;
+        let seconds = |v: &serde_json::Value| v.as_f64().with_context(|| format!("the reference answered {reply}"));
+        let mut parts = [0.0; 4];
+        for (slot, name) in parts.iter_mut().zip(STEP_PARTS) {
+            *slot = seconds(&reply["parts"][name])?;
+        }
+        Ok((seconds(&reply["seconds"])?, parts))
+    };
     // Two warm-up steps each, then the sides take turns step by step, the first
     // alternating, so that a drift favours neither.
     for _ in 0..2 {
@@ -385,13 +429,15 @@ pub fn bench_train(
         }
     }
     let images = 3.0 * batch as f64;
+    let total = |steps: &[StepTimes]| median(steps.iter().map(|s| s.0).collect());
     Ok(TrainBench {
         model: model.into(),
         batch,
-        rust_images_per_s: images / median(rust.clone()),
-        pytorch_images_per_s: images / median(torch.clone()),
+        rust_images_per_s: images / total(&rust),
+        pytorch_images_per_s: images / total(&torch),
         // Images/s ratio: the median of the steps' PyTorch-time / tch-time.
-        train_vs_pytorch: median(rust.iter().zip(&torch).map(|(r, t)| t / r).collect()),
+        train_vs_pytorch: median(rust.iter().zip(&torch).map(|(r, t)| t.0 / r.0).collect()),
+        parts: step_parts(&rust, &torch),
     })
 }
 
