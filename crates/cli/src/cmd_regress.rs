@@ -58,6 +58,7 @@ fn evaluate(
             Some(seed),
             default_device(),
             progress::show_bars(),
+            None,
         )?;
         let metric = config.task.metric;
         info = Some((config.task.id.clone(), metric, outcome.episode_scores.len() as u32));

@@ -9,9 +9,7 @@ use coinbench_core::stats::{mean, sample_std};
 use coinbench_core::{Metric, TaskSpec};
 use coinbench_demos::store::{inspect, inspect_json, DemoStore};
 use coinbench_report::schema::RunResult;
-use coinbench_run::job::{
-    default_device, demos_dir, evaluate_checkpoint_recording, generate_demos, run_seed, RunRequest,
-};
+use coinbench_run::job::{default_device, demos_dir, evaluate_checkpoint, generate_demos, run_seed, RunRequest};
 use coinbench_run::metrics::Mirror;
 use coinbench_run::preset::Preset;
 use coinbench_train::evaluate::EvalOutcome;
@@ -273,7 +271,7 @@ impl EvaluateArgs {
                 Ok(())
             })
         });
-        let (config, outcome) = evaluate_checkpoint_recording(
+        let (config, outcome) = evaluate_checkpoint(
             &self.checkpoint,
             self.task.as_deref(),
             self.episodes,

@@ -2,26 +2,10 @@
 //! handle (checked by its output and exit code), and a bad one it must refuse with a
 //! message that names the problem.
 
-use std::path::Path;
-use std::process::{Command, Output};
+mod common;
 
-fn coinbench(results: &Path) -> Command {
-    let mut cmd = Command::new(env!("CARGO_BIN_EXE_coinbench"));
-    cmd.env("COINBENCH_RESULTS", results);
-    cmd
-}
-
-/// stdout of a run that must succeed.
-fn ok(out: Output, what: &str) -> String {
-    assert!(out.status.success(), "{what} failed: {}", String::from_utf8_lossy(&out.stderr));
-    String::from_utf8(out.stdout).unwrap()
-}
-
-/// stderr of a run that must fail.
-fn refused(out: Output, what: &str) -> String {
-    assert!(!out.status.success(), "{what} should have failed: {}", String::from_utf8_lossy(&out.stdout));
-    String::from_utf8(out.stderr).unwrap()
-}
+use common::{coinbench, ok, refused};
+use std::process::Command;
 
 #[test]
 fn info_counts_a_model_and_names_the_ids_for_a_typo() {

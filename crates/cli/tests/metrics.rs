@@ -2,19 +2,12 @@
 //! (`--log tensorboard,wandb`) read back with TensorBoard's own reader and from the
 //! offline W&B run file, and the loss and learning-rate panels of `coinbench tables`.
 
+mod common;
+
+use common::{coinbench, ok};
+
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
-
-fn coinbench(results: &Path) -> Command {
-    let mut cmd = Command::new(env!("CARGO_BIN_EXE_coinbench"));
-    cmd.env("COINBENCH_RESULTS", results);
-    cmd
-}
-
-fn ok(out: Output, what: &str) -> String {
-    assert!(out.status.success(), "{what} failed: {}", String::from_utf8_lossy(&out.stderr));
-    String::from_utf8(out.stdout).unwrap()
-}
+use std::process::Command;
 
 /// The one directory under `dir` (a row's directory of a task).
 fn only_child(dir: &Path) -> PathBuf {

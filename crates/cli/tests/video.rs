@@ -3,20 +3,11 @@
 //! (the first compared byte for byte with `coinbench render`'s), and a file named as
 //! the directory refused.
 
+mod common;
+
+use common::{coinbench, ok};
+
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
-
-fn coinbench(results: &Path) -> Command {
-    let mut cmd = Command::new(env!("CARGO_BIN_EXE_coinbench"));
-    cmd.env("COINBENCH_RESULTS", results);
-    cmd
-}
-
-/// stdout of a run that must succeed.
-fn ok(out: Output, what: &str) -> String {
-    assert!(out.status.success(), "{what} failed: {}", String::from_utf8_lossy(&out.stderr));
-    String::from_utf8(out.stdout).unwrap()
-}
 
 /// An APNG's frames (RGB, 8 bits), its size and the frame count its header announces.
 fn decode_apng(path: &Path) -> (Vec<Vec<u8>>, (u32, u32), u32) {

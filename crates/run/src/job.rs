@@ -725,21 +725,9 @@ pub fn train_config(
 }
 
 /// Evaluates a saved checkpoint on its own task (or `task`, which must fit it) with
-/// the run's seed, the way training evaluated it.
+/// the run's seed, the way training evaluated it; the episodes `recorder` asks for are
+/// recorded as the policy saw them.
 pub fn evaluate_checkpoint(
-    dir: &Path,
-    task: Option<&str>,
-    episodes: Option<usize>,
-    seed: Option<u64>,
-    device: Device,
-    show: bool,
-) -> Result<(RunConfig, EvalOutcome)> {
-    evaluate_checkpoint_recording(dir, task, episodes, seed, device, show, None)
-}
-
-/// [`evaluate_checkpoint`], with the episodes `recorder` asks for recorded as the policy
-/// saw them.
-pub fn evaluate_checkpoint_recording(
     dir: &Path,
     task: Option<&str>,
     episodes: Option<usize>,

@@ -116,12 +116,12 @@ fn bc_fits_the_demos_evaluates_and_the_checkpoint_reproduces_its_score() {
     drop(ckpt);
 
     // The saved checkpoint gives the recorded score on the same seeds.
-    let (config, outcome) = evaluate_checkpoint(&dir, None, None, None, Device::Cpu, false).unwrap();
+    let (config, outcome) = evaluate_checkpoint(&dir, None, None, None, Device::Cpu, false, None).unwrap();
     assert_eq!(config.best_score, Some(best.score));
     assert_eq!(outcome.score, best.score, "re-evaluation {:?}", outcome.episode_scores);
 
     // A checkpoint whose action size does not fit the task is refused by name.
-    let err = evaluate_checkpoint(&dir, Some("dmc-cheetah-run"), Some(1), None, Device::Cpu, false)
+    let err = evaluate_checkpoint(&dir, Some("dmc-cheetah-run"), Some(1), None, Device::Cpu, false, None)
         .err()
         .unwrap()
         .to_string();
@@ -143,7 +143,7 @@ fn bc_fits_the_demos_evaluates_and_the_checkpoint_reproduces_its_score() {
     let unchanged = compare(&entry, &outcome.episode_scores, &Thresholds::default()).unwrap();
     assert_eq!(unchanged.outcome, Outcome::Pass, "{unchanged:?}");
     let degraded = degraded_copy(&dir);
-    let (_, worse) = evaluate_checkpoint(&degraded, None, None, None, Device::Cpu, false).unwrap();
+    let (_, worse) = evaluate_checkpoint(&degraded, None, None, None, Device::Cpu, false, None).unwrap();
     let flagged = compare(&entry, &worse.episode_scores, &Thresholds::default()).unwrap();
     eprintln!("regression check: unchanged {unchanged:?}; degraded {flagged:?}");
     assert_eq!(flagged.outcome, Outcome::Regressed, "{flagged:?}");
