@@ -38,6 +38,32 @@ def check_camera(model, camera, where):
         raise ValueError(f"{where}: the scene has no camera {camera!r}; {have}")
 
 
+def frame_size(render):
+    """(height, width) of the frames `render` (render settings) makes: the frame's, or
+    its centre's with `crop_viewport` (what the harness's `RenderSettings::frame_size` says)."""
+    crop = render.get("crop_viewport")
+    if crop is not None:
+        return int(crop), int(crop)
+    return int(render["height"]), int(render["width"])
+
+
+def narrow_frustum(scene, vertical, horizontal):
+    """Narrows the frustum of both of `scene`'s eyes to its centre: the vertical extent by
+    `vertical`, an explicit horizontal one (`frustum_width`, set by cameras with
+    intrinsics) by `horizontal`.
+
+    `mjv_updateScene` sets the frustum from the camera's fovy (top = near·tan(fovy/2));
+    `mjr_render` derives the half-width from the viewport's aspect when `frustum_width`
+    is 0, so a square viewport of a square frame needs only the vertical change. The
+    frustum's middle stays put: the crop is the frame's centre.
+    """
+    for eye in scene.camera:
+        middle = 0.5 * (eye.frustum_top + eye.frustum_bottom)
+        half = 0.5 * (eye.frustum_top - eye.frustum_bottom) * vertical
+        eye.frustum_bottom, eye.frustum_top = middle - half, middle + half
+        eye.frustum_width *= horizontal
+
+
 class FrameRenderer:
     """One `mujoco.Renderer` per env, drawing into a fixed uint8 buffer.
 
@@ -52,6 +78,19 @@ class FrameRenderer:
 
         self._mujoco = mujoco
         width, height = int(render["width"]), int(render["height"])
+        # `crop_viewport` (c): draw only the centre c×c of the width×height frame. The
+        # frustum is narrowed by c/height (vertically; the width follows from the square
+        # viewport's aspect), so that tan(fovy'/2) = tan(fovy/2)·c/height and pixel j of
+        # the viewport has its centre on the ray of pixel j + (height − c)/2 of the full
+        # frame: the same picture as render-then-crop, at (c/height)² of the raster work.
+        crop = render.get("crop_viewport")
+        self._narrowing = None
+        if crop is not None:
+            crop = int(crop)
+            if not (0 < crop <= min(width, height)) or (width - crop) % 2 or (height - crop) % 2:
+                raise ValueError(f"crop_viewport {crop} is not a centred crop of a {width}×{height} frame")
+            self._narrowing = (crop / height, crop / width)
+            width = height = crop
         if render.get("shadow_size") is not None:
             model.vis.quality.shadowsize = int(render["shadow_size"])
         if render.get("offsamples") is not None:
@@ -67,6 +106,8 @@ class FrameRenderer:
 
     def render(self, data):
         self.renderer.update_scene(data, camera=self.camera)
+        if self._narrowing is not None:
+            narrow_frustum(self.renderer.scene, *self._narrowing)
         if self.rotate_180:
             # MetaWorld's corner camera looks at the table upside down.
             self.renderer.render(out=self._scratch)

@@ -22,7 +22,7 @@ from multiprocessing import connection, shared_memory
 
 import numpy as np
 
-from .common import make
+from .common import frame_size, make
 
 
 class WorkerCrashed(RuntimeError):
@@ -71,7 +71,7 @@ def _worker_main(index, spec, render, shm_name, conn, render_threads):
     env = frames = slot = None
     try:
         env = make(spec, render)
-        height, width = int(render["height"]), int(render["width"])
+        height, width = frame_size(render)
         frames = np.ndarray((index + 1, height, width, 3), dtype=np.uint8, buffer=shm.buf)
         slot = frames[index]
         conn.send(("ready", env.proprio_dim, env.action_dim))
@@ -125,7 +125,7 @@ class VectorEnv:
 
     def __init__(self, spec, render, num_envs, workers, python=None, start_timeout=300.0):
         self.num_envs = int(num_envs)
-        height, width = int(render["height"]), int(render["width"])
+        height, width = frame_size(render)
         self.frame_shape = (height, width, 3)
         self.proprio = None
         self.state = [None] * self.num_envs

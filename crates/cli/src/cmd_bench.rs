@@ -3,10 +3,10 @@
 
 use anyhow::Result;
 use clap::{Args, Subcommand};
-use coinbench_core::protocol::FRAME_SIZE;
+use coinbench_core::protocol::{CROP, FRAME_SIZE};
 use coinbench_core::write_atomic;
 use coinbench_core::{all_tasks, paths, RenderSettings, TaskSpec};
-use coinbench_sim::bench::{bench_task, median};
+use coinbench_sim::bench::{bench_task, compare_viewport, median};
 
 #[derive(Subcommand)]
 pub enum BenchCommand {
@@ -195,9 +195,77 @@ pub struct SimBenchArgs {
     /// Measure with the simulators' full render quality instead of the smoke preset's.
     #[arg(long)]
     full_quality: bool,
+    /// Instead: compare drawing only the centre 224×224 (`render.crop_viewport`) with
+    /// rendering 256×256 and cropping, per task, at the smoke preset's render quality and
+    /// at the simulators' full quality: the frames' differences and the step times
+    /// (writes results/bench/viewport.json; --full-quality does not apply).
+    #[arg(long)]
+    compare_viewport: bool,
+    /// Frames compared per task with --compare-viewport (a reset and the steps after it).
+    #[arg(long, default_value_t = 5)]
+    frames: usize,
 }
 
 impl SimBenchArgs {
+    /// `--compare-viewport`: per task and render quality, how far drawing only the crop
+    /// is from cropping the whole frame, and what it saves per step.
+    fn compare_viewports(&self, specs: &[TaskSpec]) -> Result<()> {
+        let mut qualities = serde_json::Map::new();
+        for (name, render) in [("fast", RenderSettings::fast(FRAME_SIZE)), ("full", RenderSettings::full(FRAME_SIZE))] {
+            println!("render quality {name}: {}", render.to_json());
+            qualities.insert(name.into(), self.compare_viewports_at(specs, &render)?);
+        }
+        let out = paths::bench_file("viewport");
+        let json = serde_json::json!({
+            "crop_viewport": CROP,
+            "frames": self.frames,
+            "steps": self.steps,
+            "repeats": self.repeats,
+            "qualities": qualities,
+        });
+        write_atomic(&out, serde_json::to_string_pretty(&json)?.as_bytes())?;
+        println!("wrote {}", out.display());
+        Ok(())
+    }
+
+    /// [`Self::compare_viewports`] at one render quality: its table, and its record.
+    fn compare_viewports_at(&self, specs: &[TaskSpec], render: &RenderSettings) -> Result<serde_json::Value> {
+        println!(
+            "{:<32} {:>12} {:>22} {:>9} {:>10} {:>10} {:>8} {:>10}",
+            "task", "max |Δ| RGB", "mean |Δ| RGB", "differ", "1px off", "whole ms", "crop ms", "speed-up"
+        );
+        let mut rows = Vec::new();
+        for spec in specs {
+            let c = compare_viewport(spec, render, CROP, self.frames, self.steps, self.repeats)?;
+            let d = &c.differences;
+            println!(
+                "{:<32} {:>12} {:>22} {:>8.3}% {:>10.2} {:>10.2} {:>8.2} {:>9.2}×",
+                c.task,
+                format!("{:?}", d.max_abs_diff),
+                format!("{:.5?}", d.mean_abs_diff),
+                d.share_differing * 100.0,
+                d.mean_abs_diff_one_pixel_off.iter().sum::<f64>() / 3.0,
+                c.render_then_crop_step_ms,
+                c.crop_viewport_step_ms,
+                c.speedup
+            );
+            rows.push(c);
+        }
+        let max = rows.iter().flat_map(|r| r.differences.max_abs_diff).max().unwrap_or(0);
+        let mean = rows.iter().flat_map(|r| r.differences.mean_abs_diff).fold(0.0, f64::max);
+        let speedup = median(rows.iter().map(|r| r.speedup).collect());
+        println!(
+            "largest difference {max} grey levels, largest per-channel mean {mean:.5}; median step speed-up {speedup:.2}×"
+        );
+        Ok(serde_json::json!({
+            "render": render,
+            "max_abs_diff": max,
+            "largest_mean_abs_diff": mean,
+            "median_speedup": speedup,
+            "tasks": rows,
+        }))
+    }
+
     pub fn run(self) -> Result<()> {
         let specs: Vec<TaskSpec> = match &self.tasks {
             Some(ids) => ids.iter().map(|t| TaskSpec::load(t)).collect::<Result<_, _>>()?,
@@ -205,6 +273,9 @@ impl SimBenchArgs {
         };
         let render =
             if self.full_quality { RenderSettings::full(FRAME_SIZE) } else { RenderSettings::fast(FRAME_SIZE) };
+        if self.compare_viewport {
+            return self.compare_viewports(&specs);
+        }
         println!(
             "{:<32} {:>10} {:>10} {:>9} {:>9} {:>9} {:>10} {:>10} {:>7} {:>11} {:>8}",
             "task",

@@ -151,7 +151,7 @@ impl<'a> Players<'a> {
     /// envs that stepped.
     fn step(&mut self) -> Result<Vec<usize>> {
         let (n, dim) = (self.active.len(), self.cfg.spec.action_dim);
-        let (h, w) = (self.cfg.render.height, self.cfg.render.width);
+        let (h, w) = self.cfg.render.frame_size();
         let idx: Vec<usize> = (0..n).filter(|&i| self.active[i]).collect();
         let mut states = Vec::with_capacity(idx.len());
         for &i in &idx {
@@ -217,7 +217,8 @@ pub fn generate(cfg: &GenerateConfig, out: &Path) -> Result<(DemoStore, Generati
     let placement = if n > 1 { Placement::Workers } else { Placement::InProcess };
     let expert = Expert::for_task(spec, n)?;
     let vector = VecEnv::new(spec, &cfg.render, n, placement)?;
-    let crop = CROP.min(cfg.render.height).min(cfg.render.width);
+    let (height, width) = cfg.render.frame_size();
+    let crop = CROP.min(height).min(width);
 
     let expert_name = expert.name().to_string();
     let mut writer = DemoWriter::create(out, generated_meta(cfg, &expert, crop))?;

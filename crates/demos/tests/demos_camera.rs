@@ -66,3 +66,21 @@ fn a_store_from_the_old_corner_camera_is_refused_naming_the_camera_and_the_fix()
     let current = store_rendered_with(&tmp.path().join("current"), &spec, now.clone());
     current.require_render(&now).unwrap();
 }
+
+#[test]
+fn a_store_records_whether_only_the_crop_was_drawn_and_is_refused_the_other_way() {
+    let tmp = tempfile::tempdir().unwrap();
+    let spec = TaskSpec::load("dmc-cheetah-run").unwrap();
+    let whole = RenderSettings::fast(256).describe(&spec);
+    let viewport = RenderSettings::fast(256).with_crop_viewport(224).describe(&spec);
+
+    let cropped_after = store_rendered_with(&tmp.path().join("whole"), &spec, whole.clone());
+    let err = format!("{:#}", cropped_after.require_render(&viewport).unwrap_err());
+    assert!(err.contains("`crop_viewport` (demos: null, now: 224)"), "{err}");
+    cropped_after.require_render(&whole).unwrap();
+
+    let drawn_cropped = store_rendered_with(&tmp.path().join("viewport"), &spec, viewport.clone());
+    let err = format!("{:#}", drawn_cropped.require_render(&whole).unwrap_err());
+    assert!(err.contains("`crop_viewport` (demos: 224, now: null)"), "{err}");
+    drawn_cropped.require_render(&viewport).unwrap();
+}

@@ -288,6 +288,15 @@ impl Preset {
             "render {width}×{height} is smaller than the {CROP}×{CROP} centre crop the encoders take: render at \
              least {CROP} (the protocol renders {FRAME_SIZE})"
         );
+        if let Some(crop) = self.render.crop_viewport {
+            // An odd margin has no pixel-exact centre; the renderer refuses it too.
+            let centred = |size: usize| (size - crop).is_multiple_of(2);
+            anyhow::ensure!(
+                (CROP..=width.min(height)).contains(&crop) && centred(width) && centred(height),
+                "render.crop_viewport {crop} is not a centred crop of the {width}×{height} frame at least {CROP} \
+                 wide: {CROP} draws exactly the centre the encoders take"
+            );
+        }
         anyhow::ensure!(self.demos != Some(0), "`demos` is 0: a run needs at least one demo");
         anyhow::ensure!(
             self.eval_episodes != Some(0),
@@ -468,6 +477,11 @@ mod tests {
         assert_eq!(lr.demos_name(), "smoke", "an optimiser override keeps the preset's demos");
         assert_eq!(set(&["policy_lr=3e-4"]).unwrap().name, lr.name, "the same overrides, the same name");
         assert_eq!(set(&[]).unwrap(), smoke);
+        let viewport = set(&["render.crop_viewport=224"]).unwrap();
+        assert_eq!((viewport.render.crop_viewport, viewport.render.frame_size()), (Some(224), (224, 224)));
+        assert_eq!(viewport.demos_name(), viewport.name, "drawing only the crop makes demos of its own");
+        let err = format!("{:#}", set(&["render.crop_viewport=200"]).unwrap_err());
+        assert!(err.contains("render.crop_viewport 200 is not a centred crop of the 256×256 frame"), "{err}");
         let err = format!("{:#}", set(&["epochs"]).unwrap_err());
         assert!(err.contains("expected KEY=VALUE"), "{err}");
         let err = format!("{:#}", set(&["epocs=3"]).unwrap_err());

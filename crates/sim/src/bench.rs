@@ -5,7 +5,7 @@ use std::time::Instant;
 
 use anyhow::Result;
 use pyo3::prelude::*;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::python::with_python;
 use crate::vector::{Placement, VecEnv};
@@ -69,24 +69,10 @@ pub fn bench_task(spec: &TaskSpec, render: &RenderSettings, steps: usize, repeat
         })
     };
     let mut env = TaskEnv::new(spec, render)?;
-    let mut time_bridge = || -> Result<f64> {
-        env.reset(1)?;
-        let mut times = Vec::with_capacity(steps);
-        for t in 0..steps {
-            let action = wave(spec.action_dim, t);
-            let start = Instant::now();
-            let r = env.step(&action)?;
-            times.push(start.elapsed().as_secs_f64());
-            if r.done {
-                env.reset(1)?;
-            }
-        }
-        Ok(median(times))
-    };
     let (mut direct_runs, mut bridge_runs) = (Vec::new(), Vec::new());
     for _ in 0..repeats.max(1) {
         direct_runs.push(time_direct()?);
-        bridge_runs.push(time_bridge()?);
+        bridge_runs.push(bridge_step_s(&mut env, spec, steps)?);
     }
     drop(env);
     let direct = (
@@ -116,6 +102,88 @@ pub fn bench_task(spec: &TaskSpec, render: &RenderSettings, steps: usize, repeat
         vector2_vs_vector1: v2 / v1,
         vector1_one_render_thread_steps_per_s: v1_one_thread,
         vector2_vs_vector1_one_render_thread: v2 / v1_one_thread,
+    })
+}
+
+/// The median seconds of a full step (physics + render) through the bridge, over
+/// `steps` steps of [`wave`] from a reset at seed 1.
+fn bridge_step_s(env: &mut TaskEnv, spec: &TaskSpec, steps: usize) -> Result<f64> {
+    env.reset(1)?;
+    let mut times = Vec::with_capacity(steps);
+    for t in 0..steps {
+        let action = wave(spec.action_dim, t);
+        let start = Instant::now();
+        let r = env.step(&action)?;
+        times.push(start.elapsed().as_secs_f64());
+        if r.done {
+            env.reset(1)?;
+        }
+    }
+    Ok(median(times))
+}
+
+/// How a `crop_viewport` frame differs from the centre crop of the whole frame
+/// (`coinbench_envs.bench.compare_viewport`): per RGB channel, in grey levels.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct FrameDifferences {
+    pub frames: usize,
+    pub frame_shape: [usize; 3],
+    pub max_abs_diff: [u32; 3],
+    pub mean_abs_diff: [f64; 3],
+    /// The share of pixel values that differ at all.
+    pub share_differing: f64,
+    /// The control: against the crop one pixel down and right of the centre.
+    pub mean_abs_diff_one_pixel_off: [f64; 3],
+}
+
+/// Drawing only the centre crop against rendering the whole frame and cropping it,
+/// for one task: the frames' differences and the step time each way.
+#[derive(Debug, Clone, Serialize)]
+pub struct ViewportComparison {
+    pub task: String,
+    #[serde(flatten)]
+    pub differences: FrameDifferences,
+    /// Median ms per full step through the bridge, rendering the whole frame.
+    pub render_then_crop_step_ms: f64,
+    /// The same drawing only the `crop_viewport` centre.
+    pub crop_viewport_step_ms: f64,
+    /// render_then_crop / crop_viewport.
+    pub speedup: f64,
+}
+
+/// Compares `render` (whole frames, cropped after) with the same settings drawing only
+/// the centre `crop`: the differences over `frames` frames of the same states, and the
+/// step times over `steps` steps, the two ways taking turns `repeats` times (medians).
+pub fn compare_viewport(
+    spec: &TaskSpec,
+    render: &RenderSettings,
+    crop: usize,
+    frames: usize,
+    steps: usize,
+    repeats: usize,
+) -> Result<ViewportComparison> {
+    let viewport = render.clone().with_crop_viewport(crop);
+    let differences: String = with_python(|py| {
+        let json = py.import("json")?;
+        let s = json.call_method1("loads", (spec.to_json(),))?;
+        let r = json.call_method1("loads", (viewport.to_json(),))?;
+        let out = py.import("coinbench_envs.bench")?.call_method1("compare_viewport", (s, r, frames))?;
+        json.call_method1("dumps", (out,))?.extract()
+    })?;
+    let differences: FrameDifferences = serde_json::from_str(&differences)?;
+    let (mut whole_env, mut viewport_env) = (TaskEnv::new(spec, render)?, TaskEnv::new(spec, &viewport)?);
+    let (mut whole_runs, mut viewport_runs) = (Vec::new(), Vec::new());
+    for _ in 0..repeats.max(1) {
+        whole_runs.push(bridge_step_s(&mut whole_env, spec, steps)?);
+        viewport_runs.push(bridge_step_s(&mut viewport_env, spec, steps)?);
+    }
+    let (whole, narrow) = (median(whole_runs), median(viewport_runs));
+    Ok(ViewportComparison {
+        task: spec.id.clone(),
+        differences,
+        render_then_crop_step_ms: whole * 1e3,
+        crop_viewport_step_ms: narrow * 1e3,
+        speedup: whole / narrow,
     })
 }
 

@@ -187,7 +187,7 @@ impl VecEnv {
     }
 
     pub fn frame_len(&self) -> usize {
-        self.render.width * self.render.height * 3
+        self.render.frame_bytes()
     }
 
     pub fn proprio(&self, i: usize) -> &[f32] {

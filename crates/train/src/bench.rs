@@ -206,11 +206,8 @@ pub fn bench_eval(
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
     let (vector_groups, vector_torch_threads) = crate::evaluate::pipeline_plan(episodes, Placement::Workers, cores);
 
-    let frames = Tensor::randint(
-        256,
-        [episodes as i64, render.height as i64, render.width as i64, 3],
-        (Kind::Uint8, Device::Cpu),
-    );
+    let (height, width) = render.frame_size();
+    let frames = Tensor::randint(256, [episodes as i64, height as i64, width as i64, 3], (Kind::Uint8, Device::Cpu));
     let proprio = (spec.proprio.dim > 0)
         .then(|| Tensor::zeros([episodes as i64, spec.proprio.dim as i64], (Kind::Float, Device::Cpu)));
     let model_time = |threads: usize| policy_step_s(encoder.as_ref(), &policy, &frames, proprio.as_ref(), threads);
@@ -300,8 +297,8 @@ pub fn eval_scaling(
         };
         let steps_per_s = eval_rate(&mut Evaluator::new(setup)?, encoder.as_ref(), &policy, 100, device)?;
         let sim_round = sim_round_s(&mut VecEnv::new(spec, render, w, Placement::Workers)?, spec.horizon.min(40))?;
-        let frames =
-            Tensor::randint(256, [w as i64, render.height as i64, render.width as i64, 3], (Kind::Uint8, device));
+        let (height, width) = render.frame_size();
+        let frames = Tensor::randint(256, [w as i64, height as i64, width as i64, 3], (Kind::Uint8, device));
         let proprio =
             (spec.proprio.dim > 0).then(|| Tensor::zeros([w as i64, spec.proprio.dim as i64], (Kind::Float, device)));
         let model_batch = policy_step_s(encoder.as_ref(), &policy, &frames, proprio.as_ref(), cores);

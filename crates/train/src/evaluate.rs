@@ -328,7 +328,8 @@ impl Evaluator {
     /// Actions for `active` envs from their current frames and proprio (what the actor
     /// saw of the frames goes to the recorder).
     fn act(&self, actor: &mut dyn Actor, active: &[usize], book: &mut Episodes) -> Result<Vec<f32>> {
-        let [h, w] = [self.setup.render.height as i64, self.setup.render.width as i64];
+        let (h, w) = self.setup.render.frame_size();
+        let [h, w] = [h as i64, w as i64];
         let n = self.vector.num_envs() as i64;
         let all = self.vector.frames();
         // SAFETY: `all` is the vector's frame buffer, alive and unchanged while `self`
