@@ -208,7 +208,9 @@ fn domain(task: &str) -> Check {
 
 /// The bytes of the demo stores of all 12 tasks under `preset`.
 fn demo_store_bytes(preset: &Preset) -> u64 {
-    let frame = (preset.render.width * preset.render.height * 3) as u64;
+    // Stores hold the 224×224 crop the policy sees, not the whole render.
+    let crop = coinbench_core::protocol::CROP as u64;
+    let frame = crop * crop * 3;
     let tasks = coinbench_core::all_tasks().unwrap_or_default();
     let bytes = |spec: &TaskSpec| -> Option<u64> {
         let as_run = preset.for_task(spec).ok()?; // per-task settings (relocate's horizon in smoke)
