@@ -3,6 +3,7 @@ they stand for: the grammar and the numbers of crates/models/src/config.rs, so t
 checkpoint's `model` names the same module tree here as in the harness.
 """
 
+import difflib
 from dataclasses import dataclass, replace
 from typing import Optional, Tuple
 
@@ -164,8 +165,12 @@ class ModelId:
             flavour, clip_proj = layouts[suffix]
         backbone, _, addon = body.partition("+")
         backbone, addon = backbone.lower(), addon.lower() or None
+        # The nearest valid id, as the harness's ModelId::parse offers it.
+        close = difflib.get_close_matches(body.lower(), valid_ids(), n=1, cutoff=0.75)
+        hint = f"; did you mean '{close[0]}'?" if close else ""
         invalid = UnknownModelError(
-            f"unknown model id '{s}'; valid ids: {', '.join(valid_ids())} (optionally with @clip, @clip-proj or @timm)")
+            f"unknown model id '{s}'{hint}; valid ids: {', '.join(valid_ids())} "
+            "(optionally with @clip, @clip-proj or @timm)")
         if backbone not in BACKBONES or (addon is not None and addon not in ADDONS):
             raise invalid
         if backbone == "resnet50" and (addon is not None or flavour == CLIP):

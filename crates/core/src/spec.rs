@@ -147,10 +147,14 @@ pub struct ExpertTraining {
 
 pub const SPEC_SCHEMA: &str = "coinbench.task/1";
 
+fn did_you_mean(nearest: &Option<String>) -> String {
+    nearest.as_ref().map(|n| format!("; did you mean `{n}`?")).unwrap_or_default()
+}
+
 #[derive(Debug, thiserror::Error)]
 pub enum SpecError {
-    #[error("unknown task `{given}`; valid tasks: {}", valid.join(", "))]
-    UnknownTask { given: String, valid: Vec<String> },
+    #[error("unknown task `{given}`{}; valid tasks: {}", did_you_mean(nearest), valid.join(", "))]
+    UnknownTask { given: String, nearest: Option<String>, valid: Vec<String> },
     #[error("task spec {path}: {message}")]
     Invalid { path: String, message: String },
 }
@@ -160,8 +164,9 @@ impl TaskSpec {
     pub fn load(id: &str) -> Result<TaskSpec, SpecError> {
         let path = paths::envs_dir().join(format!("{id}.json"));
         if !path.is_file() {
-            let valid = all_tasks()?.into_iter().map(|t| t.id).collect();
-            return Err(SpecError::UnknownTask { given: id.to_string(), valid });
+            let valid: Vec<String> = all_tasks()?.into_iter().map(|t| t.id).collect();
+            let nearest = crate::vocab::nearest(id, &valid).map(str::to_string);
+            return Err(SpecError::UnknownTask { given: id.to_string(), nearest, valid });
         }
         Self::load_file(&path)
     }
@@ -253,6 +258,14 @@ mod tests {
 
     /// A DMC episode that earns every step's full reward scores 100 whatever the horizon a
     /// preset caps it at, and half the reward scores 50: one scale for every preset.
+    #[test]
+    fn a_mistyped_task_is_answered_with_the_nearest_and_the_valid_ones() {
+        let err = TaskSpec::load("metaworld-drawer-opne").unwrap_err().to_string();
+        assert!(err.contains("did you mean `metaworld-drawer-open`?") && err.contains("adroit-pen"), "{err}");
+        let err = TaskSpec::load("walker").unwrap_err().to_string();
+        assert!(!err.contains("did you mean") && err.contains("valid tasks"), "nothing is that close: {err}");
+    }
+
     #[test]
     fn a_perfect_dmc_episode_scores_100_at_any_horizon() {
         for task in ["dmc-walker-walk", "dmc-cheetah-run", "dmc-reacher-easy"] {

@@ -97,7 +97,14 @@ pub fn harness_facts(spec: &TaskSpec, preset: &Preset) -> Vec<(&'static str, Str
         ("simulator", format!("{} {}", task.simulator, task.env_id)),
         ("camera", camera),
         ("frame_size", format!("{}×{}", preset.render.width, preset.render.height)),
-        ("crop", format!("centre {CROP}×{CROP}")),
+        (
+            "crop",
+            match preset.render.crop_viewport {
+                // The same pixel centres, rasterised directly (README, Speed).
+                Some(c) => format!("centre {c}×{c}, drawn alone (render.crop_viewport)"),
+                None => format!("centre {CROP}×{CROP}"),
+            },
+        ),
         ("proprio_dim", task.proprio.dim.to_string()),
         ("horizon", task.horizon.to_string()),
         ("action_repeat", task.action_repeat.to_string()),
@@ -307,5 +314,10 @@ mod tests {
         let smoke = ProtocolTable::new(&TaskSpec::load("metaworld-drawer-open").unwrap(), &Preset::smoke(), &reference);
         assert!(smoke.undocumented().is_empty());
         assert!(smoke.rows.iter().any(|r| r.fact == "demos" && matches!(r.standing, Standing::Preset(_))));
+        // Drawing only the crop is the preset's choice, and the table says so.
+        let viewport = Preset::smoke().with_overrides(&["render.crop_viewport=224".into()]).unwrap();
+        let table = ProtocolTable::new(&TaskSpec::load("metaworld-drawer-open").unwrap(), &viewport, &reference);
+        let crop = table.rows.iter().find(|r| r.fact == "crop").unwrap();
+        assert!(crop.harness.contains("drawn alone") && !matches!(crop.standing, Standing::Matches), "{crop:?}");
     }
 }

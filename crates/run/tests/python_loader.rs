@@ -187,7 +187,11 @@ fn refusals(good: &Path, root: &Path) -> Vec<(&'static str, PathBuf, Vec<&'stati
     vec![
         ("renamed key", renamed, vec!["missing policy.fc0.weight", "unexpected policy.fc_0.weight"]),
         ("another model's config", other_model, vec!["does not fit vit-ti16+coin", "missing encoder.coin.level_embed"]),
-        ("unknown model id", unknown, vec!["unknown model id 'vit-tiny16'", "valid ids: vit-b16"]),
+        (
+            "unknown model id",
+            unknown,
+            vec!["unknown model id 'vit-tiny16'; did you mean 'vit-ti16'?", "valid ids: vit-b16"],
+        ),
         ("no checkpoint", root.join("nowhere"), vec!["is not a checkpoint (no config.json)"]),
         ("a missing file", incomplete, vec!["encoder.safetensors is missing"]),
     ]
