@@ -132,16 +132,7 @@ impl PerfBenchArgs {
         );
         println!("  vector / sequential {:.2}× (target ≥ 1.8), vector / python {:.2}× (target ≥ 2), fraction of bound {:.2} (target ≥ 0.85)", eval.eval_vector_vs_sequential, eval.eval_vector_vs_python, eval.eval_fraction_of_bound);
         let train = bench_train(&self.model, self.train_batch, self.repeats.max(3), spec.action_dim, spec.proprio.dim)?;
-        println!("training (finetune step, batch {} × 3 frames): tch {:.1} images/s, PyTorch {:.1} images/s, ratio {:.2} (target ≥ 1.0)", train.batch, train.rust_images_per_s, train.pytorch_images_per_s, train.train_vs_pytorch);
-        for p in &train.parts {
-            println!(
-                "  {:<10} tch {:>7.1} ms, PyTorch {:>7.1} ms, PyTorch / tch {:.2}",
-                p.part,
-                p.tch_s * 1e3,
-                p.pytorch_s * 1e3,
-                p.pytorch_over_tch
-            );
-        }
+        print_train(&train);
         let batch = coinbench_run::preset::Preset::smoke().recipe.batch_size;
         let scratch = paths::results_dir().join("cache");
         let memory = bench_train_memory(
@@ -339,5 +330,19 @@ impl SimBenchArgs {
         write_atomic(&out, serde_json::to_string_pretty(&json)?.as_bytes())?;
         println!("wrote {}", out.display());
         Ok(())
+    }
+}
+
+/// `bench perf`'s training lines: the step against PyTorch, then its parts.
+fn print_train(train: &coinbench_train::bench::TrainBench) {
+    println!("training (finetune step, batch {} × 3 frames): tch {:.1} images/s, PyTorch {:.1} images/s, ratio {:.2} (target ≥ 1.0)", train.batch, train.rust_images_per_s, train.pytorch_images_per_s, train.train_vs_pytorch);
+    for p in &train.parts {
+        println!(
+            "  {:<10} tch {:>7.1} ms, PyTorch {:>7.1} ms, PyTorch / tch {:.2}",
+            p.part,
+            p.tch_s * 1e3,
+            p.pytorch_s * 1e3,
+            p.pytorch_over_tch
+        );
     }
 }

@@ -342,6 +342,17 @@ pub struct StepPart {
 /// A step's total and its parts' seconds, [`STEP_PARTS`] order.
 type StepTimes = (f64, [f64; 4]);
 
+/// One training step of the PyTorch reference, with its parts' times.
+fn reference_step(pytorch: &mut ReferenceProcess) -> Result<StepTimes> {
+    let reply = pytorch.ask(&serde_json::json!({ "step": true }))?;
+    let seconds = |v: &serde_json::Value| v.as_f64().with_context(|| format!("the reference answered {reply}"));
+    let mut parts = [0.0; 4];
+    for (slot, name) in parts.iter_mut().zip(STEP_PARTS) {
+        *slot = seconds(&reply["parts"][name])?;
+    }
+    Ok((seconds(&reply["seconds"])?, parts))
+}
+
 fn step_parts(rust: &[StepTimes], torch: &[StepTimes]) -> Vec<StepPart> {
     STEP_PARTS
         .iter()
@@ -400,15 +411,7 @@ pub fn bench_train(
     .collect();
     let mut pytorch =
         ReferenceProcess::start(&script, &args, &[]).context("starting the PyTorch training reference")?;
-    let mut pytorch_step = || -> Result<StepTimes> {
-        let reply = pytorch.ask(&serde_json::json!({ "step": true }))?;
-        let seconds = |v: &serde_json::Value| v.as_f64().with_context(|| format!("the reference answered {reply}"));
-        let mut parts = [0.0; 4];
-        for (slot, name) in parts.iter_mut().zip(STEP_PARTS) {
-            *slot = seconds(&reply["parts"][name])?;
-        }
-        Ok((seconds(&reply["seconds"])?, parts))
-    };
+    let mut pytorch_step = || reference_step(&mut pytorch);
     // Two warm-up steps each, then the sides take turns step by step, the first
     // alternating, so that a drift favours neither.
     for _ in 0..2 {
