@@ -14,16 +14,6 @@ use coinbench_sim::renderer::RendererInfo;
 use coinbench_sim::TaskEnv;
 use serde::Serialize;
 
-/// The Python packages a run needs, with what they are for.
-const PACKAGES: [(&str, &str); 6] = [
-    ("torch", "libtorch, linked into coinbench"),
-    ("mujoco", "the physics and the renderer"),
-    ("dm_control", "DMC"),
-    ("metaworld", "MetaWorld"),
-    ("gymnasium_robotics", "Adroit"),
-    ("numpy", "the frame buffers"),
-];
-
 /// One task per domain, stepped and rendered once each.
 const DOMAIN_TASKS: [&str; 3] = ["adroit-pen", "metaworld-drawer-open", "dmc-walker-walk"];
 
@@ -97,10 +87,10 @@ impl DoctorArgs {
 }
 
 fn versions() -> Check {
-    let names: Vec<&str> = PACKAGES.iter().map(|p| p.0).collect();
-    let found = coinbench_sim::python::package_versions(&names);
-    let missing: Vec<String> =
-        PACKAGES.iter().filter(|(n, _)| !found.contains_key(*n)).map(|(n, what)| format!("{n} ({what})")).collect();
+    // The packages every run records in its provenance are the ones it needs.
+    let packages = coinbench_run::provenance::LIBRARIES;
+    let found = coinbench_sim::python::package_versions(&packages);
+    let missing: Vec<&str> = packages.iter().copied().filter(|n| !found.contains_key(*n)).collect();
     let listed: Vec<String> = found.iter().map(|(n, v)| format!("{n} {v}")).collect();
     let tch = coinbench_run::provenance::tch_version().map(|v| format!("tch {v}, ")).unwrap_or_default();
     let detail = format!("coinbench {}, {tch}{}", env!("CARGO_PKG_VERSION"), listed.join(", "));

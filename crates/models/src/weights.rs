@@ -134,6 +134,12 @@ impl Layout {
     }
 }
 
+/// The `__metadata__` of a safetensors file's header (empty where it has none), the
+/// header read and checked against the file's length as every weights file is.
+pub fn safetensors_metadata(path: &Path) -> Result<HashMap<String, String>> {
+    Ok(SafetensorsHeader::read(path)?.metadata)
+}
+
 /// The JSON header of a safetensors file, checked against the file's length.
 struct SafetensorsHeader {
     shapes: BTreeMap<String, Vec<i64>>,

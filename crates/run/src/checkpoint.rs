@@ -149,15 +149,7 @@ pub const METADATA_KEY: &str = "coinbench";
 /// What a checkpoint weights file's header says of its run (`None` for files written
 /// before checkpoints carried it, or by something else).
 pub fn read_metadata(file: &Path) -> Result<Option<serde_json::Value>> {
-    use std::io::Read;
-    let mut reader = std::fs::File::open(file).with_context(|| format!("opening {}", file.display()))?;
-    let mut len = [0u8; 8];
-    reader.read_exact(&mut len).with_context(|| format!("{} is not a safetensors file", file.display()))?;
-    let mut header = vec![0u8; u64::from_le_bytes(len).min(100 << 20) as usize];
-    reader.read_exact(&mut header).with_context(|| format!("{}: truncated header", file.display()))?;
-    let header: serde_json::Value = serde_json::from_slice(&header)
-        .with_context(|| format!("{}: the safetensors header is not JSON", file.display()))?;
-    match header["__metadata__"][METADATA_KEY].as_str() {
+    match coinbench_models::weights::safetensors_metadata(file)?.get(METADATA_KEY) {
         Some(text) => Ok(Some(serde_json::from_str(text).with_context(|| format!("{}: metadata", file.display()))?)),
         None => Ok(None),
     }

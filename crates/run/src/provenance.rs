@@ -9,7 +9,8 @@ use std::process::Command;
 use serde::{Deserialize, Serialize};
 
 /// The Python packages whose versions decide a run's numbers.
-const LIBRARIES: [&str; 7] = ["torch", "mujoco", "dm_control", "metaworld", "gymnasium_robotics", "gymnasium", "numpy"];
+pub const LIBRARIES: [&str; 7] =
+    ["torch", "mujoco", "dm_control", "metaworld", "gymnasium_robotics", "gymnasium", "numpy"];
 
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct Provenance {
