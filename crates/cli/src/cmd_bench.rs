@@ -93,6 +93,15 @@ pub struct PerfBenchArgs {
     /// Training batch (samples of 3 frames).
     #[arg(long, default_value_t = 16)]
     train_batch: usize,
+    /// Training steps timed on each side, taking turns (the ratio is their median). One
+    /// ViT-Ti/16 step of batch 16 takes about 3 s here; with 3 steps the median of three
+    /// ratios moved between 0.94 and 1.07 from run to run.
+    #[arg(long, default_value_t = 9)]
+    train_steps: usize,
+    /// The C allocator settings of the PyTorch training reference (`default`: PyTorch as
+    /// a user runs it; `harness`: this process's settings, like for like).
+    #[arg(long, value_enum, default_value_t = crate::malloc::TorchMalloc::Default)]
+    torch_malloc: crate::malloc::TorchMalloc,
     /// Store sizes (frames) of the memory measurement: one training child per size.
     /// The default spans 0.3 to 3 GB of frames.
     #[arg(long, value_delimiter = ',', default_value = "2000,20000")]
@@ -131,7 +140,13 @@ impl PerfBenchArgs {
             eval.vector_groups, eval.vector_torch_threads
         );
         println!("  vector / sequential {:.2}× (target ≥ 1.8), vector / python {:.2}× (target ≥ 2), fraction of bound {:.2} (target ≥ 0.85)", eval.eval_vector_vs_sequential, eval.eval_vector_vs_python, eval.eval_fraction_of_bound);
-        let train = bench_train(&self.model, self.train_batch, self.repeats.max(3), spec.action_dim, spec.proprio.dim)?;
+        let train = bench_train(
+            &self.model,
+            self.train_batch,
+            self.train_steps.max(1),
+            (spec.action_dim, spec.proprio.dim),
+            &self.torch_malloc.child_env(),
+        )?;
         print_train(&train);
         let batch = coinbench_run::preset::Preset::smoke().recipe.batch_size;
         let scratch = paths::results_dir().join("cache");
@@ -173,6 +188,8 @@ impl PerfBenchArgs {
             "demo_store_gb": memory.demo_store_gb,
             "eval": eval,
             "train": train,
+            // The C allocators of the two training sides (crates/cli/src/malloc.rs).
+            "train_malloc": { "tch": crate::malloc::this_process(), "torch": self.torch_malloc.name() },
             "memory": memory,
         });
         write_atomic(&out, serde_json::to_string_pretty(&json)?.as_bytes())?;
@@ -345,4 +362,6 @@ fn print_train(train: &coinbench_train::bench::TrainBench) {
             p.pytorch_over_tch
         );
     }
+    let ratios: Vec<String> = train.step_ratios.iter().map(|r| format!("{r:.2}")).collect();
+    println!("  per step (PyTorch / tch, in order): {}", ratios.join(" "));
 }

@@ -14,6 +14,8 @@ use coinbench_analysis::compute::{sync, timed};
 use coinbench_models::{build_encoder, Encoder, ModelId};
 use coinbench_sim::bench::median;
 use coinbench_sim::reference::ReferenceProcess;
+
+use crate::malloc::TorchMalloc;
 use serde::Serialize;
 use serde_json::json;
 use tch::nn::OptimizerConfig;
@@ -48,16 +50,6 @@ pub struct BenchModelArgs {
     /// The C allocator settings of the PyTorch process.
     #[arg(long, value_enum, default_value_t = TorchMalloc::Default)]
     pub torch_malloc: TorchMalloc,
-}
-
-/// How the PyTorch side's glibc allocator is set up.
-#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq)]
-pub enum TorchMalloc {
-    /// glibc's defaults: PyTorch eager as a user runs it.
-    Default,
-    /// The harness's own settings (`malloc.rs`): a like-for-like comparison of the
-    /// two sides' kernels and graphs, without the allocator's page faults.
-    Harness,
 }
 
 /// What one side measures in one round (the protocol with ref_bench.py).
@@ -168,11 +160,7 @@ fn start_torch(threads: i32, device: Device, malloc: TorchMalloc) -> Result<Refe
         "--device".into(),
         if device.is_cuda() { "cuda" } else { "cpu" }.into(),
     ];
-    let env: Vec<(&str, Option<String>)> = crate::malloc::ENV
-        .iter()
-        .map(|&(key, value)| (key, (malloc == TorchMalloc::Harness).then(|| value.to_string())))
-        .collect();
-    ReferenceProcess::start(&script, &args, &env)
+    ReferenceProcess::start(&script, &args, &malloc.child_env())
 }
 
 /// One model's speeds on each side and, with PyTorch measured, tch time / PyTorch time
@@ -255,9 +243,8 @@ impl BenchModelArgs {
             "torch": torch.as_ref().map_or(serde_json::Value::Null, |t| t.about.clone()),
             // Which glibc allocator settings each side ran with (see malloc.rs).
             "malloc": {
-                "tch": if crate::malloc::harness_settings() { "harness" } else { "default" },
-                // The name the command line takes, so that a figure can be rerun as recorded.
-                "torch": clap::ValueEnum::to_possible_value(&self.torch_malloc).map(|v| v.get_name().to_string()),
+                "tch": crate::malloc::this_process(),
+                "torch": self.torch_malloc.name(),
             },
             "models": results,
             "coin_latency_overhead": match (plain, coin) { (Some(p), Some(c)) => json!(c / p - 1.0), _ => serde_json::Value::Null },

@@ -20,8 +20,38 @@ const TRIM_THRESHOLD: i32 = i32::MAX;
 
 /// The same settings as glibc environment variables, for a child process that
 /// should allocate the way this one does (`bench model --torch-malloc harness`).
-pub const ENV: [(&str, i32); 2] =
-    [("MALLOC_MMAP_THRESHOLD_", MMAP_THRESHOLD), ("MALLOC_TRIM_THRESHOLD_", TRIM_THRESHOLD)];
+const ENV: [(&str, i32); 2] = [("MALLOC_MMAP_THRESHOLD_", MMAP_THRESHOLD), ("MALLOC_TRIM_THRESHOLD_", TRIM_THRESHOLD)];
+
+/// How a benchmark's PyTorch process sets up its glibc allocator.
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq)]
+pub enum TorchMalloc {
+    /// glibc's defaults: PyTorch eager as a user runs it.
+    Default,
+    /// The harness's own settings: a like-for-like comparison of the two sides' kernels
+    /// and graphs, without the allocator's page faults.
+    Harness,
+}
+
+impl TorchMalloc {
+    /// The child's environment: the settings set, or any inherited ones removed.
+    pub fn child_env(self) -> Vec<(&'static str, Option<String>)> {
+        ENV.iter().map(|&(key, value)| (key, (self == TorchMalloc::Harness).then(|| value.to_string()))).collect()
+    }
+
+    /// The name the command line takes, so that a figure can be rerun as recorded.
+    pub fn name(self) -> String {
+        clap::ValueEnum::to_possible_value(&self).map(|v| v.get_name().to_string()).unwrap_or_default()
+    }
+}
+
+/// This process's settings, as a benchmark records them.
+pub fn this_process() -> &'static str {
+    if harness_settings() {
+        "harness"
+    } else {
+        "default"
+    }
+}
 
 /// Whether this process uses the settings (unless `COINBENCH_SYSTEM_MALLOC` says otherwise).
 pub fn harness_settings() -> bool {

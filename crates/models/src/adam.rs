@@ -37,6 +37,25 @@ pub struct Adam {
     steps: i64,
 }
 
+/// One gradient per parameter of an [`Adam`], in its order (undefined where the loss
+/// does not reach the parameter).
+pub struct Gradients(Vec<Tensor>);
+
+impl Gradients {
+    /// Adds `more` (the gradients of another piece of the same batch). Out of place: two
+    /// parameters can be handed one gradient tensor (`a + b` of equal shapes), which an
+    /// in-place sum would count twice.
+    pub fn add(&mut self, more: Gradients) {
+        assert_eq!(self.0.len(), more.0.len(), "gradients of another optimiser");
+        for (sum, g) in self.0.iter_mut().zip(more.0) {
+            if !g.defined() {
+                continue;
+            }
+            *sum = if sum.defined() { tch::no_grad(|| &*sum + g) } else { g };
+        }
+    }
+}
+
 impl Adam {
     /// Adam over `params` (name, tensor, index into `groups`), updated in the order given.
     pub fn new(groups: Vec<AdamGroup>, params: Vec<(String, Tensor, usize)>) -> Result<Adam> {
@@ -70,28 +89,31 @@ impl Adam {
         self.steps
     }
 
-    pub fn zero_grad(&mut self) {
-        for slot in &mut self.slots {
-            slot.param.zero_grad();
-        }
+    /// The gradients of `loss` for this optimiser's parameters, as new tensors (autograd's
+    /// `grad`, not `backward`): nothing is written to the parameters' `.grad`, so there is
+    /// nothing to zero before and no gradient is added onto a zeroed one after — the
+    /// saving PyTorch's `zero_grad(set_to_none=True)` makes (1% of a ViT-Ti/16 backward on
+    /// this CPU, measured), and other variables the loss reaches get no gradient at all.
+    /// A parameter the loss does not reach gets an undefined tensor, which `step_with` skips.
+    pub fn gradients(&self, loss: &Tensor) -> Gradients {
+        let params: Vec<&Tensor> = self.slots.iter().map(|s| &s.param).collect();
+        Gradients(Tensor::run_backward(&[loss], &params, false, false))
     }
 
-    /// Gradients of `loss` for this optimiser's variables (others' are left as they are),
-    /// then one step.
+    /// The gradients of `loss`, then one step on them.
     pub fn backward_step(&mut self, loss: &Tensor) {
-        self.zero_grad();
-        loss.backward();
-        self.step();
+        let grads = self.gradients(loss);
+        self.step_with(&grads);
     }
 
-    /// One step on the gradients the parameters hold; parameters without one are skipped.
-    pub fn step(&mut self) {
+    /// One step on `grads` (from [`Adam::gradients`]); parameters without one are skipped.
+    pub fn step_with(&mut self, grads: &Gradients) {
+        assert_eq!(grads.0.len(), self.slots.len(), "gradients of another optimiser");
         self.steps += 1;
         let bias1 = 1.0 - BETA1.powi(self.steps as i32);
         let bias2_sqrt = (1.0 - BETA2.powi(self.steps as i32)).sqrt();
         tch::no_grad(|| {
-            for slot in &mut self.slots {
-                let grad = slot.param.grad();
+            for (slot, grad) in self.slots.iter_mut().zip(&grads.0) {
                 if !grad.defined() {
                     continue;
                 }
@@ -100,7 +122,7 @@ impl Adam {
                     let _ = slot.param.g_mul_scalar_(1.0 - lr * weight_decay);
                 }
                 // In place but for g² and the denominator, as libtorch's own Adam.
-                let _ = slot.exp_avg.lerp_(&grad, 1.0 - BETA1);
+                let _ = slot.exp_avg.lerp_(grad, 1.0 - BETA1);
                 let _ = slot.exp_avg_sq.lerp_(&grad.square(), 1.0 - BETA2);
                 // p − (lr / bias1) · m / (√v / √bias2 + ε), as p + m / ((√v / √bias2 + ε) · −bias1 / lr).
                 let mut denom = slot.exp_avg_sq.sqrt();
@@ -172,5 +194,36 @@ mod tests {
                 assert!((got[i] as f64 - expected[i]).abs() < 1e-5, "wd {weight_decay}: {got:?} vs {expected:?}");
             }
         }
+    }
+
+    /// Gradients summed over two pieces equal the gradient of the two losses' sum, also
+    /// where autograd hands two parameters one tensor (`a + b`: an in-place sum would
+    /// add the second piece to both twice); a variable outside the optimiser gets no
+    /// `.grad`, and one the loss does not reach no step.
+    #[test]
+    fn gradients_of_pieces_add_up_to_the_whole() {
+        let vs = nn::VarStore::new(tch::Device::Cpu);
+        let a = vs.root().var_copy("a", &Tensor::from_slice(&[1.0f32, 2.0]));
+        let b = vs.root().var_copy("b", &Tensor::from_slice(&[-1.0f32, 0.5]));
+        let unused = vs.root().var_copy("unused", &Tensor::from_slice(&[3.0f32]));
+        let other = vs.root().var_copy("other", &Tensor::from_slice(&[2.0f32]));
+        let params = vec![
+            ("a".into(), a.shallow_clone(), 0),
+            ("b".into(), b.shallow_clone(), 0),
+            ("unused".into(), unused.shallow_clone(), 0),
+        ];
+        let adam = Adam::new(vec![AdamGroup { lr: 0.1, weight_decay: 0.0 }], params).unwrap();
+        let x = Tensor::from_slice(&[0.5f32, -2.0]);
+        let y = Tensor::from_slice(&[1.5f32, 3.0]);
+        let piece = |t: &Tensor| ((&a + &b) * t * &other).sum(Kind::Float);
+        let mut sum = adam.gradients(&piece(&x));
+        sum.add(adam.gradients(&piece(&y)));
+        let whole = adam.gradients(&(piece(&x) + piece(&y)));
+        for i in 0..2 {
+            assert!(sum.0[i].allclose(&whole.0[i], 1e-6, 1e-6, false), "{i}: {:?} vs {:?}", sum.0[i], whole.0[i]);
+        }
+        // d/da = (x + y) · other = (2, 1) · 2
+        assert_eq!(Vec::<f32>::try_from(&sum.0[0]).unwrap(), vec![4.0, 2.0]);
+        assert!(!sum.0[2].defined() && !other.grad().defined());
     }
 }

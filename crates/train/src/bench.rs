@@ -321,7 +321,10 @@ pub struct TrainBench {
     pub batch: usize,
     pub rust_images_per_s: f64,
     pub pytorch_images_per_s: f64,
+    /// The median over the interleaved steps of PyTorch's step time over tch's.
     pub train_vs_pytorch: f64,
+    /// Each interleaved step's PyTorch time over tch's, in order (the spread the median hides).
+    pub step_ratios: Vec<f64>,
     /// Where a step's time goes on each side: the median seconds of each part.
     pub parts: Vec<StepPart>,
 }
@@ -366,13 +369,15 @@ fn step_parts(rust: &[StepTimes], torch: &[StepTimes]) -> Vec<StepPart> {
 }
 
 /// Finetuning steps (encoder + policy, AdamW) on random frame histories, against the
-/// same steps in PyTorch eager, the two sides taking turns step by step.
+/// same steps in PyTorch eager, the two sides taking turns step by step. `(action_dim,
+/// proprio_dim)` size the policy; `reference_env` is set in the PyTorch process's
+/// environment (None: removed), e.g. its allocator's settings.
 pub fn bench_train(
     model: &str,
     batch: usize,
     steps: usize,
-    action_dim: usize,
-    proprio_dim: usize,
+    (action_dim, proprio_dim): (usize, usize),
+    reference_env: &[(&str, Option<String>)],
 ) -> Result<TrainBench> {
     let BenchModel { encoder_vs: vs, encoder, policy_vs: pvs, policy } =
         BenchModel::new(model, proprio_dim, action_dim)?;
@@ -391,10 +396,9 @@ pub fn bench_train(
         let p = (proprio_dim > 0).then(|| proprio.shallow_clone());
         let loss = policy.forward_t(&flare_fuse(&f, p.as_ref()), true).mse_loss(&target, tch::Reduction::Mean);
         marks.push(Instant::now());
-        opt.zero_grad();
-        loss.backward();
+        let grads = opt.gradients(&loss);
         marks.push(Instant::now());
-        opt.step();
+        opt.step_with(&grads);
         marks.push(Instant::now());
         let part = |i: usize| (marks[i + 1] - marks[i]).as_secs_f64();
         Ok(((marks[4] - marks[0]).as_secs_f64(), [part(0), part(1), part(2), part(3)]))
@@ -410,7 +414,7 @@ pub fn bench_train(
     .flat_map(|(k, v)| [k.to_string(), v])
     .collect();
     let mut pytorch =
-        ReferenceProcess::start(&script, &args, &[]).context("starting the PyTorch training reference")?;
+        ReferenceProcess::start(&script, &args, reference_env).context("starting the PyTorch training reference")?;
     let mut pytorch_step = || reference_step(&mut pytorch);
     // Two warm-up steps each, then the sides take turns step by step, the first
     // alternating, so that a drift favours neither.
@@ -430,13 +434,15 @@ pub fn bench_train(
     }
     let images = 3.0 * batch as f64;
     let total = |steps: &[StepTimes]| median(steps.iter().map(|s| s.0).collect());
+    let step_ratios: Vec<f64> = rust.iter().zip(&torch).map(|(r, t)| t.0 / r.0).collect();
     Ok(TrainBench {
         model: model.into(),
         batch,
         rust_images_per_s: images / total(&rust),
         pytorch_images_per_s: images / total(&torch),
         // Images/s ratio: the median of the steps' PyTorch-time / tch-time.
-        train_vs_pytorch: median(rust.iter().zip(&torch).map(|(r, t)| t.0 / r.0).collect()),
+        train_vs_pytorch: median(step_ratios.clone()),
+        step_ratios,
         parts: step_parts(&rust, &torch),
     })
 }

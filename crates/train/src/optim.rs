@@ -26,7 +26,7 @@ use std::collections::HashMap;
 use std::path::Path;
 
 use anyhow::{bail, Context, Result};
-use coinbench_models::adam::{Adam, AdamGroup};
+use coinbench_models::adam::{Adam, AdamGroup, Gradients};
 use coinbench_models::roles::{roles_of, ParamRole};
 use coinbench_models::Encoder;
 use serde::{Deserialize, Serialize};
@@ -215,12 +215,19 @@ impl GroupedOptimizer {
         Ok(())
     }
 
-    pub fn zero_grad(&mut self) {
-        self.adam.zero_grad();
+    /// The gradients of `loss` for the optimised parameters ([`Adam::gradients`]).
+    pub fn gradients(&self, loss: &Tensor) -> Gradients {
+        self.adam.gradients(loss)
     }
 
-    pub fn step(&mut self) {
-        self.adam.step();
+    /// One step on `grads`.
+    pub fn step_with(&mut self, grads: &Gradients) {
+        self.adam.step_with(grads);
+    }
+
+    /// The gradients of `loss`, then one step on them.
+    pub fn backward_step(&mut self, loss: &Tensor) {
+        self.adam.backward_step(loss);
     }
 
     /// Number of parameter tensors optimised.

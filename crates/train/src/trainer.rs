@@ -29,6 +29,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
+use coinbench_models::adam::Gradients;
 use coinbench_models::{preprocess, Encoder};
 use indicatif::ProgressBar;
 use serde::{Deserialize, Serialize};
@@ -591,22 +592,23 @@ fn build_optimizer(
     Ok(optimizer)
 }
 
-/// The BC loss of one batch, its gradients accumulated (in micro-batches when the
-/// recipe says so, each weighted by its share of the batch); returns the loss.
+/// The BC loss of one batch and its gradients for `optimizer`'s parameters (summed over
+/// micro-batches when the recipe says so, each weighted by its share of the batch).
 fn backward_batch(
     cfg: &TrainConfig,
-    encoder: &dyn Encoder,
-    policy: &Policy,
-    store: &DemoStore,
-    cache: Option<&FeatureCache>,
+    learner: (&dyn Encoder, &Policy),
+    data: (&DemoStore, Option<&FeatureCache>),
+    optimizer: &GroupedOptimizer,
     batch: &[usize],
-) -> f64 {
+) -> (f64, Gradients) {
+    let ((encoder, policy), (store, cache)) = (learner, data);
     let pieces: Vec<&[usize]> = match cfg.recipe.micro_batch {
         Some(m) if m >= 2 && m < batch.len() => batch.chunks(m).filter(|p| p.len() >= 2).collect(),
         _ => vec![batch],
     };
     let used: usize = pieces.iter().map(|p| p.len()).sum();
     let mut batch_loss = 0.0;
+    let mut grads: Option<Gradients> = None;
     for piece in pieces {
         let features = match cache {
             Some(cache) => cached_histories(store, &cache.features, piece),
@@ -616,10 +618,14 @@ fn backward_batch(
         let predicted = policy.forward_t(&flare_fuse(&features, proprio.as_ref()), true);
         let weight = piece.len() as f64 / used as f64;
         let loss = predicted.mse_loss(&actions, Reduction::Mean) * weight;
-        loss.backward();
+        let piece_grads = optimizer.gradients(&loss);
+        match grads.as_mut() {
+            Some(sum) => sum.add(piece_grads),
+            None => grads = Some(piece_grads),
+        }
         batch_loss += loss.double_value(&[]);
     }
-    batch_loss
+    (batch_loss, grads.expect("a batch has at least one piece"))
 }
 
 /// What training fits: the encoder and the policy, with the variable stores that hold
@@ -745,9 +751,9 @@ impl EpochPass<'_> {
                 }
                 None => format!("lower the preset's `batch_size` ({}) or set `micro_batch`", cfg.recipe.batch_size),
             };
-            let batch_loss = step_on_batch(optimizer, encoder_lr_factor, epoch, || {
+            let batch_loss = step_on_batch(optimizer, encoder_lr_factor, epoch, |optimizer| {
                 crate::guard::libtorch(&format!("the training step of epoch {epoch}"), &lower, || {
-                    backward_batch(cfg, self.encoder, self.policy, self.store, self.cache, batch)
+                    backward_batch(cfg, (self.encoder, self.policy), (self.store, self.cache), optimizer, batch)
                 })
             })?;
             *step += 1;
@@ -761,22 +767,21 @@ impl EpochPass<'_> {
 }
 
 /// One optimiser step: the encoder's rate from the schedule (when it trains), the
-/// gradients `backward` accumulates, the step. Returns the batch's loss; a loss that is
-/// no longer finite stops training with the remedy.
+/// batch's loss and gradients from `backward`, the step. Returns the batch's loss; a loss
+/// that is no longer finite stops training with the remedy.
 fn step_on_batch(
     optimizer: &mut GroupedOptimizer,
     encoder_lr_factor: Option<f64>,
     epoch: usize,
-    backward: impl FnOnce() -> Result<f64>,
+    backward: impl FnOnce(&GroupedOptimizer) -> Result<(f64, Gradients)>,
 ) -> Result<f64> {
     if let Some(factor) = encoder_lr_factor {
         optimizer.set_lr_factor(Owner::Encoder, factor)?;
     }
-    optimizer.zero_grad();
-    let loss = backward()?;
+    let (loss, grads) = backward(optimizer)?;
     if !loss.is_finite() {
         bail!("the training loss became {loss} at epoch {epoch}: lower the learning rates");
     }
-    optimizer.step();
+    optimizer.step_with(&grads);
     Ok(loss)
 }

@@ -136,10 +136,7 @@ fn each_group_gets_its_rate_and_the_schedule_scales_only_the_encoder() {
     opt.set_lr_factor(Owner::Encoder, 0.5).unwrap();
     assert_eq!(opt.lr_of(Owner::Encoder, "fast"), Some(5e-3));
     assert_eq!(opt.lr_of(Owner::Policy, "w"), Some(1e-3));
-    opt.zero_grad();
-    let loss = (&fast + &slow + &policy).sum(Kind::Float);
-    loss.backward();
-    opt.step();
+    opt.backward_step(&(&fast + &slow + &policy).sum(Kind::Float));
     let moved = |t: &Tensor| 1.0 - t.double_value(&[0]);
     assert!((moved(&fast) - 5e-3).abs() < 1e-6, "{}", moved(&fast));
     assert!((moved(&slow) - 5e-5).abs() < 1e-8, "{}", moved(&slow));
@@ -158,10 +155,8 @@ fn weight_decay_is_decoupled_and_per_group() {
         )
     };
     let mut opt = GroupedOptimizer::new(vec![plan("decayed", 0.5, &decayed), plan("exempt", 0.0, &exempt)]).unwrap();
-    opt.zero_grad();
     // A zero gradient: only weight decay can move a parameter.
-    ((&decayed + &exempt) * 0.0).sum(Kind::Float).backward();
-    opt.step();
+    opt.backward_step(&((&decayed + &exempt) * 0.0).sum(Kind::Float));
     assert!((decayed.double_value(&[0]) - (1.0 - 0.1 * 0.5)).abs() < 1e-6);
     assert_eq!(exempt.double_value(&[0]), 1.0);
 }
@@ -190,10 +185,8 @@ impl Stepper {
 
     fn step(&mut self, k: usize) {
         self.opt.set_lr_factor(Owner::Encoder, 1.0 / (1 + k) as f64).unwrap();
-        self.opt.zero_grad();
         let x = Tensor::from_slice(&[1.0f32, 2.0, -0.5]) * (k as f64 + 1.0).sin();
-        ((&self.w * x).sum(Kind::Float) + &self.b).square().backward();
-        self.opt.step();
+        self.opt.backward_step(&((&self.w * x).sum(Kind::Float) + &self.b).square());
     }
 
     fn params(&self) -> Vec<f32> {
