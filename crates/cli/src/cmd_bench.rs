@@ -121,25 +121,7 @@ impl PerfBenchArgs {
         spec.horizon = spec.horizon.min(self.horizon);
         let render = RenderSettings::fast(FRAME_SIZE);
         let eval = bench_eval(&spec, &render, &self.model, self.episodes, self.repeats)?;
-        println!(
-            "evaluation, {} × {} steps of {} with {} ({} repeats, medians):",
-            eval.episodes, eval.horizon, eval.task, eval.model, eval.repeats
-        );
-        println!("  sequential batch-1 loop   {:8.2} env-steps/s", eval.sequential_steps_per_s);
-        println!("  Python loop (PyTorch)     {:8.2} env-steps/s", eval.python_steps_per_s);
-        println!("  pipelined vector          {:8.2} env-steps/s", eval.vector_steps_per_s);
-        println!(
-            "  ideal bound               {:8.2} env-steps/s (sim {:.1} ms per lockstep of the vector; model {:.1} ms/batch on 1 thread, {:.1} on all cores)",
-            eval.ideal_steps_per_s,
-            eval.sim_round_s * 1e3,
-            eval.model_batch_s * 1e3,
-            eval.model_batch_all_cores_s * 1e3
-        );
-        println!(
-            "  vector schedule: {} group(s), {} libtorch thread(s)",
-            eval.vector_groups, eval.vector_torch_threads
-        );
-        println!("  vector / sequential {:.2}× (target ≥ 1.8), vector / python {:.2}× (target ≥ 2), fraction of bound {:.2} (target ≥ 0.85)", eval.eval_vector_vs_sequential, eval.eval_vector_vs_python, eval.eval_fraction_of_bound);
+        print_eval(&eval);
         let train = bench_train(
             &self.model,
             self.train_batch,
@@ -351,6 +333,25 @@ impl SimBenchArgs {
 }
 
 /// `bench perf`'s training lines: the step against PyTorch, then its parts.
+fn print_eval(eval: &coinbench_train::bench::EvalBench) {
+    println!(
+        "evaluation, {} × {} steps of {} with {} ({} repeats, medians):",
+        eval.episodes, eval.horizon, eval.task, eval.model, eval.repeats
+    );
+    println!("  sequential batch-1 loop   {:8.2} env-steps/s", eval.sequential_steps_per_s);
+    println!("  Python loop (PyTorch)     {:8.2} env-steps/s", eval.python_steps_per_s);
+    println!("  pipelined vector          {:8.2} env-steps/s", eval.vector_steps_per_s);
+    println!(
+        "  ideal bound               {:8.2} env-steps/s (sim {:.1} ms per lockstep of the vector; model {:.1} ms/batch on 1 thread, {:.1} on all cores)",
+        eval.ideal_steps_per_s,
+        eval.sim_round_s * 1e3,
+        eval.model_batch_s * 1e3,
+        eval.model_batch_all_cores_s * 1e3
+    );
+    println!("  vector schedule: {} group(s), {} libtorch thread(s)", eval.vector_groups, eval.vector_torch_threads);
+    println!("  vector / sequential {:.2}× (target ≥ 1.8), vector / python {:.2}× (target ≥ 2), fraction of bound {:.2} (target ≥ 0.85)", eval.eval_vector_vs_sequential, eval.eval_vector_vs_python, eval.eval_fraction_of_bound);
+}
+
 fn print_train(train: &coinbench_train::bench::TrainBench) {
     println!("training (finetune step, batch {} × 3 frames): tch {:.1} images/s, PyTorch {:.1} images/s, ratio {:.2} (target ≥ 1.0)", train.batch, train.rust_images_per_s, train.pytorch_images_per_s, train.train_vs_pytorch);
     for p in &train.parts {
