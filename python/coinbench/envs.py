@@ -51,8 +51,36 @@ def make_env(task, render="full", size=FRAME_SIZE):
         env = coinbench.make_env("metaworld-drawer-open")
         obs = env.reset(seed)   # {"pixels": uint8 H×W×3, "proprio": float32[P], "state": float64[S]}
         obs, reward, done, info = env.step(action)
+
+    Each observation's `pixels` is the caller's to keep: the harness's adapters render
+    into one buffer per env (its Rust side reads that buffer in place), which a list of
+    frames taken straight from them would find overwritten by the next step.
     """
     import coinbench_envs  # imports mujoco: only when an env is wanted
 
     spec = task if isinstance(task, dict) else load_spec(task)
-    return coinbench_envs.make(spec, None if render is None else render_settings(render, size))
+    return _OwnFrames(coinbench_envs.make(spec, None if render is None else render_settings(render, size)))
+
+
+class _OwnFrames:
+    """An adapter whose observations hold a copy of the rendered frame; anything else
+    (`horizon`, `physics_state()`, `close()`, …) is the adapter's own."""
+
+    def __init__(self, env):
+        self._env = env
+
+    def __getattr__(self, name):
+        return getattr(self._env, name)
+
+    @staticmethod
+    def _own(obs):
+        if obs.get("pixels") is not None:
+            obs = dict(obs, pixels=obs["pixels"].copy())
+        return obs
+
+    def reset(self, seed):
+        return self._own(self._env.reset(seed))
+
+    def step(self, action):
+        obs, *rest = self._env.step(action)
+        return (self._own(obs), *rest)

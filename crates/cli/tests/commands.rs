@@ -413,3 +413,38 @@ fn device_is_chosen_once_for_every_command_and_a_missing_gpu_is_refused_up_front
     assert!(err.contains(&format!("libtorch sees {visible} CUDA device(s)")) && err.contains("--device cpu"), "{err}");
     assert!(!tmp.path().join("demos").exists(), "refused before any work");
 }
+
+/// The Python package's `make_env` renders the frames `coinbench render` does (byte for
+/// byte, seeds 100 and 101 of relocate), and a kept observation's frame is not
+/// overwritten by the next reset (the adapters render into one buffer per env).
+#[test]
+fn the_python_make_env_renders_the_harness_frames_and_they_stay_the_callers() {
+    let tmp = tempfile::tempdir().unwrap();
+    let decode = |path: &std::path::Path| {
+        let mut reader =
+            png::Decoder::new(std::io::BufReader::new(std::fs::File::open(path).unwrap())).read_info().unwrap();
+        let mut buf = vec![0; reader.output_buffer_size().unwrap()];
+        let info = reader.next_frame(&mut buf).unwrap();
+        buf.truncate(info.buffer_size());
+        buf
+    };
+    let mut harness = Vec::new();
+    for seed in ["100", "101"] {
+        let png = tmp.path().join(format!("{seed}.png"));
+        let args = ["render", "adroit-relocate", "--seed", seed, "--full", "--out", png.to_str().unwrap()];
+        ok(coinbench(tmp.path()).args(args).output().unwrap(), "render");
+        harness.push(decode(&png));
+    }
+    let script = "import sys, coinbench\n\
+        env = coinbench.make_env('adroit-relocate')\n\
+        kept = env.reset(100)['pixels']\n\
+        second = env.reset(101)['pixels']\n\
+        sys.stdout.buffer.write(kept.tobytes() + second.tobytes())\n";
+    let out = Command::new(coinbench_core::paths::venv_python()).args(["-c", script]).output().unwrap();
+    assert!(out.status.success(), "make_env: {}", String::from_utf8_lossy(&out.stderr));
+    let (kept, second) = out.stdout.split_at(out.stdout.len() / 2);
+    assert_eq!(kept.len(), 256 * 256 * 3);
+    assert!(kept == harness[0].as_slice(), "make_env's seed-100 frame differs from `coinbench render`'s");
+    assert!(second == harness[1].as_slice(), "make_env's seed-101 frame differs from `coinbench render`'s");
+    assert!(kept != second, "the two seeds' scenes must differ");
+}

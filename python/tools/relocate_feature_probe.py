@@ -1,0 +1,144 @@
+"""Can a smoke policy's encoder see relocate's ball and target? Probes of its features.
+
+Rolls out relocate's scripted expert (with the demos' action noise), renders every
+`--every`-th frame as the smoke job does, encodes it with the encoder of a trained
+checkpoint (exactly what its policy saw), and fits probes from several inputs to what
+the expert steers by: palm−ball and palm−target (metres, from the simulator state).
+Probes are fitted on the first episodes and scored on held-out ones (other ball and
+target positions), as BC must generalise:
+
+    .venv/bin/python python/tools/relocate_feature_probe.py results/checkpoints/smoke/adroit-relocate/random-init-vit-ti-frozen/seed100
+
+Inputs: `mean` (the training mean: the floor), `proprio` (hand qpos, what the visual
+policy gets besides pixels), `features` (the encoder's), `features+proprio`, and
+`pixels` (the 224 crop averaged to 28×28: what a view of the scene holds, encoder or not).
+Each is probed by ridge regression (its strength picked on validation episodes) and by
+an MLP (2 × 256). Prints the mean error in cm on the fit episodes (what the input
+holds about these scenes) and on the test episodes (what carries over to new ones).
+"""
+import argparse
+import json
+import os
+import sys
+
+import numpy as np
+import torch
+
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+sys.path.insert(0, os.path.join(ROOT, "python"))
+import coinbench  # noqa: E402
+from coinbench_envs import experts, make  # noqa: E402
+
+# The state's palm−ball and palm−target (gymnasium-robotics AdroitHandRelocate-v1 obs[30:36]).
+TARGETS = slice(30, 36)
+
+
+def collect(env, expert, spec, seeds, every, noise):
+    """Frames, hand qpos and palm−ball/palm−target of every `every`-th step of each episode."""
+    frames, proprio, targets, episode = [], [], [], []
+    for i, seed in enumerate(seeds):
+        rng = np.random.default_rng(seed)
+        obs = env.reset(seed)
+        expert.reset()
+        for t in range(spec["horizon"]):
+            if t % every == 0:
+                frames.append(obs["pixels"].copy())  # the adapter renders into one buffer
+                proprio.append(obs["proprio"])
+                targets.append(obs["state"][TARGETS])
+                episode.append(i)
+            a = np.asarray(expert.act(obs["state"]), np.float32)
+            executed = np.clip(a + noise * rng.standard_normal(a.shape), -1, 1).astype(np.float32)
+            obs, _, done, _ = env.step(executed)
+            if done:
+                break
+    return np.stack(frames), np.array(proprio, np.float32), np.array(targets, np.float32), np.array(episode)
+
+
+def ridge(x_train, y_train, x_val, y_val, x_test):
+    """Ridge on standardised inputs, its strength the best of a grid on the validation
+    set: predictions for the fit set and the test set."""
+    mu, sd = x_train.mean(0), x_train.std(0) + 1e-6
+    xs = [(x - mu) / sd for x in (x_train, x_val, x_test)]
+    ym = y_train.mean(0)
+    best = None
+    for lam in 10.0 ** np.arange(-3, 6):
+        a = xs[0].T @ xs[0] + lam * np.eye(xs[0].shape[1])
+        w = np.linalg.solve(a, xs[0].T @ (y_train - ym))
+        err = error_cm(xs[1] @ w + ym, y_val)
+        if best is None or sum(err) < sum(best[0]):
+            best = (err, w)
+    return xs[0] @ best[1] + ym, xs[2] @ best[1] + ym
+
+
+def mlp(x_train, y_train, x_val, y_val, x_test, epochs=150):
+    """An MLP probe (2 × 256 ReLU, Adam 1e-3), the epoch kept where validation is best:
+    predictions for the fit set and the test set."""
+    torch.manual_seed(0)
+    mu, sd = x_train.mean(0), x_train.std(0) + 1e-6
+    t = [torch.tensor((x - mu) / sd, dtype=torch.float32) for x in (x_train, x_val, x_test)]
+    yt = torch.tensor(y_train)
+    net = torch.nn.Sequential(torch.nn.Linear(t[0].shape[1], 256), torch.nn.ReLU(), torch.nn.Linear(256, 256),
+                              torch.nn.ReLU(), torch.nn.Linear(256, y_train.shape[1]))
+    opt = torch.optim.Adam(net.parameters(), 1e-3, weight_decay=1e-4)
+    best = None
+    for _ in range(epochs):
+        perm = torch.randperm(len(yt))
+        for i in range(0, len(yt), 64):
+            idx = perm[i:i + 64]
+            loss = ((net(t[0][idx]) - yt[idx]) ** 2).mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        with torch.no_grad():
+            err = error_cm(net(t[1]).numpy(), y_val)
+            if best is None or sum(err) < sum(best[0]):
+                best = (err, net(t[0]).numpy(), net(t[2]).numpy())
+    return best[1], best[2]
+
+
+def error_cm(pred, y):
+    """Mean Euclidean error of palm−ball and of palm−target, in cm."""
+    return [float(np.linalg.norm(pred[:, k:k + 3] - y[:, k:k + 3], axis=1).mean() * 100) for k in (0, 3)]
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("checkpoint")
+    ap.add_argument("--episodes", type=int, default=30, help="episodes: 60% fit, 20% validation, 20% test")
+    ap.add_argument("--every", type=int, default=4, help="keep every n-th frame")
+    ap.add_argument("--out", default=None, help="JSON file for the figures")
+    args = ap.parse_args()
+    model = coinbench.load_checkpoint(args.checkpoint)
+    spec = model.config["task"]
+    env = make(spec, model.config["render"])
+    expert = experts.make(spec)
+    noise = spec.get("demo_action_noise", 0.0)
+    frames, proprio, targets, episode = collect(env, expert, spec, range(40000, 40000 + args.episodes), args.every, noise)
+    with torch.no_grad():
+        features = torch.cat([model.encode(frames[i:i + 64]) for i in range(0, len(frames), 64)]).numpy()
+        crop = model.preprocess(frames)
+        pixels = torch.nn.functional.avg_pool2d(crop, 8).flatten(1).numpy()
+    inputs = {"mean": np.zeros((len(frames), 1), np.float32), "proprio": proprio, "features": features,
+              "features+proprio": np.concatenate([features, proprio], 1), "pixels": pixels}
+    n_fit, n_val = int(0.6 * args.episodes), int(0.8 * args.episodes)
+    split = [episode < n_fit, (episode >= n_fit) & (episode < n_val), episode >= n_val]
+    print(f"{model.model_id} of {args.checkpoint}: {len(frames)} frames of {args.episodes} episodes "
+          f"({split[0].sum()} fit, {split[1].sum()} validation, {split[2].sum()} test)")
+    print("mean error, cm                    fit: palm−ball palm−target   test: palm−ball palm−target")
+    results = {"checkpoint": args.checkpoint, "model": str(model.model_id), "frames": len(frames), "probes": {}}
+    for name, x in inputs.items():
+        for probe_name, probe in (("ridge", ridge), ("mlp", mlp)):
+            if name == "mean" and probe_name == "mlp":
+                continue
+            fit, test = probe(x[split[0]], targets[split[0]], x[split[1]], targets[split[1]], x[split[2]])
+            fit, test = error_cm(fit, targets[split[0]]), error_cm(test, targets[split[2]])
+            results["probes"][f"{name}/{probe_name}"] = {"fit_cm": fit, "test_cm": test}
+            print(f"  {name:17s} {probe_name:5s}         {fit[0]:6.1f}     {fit[1]:6.1f}           {test[0]:6.1f}     {test[1]:6.1f}")
+    if args.out:
+        with open(args.out + ".tmp", "w") as f:
+            json.dump(results, f, indent=1)
+        os.replace(args.out + ".tmp", args.out)
+
+
+if __name__ == "__main__":
+    main()
