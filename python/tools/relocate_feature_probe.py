@@ -54,10 +54,18 @@ def collect(env, expert, spec, seeds, every, noise):
     return np.stack(frames), np.array(proprio, np.float32), np.array(targets, np.float32), np.array(episode)
 
 
+def standardiser(x):
+    """Mean and scale per input; a scale floored at a tenth of the mean one, so that an
+    input all but constant on the fit set (a pixel of the table's edge) is not blown up
+    where it does vary."""
+    sd = x.std(0)
+    return x.mean(0), np.maximum(sd, 0.1 * sd.mean() + 1e-6)
+
+
 def ridge(x_train, y_train, x_val, y_val, x_test):
     """Ridge on standardised inputs, its strength the best of a grid on the validation
     set: predictions for the fit set and the test set."""
-    mu, sd = x_train.mean(0), x_train.std(0) + 1e-6
+    mu, sd = standardiser(x_train)
     xs = [(x - mu) / sd for x in (x_train, x_val, x_test)]
     ym = y_train.mean(0)
     best = None
@@ -74,7 +82,7 @@ def mlp(x_train, y_train, x_val, y_val, x_test, epochs=150):
     """An MLP probe (2 × 256 ReLU, Adam 1e-3), the epoch kept where validation is best:
     predictions for the fit set and the test set."""
     torch.manual_seed(0)
-    mu, sd = x_train.mean(0), x_train.std(0) + 1e-6
+    mu, sd = standardiser(x_train)
     t = [torch.tensor((x - mu) / sd, dtype=torch.float32) for x in (x_train, x_val, x_test)]
     yt = torch.tensor(y_train)
     net = torch.nn.Sequential(torch.nn.Linear(t[0].shape[1], 256), torch.nn.ReLU(), torch.nn.Linear(256, 256),
