@@ -270,13 +270,12 @@ impl Sac {
         let critic_loss = q1.mse_loss(&target, tch::Reduction::Mean) + q2.mse_loss(&target, tch::Reduction::Mean);
         self.critic_opt.backward_step(&critic_loss);
 
-        // The actor's loss must not leave gradients in the critic.
-        self.critic.vs.freeze();
+        // The actor's loss reaches the critic, but `backward_step` takes gradients for the
+        // actor's parameters only (`Adam::gradients`): the critic's are neither computed nor kept.
         let (action, log_prob) = self.actor.sample(&b.state);
         let (q1, q2) = self.critic.q(&b.state, &action);
         let actor_loss = (&alpha * &log_prob - q1.minimum(&q2)).mean(Kind::Float);
         self.actor_opt.backward_step(&actor_loss);
-        self.critic.vs.unfreeze();
 
         let alpha_loss = (self.log_alpha.exp() * (-log_prob.detach() - self.target_entropy)).mean(Kind::Float);
         self.alpha_opt.backward_step(&alpha_loss);
