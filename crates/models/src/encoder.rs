@@ -140,27 +140,53 @@ impl VitEncoder {
                     y
                 })
             }
-            other => {
-                let tokens = match other {
-                    VitAddon::Coin(coin) => coin.inject(images, &tokens, grid, train),
-                    _ => tokens,
-                };
-                let mut x = self.vit.pre_blocks(tokens);
-                for (i, blk) in self.vit.blocks.iter().enumerate() {
-                    let y = blk.forward(&x, self.block_adapter(i));
-                    observe(i, &x, &y);
-                    x = y;
-                }
-                x
-            }
+            _ => self.blocks_from(self.blocks_input(images, tokens, grid, train), observe),
         };
         (x, grid)
+    }
+
+    /// Every block, whole, from the first block's input.
+    fn blocks_from(&self, mut x: Tensor, observe: &dyn Fn(usize, &Tensor, &Tensor)) -> Tensor {
+        for (i, blk) in self.vit.blocks.iter().enumerate() {
+            let y = blk.forward(&x, self.block_adapter(i));
+            observe(i, &x, &y);
+            x = y;
+        }
+        x
+    }
+
+    /// The tokens the first block takes: CoIn's injection, then CLIP's `ln_pre`.
+    fn blocks_input(&self, images: &Tensor, tokens: Tensor, grid: (i64, i64), train: bool) -> Tensor {
+        let tokens = match &self.addon {
+            VitAddon::Coin(coin) => coin.inject(images, &tokens, grid, train),
+            _ => tokens,
+        };
+        self.vit.pre_blocks(tokens)
     }
 }
 
 impl Encoder for VitEncoder {
     fn forward_t(&self, images: &Tensor, train: bool) -> Tensor {
-        let (x, _) = self.run_blocks(images, train, &|_, _, _| {});
+        // When a backward will run through the blocks (autograd records them: the
+        // finetuning step), the last block runs for the [CLS] token alone, about 5% of a
+        // ViT's work in each pass. Otherwise (frozen features, evaluation, and adapters
+        // on a frozen backbone) the whole block runs: the saving is small beside
+        // rendering, and the features stay bit for bit those the committed scores were
+        // made with (a GEMM over a few rows, as at evaluation's small batches, rounds
+        // differently from one over every token). ViT-Adapter's extractors read every
+        // token of the last block, so it always runs it whole.
+        let x = match &self.addon {
+            VitAddon::VitAdapter(_) => self.run_blocks(images, train, &|_, _, _| {}).0,
+            _ => {
+                let (tokens, grid) = self.vit.embed(images);
+                let x = self.blocks_input(images, tokens, grid, train);
+                if x.requires_grad() {
+                    self.vit.cls_through_blocks(x, &|i| self.block_adapter(i))
+                } else {
+                    self.blocks_from(x, &|_, _, _| {})
+                }
+            }
+        };
         self.vit.feature(&x)
     }
     fn trace(&self, images: &Tensor) -> Option<BlockTrace> {
@@ -233,4 +259,59 @@ pub fn build_encoder_with(cfg: &EncoderConfig, path: nn::Path) -> Result<Box<dyn
         }
         EncoderConfig::ResNet50 => Box::new(ResNetEncoder { prefix: prefix_of(&path), net: ResNet50::new(&path) }),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::{addon_config, Addon, Flavour};
+    use tch::{Device, Kind};
+
+    /// The feature a backward runs through, with the last block run for the [CLS] token
+    /// alone, equals the feature read off the whole last block to rounding, with every
+    /// add-on that takes that path and both checkpoint layouts (CLIP's with its output
+    /// projection); so do its gradients. Without autograd the whole block runs.
+    #[test]
+    fn the_cls_only_last_block_gives_the_full_blocks_feature() {
+        tch::manual_seed(3);
+        let images = Tensor::randn([3, 3, 96, 96], (Kind::Float, Device::Cpu));
+        let addons = [Addon::None, Addon::Coin, Addon::CoinPeft, Addon::AdaptFormer(8), Addon::RoboAdapter(8)];
+        for flavour in [Flavour::Timm, Flavour::Clip] {
+            let mut vit = ViTConfig::custom(flavour, 64, 3, 2, 16);
+            if flavour == Flavour::Clip {
+                vit.output_proj = Some(32);
+            }
+            for addon in addons {
+                let vs = nn::VarStore::new(Device::Cpu);
+                let encoder = VitEncoder::new(&vs.root(), &vit, &addon_config(addon, &vit));
+                // Adapters start at zero output; give them weight so that they count.
+                tch::no_grad(|| {
+                    for mut v in vs.variables().into_values() {
+                        _ = v.f_add_(&(v.randn_like() * 0.02)).unwrap();
+                    }
+                });
+                let grads = |feature: &Tensor| {
+                    let params: Vec<Tensor> = vs.trainable_variables();
+                    let loss = (feature * feature.ones_like().cumsum(1, Kind::Float)).sum(Kind::Float);
+                    Tensor::run_backward(&[loss], &params, false, false)
+                };
+                let pruned = encoder.forward_t(&images, true);
+                let full = encoder.vit.feature(&encoder.run_blocks(&images, true, &|_, _, _| {}).0);
+                assert_eq!(pruned.size(), full.size(), "{flavour:?} {addon:?}");
+                let close = |a: &Tensor, b: &Tensor| {
+                    let scale = f64::try_from(b.abs().max()).unwrap().max(1e-12);
+                    f64::try_from((a - b).abs().max()).unwrap() / scale
+                };
+                let err = close(&pruned, &full);
+                assert!(err < 1e-5, "{flavour:?} {addon:?}: features differ by {err:e} of their largest");
+                for (i, (p, f)) in grads(&pruned).iter().zip(grads(&full).iter()).enumerate() {
+                    let err = close(p, f);
+                    assert!(err < 1e-4, "{flavour:?} {addon:?}: gradient {i} differs by {err:e} of its largest");
+                }
+                let inference = tch::no_grad(|| encoder.forward_t(&images, false));
+                let full = tch::no_grad(|| encoder.vit.feature(&encoder.run_blocks(&images, false, &|_, _, _| {}).0));
+                assert!(inference.equal(&full), "{flavour:?} {addon:?}: inference is not the full blocks' feature");
+            }
+        }
+    }
 }

@@ -71,14 +71,15 @@ impl Block {
         }
     }
 
-    fn attention(&self, x: &Tensor) -> Tensor {
+    /// The heads' outputs before the output projection, (B, 1+N, D).
+    fn attend(&self, x: &Tensor) -> Tensor {
         let (b, n, d) = x.size3().unwrap();
         let qkv = self.qkv.forward(x).reshape([b, n, 3, self.heads, d / self.heads]).permute([2, 0, 3, 1, 4]);
         // unbind, as timm does: its backward stacks the three gradients into one
         // tensor, where three selects would each fill a zeroed qkv-sized tensor and add.
         let [q, k, v]: [Tensor; 3] = qkv.unbind(0).try_into().unwrap();
         let y = Tensor::scaled_dot_product_attention(&q, &k, &v, None::<Tensor>, 0.0, false, None, false);
-        self.proj.forward(&y.transpose(1, 2).reshape([b, n, d]))
+        y.transpose(1, 2).reshape([b, n, d])
     }
 
     /// The attention probabilities this block computes on its input `x`
@@ -99,7 +100,22 @@ impl Block {
     }
 
     pub fn forward(&self, x: &Tensor, adapter: MlpAdapter) -> Tensor {
-        let x = x + self.attention(&self.ln1.forward(x));
+        self.finish(x, &self.attend(&self.ln1.forward(x)), adapter)
+    }
+
+    /// The [CLS] token's row of [`Block::forward`], (B, 1, D): every token is a key and
+    /// a value, but the output projection, the MLP and the adapter, which act per token,
+    /// run on the [CLS] token alone. The encoders' feature reads nothing else of the last
+    /// block, so this skips about 5% of a ViT's work in both passes. The attention still
+    /// runs for every query: its kernel's rows then match the full block's bit for bit.
+    pub fn forward_cls(&self, x: &Tensor, adapter: MlpAdapter) -> Tensor {
+        let heads = self.attend(&self.ln1.forward(x)).narrow(1, 0, 1);
+        self.finish(&x.narrow(1, 0, 1), &heads, adapter)
+    }
+
+    /// The residual branches on `x`'s tokens, given the heads' outputs for them.
+    fn finish(&self, x: &Tensor, heads: &Tensor, adapter: MlpAdapter) -> Tensor {
+        let x = x + self.proj.forward(heads);
         let h = self.mlp(&self.ln2.forward(&x));
         match adapter {
             MlpAdapter::None => x + h,
@@ -220,5 +236,15 @@ impl VisionTransformer {
             x = blk.forward(&x, MlpAdapter::None);
         }
         self.feature(&x)
+    }
+
+    /// The [CLS] token after every block, (B, 1, D), from the tokens before the first:
+    /// the last block runs for the [CLS] token only ([`Block::forward_cls`]).
+    pub fn cls_through_blocks<'a>(&'a self, mut x: Tensor, adapter: &dyn Fn(usize) -> MlpAdapter<'a>) -> Tensor {
+        let last = self.blocks.len() - 1;
+        for (i, blk) in self.blocks[..last].iter().enumerate() {
+            x = blk.forward(&x, adapter(i));
+        }
+        self.blocks[last].forward_cls(&x, adapter(last))
     }
 }
