@@ -290,6 +290,42 @@ fn the_local_launcher_gives_the_same_results_as_slurm() {
     );
 }
 
+/// Copies every run file (`*.json`, `*.metrics.jsonl`) under `from` to the same place under `to`.
+fn copy_run_files(from: &Path, to: &Path) {
+    for entry in std::fs::read_dir(from).unwrap().flatten() {
+        let (path, target) = (entry.path(), to.join(entry.file_name()));
+        if path.is_dir() {
+            copy_run_files(&path, &target);
+        } else if path.extension().is_some_and(|x| x == "json" || x == "jsonl") {
+            std::fs::create_dir_all(to).unwrap();
+            std::fs::copy(&path, &target).unwrap();
+        }
+    }
+}
+
+/// A sweep's run files copied into another results directory (another machine, a
+/// clone) are its runs there: nothing is launched again, and a copied result whose
+/// preset settings differ from the sweep's is not taken for its run.
+#[test]
+fn copied_run_files_are_adopted_and_a_result_of_other_settings_is_not() {
+    let local = local_sweep();
+    let copy = fresh_dir("sweep-adopted");
+    copy_run_files(&local.join("runs"), &copy.join("runs"));
+    assert_eq!(states(&status(&copy)), ["complete"; 4]);
+    let out = coinbench(&copy).args(["sweep", "--dry-run"]).arg(spec()).output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr).to_string();
+    ok(out, "sweep --dry-run");
+    assert!(stderr.contains("4 complete, 0 queued or running, 0 out of retries; 0 to launch"), "{stderr}");
+
+    let changed = copy.join("runs/tiny-sweep/metaworld-drawer-open/random-init-vit-ti-frozen/seed100.json");
+    let mut result: Value = serde_json::from_str(&std::fs::read_to_string(&changed).unwrap()).unwrap();
+    let epochs = result["config"]["preset"]["epochs"].as_u64().expect("the result records its preset's epochs");
+    result["config"]["preset"]["epochs"] = (epochs + 1).into();
+    std::fs::write(&changed, serde_json::to_vec(&result).unwrap()).unwrap();
+    let after = states(&status(&copy));
+    assert_eq!(after.iter().filter(|s| *s == "complete").count(), 3, "{after:?}");
+}
+
 #[test]
 fn the_shipped_sweeps_expand_to_the_papers_grids_and_a_dry_run_writes_nothing() {
     let results = fresh_dir("sweep-dry-run");

@@ -11,6 +11,7 @@
 //!         attempts/<n>.json           written when attempt n starts, rewritten when it ends
 //!         attempts/<n>.log            the trainer's stderr; attempts/<n>.stdout its result JSON
 //!         complete.json               written last, after the result file is complete
+//!                                     (a run without one may adopt the result in its slot)
 //!     <sweep-name>/submissions/<k>/   one per launch
 //!         spec.json                   the sweep file as launched (variables expanded)
 //!         submission.json             launcher, array index -> run id, Slurm job id
@@ -154,11 +155,33 @@ impl Registry {
         write_json(&self.attempt_path(id, attempt.number, "json"), attempt)
     }
 
-    /// The run's completion, if its result file is still there, complete, and of this config.
+    /// The run's completion, if its result file is still there, complete, and of this
+    /// config; or, with no record of it, the result [`Registry::adopted`] finds in its slot.
     pub fn completion(&self, run: &Run) -> Option<(Completion, RunResult)> {
-        let completion: Completion = read_json(&self.run_dir(&run.id).join("complete.json")).ok()?;
+        let Ok(completion) = read_json::<Completion>(&self.run_dir(&run.id).join("complete.json")) else {
+            return self.adopted(run);
+        };
         let result = parse_run(&std::fs::read(&completion.result).ok()?).ok()?;
         result_matches(&result, &run.config).then_some((completion, result))
+    }
+
+    /// A complete result in the run's slot that this sweep never recorded (the run files
+    /// of a sweep copied from another machine or checkout, or `coinbench train` run by
+    /// hand), counted as the run's when nothing in it can differ from what the run would
+    /// make: random initialisation (a weights path can name another file by now), the
+    /// run's preset settings exactly, and the preset's demos (not a `--demos` store).
+    pub fn adopted(&self, run: &Run) -> Option<(Completion, RunResult)> {
+        let path = self.runs_root.join(run.config.result_slot());
+        let result = parse_run(&std::fs::read(&path).ok()?).ok()?;
+        let recorded = |key: &str| result.config.get(key).cloned().unwrap_or_default();
+        let same = result_matches(&result, &run.config)
+            && run.config.weights == "none"
+            && result.weights.is_none()
+            && recorded("preset") == run.config.preset_settings
+            && recorded("demos_named").is_null();
+        let completion =
+            Completion { result: path, attempt: 0, finished: result.finished.clone()?, score: result.score() };
+        same.then_some((completion, result))
     }
 
     /// Records the run as complete; `result` must be a complete result file of it.

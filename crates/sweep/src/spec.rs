@@ -169,8 +169,9 @@ impl GridRun {
             &self.weights,
             "--seed",
             &self.seed.to_string(),
-            // The sweep's own record decides what is finished: a result left by a
-            // run outside the sweep (other weights file, same row) is not adopted.
+            // The sweep's registry decides what is finished: a result left in the slot
+            // by a run outside the sweep (another weights file, same row) is redone, and
+            // only results that cannot differ are adopted (`Registry::adopted`).
             "--force",
         ]
         .iter()
