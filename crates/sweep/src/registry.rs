@@ -174,9 +174,9 @@ impl Registry {
         let path = self.runs_root.join(run.config.result_slot());
         let result = parse_run(&std::fs::read(&path).ok()?).ok()?;
         let recorded = |key: &str| result.config.get(key).cloned().unwrap_or_default();
+        // result_matches holds the recorded weights to the run's `none`.
         let same = result_matches(&result, &run.config)
             && run.config.weights == "none"
-            && result.weights.is_none()
             && recorded("preset") == run.config.preset_settings
             && recorded("demos_named").is_null();
         let completion =
