@@ -139,6 +139,9 @@ class TaskEnv:
         self.render_settings = None if render is None else dict(render)
         self.t = 0
         self.frames = None
+        # Off for an actor that never reads frames (random actions): MuJoCo's renderer
+        # only reads the physics, so the episode is the same with or without frames.
+        self.rendering = True
 
     def _init_renderer(self, model):
         # The camera is checked even without rendering, so a spec naming a camera the
@@ -150,7 +153,7 @@ class TaskEnv:
 
     def _obs(self):
         return {
-            "pixels": None if self.frames is None else self.frames.render(self.data),
+            "pixels": None if self.frames is None or not self.rendering else self.frames.render(self.data),
             "proprio": np.asarray(self._proprio(), dtype=np.float32),
             "state": np.asarray(self._state(), dtype=np.float64),
         }

@@ -87,6 +87,12 @@ def _start_with_egl_device(proc, egl_device):
         del os.environ["MUJOCO_EGL_DEVICE_ID"]
 
 
+def _copy_frame(slot, obs):
+    """The observation's frame into its shared-memory slot; none while rendering is off."""
+    if obs["pixels"] is not None:
+        np.copyto(slot, obs["pixels"])
+
+
 def _worker_main(index, spec, render, shm_name, conn, render_threads):
     _die_with_parent()
     # Mesa's CPU rasteriser (llvmpipe) starts one thread per core in every process;
@@ -112,12 +118,15 @@ def _worker_main(index, spec, render, shm_name, conn, render_threads):
                     time.sleep(3600)
                 if command == "reset":
                     obs = env.reset(payload)
-                    np.copyto(slot, obs["pixels"])
+                    _copy_frame(slot, obs)
                     conn.send(("ok", obs["proprio"], obs["state"], 0.0, False, False))
                 elif command == "step":
                     obs, reward, done, info = env.step(payload)
-                    np.copyto(slot, obs["pixels"])
+                    _copy_frame(slot, obs)
                     conn.send(("ok", obs["proprio"], obs["state"], reward, done, info["success"]))
+                elif command == "rendering":
+                    env.rendering = bool(payload)
+                    conn.send(("ok",))
                 elif command == "physics_state":
                     conn.send(("ok", env.physics_state()))
                 elif command == "crash":
@@ -264,7 +273,7 @@ class VectorEnv:
                 if seed is None:
                     continue
                 obs = env.reset(seed)
-                np.copyto(self.frames[i], obs["pixels"])
+                _copy_frame(self.frames[i], obs)
                 self._store(i, ("ok", obs["proprio"], obs["state"], 0.0, False, False))
             return
         for i, seed in enumerate(seeds):
@@ -291,7 +300,7 @@ class VectorEnv:
         if self._envs:
             for i in active:
                 obs, reward, done, info = self._envs[i].step(actions[i])
-                np.copyto(self.frames[i], obs["pixels"])
+                _copy_frame(self.frames[i], obs)
                 self._store(i, ("ok", obs["proprio"], obs["state"], reward, done, info["success"]))
             return
         self._gather(active)
@@ -299,6 +308,18 @@ class VectorEnv:
     def step(self, actions, active=None):
         self.step_async(actions, active)
         self.step_wait()
+
+    def set_rendering(self, on):
+        """Frames on (the default) or off for every env: off, the frames in shared
+        memory stay as they were, and a step costs only the physics."""
+        if self._envs:
+            for env in self._envs:
+                env.rendering = bool(on)
+            return
+        for conn in self._conns:
+            conn.send(("rendering", bool(on)))
+        for i in range(self.num_envs):
+            self._recv(i)
 
     def physics_state(self, i):
         if self._envs:

@@ -16,7 +16,12 @@ fn each_expert_task_generates_two_demos() {
         .filter(|t| t.expert != "sac" || coinbench_experts::ExpertFiles::of(&t.id).weights.is_file())
         .collect();
     assert!(!tasks.is_empty());
-    for spec in tasks {
+    for mut spec in tasks {
+        // A return-scored episode is whole at any length (a preset's horizon cap does
+        // this): 50 of DMC's 500 steps. Success-scored ones keep theirs to succeed.
+        if spec.metric == Metric::NormalizedReturn {
+            spec.horizon = spec.horizon.min(50);
+        }
         let dir = tempfile::tempdir().unwrap();
         let cfg = GenerateConfig {
             spec: spec.clone(),

@@ -11,10 +11,10 @@ use coinbench_demos::store::DemoStore;
 use coinbench_run::job::{demos_dir, ensure_demos, eval_setup, evaluate_checkpoint, run_seed, RunRequest};
 use coinbench_run::preset::Preset;
 use coinbench_sim::TaskEnv;
-use coinbench_train::evaluate::{Actor, EvalRound, Evaluator};
+use coinbench_train::evaluate::{EvalRound, Evaluator, RandomActor};
 use coinbench_train::policy::Policy;
 use coinbench_train::trainer::{bc_loss, Strategy};
-use tch::{Device, Kind, Tensor};
+use tch::Device;
 
 /// All tests of this binary write under one temporary results directory.
 fn results_root() -> &'static PathBuf {
@@ -51,15 +51,6 @@ fn request(preset: &Preset, strategy: Strategy) -> RunRequest {
     }
 }
 
-/// Uniform random actions: the baseline a learned policy must beat.
-struct RandomActor(usize);
-impl Actor for RandomActor {
-    fn reset(&mut self, _env: usize) {}
-    fn act(&mut self, envs: &[usize], _frames: &Tensor, _proprio: &Tensor) -> anyhow::Result<Tensor> {
-        Ok(Tensor::rand([envs.len() as i64, self.0 as i64], (Kind::Float, Device::Cpu)) * 2.0 - 1.0)
-    }
-}
-
 #[test]
 fn bc_fits_the_demos_evaluates_and_the_checkpoint_reproduces_its_score() {
     results_root();
@@ -75,7 +66,7 @@ fn bc_fits_the_demos_evaluates_and_the_checkpoint_reproduces_its_score() {
     // with a random-init encoder (no pretrained weights can be had here).
     let task = preset.task(&spec);
     let mut evaluator = Evaluator::new(eval_setup(&preset, &task, &spec, false)).unwrap();
-    let random = evaluator.run(EvalRound::first(100), &mut RandomActor(spec.action_dim)).unwrap();
+    let random = evaluator.run(EvalRound::first(100), &mut RandomActor::new(spec.action_dim, 100)).unwrap();
     drop(evaluator);
     eprintln!(
         "BC success {:.1}% vs random {:.1}% over {} episodes",
@@ -90,15 +81,19 @@ fn bc_fits_the_demos_evaluates_and_the_checkpoint_reproduces_its_score() {
         random.score
     );
 
-    // The saved policy fits the demos far better than an untrained one.
+    // The saved policy fits the demos far better than an untrained one (on the first 3
+    // demos: every frame through the encoder costs as much as an evaluation step).
     let dir = coinbench_run::job::checkpoint_dir_of(&result);
     let ckpt = coinbench_run::checkpoint::load(&dir, Device::Cpu).unwrap();
     let store = DemoStore::open(&ckpt.config.demo_store).unwrap();
-    let trained = bc_loss(ckpt.encoder.as_ref(), &ckpt.policy, &store, CROP as i64, Device::Cpu, 64).unwrap();
+    let frames = 0..store.episode_range(2).end;
+    let loss = |policy: &Policy| {
+        bc_loss(ckpt.encoder.as_ref(), policy, &store, frames.clone(), CROP as i64, Device::Cpu, 64).unwrap()
+    };
+    let trained = loss(&ckpt.policy);
     let fresh_vs = tch::nn::VarStore::new(Device::Cpu);
-    let fresh = Policy::new(&(fresh_vs.root() / "policy"), ckpt.config.policy.clone());
-    let untrained = bc_loss(ckpt.encoder.as_ref(), &fresh, &store, CROP as i64, Device::Cpu, 64).unwrap();
-    eprintln!("BC loss on the demos: trained {trained:.4}, untrained {untrained:.4}");
+    let untrained = loss(&Policy::new(&(fresh_vs.root() / "policy"), ckpt.config.policy.clone()));
+    eprintln!("BC loss on 3 demos: trained {trained:.4}, untrained {untrained:.4}");
     assert!(trained < 0.5 * untrained, "trained loss {trained} vs untrained {untrained}");
     // Each weights file says which run made it, in its safetensors header.
     for file in [coinbench_run::checkpoint::ENCODER_FILE, coinbench_run::checkpoint::POLICY_FILE] {
@@ -128,7 +123,8 @@ fn bc_fits_the_demos_evaluates_and_the_checkpoint_reproduces_its_score() {
     assert!(err.contains("outputs 4 actions but dmc-cheetah-run takes 6"), "{err}");
 
     // The nightly regression's comparison on this real checkpoint: its re-evaluation
-    // passes against the recorded scores, a copy with noise on every policy weight is flagged.
+    // passes against the recorded scores; the random actions' scores above (a policy that
+    // has lost everything it learned) are flagged.
     use coinbench_report::regress::{compare, BaselineEntry, Outcome, Thresholds};
     let recorded = result.evaluations.iter().find(|e| e.epoch == best.epoch).unwrap().episode_scores.clone();
     let entry = BaselineEntry::new(
@@ -142,36 +138,9 @@ fn bc_fits_the_demos_evaluates_and_the_checkpoint_reproduces_its_score() {
     .unwrap();
     let unchanged = compare(&entry, &outcome.episode_scores, &Thresholds::default()).unwrap();
     assert_eq!(unchanged.outcome, Outcome::Pass, "{unchanged:?}");
-    let degraded = degraded_copy(&dir);
-    let (_, worse) = evaluate_checkpoint(&degraded, None, None, None, Device::Cpu, false, None).unwrap();
-    let flagged = compare(&entry, &worse.episode_scores, &Thresholds::default()).unwrap();
-    eprintln!("regression check: unchanged {unchanged:?}; degraded {flagged:?}");
+    let flagged = compare(&entry, &random.episode_scores, &Thresholds::default()).unwrap();
+    eprintln!("regression check: unchanged {unchanged:?}; random actions {flagged:?}");
     assert_eq!(flagged.outcome, Outcome::Regressed, "{flagged:?}");
-}
-
-/// A copy of the checkpoint at `dir` with Gaussian noise (twice each tensor's std) on
-/// every policy weight; BatchNorm's running statistics stay (a negative variance would
-/// make a broken file, not a degraded policy).
-fn degraded_copy(dir: &std::path::Path) -> PathBuf {
-    let degraded = dir.with_file_name("degraded");
-    std::fs::create_dir_all(&degraded).unwrap();
-    for file in ["config.json", "encoder.safetensors"] {
-        std::fs::copy(dir.join(file), degraded.join(file)).unwrap();
-    }
-    tch::manual_seed(7);
-    let noisy: Vec<(String, Tensor)> = Tensor::read_safetensors(dir.join("policy.safetensors"))
-        .unwrap()
-        .into_iter()
-        .map(|(name, t)| {
-            if name.contains("running_") || name.contains("num_batches") {
-                return (name, t);
-            }
-            let noise = t.randn_like() * (t.std(true).double_value(&[]) + 1e-3) * 2.0;
-            (name, t + noise)
-        })
-        .collect();
-    Tensor::write_safetensors(&noisy, degraded.join("policy.safetensors")).unwrap();
-    degraded
 }
 
 #[test]

@@ -175,6 +175,14 @@ impl VecEnv {
         self.step_wait().map(|_| ())
     }
 
+    /// Frames on (the default) or off for every env. Off, a step costs only the physics
+    /// (the renderer reads the simulation and never changes it) and [`VecEnv::frames`]
+    /// keeps what was rendered last: for an actor that never looks at frames.
+    pub fn set_rendering(&mut self, on: bool) -> Result<()> {
+        anyhow::ensure!(self.pending.is_none(), "set_rendering while a step is in flight");
+        Ok(with_python(|py| self.vector.bind(py).call_method1("set_rendering", (on,)).map(|_| ()))?)
+    }
+
     /// All frames, N×H×W×3 uint8, borrowed from the shared buffer.
     pub fn frames(&self) -> &[u8] {
         self.frames.as_slice()

@@ -32,6 +32,11 @@ pub trait Actor {
     fn seen(&self, frames: &Tensor) -> Tensor {
         frames.shallow_clone()
     }
+    /// Whether [`Actor::act`] reads its frames. An actor that does not is handed an
+    /// empty `len×0×0×3` tensor, and its episodes are not rendered (unless recorded).
+    fn reads_frames(&self) -> bool {
+        true
+    }
 }
 
 /// The trained encoder and BC policy as an [`Actor`], with per-env feature histories.
@@ -103,6 +108,11 @@ impl Actor for RandomActor {
     fn act(&mut self, envs: &[usize], _frames: &Tensor, _proprio: &Tensor) -> Result<Tensor> {
         let values: Vec<f32> = (0..envs.len() * self.action_dim).map(|_| self.next()).collect();
         Ok(Tensor::from_slice(&values).view([envs.len() as i64, self.action_dim as i64]))
+    }
+
+    /// The floor costs the physics alone: rendering a MetaWorld frame is most of a step.
+    fn reads_frames(&self) -> bool {
+        false
     }
 }
 
@@ -208,6 +218,8 @@ impl EvalRound {
 pub struct Evaluator {
     setup: EvalSetup,
     vector: VecEnv,
+    /// Whether the vector renders now (off only for an actor that reads no frames).
+    rendering: bool,
 }
 
 impl Evaluator {
@@ -219,7 +231,7 @@ impl Evaluator {
         );
         let envs = setup.envs.clamp(1, setup.episodes.max(1));
         let vector = VecEnv::new(&setup.spec, &setup.render, envs, setup.placement)?;
-        Ok(Evaluator { setup, vector })
+        Ok(Evaluator { setup, vector, rendering: true })
     }
 
     pub fn setup(&self) -> &EvalSetup {
@@ -263,6 +275,11 @@ impl Evaluator {
         let episodes = episode_seeds.len();
         let n = self.vector.num_envs();
         let bar = coinbench_core::progress::bar(self.setup.show_progress, episodes, "eval episodes");
+        let rendering = actor.reads_frames() || recorder.is_some();
+        if rendering != self.rendering {
+            self.vector.set_rendering(rendering)?;
+            self.rendering = rendering;
+        }
 
         let mut book = Episodes::new(n, episode_seeds, recorder);
         let mut seeds = vec![None; n];
@@ -328,15 +345,19 @@ impl Evaluator {
     /// Actions for `active` envs from their current frames and proprio (what the actor
     /// saw of the frames goes to the recorder).
     fn act(&self, actor: &mut dyn Actor, active: &[usize], book: &mut Episodes) -> Result<Vec<f32>> {
-        let (h, w) = self.setup.render.frame_size();
-        let [h, w] = [h as i64, w as i64];
-        let n = self.vector.num_envs() as i64;
-        let all = self.vector.frames();
-        // SAFETY: `all` is the vector's frame buffer, alive and unchanged while `self`
-        // is borrowed; `index_select` copies the rows out before this function returns.
-        let frames = unsafe { Tensor::from_blob(all.as_ptr(), &[n, h, w, 3], &[], Kind::Uint8, Device::Cpu) };
-        let index = Tensor::from_slice(&active.iter().map(|&i| i as i64).collect::<Vec<_>>());
-        let frames = frames.index_select(0, &index);
+        let frames = if self.rendering {
+            let (h, w) = self.setup.render.frame_size();
+            let [h, w] = [h as i64, w as i64];
+            let n = self.vector.num_envs() as i64;
+            let all = self.vector.frames();
+            // SAFETY: `all` is the vector's frame buffer, alive and unchanged while `self`
+            // is borrowed; `index_select` copies the rows out before this function returns.
+            let frames = unsafe { Tensor::from_blob(all.as_ptr(), &[n, h, w, 3], &[], Kind::Uint8, Device::Cpu) };
+            let index = Tensor::from_slice(&active.iter().map(|&i| i as i64).collect::<Vec<_>>());
+            frames.index_select(0, &index)
+        } else {
+            Tensor::zeros([active.len() as i64, 0, 0, 3], (Kind::Uint8, Device::Cpu))
+        };
         if let Some(recorder) = book.recorder.as_deref_mut() {
             recorder.capture(&actor.seen(&frames), active.iter().map(|&i| book.slots[i].episode))?;
         }
@@ -427,5 +448,46 @@ mod tests {
         };
         let err = Evaluator::new(setup).err().unwrap().to_string();
         assert!(err.contains("0 episodes has no score") && err.contains("--episodes"), "{err}");
+    }
+
+    /// [`RandomActor`]'s actions, from an actor that asks for its frames (as every actor
+    /// did before rendering could be switched off); keeps the frame shapes it was handed.
+    struct RandomLookingActor(RandomActor, Vec<Vec<i64>>, f64);
+    impl Actor for RandomLookingActor {
+        fn reset(&mut self, _env: usize) {}
+        fn act(&mut self, envs: &[usize], frames: &Tensor, proprio: &Tensor) -> Result<Tensor> {
+            self.1.push(frames.size());
+            self.2 += frames.to_kind(Kind::Double).mean(Kind::Double).double_value(&[]);
+            self.0.act(envs, frames, proprio)
+        }
+    }
+
+    #[test]
+    fn an_actor_that_reads_no_frames_runs_unrendered_episodes_with_the_same_scores() {
+        let mut spec = TaskSpec::load("dmc-cheetah-run").unwrap();
+        spec.horizon = 20;
+        let setup = EvalSetup {
+            spec,
+            render: RenderSettings::fast(64),
+            episodes: 3,
+            envs: 2,
+            placement: Placement::Workers,
+            torch_threads: None,
+            show_progress: false,
+        };
+        let mut evaluator = Evaluator::new(setup).unwrap();
+        let round = EvalRound { seed: 100, evaluation: 1 };
+        let unrendered = evaluator.run(round, &mut RandomActor::new(6, 7)).unwrap();
+        let mut looking = RandomLookingActor(RandomActor::new(6, 7), vec![], 0.0);
+        let rendered = evaluator.run(round, &mut looking).unwrap();
+        let again = evaluator.run(round, &mut RandomActor::new(6, 7)).unwrap();
+        // Bit for bit: the renderer only reads the physics.
+        assert_eq!(unrendered.episode_returns, rendered.episode_returns);
+        assert_eq!(again.episode_returns, rendered.episode_returns);
+        assert_eq!(unrendered.episode_steps, vec![20; 3]);
+        assert!(unrendered.episode_returns.iter().all(|r| r.is_finite() && *r != 0.0), "{unrendered:?}");
+        // Rendering came back on for the actor that reads frames, and they are pictures.
+        assert!(looking.1.iter().all(|s| s[1..] == [64, 64, 3]), "{:?}", looking.1);
+        assert!(looking.2 / looking.1.len() as f64 > 1.0, "frames of mean {}", looking.2);
     }
 }

@@ -495,16 +495,23 @@ fn cached_histories(store: &DemoStore, cache: &Tensor, samples: &[usize]) -> Ten
     cache.index_select(0, &index).view([samples.len() as i64, HISTORY as i64, -1])
 }
 
-/// Mean MSE of the policy on every sample of the store, eval mode (a check of the fit).
+/// Mean MSE of the policy on the store's samples `frames` (all: `0..store.num_frames()`),
+/// eval mode: a check of the fit.
 pub fn bc_loss(
     encoder: &dyn Encoder,
     policy: &Policy,
     store: &DemoStore,
+    frames: std::ops::Range<usize>,
     crop: i64,
     device: Device,
     batch_size: usize,
 ) -> Result<f64> {
-    let samples: Vec<usize> = (0..store.num_frames()).collect();
+    anyhow::ensure!(
+        !frames.is_empty() && frames.end <= store.num_frames(),
+        "frames {frames:?} of a store of {} frames",
+        store.num_frames()
+    );
+    let samples: Vec<usize> = frames.collect();
     let mut total = 0.0;
     tch::no_grad(|| -> Result<()> {
         for chunk in samples.chunks(batch_size.max(1)) {

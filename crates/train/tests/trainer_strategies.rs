@@ -270,10 +270,12 @@ fn behaviour_cloning_fits_the_demos() {
     let store = synthetic_store(&tmp.path().join("demos"));
     let (enc_vs, encoder) = build_vit("vit-ti16", 1);
     let (pol_vs, policy) = policy_for(encoder.as_ref(), 2);
-    let initial = bc_loss(encoder.as_ref(), &policy, &store, SIZE as i64, Device::Cpu, 16).unwrap();
+    let initial =
+        bc_loss(encoder.as_ref(), &policy, &store, 0..store.num_frames(), SIZE as i64, Device::Cpu, 16).unwrap();
     let cfg = config(Strategy::Frozen, &tmp.path().join("cache"), 80);
     let summary = fit(&cfg, learner(encoder.as_ref(), &enc_vs, &policy, &pol_vs), &store).unwrap();
-    let fitted = bc_loss(encoder.as_ref(), &policy, &store, SIZE as i64, Device::Cpu, 16).unwrap();
+    let fitted =
+        bc_loss(encoder.as_ref(), &policy, &store, 0..store.num_frames(), SIZE as i64, Device::Cpu, 16).unwrap();
     eprintln!("BC loss on the demos: {initial:.4} before, {fitted:.4} after training");
     assert!(fitted < 0.1 * initial, "loss {initial} → {fitted}");
     assert!(summary.epochs.last().unwrap().mean_loss < 0.2 * summary.epochs[0].mean_loss);
