@@ -72,14 +72,17 @@ impl Block {
     }
 
     /// The heads' outputs before the output projection, (B, 1+N, D).
-    fn attend(&self, x: &Tensor) -> Tensor {
+    /// Multi-head self-attention of `x` (B, N, D), for its first `queries` tokens as the
+    /// queries (every token is a key and a value): the heads' outputs, (B, queries, D).
+    fn attend(&self, x: &Tensor, queries: i64) -> Tensor {
         let (b, n, d) = x.size3().unwrap();
         let qkv = self.qkv.forward(x).reshape([b, n, 3, self.heads, d / self.heads]).permute([2, 0, 3, 1, 4]);
         // unbind, as timm does: its backward stacks the three gradients into one
         // tensor, where three selects would each fill a zeroed qkv-sized tensor and add.
         let [q, k, v]: [Tensor; 3] = qkv.unbind(0).try_into().unwrap();
+        let q = if queries < n { q.narrow(2, 0, queries) } else { q };
         let y = Tensor::scaled_dot_product_attention(&q, &k, &v, None::<Tensor>, 0.0, false, None, false);
-        y.transpose(1, 2).reshape([b, n, d])
+        y.transpose(1, 2).reshape([b, queries, d])
     }
 
     /// The attention probabilities this block computes on its input `x`
@@ -100,16 +103,18 @@ impl Block {
     }
 
     pub fn forward(&self, x: &Tensor, adapter: MlpAdapter) -> Tensor {
-        self.finish(x, &self.attend(&self.ln1.forward(x)), adapter)
+        let n = x.size()[1];
+        self.finish(x, &self.attend(&self.ln1.forward(x), n), adapter)
     }
 
     /// The [CLS] token's row of [`Block::forward`], (B, 1, D): every token is a key and
-    /// a value, but the output projection, the MLP and the adapter, which act per token,
-    /// run on the [CLS] token alone. The encoders' feature reads nothing else of the last
-    /// block, so this skips about 5% of a ViT's work in both passes. The attention still
-    /// runs for every query: its kernel's rows then match the full block's bit for bit.
+    /// a value, but the attention's query, the output projection, the MLP and the adapter
+    /// run for the [CLS] token alone. The encoders' feature reads nothing else of the last
+    /// block, so this skips about 6% of a ViT-Ti's work in both passes. Its numbers
+    /// round differently from the whole block's (kernels over fewer rows), so only the
+    /// finetuning step uses it; inference keeps the whole block, bit for bit.
     pub fn forward_cls(&self, x: &Tensor, adapter: MlpAdapter) -> Tensor {
-        let heads = self.attend(&self.ln1.forward(x)).narrow(1, 0, 1);
+        let heads = self.attend(&self.ln1.forward(x), 1);
         self.finish(&x.narrow(1, 0, 1), &heads, adapter)
     }
 
