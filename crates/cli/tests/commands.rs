@@ -135,6 +135,18 @@ fn eval_inspect_evaluate_and_regress_a_tiny_run() {
     let seed = &job["seeds"][0];
     assert_eq!((job["seeds"].as_array().unwrap().len(), &seed["seed"]), (1, &serde_json::json!(100)), "{job}");
     assert!(seed["best_score"].is_number() && !seed["evaluations"].as_array().unwrap().is_empty(), "{job}");
+    // Each episode's return beside its score: a normalised return is the return over
+    // one scale for every episode of the task.
+    for evaluation in seed["evaluations"].as_array().unwrap() {
+        let values = |key: &str| -> Vec<f64> {
+            evaluation[key].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect()
+        };
+        let (scores, returns) = (values("episode_scores"), values("episode_returns"));
+        assert_eq!(scores.len(), returns.len(), "{evaluation}");
+        assert!(scores.iter().zip(&returns).all(|(s, r)| (*r == 0.0) == (*s == 0.0)), "{evaluation}");
+        let scale: Vec<f64> = scores.iter().zip(&returns).filter(|(_, r)| **r != 0.0).map(|(s, r)| s / r).collect();
+        assert!(scale.iter().all(|k| *k > 0.0 && (k / scale[0] - 1.0).abs() < 1e-9), "{evaluation}");
+    }
     assert_eq!((&job["preset"]["name"], &job["mean"]), (&serde_json::json!("tiny"), &seed["best_score"]), "{job}");
 
     let shown = ok(

@@ -49,6 +49,10 @@ pub struct Evaluation {
     /// The env seed of each episode (absent in results written before it was recorded).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub episode_seeds: Vec<u64>,
+    /// Each episode's undiscounted return, as the env summed it (absent in results
+    /// written before it was recorded).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub episode_returns: Vec<f64>,
     #[serde(default)]
     pub wall_s: f64,
 }

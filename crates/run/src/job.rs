@@ -787,6 +787,7 @@ fn evaluation_record(outcome: &EvalOutcome, epoch: usize) -> coinbench_report::s
         episodes: outcome.episode_scores.len() as u32,
         episode_scores: outcome.episode_scores.clone(),
         episode_seeds: outcome.episode_seeds.clone(),
+        episode_returns: outcome.episode_returns.clone(),
         wall_s: outcome.wall_s,
     }
 }

@@ -43,6 +43,7 @@ pub fn run(spec: &Spec, seed: u64, best: f64) -> RunResult {
             episodes: 25,
             episode_scores: vec![],
             episode_seeds: vec![],
+            episode_returns: vec![],
             wall_s: 1.0,
         });
     }
