@@ -52,6 +52,8 @@ pub struct VecEnv {
     dones: Vec<bool>,
     successes: Vec<bool>,
     pending: Option<Vec<usize>>,
+    /// Whether the envs render ([`VecEnv::set_rendering`]).
+    rendering: bool,
 }
 
 impl VecEnv {
@@ -84,6 +86,7 @@ impl VecEnv {
             dones: vec![false; num_envs],
             successes: vec![false; num_envs],
             pending: None,
+            rendering: true,
         };
         vec_env.set_worker_timeout(timeout.unwrap_or(WORKER_TIMEOUT_S))?;
         Ok(vec_env)
@@ -180,7 +183,15 @@ impl VecEnv {
     /// keeps what was rendered last: for an actor that never looks at frames.
     pub fn set_rendering(&mut self, on: bool) -> Result<()> {
         anyhow::ensure!(self.pending.is_none(), "set_rendering while a step is in flight");
-        Ok(with_python(|py| self.vector.bind(py).call_method1("set_rendering", (on,)).map(|_| ()))?)
+        if on != self.rendering {
+            with_python(|py| self.vector.bind(py).call_method1("set_rendering", (on,)).map(|_| ()))?;
+            self.rendering = on;
+        }
+        Ok(())
+    }
+
+    pub fn rendering(&self) -> bool {
+        self.rendering
     }
 
     /// All frames, N×H×W×3 uint8, borrowed from the shared buffer.

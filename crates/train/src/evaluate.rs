@@ -218,8 +218,6 @@ impl EvalRound {
 pub struct Evaluator {
     setup: EvalSetup,
     vector: VecEnv,
-    /// Whether the vector renders now (off only for an actor that reads no frames).
-    rendering: bool,
 }
 
 impl Evaluator {
@@ -231,7 +229,7 @@ impl Evaluator {
         );
         let envs = setup.envs.clamp(1, setup.episodes.max(1));
         let vector = VecEnv::new(&setup.spec, &setup.render, envs, setup.placement)?;
-        Ok(Evaluator { setup, vector, rendering: true })
+        Ok(Evaluator { setup, vector })
     }
 
     pub fn setup(&self) -> &EvalSetup {
@@ -275,11 +273,7 @@ impl Evaluator {
         let episodes = episode_seeds.len();
         let n = self.vector.num_envs();
         let bar = coinbench_core::progress::bar(self.setup.show_progress, episodes, "eval episodes");
-        let rendering = actor.reads_frames() || recorder.is_some();
-        if rendering != self.rendering {
-            self.vector.set_rendering(rendering)?;
-            self.rendering = rendering;
-        }
+        self.vector.set_rendering(actor.reads_frames() || recorder.is_some())?;
 
         let mut book = Episodes::new(n, episode_seeds, recorder);
         let mut seeds = vec![None; n];
@@ -345,7 +339,7 @@ impl Evaluator {
     /// Actions for `active` envs from their current frames and proprio (what the actor
     /// saw of the frames goes to the recorder).
     fn act(&self, actor: &mut dyn Actor, active: &[usize], book: &mut Episodes) -> Result<Vec<f32>> {
-        let frames = if self.rendering {
+        let frames = if self.vector.rendering() {
             let (h, w) = self.setup.render.frame_size();
             let [h, w] = [h as i64, w as i64];
             let n = self.vector.num_envs() as i64;
