@@ -40,6 +40,15 @@ fn evaluate_writes_each_episode_as_the_frames_the_policy_saw() {
     let checkpoint = row.join("seed100");
     let config: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(checkpoint.join("config.json")).unwrap()).unwrap();
+    // The same `train --video` again: the seed is complete, and the way to its video
+    // without retraining is named.
+    let again = coinbench(results)
+        .args(["train", task, "--preset", "tiny", "--seed", "100", "--quiet", "--video"])
+        .output()
+        .unwrap();
+    let told = String::from_utf8_lossy(&again.stderr);
+    let hint = format!("coinbench evaluate {} --video DIR", checkpoint.display());
+    assert!(again.status.success() && told.contains("already complete") && told.contains(&hint), "{told}");
     let horizon = config["task"]["horizon"].as_u64().unwrap() as usize;
     assert_eq!(horizon, 24, "the tiny preset caps the horizon");
     // `render --fast` renders the first observation after reset(seed) with the tiny

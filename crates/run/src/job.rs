@@ -336,7 +336,16 @@ fn earlier_run(
         );
     }
     if previous.status == Status::Complete {
-        eprintln!("{task}: seed {seed} already complete ({}); pass --force to rerun", result_path.display());
+        // A video is usually wanted of the trained policy, which needs no retraining.
+        let video = if req.video {
+            format!(
+                "; to record its best checkpoint's episodes without retraining: coinbench evaluate {} --video DIR",
+                checkpoint_dir_of(&previous).display()
+            )
+        } else {
+            String::new()
+        };
+        eprintln!("{task}: seed {seed} already complete ({}); pass --force to rerun{video}", result_path.display());
         return Ok(Earlier::Complete(previous));
     }
     checkpoint::recover(resume_dir)?;
