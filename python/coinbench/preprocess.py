@@ -1,8 +1,6 @@
 """Frames as the simulator renders them (N×H×W×3 uint8) → encoder input, as
 crates/models/src/preprocess.rs `crop_normalize` does."""
 
-import math
-
 import torch
 
 # The protocol's centre crop (crates/core/src/protocol.rs CROP).
@@ -10,8 +8,9 @@ CROP = 224
 
 
 def crop_normalize(frames, normalization, crop=CROP):
-    """Centre-crops `crop`×`crop` (offsets round((H−crop)/2), round((W−crop)/2), as
-    torchvision's CenterCrop; 256 → 224 crops 16 pixels a side), scales to [0, 1] and
+    """Centre-crops `crop`×`crop` (offsets round((H−crop)/2), round((W−crop)/2) with
+    Python's round, halves to even, as torchvision's CenterCrop and the harness's
+    `crop_offset` place them; 256 → 224 crops 16 pixels a side), scales to [0, 1] and
     normalises with `normalization` = (mean, std): N×3×crop×crop float32. Frames already
     `crop` pixels square are only normalised."""
     frames = torch.as_tensor(frames)
@@ -22,7 +21,7 @@ def crop_normalize(frames, normalization, crop=CROP):
     _, h, w, _ = frames.shape
     if h < crop or w < crop:
         raise ValueError(f"frames {h}×{w} are smaller than the crop {crop}: render at least {crop} pixels")
-    top, left = math.floor((h - crop) / 2 + 0.5), math.floor((w - crop) / 2 + 0.5)
+    top, left = round((h - crop) / 2), round((w - crop) / 2)
     x = frames[:, top:top + crop, left:left + crop].permute(0, 3, 1, 2).float()
     mean, std = normalization
     # (x/255 − mean)/std computed as the harness does: (x − 255·mean) / (255·std), in float32.

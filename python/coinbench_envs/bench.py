@@ -62,7 +62,7 @@ def compare_viewport(spec, render, frames, seed=1):
     viewport = FrameRenderer(env.model, render, spec["camera"], spec["rotate_180"])
     try:
         env.reset(seed)
-        top, left = (int(render["height"]) - crop) // 2, (int(render["width"]) - crop) // 2
+        top, left = round((int(render["height"]) - crop) / 2), round((int(render["width"]) - crop) / 2)
         diffs, shifted = [], []
         for t in range(frames):
             full = env.frames.render(env.data).astype(np.int16)

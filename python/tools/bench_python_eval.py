@@ -59,7 +59,7 @@ def main():
             done = False
             while not done:
                 h, w = obs["pixels"].shape[:2]
-                top, left = (h - args.crop) // 2, (w - args.crop) // 2
+                top, left = round((h - args.crop) / 2), round((w - args.crop) / 2)
                 crop = obs["pixels"][top : top + args.crop, left : left + args.crop]
                 x = torch.from_numpy(np.ascontiguousarray(crop)).permute(2, 0, 1).unsqueeze(0).float() / 255.0
                 feature = encoder((x - mean) / std)[0]

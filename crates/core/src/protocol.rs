@@ -71,9 +71,18 @@ pub fn evaluates_after(epoch: usize, epochs: usize, every: usize) -> bool {
     (every > 0 && e > 0 && e % every == 0) || epoch == epochs
 }
 
-/// Top-left corner of the centre crop of `crop` out of `size` (both axes).
+/// Top-left corner of the centre crop of `crop` out of `size` (both axes), as
+/// torchvision's `CenterCrop` places it: `int(round((size - crop) / 2))`, where Python's
+/// `round` takes a half to the even integer (a surplus of 1 pixel crops at 0, of 3 at 2,
+/// of 5 at 2). The one rule for every crop: the demo stores' and the encoders'.
 pub fn crop_offset(size: usize, crop: usize) -> usize {
-    size.saturating_sub(crop) / 2
+    let surplus = size.saturating_sub(crop);
+    let half = surplus / 2;
+    if surplus % 2 == 1 && half % 2 == 1 {
+        half + 1
+    } else {
+        half
+    }
 }
 
 /// The centre `crop`×`crop` of an H×W×3 uint8 frame, as a new buffer.
@@ -98,6 +107,16 @@ pub fn becomes_best(score: f64, best: Option<f64>) -> bool {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_crop_offset_rounds_half_surpluses_as_pythons_round_does() {
+        // int(round(s / 2)) in Python for s = 0..=8 (halves to the even integer).
+        let python = [0, 0, 1, 2, 2, 2, 3, 4, 4];
+        let ours: Vec<usize> = (0..=8).map(|s| crop_offset(224 + s, 224)).collect();
+        assert_eq!(ours, python);
+        assert_eq!(crop_offset(256, 224), 16, "the protocol's 256 → 224 crops 16 a side");
+        assert_eq!(crop_offset(200, 224), 0, "a frame smaller than the crop is not offset");
+    }
 
     #[test]
     fn the_paper_schedule_evaluates_after_cortexbenchs_epochs() {

@@ -1,22 +1,22 @@
 //! Frames as the simulator renders them (N×H×W×3 uint8) → encoder input.
 
+use coinbench_core::protocol::crop_offset;
 use tch::{Kind, Tensor};
 
 use crate::config::Normalization;
 
-/// The centre `crop`×`crop` of N×H×W×C frames, as a view (no copy): offsets
-/// `round((H-crop)/2)`, `round((W-crop)/2)` like torchvision's `CenterCrop` (256 → 224
-/// crops 16 pixels a side). Frames already `crop` pixels square come back whole. What
-/// the encoders see, and so what an evaluation's video shows.
+/// The centre `crop`×`crop` of N×H×W×C frames, as a view (no copy), at the offsets of
+/// [`crop_offset`] (torchvision's `CenterCrop`; 256 → 224 crops 16 pixels a side), as
+/// the demo stores' frames are cropped. Frames already `crop` pixels square come back
+/// whole. What the encoders see, and so what an evaluation's video shows.
 pub fn center_crop(frames_nhwc: &Tensor, crop: i64) -> Tensor {
     let (_, h, w, _) = frames_nhwc.size4().expect("frames must be N×H×W×C");
     assert!(h >= crop && w >= crop, "frames {h}×{w} are smaller than the crop {crop}");
     if h == crop && w == crop {
         return frames_nhwc.shallow_clone();
     }
-    // torchvision: top = round((H - crop) / 2).
-    let top = ((h - crop) as f64 / 2.0).round() as i64;
-    let left = ((w - crop) as f64 / 2.0).round() as i64;
+    let top = crop_offset(h as usize, crop as usize) as i64;
+    let left = crop_offset(w as usize, crop as usize) as i64;
     frames_nhwc.narrow(1, top, crop).narrow(2, left, crop)
 }
 
@@ -32,4 +32,20 @@ pub fn crop_normalize(frames_nhwc_u8: &Tensor, crop: i64, norm: &Normalization) 
     // (x/255 - mean)/std == (x - 255·mean) / (255·std)
     let x = x.permute([0, 3, 1, 2]).to_kind(Kind::Float);
     (x - mean * 255.0) / std
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_tensor_crop_is_the_demo_stores_crop_for_every_surplus() {
+        for (h, w) in [(256, 256), (225, 227), (229, 230)] {
+            let frame: Vec<u8> = (0..h * w * 3).map(|i| (i * 7 % 251) as u8).collect();
+            let stored = coinbench_core::protocol::center_crop(&frame, h, w, 224);
+            let frames = Tensor::from_slice(&frame).reshape([1, h as i64, w as i64, 3]);
+            let cropped = Vec::<u8>::try_from(center_crop(&frames, 224).contiguous().flatten(0, -1)).unwrap();
+            assert!(cropped == stored, "{h}×{w}: the encoders' crop differs from the demo store's");
+        }
+    }
 }
