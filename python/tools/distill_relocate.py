@@ -2,7 +2,7 @@
 
 The scripted controller (`relocate-scripted`) keeps its phase and the previous arm
 position, and its closed loop is sensitive: BC from the full state on 20–100 of its
-demos reaches 0% (`python/tools/relocate_state_bc.py`). DAgger trains an MLP on the
+demos reaches 0% (`python/tools/state_bc.py --task adroit-relocate`). DAgger trains an MLP on the
 states the MLP itself visits, each labelled with the controller's action (the
 controller is stepped along the same trajectory, so its phase follows it). The result
 is a function of what it observes: the state (39) and the change of the hand's joints

@@ -1,16 +1,18 @@
-"""Can a smoke policy's encoder see relocate's ball and target? Probes of its features.
+"""Can a smoke policy's encoder see the object and the goal? Probes of its features.
 
-Rolls out relocate's scripted expert (with the demos' action noise), renders every
+Rolls out the task's scripted expert (with the demos' action noise), renders every
 `--every`-th frame as the smoke job does, encodes it with the encoder of a trained
 checkpoint (exactly what its policy saw), and fits probes from several inputs to what
-the expert steers by: palm−ball and palm−target (metres, from the simulator state).
-Probes are fitted on the first episodes and scored on held-out ones (other ball and
-target positions), as BC must generalise:
+the expert steers by (metres, from the simulator state): relocate's palm−ball and
+palm−target, MetaWorld's hand−object and object−goal. Probes are fitted on the first
+episodes and scored on held-out ones (other object and goal positions), as BC must
+generalise:
 
-    .venv/bin/python python/tools/relocate_feature_probe.py results/checkpoints/smoke/adroit-relocate/random-init-vit-ti-frozen/seed100
+    .venv/bin/python python/tools/feature_probe.py results/checkpoints/smoke/adroit-relocate/random-init-vit-ti-frozen/seed100
+    .venv/bin/python python/tools/feature_probe.py results/checkpoints/smoke/metaworld-assembly/random-init-vit-ti-frozen/seed100
 
-Inputs: `mean` (the training mean: the floor), `proprio` (hand qpos, what the visual
-policy gets besides pixels), `features` (the encoder's), `features+proprio`, and
+Inputs: `mean` (the training mean: the floor), `proprio` (what the visual policy gets
+besides pixels: relocate's hand qpos, MetaWorld's hand position and gripper), `features` (the encoder's), `features+proprio`, and
 `pixels` (the 224 crop averaged to 28×28: what a view of the scene holds, encoder or not).
 Each is probed by ridge regression (its strength picked on validation episodes) and by
 an MLP (2 × 256). Prints the mean error in cm on the fit episodes (what the input
@@ -29,22 +31,40 @@ sys.path.insert(0, os.path.join(ROOT, "python"))
 import coinbench  # noqa: E402
 from coinbench_envs import experts, make  # noqa: E402
 
-# The state's palm−ball and palm−target (gymnasium-robotics AdroitHandRelocate-v1 obs[30:36]).
-TARGETS = slice(30, 36)
+
+
+def steering_targets(kind, state):
+    """The two 3-vectors the expert steers by, from the observation it acts on:
+    relocate's palm−ball and palm−target (gymnasium-robotics AdroitHandRelocate-v1
+    obs[30:36]); MetaWorld's hand−object and object−goal (obs[0:3] hand, obs[4:7] the
+    first object, obs[36:39] the goal)."""
+    if kind == "adroit-relocate":
+        return state[30:36]
+    return np.concatenate([state[0:3] - state[4:7], state[4:7] - state[36:39]])
+
+
+TARGET_NAMES = {"adroit-relocate": ("palm−ball", "palm−target"), "metaworld": ("hand−object", "object−goal")}
+
+
+def probe_kind(spec):
+    """Which steering targets a task has: relocate's own, or MetaWorld's (None: neither)."""
+    kind = spec["id"] if spec["id"] == "adroit-relocate" else spec["domain"]
+    return kind if kind in TARGET_NAMES else None
 
 
 def collect(env, expert, spec, seeds, every, noise):
-    """Frames, hand qpos and palm−ball/palm−target of every `every`-th step of each episode."""
+    """Frames, proprio and the steering targets of every `every`-th step of each episode."""
     frames, proprio, targets, episode = [], [], [], []
     for i, seed in enumerate(seeds):
         rng = np.random.default_rng(seed)
         obs = env.reset(seed)
-        expert.reset()
+        if hasattr(expert, "reset"):
+            expert.reset()
         for t in range(spec["horizon"]):
             if t % every == 0:
                 frames.append(obs["pixels"].copy())  # the adapter renders into one buffer
                 proprio.append(obs["proprio"])
-                targets.append(obs["state"][TARGETS])
+                targets.append(steering_targets(probe_kind(spec), obs["state"]))
                 episode.append(i)
             a = np.asarray(expert.act(obs["state"]), np.float32)
             executed = np.clip(a + noise * rng.standard_normal(a.shape), -1, 1).astype(np.float32)
@@ -105,7 +125,7 @@ def mlp(x_train, y_train, x_val, y_val, x_test, epochs=150):
 
 
 def error_cm(pred, y):
-    """Mean Euclidean error of palm−ball and of palm−target, in cm."""
+    """Mean Euclidean error of each of the two steering targets, in cm."""
     return [float(np.linalg.norm(pred[:, k:k + 3] - y[:, k:k + 3], axis=1).mean() * 100) for k in (0, 3)]
 
 
@@ -118,6 +138,9 @@ def main():
     args = ap.parse_args()
     model = coinbench.load_checkpoint(args.checkpoint)
     spec = model.config["task"]
+    if probe_kind(spec) is None:
+        sys.exit(f"{spec['id']}: the probe knows the steering targets of adroit-relocate and the MetaWorld tasks only")
+    names = TARGET_NAMES[probe_kind(spec)]
     env = make(spec, model.config["render"])
     expert = experts.make(spec)
     noise = spec.get("demo_action_noise", 0.0)
@@ -132,8 +155,9 @@ def main():
     split = [episode < n_fit, (episode >= n_fit) & (episode < n_val), episode >= n_val]
     print(f"{model.model_id} of {args.checkpoint}: {len(frames)} frames of {args.episodes} episodes "
           f"({split[0].sum()} fit, {split[1].sum()} validation, {split[2].sum()} test)")
-    print("mean error, cm                    fit: palm−ball palm−target   test: palm−ball palm−target")
-    results = {"checkpoint": args.checkpoint, "model": str(model.model_id), "frames": len(frames), "probes": {}}
+    print(f"mean error, cm                    fit: {names[0]} {names[1]}   test: {names[0]} {names[1]}")
+    results = {"checkpoint": args.checkpoint, "model": str(model.model_id), "frames": len(frames),
+               "targets": list(names), "probes": {}}
     for name, x in inputs.items():
         for probe_name, probe in (("ridge", ridge), ("mlp", mlp)):
             if name == "mean" and probe_name == "mlp":
