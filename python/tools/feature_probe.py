@@ -145,6 +145,8 @@ def main():
     expert = experts.make(spec)
     noise = spec.get("demo_action_noise", 0.0)
     frames, proprio, targets, episode = collect(env, expert, spec, range(40000, 40000 + args.episodes), args.every, noise)
+    # Its renderer's GL context is freed now: at interpreter exit EGL may be gone first.
+    env.close()
     with torch.no_grad():
         features = torch.cat([model.encode(frames[i:i + 64]) for i in range(0, len(frames), 64)]).numpy()
         crop = model.preprocess(frames)
