@@ -55,6 +55,7 @@ def probe_kind(spec):
 def collect(env, expert, spec, seeds, every, noise):
     """Frames, proprio and the steering targets of every `every`-th step of each episode."""
     frames, proprio, targets, episode = [], [], [], []
+    kind = probe_kind(spec)
     for i, seed in enumerate(seeds):
         rng = np.random.default_rng(seed)
         obs = env.reset(seed)
@@ -64,7 +65,7 @@ def collect(env, expert, spec, seeds, every, noise):
             if t % every == 0:
                 frames.append(obs["pixels"].copy())  # the adapter renders into one buffer
                 proprio.append(obs["proprio"])
-                targets.append(steering_targets(probe_kind(spec), obs["state"]))
+                targets.append(steering_targets(kind, obs["state"]))
                 episode.append(i)
             a = np.asarray(expert.act(obs["state"]), np.float32)
             executed = np.clip(a + noise * rng.standard_normal(a.shape), -1, 1).astype(np.float32)

@@ -62,8 +62,9 @@ def succeeded(success, rule):
 
 
 def features(inputs, name):
+    """The named parts (`state+dq`: state, then dq) of each step's inputs, one row per step."""
     parts = name.split("+")
-    return np.concatenate([np.concatenate([x[p] for p in parts]) for x in inputs]).reshape(len(inputs), -1)
+    return np.stack([np.concatenate([x[p] for p in parts]) for x in inputs])
 
 
 def main():
