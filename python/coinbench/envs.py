@@ -56,6 +56,11 @@ def make_env(task, render="full", size=FRAME_SIZE):
     into one buffer per env (its Rust side reads that buffer in place), which a list of
     frames taken straight from them would find overwritten by the next step.
     """
+    # Before the simulator: the EGL renderer (Mesa's llvmpipe here) and Triton, which
+    # PyTorch's optimisers import through torch._dynamo, each bring their own LLVM, and
+    # Triton's segfaults while it loads if Mesa's came first (seen with dm-control:
+    # `torch.optim.Adam(...)` after a reacher env was made).
+    import torch._dynamo  # noqa: F401
     import coinbench_envs  # imports mujoco: only when an env is wanted
 
     spec = task if isinstance(task, dict) else load_spec(task)

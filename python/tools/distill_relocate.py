@@ -24,7 +24,8 @@ import torch
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path.insert(0, os.path.join(ROOT, "python"))
-from coinbench_envs import experts, make  # noqa: E402
+import coinbench  # noqa: E402
+from coinbench_envs import experts  # noqa: E402
 
 TRAIN_SEEDS, SELECT_SEEDS, QUALITY_SEEDS = 1_000_000, 30_000, 20_000
 
@@ -113,7 +114,7 @@ def main():
     rng = np.random.default_rng(args.seed)
     spec = json.load(open(os.path.join(ROOT, "envs", "adroit-relocate.json")))
     horizon, rule = int(spec["horizon"]), int(spec["success_rule"]["more_than"])
-    env = make(spec, None)
+    env = coinbench.make_env(spec, None)
     teacher = experts.RelocateScripted(spec)
     started = time.time()
 

@@ -4,16 +4,19 @@ Rolls out the task's scripted expert (no rendering; episode k from seed 10000 + 
 demo generation seeds them, with the spec's `demo_action_noise` on the executed actions
 unless --noise says otherwise), keeps the successful episodes, trains CortexBench's
 policy (BatchNorm1d → 256-256-256 ReLU → linear, MSE, Adam 1e-3, batch 32) on parts of
-the observation, and evaluates each on seeds 100 + k under the task's success rule:
+the observation, and evaluates each on seeds 100 + k under the task's metric (its success
+rule, or DMC's return over what the horizon can earn, in %):
 
     .venv/bin/python python/tools/state_bc.py --task adroit-relocate --horizon 200 --demos 20 --epochs 10
     .venv/bin/python python/tools/state_bc.py --task metaworld-assembly --horizon 150 --demos 20 --epochs 10
+    .venv/bin/python python/tools/state_bc.py --task dmc-reacher-easy --horizon 150 --demos 20 --epochs 10 --inputs state
 
 Inputs: `proprio` (the task's proprio slice: what the visual policy gets besides
 pixels), `state` (the whole observation the expert acts on: for relocate the hand qpos
 plus palm−ball, palm−target and ball−target; for MetaWorld the hand, gripper, objects'
-poses and the goal), and either with `dq` (the proprio's change since the last step, a
-velocity).
+poses and the goal; for DMC reacher the joint angles, target − finger and the joint
+velocities), and either with `dq` (the proprio's change since the last step, a
+velocity). DMC has no proprio, so its `proprio` inputs are skipped.
 """
 import argparse
 import json
@@ -25,21 +28,22 @@ import torch
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path.insert(0, os.path.join(ROOT, "python"))
-from coinbench_envs import experts, make  # noqa: E402
+import coinbench  # noqa: E402
+from coinbench_envs import experts  # noqa: E402
 
 # The seeds of demo episode k and of evaluation episode k (crates/core/src/protocol.rs).
 DEMO_SEED_BASE, EVAL_SEED = 10000, 100
 
 
 def rollout(env, act, seed, horizon, reset=None, noise=0.0):
-    """Inputs (proprio, state, dq), clean actions and per-step success of one episode.
+    """Inputs (proprio, state, dq), clean actions, per-step success and the return of one episode.
     With `noise`, the env executes the action plus Gaussian noise of that std (DART)
     while the clean action is recorded, so that the demos show how the expert recovers."""
     rng = np.random.default_rng(seed)
     obs = env.reset(seed)
     if reset:
         reset()
-    inputs, actions, success = [], [], []
+    inputs, actions, success, total = [], [], [], 0.0
     for _ in range(horizon):
         proprio, state = np.asarray(obs["proprio"], np.float64), np.asarray(obs["state"], np.float64)
         dq = proprio - (inputs[-1]["proprio"] if inputs else proprio)
@@ -47,11 +51,12 @@ def rollout(env, act, seed, horizon, reset=None, noise=0.0):
         inputs.append({"proprio": proprio, "state": state, "dq": dq})
         actions.append(a)
         executed = np.clip(a + noise * rng.standard_normal(a.shape), -1, 1).astype(np.float32) if noise else a
-        obs, _, done, info = env.step(executed)
+        obs, reward, done, info = env.step(executed)
         success.append(info["success"])
+        total += reward
         if done:
             break
-    return inputs, np.array(actions), np.array(success)
+    return inputs, np.array(actions), np.array(success), total
 
 
 def succeeded(success, rule):
@@ -59,6 +64,15 @@ def succeeded(success, rule):
     if rule["kind"] == "final_step":
         return bool(success[-1])
     return int(success.sum()) > rule["more_than"]
+
+
+def score(spec, success, total):
+    """One episode's score in %, as the harness scores it (crates/core/src/spec.rs
+    `episode_score`): 0 or 100 by the success rule, or the return over what the horizon
+    can earn (horizon × action repeat × the most one simulator step pays)."""
+    if spec["metric"] == "success":
+        return 100.0 * succeeded(success, spec["success_rule"])
+    return 100.0 * total / (spec["horizon"] * spec["action_repeat"] * spec.get("max_step_reward", 1.0))
 
 
 def features(inputs, name):
@@ -86,26 +100,34 @@ def main():
     if args.expert:
         spec["expert"] = args.expert
     noise = spec.get("demo_action_noise", 0.0) if args.noise is None else args.noise
-    rule = spec["success_rule"]
-    env = make(spec, None)
+    env = coinbench.make_env(spec, None)
     expert = experts.make(spec)
     if expert is None:
         sys.exit(f"{args.task}'s expert `{spec['expert']}` is not scripted (a trained SAC): this tool rolls out scripted ones")
-    demos, first_success, k = [], [], 0
+    # DMC keeps every demo (`demo_keep: all`); the others keep the successful ones.
+    keep_all = spec["demo_keep"] == "all"
+    demos, first_success, demo_scores, k = [], [], [], 0
     while len(demos) < args.demos:
-        inputs, a, ok = rollout(env, lambda s, _: expert.act(s), DEMO_SEED_BASE + k, args.horizon,
-                                getattr(expert, "reset", None), noise)
+        inputs, a, ok, total = rollout(env, lambda s, _: expert.act(s), DEMO_SEED_BASE + k, args.horizon,
+                                       getattr(expert, "reset", None), noise)
         k += 1
-        if succeeded(ok, rule):
+        if keep_all or succeeded(ok, spec["success_rule"]):
             demos.append((inputs, a))
-            first_success.append(int(np.argmax(ok)))
-    print(f"{args.task}, horizon {args.horizon}, demo noise {noise}: {len(demos)} demos of {k} attempts; the expert "
-          f"first succeeds at step {np.median(first_success):.0f} (median), {max(first_success)} (latest)")
+            demo_scores.append(score(spec, ok, total))
+            if ok.any():
+                first_success.append(int(np.argmax(ok)))
+    found = (f"; the expert first succeeds at step {np.median(first_success):.0f} (median), {max(first_success)} (latest)"
+             if first_success else "")
+    print(f"{args.task}, horizon {args.horizon}, demo noise {noise}: {len(demos)} demos of {k} attempts, "
+          f"expert score {np.mean(demo_scores):.1f}{found}")
     Y = torch.tensor(np.concatenate([a for _, a in demos]))
     for name in args.inputs.split(","):
         X = torch.tensor(np.concatenate([features(i, name) for i, _ in demos]), dtype=torch.float32)
-        torch.manual_seed(0)
         d = X.shape[1]
+        if d == 0:
+            print(f"  {name}: the task has no such inputs (DMC has no proprio); skipped")
+            continue
+        torch.manual_seed(0)
         net = torch.nn.Sequential(torch.nn.BatchNorm1d(d), torch.nn.Linear(d, 256), torch.nn.ReLU(), torch.nn.Linear(256, 256),
                                   torch.nn.ReLU(), torch.nn.Linear(256, 256), torch.nn.ReLU(), torch.nn.Linear(256, Y.shape[1]))
         opt = torch.optim.Adam(net.parameters(), 1e-3)
@@ -126,9 +148,9 @@ def main():
             row = features([x], name)
             return net(torch.tensor(row, dtype=torch.float32)).detach().numpy()[0].clip(-1, 1)
 
-        wins = sum(succeeded(rollout(env, act, EVAL_SEED + j, args.horizon)[2], rule) for j in range(args.episodes))
+        scores = [score(spec, *rollout(env, act, EVAL_SEED + j, args.horizon)[2:]) for j in range(args.episodes)]
         print(f"  BC on {name:13s} ({d:2d} inputs) final loss {total / steps:.4f}, "
-              f"success {100 * wins / args.episodes:.0f}% over {args.episodes} episodes")
+              f"{spec['metric']} {np.mean(scores):.1f} over {args.episodes} episodes")
 
 
 if __name__ == "__main__":
