@@ -154,6 +154,11 @@ def mlp(x_train, y_train, x_val, y_val, x_test, sizes, epochs=150):
     return best[1], best[2]
 
 
+def columns(errors):
+    """One printed column per steering target's error."""
+    return "".join(f"{e:11.1f}" for e in errors)
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("checkpoint")
@@ -199,8 +204,7 @@ def main():
             fit, test = probe(x[split[0]], targets[split[0]], x[split[1]], targets[split[1]], x[split[2]], sizes)
             fit, test = error_cm(fit, targets[split[0]], sizes), error_cm(test, targets[split[2]], sizes)
             results["probes"][f"{name}/{probe_name}"] = {"fit_cm": fit, "test_cm": test}
-            cells = lambda errs: "".join(f"{e:11.1f}" for e in errs)
-            print(f"  {name:17s} {probe_name:5s}    {cells(fit)}      {cells(test)}")
+            print(f"  {name:17s} {probe_name:5s}    {columns(fit)}      {columns(test)}")
     if args.out:
         with open(args.out + ".tmp", "w") as f:
             json.dump(results, f, indent=1)
