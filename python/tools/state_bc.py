@@ -108,12 +108,12 @@ def main():
     keep_all = spec["demo_keep"] == "all"
     demos, first_success, demo_scores, k = [], [], [], 0
     while len(demos) < args.demos:
-        inputs, a, ok, total = rollout(env, lambda s, _: expert.act(s), DEMO_SEED_BASE + k, args.horizon,
-                                       getattr(expert, "reset", None), noise)
+        inputs, a, ok, episode_return = rollout(env, lambda s, _: expert.act(s), DEMO_SEED_BASE + k, args.horizon,
+                                                getattr(expert, "reset", None), noise)
         k += 1
         if keep_all or succeeded(ok, spec["success_rule"]):
             demos.append((inputs, a))
-            demo_scores.append(score(spec, ok, total))
+            demo_scores.append(score(spec, ok, episode_return))
             if ok.any():
                 first_success.append(int(np.argmax(ok)))
     found = (f"; the expert first succeeds at step {np.median(first_success):.0f} (median), {max(first_success)} (latest)"
