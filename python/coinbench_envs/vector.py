@@ -14,7 +14,6 @@ success) is small and goes through the worker's pipe.
 for the sequential baseline.
 """
 
-import glob
 import multiprocessing as mp
 import os
 import time
@@ -24,6 +23,7 @@ from multiprocessing import connection, shared_memory
 import numpy as np
 
 from .common import frame_size, make
+from .egl_devices import egl_cuda_devices, egl_device_for
 
 
 class WorkerCrashed(RuntimeError):
@@ -63,14 +63,14 @@ def _recv_soon(conn, spin_s=0.001):
 
 
 def _egl_device_of(index):
-    """The EGL device worker `index` renders on: one GPU per worker in turn where the
-    machine has several NVIDIA GPUs (counted from /dev/nvidiaN, without importing
-    torch), unless the user chose one with MUJOCO_EGL_DEVICE_ID or another MUJOCO_GL.
-    None leaves MuJoCo's choice (the first device; llvmpipe where there is no GPU)."""
+    """The EGL device worker `index` renders on: one of the run's GPUs (those
+    CUDA_VISIBLE_DEVICES shows) per worker in turn, matched to EGL's list by the CUDA
+    number each EGL device reports (egl_devices.py), unless the user chose one with
+    MUJOCO_EGL_DEVICE_ID or another MUJOCO_GL. None leaves MuJoCo's choice (the first
+    device; llvmpipe where there is no GPU)."""
     if os.environ.get("MUJOCO_GL", "egl") != "egl" or "MUJOCO_EGL_DEVICE_ID" in os.environ:
         return None
-    gpus = len(glob.glob("/dev/nvidia[0-9]*"))
-    return str(index % gpus) if gpus > 1 else None
+    return egl_device_for(index, os.environ.get("CUDA_VISIBLE_DEVICES"), egl_cuda_devices())
 
 
 def _start_with_egl_device(proc, egl_device):

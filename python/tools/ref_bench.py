@@ -26,7 +26,7 @@ import ref_coin  # noqa: E402
 
 def sync(device):
     if device.type == "cuda":
-        torch.cuda.synchronize()
+        torch.cuda.synchronize(device)
 
 
 def timed(fn, runs, device):
@@ -81,6 +81,9 @@ def main():
     if args.threads > 0:
         torch.set_num_threads(args.threads)
     device = torch.device(args.device)
+    if device.type == "cuda":
+        # Allocations without an explicit device (inside timm or ref_coin) land on this GPU too.
+        torch.cuda.set_device(device)
     print(json.dumps({"version": torch.__version__, "threads": torch.get_num_threads()}), flush=True)
     benches = {}
     for line in sys.stdin:

@@ -18,11 +18,14 @@ use tch::{Device, Kind, Tensor};
 
 use crate::inputs::{write_json, AnalysedModel};
 
-/// Median seconds of `runs` calls of `f` after `warmup` calls.
-pub fn timed(runs: usize, warmup: usize, mut f: impl FnMut()) -> f64 {
+/// Median seconds of `runs` calls of `f` after `warmup` calls; `f` ends by waiting for
+/// its work on `device` ([`sync`]). Work queued on `device` before is waited for first,
+/// so that with no warm-up the first call does not pay for it.
+pub fn timed(device: Device, runs: usize, warmup: usize, mut f: impl FnMut()) -> f64 {
     for _ in 0..warmup {
         f();
     }
+    sync(device);
     median(
         (0..runs.max(1))
             .map(|_| {
@@ -34,12 +37,7 @@ pub fn timed(runs: usize, warmup: usize, mut f: impl FnMut()) -> f64 {
     )
 }
 
-/// Waits for queued CUDA work, so that a timing covers it.
-pub fn sync(device: Device) {
-    if let Device::Cuda(i) = device {
-        tch::Cuda::synchronize(i as i64);
-    }
-}
+pub use coinbench_train::timing::sync;
 
 /// What the paper's table calls the add-on.
 pub fn component(id: &ModelId) -> &'static str {
@@ -93,7 +91,7 @@ pub fn measure(model: &AnalysedModel, timing: Timing) -> ComputeRow {
     let counts = count(&model.id);
     let x = Tensor::zeros([1, 3, 224, 224], (Kind::Float, model.device));
     let seconds = tch::no_grad(|| {
-        timed(timing.runs, timing.warmup, || {
+        timed(model.device, timing.runs, timing.warmup, || {
             let _ = model.encoder.forward_t(&x, false);
             sync(model.device);
         })

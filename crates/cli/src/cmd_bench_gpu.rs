@@ -6,16 +6,19 @@
 //!    convolutions, reported; the weights' constants (γ = 0, zero up-projections and
 //!    biases, unit norms) moved off their values first, and each add-on checked to
 //!    change the output by far more than the tolerance, so that its kernels are compared;
-//! 2. one finetune and one PEFT training on CUDA (the tiny preset: a few steps) with an
-//!    evaluation of 4 envs, the policy on the GPU (`coinbench train`, which runs on
-//!    CUDA wherever libtorch sees a GPU);
-//! 3. `bench model` on CUDA against PyTorch eager on CUDA (tch's time over PyTorch's),
+//! 2. one finetune and one PEFT training on the GPU (the tiny preset: a few steps) with an
+//!    evaluation of 4 envs, the policy on the GPU (`coinbench --device cuda:N train`);
+//! 3. `bench model` on the GPU against PyTorch eager on the same GPU (tch's time over PyTorch's),
 //!    with CoIn's batch-1 latency overhead over ViT-B beside the paper's RTX-3090
 //!    figures (6.04 ms → 8.78 ms, +45%);
 //! 4. evaluation env-steps/s with the policy on the GPU at 1, 2, 4, … workers up to the
 //!    cores, with the fraction of the bound from the parts.
 //!
-//! Without a GPU it says so and exits 0; it exits 1 only when a check fails.
+//! Every step runs on the GPU `--device` chose (cuda:0 by default), children included,
+//! and the report names it and its model. TF32 is put back as it was after the parity,
+//! and the report says which precision mode was in force and whether the parity
+//! certifies it. Without a GPU it says so and exits 0; `--device cpu` is refused; it
+//! exits 1 only when a check fails.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -25,6 +28,7 @@ use clap::Args;
 use coinbench_core::{paths, RenderSettings, TaskSpec};
 use coinbench_models::{build_encoder, Addon, ModelId};
 use serde_json::{json, Value};
+use coinbench_train::trainer::device_name;
 use tch::{nn::VarStore, Device, Kind, Tensor};
 
 /// Every encoder family the harness builds, at the paper's sizes.
@@ -61,31 +65,39 @@ pub struct GpuArgs {
 
 impl GpuArgs {
     pub fn run(self) -> Result<()> {
-        if !tch::Cuda::is_available() {
+        let Some(index) =
+            measured_gpu(coinbench_run::job::device_choice(), coinbench_run::job::default_device())?
+        else {
             println!(
                 "gpu-check: no CUDA device is visible to libtorch on this machine (`coinbench doctor` says what it \
                  sees); nothing was measured and {} was not written. Run it on a machine with an NVIDIA GPU.",
                 self.out_file().display()
             );
             return Ok(());
-        }
-        let device = Device::Cuda(0);
+        };
+        let device = Device::Cuda(index);
         let work = paths::results_dir().join("bench").join("gpu-work");
         std::fs::create_dir_all(&work)?;
-        eprintln!("gpu-check: encoder parity (CPU against CUDA)");
-        let parity: Vec<Value> = PARITY_MODELS.iter().map(|m| parity(m, device)).collect::<Result<_>>()?;
-        eprintln!("gpu-check: a finetune and a PEFT training on CUDA (tiny preset, 4 evaluation envs)");
+        eprintln!("gpu-check: encoder parity (CPU against {})", device_name(device));
+        // The parity switches TF32 on and off: the mode in force (the runs' own) is put
+        // back before anything else is measured, and read back to say what was certified.
+        let parity: Vec<Value> =
+            with_tf32_restored(|| PARITY_MODELS.iter().map(|m| parity(m, device)).collect::<Result<_>>())?;
+        let precision = precision_certified(coinbench_sim::python::torch_tf32()?, &parity);
+        eprintln!("gpu-check: a finetune and a PEFT training on {} (tiny preset, 4 evaluation envs)", device_name(device));
         let training = [("finetune", "vit-ti16"), ("peft", "vit-ti16+coin")]
             .iter()
-            .map(|(strategy, model)| training_run(&work, model, strategy))
+            .map(|(strategy, model)| training_run(&work, model, strategy, device))
             .collect::<Result<Vec<_>>>()?;
-        eprintln!("gpu-check: bench model on CUDA against PyTorch eager on CUDA");
-        let models = bench_model(&work)?;
+        eprintln!("gpu-check: bench model on {} against PyTorch eager on the same GPU", device_name(device));
+        let models = bench_model(&work, device)?;
         eprintln!("gpu-check: evaluation scaling with workers, the policy on the GPU");
         let scaling = scaling(device)?;
-        let failures = failures(&parity, &training, &models);
+        let failures = failures(&parity, &training, &models, device);
         let report = json!({
-            "device": coinbench_sim::python::torch_cuda().map(|(_, names)| names).unwrap_or_default(),
+            "device": device_name(device),
+            "gpu": gpu_name(device),
+            "precision": precision,
             "parity": {"tolerance": PARITY_TOLERANCE, "models": parity},
             "training": training,
             "bench_model": models,
@@ -105,6 +117,53 @@ impl GpuArgs {
     fn out_file(&self) -> PathBuf {
         self.out.clone().unwrap_or_else(|| paths::results_dir().join("bench").join("gpu.json"))
     }
+}
+
+/// The CUDA device `bench gpu` measures: the one `--device` chose (`auto`: cuda:0), or
+/// None where `auto` found no GPU. A non-CUDA choice is refused: there is nothing to check.
+fn measured_gpu(choice: &str, device: Device) -> Result<Option<usize>> {
+    match device {
+        Device::Cuda(index) => Ok(Some(index)),
+        _ if choice == "auto" => Ok(None),
+        _ => anyhow::bail!(
+            "bench gpu checks a CUDA device, and --device {choice} is not one: leave --device out (cuda:0) or \
+             name the GPU to check, e.g. --device cuda:1"
+        ),
+    }
+}
+
+/// The model name of the GPU `device` is (None on the CPU), not of every GPU there is.
+pub(crate) fn gpu_name(device: Device) -> Option<String> {
+    let Device::Cuda(index) = device else { return None };
+    coinbench_sim::python::torch_cuda().ok().and_then(|(_, names)| names.get(index).cloned())
+}
+
+/// The arguments that put a child `coinbench` (train, bench model) on `device`.
+fn device_args(device: Device) -> [String; 2] {
+    ["--device".into(), device_name(device)]
+}
+
+/// Runs `f` and puts TF32 back as it was before (matrix products, convolutions), also
+/// when `f` fails, so that what follows runs in the mode the runs use.
+fn with_tf32_restored<T>(f: impl FnOnce() -> Result<T>) -> Result<T> {
+    let (matmul, cudnn) = coinbench_sim::python::torch_tf32()?;
+    let result = f();
+    coinbench_sim::python::set_torch_tf32(matmul, cudnn)?;
+    result
+}
+
+/// The precision mode in force (as read back after the parity) and whether the parity
+/// certifies it: the fp32 column for TF32 off everywhere, none for a TF32 mode (its
+/// error is reported beside, `rel_err_tf32_convolutions`, but is not within tolerance).
+fn precision_certified((matmul, cudnn): (bool, bool), parity: &[Value]) -> Value {
+    let mode = |tf32: bool| if tf32 { "tf32" } else { "ieee" };
+    let ieee = !matmul && !cudnn;
+    json!({
+        "matmul": mode(matmul),
+        "convolutions": mode(cudnn),
+        "certified_by": if ieee { json!("rel_err_fp32") } else { Value::Null },
+        "certified": ieee && parity.iter().all(|p| p["pass"] == true),
+    })
 }
 
 /// The relative difference max |a − b| / max |b|.
@@ -144,7 +203,6 @@ fn parity(model: &str, device: Device) -> Result<Value> {
     };
     let fp32 = on_gpu(false, false)?;
     let tf32_convolutions = on_gpu(false, true)?;
-    coinbench_sim::python::set_torch_tf32(false, false)?;
     let effect = addon_effect.map_or(String::new(), |e| format!(", the add-on changes the output by {e:.2e}"));
     eprintln!("  {model}: fp32 {fp32:.2e}, TF32 convolutions {tf32_convolutions:.2e}{effect}");
     Ok(json!({"model": model, "rel_err_fp32": fp32, "rel_err_tf32_convolutions": tf32_convolutions,
@@ -158,9 +216,10 @@ fn coinbench(work: &Path) -> Result<Command> {
     Ok(cmd)
 }
 
-/// A tiny training of `model` under `strategy` on DMC reacher, evaluated on 4 envs.
-fn training_run(work: &Path, model: &str, strategy: &str) -> Result<Value> {
+/// A tiny training of `model` under `strategy` on DMC reacher on `device`, evaluated on 4 envs.
+fn training_run(work: &Path, model: &str, strategy: &str, device: Device) -> Result<Value> {
     let out = coinbench(work)?
+        .args(device_args(device))
         .args(["train", "dmc-reacher-easy", "--preset", "tiny", "--seed", "100", "--force", "--quiet"])
         .args(["--model", model, "--strategy", strategy, "--set", "eval_envs=4", "--set", "eval_episodes=4"])
         .output()?;
@@ -171,10 +230,10 @@ fn training_run(work: &Path, model: &str, strategy: &str) -> Result<Value> {
               "best": result["best"], "wall_s": result["wall_s"]}))
 }
 
-/// `bench model` (its default models: ViT-B, + CoIn, + ViT-Adapter) on CUDA with PyTorch eager on CUDA.
-fn bench_model(work: &Path) -> Result<Value> {
+/// `bench model` (its default models: ViT-B, + CoIn, + ViT-Adapter) on `device`, PyTorch eager on the same GPU.
+fn bench_model(work: &Path, device: Device) -> Result<Value> {
     let file = work.join("model.json");
-    let out = coinbench(work)?.args(["bench", "model", "--out"]).arg(&file).output()?;
+    let out = coinbench(work)?.args(device_args(device)).args(["bench", "model", "--out"]).arg(&file).output()?;
     anyhow::ensure!(out.status.success(), "bench model: {}", String::from_utf8_lossy(&out.stderr));
     Ok(serde_json::from_str(&std::fs::read_to_string(&file)?)?)
 }
@@ -208,8 +267,8 @@ fn scaling(device: Device) -> Result<Value> {
 }
 
 /// What failed: an encoder out of tolerance, an add-on too weak to be compared, a training
-/// not on CUDA, tch slower than PyTorch.
-fn failures(parity: &[Value], training: &[Value], models: &Value) -> Vec<String> {
+/// or `bench model` not on the GPU measured, tch slower than PyTorch.
+fn failures(parity: &[Value], training: &[Value], models: &Value, device: Device) -> Vec<String> {
     let mut failed: Vec<String> = parity
         .iter()
         .filter(|p| p["pass"] != true)
@@ -228,10 +287,14 @@ fn failures(parity: &[Value], training: &[Value], models: &Value) -> Vec<String>
             ));
         }
     }
+    // The provenance writes the device as tch's Debug form, `Cuda(1)`.
     for t in training {
-        if !t["device"].as_str().is_some_and(|d| d.starts_with("Cuda")) {
-            failed.push(format!("the {} training ran on {}", t["strategy"], t["device"]));
+        if t["device"].as_str() != Some(format!("{device:?}").as_str()) {
+            failed.push(format!("the {} training ran on {}, not {device:?}", t["strategy"], t["device"]));
         }
+    }
+    if models["device"].as_str() != Some(device_name(device).as_str()) {
+        failed.push(format!("bench model ran on {}, not {}", models["device"], device_name(device)));
     }
     if let Some(rows) = models["models"].as_object() {
         for (model, row) in rows {
@@ -241,4 +304,42 @@ fn failures(parity: &[Value], training: &[Value], models: &Value) -> Vec<String>
         }
     }
     failed
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_gpu_chosen_is_the_one_measured_by_every_step_and_a_cpu_choice_is_refused() {
+        assert_eq!(measured_gpu("cuda:1", Device::Cuda(1)).unwrap(), Some(1));
+        assert_eq!(measured_gpu("auto", Device::Cuda(0)).unwrap(), Some(0));
+        assert_eq!(measured_gpu("auto", Device::Cpu).unwrap(), None, "auto without a GPU: nothing to check, exit 0");
+        let err = measured_gpu("cpu", Device::Cpu).unwrap_err().to_string();
+        assert!(err.contains("--device cpu is not one") && err.contains("--device cuda:1"), "{err}");
+        assert_eq!(device_args(Device::Cuda(3)), ["--device", "cuda:3"], "children: train and bench model");
+    }
+
+    #[test]
+    fn the_parity_puts_tf32_back_as_it_found_it_and_says_what_it_certified() {
+        use coinbench_sim::python::{set_torch_tf32, torch_tf32};
+        let before = torch_tf32().unwrap();
+        for state in [(true, false), (false, true)] {
+            set_torch_tf32(state.0, state.1).unwrap();
+            with_tf32_restored(|| Ok(set_torch_tf32(!state.0, !state.1)?)).unwrap();
+            assert_eq!(torch_tf32().unwrap(), state, "after a parity that switched TF32");
+            let failed = with_tf32_restored(|| -> Result<()> {
+                set_torch_tf32(false, false)?;
+                anyhow::bail!("a parity model failed")
+            });
+            assert!(failed.is_err());
+            assert_eq!(torch_tf32().unwrap(), state, "after a parity that failed");
+        }
+        set_torch_tf32(before.0, before.1).unwrap();
+        let passed = [json!({"pass": true})];
+        assert_eq!(precision_certified((false, false), &passed)["certified"], true);
+        assert_eq!(precision_certified((false, false), &[json!({"pass": false})])["certified"], false);
+        let tf32 = precision_certified((false, true), &passed);
+        assert_eq!((tf32["convolutions"].as_str(), tf32["certified"].as_bool()), (Some("tf32"), Some(false)));
+    }
 }

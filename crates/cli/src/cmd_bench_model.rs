@@ -130,19 +130,19 @@ impl TchModel {
     fn measure(&mut self, round: &Round, what: Measure) -> f64 {
         let device = self.device;
         match what {
-            Measure::Train => timed(1, 0, || {
+            Measure::Train => timed(device, 1, 0, || {
                 self.grads.zero_grad();
                 self.encoder.forward_t(&self.train_batch, true).square().mean(Kind::Float).backward();
                 sync(device);
             }),
             Measure::Latency => tch::no_grad(|| {
-                timed(round.latency_runs, 1, || {
+                timed(device, round.latency_runs, 1, || {
                     let _ = self.encoder.forward_t(&self.single, false);
                     sync(device);
                 })
             }),
             Measure::Throughput => tch::no_grad(|| {
-                timed(1, 0, || {
+                timed(device, 1, 0, || {
                     let _ = self.encoder.forward_t(&self.batch, false);
                     sync(device);
                 })
@@ -154,13 +154,13 @@ impl TchModel {
 /// The PyTorch side: `ref_bench.py`, answering one JSON line per request.
 fn start_torch(threads: i32, device: Device, malloc: TorchMalloc) -> Result<ReferenceProcess> {
     let script = coinbench_core::paths::python_dir().join("tools").join("ref_bench.py");
-    let args = [
-        "--threads".to_string(),
-        threads.max(0).to_string(),
-        "--device".into(),
-        if device.is_cuda() { "cuda" } else { "cpu" }.into(),
-    ];
-    ReferenceProcess::start(&script, &args, &malloc.child_env())
+    ReferenceProcess::start(&script, &torch_args(threads, device), &malloc.child_env())
+}
+
+/// `ref_bench.py`'s arguments: the same threads, and the same GPU as tch's side (`cuda:N`,
+/// not PyTorch's default cuda:0).
+fn torch_args(threads: i32, device: Device) -> [String; 4] {
+    ["--threads".into(), threads.max(0).to_string(), "--device".into(), coinbench_train::trainer::device_name(device)]
 }
 
 /// One model's speeds on each side and, with PyTorch measured, tch time / PyTorch time
@@ -231,7 +231,8 @@ impl BenchModelArgs {
         let plain = results.get("vit-b16").and_then(|v| v["tch"]["latency_ms"].as_f64());
         let coin = results.get("vit-b16+coin").and_then(|v| v["tch"]["latency_ms"].as_f64());
         let report = json!({
-            "device": if device.is_cuda() { "cuda" } else { "cpu" },
+            "device": coinbench_train::trainer::device_name(device),
+            "gpu": crate::cmd_bench_gpu::gpu_name(device),
             "threads": tch::get_num_threads(),
             "quick": self.quick,
             "image_size": 224,
@@ -254,5 +255,14 @@ impl BenchModelArgs {
         println!("{}", serde_json::to_string_pretty(&report)?);
         eprintln!("wrote {}", out.display());
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn pytorch_runs_on_the_gpu_tch_runs_on() {
+        assert_eq!(super::torch_args(2, tch::Device::Cuda(1)), ["--threads", "2", "--device", "cuda:1"]);
+        assert_eq!(super::torch_args(-1, tch::Device::Cpu), ["--threads", "0", "--device", "cpu"]);
     }
 }

@@ -8,7 +8,9 @@ use anyhow::{Context, Result};
 use clap::{Args, Subcommand, ValueEnum};
 use coinbench_core::paths::runs_dir;
 use coinbench_run::preset::Preset;
-use coinbench_sweep::{run_submission_index, Catalogue, LaunchOptions, LauncherKind, Registry, RunState, Sweep};
+use coinbench_sweep::{
+    run_submission_index, Catalogue, LaunchOptions, LauncherKind, Registry, RunState, Sweep, SweepDevice,
+};
 
 /// The harness as the sweep sees it.
 struct Harness;
@@ -133,7 +135,8 @@ enum SweepCommand {
 }
 
 impl SweepArgs {
-    pub fn run(self) -> Result<()> {
+    /// `device` is the global `--device`: where the runs train ([`SweepDevice`]).
+    pub fn run(self, device: &str) -> Result<()> {
         let exe = std::env::current_exe().context("locating the coinbench binary")?;
         match self.command {
             Some(SweepCommand::Status { spec, json, overrides }) => status(&spec, &overrides.set, json),
@@ -143,10 +146,10 @@ impl SweepArgs {
                     format!("{} was never launched; start it with `coinbench sweep {}`", spec.display(), spec.display())
                 })?;
                 let launcher = launch.launcher.map(LauncherKind::from).unwrap_or(last);
-                sweep.launch(&options(&launch, launcher, exe))
+                sweep.launch(&options(&launch, launcher, exe, device)?)
             }
             Some(SweepCommand::RunOne { submission, index }) => {
-                run_submission_index(&submission, index, &Harness, &registry(), &exe)
+                run_submission_index(&submission, index, &Harness, &registry(), &exe, device)
             }
             None => {
                 let spec = self.spec.context("name a sweep file, e.g. `coinbench sweep envs/sweeps/main.json`")?;
@@ -155,14 +158,15 @@ impl SweepArgs {
                     &self.launch,
                     launcher,
                     exe,
-                ))
+                    device,
+                )?)
             }
         }
     }
 }
 
-fn options(args: &LaunchArgs, launcher: LauncherKind, exe: PathBuf) -> LaunchOptions {
-    LaunchOptions {
+fn options(args: &LaunchArgs, launcher: LauncherKind, exe: PathBuf, device: &str) -> Result<LaunchOptions> {
+    Ok(LaunchOptions {
         launcher,
         dry_run: args.dry_run,
         jobs: args.jobs,
@@ -170,7 +174,8 @@ fn options(args: &LaunchArgs, launcher: LauncherKind, exe: PathBuf) -> LaunchOpt
         exe,
         results_dir: std::path::absolute(coinbench_core::paths::results_dir())
             .unwrap_or_else(|_| coinbench_core::paths::results_dir()),
-    }
+        device: SweepDevice::parse(device)?,
+    })
 }
 
 fn status(spec: &std::path::Path, overrides: &[String], json: bool) -> Result<()> {

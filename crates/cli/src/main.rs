@@ -149,7 +149,7 @@ fn main() {
         Command::Bench(c) => c.run(),
         Command::Tables(a) => a.run(),
         Command::Regress(a) => a.run(),
-        Command::Sweep(a) => a.run(),
+        Command::Sweep(a) => a.run(&cli.device),
     };
     if let Err(err) = result {
         eprintln!("error: {err:#}");

@@ -141,6 +141,8 @@ fn slurm_sweep() -> &'static SlurmSweep {
         let first_job = submitted_job(&ok(out, "sweep --launcher slurm"));
         let script = std::fs::read_to_string(results.join("sweeps/test-tiny/submissions/001/array.sbatch")).unwrap();
         assert!(script.contains("#SBATCH --array=0-3\n") && script.contains("#SBATCH --cpus-per-task=1\n"), "{script}");
+        // `gpus: 0`: the tasks hold no GPU and train on the CPU, not on `auto`'s cuda:0.
+        assert!(!script.contains("#SBATCH --gres") && script.contains(" --device cpu\n"), "{script}");
 
         // Cancel run 0 while it trains: once its array task has started an attempt and the
         // run has written its first (`running`) result, so that the test knows which case
@@ -240,6 +242,7 @@ fn a_cancelled_array_task_is_resumed_and_no_finished_run_is_repeated() {
     assert!(tries[0]["outcome"].is_null(), "the cancelled attempt never finished: {:?}", tries[0]);
     assert_eq!(tries[1]["slurm_task"], format!("{}_0", sweep.resume_job));
     assert_eq!(tries[1]["outcome"], "complete");
+    assert_eq!(device_of(&tries[1]), "cpu", "a run of `gpus: 0` trains on the CPU: {:?}", tries[1]);
 
     let status = status(&sweep.results);
     for run in status["runs"].as_array().unwrap().iter().skip(1) {
@@ -249,6 +252,13 @@ fn a_cancelled_array_task_is_resumed_and_no_finished_run_is_repeated() {
     for (path, before) in &sweep.finished_before_resume {
         assert_eq!(mtime(path), *before, "{} was rewritten by the resume", path.display());
     }
+}
+
+/// The `--device` an attempt's `coinbench train` was given.
+fn device_of(attempt: &Value) -> String {
+    let command: Vec<&str> = attempt["command"].as_array().unwrap().iter().map(|a| a.as_str().unwrap()).collect();
+    let at = command.iter().position(|a| *a == "--device").expect("the sweep passes --device");
+    command[at + 1].to_string()
 }
 
 fn sha256_file(path: &Path) -> String {
@@ -284,7 +294,13 @@ fn local_sweep() -> &'static (PathBuf, PathBuf) {
 fn the_local_launcher_gives_the_same_results_as_slurm() {
     let sweep = slurm_sweep();
     let (local, local_spec) = local_sweep();
-    assert_eq!(states(&status_of(local, local_spec)), ["complete"; 2]);
+    let local_status = status_of(local, local_spec);
+    assert_eq!(states(&local_status), ["complete"; 2]);
+    // The pool gave each `gpus: 0` run `--device cpu`, and its run-one passed it on to train.
+    for run in local_status["runs"].as_array().unwrap() {
+        let tries = attempts(local, run["id"].as_str().unwrap());
+        assert_eq!(device_of(&tries[0]), "cpu", "{tries:?}");
+    }
 
     let (local_runs, warnings) = load_runs(&local.join("runs"));
     assert!(warnings.is_empty(), "{warnings:?}");
@@ -382,6 +398,16 @@ fn the_shipped_sweeps_expand_to_the_papers_grids_and_a_dry_run_writes_nothing() 
             "{name}:\n{stdout}"
         );
     }
+    // The parent's --device cpu reaches the runs: GPU sweeps then ask Slurm for no GPU.
+    let on_cpu = coinbench(&results)
+        .env("COINBENCH_WEIGHTS", "/checkpoints")
+        .args(["sweep", "--device", "cpu"])
+        .arg(root().join("envs/sweeps/adapters-finetune.json"))
+        .args(["--dry-run", "--launcher", "slurm"])
+        .output()
+        .unwrap();
+    let stdout = ok(on_cpu, "--device cpu");
+    assert!(!stdout.contains("#SBATCH --gres") && stdout.contains(" --device cpu\n"), "{stdout}");
     let ablation = coinbench(&results)
         .env("COINBENCH_WEIGHTS", "/checkpoints")
         .arg("sweep")

@@ -52,6 +52,7 @@ pub struct RunRequest {
 }
 
 static DEVICE: std::sync::OnceLock<Device> = std::sync::OnceLock::new();
+static DEVICE_CHOICE: std::sync::OnceLock<String> = std::sync::OnceLock::new();
 
 /// The device models are built on, from `--device`: `auto` (CUDA device 0 when libtorch
 /// sees one, else the CPU), `cpu`, `cuda` or `cuda:N`. A CUDA device that is not there
@@ -72,7 +73,14 @@ pub fn choose_device(choice: &str) -> Result<Device> {
         );
     }
     let _ = DEVICE.set(device);
+    let _ = DEVICE_CHOICE.set(choice.to_string());
     Ok(device)
+}
+
+/// `--device` as given (`auto` where it was not): a command that needs a GPU tells an
+/// explicit `cpu` from `auto` on a machine without one.
+pub fn device_choice() -> &'static str {
+    DEVICE_CHOICE.get().map_or("auto", String::as_str)
 }
 
 /// The device training, evaluation, analysis and benchmarks build their models on: the
@@ -296,7 +304,27 @@ fn run_identity(req: &RunRequest, task: &TaskSpec) -> Result<serde_json::Value> 
         "render": req.preset.render,
         "eval_episodes": req.preset.eval_episodes_for(task),
         "demos_named": req.demos,
+        "device_kind": device_kind(req.device),
     }))
+}
+
+/// `cpu` or `cuda` (`mps`, `vulkan`): a run's device without its index. The same seed
+/// gives other numbers on another kind (other kernels, TF32), so the kind is part of a
+/// run's identity; which GPU of a kind is not.
+pub fn device_kind(device: Device) -> String {
+    let debug = format!("{device:?}");
+    debug.split('(').next().unwrap_or_default().to_lowercase()
+}
+
+/// The device kind a result was made on: its `device_kind` where the config has one (the
+/// random actor's), else from its provenance (`Cpu`, `Cuda(0)`); a result from before
+/// provenance recorded devices was made on the CPU, as every run then was.
+fn device_kind_of_result(config: &serde_json::Value) -> serde_json::Value {
+    if let Some(kind) = config.get("device_kind") {
+        return kind.clone();
+    }
+    let recorded = config.pointer("/provenance/device").and_then(|d| d.as_str()).filter(|d| !d.is_empty());
+    serde_json::Value::from(recorded.map_or("cpu".to_string(), |d| d.split('(').next().unwrap_or(d).to_lowercase()))
 }
 
 /// Reads the slot's result file and decides what to do with it, saying why on stderr. A
@@ -318,14 +346,31 @@ fn earlier_run(
         .as_object()
         .expect("the identity is an object")
         .keys()
-        .map(|k| (k.clone(), previous.config.get(k).cloned().unwrap_or_default()))
+        .map(|k| match k.as_str() {
+            "device_kind" => (k.clone(), device_kind_of_result(&previous.config)),
+            _ => (k.clone(), previous.config.get(k).cloned().unwrap_or_default()),
+        })
         .collect();
+    let other_device = had.get("device_kind").filter(|kind| Some(*kind) != identity.get("device_kind")).cloned();
     let changed: Vec<String> = coinbench_core::settings_diff::differences(&had.into(), identity)
         .into_iter()
         .map(|d| format!("{}: {} → {}", d.key, d.had, d.now))
         .collect();
     // An unfinished run that is not resumed is started over whatever its settings were.
     let reused = previous.status == Status::Complete || req.resume;
+    if let (true, Some(kind)) = (reused, other_device) {
+        let kind = kind.as_str().unwrap_or("another device");
+        let what = if previous.status == Status::Complete { "complete result" } else { "snapshot to resume" };
+        bail!(
+            "{task}: seed {seed}: the {what} {} was made on {kind}, and this run is on {}: the same seed gives \
+             other numbers there. Pass --device {kind} to {} it there, or --force to redo it on {} (the old \
+             result is replaced)",
+            result_path.display(),
+            device_kind(req.device),
+            if previous.status == Status::Complete { "reuse" } else { "resume" },
+            device_kind(req.device)
+        );
+    }
     if reused && !changed.is_empty() {
         let shown = changed.iter().take(6).cloned().collect::<Vec<_>>().join("; ");
         let more = if changed.len() > 6 { format!(" and {} more", changed.len() - 6) } else { String::new() };
@@ -886,5 +931,39 @@ mod tests {
         let forced = RunRequest { force: true, ..changed };
         let redo = earlier_run(&forced, &run_identity(&forced, &task).unwrap(), &path, tmp.path()).unwrap();
         assert!(matches!(redo, Earlier::Nothing));
+    }
+
+    #[test]
+    fn a_result_made_on_the_cpu_is_neither_reused_nor_resumed_by_a_gpu_run() {
+        let tmp = tempfile::tempdir().unwrap();
+        let cpu = request(Preset::tiny(), "none");
+        let task = cpu.preset.task(&TaskSpec::load(&cpu.task).unwrap());
+        let path = complete_result(&cpu, tmp.path());
+        let identity = |req: &RunRequest| run_identity(req, &task).unwrap();
+        assert_eq!(identity(&cpu)["device_kind"], "cpu");
+        // Another GPU index is the same kind: which GPU does not change the numbers' kind.
+        let gpu = RunRequest { device: Device::Cuda(1), ..request(Preset::tiny(), "none") };
+        assert_eq!(identity(&gpu)["device_kind"], "cuda");
+        let err = earlier_run(&gpu, &identity(&gpu), &path, tmp.path()).err().unwrap().to_string();
+        assert!(err.contains("complete result") && err.contains("made on cpu, and this run is on cuda"), "{err}");
+        assert!(err.contains("--device cpu to reuse it") && err.contains("--force"), "{err}");
+
+        // An interrupted CPU run with a snapshot: --resume on the GPU is refused the same way.
+        let mut result: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+        result["status"] = "running".into();
+        std::fs::write(&path, serde_json::to_vec(&result).unwrap()).unwrap();
+        let resume = RunRequest { resume: true, ..gpu };
+        let err = earlier_run(&resume, &identity(&resume), &path, tmp.path()).err().unwrap().to_string();
+        assert!(err.contains("snapshot to resume") && err.contains("--device cpu to resume it"), "{err}");
+
+        // A result from before the device was recorded was made on the CPU: a CPU run reuses it.
+        result["status"] = "complete".into();
+        result["config"].as_object_mut().unwrap().remove("device_kind");
+        std::fs::write(&path, serde_json::to_vec(&result).unwrap()).unwrap();
+        assert!(matches!(earlier_run(&cpu, &identity(&cpu), &path, tmp.path()).unwrap(), Earlier::Complete(_)));
+        // The device a result's provenance names, where its config has no `device_kind`.
+        result["config"]["provenance"] = serde_json::json!({"device": "Cuda(0)"});
+        std::fs::write(&path, serde_json::to_vec(&result).unwrap()).unwrap();
+        assert!(earlier_run(&cpu, &identity(&cpu), &path, tmp.path()).is_err(), "a GPU result is not a CPU run's");
     }
 }

@@ -3,3 +3,4 @@
 
 mod bridge;
 mod crop_viewport;
+mod egl_devices;

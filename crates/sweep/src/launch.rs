@@ -7,10 +7,11 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 
+use crate::device::SweepDevice;
 use crate::local::{default_width, run_pool, visible_gpus};
 use crate::registry::{read_json, LauncherKind, Registry, Submission};
 use crate::run_one::{run_one, RunOneOutcome};
-use crate::slurm::{array_script, submit, ScriptInput};
+use crate::slurm::{array_script, slurm_gets_gpus, submit, ScriptInput};
 use crate::spec::{Catalogue, Run, SweepSpec};
 use crate::status::{sweep_status, SweepStatus};
 
@@ -28,6 +29,8 @@ pub struct LaunchOptions {
     pub exe: PathBuf,
     /// `COINBENCH_RESULTS` as the runs will see it.
     pub results_dir: PathBuf,
+    /// The parent's `--device`: where the runs train ([`SweepDevice`]).
+    pub device: SweepDevice,
 }
 
 /// A sweep file expanded against the harness's presets, models and tasks.
@@ -96,19 +99,28 @@ impl Sweep {
     fn launch_local(&self, frozen: &SweepSpec, pending: &[&Run], options: &LaunchOptions) -> Result<()> {
         let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
         let gpus = visible_gpus().len();
-        let width = options.jobs.unwrap_or_else(|| default_width(&frozen.resources, cores, gpus));
-        if frozen.resources.gpus > 0 && gpus < frozen.resources.gpus as usize {
-            eprintln!(
-                "warning: each run asks for {} GPU(s) and this machine shows {gpus}: the runs go on the CPU",
-                frozen.resources.gpus
-            );
+        let asked = frozen.resources.gpus as usize;
+        let gets_gpus = options.device.wants_gpus() && asked > 0 && gpus >= asked;
+        let why_none = if asked == 0 {
+            "the sweep's runs ask for 0 GPUs".to_string()
+        } else {
+            format!("each run asks for {asked} GPU(s) and this machine shows {gpus}")
+        };
+        let run_device = options.device.run_device(gets_gpus, &why_none)?;
+        let width = options.jobs.unwrap_or_else(|| {
+            let usable = if gets_gpus { gpus } else { 0 };
+            default_width(&frozen.resources, cores, usable)
+        });
+        if asked > 0 && !gets_gpus && options.device.wants_gpus() {
+            eprintln!("warning: {why_none}: the runs go on the CPU (--device cpu)");
         }
         if options.dry_run {
-            println!("local launcher: {width} runs at a time ({cores} cores, {gpus} GPUs)");
+            println!("local launcher: {width} runs at a time ({cores} cores, {gpus} GPUs), on {run_device}");
             return Ok(());
         }
         let (dir, _) = self.registry.new_submission(frozen, LauncherKind::Local, pending)?;
-        let summary = run_pool(&self.registry, pending, width, &frozen.resources, &options.exe, &dir)?;
+        let gpus_per_run = if gets_gpus { asked } else { 0 };
+        let summary = run_pool(&self.registry, pending, width, gpus_per_run, run_device, &options.exe, &dir)?;
         if !summary.failed.is_empty() {
             bail!(
                 "{} of {} runs did not complete (indices {:?}); see `coinbench sweep status`",
@@ -126,6 +138,8 @@ impl Sweep {
         let indices: Vec<usize> = pending.iter().map(|r| r.index).collect();
         let next = self.registry.submissions(&self.spec.name).last().map_or(1, |(_, s)| s.number + 1);
         let planned_dir = self.registry.sweep_dir(&self.spec.name).join("submissions").join(format!("{next:03}"));
+        let gets_gpus = options.device.wants_gpus() && slurm_gets_gpus(&frozen.resources);
+        let device = options.device.run_device(gets_gpus, "the sweep's runs ask Slurm for no GPU")?;
         let script_for = |dir: &Path| {
             array_script(&ScriptInput {
                 job_name: &format!("coinbench-{}", self.spec.name),
@@ -134,6 +148,7 @@ impl Sweep {
                 exe: &options.exe,
                 submission_dir: dir,
                 results_dir: &options.results_dir,
+                device,
             })
         };
         if options.dry_run {
@@ -162,13 +177,15 @@ impl Sweep {
     }
 }
 
-/// Performs run `index` of the submission in `dir` (what an array task or pool slot runs).
+/// Performs run `index` of the submission in `dir` (what an array task or pool slot
+/// runs), training on `device`, the `--device` its launcher gave it.
 pub fn run_submission_index(
     dir: &Path,
     index: usize,
     catalogue: &dyn Catalogue,
     registry: &Registry,
     exe: &Path,
+    device: &str,
 ) -> Result<()> {
     let spec = SweepSpec::load(&dir.join("spec.json"))?;
     let submission: Submission = read_json(&dir.join("submission.json"))?;
@@ -188,7 +205,7 @@ pub fn run_submission_index(
             run.id
         );
     }
-    match run_one(registry, &spec, run, exe)? {
+    match run_one(registry, &spec, run, exe, device)? {
         RunOneOutcome::Failed { failures } => bail!("run {} failed {failures} times; retries used up", run.id),
         _ => Ok(()),
     }

@@ -5,6 +5,7 @@
 //! child process, so this crate links no training code; the command line gives it
 //! the harness's presets, models and tasks through [`Catalogue`].
 
+pub mod device;
 pub mod launch;
 pub mod local;
 pub mod registry;
@@ -13,6 +14,7 @@ pub mod slurm;
 pub mod spec;
 pub mod status;
 
+pub use device::SweepDevice;
 pub use launch::{run_submission_index, LaunchOptions, Sweep};
 pub use registry::{LauncherKind, Registry};
 pub use spec::{Catalogue, GridRun, Run, SweepSpec, SWEEP_SCHEMA};

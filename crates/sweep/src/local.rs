@@ -54,33 +54,34 @@ struct Slot {
 /// Runs `runs` (of the submission in `submission_dir`) `width` at a time; each
 /// child's output goes to `logs/<index>.log` of the submission.
 /// Starts `coinbench sweep run-one` for `run`, its output in the submission's log of
-/// the run, on the given GPUs when there are any.
-fn start_run(exe: &Path, submission_dir: &Path, run: &Run, gpus: Option<&Vec<String>>) -> Result<Child> {
+/// the run, on `device` (`cpu`, or `cuda:0` of the given GPUs, which it alone sees).
+fn start_run(exe: &Path, submission_dir: &Path, run: &Run, gpus: &[String], device: &str) -> Result<Child> {
     let log = submission_dir.join("logs").join(format!("{}.log", run.index));
     let out = std::fs::File::create(&log).with_context(|| format!("creating {}", log.display()))?;
     let mut command = Command::new(exe);
     command
         .args(["sweep", "run-one"])
         .arg(submission_dir)
-        .args(["--index", &run.index.to_string()])
+        .args(["--index", &run.index.to_string(), "--device", device])
         .stdin(Stdio::null())
         .stdout(out.try_clone()?)
         .stderr(out);
-    if let Some(gpus) = gpus {
+    if !gpus.is_empty() {
         command.env("CUDA_VISIBLE_DEVICES", gpus.join(","));
     }
     command.spawn().with_context(|| format!("starting {}", exe.display()))
 }
 
+/// Each run gets `gpus_per_run` of the visible GPUs (0: none, and `device` is `cpu`).
 pub fn run_pool(
     registry: &Registry,
     runs: &[&Run],
     width: usize,
-    resources: &Resources,
+    gpus_per_run: usize,
+    device: &str,
     exe: &Path,
     submission_dir: &Path,
 ) -> Result<PoolSummary> {
-    let gpus_per_run = resources.gpus as usize;
     let mut free_gpus = if gpus_per_run > 0 { visible_gpus() } else { Vec::new() };
     let use_gpus = gpus_per_run > 0 && free_gpus.len() >= gpus_per_run;
     let mut queue: Vec<&Run> = runs.iter().rev().copied().collect();
@@ -94,7 +95,7 @@ pub fn run_pool(
         while slots.len() < width.max(1) {
             let Some(run) = queue.pop() else { break };
             let gpus: Vec<String> = if use_gpus { free_gpus.drain(..gpus_per_run).collect() } else { Vec::new() };
-            let child = start_run(exe, submission_dir, run, use_gpus.then_some(&gpus))?;
+            let child = start_run(exe, submission_dir, run, &gpus, device)?;
             eprintln!(
                 "[{}/{total} done] started run {} ({}): {}",
                 summary.complete + summary.failed.len(),

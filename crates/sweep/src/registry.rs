@@ -57,6 +57,9 @@ pub struct Attempt {
     pub exit_code: Option<i32>,
     #[serde(default)]
     pub wall_s: f64,
+    /// The `coinbench train` arguments of the attempt (its `--device` among them).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub command: Vec<String>,
 }
 
 /// Written once a run's result file is complete.

@@ -34,8 +34,9 @@ pub fn host_name() -> String {
         .unwrap_or_else(|_| "unknown".into())
 }
 
-/// Performs `run` with the binary `exe` (this coinbench).
-pub fn run_one(registry: &Registry, spec: &SweepSpec, run: &Run, exe: &Path) -> Result<RunOneOutcome> {
+/// Performs `run` with the binary `exe` (this coinbench), training on `device` (the
+/// `--device` its launcher gave this `run-one`: `cpu`, or `cuda:0` of its GPUs).
+pub fn run_one(registry: &Registry, spec: &SweepSpec, run: &Run, exe: &Path, device: &str) -> Result<RunOneOutcome> {
     let Some(_lock) = registry.try_lock(run)? else {
         eprintln!("run {} ({}): another process is on it; leaving it", run.id, run.describe());
         return Ok(RunOneOutcome::Busy);
@@ -52,6 +53,7 @@ pub fn run_one(registry: &Registry, spec: &SweepSpec, run: &Run, exe: &Path) -> 
         (Ok(job), Ok(task)) => Some(format!("{job}_{task}")),
         _ => None,
     };
+    let train_args = run.config.train_args(device);
     while failures < allowed {
         number += 1;
         let mut attempt = Attempt {
@@ -64,6 +66,7 @@ pub fn run_one(registry: &Registry, spec: &SweepSpec, run: &Run, exe: &Path) -> 
             outcome: None,
             exit_code: None,
             wall_s: 0.0,
+            command: train_args.clone(),
         };
         registry.save_attempt(&run.id, &attempt)?;
         let log = registry.attempt_path(&run.id, number, "log");
@@ -71,7 +74,7 @@ pub fn run_one(registry: &Registry, spec: &SweepSpec, run: &Run, exe: &Path) -> 
         eprintln!("run {} ({}): attempt {number} of at most {allowed}, log {}", run.id, run.describe(), log.display());
         let started = Instant::now();
         let status = Command::new(exe)
-            .args(run.config.train_args())
+            .args(&train_args)
             // The run's threads follow its CPUs under both launchers: libtorch's
             // reductions depend on the thread count, so this keeps runs comparable.
             .env("OMP_NUM_THREADS", spec.resources.cpus_per_task.to_string())

@@ -22,6 +22,14 @@ pub struct ScriptInput<'a> {
     pub submission_dir: &'a Path,
     /// `COINBENCH_RESULTS` for the tasks, so they write where the submitter reads.
     pub results_dir: &'a Path,
+    /// The runs' `--device`: `cuda:0` of the GPUs `--gres` gives each task, or `cpu`
+    /// (then no `--gres` line: a run on the CPU holds no GPU).
+    pub device: &'a str,
+}
+
+/// Whether the array's tasks ask Slurm for GPUs (`gres`, or `gpus` > 0).
+pub fn slurm_gets_gpus(resources: &Resources) -> bool {
+    resources.gres.is_some() || resources.gpus > 0
 }
 
 /// The sbatch script of a submission.
@@ -40,6 +48,7 @@ pub fn array_script(input: &ScriptInput) -> String {
         format!("#SBATCH --time={}", r.time),
     ];
     match (&r.gres, r.gpus) {
+        _ if input.device == "cpu" => {}
         (Some(gres), _) => lines.push(format!("#SBATCH --gres={gres}")),
         (None, 0) => {}
         (None, n) => lines.push(format!("#SBATCH --gres=gpu:{n}")),
@@ -53,12 +62,14 @@ pub fn array_script(input: &ScriptInput) -> String {
     lines.push(format!("#SBATCH --output={}/logs/%A_%a.out", input.submission_dir.display()));
     lines.push(String::new());
     lines.push("# One array task = one run of the sweep: the index is the run's place in spec.json.".into());
+    lines.push("# Slurm sets CUDA_VISIBLE_DEVICES to the task's --gres GPUs: the run's cuda:0 is the first.".into());
     lines.push("set -euo pipefail".into());
     lines.push(format!("export COINBENCH_RESULTS={}", shell_quote(&input.results_dir.display().to_string())));
     lines.push(format!(
-        "exec {} sweep run-one {} --index \"$SLURM_ARRAY_TASK_ID\"",
+        "exec {} sweep run-one {} --index \"$SLURM_ARRAY_TASK_ID\" --device {}",
         shell_quote(&input.exe.display().to_string()),
-        shell_quote(&input.submission_dir.display().to_string())
+        shell_quote(&input.submission_dir.display().to_string()),
+        input.device
     ));
     lines.push(String::new());
     lines.join("\n")
@@ -186,6 +197,38 @@ mod tests {
         let expected: BTreeMap<(String, usize), String> =
             [(("12".into(), 0), "RUNNING".into()), (("13".into(), 7), "COMPLETED".into())].into_iter().collect();
         assert_eq!(tasks, expected);
+    }
+
+    #[test]
+    fn a_gpu_task_asks_for_its_gres_and_trains_on_cuda0_and_a_cpu_task_holds_no_gpu() {
+        let resources = Resources {
+            gpus: 1,
+            cpus_per_task: 8,
+            mem: "64G".into(),
+            time: "1:00:00".into(),
+            partition: None,
+            gres: None,
+            max_parallel: None,
+            sbatch: Vec::new(),
+        };
+        assert!(slurm_gets_gpus(&resources));
+        let script = |device| {
+            array_script(&ScriptInput {
+                job_name: "j",
+                indices: &[0, 1],
+                resources: &resources,
+                exe: Path::new("/bin/coinbench"),
+                submission_dir: Path::new("/s"),
+                results_dir: Path::new("/r"),
+                device,
+            })
+        };
+        let gpu = script("cuda:0");
+        assert!(gpu.contains("#SBATCH --gres=gpu:1\n"), "{gpu}");
+        assert!(gpu.contains("run-one /s --index \"$SLURM_ARRAY_TASK_ID\" --device cuda:0\n"), "{gpu}");
+        let cpu = script("cpu");
+        assert!(!cpu.contains("#SBATCH --gres") && cpu.contains("--device cpu\n"), "{cpu}");
+        assert!(!slurm_gets_gpus(&Resources { gpus: 0, ..resources.clone() }));
     }
 
     #[test]

@@ -153,8 +153,9 @@ impl GridRun {
         self.preset_settings.get("name").and_then(|n| n.as_str()).unwrap_or(&self.preset)
     }
 
-    /// The `coinbench train` arguments that perform this run.
-    pub fn train_args(&self) -> Vec<String> {
+    /// The `coinbench train` arguments that perform this run on `device` (`cpu`, or
+    /// `cuda:0` of the GPUs its launcher gave it: [`crate::device::SweepDevice::run_device`]).
+    pub fn train_args(&self, device: &str) -> Vec<String> {
         let overrides = self.set.iter().flat_map(|item| ["--set".to_string(), item.clone()]);
         [
             "train",
@@ -173,6 +174,8 @@ impl GridRun {
             // by a run outside the sweep (another weights file, same row) is redone, and
             // only results that cannot differ are adopted (`Registry::adopted`).
             "--force",
+            "--device",
+            device,
         ]
         .iter()
         .map(|s| s.to_string())
@@ -626,8 +629,11 @@ mod tests {
         let first = &runs[0].config;
         assert_eq!(first.set, ["policy_lr=0.001", "render.shadows=false"], "keys in order, values as JSON");
         assert_eq!(runs[36].config.set[0], "policy_lr=0.0001", "the second value after all tasks × seeds of the first");
-        let args = first.train_args();
-        assert_eq!(&args[args.len() - 4..], ["--set", "policy_lr=0.001", "--set", "render.shadows=false"]);
+        let args = first.train_args("cpu");
+        assert_eq!(
+            &args[args.len() - 6..],
+            ["--device", "cpu", "--set", "policy_lr=0.001", "--set", "render.shadows=false"]
+        );
         assert_ne!(runs[0].config.result_slot(), runs[36].config.result_slot(), "each combination, its own slot");
         assert!(runs[0].config.result_slot().starts_with("paper+policy_lr=0.001"), "{}", runs[0].config.result_slot());
         let ids: BTreeSet<&str> = runs.iter().map(|r| r.id.as_str()).collect();

@@ -161,7 +161,9 @@ fn policy_step_s(
     let previous = tch::get_num_threads();
     tch::set_num_threads(threads as i32);
     let mut times = Vec::new();
-    for _ in 0..3 {
+    // Run 0 is an untimed warm-up (the allocator, lazy inits, cuDNN's first choice of
+    // algorithms), so that the median is of 3 warm runs rather than absorbing a cold one.
+    for run in 0..4 {
         let start = Instant::now();
         tch::no_grad(|| {
             let f = encode_frames(encoder, frames, 224, false);
@@ -169,10 +171,10 @@ fn policy_step_s(
             let _ = policy.forward_t(&flare_fuse(&hist, proprio), false);
         });
         // CUDA kernels run asynchronously: the time is the kernels', not their launches'.
-        if let Device::Cuda(i) = frames.device() {
-            tch::Cuda::synchronize(i as i64);
+        let seconds = crate::timing::synced_seconds(frames.device(), start);
+        if run > 0 {
+            times.push(seconds);
         }
-        times.push(start.elapsed().as_secs_f64());
     }
     tch::set_num_threads(previous);
     median(times)
@@ -204,7 +206,7 @@ pub fn bench_eval(
     let mut vector_eval = Evaluator::new(setup(episodes, Placement::Workers))?;
     let mut sim_vector = VecEnv::new(spec, render, episodes, Placement::Workers)?;
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-    let (vector_groups, vector_torch_threads) = crate::evaluate::pipeline_plan(episodes, Placement::Workers, cores);
+    let (vector_groups, vector_torch_threads) = crate::evaluate::pipeline_plan(episodes, Placement::Workers, cores, Device::Cpu);
 
     let (height, width) = render.frame_size();
     let frames = Tensor::randint(256, [episodes as i64, height as i64, width as i64, 3], (Kind::Uint8, Device::Cpu));

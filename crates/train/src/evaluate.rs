@@ -37,6 +37,11 @@ pub trait Actor {
     fn reads_frames(&self) -> bool {
         true
     }
+    /// Where [`Actor::act`] computes: a CUDA actor leaves the cores to the simulation
+    /// ([`pipeline_plan`]).
+    fn device(&self) -> Device {
+        Device::Cpu
+    }
 }
 
 /// The trained encoder and BC policy as an [`Actor`], with per-env feature histories.
@@ -57,6 +62,10 @@ impl<'a> PolicyActor<'a> {
 }
 
 impl Actor for PolicyActor<'_> {
+    fn device(&self) -> Device {
+        self.device
+    }
+
     fn reset(&mut self, env: usize) {
         self.history.reset(env);
     }
@@ -153,12 +162,15 @@ pub struct EvalOutcome {
 /// the cores left (libtorch degrades badly on a busy core). Otherwise the sim and the
 /// policy would time-share the same cores, and one batch over all envs with every core
 /// for the policy is faster: on 2 cores with 4 envs, 45.4 env-steps/s against 36.6 for
-/// two groups with a 1-thread policy (`bench perf`, drawer-open, vit-ti16).
-pub fn pipeline_plan(envs: usize, placement: Placement, cores: usize) -> (usize, i32) {
+/// two groups with a 1-thread policy (`bench perf`, drawer-open, vit-ti16). A policy on
+/// a GPU takes almost no CPU, so there two groups always overlap (with ≥ 2 envs): the
+/// GPU works on one group's frames while the other's workers step, its host threads
+/// the cores left (at least one).
+pub fn pipeline_plan(envs: usize, placement: Placement, cores: usize, policy: Device) -> (usize, i32) {
     let cores = cores.max(1);
     let group = envs.div_ceil(2);
-    if placement == Placement::Workers && envs >= 2 && cores > group {
-        (2, (cores - group) as i32)
+    if placement == Placement::Workers && envs >= 2 && (cores > group || policy.is_cuda()) {
+        (2, cores.saturating_sub(group).max(1) as i32)
     } else {
         (1, cores as i32)
     }
@@ -251,7 +263,7 @@ impl Evaluator {
     ) -> Result<EvalOutcome> {
         let previous_threads = tch::get_num_threads();
         let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-        let (groups, threads) = pipeline_plan(self.vector.num_envs(), self.setup.placement, cores);
+        let (groups, threads) = pipeline_plan(self.vector.num_envs(), self.setup.placement, cores, actor.device());
         tch::set_num_threads(self.setup.torch_threads.unwrap_or(threads));
         let seeds: Vec<u64> = (0..self.setup.episodes)
             .map(|k| self.setup.spec.eval_episode_seed(round.seed, round.evaluation, k))
@@ -428,6 +440,24 @@ impl Evaluator {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_cuda_policy_overlaps_the_simulation_whenever_there_are_two_envs() {
+        let (w, cpu, cuda) = (Placement::Workers, Device::Cpu, Device::Cuda(0));
+        // A CPU policy: two groups only where a group's workers leave it cores.
+        assert_eq!(pipeline_plan(4, w, 2, cpu), (1, 2), "2 cores, 4 envs: one batch, every core");
+        assert_eq!(pipeline_plan(4, w, 8, cpu), (2, 6));
+        assert_eq!(pipeline_plan(16, w, 16, cpu), (1, 16));
+        // A GPU policy: always two groups, with at least one host thread.
+        assert_eq!(pipeline_plan(16, w, 16, cuda), (2, 8));
+        assert_eq!(pipeline_plan(4, w, 2, cuda), (2, 1));
+        assert_eq!(pipeline_plan(2, w, 1, cuda), (2, 1));
+        // One env, or envs in this process: nothing to overlap on either device.
+        for device in [cpu, cuda] {
+            assert_eq!(pipeline_plan(1, w, 16, device), (1, 16));
+            assert_eq!(pipeline_plan(4, Placement::InProcess, 16, device), (1, 16));
+        }
+    }
 
     #[test]
     fn an_evaluation_of_no_episodes_is_refused() {

@@ -8,4 +8,5 @@ pub mod guard;
 pub mod optim;
 pub mod policy;
 pub mod recording;
+pub mod timing;
 pub mod trainer;

@@ -697,7 +697,7 @@ pub fn train(
         let pass = EpochPass { cfg, encoder, policy, store, cache: cache.as_ref(), schedule: &schedule };
         let steps_before = step;
         let mean_loss = pass.run(epoch, &mut optimizer, &mut step, &batches_bar)?;
-        let train_seconds = epoch_started.elapsed().as_secs_f64();
+        let train_seconds = crate::timing::synced_seconds(cfg.device, epoch_started);
         batches_bar.finish_and_clear();
         let score = evaluate_if_due(cfg, epoch, &optimizer, eval, &mut best)?;
         let report = EpochReport {
