@@ -27,8 +27,8 @@ use anyhow::{Context, Result};
 use clap::Args;
 use coinbench_core::{paths, RenderSettings, TaskSpec};
 use coinbench_models::{build_encoder, Addon, ModelId};
-use serde_json::{json, Value};
 use coinbench_train::trainer::device_name;
+use serde_json::{json, Value};
 use tch::{nn::VarStore, Device, Kind, Tensor};
 
 /// Every encoder family the harness builds, at the paper's sizes.
@@ -65,8 +65,7 @@ pub struct GpuArgs {
 
 impl GpuArgs {
     pub fn run(self) -> Result<()> {
-        let Some(index) =
-            measured_gpu(coinbench_run::job::device_choice(), coinbench_run::job::default_device())?
+        let Some(index) = measured_gpu(coinbench_run::job::device_choice(), coinbench_run::job::default_device())?
         else {
             println!(
                 "gpu-check: no CUDA device is visible to libtorch on this machine (`coinbench doctor` says what it \
@@ -84,7 +83,10 @@ impl GpuArgs {
         let parity: Vec<Value> =
             with_tf32_restored(|| PARITY_MODELS.iter().map(|m| parity(m, device)).collect::<Result<_>>())?;
         let precision = precision_certified(coinbench_sim::python::torch_tf32()?, &parity);
-        eprintln!("gpu-check: a finetune and a PEFT training on {} (tiny preset, 4 evaluation envs)", device_name(device));
+        eprintln!(
+            "gpu-check: a finetune and a PEFT training on {} (tiny preset, 4 evaluation envs)",
+            device_name(device)
+        );
         let training = [("finetune", "vit-ti16"), ("peft", "vit-ti16+coin")]
             .iter()
             .map(|(strategy, model)| training_run(&work, model, strategy, device))

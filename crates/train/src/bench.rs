@@ -206,7 +206,8 @@ pub fn bench_eval(
     let mut vector_eval = Evaluator::new(setup(episodes, Placement::Workers))?;
     let mut sim_vector = VecEnv::new(spec, render, episodes, Placement::Workers)?;
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-    let (vector_groups, vector_torch_threads) = crate::evaluate::pipeline_plan(episodes, Placement::Workers, cores, Device::Cpu);
+    let (vector_groups, vector_torch_threads) =
+        crate::evaluate::pipeline_plan(episodes, Placement::Workers, cores, Device::Cpu);
 
     let (height, width) = render.frame_size();
     let frames = Tensor::randint(256, [episodes as i64, height as i64, width as i64, 3], (Kind::Uint8, Device::Cpu));

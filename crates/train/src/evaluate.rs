@@ -447,9 +447,10 @@ mod tests {
         // A CPU policy: two groups only where a group's workers leave it cores.
         assert_eq!(pipeline_plan(4, w, 2, cpu), (1, 2), "2 cores, 4 envs: one batch, every core");
         assert_eq!(pipeline_plan(4, w, 8, cpu), (2, 6));
-        assert_eq!(pipeline_plan(16, w, 16, cpu), (1, 16));
+        assert_eq!(pipeline_plan(32, w, 16, cpu), (1, 16), "16 workers a group would take every core");
         // A GPU policy: always two groups, with at least one host thread.
-        assert_eq!(pipeline_plan(16, w, 16, cuda), (2, 8));
+        assert_eq!(pipeline_plan(32, w, 16, cuda), (2, 1));
+        assert_eq!(pipeline_plan(16, w, 16, cuda), (2, 8), "as on the CPU where cores are left");
         assert_eq!(pipeline_plan(4, w, 2, cuda), (2, 1));
         assert_eq!(pipeline_plan(2, w, 1, cuda), (2, 1));
         // One env, or envs in this process: nothing to overlap on either device.
