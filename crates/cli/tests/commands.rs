@@ -465,6 +465,10 @@ fn the_gpu_check_writes_its_report_on_a_gpu_and_nothing_without_one() {
     let printed = ok(hidden, "bench gpu without a GPU");
     assert!(printed.contains("no CUDA device is visible") && printed.contains("nothing was measured"), "{printed}");
     assert!(!tmp.path().join("bench").exists(), "no gpu.json without a GPU");
+    // Asked for the CPU, it refuses rather than report a check it did not make.
+    let on_cpu = coinbench(tmp.path()).args(["bench", "gpu", "--device", "cpu"]).output().unwrap();
+    let err = refused(on_cpu, "bench gpu --device cpu");
+    assert!(err.contains("--device cpu is not one") && err.contains("--device cuda:1"), "{err}");
 
     if !skip::cuda_or_skip("`bench gpu` writing gpu.json") {
         return;
@@ -489,9 +493,15 @@ fn the_gpu_check_writes_its_report_on_a_gpu_and_nothing_without_one() {
             assert!(effect > 100.0 * tolerance, "{}: the add-on changes the output by {effect:.2e}: {m}", m["model"]);
         }
     }
+    // Every step on the GPU measured (the default cuda:0), named with its model; TF32 as it was.
+    assert_eq!(report["device"], "cuda:0", "{report}");
+    assert!(report["gpu"].as_str().is_some_and(|g| !g.is_empty()), "{report}");
+    assert_eq!(report["bench_model"]["device"], "cuda:0", "{report}");
     for t in report["training"].as_array().unwrap() {
-        assert!(t["device"].as_str().unwrap().starts_with("Cuda"), "{t}");
+        assert_eq!(t["device"], "Cuda(0)", "{t}");
     }
+    let precision = &report["precision"];
+    assert!(precision["matmul"].is_string() && precision["certified"].is_boolean(), "{report}");
 }
 
 #[test]
