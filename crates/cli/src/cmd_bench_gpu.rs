@@ -154,17 +154,18 @@ fn with_tf32_restored<T>(f: impl FnOnce() -> Result<T>) -> Result<T> {
     result
 }
 
-/// The precision mode in force (as read back after the parity) and whether the parity
-/// certifies it: the fp32 column for TF32 off everywhere, none for a TF32 mode (its
-/// error is reported beside, `rel_err_tf32_convolutions`, but is not within tolerance).
+/// What the parity certifies: the IEEE fp32 mode (TF32 off in matrix products and
+/// convolutions, the runs' default) when every encoder's fp32 CUDA output is within
+/// tolerance; TF32 is reported beside (`rel_err_tf32_convolutions`) but its error is not
+/// within it. Also the mode in force in this process, read back after the parity put it
+/// back, and whether that is the certified one.
 fn precision_certified((matmul, cudnn): (bool, bool), parity: &[Value]) -> Value {
     let mode = |tf32: bool| if tf32 { "tf32" } else { "ieee" };
-    let ieee = !matmul && !cudnn;
+    let certified = parity.iter().all(|p| p["pass"] == true);
     json!({
-        "matmul": mode(matmul),
-        "convolutions": mode(cudnn),
-        "certified_by": if ieee { json!("rel_err_fp32") } else { Value::Null },
-        "certified": ieee && parity.iter().all(|p| p["pass"] == true),
+        "certified": if certified { json!("ieee") } else { Value::Null },
+        "in_force": {"matmul": mode(matmul), "convolutions": mode(cudnn)},
+        "in_force_certified": certified && !matmul && !cudnn,
     })
 }
 
@@ -339,9 +340,12 @@ mod tests {
         }
         set_torch_tf32(before.0, before.1).unwrap();
         let passed = [json!({"pass": true})];
-        assert_eq!(precision_certified((false, false), &passed)["certified"], true);
-        assert_eq!(precision_certified((false, false), &[json!({"pass": false})])["certified"], false);
+        let ieee = precision_certified((false, false), &passed);
+        assert_eq!((&ieee["certified"], &ieee["in_force_certified"]), (&json!("ieee"), &json!(true)));
+        let failed = precision_certified((false, false), &[json!({"pass": true}), json!({"pass": false})]);
+        assert_eq!((&failed["certified"], &failed["in_force_certified"]), (&Value::Null, &json!(false)));
         let tf32 = precision_certified((false, true), &passed);
-        assert_eq!((tf32["convolutions"].as_str(), tf32["certified"].as_bool()), (Some("tf32"), Some(false)));
+        assert_eq!(tf32["in_force"]["convolutions"], "tf32");
+        assert_eq!((&tf32["certified"], &tf32["in_force_certified"]), (&json!("ieee"), &json!(false)));
     }
 }

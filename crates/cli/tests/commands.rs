@@ -501,7 +501,8 @@ fn the_gpu_check_writes_its_report_on_a_gpu_and_nothing_without_one() {
         assert_eq!(t["device"], "Cuda(0)", "{t}");
     }
     let precision = &report["precision"];
-    assert!(precision["matmul"].is_string() && precision["certified"].is_boolean(), "{report}");
+    assert_eq!(precision["certified"], "ieee", "every fp32 output is within tolerance: {report}");
+    assert!(precision["in_force"]["matmul"].is_string() && precision["in_force_certified"].is_boolean(), "{report}");
 }
 
 #[test]

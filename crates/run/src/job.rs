@@ -294,7 +294,7 @@ enum Earlier {
 /// The settings of [`RunConfig`] that decide a run's numbers and are known before it
 /// starts: what a complete result in the same slot is compared with before it is reused.
 fn run_identity(req: &RunRequest, task: &TaskSpec) -> Result<serde_json::Value> {
-    Ok(serde_json::json!({
+    let mut identity = serde_json::json!({
         "task": task,
         "preset": req.preset,
         "model": req.model,
@@ -305,7 +305,12 @@ fn run_identity(req: &RunRequest, task: &TaskSpec) -> Result<serde_json::Value> 
         "eval_episodes": req.preset.eval_episodes_for(task),
         "demos_named": req.demos,
         "device_kind": device_kind(req.device),
-    }))
+    });
+    if req.model == RANDOM_ACTOR {
+        // Uniform random actions use no model: the device cannot change its numbers.
+        identity.as_object_mut().expect("the identity is an object").remove("device_kind");
+    }
+    Ok(identity)
 }
 
 /// `cpu` or `cuda` (`mps`, `vulkan`): a run's device without its index. The same seed
@@ -965,5 +970,9 @@ mod tests {
         result["config"]["provenance"] = serde_json::json!({"device": "Cuda(0)"});
         std::fs::write(&path, serde_json::to_vec(&result).unwrap()).unwrap();
         assert!(earlier_run(&cpu, &identity(&cpu), &path, tmp.path()).is_err(), "a GPU result is not a CPU run's");
+        // The random actor uses no model: its result stands on any device.
+        let random =
+            RunRequest { model: RANDOM_ACTOR.into(), device: Device::Cuda(0), ..request(Preset::tiny(), "none") };
+        assert!(identity(&random).get("device_kind").is_none());
     }
 }
