@@ -41,7 +41,7 @@ fn registry() -> Registry {
 }
 
 #[derive(Clone, Copy, ValueEnum)]
-enum Launcher {
+pub(crate) enum Launcher {
     /// A pool of concurrent runs on this machine.
     Local,
     /// One sbatch array task per run.

@@ -17,6 +17,7 @@ mod cmd_run;
 mod cmd_sim;
 mod cmd_sweep;
 mod malloc;
+mod regress_eval;
 
 #[cfg(test)]
 mod docs_check;

@@ -4,12 +4,17 @@
 //! runs anywhere the results are.
 
 pub mod aggregate;
+pub mod blame;
+pub mod history;
+pub mod junit;
+pub mod nightly_report;
 pub mod paper;
 pub mod plots;
 pub mod regress;
 pub mod schema;
 pub mod tables;
 pub mod tasks;
+pub mod trend;
 
 pub use paper::{MeanStd, Paper, PaperRow};
 pub use plots::{plot_domain_bars, plot_learning_curves};

@@ -330,7 +330,7 @@ pub fn bars_layout<S: AsRef<str>>(categories: usize, series: usize, labels: &[S]
 }
 
 /// A sub-area of `area` at `rect`.
-fn sub_area<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>, rect: Rect) -> DrawingArea<DB, Shift> {
+pub fn sub_area<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>, rect: Rect) -> DrawingArea<DB, Shift> {
     area.clone().shrink((rect.x, rect.y), (rect.width, rect.height))
 }
 

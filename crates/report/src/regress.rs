@@ -22,7 +22,7 @@ use serde::{Deserialize, Serialize};
 use std::fmt;
 use std::path::{Path, PathBuf};
 
-use coinbench_core::stats::{mean, newcombe_difference_interval, normal_quantile, sample_std};
+use coinbench_core::stats::{mean, newcombe_difference_interval, normal_quantile, sample_std, wilson_interval};
 use coinbench_core::{utc_timestamp, write_atomic, Metric};
 
 pub const BASELINE_SCHEMA: &str = "coinbench.baseline/1";
@@ -45,6 +45,17 @@ pub struct BaselineEntry {
     pub score: f64,
     /// In the unit of `score`; for success each is 0 or 100. Seed-major order.
     pub episode_scores: Vec<f64>,
+    /// The device the scores were measured on (`Cpu`, `Cuda(0)`); None in baselines
+    /// recorded before it was kept. A nightly on another kind of device is refused
+    /// unless allowed ([`device_kind`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub device: Option<String>,
+}
+
+/// The kind of a device as recorded (`Cuda(0)` → `Cuda`): evaluations on two GPUs of a
+/// kind compare, a GPU's with a CPU's do not bit for bit.
+pub fn device_kind(device: &str) -> &str {
+    device.split('(').next().unwrap_or(device).trim()
 }
 
 impl BaselineEntry {
@@ -65,6 +76,7 @@ impl BaselineEntry {
             episodes,
             score: mean(&episode_scores).unwrap_or(f64::NAN),
             episode_scores,
+            device: None,
         };
         entry.validate()?;
         Ok(entry)
@@ -81,6 +93,7 @@ impl BaselineEntry {
             episode_scores,
         )?;
         entry.checkpoint_sha256 = self.checkpoint_sha256.clone();
+        entry.device = self.device.clone();
         Ok(entry)
     }
 
@@ -175,8 +188,9 @@ impl Baseline {
         write_atomic(path, &bytes).with_context(|| format!("writing baseline {}", path.display()))
     }
 
-    /// A new baseline with each entry's scores replaced by `current[i]` (`--update`).
-    pub fn updated(&self, current: &[Vec<f64>]) -> anyhow::Result<Baseline> {
+    /// A new baseline with each entry's scores replaced by `current[i]`: the scores and
+    /// the device that measured them (`--update`).
+    pub fn updated(&self, current: &[(Vec<f64>, Option<String>)]) -> anyhow::Result<Baseline> {
         if current.len() != self.entries.len() {
             bail!("{} evaluations for {} baseline entries", current.len(), self.entries.len());
         }
@@ -184,7 +198,11 @@ impl Baseline {
             .entries
             .iter()
             .zip(current)
-            .map(|(e, scores)| e.with_scores(scores.clone()))
+            .map(|(e, (scores, device))| {
+                let mut entry = e.with_scores(scores.clone())?;
+                entry.device = device.clone().or_else(|| e.device.clone());
+                Ok(entry)
+            })
             .collect::<anyhow::Result<Vec<_>>>()?;
         Ok(Baseline::new(entries))
     }
@@ -238,6 +256,10 @@ pub struct Verdict {
     /// a regression when `delta_high < 0`, an improvement when `delta_low > 0`.
     pub delta_low: f64,
     pub delta_high: f64,
+    /// The interval of the current score alone at the same z (Wilson for success
+    /// rates, mean ± z·SE for returns), in the score's unit: the trend plot's band.
+    #[serde(default)]
+    pub current_interval: (f64, f64),
     pub baseline_episodes: usize,
     pub current_episodes: usize,
     /// Success counts, for success rates.
@@ -263,16 +285,18 @@ pub fn compare(baseline: &BaselineEntry, current: &[f64], thresholds: &Threshold
     let delta = new_mean - old_mean;
     let percent = thresholds.confidence * 100.0;
 
-    let (delta_low, delta_high, successes, method) = match baseline.metric {
+    let (delta_low, delta_high, successes, method, current_interval) = match baseline.metric {
         Metric::Success => {
             let k_old = old.iter().filter(|&&s| s == 100.0).count();
             let k_new = current.iter().filter(|&&s| s == 100.0).count();
             let (low, high) = newcombe_difference_interval(k_new as u64, n_new as u64, k_old as u64, n_old as u64, z);
+            let (w_low, w_high) = wilson_interval(k_new as u64, n_new as u64, z);
             (
                 low * 100.0,
                 high * 100.0,
                 Some((k_old, k_new)),
                 format!("Newcombe score interval of the difference of success rates, one-sided {percent}%"),
+                (w_low * 100.0, w_high * 100.0),
             )
         }
         Metric::NormalizedReturn => {
@@ -288,6 +312,7 @@ pub fn compare(baseline: &BaselineEntry, current: &[f64], thresholds: &Threshold
                     "mean change against max(z·SE, {}) with SE from per-episode stds, one-sided {percent}%",
                     thresholds.min_return_band
                 ),
+                (new_mean - z * s_new / (n_new as f64).sqrt(), new_mean + z * s_new / (n_new as f64).sqrt()),
             )
         }
     };
@@ -305,6 +330,7 @@ pub fn compare(baseline: &BaselineEntry, current: &[f64], thresholds: &Threshold
         delta,
         delta_low,
         delta_high,
+        current_interval,
         baseline_episodes: n_old,
         current_episodes: n_new,
         baseline_successes: successes.map(|s| s.0),
@@ -431,6 +457,25 @@ fn signed1(x: f64) -> String {
     }
 }
 
+/// `lines` (the first the header) as columns two spaces apart, each line trimmed.
+pub fn write_columns(f: &mut fmt::Formatter<'_>, lines: &[Vec<String>]) -> fmt::Result {
+    let columns = lines.iter().map(Vec::len).max().unwrap_or(0);
+    let widths: Vec<usize> = (0..columns)
+        .map(|c| lines.iter().map(|l| l.get(c).map_or(0, |cell| cell.chars().count())).max().unwrap_or(0))
+        .collect();
+    for line in lines {
+        let mut text = String::new();
+        for (c, cell) in line.iter().enumerate() {
+            text.push_str(cell);
+            if c + 1 < line.len() {
+                text.push_str(&" ".repeat(widths[c] - cell.chars().count() + 2));
+            }
+        }
+        writeln!(f, "{}", text.trim_end())?;
+    }
+    Ok(())
+}
+
 /// A readable, column-aligned table, then a summary line; ends with a newline.
 impl fmt::Display for Report {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
@@ -465,20 +510,7 @@ impl fmt::Display for Report {
             }
             lines.push(cells);
         }
-        let widths: Vec<usize> =
-            (0..header.len()).map(|c| lines.iter().map(|l| l[c].chars().count()).max().unwrap_or(0)).collect();
-        for line in &lines {
-            let mut text = String::new();
-            for (c, cell) in line.iter().enumerate() {
-                if c + 1 == line.len() {
-                    text.push_str(cell);
-                } else {
-                    text.push_str(cell);
-                    text.push_str(&" ".repeat(widths[c] - cell.chars().count() + 2));
-                }
-            }
-            writeln!(f, "{}", text.trim_end())?;
-        }
+        write_columns(f, &lines)?;
         writeln!(
             f,
             "{} passed, {} improved, {} regressed, {} errors",

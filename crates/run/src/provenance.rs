@@ -40,20 +40,27 @@ pub fn tch_version() -> Option<String> {
     None
 }
 
+/// The checkout's commit and whether its tracked files differ from it; None where it is
+/// not a git work tree (or git is missing).
+pub fn git_state() -> (Option<String>, Option<bool>) {
+    let root = coinbench_core::paths::root();
+    let git = |args: &[&str]| {
+        let out = Command::new("git").arg("-C").arg(root).args(args).output().ok()?;
+        out.status.success().then(|| String::from_utf8_lossy(&out.stdout).trim().to_string())
+    };
+    let commit = git(&["rev-parse", "HEAD"]);
+    let dirty = commit.as_ref().and_then(|_| git(&["status", "--porcelain", "--untracked-files=no"]));
+    (commit, dirty.map(|changes| !changes.is_empty()))
+}
+
 impl Provenance {
     /// This process, now, running on `device`.
     pub fn now(device: tch::Device) -> Provenance {
-        let root = coinbench_core::paths::root();
-        let git = |args: &[&str]| {
-            let out = Command::new("git").arg("-C").arg(root).args(args).output().ok()?;
-            out.status.success().then(|| String::from_utf8_lossy(&out.stdout).trim().to_string())
-        };
-        let git_commit = git(&["rev-parse", "HEAD"]);
-        let git_dirty = git_commit.as_ref().and_then(|_| git(&["status", "--porcelain", "--untracked-files=no"]));
+        let (git_commit, git_dirty) = git_state();
         Provenance {
             command: std::env::args().collect(),
             coinbench: env!("CARGO_PKG_VERSION").to_string(),
-            git_dirty: git_dirty.map(|changes| !changes.is_empty()),
+            git_dirty,
             git_commit,
             libraries: {
                 let mut libraries = coinbench_sim::python::package_versions(&LIBRARIES);

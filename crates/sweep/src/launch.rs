@@ -127,12 +127,14 @@ impl Sweep {
         let next = self.registry.submissions(&self.spec.name).last().map_or(1, |(_, s)| s.number + 1);
         let planned_dir = self.registry.sweep_dir(&self.spec.name).join("submissions").join(format!("{next:03}"));
         let script_for = |dir: &Path| {
+            let task_args = ["sweep".to_string(), "run-one".into(), dir.display().to_string(), "--index".into()];
             array_script(&ScriptInput {
                 job_name: &format!("coinbench-{}", self.spec.name),
                 indices: &indices,
                 resources: &frozen.resources,
                 exe: &options.exe,
-                submission_dir: dir,
+                task_args: &task_args,
+                log_dir: &dir.join("logs"),
                 results_dir: &options.results_dir,
             })
         };

@@ -2,8 +2,8 @@
 //! processes on this machine, the same command a Slurm array task runs. The pool is
 //! as wide as the machine's cores (or GPUs, where runs need them) allow.
 
-use std::path::Path;
-use std::process::{Child, Command, Stdio};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus, Stdio};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
@@ -44,34 +44,76 @@ pub struct PoolSummary {
     pub failed: Vec<usize>,
 }
 
+/// One child process of a pool: its command, a name for the progress lines, and the
+/// file its stdout and stderr go to.
+pub struct PoolTask {
+    pub command: Command,
+    pub label: String,
+    pub log: PathBuf,
+}
+
 struct Slot {
     child: Child,
-    run: usize,
+    task: usize,
     gpus: Vec<String>,
     started: Instant,
 }
 
-/// Runs `runs` (of the submission in `submission_dir`) `width` at a time; each
-/// child's output goes to `logs/<index>.log` of the submission.
-/// Starts `coinbench sweep run-one` for `run`, its output in the submission's log of
-/// the run, on the given GPUs when there are any.
-fn start_run(exe: &Path, submission_dir: &Path, run: &Run, gpus: Option<&Vec<String>>) -> Result<Child> {
-    let log = submission_dir.join("logs").join(format!("{}.log", run.index));
-    let out = std::fs::File::create(&log).with_context(|| format!("creating {}", log.display()))?;
-    let mut command = Command::new(exe);
-    command
-        .args(["sweep", "run-one"])
-        .arg(submission_dir)
-        .args(["--index", &run.index.to_string()])
-        .stdin(Stdio::null())
-        .stdout(out.try_clone()?)
-        .stderr(out);
-    if let Some(gpus) = gpus {
-        command.env("CUDA_VISIBLE_DEVICES", gpus.join(","));
+/// Starts a pool task, its output in its log, on the given GPUs when there are any.
+fn start_task(task: &mut PoolTask, gpus: Option<&Vec<String>>) -> Result<Child> {
+    if let Some(dir) = task.log.parent() {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
-    command.spawn().with_context(|| format!("starting {}", exe.display()))
+    let out = std::fs::File::create(&task.log).with_context(|| format!("creating {}", task.log.display()))?;
+    task.command.stdin(Stdio::null()).stdout(out.try_clone()?).stderr(out);
+    if let Some(gpus) = gpus {
+        task.command.env("CUDA_VISIBLE_DEVICES", gpus.join(","));
+    }
+    task.command.spawn().with_context(|| format!("starting {}", task.command.get_program().to_string_lossy()))
 }
 
+/// Runs `tasks` `width` at a time (each on `gpus_per_task` of the visible GPUs where
+/// there are enough, else on the CPU). `finished(i, status, seconds, done)` is told of
+/// each task as it ends, `done` counting it; it returns the progress line to print.
+pub fn run_tasks(
+    mut tasks: Vec<PoolTask>,
+    width: usize,
+    gpus_per_task: usize,
+    mut finished: impl FnMut(usize, ExitStatus, f64, usize) -> String,
+) -> Result<()> {
+    let mut free_gpus = if gpus_per_task > 0 { visible_gpus() } else { Vec::new() };
+    let use_gpus = gpus_per_task > 0 && free_gpus.len() >= gpus_per_task;
+    let total = tasks.len();
+    let mut queue: Vec<usize> = (0..total).rev().collect();
+    let mut slots: Vec<Slot> = Vec::new();
+    let mut done = 0;
+    while !queue.is_empty() || !slots.is_empty() {
+        while slots.len() < width.max(1) {
+            let Some(i) = queue.pop() else { break };
+            let gpus: Vec<String> = if use_gpus { free_gpus.drain(..gpus_per_task).collect() } else { Vec::new() };
+            let child = start_task(&mut tasks[i], use_gpus.then_some(&gpus))?;
+            eprintln!("[{done}/{total} done] started {}", tasks[i].label);
+            slots.push(Slot { child, task: i, gpus, started: Instant::now() });
+        }
+        std::thread::sleep(Duration::from_millis(200));
+        let mut s = 0;
+        while s < slots.len() {
+            let Some(status) = slots[s].child.try_wait()? else {
+                s += 1;
+                continue;
+            };
+            let slot = slots.swap_remove(s);
+            free_gpus.extend(slot.gpus);
+            done += 1;
+            eprintln!("[{done}/{total} done] {}", finished(slot.task, status, slot.started.elapsed().as_secs_f64(), done));
+        }
+    }
+    Ok(())
+}
+
+/// Runs `runs` (of the submission in `submission_dir`) `width` at a time as
+/// `coinbench sweep run-one` children; each child's output goes to `logs/<index>.log`
+/// of the submission.
 pub fn run_pool(
     registry: &Registry,
     runs: &[&Run],
@@ -80,64 +122,39 @@ pub fn run_pool(
     exe: &Path,
     submission_dir: &Path,
 ) -> Result<PoolSummary> {
-    let gpus_per_run = resources.gpus as usize;
-    let mut free_gpus = if gpus_per_run > 0 { visible_gpus() } else { Vec::new() };
-    let use_gpus = gpus_per_run > 0 && free_gpus.len() >= gpus_per_run;
-    let mut queue: Vec<&Run> = runs.iter().rev().copied().collect();
-    let mut slots: Vec<Slot> = Vec::new();
+    let log_of = |run: &Run| submission_dir.join("logs").join(format!("{}.log", run.index));
+    let tasks = runs
+        .iter()
+        .map(|run| {
+            let mut command = Command::new(exe);
+            command.args(["sweep", "run-one"]).arg(submission_dir).args(["--index", &run.index.to_string()]);
+            PoolTask { command, label: format!("run {} ({}): {}", run.index, run.id, run.describe()), log: log_of(run) }
+        })
+        .collect();
     let mut summary = PoolSummary::default();
-    let total = runs.len();
     // No more slots than runs: the line then says how many really run side by side.
-    let width = width.clamp(1, total.max(1));
-    eprintln!("local launcher: {total} runs, {width} at a time");
-    while !queue.is_empty() || !slots.is_empty() {
-        while slots.len() < width.max(1) {
-            let Some(run) = queue.pop() else { break };
-            let gpus: Vec<String> = if use_gpus { free_gpus.drain(..gpus_per_run).collect() } else { Vec::new() };
-            let child = start_run(exe, submission_dir, run, use_gpus.then_some(&gpus))?;
-            eprintln!(
-                "[{}/{total} done] started run {} ({}): {}",
-                summary.complete + summary.failed.len(),
-                run.index,
-                run.id,
-                run.describe()
-            );
-            slots.push(Slot { child, run: run.index, gpus, started: Instant::now() });
-        }
-        std::thread::sleep(Duration::from_millis(200));
-        let mut i = 0;
-        while i < slots.len() {
-            let Some(status) = slots[i].child.try_wait()? else {
-                i += 1;
-                continue;
-            };
-            let slot = slots.swap_remove(i);
-            free_gpus.extend(slot.gpus);
-            let run = runs.iter().find(|r| r.index == slot.run).expect("a slot runs one of the runs");
-            let done = summary.complete + summary.failed.len() + 1;
-            match registry.completion(run) {
-                Some((completion, _)) if status.success() => {
-                    summary.complete += 1;
-                    let score = completion.score.map_or("-".into(), |s| format!("{s:.1}"));
-                    eprintln!(
-                        "[{done}/{total} done] run {} complete: score {score} ({:.0} s)",
-                        run.index,
-                        slot.started.elapsed().as_secs_f64()
-                    );
-                }
-                _ => {
-                    summary.failed.push(run.index);
-                    let log = submission_dir.join("logs").join(format!("{}.log", run.index));
-                    eprintln!(
-                        "[{done}/{total} done] run {} did not complete ({status}); log {}\n{}",
-                        run.index,
-                        log.display(),
-                        crate::run_one::last_lines(&log, 4)
-                    );
-                }
+    let width = width.clamp(1, runs.len().max(1));
+    eprintln!("local launcher: {} runs, {width} at a time", runs.len());
+    run_tasks(tasks, width, resources.gpus as usize, |i, status, seconds, _| {
+        let run = runs[i];
+        match registry.completion(run) {
+            Some((completion, _)) if status.success() => {
+                summary.complete += 1;
+                let score = completion.score.map_or("-".into(), |s| format!("{s:.1}"));
+                format!("run {} complete: score {score} ({seconds:.0} s)", run.index)
+            }
+            _ => {
+                summary.failed.push(run.index);
+                let log = log_of(run);
+                format!(
+                    "run {} did not complete ({status}); log {}\n{}",
+                    run.index,
+                    log.display(),
+                    crate::run_one::last_lines(&log, 4)
+                )
             }
         }
-    }
+    })?;
     Ok(summary)
 }
 

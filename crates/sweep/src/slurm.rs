@@ -18,8 +18,11 @@ pub struct ScriptInput<'a> {
     pub resources: &'a Resources,
     /// This coinbench binary, by absolute path: array tasks run it on the nodes.
     pub exe: &'a Path,
-    /// The submission directory (frozen spec, run map, logs).
-    pub submission_dir: &'a Path,
+    /// What each task runs: `exe` with these arguments, then the task's array index
+    /// (`sweep run-one DIR --index`, `regress … --entry`).
+    pub task_args: &'a [String],
+    /// Where each task's output goes (`%A_%a.out`).
+    pub log_dir: &'a Path,
     /// `COINBENCH_RESULTS` for the tasks, so they write where the submitter reads.
     pub results_dir: &'a Path,
 }
@@ -50,16 +53,14 @@ pub fn array_script(input: &ScriptInput) -> String {
     for option in &r.sbatch {
         lines.push(format!("#SBATCH {option}"));
     }
-    lines.push(format!("#SBATCH --output={}/logs/%A_%a.out", input.submission_dir.display()));
+    lines.push(format!("#SBATCH --output={}/%A_%a.out", input.log_dir.display()));
     lines.push(String::new());
-    lines.push("# One array task = one run of the sweep: the index is the run's place in spec.json.".into());
+    lines.push("# One array task per index: the command gets its index as the last argument.".into());
     lines.push("set -euo pipefail".into());
     lines.push(format!("export COINBENCH_RESULTS={}", shell_quote(&input.results_dir.display().to_string())));
-    lines.push(format!(
-        "exec {} sweep run-one {} --index \"$SLURM_ARRAY_TASK_ID\"",
-        shell_quote(&input.exe.display().to_string()),
-        shell_quote(&input.submission_dir.display().to_string())
-    ));
+    let mut command = vec![shell_quote(&input.exe.display().to_string())];
+    command.extend(input.task_args.iter().map(|a| shell_quote(a)));
+    lines.push(format!("exec {} \"$SLURM_ARRAY_TASK_ID\"", command.join(" ")));
     lines.push(String::new());
     lines.join("\n")
 }
@@ -139,6 +140,23 @@ pub fn queued_tasks(job_ids: &[String]) -> Result<BTreeMap<(String, usize), Stri
         tasks.extend(array_task_lines(&String::from_utf8_lossy(&out.stdout)));
     }
     Ok(tasks)
+}
+
+/// Blocks until every task of the array job `job` has left Slurm's queue, saying so
+/// whenever the count of tasks still queued or running changes.
+pub fn wait_for_array(job: &str) -> Result<()> {
+    let mut last = None;
+    loop {
+        let left = queued_tasks(&[job.to_string()])?.len();
+        if last != Some(left) {
+            eprintln!("slurm job {job}: {left} array tasks queued or running");
+            last = Some(left);
+        }
+        if left == 0 {
+            return Ok(());
+        }
+        std::thread::sleep(std::time::Duration::from_secs(1));
+    }
 }
 
 /// `sacct`'s final states of some array jobs' tasks, or why sacct cannot say
