@@ -10,7 +10,9 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 use clap::Args;
-use coinbench_report::history::{append_night, history_path, load_history, CheckpointEvaluation, HistoryTable, NightRecord};
+use coinbench_report::history::{
+    append_night, history_path, load_history, CheckpointEvaluation, HistoryTable, NightRecord,
+};
 use coinbench_report::junit::write_junit;
 use coinbench_report::nightly_report::write_report;
 use coinbench_report::regress::{Baseline, BaselineEntry, Report, Thresholds};
@@ -105,8 +107,7 @@ impl RegressArgs {
             },
             Launcher::Slurm => Launch::Slurm { sbatch: self.sbatch.clone() },
         };
-        let evaluations =
-            evaluate_all(&baseline_path, &baseline, &launch, self.allow_device_change || self.update)?;
+        let evaluations = evaluate_all(&baseline_path, &baseline, &launch, self.allow_device_change || self.update)?;
         for note in evaluations.iter().flat_map(|e| &e.notes) {
             eprintln!("warning: {note}");
         }
@@ -175,7 +176,8 @@ impl RegressArgs {
             println!("JUnit XML written to {}", file.display());
         }
         if let Some(dir) = &self.report {
-            let md = write_report(dir, report, &nights).with_context(|| format!("writing the report in {}", dir.display()))?;
+            let md = write_report(dir, report, &nights)
+                .with_context(|| format!("writing the report in {}", dir.display()))?;
             println!("morning report written to {}", md.display());
         }
         Ok(())

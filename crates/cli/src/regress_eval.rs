@@ -182,7 +182,9 @@ pub fn evaluate_all(
                 })
                 .collect();
             eprintln!("local launcher: {n} checkpoints, {} at a time", (*jobs).clamp(1, n.max(1)));
-            run_tasks(tasks, *jobs, 0, |i, status, seconds, _| format!("checkpoint {i} evaluated ({status}, {seconds:.0} s)"))?;
+            run_tasks(tasks, *jobs, 0, |i, status, seconds, _| {
+                format!("checkpoint {i} evaluated ({status}, {seconds:.0} s)")
+            })?;
         }
         Launch::Slurm { sbatch } => {
             let resources = Resources {

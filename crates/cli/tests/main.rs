@@ -6,6 +6,7 @@ mod cli;
 mod commands;
 mod common;
 mod metrics;
+mod nightly;
 mod resume;
 mod sweep;
 mod train_memory;

@@ -23,7 +23,7 @@ fn spec() -> PathBuf {
 
 /// The sweep's first task: the one cancelled under Slurm, run by the local launcher and
 /// failed on purpose.
-const FIRST_TASK: &str = "dmc-walker-stand";
+pub(crate) const FIRST_TASK: &str = "dmc-walker-stand";
 
 /// The result file of one of the sweep's runs under `results`.
 fn result_file(results: &Path, task: &str, seed: u64) -> PathBuf {
@@ -46,7 +46,7 @@ fn ok(output: Output, what: &str) -> String {
 
 /// A fresh results directory inside target/ (array tasks on a real cluster run on
 /// other nodes; the target directory is where a shared filesystem is likeliest).
-fn fresh_dir(name: &str) -> PathBuf {
+pub(crate) fn fresh_dir(name: &str) -> PathBuf {
     let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join(name);
     if dir.exists() {
         std::fs::remove_dir_all(&dir).unwrap();
@@ -83,7 +83,7 @@ fn slurm(program: &str, args: &[&str]) -> String {
     ok(out, program)
 }
 
-fn require_slurm() {
+pub(crate) fn require_slurm() {
     let answers = Command::new("sinfo").args(["-h", "-o", "%T"]).output().is_ok_and(|o| o.status.success());
     assert!(
         answers,
@@ -258,7 +258,7 @@ fn sha256_file(path: &Path) -> String {
 /// The local launcher on the sweep's first task (both seeds: a pool of two runs at a
 /// time, the smallest grid that shows both launchers give the same runs), after the
 /// Slurm sweep (not beside it: 2 cores). Returns the results directory and the spec.
-fn local_sweep() -> &'static (PathBuf, PathBuf) {
+pub(crate) fn local_sweep() -> &'static (PathBuf, PathBuf) {
     static LOCAL: OnceLock<(PathBuf, PathBuf)> = OnceLock::new();
     LOCAL.get_or_init(|| {
         slurm_sweep();

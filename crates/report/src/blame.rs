@@ -74,11 +74,7 @@ pub fn blame(history: &[NightRecord], tonight: &NightRecord, checkpoint: &Path) 
             then: text(commit(then, night).as_deref()),
             now: text(commit(now, tonight).as_deref()),
         },
-        Change {
-            what: "demo set".into(),
-            then: text(then.demo_set.as_deref()),
-            now: text(now.demo_set.as_deref()),
-        },
+        Change { what: "demo set".into(), then: text(then.demo_set.as_deref()), now: text(now.demo_set.as_deref()) },
     ];
     changes.extend(provenance_changes(then.provenance.as_ref(), now.provenance.as_ref()));
     changes.retain(|c| c.then != c.now);

@@ -14,12 +14,11 @@ use coinbench_core::write_atomic;
 
 use crate::regress::{Outcome, Report, ReportRow};
 
-/// The failure message of a regressed row: scores, Δ and its one-sided bounds.
-pub fn regression_message(row: &ReportRow, confidence: f64) -> String {
+/// What a row's test case says: scores, Δ and its one-sided bounds (or why it has none).
+pub fn regression_message(row: &ReportRow) -> String {
     let Some(v) = &row.verdict else { return row.error.clone().unwrap_or_default() };
     format!(
-        "{} {}: {:.1} tonight against {:.1} in the baseline, Δ {:+.1} with interval [{:+.1}, {:+.1}] \
-         (one-sided {}%, {})",
+        "{} {}: {:.1} tonight against {:.1} in the baseline, Δ {:+.1} with interval [{:+.1}, {:+.1}] ({})",
         row.task,
         row.metric.name(),
         v.current_score,
@@ -27,17 +26,16 @@ pub fn regression_message(row: &ReportRow, confidence: f64) -> String {
         v.delta,
         v.delta_low,
         v.delta_high,
-        confidence * 100.0,
         v.method
     )
 }
 
-fn testcase(w: &mut Writer<Vec<u8>>, row: &ReportRow, confidence: f64) -> std::io::Result<()> {
+fn testcase(w: &mut Writer<Vec<u8>>, row: &ReportRow) -> std::io::Result<()> {
     let name = row.checkpoint.display().to_string();
     let classname = format!("coinbench.regress.{}", row.task);
     let element = w.create_element("testcase").with_attribute(("classname", classname.as_str()));
     let element = element.with_attribute(("name", name.as_str()));
-    let message = regression_message(row, confidence);
+    let message = regression_message(row);
     match row.outcome() {
         Outcome::Pass | Outcome::Improved => {
             let said = format!("{}: {message}", row.outcome().as_str());
@@ -88,9 +86,7 @@ pub fn junit_xml(report: &Report) -> anyhow::Result<String> {
                 .with_attribute(("failures", failures.as_str()))
                 .with_attribute(("errors", errors.as_str()))
                 .with_attribute(("timestamp", report.created.as_str()))
-                .write_inner_content(|w| {
-                    report.rows.iter().try_for_each(|row| testcase(w, row, report.thresholds.confidence))
-                })?;
+                .write_inner_content(|w| report.rows.iter().try_for_each(|row| testcase(w, row)))?;
             Ok(())
         })?;
     let mut text = String::from_utf8(w.into_inner()).context("the JUnit XML is UTF-8")?;

@@ -71,10 +71,16 @@ impl TrendChart {
     fn legend(&self) -> Vec<LegendEntry> {
         let [score, interval, baseline, regressed] = self.labels();
         vec![
-            LegendEntry::new(score, Glyph::Line { colour: score_colour(), width: 2, marker: Some(marker(0)), dashed: false }),
+            LegendEntry::new(
+                score,
+                Glyph::Line { colour: score_colour(), width: 2, marker: Some(marker(0)), dashed: false },
+            ),
             LegendEntry::new(interval, Glyph::Swatch(score_colour().mix(0.2))),
             LegendEntry::new(baseline, Glyph::Line { colour: BASELINE_COLOUR, width: 2, marker: None, dashed: true }),
-            LegendEntry::new(regressed, Glyph::Line { colour: REGRESSED_COLOUR, width: 2, marker: Some(Marker::Cross), dashed: false }),
+            LegendEntry::new(
+                regressed,
+                Glyph::Line { colour: REGRESSED_COLOUR, width: 2, marker: Some(Marker::Cross), dashed: false },
+            ),
         ]
     }
 }
@@ -112,14 +118,22 @@ impl Figure for TrendChart {
         let lower = self.nights.iter().rev().flat_map(|n| [(n.0 + widen, n.2 .0), (n.0 - widen, n.2 .0)]);
         let band: Vec<(f64, f64)> = upper.chain(lower).collect();
         chart.draw_series(std::iter::once(Polygon::new(band, score_colour().mix(0.2).filled()))).map_err(plot_error)?;
-        chart
-            .draw_series(DashedLineSeries::new(self.baseline.iter().copied(), 9, 5, BASELINE_COLOUR.stroke_width(2)))
-            .map_err(plot_error)?;
         let regressed: Vec<(f64, f64)> =
             self.nights.iter().filter(|n| n.3 == Outcome::Regressed).map(|n| (n.0, n.1)).collect();
         let scores = self.nights.iter().map(|n| (n.0, n.1)).collect();
-        let line = Line { points: scores, colour: score_colour(), width: 2, marker: Some(marker(0)), marker_every: (1, 0), dodge: 0 };
+        let line = Line {
+            points: scores,
+            colour: score_colour(),
+            width: 2,
+            marker: Some(marker(0)),
+            marker_every: (1, 0),
+            dodge: 0,
+        };
         draw_lines(&mut chart, &[line])?;
+        // The baseline dashed over the score, which shows in its gaps where they coincide.
+        chart
+            .draw_series(DashedLineSeries::new(self.baseline.iter().copied(), 9, 5, BASELINE_COLOUR.stroke_width(2)))
+            .map_err(plot_error)?;
         chart
             .draw_series(regressed.into_iter().map(|p| Cross::new(p, 7, REGRESSED_COLOUR.stroke_width(3))))
             .map_err(plot_error)?;

@@ -37,12 +37,29 @@ fn setup_error(what: &str) -> PyBridgeError {
     ))
 }
 
+/// The installation the venv was made from (`home` of its pyvenv.cfg, less `bin`): where
+/// the linked libpython's standard library is. Without it the embedded interpreter takes
+/// its home from the first `python3` on PATH, which under cron's or systemd's bare PATH
+/// is the system's, whose compiled modules (datetime) the venv's numpy cannot use.
+fn venv_base_prefix() -> Option<std::path::PathBuf> {
+    let cfg = std::fs::read_to_string(paths::venv().join("pyvenv.cfg")).ok()?;
+    let home = cfg.lines().find_map(|line| {
+        let (key, value) = line.split_once('=')?;
+        (key.trim() == "home").then(|| std::path::PathBuf::from(value.trim()))
+    })?;
+    home.parent().map(std::path::Path::to_path_buf)
+}
+
 static READY: OnceLock<Result<(), String>> = OnceLock::new();
 
 fn initialise() -> Result<(), String> {
     if std::env::var_os("MUJOCO_GL").is_none() {
         // SAFETY: called once, before the interpreter (or any other thread of ours) reads the environment.
         unsafe { std::env::set_var("MUJOCO_GL", "egl") };
+    }
+    if let (None, Some(home)) = (std::env::var_os("PYTHONHOME"), venv_base_prefix()) {
+        // SAFETY: as above, before the interpreter or another thread of ours reads the environment.
+        unsafe { std::env::set_var("PYTHONHOME", home) };
     }
     let site = paths::site_packages();
     if !site.is_dir() {

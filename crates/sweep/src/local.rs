@@ -105,7 +105,10 @@ pub fn run_tasks(
             let slot = slots.swap_remove(s);
             free_gpus.extend(slot.gpus);
             done += 1;
-            eprintln!("[{done}/{total} done] {}", finished(slot.task, status, slot.started.elapsed().as_secs_f64(), done));
+            eprintln!(
+                "[{done}/{total} done] {}",
+                finished(slot.task, status, slot.started.elapsed().as_secs_f64(), done)
+            );
         }
     }
     Ok(())
