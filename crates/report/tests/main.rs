@@ -2,6 +2,7 @@
 //! crate graph are linked once (each module was a binary of its own).
 
 mod common;
+mod nightly;
 mod plots;
 mod regress;
 mod tables;

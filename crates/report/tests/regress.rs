@@ -113,9 +113,14 @@ fn baseline_round_trip_update_and_report() {
     assert!(report.failed());
     assert!(report.to_string().contains("ERROR: checkpoint not found"));
 
-    // --update records the new scores for the same checkpoints, seeds and episodes.
-    let updated = loaded.updated(&[successes(20, 25), returns(75.0)]).unwrap();
+    // --update records the new scores for the same checkpoints, seeds and episodes, and
+    // the device each was measured on (kept where the evaluation did not say).
+    let updated = loaded.updated(&[(successes(20, 25), Some("Cuda(0)".into())), (returns(75.0), None)]).unwrap();
     assert_eq!(updated.entries[0].score, 80.0);
+    assert_eq!(
+        (updated.entries[0].device.as_deref(), &updated.entries[1].device),
+        (Some("Cuda(0)"), &loaded.entries[1].device)
+    );
     assert_eq!(updated.entries[0].seeds, loaded.entries[0].seeds);
     updated.save(&path).unwrap();
     assert_eq!(Baseline::load(&path).unwrap().entries[1].score, 75.0);
