@@ -101,7 +101,7 @@ tables: build
 	$(BIN) tables
 
 nightly: build
-	$(BIN) regress --baseline results/baselines/nightly.json
+	$(BIN) regress --baseline results/baselines/nightly.json --report results/nightly --junit results/nightly/junit.xml
 
 ## bench: each prints ratios against a baseline measured in the same run (results/bench/*.json)
 bench: build
