@@ -141,12 +141,14 @@ impl Sweep {
         let gets_gpus = options.device.wants_gpus() && slurm_gets_gpus(&frozen.resources);
         let device = options.device.run_device(gets_gpus, "the sweep's runs ask Slurm for no GPU")?;
         let script_for = |dir: &Path| {
+            let task_args = ["sweep".to_string(), "run-one".into(), dir.display().to_string(), "--index".into()];
             array_script(&ScriptInput {
                 job_name: &format!("coinbench-{}", self.spec.name),
                 indices: &indices,
                 resources: &frozen.resources,
                 exe: &options.exe,
-                submission_dir: dir,
+                task_args: &task_args,
+                log_dir: &dir.join("logs"),
                 results_dir: &options.results_dir,
                 device,
             })

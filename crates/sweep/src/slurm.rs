@@ -18,12 +18,15 @@ pub struct ScriptInput<'a> {
     pub resources: &'a Resources,
     /// This coinbench binary, by absolute path: array tasks run it on the nodes.
     pub exe: &'a Path,
-    /// The submission directory (frozen spec, run map, logs).
-    pub submission_dir: &'a Path,
+    /// What each task runs: `exe` with these arguments, then the task's array index
+    /// (`sweep run-one DIR --index`, `regress … --entry`).
+    pub task_args: &'a [String],
+    /// Where each task's output goes (`%A_%a.out`).
+    pub log_dir: &'a Path,
     /// `COINBENCH_RESULTS` for the tasks, so they write where the submitter reads.
     pub results_dir: &'a Path,
-    /// The runs' `--device`: `cuda:0` of the GPUs `--gres` gives each task, or `cpu`
-    /// (then no `--gres` line: a run on the CPU holds no GPU).
+    /// The tasks' `--device` (given before `task_args`): `cuda:0` of the GPUs `--gres`
+    /// gives each task, or `cpu` (then no `--gres` line: a task on the CPU holds no GPU).
     pub device: &'a str,
 }
 
@@ -59,18 +62,15 @@ pub fn array_script(input: &ScriptInput) -> String {
     for option in &r.sbatch {
         lines.push(format!("#SBATCH {option}"));
     }
-    lines.push(format!("#SBATCH --output={}/logs/%A_%a.out", input.submission_dir.display()));
+    lines.push(format!("#SBATCH --output={}/%A_%a.out", input.log_dir.display()));
     lines.push(String::new());
-    lines.push("# One array task = one run of the sweep: the index is the run's place in spec.json.".into());
-    lines.push("# Slurm sets CUDA_VISIBLE_DEVICES to the task's --gres GPUs: the run's cuda:0 is the first.".into());
+    lines.push("# One array task per index: the command gets its index as the last argument.".into());
+    lines.push("# Slurm sets CUDA_VISIBLE_DEVICES to the task's --gres GPUs: the task's cuda:0 is the first.".into());
     lines.push("set -euo pipefail".into());
     lines.push(format!("export COINBENCH_RESULTS={}", shell_quote(&input.results_dir.display().to_string())));
-    lines.push(format!(
-        "exec {} sweep run-one {} --index \"$SLURM_ARRAY_TASK_ID\" --device {}",
-        shell_quote(&input.exe.display().to_string()),
-        shell_quote(&input.submission_dir.display().to_string()),
-        input.device
-    ));
+    let mut command = vec![shell_quote(&input.exe.display().to_string()), "--device".into(), input.device.into()];
+    command.extend(input.task_args.iter().map(|a| shell_quote(a)));
+    lines.push(format!("exec {} \"$SLURM_ARRAY_TASK_ID\"", command.join(" ")));
     lines.push(String::new());
     lines.join("\n")
 }
@@ -152,6 +152,23 @@ pub fn queued_tasks(job_ids: &[String]) -> Result<BTreeMap<(String, usize), Stri
     Ok(tasks)
 }
 
+/// Blocks until every task of the array job `job` has left Slurm's queue, saying so
+/// whenever the count of tasks still queued or running changes.
+pub fn wait_for_array(job: &str) -> Result<()> {
+    let mut last = None;
+    loop {
+        let left = queued_tasks(&[job.to_string()])?.len();
+        if last != Some(left) {
+            eprintln!("slurm job {job}: {left} array tasks queued or running");
+            last = Some(left);
+        }
+        if left == 0 {
+            return Ok(());
+        }
+        std::thread::sleep(std::time::Duration::from_secs(1));
+    }
+}
+
 /// `sacct`'s final states of some array jobs' tasks, or why sacct cannot say
 /// (a cluster without accounting storage answers so).
 pub fn accounted_tasks(job_ids: &[String]) -> Result<BTreeMap<(String, usize), String>, String> {
@@ -212,22 +229,24 @@ mod tests {
             sbatch: Vec::new(),
         };
         assert!(slurm_gets_gpus(&resources));
+        let task_args = ["sweep".to_string(), "run-one".into(), "/s".into(), "--index".into()];
         let script = |device| {
             array_script(&ScriptInput {
                 job_name: "j",
                 indices: &[0, 1],
                 resources: &resources,
                 exe: Path::new("/bin/coinbench"),
-                submission_dir: Path::new("/s"),
+                task_args: &task_args,
+                log_dir: Path::new("/s/logs"),
                 results_dir: Path::new("/r"),
                 device,
             })
         };
         let gpu = script("cuda:0");
         assert!(gpu.contains("#SBATCH --gres=gpu:1\n"), "{gpu}");
-        assert!(gpu.contains("run-one /s --index \"$SLURM_ARRAY_TASK_ID\" --device cuda:0\n"), "{gpu}");
+        assert!(gpu.contains("exec /bin/coinbench --device cuda:0 sweep run-one /s --index \"$SLURM_ARRAY_TASK_ID\"\n"), "{gpu}");
         let cpu = script("cpu");
-        assert!(!cpu.contains("#SBATCH --gres") && cpu.contains("--device cpu\n"), "{cpu}");
+        assert!(!cpu.contains("#SBATCH --gres") && cpu.contains("--device cpu sweep run-one"), "{cpu}");
         assert!(!slurm_gets_gpus(&Resources { gpus: 0, ..resources.clone() }));
     }
 
