@@ -1,7 +1,7 @@
 //! `coinbench doctor` (`make doctor`): what this machine gives the harness, checked one
 //! line at a time — library versions, CUDA, the OpenGL implementation MuJoCo renders
 //! with, cores and threads, one env per domain (reset, step and render, timed), and the
-//! free disk the demo stores need. Each line is OK or names the problem and its fix;
+//! free disk the demo stores need, and the public demo sets imported. Each line is OK or names the problem and its fix;
 //! the exit status is 1 when any line is a problem.
 
 use std::time::Instant;
@@ -60,6 +60,7 @@ impl DoctorArgs {
         checks.push(threads());
         checks.extend(DOMAIN_TASKS.iter().map(|task| domain(task)));
         checks.push(disk());
+        checks.push(demo_sets());
         if self.json {
             println!("{}", serde_json::to_string_pretty(&checks)?);
         } else {
@@ -233,6 +234,43 @@ fn disk() -> Check {
         Check::ok("disk", detail).with_note(format!("not enough for the paper preset's stores: {larger_disk}"))
     } else {
         Check::ok("disk", detail)
+    }
+}
+
+/// The public demo sets imported (`coinbench demos fetch cortexbench`): per suite, the
+/// tasks whose store is there, and the archive and sha256 they were imported from.
+fn demo_sets() -> Check {
+    use coinbench_demos::demo_set::{fetch_command, DemoSetFile, ImportRecord};
+    let set = coinbench_core::DemoSet::Cortexbench;
+    let file = match DemoSetFile::load(set) {
+        Ok(file) => file,
+        Err(e) => return Check::problem("demo sets", format!("{e:#}"), "restore envs/demo_sets/ from the checkout"),
+    };
+    let mut imported = Vec::new();
+    let mut incomplete = Vec::new();
+    for (suite, facts) in &file.suites {
+        let Some(record) = ImportRecord::read(set, *suite) else { continue };
+        let present: Vec<&str> =
+            facts.pickles.keys().filter(|t| paths::demo_set_dir(set.name(), t).is_dir()).map(String::as_str).collect();
+        let archive = std::path::Path::new(&record.archive).file_name().unwrap_or_default().to_string_lossy();
+        let sha = record.archive_sha256.as_deref().map_or("an unpacked folder".into(), |s| format!("sha256 {s}"));
+        imported.push(format!("{suite} {}/{} tasks ({archive}, {sha})", present.len(), facts.pickles.len()));
+        if present.len() < facts.pickles.len() {
+            incomplete.push(fetch_command(set, *suite));
+        }
+    }
+    if imported.is_empty() {
+        let detail = format!(
+            "CortexBench's sets: none imported under {} (presets train on the harness's own demos unless \
+             `demo_set` is `cortexbench`)",
+            paths::results_dir().join("demo-sets").display()
+        );
+        return Check::ok("demo sets", detail);
+    }
+    let check = Check::ok("demo sets", format!("CortexBench's: {}", imported.join("; ")));
+    match incomplete.is_empty() {
+        true => check,
+        false => check.with_note(format!("some tasks are missing: {}", incomplete.join(", "))),
     }
 }
 

@@ -381,6 +381,8 @@ pub enum DemosCommand {
         #[arg(value_name = "PICKLE")]
         pickle: PathBuf,
     },
+    /// Import a public demo set: CortexBench's (one zip per suite), every task of it.
+    Fetch(crate::cmd_demo_sets::FetchArgs),
     /// Show what a store holds; --verify checks every checksum.
     Inspect {
         /// Task id (its store under the preset), or a store directory.
@@ -412,10 +414,19 @@ impl DemosCommand {
                 let preset = Preset::named(&store.preset)?;
                 let spec = TaskSpec::load(&store.task)?;
                 let preset = preset.for_task(&spec)?;
+                anyhow::ensure!(
+                    preset.demo_set.is_generated(),
+                    "the preset `{}` trains on {}'s set, which is imported whole: `coinbench demos fetch {} --from \
+                     PATH`",
+                    preset.name,
+                    preset.demo_set.display_name(),
+                    preset.demo_set
+                );
                 let dir = demos_dir(&preset, &spec.id);
                 let store = coinbench_demos::import::import_demos(&dir, &preset.task(&spec), &preset.render, &pickle)?;
                 println!("{}", inspect(&store));
             }
+            DemosCommand::Fetch(args) => args.run()?,
             DemosCommand::Inspect { task, preset, verify, json } => {
                 let preset = Preset::named(&preset)?;
                 let dir =

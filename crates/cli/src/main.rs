@@ -8,6 +8,7 @@ mod cmd_analyze;
 mod cmd_bench;
 mod cmd_bench_gpu;
 mod cmd_bench_model;
+mod cmd_demo_sets;
 mod cmd_doctor;
 mod cmd_experts;
 mod cmd_models;
@@ -82,7 +83,7 @@ enum Command {
     Train(cmd_run::TrainArgs),
     /// Evaluate a saved checkpoint.
     Evaluate(cmd_run::EvaluateArgs),
-    /// Expert demonstrations: generate, import, inspect.
+    /// Expert demonstrations: generate, import, fetch a public set, inspect.
     #[command(subcommand)]
     Demos(cmd_run::DemosCommand),
     /// The experts behind demo generation: train (SAC) and score them.

@@ -5,6 +5,7 @@ mod analyze;
 mod cli;
 mod commands;
 mod common;
+mod demo_sets;
 mod metrics;
 mod resume;
 mod sweep;

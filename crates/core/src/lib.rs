@@ -17,5 +17,5 @@ pub mod weights;
 pub use files::{f32s_from_le, format_utc, sha256_of_file, slugify, utc_timestamp, write_atomic, write_atomic_with};
 pub use render::RenderSettings;
 pub use spec::{all_tasks, DemoKeep, EvalInitialStates, SuccessRule, TaskSpec};
-pub use vocab::{Domain, Metric, Strategy};
+pub use vocab::{DemoSet, Domain, Metric, Strategy};
 pub use weights::Weights;

@@ -89,6 +89,8 @@ pub fn results_dir() -> PathBuf {
 //
 // results/
 //   demos/<demos-preset>/<task>/                 demo stores
+//   demo-sets/<set>/<task>/                      imported public demo sets (CortexBench's)
+//   demo-sets/<set>/<suite>.json                 what each import of a suite took
 //   runs/<preset>/<task>/<row>/seed<S>.json      result files
 //   checkpoints/<preset>/<task>/<row>/seed<S>/   best checkpoint (and seed<S>-resume/)
 //   checkpoints/experts/<task>.resume.safetensors
@@ -115,6 +117,18 @@ pub fn logs_dir_of(slot: &Path) -> PathBuf {
 /// `results/demos/<demos-preset>/<task>`: the demo store a preset's runs of a task use.
 pub fn demos_dir(demos_preset: &str, task: &str) -> PathBuf {
     results_dir().join("demos").join(demos_preset).join(task)
+}
+
+/// `results/demo-sets/<set>/<task>`: the store of a task imported from a public demo set,
+/// which every preset with `demo_set: <set>` reads.
+pub fn demo_set_dir(set: &str, task: &str) -> PathBuf {
+    results_dir().join("demo-sets").join(set).join(task)
+}
+
+/// `results/demo-sets/<set>/<suite>.json`: the record of a suite's import (the archive,
+/// its sha256, each task's store).
+pub fn demo_set_record(set: &str, suite: &str) -> PathBuf {
+    results_dir().join("demo-sets").join(set).join(format!("{suite}.json"))
 }
 
 /// `results/runs`: result files, at `run_slot(...)` + `.json`.

@@ -119,6 +119,45 @@ impl std::str::FromStr for Strategy {
     }
 }
 
+/// Which demonstrations a preset's runs train on (the preset setting `demo_set`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum DemoSet {
+    /// The harness's own, made on first use by each task's expert.
+    #[default]
+    Generated,
+    /// CortexBench's released sets (three zips), imported with `coinbench demos fetch cortexbench`.
+    Cortexbench,
+}
+
+impl DemoSet {
+    /// The name presets and files use: `generated`, `cortexbench`.
+    pub fn name(self) -> &'static str {
+        match self {
+            DemoSet::Generated => "generated",
+            DemoSet::Cortexbench => "cortexbench",
+        }
+    }
+
+    /// Whose demos they are, as messages and tables name them.
+    pub fn display_name(self) -> &'static str {
+        match self {
+            DemoSet::Generated => "the harness's",
+            DemoSet::Cortexbench => "CortexBench",
+        }
+    }
+
+    pub fn is_generated(&self) -> bool {
+        *self == DemoSet::Generated
+    }
+}
+
+impl fmt::Display for DemoSet {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
 /// The candidate closest to a mistyped `given` (fewest single-character edits, case
 /// ignored), if it is close enough to be what was meant: at most a third of its length away.
 pub fn nearest<'a, S: AsRef<str>>(given: &str, candidates: &'a [S]) -> Option<&'a str> {

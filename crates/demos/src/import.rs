@@ -9,26 +9,15 @@ use anyhow::{bail, Context, Result};
 use coinbench_core::protocol::center_crop;
 use coinbench_core::{Domain, RenderSettings, SuccessRule, TaskSpec};
 
-use crate::store::{DemoMeta, DemoSource, DemoStore, DemoWriter, EpisodeData, ExpertInfo};
+use crate::store::{DemoMeta, DemoSource, DemoStore, DemoWriter, EpisodeData, ExpertInfo, SetOrigin};
 
 /// Imports a CortexBench pickle as the demo store `dir` of `spec` (the task as the
 /// preset runs it). The pickle's images must have been rendered the way the preset
 /// evaluates (camera, 256×256), with `render`.
 pub fn import_demos(dir: &Path, spec: &TaskSpec, render: &RenderSettings, pickle: &Path) -> Result<DemoStore> {
     anyhow::ensure!(!dir.exists(), "{} already exists; remove it to import again", dir.display());
-    let import = ImportSpec {
-        task: spec.id.clone(),
-        domain: spec.domain,
-        frame_size: coinbench_core::protocol::CROP,
-        proprio: ProprioSource::cortexbench(spec.domain),
-        action_dim: spec.action_dim,
-        proprio_dim: spec.proprio.dim,
-        render: render.describe(spec),
-        success_rule: spec.success_rule,
-        expert_name: "cortexbench".into(),
-    };
     std::fs::create_dir_all(dir.parent().context("demo dir has a parent")?)?;
-    import_cortexbench(pickle, &import, dir)
+    import_cortexbench(pickle, &ImportSpec::for_task(spec, render), dir)
 }
 
 /// Where a CortexBench path keeps the domain's proprio.
@@ -85,6 +74,32 @@ pub struct ImportSpec {
     /// return-scored task's episodes are recorded as not successful).
     pub success_rule: SuccessRule,
     pub expert_name: String,
+    /// Keep only the first `first` paths, as CortexBench's `train_loop.py` does with
+    /// `demo_paths[:num_demos]` (None: every path of the pickle).
+    pub first: Option<usize>,
+    /// The public set the pickle belongs to, recorded in the store.
+    pub set: Option<SetOrigin>,
+}
+
+impl ImportSpec {
+    /// What a CortexBench pickle of `spec`'s task (as the preset runs it) is imported as:
+    /// 224×224 frames (the crop), the suite's proprio key, `render` recorded as the
+    /// settings the frames correspond to.
+    pub fn for_task(spec: &TaskSpec, render: &RenderSettings) -> ImportSpec {
+        ImportSpec {
+            task: spec.id.clone(),
+            domain: spec.domain,
+            frame_size: coinbench_core::protocol::CROP,
+            proprio: ProprioSource::cortexbench(spec.domain),
+            action_dim: spec.action_dim,
+            proprio_dim: spec.proprio.dim,
+            render: render.describe(spec),
+            success_rule: spec.success_rule,
+            expert_name: "cortexbench".into(),
+            first: None,
+            set: None,
+        }
+    }
 }
 
 /// A path's T×H×W×3 images as `size`×`size` frames: as they are, or centre-cropped
@@ -108,7 +123,7 @@ fn frames_at_size<'a>(images: &'a [u8], shape: &[usize], size: usize, path: &str
 fn imported_meta(spec: &ImportSpec, pickle: &str, action_dim: usize) -> DemoMeta {
     let size = spec.frame_size;
     let expert = ExpertInfo { name: spec.expert_name.clone(), quality: serde_json::Value::Null, weights_sha256: None };
-    let source = DemoSource::Imported { from: pickle.to_string() };
+    let source = DemoSource::Imported { from: pickle.to_string(), set: spec.set.clone() };
     DemoMeta::new(
         &spec.task,
         spec.domain,
@@ -123,8 +138,14 @@ fn imported_meta(spec: &ImportSpec, pickle: &str, action_dim: usize) -> DemoMeta
 
 /// What an import records in place of an expert's quality: the pickle's episodes, how
 /// many succeeded, and where their proprio was read.
-fn import_record(episodes: usize, successful: usize, proprio: std::collections::BTreeSet<String>) -> serde_json::Value {
+fn import_record(
+    paths_in_pickle: usize,
+    episodes: usize,
+    successful: usize,
+    proprio: std::collections::BTreeSet<String>,
+) -> serde_json::Value {
     serde_json::json!({
+        "paths_in_pickle": paths_in_pickle,
         "episodes": episodes,
         "successful": successful,
         "success_rate": successful as f64 / episodes as f64,
@@ -152,7 +173,16 @@ pub fn import_cortexbench(pickle: &Path, spec: &ImportSpec, out: &Path) -> Resul
     let imported = coinbench_sim::python::with_python(|py| -> PyResult<Result<DemoStore>> {
         let module = py.import("coinbench_envs.importers")?;
         let paths = module.call_method1("load_paths", (pickle_text.as_str(),))?;
-        let count: usize = paths.len()?;
+        let in_pickle: usize = paths.len()?;
+        let count = match spec.first {
+            Some(first) if first > in_pickle => {
+                return Ok(Err(anyhow::anyhow!(
+                    "{pickle_text} holds {in_pickle} paths, fewer than the {first} demos asked for"
+                )))
+            }
+            Some(first) => first,
+            None => in_pickle,
+        };
         let mut writer: Option<DemoWriter> = None;
         let mut successes_kept = 0usize;
         let mut proprio_read_from = std::collections::BTreeSet::new();
@@ -209,7 +239,7 @@ pub fn import_cortexbench(pickle: &Path, spec: &ImportSpec, out: &Path) -> Resul
         let Some(mut writer) = writer else {
             return Ok(Err(anyhow::anyhow!("{pickle_text} holds no paths")));
         };
-        writer.set_expert_quality(import_record(count, successes_kept, proprio_read_from));
+        writer.set_expert_quality(import_record(in_pickle, count, successes_kept, proprio_read_from));
         Ok(writer.finish())
     })?;
     imported

@@ -1,67 +1,13 @@
 //! CortexBench pickle import: a pickle written here in exactly CortexBench's layout.
 
-use std::path::Path;
-use std::process::Command;
-
 use coinbench_core::{Domain, SuccessRule};
 use coinbench_demos::import::{import_cortexbench, ImportSpec, ProprioSource};
 use coinbench_demos::store::{DemoSource, DemoStore};
 use serde_json::json;
 
-/// Pixel of image (t, y, x, c) in the pickle, before any crop.
-fn pixel(t: usize, y: usize, x: usize, c: usize) -> u8 {
-    ((t * 7 + y * 3 + x * 5 + c * 11) % 256) as u8
-}
-
-/// Writes a pickle of `lengths.len()` paths with `size × size` images, as CortexBench's
-/// `train_loop.py` reads them: `images`, `actions`, `rewards`, `observations`, and
-/// `env_infos` holding the proprio under `proprio_key` ("-": none), success flags and
-/// DMC's `internal_state`. `env_infos` is a dict of arrays (mjrl's stacked layout) or a
-/// list of per-step dicts.
-fn write_pickle(path: &Path, lengths: &[usize], size: usize, env_infos_as_list: bool, proprio_key: &str) {
-    let script = r#"
-import pickle, sys
-import numpy as np
-out, size, as_list, key = sys.argv[1], int(sys.argv[2]), sys.argv[3] == "1", sys.argv[4]
-lengths = [int(v) for v in sys.argv[5:]]
-paths = []
-for e, T in enumerate(lengths):
-    t, y, x, c = np.meshgrid(np.arange(T), np.arange(size), np.arange(size), np.arange(3), indexing="ij")
-    images = ((t * 7 + y * 3 + x * 5 + c * 11) % 256).astype(np.uint8)
-    actions = np.stack([np.arange(T) + 10 * e, -np.arange(T)], 1).astype(np.float64)
-    rewards = (np.arange(T) * 0.5 + e).astype(np.float64)
-    observations = np.tile(np.arange(39, dtype=np.float64), (T, 1)) + 100 * e + np.arange(T)[:, None]
-    qp = np.tile(np.arange(30, dtype=np.float64), (T, 1)) * 0.1 + np.arange(T)[:, None]
-    goal = np.arange(T) >= T - 3
-    if as_list:
-        env_infos = [{"success": float(goal[i]), "internal_state": observations[i]} for i in range(T)]
-        if key != "-":
-            for i in range(T):
-                env_infos[i][key] = qp[i]
-    else:
-        env_infos = {"goal_achieved": goal, "internal_state": observations}
-        if key != "-":
-            env_infos[key] = qp
-    path = {"images": images, "actions": actions, "rewards": rewards,
-            "observations": observations, "env_infos": env_infos}
-    if not as_list:
-        path["init_state_dict"] = {"qpos": observations[0, :30], "qvel": np.zeros(30)}
-    paths.append(path)
-with open(out, "wb") as f:
-    pickle.dump(paths, f)
-"#;
-    let status = Command::new(coinbench_core::paths::venv_python())
-        .arg("-c")
-        .arg(script)
-        .arg(path)
-        .arg(size.to_string())
-        .arg(if env_infos_as_list { "1" } else { "0" })
-        .arg(proprio_key)
-        .args(lengths.iter().map(|l| l.to_string()))
-        .status()
-        .expect("the venv's python runs");
-    assert!(status.success());
-}
+#[path = "support/cortexbench_pickles.rs"]
+mod cortexbench_pickles;
+use cortexbench_pickles::{pixel, write_pickle};
 
 fn spec(frame_size: usize, domain: Domain, proprio_dim: usize, rule: SuccessRule) -> ImportSpec {
     ImportSpec {
@@ -74,6 +20,8 @@ fn spec(frame_size: usize, domain: Domain, proprio_dim: usize, rule: SuccessRule
         render: json!({"camera": "vil_camera", "width": 256}),
         success_rule: rule,
         expert_name: "cortexbench".into(),
+        first: None,
+        set: None,
     }
 }
 
@@ -92,7 +40,7 @@ fn adroit_pickle_imports_with_centre_crop_and_cortexbenchs_proprio_key() {
     assert_eq!(meta.frame_shape, [8, 8, 3]);
     assert_eq!(meta.action_dim, 2);
     assert_eq!(meta.proprio_dim, 24);
-    assert!(matches!(&meta.source, DemoSource::Imported { from } if from.ends_with("pen.pickle")));
+    assert!(matches!(&meta.source, DemoSource::Imported { from, .. } if from.ends_with("pen.pickle")));
     assert_eq!(store.num_episodes(), 2);
     assert_eq!(store.num_frames(), 9);
     assert_eq!(meta.episodes[1].seed, 1);
@@ -183,4 +131,22 @@ fn images_smaller_than_the_store_are_refused() {
     let err = format!("{:#}", import_cortexbench(&pickle, &spec, &out).unwrap_err());
     assert!(err.contains("6×6") && err.contains("8×8"), "{err}");
     assert!(DemoStore::open(&out).is_err(), "no store is left behind");
+}
+
+/// CortexBench trains on `demo_paths[:num_demos]`: the first paths, in the pickle's order;
+/// a pickle with fewer than asked for is refused, leaving nothing.
+#[test]
+fn only_the_first_paths_are_kept_and_too_few_are_refused() {
+    let tmp = tempfile::tempdir().unwrap();
+    let pickle = tmp.path().join("walker.pickle");
+    write_pickle(&pickle, &[4, 3, 5], 8, false, "-");
+    let first_two = ImportSpec { first: Some(2), ..spec(8, Domain::Dmc, 0, SuccessRule::None) };
+    let store = import_cortexbench(&pickle, &first_two, &tmp.path().join("store")).unwrap();
+    let lengths: Vec<usize> = store.meta().episodes.iter().map(|e| e.len).collect();
+    assert_eq!(lengths, [4, 3]);
+    assert_eq!((store.meta().expert.quality["paths_in_pickle"].as_u64(), store.action(4)), (Some(3), &[10.0, 0.0][..]));
+    let four = ImportSpec { first: Some(4), ..first_two };
+    let err = format!("{:#}", import_cortexbench(&pickle, &four, &tmp.path().join("four")).unwrap_err());
+    assert!(err.contains("holds 3 paths, fewer than the 4 demos asked for"), "{err}");
+    assert!(!tmp.path().join("four").exists() && !tmp.path().join("four.partial").exists());
 }

@@ -205,7 +205,7 @@ fn recipe<'a>(
 #[test]
 fn an_imported_store_with_fewer_episodes_than_the_run_asks_for_is_refused() {
     let tmp = tempfile::tempdir().unwrap();
-    let imported = DemoMeta { source: DemoSource::Imported { from: "/data/pen.pickle".into() }, ..meta() };
+    let imported = DemoMeta { source: DemoSource::Imported { from: "/data/pen.pickle".into(), set: None }, ..meta() };
     let store = write_store_with(&tmp.path().join("demos"), &[2, 3, 2], imported);
     // Its expert and horizon are CortexBench's: not compared. Its size is.
     store.require_generated_like(&recipe(3, 500, DemoKeep::Successful, "sac", None), "paper").unwrap();

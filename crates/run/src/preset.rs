@@ -14,7 +14,7 @@ use std::collections::BTreeMap;
 use anyhow::{Context, Result};
 use coinbench_core::paths;
 use coinbench_core::protocol::{CROP, FRAME_SIZE, SEEDS};
-use coinbench_core::{RenderSettings, TaskSpec};
+use coinbench_core::{DemoSet, RenderSettings, TaskSpec};
 use coinbench_sim::Placement;
 use serde::{Deserialize, Serialize};
 
@@ -51,6 +51,12 @@ pub struct Preset {
     pub render: RenderSettings,
     /// Episodes in flight during evaluation; None = all of them at once.
     pub eval_envs: Option<usize>,
+    /// Which demos the runs train on: `generated` (the default: the harness's own, made on
+    /// first use) or `cortexbench` (CortexBench's released sets, imported with `coinbench
+    /// demos fetch cortexbench`; a run refuses to start without them). Left out of the
+    /// preset's record when `generated`, so results made before it existed keep their identity.
+    #[serde(default, skip_serializing_if = "DemoSet::is_generated")]
+    pub demo_set: DemoSet,
     /// The preset whose demo store this one uses: a preset file that changes
     /// nothing the demos depend on shares its base's demos.
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -103,7 +109,7 @@ fn settable_fields(fields: &serde_json::Map<String, serde_json::Value>) -> Vec<S
 }
 
 /// Settings the demo store is made with: changing one gives a preset its own demos.
-const DEMO_SETTINGS: [&str; 4] = ["demos", "horizon_cap", "dmc_action_repeat", "render"];
+const DEMO_SETTINGS: [&str; 5] = ["demos", "horizon_cap", "dmc_action_repeat", "render", "demo_set"];
 
 impl Preset {
     pub fn paper() -> Self {
@@ -121,6 +127,7 @@ impl Preset {
             dmc_action_repeat: None,
             render: RenderSettings::full(FRAME_SIZE),
             eval_envs: None,
+            demo_set: DemoSet::Generated,
             demos_from: None,
             per_task: BTreeMap::new(),
         }
@@ -251,7 +258,7 @@ impl Preset {
 
     /// This preset with `set` applied (`origin` names where the settings come from, for errors).
     fn with_settings(&self, set: &Settings, origin: &str) -> Result<Preset> {
-        let mut value = serde_json::to_value(self)?;
+        let mut value = self.settings_value()?;
         let fields = value.as_object_mut().context("a preset serialises to an object")?;
         for (key, setting) in set {
             anyhow::ensure!(
@@ -271,10 +278,19 @@ impl Preset {
         Ok(preset)
     }
 
+    /// Every setting by name, as `set` reaches them: the record, with the settings it
+    /// leaves out at their defaults (`demo_set`) put back.
+    fn settings_value(&self) -> Result<serde_json::Value> {
+        let mut value = serde_json::to_value(self)?;
+        let fields = value.as_object_mut().context("a preset serialises to an object")?;
+        fields.entry("demo_set").or_insert_with(|| DemoSet::Generated.name().into());
+        Ok(value)
+    }
+
     /// The first of `set`'s settings that does not deserialise on its own.
     fn first_mistyped(&self, set: &Settings) -> Option<String> {
         set.iter().find_map(|(key, setting)| {
-            let mut value = serde_json::to_value(self).ok()?;
+            let mut value = self.settings_value().ok()?;
             merge(value.as_object_mut()?.get_mut(key)?, setting);
             serde_json::from_value::<Preset>(value).is_err().then(|| key.clone())
         })

@@ -10,7 +10,7 @@
 
 use anyhow::{Context, Result};
 use coinbench_core::protocol::{evaluation_epochs, CROP, HISTORY};
-use coinbench_core::{paths, EvalInitialStates, Metric, SuccessRule, TaskSpec};
+use coinbench_core::{paths, DemoSet, EvalInitialStates, Metric, SuccessRule, TaskSpec};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 
@@ -206,6 +206,26 @@ fn eval_epochs(preset: &Preset) -> String {
     }
 }
 
+/// How a row about the demos reads when the preset trains on an imported set: its
+/// `demos` count is that of the set's first paths, as CortexBench's `demo_paths[:num_demos]`;
+/// its expert and what it keeps are the set's own, CortexBench's by construction.
+type DemoSetRow = Box<dyn FnOnce(String, Option<String>, Standing) -> (String, Option<String>, Standing)>;
+
+fn demo_set_row(fact: &str, preset: &Preset) -> Option<DemoSetRow> {
+    let set = preset.demo_set;
+    if set != DemoSet::Cortexbench {
+        return None;
+    }
+    match fact {
+        "demos" => Some(Box::new(|count, theirs, standing| (format!("{count}, CortexBench's set"), theirs, standing))),
+        "expert" | "demo_keep" => {
+            let set = || "CortexBench's set".to_string();
+            Some(Box::new(move |_, _, _| (set(), Some(set()), Standing::Matches)))
+        }
+        _ => None,
+    }
+}
+
 impl ProtocolTable {
     /// The table of `spec` under `preset` (as it runs the task: [`Preset::for_task`]).
     pub fn new(spec: &TaskSpec, preset: &Preset, reference: &CortexBench) -> Self {
@@ -226,6 +246,10 @@ impl ProtocolTable {
                         note => Standing::Unsettled(note),
                     },
                 }
+            };
+            let (harness, cortexbench, standing) = match demo_set_row(fact, preset) {
+                Some(row) => row(harness, cortexbench, standing),
+                None => (harness, cortexbench, standing),
             };
             rows.push(Row { fact: fact.into(), harness, cortexbench, source, standing });
         }
@@ -319,5 +343,27 @@ mod tests {
         let table = ProtocolTable::new(&TaskSpec::load("metaworld-drawer-open").unwrap(), &viewport, &reference);
         let crop = table.rows.iter().find(|r| r.fact == "crop").unwrap();
         assert!(crop.harness.contains("drawn alone") && !matches!(crop.standing, Standing::Matches), "{crop:?}");
+    }
+
+    /// On CortexBench's set, the demos, their expert and what they keep are CortexBench's:
+    /// the rows say so and match; a count other than CortexBench's is still the preset's.
+    #[test]
+    fn the_demo_rows_name_cortexbenchs_set_when_a_preset_trains_on_it() {
+        let reference = CortexBench::load().unwrap();
+        let spec = TaskSpec::load("adroit-relocate").unwrap();
+        let on_set = Preset::paper().with_overrides(&["demo_set=cortexbench".into()]).unwrap();
+        let table = ProtocolTable::new(&spec, &on_set, &reference);
+        let row = |table: &ProtocolTable, fact: &str| table.rows.iter().find(|r| r.fact == fact).unwrap().clone();
+        assert_eq!((row(&table, "demos").harness, row(&table, "demos").standing), ("100, CortexBench's set".into(), Standing::Matches));
+        for fact in ["expert", "demo_keep"] {
+            let row = row(&table, fact);
+            assert_eq!((row.harness.as_str(), &row.standing), ("CortexBench's set", &Standing::Matches), "{fact}");
+        }
+        assert!(table.undocumented().is_empty(), "{:?}", table.undocumented());
+        let generated = ProtocolTable::new(&spec, &Preset::paper(), &reference);
+        assert_eq!(row(&generated, "expert").harness, "relocate-scripted", "the harness's own demos name their expert");
+        let fewer = on_set.with_overrides(&["demos=2".into()]).unwrap();
+        let demos = row(&ProtocolTable::new(&spec, &fewer, &reference), "demos");
+        assert!(demos.harness == "2, CortexBench's set" && matches!(demos.standing, Standing::Preset(_)), "{demos:?}");
     }
 }

@@ -499,7 +499,7 @@ pub fn write_synthetic_store(
             quality: serde_json::Value::Null,
             weights_sha256: None,
         },
-        DemoSource::Imported { from: "synthetic".into() },
+        DemoSource::Imported { from: "synthetic".into(), set: None },
     );
     let mut writer = DemoWriter::create(dir, meta)?;
     tch::manual_seed(0);

@@ -29,6 +29,10 @@ pub fn refused(out: Output, what: &str) -> String {
 #[path = "../../../models/tests/support/skip.rs"]
 pub mod skip;
 
+/// Pickles in CortexBench's layout, shared with the `demos` importer tests.
+#[path = "../../../demos/tests/support/cortexbench_pickles.rs"]
+pub mod cortexbench_pickles;
+
 /// The tensors of a safetensors file by name.
 pub fn tensors(path: &Path) -> std::collections::HashMap<String, tch::Tensor> {
     tch::Tensor::read_safetensors(path)
