@@ -9,6 +9,7 @@ use std::time::Instant;
 use anyhow::Result;
 use clap::Args;
 use coinbench_core::{paths, RenderSettings, TaskSpec};
+use coinbench_demos::store::{DemoMeta, DemoSource};
 use coinbench_run::preset::Preset;
 use coinbench_sim::renderer::RendererInfo;
 use coinbench_sim::TaskEnv;
@@ -238,9 +239,10 @@ fn disk() -> Check {
 }
 
 /// The public demo sets imported (`coinbench demos fetch cortexbench`): per suite, the
-/// tasks whose store is there, and the archive and sha256 they were imported from.
+/// tasks whose store is there and the archives (name, sha256) they were imported from, as
+/// each store's header records it.
 fn demo_sets() -> Check {
-    use coinbench_demos::demo_set::{fetch_command, DemoSetFile, ImportRecord};
+    use coinbench_demos::demo_set::{fetch_command, DemoSetFile};
     let set = coinbench_core::DemoSet::Cortexbench;
     let file = match DemoSetFile::load(set) {
         Ok(file) => file,
@@ -249,13 +251,26 @@ fn demo_sets() -> Check {
     let mut imported = Vec::new();
     let mut incomplete = Vec::new();
     for (suite, facts) in &file.suites {
-        let Some(record) = ImportRecord::read(set, *suite) else { continue };
-        let present: Vec<&str> =
-            facts.pickles.keys().filter(|t| paths::demo_set_dir(set.name(), t).is_dir()).map(String::as_str).collect();
-        let archive = std::path::Path::new(&record.archive).file_name().unwrap_or_default().to_string_lossy();
-        let sha = record.archive_sha256.as_deref().map_or("an unpacked folder".into(), |s| format!("sha256 {s}"));
-        imported.push(format!("{suite} {}/{} tasks ({archive}, {sha})", present.len(), facts.pickles.len()));
-        if present.len() < facts.pickles.len() {
+        // archive (name, sha256) → its tasks here.
+        let mut archives: std::collections::BTreeMap<String, usize> = Default::default();
+        for task in facts.pickles.keys() {
+            let meta = paths::demo_set_dir(set.name(), task).join(coinbench_demos::store::META_FILE);
+            let Some(meta) = std::fs::read(&meta).ok().and_then(|b| serde_json::from_slice::<DemoMeta>(&b).ok()) else {
+                continue;
+            };
+            if let DemoSource::Imported { set: Some(origin), .. } = meta.source {
+                let name = std::path::Path::new(&origin.archive).file_name().unwrap_or_default().to_string_lossy().to_string();
+                let sha = origin.archive_sha256.map_or("unpacked".into(), |s| format!("sha256 {s}"));
+                *archives.entry(format!("{name}, {sha}")).or_default() += 1;
+            }
+        }
+        let present: usize = archives.values().sum();
+        if present == 0 {
+            continue;
+        }
+        let from: Vec<String> = archives.into_iter().map(|(archive, n)| format!("{n} from {archive}")).collect();
+        imported.push(format!("{suite} {present}/{} tasks ({})", facts.pickles.len(), from.join("; ")));
+        if present < facts.pickles.len() {
             incomplete.push(fetch_command(set, *suite));
         }
     }

@@ -90,7 +90,7 @@ fn tiny_paper_run(results: &Path, task: &str, extra: &[&str]) -> std::process::O
 }
 
 /// Both suites' zips imported from one directory: every task, its first 2 paths, the
-/// zip's sha256 recorded; then a paper-preset run trains on the imported store (its result
+/// zip's sha256 recorded in each store; then a paper-preset run trains on the imported store (its result
 /// names that store's frames), and one whose settings disagree with the store is refused.
 #[test]
 fn fetch_from_a_directory_imports_every_task_and_a_paper_run_trains_on_them() {
@@ -115,12 +115,8 @@ fn fetch_from_a_directory_imports_every_task_and_a_paper_run_trains_on_them() {
             assert_eq!(origin["entry"], format!("{suite}-expert-v1.0/{env}.pickle"), "{meta}");
             assert_eq!((origin["suite"].as_str(), origin["archive_sha256"].as_str()), (Some(suite), Some(zip_sha.as_str())));
             assert_eq!(meta["render"]["shadows"], true, "CortexBench's frames: the simulators' own quality");
+            assert_eq!(meta["source"]["from"], format!("{} ({suite}-expert-v1.0/{env}.pickle)", zip.display()));
         }
-        let record: serde_json::Value = serde_json::from_str(
-            &std::fs::read_to_string(results.join(format!("demo-sets/cortexbench/{suite}.json"))).unwrap(),
-        )
-        .unwrap();
-        assert_eq!(record["tasks"].as_object().unwrap().len(), tasks.len(), "{record}");
     }
 
     let trained: serde_json::Value =

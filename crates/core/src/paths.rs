@@ -90,7 +90,6 @@ pub fn results_dir() -> PathBuf {
 // results/
 //   demos/<demos-preset>/<task>/                 demo stores
 //   demo-sets/<set>/<task>/                      imported public demo sets (CortexBench's)
-//   demo-sets/<set>/<suite>.json                 what each import of a suite took
 //   runs/<preset>/<task>/<row>/seed<S>.json      result files
 //   checkpoints/<preset>/<task>/<row>/seed<S>/   best checkpoint (and seed<S>-resume/)
 //   checkpoints/experts/<task>.resume.safetensors
@@ -123,12 +122,6 @@ pub fn demos_dir(demos_preset: &str, task: &str) -> PathBuf {
 /// which every preset with `demo_set: <set>` reads.
 pub fn demo_set_dir(set: &str, task: &str) -> PathBuf {
     results_dir().join("demo-sets").join(set).join(task)
-}
-
-/// `results/demo-sets/<set>/<suite>.json`: the record of a suite's import (the archive,
-/// its sha256, each task's store).
-pub fn demo_set_record(set: &str, suite: &str) -> PathBuf {
-    results_dir().join("demo-sets").join(set).join(format!("{suite}.json"))
 }
 
 /// `results/runs`: result files, at `run_slot(...)` + `.json`.

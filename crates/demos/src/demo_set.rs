@@ -15,14 +15,13 @@ use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use coinbench_core::{paths, DemoSet, Domain, RenderSettings, TaskSpec};
-use serde::{Deserialize, Serialize};
+use serde::Deserialize;
 use sha2::{Digest, Sha256};
 
 use crate::import::{import_cortexbench, ImportSpec};
 use crate::store::{partial_dir_of, DemoSource, DemoStore, SetOrigin};
 
 pub const SET_SCHEMA: &str = "coinbench.demo-set/1";
-pub const RECORD_SCHEMA: &str = "coinbench.demo-set-import/1";
 
 /// `envs/demo_sets/<set>.json`.
 #[derive(Debug, Clone, Deserialize)]
@@ -92,7 +91,7 @@ pub struct SetImport {
 }
 
 /// One task of an imported suite.
-#[derive(Debug, Clone, Serialize, Deserialize)]
+#[derive(Debug, Clone)]
 pub struct ImportedTask {
     pub task: String,
     pub env: String,
@@ -102,28 +101,7 @@ pub struct ImportedTask {
     pub episodes: usize,
     pub frames_sha256: String,
     /// True when the store was there already and was kept as it was.
-    #[serde(default, skip_serializing)]
     pub kept: bool,
-}
-
-/// `results/demo-sets/<set>/<suite>.json`: what the imports of a suite took.
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct ImportRecord {
-    pub schema: String,
-    pub set: DemoSet,
-    pub suite: Domain,
-    pub archive: String,
-    pub archive_sha256: Option<String>,
-    pub imported_at: String,
-    pub tasks: BTreeMap<String, ImportedTask>,
-}
-
-impl ImportRecord {
-    /// The record of `suite`'s import, if there is one.
-    pub fn read(set: DemoSet, suite: Domain) -> Option<ImportRecord> {
-        let text = std::fs::read_to_string(paths::demo_set_record(set.name(), suite.name())).ok()?;
-        serde_json::from_str(&text).ok()
-    }
 }
 
 /// Where a suite's pickles are: a zip, or an unpacked folder.
@@ -359,7 +337,7 @@ fn import_task(planned: &Planned, pickle: &Path, origin: SetOrigin) -> Result<De
 /// a directory holding either; see [`locate`]) into `results/demo-sets/cortexbench/<task>/`,
 /// with the first `options.demos` paths of each pickle (each task's own count when None).
 /// Tasks already imported with that count are kept (`options.force` imports them again).
-/// What was imported is recorded in `results/demo-sets/cortexbench/<suite>.json`.
+/// Each store records where it came from (the archive, its sha256, the pickle's entry and sha256).
 pub fn import_cortexbench_set(source: &Path, suite: Domain, options: &SetImport) -> Result<Vec<ImportedTask>> {
     import_set(DemoSet::Cortexbench, source, suite, options)
 }
@@ -417,25 +395,12 @@ impl Importing<'_> {
         })
     }
 
-    /// The suite's record as it was (when of the same archive), to add this import's tasks to.
-    fn record(&self) -> ImportRecord {
-        ImportRecord::read(self.set, self.suite).filter(|r| r.archive_sha256 == self.archive_sha256).unwrap_or_else(
-            || ImportRecord {
-                schema: RECORD_SCHEMA.into(),
-                set: self.set,
-                suite: self.suite,
-                archive: self.source.path().display().to_string(),
-                archive_sha256: self.archive_sha256.clone(),
-                imported_at: String::new(),
-                tasks: BTreeMap::new(),
-            },
-        )
-    }
 }
 
 fn import_set(set: DemoSet, source: &Path, suite: Domain, options: &SetImport) -> Result<Vec<ImportedTask>> {
     let file = DemoSetFile::load(set)?;
     let facts = file.suite(suite)?;
+    let source = &std::path::absolute(source).unwrap_or_else(|_| source.to_path_buf());
     let source = locate(source, facts).with_context(|| {
         format!(
             "{}: neither {}, its unpacked folder {}/, nor {suite} pickles are there",
@@ -451,10 +416,8 @@ fn import_set(set: DemoSet, source: &Path, suite: Domain, options: &SetImport) -
         (SetSource::Zip(path), None) => Some(coinbench_core::sha256_of_file(path)?),
         (SetSource::Folder(_), _) => None,
     };
-    let record_path = paths::demo_set_record(set.name(), suite.name());
-    let scratch = record_path.with_file_name(format!(".unpack-{}", std::process::id()));
+    let scratch = paths::demo_set_dir(set.name(), &format!(".unpack-{}", std::process::id()));
     let importing = Importing { set, suite, facts, source, archive_sha256, scratch };
-    let mut record = importing.record();
     let bar = coinbench_core::progress::bar(options.show_progress, planned.len(), &format!("{set} {suite}"));
     let mut imported = Vec::new();
     let mut result = Ok(());
@@ -475,9 +438,6 @@ fn import_set(set: DemoSet, source: &Path, suite: Domain, options: &SetImport) -
             };
             bar.suspend(|| eprintln!("{}: {} demos {how}", done.task, done.episodes));
         }
-        record.tasks.insert(done.task.clone(), done.clone());
-        record.imported_at = coinbench_core::utc_timestamp();
-        coinbench_core::write_atomic(&record_path, &serde_json::to_vec_pretty(&record)?)?;
         imported.push(done);
         bar.inc(1);
     }

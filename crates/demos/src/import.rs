@@ -123,7 +123,12 @@ fn frames_at_size<'a>(images: &'a [u8], shape: &[usize], size: usize, path: &str
 fn imported_meta(spec: &ImportSpec, pickle: &str, action_dim: usize) -> DemoMeta {
     let size = spec.frame_size;
     let expert = ExpertInfo { name: spec.expert_name.clone(), quality: serde_json::Value::Null, weights_sha256: None };
-    let source = DemoSource::Imported { from: pickle.to_string(), set: spec.set.clone() };
+    // A set's pickle was unpacked to a scratch file: the archive and entry say where it is.
+    let from = match &spec.set {
+        Some(origin) => format!("{} ({})", origin.archive, origin.entry),
+        None => pickle.to_string(),
+    };
+    let source = DemoSource::Imported { from, set: spec.set.clone() };
     DemoMeta::new(
         &spec.task,
         spec.domain,
