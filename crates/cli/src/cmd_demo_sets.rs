@@ -36,10 +36,7 @@ impl FetchArgs {
         let file = DemoSetFile::load(set)?;
         let suite = match &self.suite {
             Some(name) => Some(Domain::parse(name).ok_or_else(|| {
-                anyhow::anyhow!(
-                    "--suite {name}: the suites are {}",
-                    Domain::ALL.map(|d| d.name()).join(", ")
-                )
+                anyhow::anyhow!("--suite {name}: the suites are {}", Domain::ALL.map(|d| d.name()).join(", "))
             })?),
             None => None,
         };
@@ -84,12 +81,8 @@ fn suites_at(from: &Path, suite: Option<Domain>, file: &DemoSetFile) -> Result<V
             None => bail!("{}: which suite's zip is it? Name it with --suite adroit|metaworld|dmc", from.display()),
         };
     }
-    let found: Vec<Domain> = file
-        .suites
-        .iter()
-        .filter(|(_, facts)| locate(from, facts).is_some())
-        .map(|(d, _)| *d)
-        .collect();
+    let found: Vec<Domain> =
+        file.suites.iter().filter(|(_, facts)| locate(from, facts).is_some()).map(|(d, _)| *d).collect();
     if found.is_empty() {
         let archives: Vec<&str> = file.suites.values().map(|f| f.archive.as_str()).collect();
         bail!("{}: none of {} (or their unpacked folders) is there", from.display(), archives.join(", "));

@@ -259,7 +259,8 @@ fn demo_sets() -> Check {
                 continue;
             };
             if let DemoSource::Imported { set: Some(origin), .. } = meta.source {
-                let name = std::path::Path::new(&origin.archive).file_name().unwrap_or_default().to_string_lossy().to_string();
+                let name =
+                    std::path::Path::new(&origin.archive).file_name().unwrap_or_default().to_string_lossy().to_string();
                 let sha = origin.archive_sha256.map_or("unpacked".into(), |s| format!("sha256 {s}"));
                 *archives.entry(format!("{name}, {sha}")).or_default() += 1;
             }

@@ -68,8 +68,7 @@ fn suite_entries(pickles: &Path, folder: &str, suite: &[(&str, &str, usize, &str
 
 fn meta(results: &Path, task: &str) -> serde_json::Value {
     let path = results.join("demo-sets/cortexbench").join(task).join("meta.json");
-    serde_json::from_str(&std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display())))
-        .unwrap()
+    serde_json::from_str(&std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))).unwrap()
 }
 
 fn frames_sha(results: &Path, task: &str) -> String {
@@ -100,20 +99,31 @@ fn fetch_from_a_directory_imports_every_task_and_a_paper_run_trains_on_them() {
     let missing = refused(tiny_paper_run(results, "dmc-reacher-easy", &[]), "a run before the import");
     assert!(missing.contains("get it with `coinbench demos fetch cortexbench --suite dmc`"), "{missing}");
 
-    let out = coinbench(results).args(["demos", "fetch", "cortexbench", "--demos", "2", "--from"]).arg(&downloads).output();
+    let out =
+        coinbench(results).args(["demos", "fetch", "cortexbench", "--demos", "2", "--from"]).arg(&downloads).output();
     let printed = ok(out.unwrap(), "demos fetch");
-    assert!(printed.contains("cortexbench adroit: 2 tasks") && printed.contains("cortexbench dmc: 5 tasks"), "{printed}");
+    assert!(
+        printed.contains("cortexbench adroit: 2 tasks") && printed.contains("cortexbench dmc: 5 tasks"),
+        "{printed}"
+    );
     for (suite, tasks) in [("adroit", &ADROIT[..]), ("dmc", &DMC[..])] {
         let zip = downloads.join(format!("{suite}-expert-v1.0.zip"));
         let zip_sha = coinbench_core::sha256_of_file(&zip).unwrap();
         for (task, env, action_dim, _) in tasks {
             let meta = meta(results, task);
-            let lengths: Vec<u64> = meta["episodes"].as_array().unwrap().iter().map(|e| e["len"].as_u64().unwrap()).collect();
+            let lengths: Vec<u64> =
+                meta["episodes"].as_array().unwrap().iter().map(|e| e["len"].as_u64().unwrap()).collect();
             assert_eq!(lengths, [4, 3], "{task}: the first 2 of the pickle's paths");
-            assert_eq!((meta["action_dim"].as_u64(), meta["frame_shape"][0].as_u64()), (Some(*action_dim as u64), Some(224)));
+            assert_eq!(
+                (meta["action_dim"].as_u64(), meta["frame_shape"][0].as_u64()),
+                (Some(*action_dim as u64), Some(224))
+            );
             let origin = &meta["source"]["set"];
             assert_eq!(origin["entry"], format!("{suite}-expert-v1.0/{env}.pickle"), "{meta}");
-            assert_eq!((origin["suite"].as_str(), origin["archive_sha256"].as_str()), (Some(suite), Some(zip_sha.as_str())));
+            assert_eq!(
+                (origin["suite"].as_str(), origin["archive_sha256"].as_str()),
+                (Some(suite), Some(zip_sha.as_str()))
+            );
             assert_eq!(meta["render"]["shadows"], true, "CortexBench's frames: the simulators' own quality");
             assert_eq!(meta["source"]["from"], format!("{} ({suite}-expert-v1.0/{env}.pickle)", zip.display()));
         }
@@ -127,9 +137,14 @@ fn fetch_from_a_directory_imports_every_task_and_a_paper_run_trains_on_them() {
     assert!(config["demo_source"].as_str().unwrap().contains("2 demos of CortexBench's dmc set"), "{config}");
     assert!(trained["best"]["score"].is_number(), "{trained}");
 
-    let err = refused(coinbench(results).args(["train", "dmc-reacher-easy", "--preset", "paper-cortexbench"]).output().unwrap(), "100 demos");
-    assert!(err.contains("imported with its first 2 paths, the preset `paper-cortexbench` asks for 100 demos"), "{err}");
-    assert!(err.contains("--demos 100 --force"), "{err}");
+    let err = refused(tiny_paper_run(results, "dmc-reacher-easy", &["demos=3"]), "another demo count");
+    assert!(err.contains("imported with its first 2 paths, the preset `paper-cortexbench+"), "{err}");
+    assert!(
+        err.contains(
+            "asks for 3 demos: import 3 with `coinbench demos fetch cortexbench --suite dmc --demos 3 --force`"
+        ),
+        "{err}"
+    );
     let err = refused(tiny_paper_run(results, "dmc-walker-walk", &["render.shadows=false"]), "another render");
     assert!(err.contains("the render settings differ") && err.contains("`shadows` (demos: true, now: false)"), "{err}");
     assert!(err.contains("CortexBench's frames were rendered by its own renderer"), "{err}");
@@ -147,7 +162,10 @@ fn damaged_archives_are_named_and_lose_nothing() {
     let results = &tmp.path().join("results");
     let fetch = |from: &Path, extra: &[&str]| {
         let mut cmd = coinbench(results);
-        cmd.args(["demos", "fetch", "cortexbench", "--suite", "adroit", "--demos", "2"]).args(extra).arg("--from").arg(from);
+        cmd.args(["demos", "fetch", "cortexbench", "--suite", "adroit", "--demos", "2"])
+            .args(extra)
+            .arg("--from")
+            .arg(from);
         cmd.output().unwrap()
     };
     let good = downloads.join("adroit-expert-v1.0.zip");
@@ -165,7 +183,10 @@ fn damaged_archives_are_named_and_lose_nothing() {
     let pen_only = tmp.path().join("pen-only.zip");
     write_zip(&pen_only, &suite_entries(&pickles, "adroit-expert-v1.0", &ADROIT[..1]), false);
     let err = refused(fetch(&pen_only, &["--force"]), "a zip without relocate's pickle");
-    assert!(err.contains("has no relocate-v0.pickle (adroit-relocate)") && err.contains("Nothing was imported"), "{err}");
+    assert!(
+        err.contains("has no relocate-v0.pickle (adroit-relocate)") && err.contains("Nothing was imported"),
+        "{err}"
+    );
 
     // Stored uncompressed, a byte flipped inside relocate's pickle fails its CRC.
     let damaged = tmp.path().join("damaged.zip");
@@ -196,5 +217,8 @@ fn damaged_archives_are_named_and_lose_nothing() {
         .unwrap()
         .map(|e| e.unwrap().file_name().to_string_lossy().to_string())
         .collect();
-    assert!(left.iter().all(|n| !n.contains(".new") && !n.contains(".partial") && !n.starts_with(".unpack")), "{left:?}");
+    assert!(
+        left.iter().all(|n| !n.contains(".new") && !n.contains(".partial") && !n.starts_with(".unpack")),
+        "{left:?}"
+    );
 }

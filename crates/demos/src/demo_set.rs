@@ -56,7 +56,12 @@ impl DemoSetFile {
         let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
         let file: DemoSetFile =
             serde_json::from_str(&text).with_context(|| format!("{}: not a demo-set file", path.display()))?;
-        anyhow::ensure!(file.schema == SET_SCHEMA, "{}: schema `{}`, expected `{SET_SCHEMA}`", path.display(), file.schema);
+        anyhow::ensure!(
+            file.schema == SET_SCHEMA,
+            "{}: schema `{}`, expected `{SET_SCHEMA}`",
+            path.display(),
+            file.schema
+        );
         Ok(file)
     }
 
@@ -306,7 +311,8 @@ fn plan(
 /// old store only once complete.
 fn import_task(planned: &Planned, pickle: &Path, origin: SetOrigin) -> Result<DemoStore> {
     let spec = &planned.spec;
-    let import = ImportSpec { first: Some(planned.demos), set: Some(origin), ..ImportSpec::for_task(spec, &set_render()) };
+    let import =
+        ImportSpec { first: Some(planned.demos), set: Some(origin), ..ImportSpec::for_task(spec, &set_render()) };
     let mut name = planned.dir.file_name().context("a store has a name")?.to_os_string();
     name.push(".new");
     let fresh = planned.dir.with_file_name(name);
@@ -394,7 +400,6 @@ impl Importing<'_> {
             kept,
         })
     }
-
 }
 
 fn import_set(set: DemoSet, source: &Path, suite: Domain, options: &SetImport) -> Result<Vec<ImportedTask>> {

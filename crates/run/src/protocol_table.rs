@@ -354,7 +354,10 @@ mod tests {
         let on_set = Preset::paper().with_overrides(&["demo_set=cortexbench".into()]).unwrap();
         let table = ProtocolTable::new(&spec, &on_set, &reference);
         let row = |table: &ProtocolTable, fact: &str| table.rows.iter().find(|r| r.fact == fact).unwrap().clone();
-        assert_eq!((row(&table, "demos").harness, row(&table, "demos").standing), ("100, CortexBench's set".into(), Standing::Matches));
+        assert_eq!(
+            (row(&table, "demos").harness, row(&table, "demos").standing),
+            ("100, CortexBench's set".into(), Standing::Matches)
+        );
         for fact in ["expert", "demo_keep"] {
             let row = row(&table, fact);
             assert_eq!((row.harness.as_str(), &row.standing), ("CortexBench's set", &Standing::Matches), "{fact}");
