@@ -159,6 +159,17 @@ fn import_record(
     })
 }
 
+/// How many of a pickle's `in_pickle` paths are imported: the `first` asked for, or all.
+fn paths_to_import(in_pickle: usize, first: Option<usize>, pickle: &str) -> Result<usize> {
+    match first {
+        Some(first) if first > in_pickle => {
+            bail!("{pickle} holds {in_pickle} paths, fewer than the {first} demos asked for")
+        }
+        Some(first) => Ok(first),
+        None => Ok(in_pickle),
+    }
+}
+
 /// Reads a CortexBench pickle (a list of path dicts: `images` T×H×W×3 uint8, `actions`,
 /// `rewards`, `observations`, `env_infos`) into a new store at `out`.
 ///
@@ -179,14 +190,9 @@ pub fn import_cortexbench(pickle: &Path, spec: &ImportSpec, out: &Path) -> Resul
         let module = py.import("coinbench_envs.importers")?;
         let paths = module.call_method1("load_paths", (pickle_text.as_str(),))?;
         let in_pickle: usize = paths.len()?;
-        let count = match spec.first {
-            Some(first) if first > in_pickle => {
-                return Ok(Err(anyhow::anyhow!(
-                    "{pickle_text} holds {in_pickle} paths, fewer than the {first} demos asked for"
-                )))
-            }
-            Some(first) => first,
-            None => in_pickle,
+        let count = match paths_to_import(in_pickle, spec.first, &pickle_text) {
+            Ok(count) => count,
+            Err(e) => return Ok(Err(e)),
         };
         let mut writer: Option<DemoWriter> = None;
         let mut successes_kept = 0usize;
