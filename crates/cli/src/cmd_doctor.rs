@@ -1,7 +1,7 @@
 //! `coinbench doctor` (`make doctor`): what this machine gives the harness, checked one
 //! line at a time — library versions, CUDA, the OpenGL implementation MuJoCo renders
 //! with, cores and threads, one env per domain (reset, step and render, timed), and the
-//! free disk the demo stores need. Each line is OK or names the problem and its fix;
+//! free disk the demo stores need, and the public demo sets imported. Each line is OK or names the problem and its fix;
 //! the exit status is 1 when any line is a problem.
 
 use std::time::Instant;
@@ -9,6 +9,7 @@ use std::time::Instant;
 use anyhow::Result;
 use clap::Args;
 use coinbench_core::{paths, RenderSettings, TaskSpec};
+use coinbench_demos::store::{DemoMeta, DemoSource};
 use coinbench_run::preset::Preset;
 use coinbench_sim::renderer::RendererInfo;
 use coinbench_sim::TaskEnv;
@@ -60,6 +61,7 @@ impl DoctorArgs {
         checks.push(threads());
         checks.extend(DOMAIN_TASKS.iter().map(|task| domain(task)));
         checks.push(disk());
+        checks.push(demo_sets());
         if self.json {
             println!("{}", serde_json::to_string_pretty(&checks)?);
         } else {
@@ -233,6 +235,58 @@ fn disk() -> Check {
         Check::ok("disk", detail).with_note(format!("not enough for the paper preset's stores: {larger_disk}"))
     } else {
         Check::ok("disk", detail)
+    }
+}
+
+/// The public demo sets imported (`coinbench demos fetch cortexbench`): per suite, the
+/// tasks whose store is there and the archives (name, sha256) they were imported from, as
+/// each store's header records it.
+fn demo_sets() -> Check {
+    use coinbench_demos::demo_set::{fetch_command, DemoSetFile};
+    let set = coinbench_core::DemoSet::Cortexbench;
+    let file = match DemoSetFile::load(set) {
+        Ok(file) => file,
+        Err(e) => return Check::problem("demo sets", format!("{e:#}"), "restore envs/demo_sets/ from the checkout"),
+    };
+    let mut imported = Vec::new();
+    let mut incomplete = Vec::new();
+    for (suite, facts) in &file.suites {
+        // archive (name, sha256) → its tasks here.
+        let mut archives: std::collections::BTreeMap<String, usize> = Default::default();
+        for task in facts.pickles.keys() {
+            let meta = paths::demo_set_dir(set.name(), task).join(coinbench_demos::store::META_FILE);
+            let Some(meta) = std::fs::read(&meta).ok().and_then(|b| serde_json::from_slice::<DemoMeta>(&b).ok()) else {
+                continue;
+            };
+            if let DemoSource::Imported { set: Some(origin), .. } = meta.source {
+                let name =
+                    std::path::Path::new(&origin.archive).file_name().unwrap_or_default().to_string_lossy().to_string();
+                let sha = origin.archive_sha256.map_or("unpacked".into(), |s| format!("sha256 {s}"));
+                *archives.entry(format!("{name}, {sha}")).or_default() += 1;
+            }
+        }
+        let present: usize = archives.values().sum();
+        if present == 0 {
+            continue;
+        }
+        let from: Vec<String> = archives.into_iter().map(|(archive, n)| format!("{n} from {archive}")).collect();
+        imported.push(format!("{suite} {present}/{} tasks ({})", facts.pickles.len(), from.join("; ")));
+        if present < facts.pickles.len() {
+            incomplete.push(fetch_command(set, *suite));
+        }
+    }
+    if imported.is_empty() {
+        let detail = format!(
+            "CortexBench's sets: none imported under {} (presets train on the harness's own demos unless \
+             `demo_set` is `cortexbench`)",
+            paths::results_dir().join("demo-sets").display()
+        );
+        return Check::ok("demo sets", detail);
+    }
+    let check = Check::ok("demo sets", format!("CortexBench's: {}", imported.join("; ")));
+    match incomplete.is_empty() {
+        true => check,
+        false => check.with_note(format!("some tasks are missing: {}", incomplete.join(", "))),
     }
 }
 
