@@ -13,6 +13,7 @@ pub mod spec;
 pub mod stats;
 pub mod vocab;
 pub mod weights;
+pub mod weights_registry;
 
 pub use files::{f32s_from_le, format_utc, sha256_of_file, slugify, utc_timestamp, write_atomic, write_atomic_with};
 pub use render::RenderSettings;

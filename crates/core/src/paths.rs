@@ -66,6 +66,27 @@ pub fn site_packages() -> PathBuf {
     lib.join("python3").join("site-packages")
 }
 
+/// The cache of converted and fetched checkpoints: `COINBENCH_CACHE`, else
+/// `$XDG_CACHE_HOME/coinbench`, else `~/.cache/coinbench`.
+pub fn cache_dir() -> PathBuf {
+    if let Ok(d) = std::env::var("COINBENCH_CACHE") {
+        return PathBuf::from(d);
+    }
+    if let Ok(d) = std::env::var("XDG_CACHE_HOME") {
+        return PathBuf::from(d).join("coinbench");
+    }
+    match std::env::var("HOME") {
+        Ok(h) => PathBuf::from(h).join(".cache").join("coinbench"),
+        Err(_) => std::env::temp_dir().join("coinbench-cache"),
+    }
+}
+
+/// `CACHE/weights`: named checkpoints (`<name>.safetensors`), the files they were
+/// converted from (`originals/<name>/`) and the lock file of what was fetched.
+pub fn weights_cache_dir() -> PathBuf {
+    cache_dir().join("weights")
+}
+
 /// `ROOT/python`: the simulator adapters (`coinbench_envs`) and tools.
 pub fn python_dir() -> PathBuf {
     root().join("python")

@@ -57,3 +57,20 @@ pub fn bar(show: bool, len: usize, what: &str) -> ProgressBar {
     bar.set_prefix(what.to_string());
     bar
 }
+
+/// A bar of `len` bytes (0: not known) labelled `what`, for downloads.
+pub fn byte_bar(show: bool, len: u64, what: &str) -> ProgressBar {
+    if !show {
+        return ProgressBar::hidden();
+    }
+    let template = if len == 0 {
+        "{prefix:>16} {bytes} {binary_bytes_per_sec} {msg} ({elapsed})"
+    } else {
+        "{prefix:>16} [{bar:30}] {bytes}/{total_bytes} {binary_bytes_per_sec} {msg} ({elapsed}<{eta})"
+    };
+    let bar = if len == 0 { ProgressBar::new_spinner() } else { ProgressBar::new(len) };
+    let style = ProgressStyle::with_template(template).unwrap_or_else(|_| ProgressStyle::default_bar()).progress_chars("=> ");
+    bar.set_style(style);
+    bar.set_prefix(what.to_string());
+    bar
+}

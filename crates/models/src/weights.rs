@@ -289,16 +289,7 @@ pub fn convert_checkpoint(format: SourceFormat, input: &Path, output: &Path) -> 
 }
 
 fn cache_dir() -> PathBuf {
-    if let Ok(d) = std::env::var("COINBENCH_CACHE") {
-        return PathBuf::from(d).join("checkpoints");
-    }
-    if let Ok(d) = std::env::var("XDG_CACHE_HOME") {
-        return PathBuf::from(d).join("coinbench").join("checkpoints");
-    }
-    match std::env::var("HOME") {
-        Ok(h) => PathBuf::from(h).join(".cache").join("coinbench").join("checkpoints"),
-        Err(_) => std::env::temp_dir().join("coinbench-checkpoints"),
-    }
+    coinbench_core::paths::cache_dir().join("checkpoints")
 }
 
 /// Converts an official checkpoint once; later calls reuse the cached file
