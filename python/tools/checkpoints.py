@@ -1,6 +1,6 @@
 """Official encoder checkpoints -> coinbench's safetensors layout.
 
-Usage: python checkpoints.py convert --from clip|mvp|vc1|r3m|vip|timm IN OUT.safetensors
+Usage: python checkpoints.py convert --from clip|mvp|vc1|r3m|vip|timm IN OUT.safetensors [--meta KEY=VALUE ...]
 
 The harness layout is the checkpoint's own key names for the backbone alone:
   * ViT, timm/MAE layout (MVP, VC-1, timm): `patch_embed.proj.*`, `cls_token`,
@@ -14,7 +14,8 @@ The harness layout is the checkpoint's own key names for the backbone alone:
     the language / reward heads, VIP's `fc` (2048 -> 1024) and BatchNorm's
     `num_batches_tracked` are dropped (the feature is the pooled 2048-d map).
 Tensors are written as contiguous float32. The metadata records the source
-format and the layout (`vit-timm`, `vit-clip`, `resnet50`). A JSON summary is
+format and the layout (`vit-timm`, `vit-clip`, `resnet50`), and each --meta pair
+(a named checkpoint's registry name, source URL and original sha256). A JSON summary is
 printed on stdout; errors go to stderr with exit status 2.
 """
 
@@ -151,7 +152,7 @@ def load_resnet(path, fmt):
     return keep, "resnet50", dropped
 
 
-def convert(fmt, src, dst):
+def convert(fmt, src, dst, extra_meta=None):
     if fmt not in FORMATS:
         raise ConvertError(f"unknown format '{fmt}'; use one of {', '.join(FORMATS)}")
     if not os.path.isfile(src):
@@ -166,7 +167,7 @@ def convert(fmt, src, dst):
     from safetensors.torch import save_file
 
     tensors = {k: v.detach().to(torch.float32).contiguous() for k, v in state.items()}
-    meta = {"format": "coinbench", "source": fmt, "layout": layout}
+    meta = {**(extra_meta or {}), "format": "coinbench", "source": fmt, "layout": layout}
     tmp = f"{dst}.tmp{os.getpid()}"
     os.makedirs(os.path.dirname(os.path.abspath(dst)), exist_ok=True)
     save_file(tensors, tmp, metadata=meta)
@@ -181,9 +182,13 @@ def main(argv=None):
     c.add_argument("--from", dest="fmt", required=True, choices=FORMATS)
     c.add_argument("src")
     c.add_argument("dst")
+    c.add_argument("--meta", action="append", default=[], metavar="KEY=VALUE", help="added to the file's metadata")
     args = parser.parse_args(argv)
     try:
-        summary = convert(args.fmt, args.src, args.dst)
+        pairs = [m.split("=", 1) for m in args.meta]
+        if any(len(p) != 2 for p in pairs):
+            raise ConvertError(f"--meta takes KEY=VALUE, got {args.meta}")
+        summary = convert(args.fmt, args.src, args.dst, dict(pairs))
     except ConvertError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

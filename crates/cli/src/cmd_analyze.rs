@@ -58,8 +58,8 @@ pub struct ModelArgs {
     /// (results/checkpoints/…), which bring their own model and trained weights.
     #[arg(required = true, value_name = "MODEL")]
     models: Vec<String>,
-    /// Weights of the model ids: clip:PATH, mvp:PATH, vc1:PATH, PATH.safetensors (from
-    /// `coinbench convert`), or none (random initialisation, seed 0: the results then say
+    /// Weights of the model ids: a registry name (vc1-vit-b16, …; fetched on first use),
+    /// clip:PATH, mvp:PATH, vc1:PATH, PATH.safetensors (from `coinbench convert`), or none (random initialisation, seed 0: the results then say
     /// nothing about pretrained models).
     #[arg(long, default_value = "none")]
     weights: String,

@@ -1,7 +1,7 @@
 //! `coinbench doctor` (`make doctor`): what this machine gives the harness, checked one
 //! line at a time — library versions, CUDA, the OpenGL implementation MuJoCo renders
 //! with, cores and threads, one env per domain (reset, step and render, timed), and the
-//! free disk the demo stores need. Each line is OK or names the problem and its fix;
+//! free disk the demo stores need, and the named weights in the cache. Each line is OK or names the problem and its fix;
 //! the exit status is 1 when any line is a problem.
 
 use std::time::Instant;
@@ -50,6 +50,39 @@ impl Check {
     }
 }
 
+/// Which registry names are in the weights cache, and whether each matched a pin.
+fn weights_cache() -> Check {
+    use coinbench_models::named::{cache_states, CacheState};
+    let name = "weights cache";
+    let states = match cache_states() {
+        Ok(s) => s,
+        Err(e) => return Check::problem(name, format!("{e:#}"), "fix or restore envs/weights/registry.json"),
+    };
+    let mut present = Vec::new();
+    let mut missing = Vec::new();
+    for (weights, state) in &states {
+        match state {
+            CacheState::Missing => missing.push(weights.as_str()),
+            CacheState::Present { pinned: true } => present.push(format!("{weights} (pinned sha256)")),
+            CacheState::Present { pinned: false } => present.push(format!("{weights} (sha256 recorded)")),
+            CacheState::Unrecorded => present.push(format!("{weights} (not in the lock file)")),
+        }
+    }
+    let dir = paths::weights_cache_dir();
+    let detail = match present.is_empty() {
+        true => format!("none fetched ({})", dir.display()),
+        false => format!("{}; not fetched: {} ({})", present.join(", "), missing.join(", "), dir.display()),
+    };
+    let check = Check::ok(name, detail);
+    if present.is_empty() {
+        check.with_note("random-init only until `coinbench weights fetch vc1-vit-b16` (docs/weights.md)")
+    } else if states.iter().any(|(_, s)| *s == CacheState::Unrecorded) {
+        check.with_note("a file not in the lock file: `coinbench weights verify` says which and what to do")
+    } else {
+        check
+    }
+}
+
 impl DoctorArgs {
     pub fn run(self) -> Result<()> {
         let mut checks = vec![versions()];
@@ -60,6 +93,7 @@ impl DoctorArgs {
         checks.push(threads());
         checks.extend(DOMAIN_TASKS.iter().map(|task| domain(task)));
         checks.push(disk());
+        checks.push(weights_cache());
         if self.json {
             println!("{}", serde_json::to_string_pretty(&checks)?);
         } else {

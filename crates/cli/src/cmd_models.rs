@@ -73,7 +73,8 @@ pub struct EmbedArgs {
     /// Model id, e.g. vit-b16+coin.
     #[arg(value_name = "MODEL")]
     pub model: String,
-    /// clip:PATH | mvp:PATH | vc1:PATH | r3m:PATH | vip:PATH | PATH.safetensors | none.
+    /// A registry name (vc1-vit-b16, …; fetched on first use) | clip:PATH | mvp:PATH | vc1:PATH |
+    /// r3m:PATH | vip:PATH | PATH.safetensors | none.
     #[arg(long, default_value = "none")]
     pub weights: String,
     /// PNG images (one or more).

@@ -7,8 +7,10 @@ use clap::{Args, Subcommand};
 use coinbench_core::progress;
 use coinbench_core::stats::{mean, sample_std};
 use coinbench_core::{Metric, TaskSpec};
+use coinbench_core::Weights;
 use coinbench_demos::store::{inspect, inspect_json, DemoStore};
 use coinbench_report::schema::RunResult;
+use coinbench_models::named;
 use coinbench_run::job::{default_device, demos_dir, evaluate_checkpoint, generate_demos, run_seed, RunRequest};
 use coinbench_run::metrics::Mirror;
 use coinbench_run::preset::Preset;
@@ -45,7 +47,9 @@ pub struct RunArgs {
     /// frozen, finetune or peft (default: the preset's).
     #[arg(long)]
     pub strategy: Option<Strategy>,
-    /// clip:PATH, mvp:PATH, vc1:PATH, r3m:PATH, vip:PATH, PATH.safetensors, or none.
+    /// A registry name (vc1-vit-b16, …: `coinbench weights list`; fetched on first use),
+    /// clip:PATH, mvp:PATH, vc1:PATH, r3m:PATH, vip:PATH, PATH.safetensors, or none. Without
+    /// --model, a name for another backbone picks its model (r3m-resnet50: resnet50).
     #[arg(long, default_value = "none")]
     pub weights: String,
     /// Rerun seeds whose result is already complete.
@@ -70,6 +74,15 @@ impl RunArgs {
         Preset::named(&self.preset)?.with_overrides(&self.set)
     }
 
+    /// The note a score is printed with when the encoder was random-init (not for the
+    /// random-actor baseline, which has no encoder).
+    fn random_init_note(&self, results: &[RunResult]) -> Option<String> {
+        let first = results.first()?;
+        let random = Weights::parse(&self.weights).is_ok_and(|w| w == Weights::Random);
+        (random && first.model != coinbench_report::schema::RANDOM_ACTOR)
+            .then(|| named::random_init_note(&self.task, &first.model))
+    }
+
     /// With `--print-config`: prints the preset as it runs the task; true when it did.
     /// A mistyped `--model` is refused here, before anything is printed or run.
     fn printed_config(&self) -> Result<bool> {
@@ -85,9 +98,10 @@ impl RunArgs {
 
     fn request(&self, seed: u64) -> Result<RunRequest> {
         let preset = self.preset()?;
+        let weights = Weights::parse(&self.weights)?;
         Ok(RunRequest {
             task: self.task.clone(),
-            model: self.model.clone().unwrap_or_else(|| preset.model.clone()),
+            model: self.model.clone().unwrap_or_else(|| named::model_following(&preset.model, &weights)),
             strategy: self.strategy.unwrap_or(preset.strategy),
             preset,
             weights: self.weights.clone(),
@@ -154,11 +168,12 @@ impl EvalArgs {
             return Ok(());
         }
         println!(
-            "{} [{} preset]: {} {mean:.1} ± {std:.1} over seeds {:?} ({seconds:.0} s)",
+            "{} [{} preset]: {} {mean:.1} ± {std:.1} over seeds {:?} ({seconds:.0} s){}",
             spec.id,
             preset.name,
             spec.metric.name(),
-            seeds
+            seeds,
+            self.run.random_init_note(&results).map(|n| format!("\n  {n}")).unwrap_or_default()
         );
         Ok(())
     }
@@ -225,6 +240,10 @@ impl TrainArgs {
         }
         let result = run_seed(&self.run.request(self.seed)?)?;
         println!("{}", serde_json::to_string_pretty(&result)?);
+        // stdout is the result's JSON: the note goes beside it.
+        if let Some(note) = self.run.random_init_note(std::slice::from_ref(&result)).filter(|_| progress::show_bars()) {
+            eprintln!("{note}");
+        }
         Ok(())
     }
 }

@@ -16,6 +16,7 @@ mod cmd_report;
 mod cmd_run;
 mod cmd_sim;
 mod cmd_sweep;
+mod cmd_weights;
 mod malloc;
 
 #[cfg(test)]
@@ -36,6 +37,10 @@ struct Cli {
     /// cpu, cuda or cuda:N; given anywhere on the command line.
     #[arg(long, global = true, default_value = "auto", value_name = "auto|cpu|cuda[:N]")]
     device: String,
+    /// Never download: named weights (`--weights vc1-vit-b16`) must already be in the
+    /// cache (also COINBENCH_OFFLINE=1); given anywhere on the command line.
+    #[arg(long, global = true)]
+    offline: bool,
 }
 
 /// How much every command says on stderr; given anywhere on the command line.
@@ -100,6 +105,9 @@ enum Command {
     /// Benchmarks (ratios against a baseline measured in the same run).
     #[command(subcommand)]
     Bench(cmd_bench::BenchCommand),
+    /// Named pretrained checkpoints: list, fetch, add, verify (docs/weights.md).
+    #[command(subcommand)]
+    Weights(cmd_weights::WeightsCommand),
 }
 
 /// `coinbench tasks --json | head -1`: when the reader closes the pipe, stop quietly with
@@ -128,6 +136,10 @@ fn main() {
     exit_quietly_on_a_closed_stdout();
     let cli = Cli::parse();
     progress::set_level(cli.verbosity.level());
+    if cli.offline {
+        // Read where named weights are resolved, and by the workers this process starts.
+        std::env::set_var("COINBENCH_OFFLINE", "1");
+    }
     if let Err(err) = coinbench_run::job::choose_device(&cli.device) {
         eprintln!("error: {err:#}");
         std::process::exit(1);
@@ -150,6 +162,7 @@ fn main() {
         Command::Tables(a) => a.run(),
         Command::Regress(a) => a.run(),
         Command::Sweep(a) => a.run(),
+        Command::Weights(c) => c.run(),
     };
     if let Err(err) = result {
         eprintln!("error: {err:#}");

@@ -133,6 +133,12 @@ fn convert_then_embed_a_rendered_frame() {
     ok(out.unwrap(), "embed");
     let embedded = &common::tensors(&features)["features"];
     assert_eq!(embedded.size(), [2, 192]);
+    crate::weights::fetched_weights_embed_as_converted_ones(
+        tmp.path(),
+        &tmp.path().join("checkpoint.pth"),
+        &[&reference_png, &frame],
+        &features,
+    );
     let want = reference["features_224"].get(0);
     let relative = |a: &Tensor, b: &Tensor| (a - b).norm().double_value(&[]) / b.norm().double_value(&[]);
     let err = relative(&embedded.get(0), &want);
@@ -175,6 +181,12 @@ fn eval_inspect_evaluate_and_regress_a_tiny_run() {
     }
     assert!(printed.contains("seed 100: best normalized_return"), "{printed}");
     assert!(printed.contains("[tiny preset]") && printed.contains("over seeds [100]"), "{printed}");
+    // A random-init encoder's score says what it proves and how to get the real one.
+    assert!(
+        printed.contains("this score proves the path, not the encoder")
+            && printed.contains(&format!("coinbench weights fetch vc1-vit-b16 && make eval TASK={task} WEIGHTS=vc1-vit-b16")),
+        "{printed}"
+    );
     let err = refused(coinbench(results).args(["eval", "adroit-door", "--preset", "tiny"]).output().unwrap(), "eval");
     assert!(err.contains("unknown task `adroit-door`"), "{err}");
     // The complete seed is reused, so `--json` costs nothing: stdout is the JSON alone.

@@ -10,3 +10,6 @@ mod resume;
 mod sweep;
 mod train_memory;
 mod video;
+mod weights;
+#[path = "../../fetch/tests/support/server.rs"]
+mod server;

@@ -49,6 +49,8 @@ pub struct RegistrySource {
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RegistryEntry {
+    /// The upstream file's name (kept under it in the cache's `originals/<name>/`).
+    pub file: String,
     /// The model id the checkpoint fits (`vit-b16`, `resnet50`, …).
     pub model: String,
     /// The `--weights` kind its file is in (`clip`, `mvp`, `vc1`, `r3m`, `vip`).
@@ -115,6 +117,9 @@ impl RegistryEntry {
         if !FORMATS.contains(&self.format.as_str()) {
             bail!("entry '{name}': format '{}' is not one of {}", self.format, FORMATS.join(", "));
         }
+        if self.file.is_empty() || self.file.contains(['/', '\\']) {
+            bail!("entry '{name}': file '{}' must be a plain file name", self.file);
+        }
         if self.sources.is_empty() {
             bail!("entry '{name}': no sources; give at least one URL to fetch it from");
         }
@@ -157,14 +162,14 @@ mod tests {
         let path = dir.path().join("weights.json");
         let write = |body: &str| std::fs::write(&path, format!(r#"{{"about": "x", "weights": {{{body}}}}}"#)).unwrap();
         let source = r#"{"url": "https://h/f.pth", "kind": "plain", "read_from": "r"}"#;
-        write(&format!(r#""a": {{"model": "vit-b16", "format": "vc2", "about": "", "layout_read_from": "r", "sources": [{source}]}}"#));
+        write(&format!(r#""a": {{"file": "f.pth", "model": "vit-b16", "format": "vc2", "about": "", "layout_read_from": "r", "sources": [{source}]}}"#));
         let err = format!("{:#}", Registry::load(&path).unwrap_err());
         assert!(err.contains("entry 'a': format 'vc2'"), "{err}");
         let pinned = r#"{"url": "https://h/f.pth", "kind": "plain", "sha256": "abc", "read_from": "r"}"#;
-        write(&format!(r#""a": {{"model": "vit-b16", "format": "vc1", "about": "", "layout_read_from": "r", "sources": [{pinned}]}}"#));
+        write(&format!(r#""a": {{"file": "f.pth", "model": "vit-b16", "format": "vc1", "about": "", "layout_read_from": "r", "sources": [{pinned}]}}"#));
         let err = format!("{:#}", Registry::load(&path).unwrap_err());
         assert!(err.contains("pins sha256 'abc'"), "{err}");
-        write(&format!(r#""a": {{"model": "vit-b16", "format": "vc1", "about": "", "layout_read_from": "r", "sources": [{source}], "extra": 1}}"#));
+        write(&format!(r#""a": {{"file": "f.pth", "model": "vit-b16", "format": "vc1", "about": "", "layout_read_from": "r", "sources": [{source}], "extra": 1}}"#));
         let err = format!("{:#}", Registry::load(&path).unwrap_err());
         assert!(err.contains("unknown field `extra`"), "{err}");
     }

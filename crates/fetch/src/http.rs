@@ -18,7 +18,7 @@ pub(crate) fn partial_path(dest: &Path) -> PathBuf {
 
 /// `.<name>.partial-url`: the URL the partial bytes came from; a partial from another
 /// URL (the mirror's copy, another host) is not resumed, since its bytes may differ.
-fn partial_url_path(dest: &Path) -> PathBuf {
+pub(crate) fn partial_url_path(dest: &Path) -> PathBuf {
     hidden_sibling(dest, "partial-url")
 }
 
@@ -53,6 +53,17 @@ fn describe(err: &ureq::Error, opts: &FetchOptions) -> String {
 /// Downloads `source` into the partial file and returns its path; an `Err` is what the
 /// source answered. The partial file is kept after a dropped connection, to resume.
 pub(crate) fn download(source: &Source, dest: &Path, opts: &FetchOptions) -> Result<PathBuf, String> {
+    let outcome = download_into(source, dest, opts);
+    let partial = partial_path(dest);
+    // Nothing received: nothing to resume, so nothing is left behind.
+    if outcome.is_err() && std::fs::metadata(&partial).map_or(true, |m| m.len() == 0) {
+        let _ = std::fs::remove_file(&partial);
+        let _ = std::fs::remove_file(partial_url_path(dest));
+    }
+    outcome
+}
+
+fn download_into(source: &Source, dest: &Path, opts: &FetchOptions) -> Result<PathBuf, String> {
     let partial = partial_path(dest);
     let url_file = partial_url_path(dest);
     let same_url = std::fs::read_to_string(&url_file).is_ok_and(|u| u == source.url);

@@ -170,6 +170,7 @@ fn attempt(source: &Source, dest: &Path, opts: &FetchOptions) -> Result<Fetched,
     let partial = http::download(source, dest, opts)?;
     let refuse = |why: String| {
         let _ = std::fs::remove_file(&partial);
+        let _ = std::fs::remove_file(http::partial_url_path(dest));
         Err(why)
     };
     let size = std::fs::metadata(&partial).map_err(|e| e.to_string())?.len();

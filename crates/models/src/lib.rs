@@ -20,6 +20,7 @@ pub mod coin;
 pub mod config;
 pub mod encoder;
 pub mod layers;
+pub mod named;
 pub mod preprocess;
 pub mod resnet;
 pub mod roles;

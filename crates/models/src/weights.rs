@@ -67,6 +67,7 @@ fn source_format(weights: &Weights) -> Option<SourceFormat> {
         Weights::Vc1(_) => Some(SourceFormat::Vc1),
         Weights::R3m(_) => Some(SourceFormat::R3m),
         Weights::Vip(_) => Some(SourceFormat::Vip),
+        Weights::Named(n) => SourceFormat::parse(n.format).ok(),
         Weights::Random | Weights::Safetensors(_) => None,
     }
 }
@@ -91,6 +92,11 @@ pub(crate) fn weights_flavour(weights: &Weights) -> Option<Flavour> {
     match weights {
         Weights::Clip(_) => Some(Flavour::Clip),
         Weights::Mvp(_) | Weights::Vc1(_) => Some(Flavour::Timm),
+        Weights::Named(n) => match SourceFormat::parse(n.format).ok()? {
+            SourceFormat::Clip => Some(Flavour::Clip),
+            SourceFormat::R3m | SourceFormat::Vip => None,
+            SourceFormat::Mvp | SourceFormat::Vc1 | SourceFormat::Timm => Some(Flavour::Timm),
+        },
         Weights::Safetensors(p) => match SafetensorsHeader::read(p).ok()?.layout()? {
             Layout::VitClip => Some(Flavour::Clip),
             Layout::VitTimm => Some(Flavour::Timm),
@@ -255,6 +261,16 @@ fn describe_model(cfg: &EncoderConfig) -> String {
 
 /// Runs `python/tools/checkpoints.py convert` (official checkpoint → harness safetensors).
 pub fn convert_checkpoint(format: SourceFormat, input: &Path, output: &Path) -> Result<String> {
+    convert_checkpoint_with(format, input, output, &[])
+}
+
+/// [`convert_checkpoint`] with `(key, value)` pairs added to the file's metadata.
+pub fn convert_checkpoint_with(
+    format: SourceFormat,
+    input: &Path,
+    output: &Path,
+    metadata: &[(&str, &str)],
+) -> Result<String> {
     if !input.is_file() {
         bail!("checkpoint {} does not exist", input.display());
     }
@@ -266,6 +282,7 @@ pub fn convert_checkpoint(format: SourceFormat, input: &Path, output: &Path) -> 
         .args(["convert", "--from", format.name()])
         .arg(input)
         .arg(output)
+        .args(metadata.iter().flat_map(|(k, v)| ["--meta".to_string(), format!("{k}={v}")]))
         .output()
         .with_context(|| {
             format!("cannot run the checkpoint converter {} with {}", script.display(), python.display())
@@ -341,12 +358,12 @@ pub fn load_weights_with(vs: &mut nn::VarStore, cfg: &EncoderConfig, weights: &W
             bail!("{} weights are in the timm/MAE layout, but the model was built in the CLIP layout", fmt.name());
         }
     }
-    if !path.is_file() {
-        bail!("weights file {} does not exist", path.display());
-    }
-    let file = match source_format(weights) {
-        Some(fmt) => converted(fmt, path)?,
-        None => path.to_path_buf(),
+    let file = match (weights, source_format(weights)) {
+        // A registry name: its converted file, fetched on first use.
+        (Weights::Named(named), _) => crate::named::cached(named)?,
+        _ if !path.is_file() => bail!("weights file {} does not exist", path.display()),
+        (_, Some(fmt)) => converted(fmt, path)?,
+        (_, None) => path.to_path_buf(),
     };
     load_safetensors(vs, cfg, &file)
 }

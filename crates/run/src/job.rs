@@ -557,6 +557,10 @@ pub fn run_seed(req: &RunRequest) -> Result<RunResult> {
     let req = &RunRequest { preset: req.preset.for_task(&spec)?, ..req.clone() };
     let task = req.preset.task(&spec);
     let weights = Weights::parse(&req.weights)?;
+    if let Weights::Named(named) = &weights {
+        // Fetched (or found) before the result records the file's sha256.
+        coinbench_models::named::cached(named)?;
+    }
     let result = RunResult::new(
         &spec.id,
         spec.domain,

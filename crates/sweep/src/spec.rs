@@ -34,7 +34,8 @@ pub struct SweepSpec {
     /// Default: the preset's seeds.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub seeds: Option<Vec<u64>>,
-    /// Named weight sources, e.g. `"mvp": "mvp:${COINBENCH_WEIGHTS}/mvp.pth"`; rows name them.
+    /// Named weight sources, e.g. `"vc1": "vc1-vit-b16"` (a weights registry name) or
+    /// `"mine": "mvp:${COINBENCH_WEIGHTS}/mvp.pth"`; rows name them.
     #[serde(default)]
     pub weights: BTreeMap<String, String>,
     pub rows: Vec<RowSpec>,
