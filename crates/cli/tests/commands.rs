@@ -184,7 +184,8 @@ fn eval_inspect_evaluate_and_regress_a_tiny_run() {
     // A random-init encoder's score says what it proves and how to get the real one.
     assert!(
         printed.contains("this score proves the path, not the encoder")
-            && printed.contains(&format!("coinbench weights fetch vc1-vit-b16 && make eval TASK={task} WEIGHTS=vc1-vit-b16")),
+            && printed
+                .contains(&format!("coinbench weights fetch vc1-vit-b16 && make eval TASK={task} WEIGHTS=vc1-vit-b16")),
         "{printed}"
     );
     let err = refused(coinbench(results).args(["eval", "adroit-door", "--preset", "tiny"]).output().unwrap(), "eval");

@@ -7,9 +7,9 @@ mod commands;
 mod common;
 mod metrics;
 mod resume;
+#[path = "../../fetch/tests/support/server.rs"]
+mod server;
 mod sweep;
 mod train_memory;
 mod video;
 mod weights;
-#[path = "../../fetch/tests/support/server.rs"]
-mod server;

@@ -126,11 +126,20 @@ fn a_mismatched_pin_an_offline_miss_and_an_unknown_name_are_refused_with_the_way
     assert_eq!(listing(&cache), before, "a refused fetch left files in the cache");
 
     let err = refused(
-        run().args(["--offline", "embed", "vit-ti16", "--weights", "vc1-vit-l16", "--image", "x.png"]).output().unwrap(),
+        run()
+            .args(["--offline", "embed", "vit-ti16", "--weights", "vc1-vit-l16", "--image", "x.png"])
+            .output()
+            .unwrap(),
         "offline",
     );
-    assert!(err.contains("weights vc1-vit-l16 are not in the cache") && err.contains("coinbench weights fetch vc1-vit-l16"), "{err}");
+    assert!(
+        err.contains("weights vc1-vit-l16 are not in the cache") && err.contains("coinbench weights fetch vc1-vit-l16"),
+        "{err}"
+    );
     assert_eq!(server.seen().len(), 2, "offline asked the server: {:?}", server.seen());
     let err = refused(run().args(["eval", "adroit-pen", "--weights", "vc1-vit-b61"]).output().unwrap(), "unknown name");
-    assert!(err.contains("'vc1-vit-b61' is not a name in the weights registry") && err.contains("vc1-vit-b16"), "{err}");
+    assert!(
+        err.contains("'vc1-vit-b61' is not a name in the weights registry") && err.contains("vc1-vit-b16"),
+        "{err}"
+    );
 }

@@ -69,7 +69,8 @@ pub fn byte_bar(show: bool, len: u64, what: &str) -> ProgressBar {
         "{prefix:>16} [{bar:30}] {bytes}/{total_bytes} {binary_bytes_per_sec} {msg} ({elapsed}<{eta})"
     };
     let bar = if len == 0 { ProgressBar::new_spinner() } else { ProgressBar::new(len) };
-    let style = ProgressStyle::with_template(template).unwrap_or_else(|_| ProgressStyle::default_bar()).progress_chars("=> ");
+    let style =
+        ProgressStyle::with_template(template).unwrap_or_else(|_| ProgressStyle::default_bar()).progress_chars("=> ");
     bar.set_style(style);
     bar.set_prefix(what.to_string());
     bar

@@ -84,14 +84,18 @@ impl Registry {
     pub fn get() -> Result<&'static Registry> {
         static REGISTRY: OnceLock<std::result::Result<Registry, String>> = OnceLock::new();
         REGISTRY
-            .get_or_init(|| Registry::load(&crate::paths::envs_dir().join("weights").join("registry.json")).map_err(|e| format!("{e:#}")))
+            .get_or_init(|| {
+                Registry::load(&crate::paths::envs_dir().join("weights").join("registry.json"))
+                    .map_err(|e| format!("{e:#}"))
+            })
             .as_ref()
             .map_err(|e| anyhow!("{e}"))
     }
 
     /// Reads and checks a registry file; every problem names the entry and the fix.
     pub fn load(path: &Path) -> Result<Registry> {
-        let text = std::fs::read_to_string(path).with_context(|| format!("cannot read the weights registry {}", path.display()))?;
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("cannot read the weights registry {}", path.display()))?;
         let file: RegistryFile = serde_json::from_str(&text)
             .map_err(|e| anyhow!("the weights registry {} is not valid: {e}", path.display()))?;
         for (name, entry) in &file.weights {
@@ -129,7 +133,10 @@ impl RegistryEntry {
             }
             if let Some(sha) = &s.sha256 {
                 if sha.len() != 64 || !sha.chars().all(|c| c.is_ascii_digit() || ('a'..='f').contains(&c)) {
-                    bail!("entry '{name}': source {} pins sha256 '{sha}', which is not 64 lower-case hex digits", s.url);
+                    bail!(
+                        "entry '{name}': source {} pins sha256 '{sha}', which is not 64 lower-case hex digits",
+                        s.url
+                    );
                 }
             }
             if s.read_from.trim().is_empty() {
@@ -162,14 +169,20 @@ mod tests {
         let path = dir.path().join("weights.json");
         let write = |body: &str| std::fs::write(&path, format!(r#"{{"about": "x", "weights": {{{body}}}}}"#)).unwrap();
         let source = r#"{"url": "https://h/f.pth", "kind": "plain", "read_from": "r"}"#;
-        write(&format!(r#""a": {{"file": "f.pth", "model": "vit-b16", "format": "vc2", "about": "", "layout_read_from": "r", "sources": [{source}]}}"#));
+        write(&format!(
+            r#""a": {{"file": "f.pth", "model": "vit-b16", "format": "vc2", "about": "", "layout_read_from": "r", "sources": [{source}]}}"#
+        ));
         let err = format!("{:#}", Registry::load(&path).unwrap_err());
         assert!(err.contains("entry 'a': format 'vc2'"), "{err}");
         let pinned = r#"{"url": "https://h/f.pth", "kind": "plain", "sha256": "abc", "read_from": "r"}"#;
-        write(&format!(r#""a": {{"file": "f.pth", "model": "vit-b16", "format": "vc1", "about": "", "layout_read_from": "r", "sources": [{pinned}]}}"#));
+        write(&format!(
+            r#""a": {{"file": "f.pth", "model": "vit-b16", "format": "vc1", "about": "", "layout_read_from": "r", "sources": [{pinned}]}}"#
+        ));
         let err = format!("{:#}", Registry::load(&path).unwrap_err());
         assert!(err.contains("pins sha256 'abc'"), "{err}");
-        write(&format!(r#""a": {{"file": "f.pth", "model": "vit-b16", "format": "vc1", "about": "", "layout_read_from": "r", "sources": [{source}], "extra": 1}}"#));
+        write(&format!(
+            r#""a": {{"file": "f.pth", "model": "vit-b16", "format": "vc1", "about": "", "layout_read_from": "r", "sources": [{source}], "extra": 1}}"#
+        ));
         let err = format!("{:#}", Registry::load(&path).unwrap_err());
         assert!(err.contains("unknown field `extra`"), "{err}");
     }

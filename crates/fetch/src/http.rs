@@ -86,7 +86,8 @@ fn download_into(source: &Source, dest: &Path, opts: &FetchOptions) -> Result<Pa
             && drive::is_confirmation_page(header("content-type").as_deref(), header("content-disposition").as_deref())
         {
             let page_url = response.get_uri().to_string();
-            let page = response.into_body().with_config().limit(4 << 20).read_to_string().map_err(|e| describe(&e, opts))?;
+            let page =
+                response.into_body().with_config().limit(4 << 20).read_to_string().map_err(|e| describe(&e, opts))?;
             url = drive::confirm_url(&page, &page_url)
                 .ok_or("Google Drive answered a page without a download link (a quota refusal?)")?;
             continue;

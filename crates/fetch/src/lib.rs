@@ -123,9 +123,9 @@ pub fn mirror_url(mirror: &str, url: &str) -> Option<String> {
 
 /// The URLs a fetch tries, in order: each source's mirror copy, then each source.
 pub fn candidates(sources: &[Source], mirror: Option<&str>) -> Vec<Source> {
-    let mirrored = mirror.into_iter().flat_map(|m| {
-        sources.iter().filter_map(move |s| Some(Source { url: mirror_url(m, &s.url)?, ..s.clone() }))
-    });
+    let mirrored = mirror
+        .into_iter()
+        .flat_map(|m| sources.iter().filter_map(move |s| Some(Source { url: mirror_url(m, &s.url)?, ..s.clone() })));
     mirrored.chain(sources.iter().cloned()).collect()
 }
 
@@ -182,7 +182,13 @@ fn attempt(source: &Source, dest: &Path, opts: &FetchOptions) -> Result<Fetched,
         return refuse(format!("sha256 mismatch: served {sha256}, pinned {want}: refused"));
     }
     std::fs::rename(&partial, dest).map_err(|e| format!("cannot move the download to {}: {e}", dest.display()))?;
-    Ok(Fetched { path: dest.to_path_buf(), url: Some(source.url.clone()), sha256, size, pinned: source.sha256.is_some() })
+    Ok(Fetched {
+        path: dest.to_path_buf(),
+        url: Some(source.url.clone()),
+        sha256,
+        size,
+        pinned: source.sha256.is_some(),
+    })
 }
 
 #[cfg(test)]
@@ -201,8 +207,10 @@ mod tests {
             "http://127.0.0.1:8/m/drive.google.com/uc?export=download&id=X"
         );
         assert_eq!(mirror_url(m, "http://u@host:99/a").unwrap(), "http://127.0.0.1:8/m/host/a");
-        let order: Vec<String> =
-            candidates(&[Source::plain("https://a/x"), Source::plain("https://b/y")], Some(m)).into_iter().map(|s| s.url).collect();
+        let order: Vec<String> = candidates(&[Source::plain("https://a/x"), Source::plain("https://b/y")], Some(m))
+            .into_iter()
+            .map(|s| s.url)
+            .collect();
         assert_eq!(order, ["http://127.0.0.1:8/m/a/x", "http://127.0.0.1:8/m/b/y", "https://a/x", "https://b/y"]);
     }
 }

@@ -60,5 +60,6 @@ pub fn record(lock_file: &Path, key: &str, entry: &Record) -> Result<()> {
     let mut records = read_records(lock_file)?;
     records.insert(key.to_string(), entry.clone());
     let text = serde_json::to_string_pretty(&records)? + "\n";
-    coinbench_core::write_atomic(lock_file, text.as_bytes()).with_context(|| format!("cannot write {}", lock_file.display()))
+    coinbench_core::write_atomic(lock_file, text.as_bytes())
+        .with_context(|| format!("cannot write {}", lock_file.display()))
 }

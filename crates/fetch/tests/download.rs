@@ -91,7 +91,10 @@ fn a_pinned_checksum_that_does_not_match_is_refused_and_leaves_the_cache_as_it_w
     let dest = tmp.path().join("originals").join("f.pth");
     let pinned = Source { sha256: Some(sha(b"other bytes")), ..Source::plain(&format!("{}/f.pth", server.url())) };
     let err = fetch(&[pinned], &dest, &opts(None)).unwrap_err().to_string();
-    assert!(err.contains(&format!("sha256 mismatch: served {}, pinned {}", sha(&payload(10_000)), sha(b"other bytes"))), "{err}");
+    assert!(
+        err.contains(&format!("sha256 mismatch: served {}, pinned {}", sha(&payload(10_000)), sha(b"other bytes"))),
+        "{err}"
+    );
     let after: Vec<String> = listing(tmp.path()).into_iter().filter(|p| p != "originals").collect();
     assert_eq!(after, before, "a refused download left something");
 }
@@ -137,7 +140,9 @@ fn google_drive_s_confirmation_page_is_followed_by_its_link_or_its_form() {
     let url = server.url();
     server.route(
         "/uc?export=download&id=ABC",
-        Route::Page(r#"<p>can't scan</p><a href="/uc?export=download&amp;confirm=t&amp;id=ABC">Download anyway</a>"#.into()),
+        Route::Page(
+            r#"<p>can't scan</p><a href="/uc?export=download&amp;confirm=t&amp;id=ABC">Download anyway</a>"#.into(),
+        ),
     );
     server.route("/uc?export=download&confirm=t&id=ABC", Route::Attachment(body.clone()));
     server.route(
@@ -151,14 +156,19 @@ fn google_drive_s_confirmation_page_is_followed_by_its_link_or_its_form() {
     server.route("/download?id=FORM&export=download&confirm=t&uuid=9f", Route::Attachment(body.clone()));
     let tmp = tempfile::tempdir().unwrap();
     for id in ["ABC", "FORM"] {
-        let source = Source { kind: SourceKind::GoogleDrive, ..Source::plain(&format!("{url}/uc?export=download&id={id}")) };
+        let source =
+            Source { kind: SourceKind::GoogleDrive, ..Source::plain(&format!("{url}/uc?export=download&id={id}")) };
         let got = fetch(&[source], &tmp.path().join(format!("{id}.pt")), &opts(None)).unwrap();
         assert_eq!(got.sha256, sha(&body), "{id}");
     }
     // Redirects (Hugging Face's resolve/ → its CDN) are followed.
     server.route("/resolve/main/pytorch_model.bin", Route::Redirect(format!("{url}/cdn/blob")));
     server.route("/cdn/blob", Route::File(body.clone()));
-    let got = fetch(&[Source::plain(&format!("{url}/resolve/main/pytorch_model.bin"))], &tmp.path().join("hf.bin"), &opts(None));
+    let got = fetch(
+        &[Source::plain(&format!("{url}/resolve/main/pytorch_model.bin"))],
+        &tmp.path().join("hf.bin"),
+        &opts(None),
+    );
     assert_eq!(got.unwrap().sha256, sha(&body));
 }
 
@@ -172,7 +182,8 @@ fn two_fetches_at_once_download_once_and_the_other_uses_the_file() {
     let dest = tmp.path().join("big.pth");
     let source = Source::plain(&format!("{}/big.pth", server.url()));
     let results: Vec<_> = std::thread::scope(|s| {
-        let handles: Vec<_> = (0..3).map(|_| s.spawn(|| fetch(std::slice::from_ref(&source), &dest, &opts(None)))).collect();
+        let handles: Vec<_> =
+            (0..3).map(|_| s.spawn(|| fetch(std::slice::from_ref(&source), &dest, &opts(None)))).collect();
         handles.into_iter().map(|h| h.join().unwrap().unwrap()).collect()
     });
     assert_eq!(server.count("/big.pth"), 1, "three fetches at once downloaded {} times", server.count("/big.pth"));

@@ -97,7 +97,8 @@ fn sources_of(name: &str, entry: &RegistryEntry, mirror: Option<&str>) -> Result
         .iter()
         .map(|s| {
             let seen_here = recorded.as_ref().filter(|r| {
-                r.source == s.url || mirror.and_then(|m| coinbench_fetch::mirror_url(m, &s.url)).as_deref() == Some(&r.source)
+                r.source == s.url
+                    || mirror.and_then(|m| coinbench_fetch::mirror_url(m, &s.url)).as_deref() == Some(&r.source)
             });
             Source {
                 url: s.url.clone(),
@@ -168,15 +169,25 @@ pub fn add(name: &str, file: &Path) -> Result<Outcome> {
         .with_context(|| format!("cannot copy {} into the cache", file.display()))?;
     let size = std::fs::metadata(&original)?.len();
     let source = format!("file:{}", file.canonicalize().unwrap_or_else(|_| file.to_path_buf()).display());
-    let record =
-        Record { source, sha256, size, pinned, fetched_at: coinbench_core::utc_timestamp(), derived: Default::default() };
+    let record = Record {
+        source,
+        sha256,
+        size,
+        pinned,
+        fetched_at: coinbench_core::utc_timestamp(),
+        derived: Default::default(),
+    };
     let _ = std::fs::remove_file(&named.file);
     convert_and_record(&named, &original, record)
 }
 
 fn convert_and_record(named: &NamedWeights, original: &Path, mut record: Record) -> Result<Outcome> {
     let format = SourceFormat::parse(named.format)?;
-    let meta = [("name", named.name.as_str()), ("source_url", record.source.as_str()), ("original_sha256", record.sha256.as_str())];
+    let meta = [
+        ("name", named.name.as_str()),
+        ("source_url", record.source.as_str()),
+        ("original_sha256", record.sha256.as_str()),
+    ];
     convert_checkpoint_with(format, original, &named.file, &meta).with_context(|| {
         format!(
             "{} was downloaded ({}) but is not a {} checkpoint the converter reads; it is kept at {}",
@@ -197,7 +208,9 @@ fn convert_and_record(named: &NamedWeights, original: &Path, mut record: Record)
 pub enum CacheState {
     Missing,
     /// In the cache and recorded; `pinned`: its sha256 matched a registry pin.
-    Present { pinned: bool },
+    Present {
+        pinned: bool,
+    },
     /// In the cache but not in the lock file (converted elsewhere, or the lock file lost).
     Unrecorded,
 }
@@ -233,7 +246,10 @@ pub fn verify() -> Result<(Vec<String>, bool)> {
             lines.push(match named.file.is_file() {
                 true => {
                     sound = false;
-                    format!("{name}: {} is not in the lock file; run `coinbench weights fetch {name}` after removing it", named.file.display())
+                    format!(
+                        "{name}: {} is not in the lock file; run `coinbench weights fetch {name}` after removing it",
+                        named.file.display()
+                    )
                 }
                 false => format!("{name}: not fetched"),
             });
@@ -252,11 +268,19 @@ pub fn verify() -> Result<(Vec<String>, bool)> {
             let sha = coinbench_core::sha256_of_file(&original)?;
             let pins: Vec<&str> = entry.sources.iter().filter_map(|s| s.sha256.as_deref()).collect();
             if sha != record.sha256 {
-                problems.push(format!("{} has sha256 {sha}, the lock file records {}", original.display(), record.sha256));
+                problems.push(format!(
+                    "{} has sha256 {sha}, the lock file records {}",
+                    original.display(),
+                    record.sha256
+                ));
             } else if record.pinned && !pins.contains(&sha.as_str()) {
                 problems.push(format!("{} matches no sha256 the registry pins", original.display()));
             }
-            if record.pinned { "original matches its pin" } else { "original matches the recorded sha256 (not pinned)" }
+            if record.pinned {
+                "original matches its pin"
+            } else {
+                "original matches the recorded sha256 (not pinned)"
+            }
         } else {
             "original removed"
         };
@@ -303,4 +327,25 @@ pub fn random_init_note(task: &str, model: &str) -> String {
         "the encoder is random-init (--weights none): this score proves the path, not the encoder; the real number: \
          coinbench weights fetch {name} && make eval TASK={task} WEIGHTS={name}"
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use coinbench_core::Weights;
+
+    #[test]
+    fn the_model_follows_named_weights_of_another_backbone_and_a_random_score_names_its_checkpoint() {
+        let r3m = Weights::parse("r3m-resnet50").unwrap();
+        assert_eq!(model_following("vit-b16", &r3m), "resnet50");
+        let vc1 = Weights::parse("vc1-vit-b16").unwrap();
+        assert_eq!(model_following("vit-b16+coin", &vc1), "vit-b16+coin");
+        assert_eq!(model_following("vit-ti16", &vc1), "vit-b16");
+        assert_eq!(model_following("vit-ti16", &Weights::parse("vc1:/x.pth").unwrap()), "vit-ti16");
+        assert_eq!(suggested_for("resnet50"), "r3m-resnet50");
+        assert_eq!(suggested_for("vit-l16+coin"), "vc1-vit-l16");
+        assert_eq!(suggested_for("vit-b16"), "vc1-vit-b16");
+        assert!(random_init_note("adroit-pen", "resnet50")
+            .ends_with("coinbench weights fetch r3m-resnet50 && make eval TASK=adroit-pen WEIGHTS=r3m-resnet50"));
+    }
 }
