@@ -18,6 +18,7 @@ pub mod adam;
 pub mod adapters;
 pub mod coin;
 pub mod config;
+pub mod convert;
 pub mod encoder;
 pub mod layers;
 pub mod named;

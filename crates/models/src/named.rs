@@ -16,7 +16,7 @@ use coinbench_core::weights::{offline, NamedWeights};
 use coinbench_core::weights_registry::{Registry, RegistryEntry};
 use coinbench_fetch::{fetch, FetchOptions, FileLock, Record, Source};
 
-use crate::weights::{convert_checkpoint_with, SourceFormat};
+use crate::convert::{convert_checkpoint_with, SourceFormat};
 
 /// `weights/weights.lock.json`.
 pub fn lock_file() -> PathBuf {

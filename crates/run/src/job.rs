@@ -250,13 +250,19 @@ fn lock_beside(dir: &Path) -> Result<std::fs::File> {
     Ok(file)
 }
 
-fn result_weights(weights: &Weights) -> Option<coinbench_report::WeightsRecord> {
-    Some(coinbench_report::WeightsRecord {
-        kind: weights.kind()?.into(),
-        path: weights.path()?.display().to_string(),
+/// What the result records of its weights; named weights are fetched (or found in the
+/// cache) first, so that the record holds their file's sha256.
+fn result_weights(weights: &Weights) -> Result<Option<coinbench_report::WeightsRecord>> {
+    if let Weights::Named(named) = weights {
+        coinbench_models::named::cached(named)?;
+    }
+    let (Some(kind), Some(path)) = (weights.kind(), weights.path()) else { return Ok(None) };
+    Ok(Some(coinbench_report::WeightsRecord {
+        kind: kind.into(),
+        path: path.display().to_string(),
         // The file's bytes, not its name, are what the run used.
-        sha256: weights.path().filter(|p| p.is_file()).and_then(|p| coinbench_core::sha256_of_file(p).ok()),
-    })
+        sha256: path.is_file().then(|| coinbench_core::sha256_of_file(path).ok()).flatten(),
+    }))
 }
 
 /// The evaluation setup of `task` under `preset`.
@@ -557,16 +563,12 @@ pub fn run_seed(req: &RunRequest) -> Result<RunResult> {
     let req = &RunRequest { preset: req.preset.for_task(&spec)?, ..req.clone() };
     let task = req.preset.task(&spec);
     let weights = Weights::parse(&req.weights)?;
-    if let Weights::Named(named) = &weights {
-        // Fetched (or found) before the result records the file's sha256.
-        coinbench_models::named::cached(named)?;
-    }
     let result = RunResult::new(
         &spec.id,
         spec.domain,
         spec.metric,
         &req.model,
-        result_weights(&weights),
+        result_weights(&weights)?,
         req.strategy,
         &req.preset.name,
         req.seed,
