@@ -9,6 +9,9 @@ mod demo_sets;
 mod metrics;
 mod nightly;
 mod resume;
+#[path = "../../fetch/tests/support/server.rs"]
+mod server;
 mod sweep;
 mod train_memory;
 mod video;
+mod weights;

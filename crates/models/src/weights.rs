@@ -9,54 +9,17 @@
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
-use std::process::Command;
 
 use anyhow::{anyhow, bail, Context, Result};
 use tch::{nn, Tensor};
 
 pub use coinbench_core::weights::Weights;
 
+pub use crate::convert::{convert_checkpoint, convert_checkpoint_with, SourceFormat};
+
 use crate::config::{is_added_param, Backbone, EncoderConfig, Flavour, ModelId};
 use crate::layers::resample_grid;
 use crate::roles::{roles_of, ParamKind};
-
-/// The official checkpoint formats the converter reads.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum SourceFormat {
-    Clip,
-    Mvp,
-    Vc1,
-    R3m,
-    Vip,
-    Timm,
-}
-
-impl SourceFormat {
-    pub fn name(self) -> &'static str {
-        match self {
-            SourceFormat::Clip => "clip",
-            SourceFormat::Mvp => "mvp",
-            SourceFormat::Vc1 => "vc1",
-            SourceFormat::R3m => "r3m",
-            SourceFormat::Vip => "vip",
-            SourceFormat::Timm => "timm",
-        }
-    }
-    pub fn parse(s: &str) -> Result<SourceFormat> {
-        Ok(match s.to_ascii_lowercase().as_str() {
-            "clip" => SourceFormat::Clip,
-            "mvp" => SourceFormat::Mvp,
-            "vc1" | "vc-1" => SourceFormat::Vc1,
-            "r3m" => SourceFormat::R3m,
-            "vip" => SourceFormat::Vip,
-            "timm" | "mae" => SourceFormat::Timm,
-            other => bail!("unknown checkpoint format '{other}'; use clip, mvp, vc1, r3m, vip or timm"),
-        })
-    }
-    fn is_resnet(self) -> bool {
-        matches!(self, SourceFormat::R3m | SourceFormat::Vip)
-    }
-}
 
 /// The converter's format for official checkpoints; `None` for random init and
 /// files already in the harness's layout.
@@ -67,6 +30,7 @@ fn source_format(weights: &Weights) -> Option<SourceFormat> {
         Weights::Vc1(_) => Some(SourceFormat::Vc1),
         Weights::R3m(_) => Some(SourceFormat::R3m),
         Weights::Vip(_) => Some(SourceFormat::Vip),
+        Weights::Named(n) => SourceFormat::parse(n.format).ok(),
         Weights::Random | Weights::Safetensors(_) => None,
     }
 }
@@ -91,6 +55,11 @@ pub(crate) fn weights_flavour(weights: &Weights) -> Option<Flavour> {
     match weights {
         Weights::Clip(_) => Some(Flavour::Clip),
         Weights::Mvp(_) | Weights::Vc1(_) => Some(Flavour::Timm),
+        Weights::Named(n) => match SourceFormat::parse(n.format).ok()? {
+            SourceFormat::Clip => Some(Flavour::Clip),
+            SourceFormat::R3m | SourceFormat::Vip => None,
+            SourceFormat::Mvp | SourceFormat::Vc1 | SourceFormat::Timm => Some(Flavour::Timm),
+        },
         Weights::Safetensors(p) => match SafetensorsHeader::read(p).ok()?.layout()? {
             Layout::VitClip => Some(Flavour::Clip),
             Layout::VitTimm => Some(Flavour::Timm),
@@ -253,52 +222,8 @@ fn describe_model(cfg: &EncoderConfig) -> String {
     }
 }
 
-/// Runs `python/tools/checkpoints.py convert` (official checkpoint → harness safetensors).
-pub fn convert_checkpoint(format: SourceFormat, input: &Path, output: &Path) -> Result<String> {
-    if !input.is_file() {
-        bail!("checkpoint {} does not exist", input.display());
-    }
-    // The checkout and the venv are resolved in one place, the simulator bridge's paths.
-    let script = coinbench_core::paths::python_dir().join("tools").join("checkpoints.py");
-    let python = coinbench_core::paths::venv_python();
-    let out = Command::new(&python)
-        .arg(&script)
-        .args(["convert", "--from", format.name()])
-        .arg(input)
-        .arg(output)
-        .output()
-        .with_context(|| {
-            format!("cannot run the checkpoint converter {} with {}", script.display(), python.display())
-        })?;
-    if !out.status.success() {
-        let err = String::from_utf8_lossy(&out.stderr);
-        let msg = err
-            .lines()
-            .rev()
-            .find(|l| l.starts_with("error:"))
-            .map(str::to_string)
-            .unwrap_or_else(|| err.trim().to_string());
-        bail!(
-            "converting {} checkpoint {} failed: {}",
-            format.name(),
-            input.display(),
-            msg.trim_start_matches("error: ")
-        );
-    }
-    Ok(String::from_utf8_lossy(&out.stdout).trim().to_string())
-}
-
 fn cache_dir() -> PathBuf {
-    if let Ok(d) = std::env::var("COINBENCH_CACHE") {
-        return PathBuf::from(d).join("checkpoints");
-    }
-    if let Ok(d) = std::env::var("XDG_CACHE_HOME") {
-        return PathBuf::from(d).join("coinbench").join("checkpoints");
-    }
-    match std::env::var("HOME") {
-        Ok(h) => PathBuf::from(h).join(".cache").join("coinbench").join("checkpoints"),
-        Err(_) => std::env::temp_dir().join("coinbench-checkpoints"),
-    }
+    coinbench_core::paths::cache_dir().join("checkpoints")
 }
 
 /// Converts an official checkpoint once; later calls reuse the cached file
@@ -350,12 +275,12 @@ pub fn load_weights_with(vs: &mut nn::VarStore, cfg: &EncoderConfig, weights: &W
             bail!("{} weights are in the timm/MAE layout, but the model was built in the CLIP layout", fmt.name());
         }
     }
-    if !path.is_file() {
-        bail!("weights file {} does not exist", path.display());
-    }
-    let file = match source_format(weights) {
-        Some(fmt) => converted(fmt, path)?,
-        None => path.to_path_buf(),
+    let file = match (weights, source_format(weights)) {
+        // A registry name: its converted file, fetched on first use.
+        (Weights::Named(named), _) => crate::named::cached(named)?,
+        _ if !path.is_file() => bail!("weights file {} does not exist", path.display()),
+        (_, Some(fmt)) => converted(fmt, path)?,
+        (_, None) => path.to_path_buf(),
     };
     load_safetensors(vs, cfg, &file)
 }
