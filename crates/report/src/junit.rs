@@ -36,33 +36,25 @@ fn testcase(w: &mut Writer<Vec<u8>>, row: &ReportRow) -> std::io::Result<()> {
     let element = w.create_element("testcase").with_attribute(("classname", classname.as_str()));
     let element = element.with_attribute(("name", name.as_str()));
     let message = regression_message(row);
-    match row.outcome() {
+    let (tag, kind) = match row.outcome() {
         Outcome::Pass | Outcome::Improved => {
             let said = format!("{}: {message}", row.outcome().as_str());
             element.write_inner_content(|w| {
                 w.create_element("system-out").write_text_content(BytesText::new(&said))?;
                 Ok(())
             })?;
+            return Ok(());
         }
-        Outcome::Regressed => {
-            element.write_inner_content(|w| {
-                w.create_element("failure")
-                    .with_attribute(("type", "regression"))
-                    .with_attribute(("message", message.as_str()))
-                    .write_text_content(BytesText::new(&message))?;
-                Ok(())
-            })?;
-        }
-        Outcome::Error => {
-            element.write_inner_content(|w| {
-                w.create_element("error")
-                    .with_attribute(("type", "not evaluated"))
-                    .with_attribute(("message", message.as_str()))
-                    .write_text_content(BytesText::new(&message))?;
-                Ok(())
-            })?;
-        }
-    }
+        Outcome::Regressed => ("failure", "regression"),
+        Outcome::Error => ("error", "not evaluated"),
+    };
+    element.write_inner_content(|w| {
+        w.create_element(tag)
+            .with_attribute(("type", kind))
+            .with_attribute(("message", message.as_str()))
+            .write_text_content(BytesText::new(&message))?;
+        Ok(())
+    })?;
     Ok(())
 }
 
