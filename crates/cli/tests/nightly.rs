@@ -15,6 +15,7 @@ use std::time::{Duration, Instant};
 
 use coinbench_report::history::{load_history, NightRecord};
 use coinbench_report::regress::Outcome;
+use serde_json::Value;
 
 use crate::common::{coinbench, skip};
 use crate::sweep::{fresh_dir, local_sweep, require_slurm, FIRST_TASK};
@@ -224,6 +225,22 @@ fn three_nights_record_their_history_and_the_third_names_the_degraded_checkpoint
     let out = coinbench(&nights.results).args(["regress", "--history", "--baseline"]).arg(&torn).output().unwrap();
     assert!(out.status.success() && text(&out.stdout).contains("3 nights"), "{}", text(&out.stderr));
     assert!(text(&out.stderr).contains("line 4: not a night record"), "{}", text(&out.stderr));
+
+    // A baseline recorded on another kind of device (a GPU's, here) is not compared unless
+    // allowed; the check comes before the evaluation, so the refusal costs no episodes.
+    let elsewhere = nights.results.join("elsewhere/nightly.json");
+    std::fs::create_dir_all(elsewhere.parent().unwrap()).unwrap();
+    let mut recorded: Value = serde_json::from_str(&std::fs::read_to_string(&nights.baseline).unwrap()).unwrap();
+    let here = recorded["entries"][0]["device"].as_str().expect("--add records the device").to_string();
+    let other = if here == "Cpu" { "Cuda(0)" } else { "Cpu" };
+    recorded["entries"][0]["device"] = other.into();
+    recorded["entries"].as_array_mut().unwrap().truncate(1);
+    std::fs::write(&elsewhere, serde_json::to_string(&recorded).unwrap()).unwrap();
+    let out = coinbench(&nights.results).args(["regress", "--quiet", "--baseline"]).arg(&elsewhere).output().unwrap();
+    let said = text(&out.stdout);
+    assert_eq!(out.status.code(), Some(3), "{said}");
+    let refused = format!("evaluated on {here} but its baseline was recorded on {other}");
+    assert!(said.contains(&refused) && said.contains("--allow-device-change"), "{said}");
 
     let report = std::fs::read_to_string(nights.results.join("nightly/report.md")).unwrap();
     let blamed = format!("### `{}` REGRESSED", nights.degraded.display());
