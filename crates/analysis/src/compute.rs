@@ -92,7 +92,7 @@ pub struct Timing {
 pub fn measure(model: &AnalysedModel, timing: Timing) -> ComputeRow {
     let counts = count(&model.id);
     let x = Tensor::zeros([1, 3, 224, 224], (Kind::Float, model.device));
-    let seconds = tch::no_grad(|| {
+    let seconds = coinbench_models::no_grad(|| {
         timed(timing.runs, timing.warmup, || {
             let _ = model.encoder.forward_t(&x, false);
             sync(model.device);

@@ -40,7 +40,7 @@ pub struct AnalysedModel {
 impl AnalysedModel {
     /// The block trace of already-normalised images, or an error for encoders without blocks.
     pub fn trace(&self, images: &Tensor) -> Result<BlockTrace> {
-        tch::no_grad(|| self.encoder.trace(&images.to_device(self.device))).with_context(|| {
+        coinbench_models::no_grad(|| self.encoder.trace(&images.to_device(self.device))).with_context(|| {
             format!(
                 "{} has no transformer blocks: this analysis is for ViTs (compute works for every model)",
                 self.label

@@ -78,11 +78,11 @@ fn circular_shifts_keep_a_cnn_equivariant_and_break_learned_positions() {
     let cfg = EncoderConfig::Vit { vit, addon: AddonConfig::None };
     let vs = nn::VarStore::new(Device::Cpu);
     let enc = build_encoder_with(&cfg, vs.root()).unwrap();
-    let vit_layers = |x: &Tensor| Ok(layer_grids(&tch::no_grad(|| enc.trace(x)).unwrap()));
+    let vit_layers = |x: &Tensor| Ok(layer_grids(&coinbench_models::no_grad(|| enc.trace(x)).unwrap()));
     let pos = vs.variables()["pos_embed"].shallow_clone();
-    tch::no_grad(|| pos.shallow_clone().copy_(&Tensor::zeros_like(&pos)));
+    coinbench_models::no_grad(|| pos.shallow_clone().copy_(&Tensor::zeros_like(&pos)));
     let without_positions = correlations(&vit_layers, &images, &shifts, ShiftMode::Circular).unwrap();
-    tch::no_grad(|| pos.shallow_clone().copy_(&(Tensor::randn_like(&pos) * 1.0)));
+    coinbench_models::no_grad(|| pos.shallow_clone().copy_(&(Tensor::randn_like(&pos) * 1.0)));
     let with_positions = correlations(&vit_layers, &images, &shifts, ShiftMode::Circular).unwrap();
 
     for (s, shift) in shifts.iter().enumerate() {

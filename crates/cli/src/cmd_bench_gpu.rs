@@ -127,7 +127,7 @@ fn parity(model: &str, device: Device) -> Result<Value> {
     let gpu = build_encoder(&id, gpu_vs.root() / "encoder")?;
     gpu_vs.copy(&cpu_vs)?;
     let images = Tensor::randn([2, 3, 224, 224], (Kind::Float, Device::Cpu));
-    let want = tch::no_grad(|| cpu.forward_t(&images, false));
+    let want = coinbench_models::no_grad(|| cpu.forward_t(&images, false));
     let addon_effect = if id.addon == Addon::None {
         None
     } else {
@@ -135,11 +135,11 @@ fn parity(model: &str, device: Device) -> Result<Value> {
         let mut plain_vs = VarStore::new(Device::Cpu);
         let plain = build_encoder(&plain, plain_vs.root() / "encoder")?;
         plain_vs.copy(&cpu_vs)?;
-        Some(rel_diff(&want, &tch::no_grad(|| plain.forward_t(&images, false))))
+        Some(rel_diff(&want, &coinbench_models::no_grad(|| plain.forward_t(&images, false))))
     };
     let on_gpu = |matmul_tf32: bool, cudnn_tf32: bool| -> Result<f64> {
         coinbench_sim::python::set_torch_tf32(matmul_tf32, cudnn_tf32)?;
-        let got = tch::no_grad(|| gpu.forward_t(&images.to_device(device), false)).to_device(Device::Cpu);
+        let got = coinbench_models::no_grad(|| gpu.forward_t(&images.to_device(device), false)).to_device(Device::Cpu);
         Ok(rel_diff(&got, &want))
     };
     let fp32 = on_gpu(false, false)?;

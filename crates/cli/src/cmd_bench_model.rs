@@ -135,13 +135,13 @@ impl TchModel {
                 self.encoder.forward_t(&self.train_batch, true).square().mean(Kind::Float).backward();
                 sync(device);
             }),
-            Measure::Latency => tch::no_grad(|| {
+            Measure::Latency => coinbench_models::no_grad(|| {
                 timed(round.latency_runs, 1, || {
                     let _ = self.encoder.forward_t(&self.single, false);
                     sync(device);
                 })
             }),
-            Measure::Throughput => tch::no_grad(|| {
+            Measure::Throughput => coinbench_models::no_grad(|| {
                 timed(1, 0, || {
                     let _ = self.encoder.forward_t(&self.batch, false);
                     sync(device);

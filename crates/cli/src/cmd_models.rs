@@ -134,7 +134,7 @@ impl EmbedArgs {
             frames.push(crop_normalize(&f.unsqueeze(0), CROP, &enc.normalization()));
         }
         let x = Tensor::cat(&frames, 0).to_device(vs.device());
-        let feats = tch::no_grad(|| enc.forward_t(&x, false)).to_device(Device::Cpu).contiguous();
+        let feats = coinbench_models::no_grad(|| enc.forward_t(&x, false)).to_device(Device::Cpu).contiguous();
         match &self.out {
             Some(out) => {
                 Tensor::write_safetensors(&[("features", &feats)], out)

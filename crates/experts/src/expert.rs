@@ -138,7 +138,7 @@ impl LearnedExpert {
         }
         let flat: Vec<f32> = states.iter().flatten().map(|&x| x as f32).collect();
         let x = Tensor::from_slice(&flat).view([states.len() as i64, self.card.state_dim as i64]);
-        let a = tch::no_grad(|| self.actor.act(&x));
+        let a = coinbench_models::no_grad(|| self.actor.act(&x));
         let a: Vec<f32> = Vec::<f32>::try_from(a.flatten(0, -1))?;
         Ok(a.chunks(self.card.action_dim).map(|c| c.to_vec()).collect())
     }

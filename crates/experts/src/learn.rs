@@ -216,7 +216,7 @@ pub fn learn(spec: &TaskSpec, cfg: &LearnConfig, files: &ExpertFiles) -> Result<
             Vec::<f32>::try_from(Tensor::rand([action_dim as i64], (tch::Kind::Float, tch::Device::Cpu)) * 2.0 - 1.0)?
         } else {
             let x = Tensor::from_slice(&state.iter().map(|&v| v as f32).collect::<Vec<_>>()).unsqueeze(0);
-            Vec::<f32>::try_from(tch::no_grad(|| agent.actor.sample(&x).0).flatten(0, -1))?
+            Vec::<f32>::try_from(coinbench_models::no_grad(|| agent.actor.sample(&x).0).flatten(0, -1))?
         };
         let out = env.step(&action)?;
         buffer.push(&state, &action, out.reward * cfg.sac.reward_scale, &out.state, out.terminated, out.done);

@@ -162,7 +162,7 @@ impl Actor {
     /// `act` for one state vector.
     pub fn act_one(&self, state: &[f64]) -> anyhow::Result<Vec<f32>> {
         let x = Tensor::from_slice(&state.iter().map(|&v| v as f32).collect::<Vec<_>>()).unsqueeze(0);
-        Ok(Vec::<f32>::try_from(tch::no_grad(|| self.act(&x)).flatten(0, -1))?)
+        Ok(Vec::<f32>::try_from(coinbench_models::no_grad(|| self.act(&x)).flatten(0, -1))?)
     }
 
     /// A reparameterised sample and its log-probability (with the tanh correction).
@@ -260,7 +260,7 @@ impl Sac {
 
     pub fn update(&mut self, b: &Batch) -> UpdateStats {
         let alpha = self.log_alpha.exp().detach();
-        let target = tch::no_grad(|| {
+        let target = coinbench_models::no_grad(|| {
             let (next_action, next_log_prob) = self.actor.sample(&b.next_state);
             let (q1, q2) = self.critic_target.q(&b.next_state, &next_action);
             let value = q1.minimum(&q2) - &alpha * next_log_prob;
@@ -280,7 +280,7 @@ impl Sac {
         let alpha_loss = (self.log_alpha.exp() * (-log_prob.detach() - self.target_entropy)).mean(Kind::Float);
         self.alpha_opt.backward_step(&alpha_loss);
 
-        tch::no_grad(|| {
+        coinbench_models::no_grad(|| {
             for (target, online) in &mut self.target_pairs {
                 let _ = target.lerp_(&*online, self.cfg.tau);
             }
@@ -328,7 +328,7 @@ impl Sac {
                     t.size(),
                     var.size()
                 );
-                tch::no_grad(|| var.copy_(t));
+                coinbench_models::no_grad(|| var.copy_(t));
             }
         }
         self.actor_opt.restore(saved, "actor_opt")?;

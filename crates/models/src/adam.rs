@@ -42,6 +42,11 @@ pub struct Adam {
 pub struct Gradients(Vec<Tensor>);
 
 impl Gradients {
+    /// One gradient per parameter, in the optimiser's order (undefined where none reached it).
+    pub fn tensors(&self) -> &[Tensor] {
+        &self.0
+    }
+
     /// Adds `more` (the gradients of another piece of the same batch). Out of place: two
     /// parameters can be handed one gradient tensor (`a + b` of equal shapes), which an
     /// in-place sum would count twice.
@@ -51,7 +56,7 @@ impl Gradients {
             if !g.defined() {
                 continue;
             }
-            *sum = if sum.defined() { tch::no_grad(|| &*sum + g) } else { g };
+            *sum = if sum.defined() { crate::no_grad(|| &*sum + g) } else { g };
         }
     }
 }
@@ -100,6 +105,17 @@ impl Adam {
         Gradients(Tensor::run_backward(&[loss], &params, false, false))
     }
 
+    /// [`Adam::gradients`], and the gradient of `loss` with respect to `input` too (a
+    /// leaf that requires grad, e.g. features whose encoder runs apart: the exact chunked
+    /// encoder backward of the trainer).
+    pub fn gradients_and_input(&self, loss: &Tensor, input: &Tensor) -> (Gradients, Tensor) {
+        let mut inputs: Vec<&Tensor> = self.slots.iter().map(|s| &s.param).collect();
+        inputs.push(input);
+        let mut grads = Tensor::run_backward(&[loss], &inputs, false, false);
+        let input_grad = grads.pop().expect("one gradient per input");
+        (Gradients(grads), input_grad)
+    }
+
     /// The gradients of `loss`, then one step on them.
     pub fn backward_step(&mut self, loss: &Tensor) {
         let grads = self.gradients(loss);
@@ -112,7 +128,7 @@ impl Adam {
         self.steps += 1;
         let bias1 = 1.0 - BETA1.powi(self.steps as i32);
         let bias2_sqrt = (1.0 - BETA2.powi(self.steps as i32)).sqrt();
-        tch::no_grad(|| {
+        crate::no_grad(|| {
             for (slot, grad) in self.slots.iter_mut().zip(&grads.0) {
                 if !grad.defined() {
                     continue;
@@ -156,7 +172,7 @@ impl Adam {
                     t.size(),
                     moment.size()
                 );
-                tch::no_grad(|| moment.copy_(&t.to_kind(Kind::Float)));
+                crate::no_grad(|| moment.copy_(&t.to_kind(Kind::Float)));
             }
         }
         Ok(())

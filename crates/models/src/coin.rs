@@ -118,7 +118,7 @@ impl MsDeformAttn {
         let n = heads * levels * points;
         let sampling_offsets = linear_init(p / "sampling_offsets", width, n * 2, Init::Const(0.0), Init::Const(0.0));
         // Head h starts looking along angle 2πh/M, its largest component 1, point k at distance k+1.
-        tch::no_grad(|| {
+        crate::no_grad(|| {
             let mut bias = Vec::with_capacity((n * 2) as usize);
             for h in 0..heads {
                 let theta = h as f64 * 2.0 * std::f64::consts::PI / heads as f64;

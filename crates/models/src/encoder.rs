@@ -285,7 +285,7 @@ mod tests {
                 let vs = nn::VarStore::new(Device::Cpu);
                 let encoder = VitEncoder::new(&vs.root(), &vit, &addon_config(addon, &vit));
                 // Adapters start at zero output; give them weight so that they count.
-                tch::no_grad(|| {
+                crate::no_grad(|| {
                     for mut v in vs.variables().into_values() {
                         _ = v.f_add_(&(v.randn_like() * 0.02)).unwrap();
                     }
@@ -322,8 +322,8 @@ mod tests {
                     let err = close(p, f);
                     assert!(err < 1e-4, "{flavour:?} {addon:?}: gradient {i} differs by {err:e} of its largest");
                 }
-                let inference = tch::no_grad(|| encoder.forward_t(&images, false));
-                let full = tch::no_grad(|| encoder.vit.feature(&encoder.run_blocks(&images, false, &|_, _, _| {}).0));
+                let inference = crate::no_grad(|| encoder.forward_t(&images, false));
+                let full = crate::no_grad(|| encoder.vit.feature(&encoder.run_blocks(&images, false, &|_, _, _| {}).0));
                 assert!(inference.equal(&full), "{flavour:?} {addon:?}: inference is not the full blocks' feature");
             }
         }

@@ -20,6 +20,7 @@ pub mod coin;
 pub mod config;
 pub mod encoder;
 pub mod layers;
+pub mod placement;
 pub mod preprocess;
 pub mod resnet;
 pub mod roles;
@@ -32,4 +33,5 @@ pub use config::{
     Normalization, PyramidLevel, ViTConfig, VitAdapterConfig,
 };
 pub use encoder::{build_encoder, build_encoder_with, BlockTrace, Encoder};
+pub use placement::{build_on, no_grad};
 pub use weights::{load_weights, load_weights_with, Weights};

@@ -448,7 +448,7 @@ fn load_safetensors(vs: &mut nn::VarStore, cfg: &EncoderConfig, file: &Path) -> 
     }
 
     let tensors = Tensor::read_safetensors(file).with_context(|| format!("reading {}", file.display()))?;
-    tch::no_grad(|| -> Result<()> {
+    crate::no_grad(|| -> Result<()> {
         for (k, t) in tensors {
             let Some(var) = model.get(&k) else { continue };
             let mut var = var.shallow_clone();
@@ -485,7 +485,7 @@ fn resample_positional(t: &Tensor, target: &[i64]) -> Result<Tensor> {
 /// add-on is multiplied by zero, and a constant hides a transposed, permuted or
 /// misassigned tensor (`bench gpu`'s CPU-against-CUDA check, the parity tests).
 pub fn perturb_constants(vs: &tch::nn::VarStore) {
-    tch::no_grad(|| {
+    crate::no_grad(|| {
         let mut vars: Vec<_> = vs.variables().into_iter().collect();
         vars.sort_by(|a, b| a.0.cmp(&b.0));
         for (name, mut v) in vars {

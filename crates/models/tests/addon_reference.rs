@@ -112,7 +112,7 @@ fn save(dir: &Path, vs: &nn::VarStore, inputs: &[(&str, &Tensor)], config: &Valu
 /// reaches [CLS] through the blocks' attention only), so that the controls (γ doubled,
 /// a scale of 1 for 0.1, …) move it far beyond the tolerance.
 fn emphasise_addon(vs: &nn::VarStore) {
-    tch::no_grad(|| {
+    coinbench_models::no_grad(|| {
         for (name, mut v) in vs.variables() {
             if name.ends_with(".gamma") {
                 let _ = v.g_mul_scalar_(10.0);
@@ -139,7 +139,7 @@ fn cases() -> &'static PathBuf {
             let enc = build_encoder_with(&cfg, vs.root()).unwrap();
             perturb_constants(&vs, 200 + i as i64);
             emphasise_addon(&vs);
-            let got = tch::no_grad(|| enc.forward_t(&images, false));
+            let got = coinbench_models::no_grad(|| enc.forward_t(&images, false));
             save(&dir.join(name), &vs, &[("images", &images)], &json, &got);
         }
         write_injector_case(&dir.join("injector"));
@@ -158,7 +158,7 @@ fn write_injector_case(dir: &Path) {
     let inj = Injector::new(&(vs.root() / "inj"), d, dv, m, INJ_SHAPES.len() as i64, k);
     perturb_constants(&vs, 300);
     randomize(&vs, 301, 0.2);
-    tch::no_grad(|| {
+    coinbench_models::no_grad(|| {
         let _ = vs.variables()["inj.attn.sampling_offsets.weight"].shallow_clone().g_mul_scalar_(8.0);
         let _ = vs.variables()["inj.gamma"].shallow_clone().g_mul_scalar_(5.0);
     });
@@ -167,7 +167,7 @@ fn write_injector_case(dir: &Path) {
     let s: i64 = INJ_SHAPES.iter().map(|(h, w)| h * w).sum();
     let feat = Tensor::randn([2, s, d], (Kind::Float, Device::Cpu));
     let reference = grid_centres(3, 5, Device::Cpu);
-    let got = tch::no_grad(|| inj.forward(&query, &reference, &feat, &INJ_SHAPES));
+    let got = coinbench_models::no_grad(|| inj.forward(&query, &reference, &feat, &INJ_SHAPES));
     let config = json!({"kind": "injector", "width": d, "value_width": dv, "deform_heads": m, "points": k,
                         "shapes": INJ_SHAPES});
     save(dir, &vs, &[("query", &query), ("feat", &feat), ("reference", &reference)], &config, &got);

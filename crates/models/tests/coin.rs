@@ -35,15 +35,15 @@ fn identity_at_init(flavour: Flavour, addon: Addon) {
     vs_plain.copy(&vs_coin).unwrap();
     let x = images(2, 64);
     for train in [false, true] {
-        let a = tch::no_grad(|| enc_coin.forward_t(&x, train));
-        let b = tch::no_grad(|| enc_plain.forward_t(&x, train));
+        let a = coinbench_models::no_grad(|| enc_coin.forward_t(&x, train));
+        let b = coinbench_models::no_grad(|| enc_plain.forward_t(&x, train));
         assert!(
             a.equal(&b),
             "{addon:?} ({flavour:?}, train={train}) changes the features at init: {}",
             rel_err(&a, &b)
         );
     }
-    let base = tch::no_grad(|| enc_coin.forward_t(&x, false));
+    let base = coinbench_models::no_grad(|| enc_coin.forward_t(&x, false));
     let mut zeros: Vec<(String, Tensor)> = vs_coin.variables().into_iter().filter(|(n, _)| zero_at_init(n)).collect();
     zeros.sort_by(|a, b| a.0.cmp(&b.0));
     assert!(!zeros.is_empty(), "{addon:?} has no zero-initialised parameter to wire-check");
@@ -51,9 +51,9 @@ fn identity_at_init(flavour: Flavour, addon: Addon) {
     for (name, v) in &zeros {
         let at_init = v.copy();
         assert_eq!(at_init.abs().max().double_value(&[]), 0.0, "{name} starts at zero");
-        tch::no_grad(|| v.shallow_clone().copy_(&(Tensor::randn_like(v) * 0.1)));
-        let moved = tch::no_grad(|| enc_coin.forward_t(&x, false));
-        tch::no_grad(|| v.shallow_clone().copy_(&at_init));
+        coinbench_models::no_grad(|| v.shallow_clone().copy_(&(Tensor::randn_like(v) * 0.1)));
+        let moved = coinbench_models::no_grad(|| enc_coin.forward_t(&x, false));
+        coinbench_models::no_grad(|| v.shallow_clone().copy_(&at_init));
         let e = rel_err(&moved, &base);
         assert!(e > 1e-4, "{addon:?} ({flavour:?}): {name} made non-zero moves the features by only {e:.1e}");
     }
@@ -68,7 +68,7 @@ fn zero_at_init(name: &str) -> bool {
 /// Random backbone weights (the adapters' zero up-projections and γ stay as built).
 fn randomize_backbone(vs: &nn::VarStore) {
     tch::manual_seed(3);
-    tch::no_grad(|| {
+    coinbench_models::no_grad(|| {
         for (name, mut v) in vs.variables() {
             if !["coin.", "adapters.", "vit_adapter."].iter().any(|r| name.starts_with(r)) {
                 let _ = v.g_add_(&(Tensor::randn_like(&v) * 0.05));
@@ -131,7 +131,7 @@ fn deformable_attention_matches_a_per_point_loop() {
     let inj = Injector::new(&(vs.root() / "inj"), d, dv, m, l, k);
     randomize(&vs, 11, 0.3);
     // Offsets of a few pixels so that points fall between pixels and off the maps' edges.
-    tch::no_grad(|| {
+    coinbench_models::no_grad(|| {
         let vars = vs.variables();
         let mut w = vars["inj.attn.sampling_offsets.weight"].shallow_clone();
         let _ = w.g_mul_scalar_(8.0);
@@ -142,7 +142,7 @@ fn deformable_attention_matches_a_per_point_loop() {
     let s: i64 = shapes.iter().map(|(h, w)| h * w).sum();
     let feat = Tensor::randn([b, s, d], (Kind::Float, Device::Cpu));
     let reference = grid_centres(2, 3, Device::Cpu);
-    let got = tch::no_grad(|| inj.forward(&query, &reference, &feat, &shapes));
+    let got = coinbench_models::no_grad(|| inj.forward(&query, &reference, &feat, &shapes));
 
     // Independent evaluation from the raw parameters, in f64.
     let v = vs.variables();
@@ -227,7 +227,7 @@ fn every_coin_parameter_gets_a_gradient() {
         assert!(gamma.grad().defined() && gamma.grad().abs().sum(Kind::Float).double_value(&[]) > 0.0);
         // With γ ≠ 0 and random weights (at init the zero offset and attention
         // weights hide the query from its norm) every CoIn parameter gets a gradient.
-        tch::no_grad(|| {
+        coinbench_models::no_grad(|| {
             let mut g = gamma.shallow_clone();
             let _ = g.fill_(0.5);
             for (name, mut v) in vs.variables() {
@@ -269,11 +269,11 @@ fn trace_of_coin_starts_after_the_injection() {
     let mut vs_plain = nn::VarStore::new(Device::Cpu);
     let enc_plain = build_encoder_with(&tiny(Flavour::Timm, Addon::None), vs_plain.root()).unwrap();
     vs_plain.copy(&vs_coin).unwrap();
-    tch::no_grad(|| {
+    coinbench_models::no_grad(|| {
         let _ = vs_coin.variables()["coin.injector.gamma"].shallow_clone().fill_(0.5);
     });
     let x = images(2, 64);
-    let (coin, plain) = tch::no_grad(|| (enc_coin.trace(&x).unwrap(), enc_plain.trace(&x).unwrap()));
+    let (coin, plain) = coinbench_models::no_grad(|| (enc_coin.trace(&x).unwrap(), enc_plain.trace(&x).unwrap()));
     assert_eq!(coin.grid, (4, 4));
     assert_eq!((coin.blocks.len(), coin.attentions.len()), (2, 2));
     let cls = |t: &Tensor| t.narrow(1, 0, 1);

@@ -38,7 +38,7 @@ fn encoders_on_cuda_match_the_cpu() {
         let gpu = build_encoder(&id, gpu_vs.root() / "encoder").unwrap();
         gpu_vs.copy(&cpu_vs).unwrap();
         let images = Tensor::randn([2, 3, 224, 224], (Kind::Float, Device::Cpu));
-        let want = tch::no_grad(|| cpu.forward_t(&images, false));
+        let want = coinbench_models::no_grad(|| cpu.forward_t(&images, false));
         if id.addon != Addon::None {
             // The same backbone weights without the add-on: were the add-on's CUDA path to
             // add nothing, the CUDA output would differ from the CPU's by this much.
@@ -46,7 +46,7 @@ fn encoders_on_cuda_match_the_cpu() {
             let mut plain_vs = VarStore::new(Device::Cpu);
             let plain = build_encoder(&plain_id, plain_vs.root() / "encoder").unwrap();
             plain_vs.copy(&cpu_vs).unwrap();
-            let without = tch::no_grad(|| plain.forward_t(&images, false));
+            let without = coinbench_models::no_grad(|| plain.forward_t(&images, false));
             let effect = common::rel_err(&want, &without);
             eprintln!("{model}: the add-on changes the CPU output by {effect:.2e}");
             assert!(
@@ -55,7 +55,7 @@ fn encoders_on_cuda_match_the_cpu() {
                  its CUDA kernels"
             );
         }
-        let got = tch::no_grad(|| gpu.forward_t(&images.to_device(device), false)).to_device(Device::Cpu);
+        let got = coinbench_models::no_grad(|| gpu.forward_t(&images.to_device(device), false)).to_device(Device::Cpu);
         let err = common::rel_err(&got, &want);
         eprintln!("{model}: CUDA against CPU, relative error {err:.2e}");
         assert!(err <= TOLERANCE, "{model}: {err}");

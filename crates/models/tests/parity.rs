@@ -42,7 +42,7 @@ fn check_feature(cfg: &EncoderConfig, weights: Weights, reference: &std::path::P
     for s in sizes {
         let x = &r[&format!("images_{s}")];
         let want = &r[&format!("{key}_{s}")];
-        let got = tch::no_grad(|| enc.forward_t(x, false));
+        let got = coinbench_models::no_grad(|| enc.forward_t(x, false));
         assert_eq!(got.size(), want.size(), "feature shape at {s}px");
         let e = rel_err(&got, want);
         // Guard against a vacuous comparison: the features are non-trivial and differ per image.
@@ -204,7 +204,7 @@ fn block_trace_matches_timm() {
     let enc = build_encoder_with(&cfg, vs.root() / "encoder").unwrap();
     load_weights_with(&mut vs, &cfg, &Weights::Mvp(dir.join("checkpoint.pth"))).unwrap();
     let r = tensor_map(&dir.join("reference.safetensors"));
-    let trace = tch::no_grad(|| enc.trace(&r["images_224"])).expect("a ViT has a block trace");
+    let trace = coinbench_models::no_grad(|| enc.trace(&r["images_224"])).expect("a ViT has a block trace");
     assert_eq!(trace.grid, (14, 14));
     assert_eq!(trace.blocks.len(), 2);
     for (i, (blk, attn)) in trace.blocks.iter().zip(&trace.attentions).enumerate() {

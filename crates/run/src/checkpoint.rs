@@ -264,7 +264,7 @@ pub fn load_strictly(vs: &mut VarStore, file: &Path) -> Result<()> {
             file.display()
         );
     }
-    tch::no_grad(|| {
+    coinbench_models::no_grad(|| {
         for (name, mut var) in variables {
             var.copy_(&saved[&name].to_device(var.device()));
         }
@@ -372,7 +372,7 @@ mod tests {
         store(&[("a", 2, Kind::Float), ("b", 3, Kind::Float)]).save(&file).unwrap();
         let mut same = store(&[("a", 2, Kind::Float), ("b", 3, Kind::Float)]);
         let mut vars = same.variables();
-        let _ = tch::no_grad(|| vars.get_mut("a").unwrap().zero_());
+        let _ = coinbench_models::no_grad(|| vars.get_mut("a").unwrap().zero_());
         load_strictly(&mut same, &file).unwrap();
         assert_eq!(Vec::<f32>::try_from(&same.variables()["a"]).unwrap(), [0.0, 1.0]);
 

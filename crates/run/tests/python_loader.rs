@@ -82,7 +82,7 @@ fn run_config(f: &Family, spec: &TaskSpec, preset: &Preset) -> RunConfig {
 /// its own and eval mode differs from batch statistics.
 fn settle_batch_norm(policy: &Policy) {
     let width = policy.config().input_dim();
-    tch::no_grad(|| {
+    coinbench_models::no_grad(|| {
         for _ in 0..3 {
             let _ = policy.forward_t(&(Tensor::randn([16, width], (Kind::Float, Device::Cpu)) * 2.0 + 0.5), true);
         }
@@ -126,7 +126,7 @@ fn record_actions(dir: &Path, io: &Path) {
     let proprio = (p > 0).then(|| Tensor::randn([SAMPLES, p], (Kind::Float, Device::Cpu)));
     let flat = frames.reshape([SAMPLES * HISTORY as i64, size, size, 3]);
     let features =
-        tch::no_grad(|| encode_frames(&*ckpt.encoder, &flat, CROP as i64, false)).view([SAMPLES, HISTORY as i64, -1]);
+        coinbench_models::no_grad(|| encode_frames(&*ckpt.encoder, &flat, CROP as i64, false)).view([SAMPLES, HISTORY as i64, -1]);
     let actions = act_on_features(&ckpt.policy, &features, proprio.as_ref());
     // The histories with their two oldest frames swapped: what a wrong frame order gives.
     let swapped = features.index_select(1, &Tensor::from_slice(&[1i64, 0, 2]));

@@ -8,6 +8,7 @@ pub mod python;
 pub mod reference;
 pub mod renderer;
 pub mod state_env;
+pub mod torch_state;
 pub mod vector;
 
 pub use env::{check_action, StepResult, TaskEnv};

@@ -106,16 +106,4 @@ pub fn torch_cuda() -> Result<(Option<String>, Vec<String>), PyBridgeError> {
     })
 }
 
-/// Whether libtorch may use TF32 in matrix products (`torch.backends.cuda.matmul`) and in
-/// cuDNN's convolutions (`torch.backends.cudnn`); PyTorch's defaults are off and on.
-/// tch has no call for it, but the venv's PyTorch and coinbench share one libtorch
-/// (the same shared libraries, loaded once), so setting it through the embedded
-/// PyTorch sets it for tch's kernels too.
-pub fn set_torch_tf32(matmul: bool, cudnn: bool) -> Result<(), PyBridgeError> {
-    with_python(|py| {
-        let backends = py.import("torch")?.getattr("backends")?;
-        backends.getattr("cuda")?.getattr("matmul")?.setattr("allow_tf32", matmul)?;
-        backends.getattr("cudnn")?.setattr("allow_tf32", cudnn)?;
-        Ok(())
-    })
-}
+pub use crate::torch_state::set_torch_tf32;

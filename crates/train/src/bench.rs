@@ -163,7 +163,7 @@ fn policy_step_s(
     let mut times = Vec::new();
     for _ in 0..3 {
         let start = Instant::now();
-        tch::no_grad(|| {
+        coinbench_models::no_grad(|| {
             let f = encode_frames(encoder, frames, 224, false);
             let hist = Tensor::stack(&[&f, &f, &f], 1);
             let _ = policy.forward_t(&flare_fuse(&hist, proprio), false);

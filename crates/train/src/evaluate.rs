@@ -62,7 +62,7 @@ impl Actor for PolicyActor<'_> {
     }
 
     fn act(&mut self, envs: &[usize], frames: &Tensor, proprio: &Tensor) -> Result<Tensor> {
-        tch::no_grad(|| {
+        coinbench_models::no_grad(|| {
             let lower = format!("lower the preset's `eval_envs` ({} episodes in flight now)", envs.len());
             let features = crate::guard::libtorch("encoding an evaluation step's frames", &lower, || {
                 encode_frames(self.encoder, &frames.to_device(self.device), self.crop, false)

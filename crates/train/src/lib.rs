@@ -3,8 +3,10 @@
 //! Reads demo stores and builds models; presets and whole runs sit above it (`run`).
 
 pub mod bench;
+pub mod chunked;
 pub mod evaluate;
 pub mod guard;
+pub mod numerics;
 pub mod optim;
 pub mod policy;
 pub mod recording;

@@ -220,6 +220,11 @@ impl GroupedOptimizer {
         self.adam.gradients(loss)
     }
 
+    /// The gradients of `loss`, and its gradient for the leaf `input` ([`Adam::gradients_and_input`]).
+    pub fn gradients_and_input(&self, loss: &Tensor, input: &Tensor) -> (Gradients, Tensor) {
+        self.adam.gradients_and_input(loss, input)
+    }
+
     /// One step on `grads`.
     pub fn step_with(&mut self, grads: &Gradients) {
         self.adam.step_with(grads);

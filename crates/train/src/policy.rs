@@ -100,7 +100,7 @@ impl Policy {
             .map(|(i, w)| coinbench_models::layers::torch_linear(path / format!("fc{i}"), w[0], w[1]))
             .collect();
         if config.init == PolicyInit::Mjrl {
-            tch::no_grad(|| {
+            coinbench_models::no_grad(|| {
                 for param in [input_norm.ws.as_ref(), input_norm.bs.as_ref()].into_iter().flatten() {
                     let _ = param.shallow_clone().g_mul_scalar_(MJRL_INIT_SCALE);
                 }

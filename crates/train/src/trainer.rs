@@ -36,6 +36,8 @@ use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 use tch::{nn::VarStore, Device, Kind, Reduction, Tensor};
 
+pub use crate::chunked::EncoderBatchNorm;
+use crate::numerics::Numerics;
 use crate::optim::{GroupedOptimizer, LrSchedule, OptimConfig, Owner};
 use crate::policy::{flare_fuse, history_indices, Policy, HISTORY};
 use coinbench_demos::store::{gather_frames, DemoStore};
@@ -96,6 +98,22 @@ pub struct TrainRecipe {
     /// the piece, not the batch. BatchNorm sees each piece's statistics. None: whole batches.
     #[serde(default)]
     pub micro_batch: Option<usize>,
+    /// Frames per encoder chunk of the exact chunked backward ([`crate::chunked`]) when
+    /// the encoder trains: the step's gradient is the whole batch's, holding one chunk's
+    /// activations. None: automatic (on CUDA the chunk that fits the free memory; on the
+    /// CPU whole batches).
+    #[serde(default)]
+    pub encoder_chunk: Option<usize>,
+    /// The encoder's BatchNorms while it trains (ResNet, CoIn's and ViT-Adapter's CNNs):
+    /// `batch` (None) or `running` ([`EncoderBatchNorm`]).
+    #[serde(default)]
+    pub encoder_batch_norm: Option<EncoderBatchNorm>,
+    /// TF32 in CUDA matrix products and convolutions. None: off (IEEE fp32, as the CPU).
+    #[serde(default)]
+    pub tf32: Option<bool>,
+    /// Repeatable CUDA backward passes ([`crate::numerics`]). None: on.
+    #[serde(default)]
+    pub deterministic: Option<bool>,
     pub warmup_epochs: usize,
     /// Off: a constant encoder rate after warm-up.
     pub cosine: bool,
@@ -104,6 +122,11 @@ pub struct TrainRecipe {
 }
 
 impl TrainRecipe {
+    /// Whether the encoder's BatchNorms run in training mode (batch statistics) when it trains.
+    pub fn encoder_batch_statistics(&self) -> bool {
+        self.encoder_batch_norm.unwrap_or(EncoderBatchNorm::Batch) == EncoderBatchNorm::Batch
+    }
+
     /// The paper's recipe (ARCHITECTURE.md, Training recipe): 100 epochs of 256, evaluated
     /// every 5, cosine after 5 warm-up epochs, and the paper's optimiser settings.
     pub fn paper() -> Self {
@@ -112,6 +135,10 @@ impl TrainRecipe {
             eval_every: coinbench_core::protocol::EVAL_EVERY,
             batch_size: 256,
             micro_batch: None,
+            encoder_chunk: None,
+            encoder_batch_norm: None,
+            tf32: None,
+            deterministic: None,
             warmup_epochs: 5,
             cosine: true,
             optim: OptimConfig::paper(),
@@ -185,6 +212,11 @@ impl TrainConfig {
     /// Whether `eval` runs after epoch `epoch` (1-based) of `self.epochs`.
     pub fn evaluates_after(&self, epoch: usize) -> bool {
         coinbench_core::protocol::evaluates_after(epoch, self.recipe.epochs, self.recipe.eval_every)
+    }
+
+    /// The numerics this run's settings choose on its device.
+    pub fn numerics(&self) -> Numerics {
+        Numerics::chosen(self.device, self.recipe.tf32, self.recipe.deterministic)
     }
 
     fn cache_root(&self) -> PathBuf {
@@ -307,7 +339,7 @@ pub fn act(
     proprio: Option<&Tensor>,
     crop: i64,
 ) -> Tensor {
-    tch::no_grad(|| {
+    coinbench_models::no_grad(|| {
         let size = frames_u8_hist.size();
         let n = size[0];
         let flat = frames_u8_hist.reshape([n * HISTORY as i64, size[2], size[3], size[4]]);
@@ -319,7 +351,7 @@ pub fn act(
 /// Actions from feature histories `N×3×D` (e.g. from [`crate::policy::FrameHistory`]),
 /// eval mode, no gradients.
 pub fn act_on_features(policy: &Policy, feature_hist: &Tensor, proprio: Option<&Tensor>) -> Tensor {
-    tch::no_grad(|| {
+    coinbench_models::no_grad(|| {
         let proprio = proprio.map(|p| p.to_device(feature_hist.device()));
         policy.forward_t(&flare_fuse(feature_hist, proprio.as_ref()), false)
     })
@@ -339,7 +371,7 @@ fn weights_fingerprint(vs: &VarStore) -> String {
     let mut vars: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
     vars.sort_by(|a, b| a.0.cmp(&b.0));
     let mut hasher = Sha256::new();
-    tch::no_grad(|| {
+    coinbench_models::no_grad(|| {
         for (name, tensor) in vars {
             let cpu = tensor.to_device(Device::Cpu).contiguous();
             hasher.update(name.as_bytes());
@@ -356,8 +388,12 @@ fn weights_fingerprint(vs: &VarStore) -> String {
 /// The cache key's inputs, also written beside the features for people reading the cache.
 fn cache_identity(cfg: &TrainConfig, encoder: &dyn Encoder, vs: &VarStore, store: &DemoStore) -> serde_json::Value {
     let norm = encoder.normalization();
+    let numerics = cfg.numerics();
     serde_json::json!({
         "cache_version": 1,
+        // Features differ between device kinds and precisions at fp32 rounding (≈1e-3 with TF32).
+        "device_kind": numerics.device_kind,
+        "fp32_precision": numerics.fp32_precision,
         "encoder": cfg.encoder_label,
         "weights_fingerprint": weights_fingerprint(vs),
         "feature_dim": encoder.feature_dim(),
@@ -401,7 +437,7 @@ pub fn frozen_features(
     let mut pieces = Vec::new();
     let mut encoded = 0;
     let batch = cfg.encode_batch_size.max(1);
-    tch::no_grad(|| -> Result<()> {
+    coinbench_models::no_grad(|| -> Result<()> {
         let indices: Vec<usize> = (0..rows).collect();
         let lower = format!("lower `encode_batch_size` ({batch})");
         for chunk in indices.chunks(batch) {
@@ -467,6 +503,23 @@ fn targets_of(store: &DemoStore, samples: &[usize], device: Device) -> (Tensor, 
     (actions, proprio)
 }
 
+/// The distinct frames of samples' histories (ascending rows, uint8 on `device`) and,
+/// per history row, its position among them (Int64 on `device`).
+fn distinct_frames(store: &DemoStore, samples: &[usize], device: Device) -> (Tensor, Tensor) {
+    let rows = histories_of(store, samples);
+    let mut distinct = rows.clone();
+    distinct.sort_unstable();
+    distinct.dedup();
+    let position: HashMap<usize, i64> = distinct.iter().enumerate().map(|(i, &r)| (r, i as i64)).collect();
+    let inverse: Vec<i64> = rows.iter().map(|r| position[r]).collect();
+    (gather_frames(store, &distinct, device), Tensor::from_slice(&inverse).to_device(device))
+}
+
+/// Feature histories `N×3×D` of `samples` from the features of their distinct frames.
+fn histories_from(distinct_features: &Tensor, inverse: &Tensor, samples: usize) -> Tensor {
+    distinct_features.index_select(0, inverse).view([samples as i64, HISTORY as i64, -1])
+}
+
 /// Feature histories `N×3×D` for samples, encoding each distinct frame once.
 fn encoded_histories(
     encoder: &dyn Encoder,
@@ -476,16 +529,8 @@ fn encoded_histories(
     device: Device,
     train: bool,
 ) -> Tensor {
-    let rows = histories_of(store, samples);
-    let mut distinct = rows.clone();
-    distinct.sort_unstable();
-    distinct.dedup();
-    let position: HashMap<usize, i64> = distinct.iter().enumerate().map(|(i, &r)| (r, i as i64)).collect();
-    let inverse: Vec<i64> = rows.iter().map(|r| position[r]).collect();
-    let frames = gather_frames(store, &distinct, device);
-    let features = encode_frames(encoder, &frames, crop, train);
-    let inverse = Tensor::from_slice(&inverse).to_device(device);
-    features.index_select(0, &inverse).view([samples.len() as i64, HISTORY as i64, -1])
+    let (frames, inverse) = distinct_frames(store, samples, device);
+    histories_from(&encode_frames(encoder, &frames, crop, train), &inverse, samples.len())
 }
 
 /// Feature histories `N×3×D` for samples from cached features.
@@ -513,7 +558,7 @@ pub fn bc_loss(
     );
     let samples: Vec<usize> = frames.collect();
     let mut total = 0.0;
-    tch::no_grad(|| -> Result<()> {
+    coinbench_models::no_grad(|| -> Result<()> {
         for chunk in samples.chunks(batch_size.max(1)) {
             let features = encoded_histories(encoder, store, chunk, crop, device, false);
             let (actions, proprio) = targets_of(store, chunk, device);
@@ -600,13 +645,15 @@ fn build_optimizer(
 }
 
 /// The BC loss of one batch and its gradients for `optimizer`'s parameters (summed over
-/// micro-batches when the recipe says so, each weighted by its share of the batch).
+/// micro-batches when the recipe says so, each weighted by its share of the batch), the
+/// encoder run `chunk` frames at a time when given ([`crate::chunked`]).
 fn backward_batch(
     cfg: &TrainConfig,
     learner: (&dyn Encoder, &Policy),
     data: (&DemoStore, Option<&FeatureCache>),
     optimizer: &GroupedOptimizer,
     batch: &[usize],
+    chunk: Option<usize>,
 ) -> (f64, Gradients) {
     let ((encoder, policy), (store, cache)) = (learner, data);
     let pieces: Vec<&[usize]> = match cfg.recipe.micro_batch {
@@ -614,18 +661,34 @@ fn backward_batch(
         _ => vec![batch],
     };
     let used: usize = pieces.iter().map(|p| p.len()).sum();
+    let encoder_train = cfg.recipe.encoder_batch_statistics();
     let mut batch_loss = 0.0;
     let mut grads: Option<Gradients> = None;
     for piece in pieces {
-        let features = match cache {
-            Some(cache) => cached_histories(store, &cache.features, piece),
-            None => encoded_histories(encoder, store, piece, cfg.crop, cfg.device, true),
-        };
         let (actions, proprio) = targets_of(store, piece, cfg.device);
-        let predicted = policy.forward_t(&flare_fuse(&features, proprio.as_ref()), true);
         let weight = piece.len() as f64 / used as f64;
-        let loss = predicted.mse_loss(&actions, Reduction::Mean) * weight;
-        let piece_grads = optimizer.gradients(&loss);
+        let loss_of = |features: &Tensor| {
+            let predicted = policy.forward_t(&flare_fuse(features, proprio.as_ref()), true);
+            predicted.mse_loss(&actions, Reduction::Mean) * weight
+        };
+        let (loss, piece_grads) = match (cache, chunk) {
+            (Some(cache), _) => {
+                let loss = loss_of(&cached_histories(store, &cache.features, piece));
+                let grads = optimizer.gradients(&loss);
+                (loss, grads)
+            }
+            (None, Some(chunk)) => {
+                let (frames, inverse) = distinct_frames(store, piece, cfg.device);
+                let encode = |f: &Tensor| encode_frames(encoder, f, cfg.crop, encoder_train);
+                let distinct_loss = |features: &Tensor| loss_of(&histories_from(features, &inverse, piece.len()));
+                crate::chunked::backward_in_chunks(&encode, &frames, chunk, distinct_loss, optimizer)
+            }
+            (None, None) => {
+                let loss = loss_of(&encoded_histories(encoder, store, piece, cfg.crop, cfg.device, encoder_train));
+                let grads = optimizer.gradients(&loss);
+                (loss, grads)
+            }
+        };
         match grads.as_mut() {
             Some(sum) => sum.add(piece_grads),
             None => grads = Some(piece_grads),
@@ -633,6 +696,21 @@ fn backward_batch(
         batch_loss += loss.double_value(&[]);
     }
     (batch_loss, grads.expect("a batch has at least one piece"))
+}
+
+/// The BC loss of `batch` (sample rows of `store`, whole or in the recipe's micro-batches)
+/// and its gradients for `optimizer`'s parameters, as one training step computes them,
+/// with the encoder run `chunk` frames at a time when given (the exact chunked backward).
+/// Training's encoder is trained: no feature cache.
+pub fn batch_gradients(
+    cfg: &TrainConfig,
+    learner: Learner,
+    store: &DemoStore,
+    optimizer: &GroupedOptimizer,
+    batch: &[usize],
+    chunk: Option<usize>,
+) -> (f64, Gradients) {
+    backward_batch(cfg, (learner.encoder, learner.policy), (store, None), optimizer, batch, chunk)
 }
 
 /// What training fits: the encoder and the policy, with the variable stores that hold
@@ -663,6 +741,7 @@ pub fn train(
     let started = Instant::now();
     check_shapes(encoder, policy, store)?;
     check_recipe(&cfg.recipe)?;
+    cfg.numerics().apply()?;
     tch::manual_seed(cfg.seed as i64);
 
     let flags = TrainableFlags::apply(cfg.strategy, encoder, enc_vs);
@@ -675,6 +754,7 @@ pub fn train(
     if let Some(state) = &cfg.resume_optimizer {
         optimizer.load_state(state)?;
     }
+    let chunk = encoder_chunk(cfg, encoder, enc_vs, store)?;
 
     let num_samples = store.num_frames();
     // A last batch of one sample cannot be batch-normalised: it is dropped.
@@ -694,7 +774,7 @@ pub fn train(
     for epoch in cfg.resume_after_epoch + 1..=cfg.recipe.epochs {
         let epoch_started = Instant::now();
         let batches_bar = shown(coinbench_core::progress::bar(cfg.show_progress, steps_per_epoch, "batches"));
-        let pass = EpochPass { cfg, encoder, policy, store, cache: cache.as_ref(), schedule: &schedule };
+        let pass = EpochPass { cfg, encoder, policy, store, cache: cache.as_ref(), schedule: &schedule, chunk };
         let steps_before = step;
         let mean_loss = pass.run(epoch, &mut optimizer, &mut step, &batches_bar)?;
         let train_seconds = epoch_started.elapsed().as_secs_f64();
@@ -729,6 +809,41 @@ pub fn train(
     })
 }
 
+/// Frames per encoder chunk of this run's steps, None for whole pieces: the recipe's
+/// `encoder_chunk`, else on CUDA the chunk that fits the free memory (whole pieces when
+/// they fit), else none. Only where the encoder trains and is chunked exactly.
+fn encoder_chunk(cfg: &TrainConfig, encoder: &dyn Encoder, enc_vs: &VarStore, store: &DemoStore) -> Result<Option<usize>> {
+    if !cfg.strategy.trains_encoder() {
+        return Ok(None);
+    }
+    let batch_norm = cfg.recipe.encoder_batch_norm.unwrap_or(EncoderBatchNorm::Batch);
+    crate::chunked::check_chunk(cfg.recipe.encoder_chunk, enc_vs, batch_norm)?;
+    if cfg.recipe.encoder_chunk.is_some() || !cfg.device.is_cuda() || crate::chunked::crosses_frames(enc_vs, batch_norm) {
+        return Ok(cfg.recipe.encoder_chunk);
+    }
+    let piece = cfg.recipe.micro_batch.unwrap_or(cfg.recipe.batch_size).min(cfg.recipe.batch_size);
+    let frames_per_piece = HISTORY * piece;
+    // The step's other tensors: the trainable parameters' gradients, their running sum
+    // and one chunk's, and a GB for the allocator's rounding and cuBLAS/cuDNN workspaces.
+    let trainable: i64 = enc_vs.variables().values().filter(|t| t.requires_grad()).map(|t| t.numel() as i64).sum();
+    let reserve = 3 * 4 * trainable as u64 + (1 << 30);
+    let probe = gather_frames(store, &[0, store.num_frames().min(2) - 1], cfg.device);
+    let encode = |f: &Tensor| encode_frames(encoder, f, cfg.crop, cfg.recipe.encoder_batch_statistics());
+    let fit = crate::guard::libtorch("measuring the encoder's memory per frame", "use a smaller model", || {
+        crate::chunked::fitting_chunk(&encode, &probe, cfg.device, reserve)
+    })??;
+    if cfg.show_progress {
+        eprintln!(
+            "encoder chunk: {} frames fit the free memory of {} ({} per step){}",
+            fit,
+            device_name(cfg.device),
+            frames_per_piece,
+            if fit < frames_per_piece { "; the step runs chunked" } else { "" }
+        );
+    }
+    Ok((fit < frames_per_piece).then_some(fit))
+}
+
 /// One epoch over the demos in the seed's shuffled order.
 struct EpochPass<'a> {
     cfg: &'a TrainConfig,
@@ -737,6 +852,8 @@ struct EpochPass<'a> {
     store: &'a DemoStore,
     cache: Option<&'a FeatureCache>,
     schedule: &'a LrSchedule,
+    /// Frames per encoder chunk ([`encoder_chunk`]).
+    chunk: Option<usize>,
 }
 
 impl EpochPass<'_> {
@@ -752,15 +869,23 @@ impl EpochPass<'_> {
                 break;
             }
             let encoder_lr_factor = cfg.strategy.trains_encoder().then(|| self.schedule.factor(*step));
-            let lower = match cfg.recipe.micro_batch {
+            let lower = match (self.chunk, cfg.recipe.micro_batch) {
+                (Some(c), _) => format!("lower the preset's `encoder_chunk` ({c} frames)"),
+                (None, micro_batch) => match micro_batch {
                 Some(m) => {
                     format!("lower the preset's `micro_batch` ({m}) or `batch_size` ({})", cfg.recipe.batch_size)
                 }
-                None => format!("lower the preset's `batch_size` ({}) or set `micro_batch`", cfg.recipe.batch_size),
+                None => format!(
+                    "set the preset's `encoder_chunk` (frames per encoder chunk, exact) or `micro_batch`, or lower \
+                     `batch_size` ({})",
+                    cfg.recipe.batch_size
+                ),
+                },
             };
             let batch_loss = step_on_batch(optimizer, encoder_lr_factor, epoch, |optimizer| {
                 crate::guard::libtorch(&format!("the training step of epoch {epoch}"), &lower, || {
-                    backward_batch(cfg, (self.encoder, self.policy), (self.store, self.cache), optimizer, batch)
+                    let data = (self.store, self.cache);
+                    backward_batch(cfg, (self.encoder, self.policy), data, optimizer, batch, self.chunk)
                 })
             })?;
             *step += 1;

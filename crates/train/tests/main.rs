@@ -1,6 +1,7 @@
 //! The integration tests of `train`, one binary so that libtorch and the
 //! crate graph are linked once (each module was a binary of its own).
 
+mod chunked_backward;
 mod optim_groups;
 mod policy_flare;
 #[path = "../../models/tests/support/torch_rng.rs"]

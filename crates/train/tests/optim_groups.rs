@@ -201,7 +201,7 @@ impl Stepper {
     }
 
     fn load_from(&mut self, other: &Stepper) {
-        tch::no_grad(|| {
+        coinbench_models::no_grad(|| {
             self.w.copy_(&other.w);
             self.b.copy_(&other.b);
         });

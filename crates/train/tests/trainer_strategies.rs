@@ -19,7 +19,7 @@ const PROPRIO_DIM: usize = 3;
 
 /// Episodes whose frames are smooth colour patterns of a phase that also sets the action,
 /// so the action is a function of the current frame.
-fn synthetic_store(dir: &Path) -> DemoStore {
+pub fn synthetic_store(dir: &Path) -> DemoStore {
     let meta = DemoMeta::new(
         "metaworld-drawer-open",
         coinbench_core::Domain::Metaworld,
@@ -346,7 +346,7 @@ fn act_runs_encoder_and_policy_on_frame_histories() {
         encoder.forward_t(&x, false).squeeze_dim(0)
     };
     let by_hand = |frames: &Tensor| {
-        tch::no_grad(|| {
+        coinbench_models::no_grad(|| {
             let fused: Vec<Tensor> = (0..n)
                 .map(|i| {
                     let e: Vec<Tensor> = (0..3).map(|t| encode_one(frames.get(i).get(t))).collect();
@@ -394,7 +394,7 @@ fn finetune_four_epochs(
     cfg.recipe.eval_every = 1;
     let state = dir.join("optimizer.safetensors");
     if let Some(with_optimizer) = resume {
-        tch::no_grad(|| {
+        coinbench_models::no_grad(|| {
             enc_vs.load(dir.join("encoder.safetensors")).unwrap();
             pol_vs.load(dir.join("policy.safetensors")).unwrap();
         });

@@ -44,7 +44,7 @@ pub fn tensor_map(path: &std::path::Path) -> std::collections::HashMap<String, T
 /// Fills every variable of a VarStore with random values (deterministic per seed).
 pub fn randomize(vs: &tch::nn::VarStore, seed: i64, scale: f64) {
     tch::manual_seed(seed);
-    tch::no_grad(|| {
+    coinbench_models::no_grad(|| {
         let mut vars: Vec<_> = vs.variables().into_iter().collect();
         vars.sort_by(|a, b| a.0.cmp(&b.0));
         for (name, mut v) in vars {
