@@ -86,10 +86,12 @@ pub fn load_model(model: &str, weights: &str, device: Device) -> Result<Analysed
     }
     let parsed = Weights::parse(weights)?;
     let id = ModelId::parse(model)?.with_weights(&parsed);
-    let mut vs = VarStore::new(device);
     tch::manual_seed(INIT_SEED);
-    let encoder = build_encoder(&id, vs.root() / "encoder")?;
-    load_weights(&mut vs, &id, &parsed)?;
+    let (mut vs, encoder) = coinbench_models::build_on(device, |vs| {
+        let encoder = build_encoder(&id, vs.root() / "encoder")?;
+        load_weights(vs, &id, &parsed)?;
+        Ok(encoder)
+    })?;
     vs.freeze();
     Ok(AnalysedModel {
         label: id.to_string(),

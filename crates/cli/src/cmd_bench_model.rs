@@ -113,8 +113,7 @@ struct TchModel {
 impl TchModel {
     fn new(id: &ModelId, round: &Round, device: Device) -> Result<TchModel> {
         tch::manual_seed(0);
-        let vs = nn::VarStore::new(device);
-        let encoder = build_encoder(id, vs.root())?;
+        let (vs, encoder) = coinbench_models::build_on(device, |vs| build_encoder(id, vs.root()))?;
         let grads = nn::Sgd::default().build(&vs, 0.0)?;
         let opts = (Kind::Float, device);
         Ok(TchModel {

@@ -9,7 +9,7 @@ use coinbench_models::preprocess::crop_normalize;
 use coinbench_models::weights::{convert_checkpoint, SourceFormat};
 use coinbench_models::{build_encoder, load_weights, ModelId, Weights};
 use serde_json::json;
-use tch::{nn, Device, Kind, Tensor};
+use tch::{Device, Kind, Tensor};
 
 /// Parameter and MAC counts of a model at 224×224, as one JSON object.
 #[derive(clap::Args, Debug)]
@@ -124,9 +124,11 @@ impl EmbedArgs {
     pub fn run(self) -> Result<()> {
         let weights = Weights::parse(&self.weights)?;
         let id = ModelId::parse(&self.model)?.with_weights(&weights);
-        let mut vs = nn::VarStore::new(coinbench_run::job::default_device());
-        let enc = build_encoder(&id, vs.root() / "encoder")?;
-        load_weights(&mut vs, &id, &weights)?;
+        let (vs, enc) = coinbench_models::build_on(coinbench_run::job::default_device(), |vs| {
+            let enc = build_encoder(&id, vs.root() / "encoder")?;
+            load_weights(vs, &id, &weights)?;
+            Ok(enc)
+        })?;
         let mut frames = Vec::new();
         for p in &self.images {
             let f = frame_for_policy(&read_png(p)?);

@@ -57,4 +57,36 @@ mod tests {
         assert!(outcome.is_err(), "the shape error panics");
         assert!(recording(), "grad mode was left off by the panic");
     }
+
+    /// Every model store outside tests starts on the CPU: a `VarStore::new` on another
+    /// device anywhere in the workspace's sources (tests aside) would draw its initial
+    /// values from that device's generator. `bench gpu` makes one for parity, filled by
+    /// `VarStore::copy` from a CPU-built model, so nothing is drawn on it.
+    #[test]
+    fn models_reach_devices_only_through_build_on() {
+        let crates = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+        let mut offenders = Vec::new();
+        let mut dirs = vec![crates];
+        while let Some(dir) = dirs.pop() {
+            for entry in std::fs::read_dir(&dir).unwrap().flatten() {
+                let path = entry.path();
+                let name = path.file_name().unwrap().to_string_lossy().to_string();
+                if path.is_dir() && name != "tests" && name != "target" {
+                    dirs.push(path);
+                } else if name.ends_with(".rs") && name != "cmd_bench_gpu.rs" {
+                    let text = std::fs::read_to_string(&path).unwrap();
+                    // Unit tests sit at the end of a file, after `#[cfg(test)]`.
+                    let code = text.split("#[cfg(test)]").next().unwrap();
+                    for (i, line) in code.lines().enumerate() {
+                        let Some(at) = line.find("VarStore::new(") else { continue };
+                        let arg = &line[at + "VarStore::new(".len()..];
+                        if !arg.starts_with("Device::Cpu)") && !arg.starts_with("tch::Device::Cpu)") {
+                            offenders.push(format!("{}:{}: {}", path.display(), i + 1, line.trim()));
+                        }
+                    }
+                }
+            }
+        }
+        assert!(offenders.is_empty(), "model stores made on a device other than the CPU (use build_on): {offenders:#?}");
+    }
 }

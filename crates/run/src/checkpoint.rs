@@ -288,9 +288,11 @@ pub fn restore(dir: &Path, encoder_vs: &mut VarStore, policy_vs: &mut VarStore) 
 /// Loads a checkpoint directory saved by [`save`] onto `device`.
 pub fn load(dir: &Path, device: Device) -> Result<Checkpoint> {
     let (config, encoder, encoder_vs) = load_encoder(dir, device)?;
-    let mut policy_vs = VarStore::new(device);
-    let policy = Policy::new(&(policy_vs.root() / "policy"), config.policy.clone());
-    load_strictly(&mut policy_vs, &dir.join(POLICY_FILE))?;
+    let (mut policy_vs, policy) = coinbench_models::build_on(device, |vs| {
+        let policy = Policy::new(&(vs.root() / "policy"), config.policy.clone());
+        load_strictly(vs, &dir.join(POLICY_FILE))?;
+        Ok(policy)
+    })?;
     policy_vs.freeze();
     Ok(Checkpoint { config, encoder, encoder_vs, policy, policy_vs })
 }
@@ -319,9 +321,11 @@ pub fn load_encoder(dir: &Path, device: Device) -> Result<(RunConfig, Box<dyn En
         config.schema
     );
     let id = config.model_id()?;
-    let mut encoder_vs = VarStore::new(device);
-    let encoder = build_encoder(&id, encoder_vs.root() / "encoder")?;
-    load_strictly(&mut encoder_vs, &dir.join(ENCODER_FILE))?;
+    let (mut encoder_vs, encoder) = coinbench_models::build_on(device, |vs| {
+        let encoder = build_encoder(&id, vs.root() / "encoder")?;
+        load_strictly(vs, &dir.join(ENCODER_FILE))?;
+        Ok(encoder)
+    })?;
     encoder_vs.freeze();
     Ok((config, encoder, encoder_vs))
 }

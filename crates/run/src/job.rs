@@ -391,13 +391,16 @@ impl Models {
 
     fn build(req: &RunRequest, id: ModelId, spec: &TaskSpec, weights: &Weights) -> Result<Models> {
         tch::manual_seed(req.seed as i64);
-        let mut encoder_vs = VarStore::new(req.device);
-        let encoder = build_encoder(&id, encoder_vs.root() / "encoder")?;
-        load_weights(&mut encoder_vs, &id, weights)?;
-        let policy_vs = VarStore::new(req.device);
+        let (encoder_vs, encoder) = coinbench_models::build_on(req.device, |vs| {
+            let encoder = build_encoder(&id, vs.root() / "encoder")?;
+            load_weights(vs, &id, weights)?;
+            Ok(encoder)
+        })?;
         let policy_cfg = PolicyConfig::new(encoder.feature_dim(), spec.proprio.dim as i64, spec.action_dim as i64)
             .with_init(req.preset.policy_init);
-        let policy = Policy::new(&(policy_vs.root() / "policy"), policy_cfg.clone());
+        let (policy_vs, policy) = coinbench_models::build_on(req.device, |vs| {
+            Ok(Policy::new(&(vs.root() / "policy"), policy_cfg.clone()))
+        })?;
         Ok(Models { id, encoder_vs, encoder, policy_vs, policy, policy_cfg })
     }
 }

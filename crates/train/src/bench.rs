@@ -48,11 +48,10 @@ impl BenchModel {
     fn on(model: &str, proprio_dim: usize, action_dim: usize, device: Device) -> Result<BenchModel> {
         let id = ModelId::parse(model)?;
         tch::manual_seed(0);
-        let encoder_vs = VarStore::new(device);
-        let encoder = build_encoder(&id, encoder_vs.root() / "encoder")?;
-        let policy_vs = VarStore::new(device);
+        let (encoder_vs, encoder) = coinbench_models::build_on(device, |vs| build_encoder(&id, vs.root() / "encoder"))?;
         let config = PolicyConfig::new(encoder.feature_dim(), proprio_dim as i64, action_dim as i64);
-        let policy = Policy::new(&(policy_vs.root() / "policy"), config);
+        let (policy_vs, policy) =
+            coinbench_models::build_on(device, |vs| Ok(Policy::new(&(vs.root() / "policy"), config)))?;
         Ok(BenchModel { encoder_vs, encoder, policy_vs, policy })
     }
 
