@@ -16,6 +16,12 @@ pub enum BenchCommand {
     Model(crate::cmd_bench_model::BenchModelArgs),
     /// Evaluation and training throughput against the sequential and Python ways.
     Perf(PerfBenchArgs),
+    /// Peak memory and step time against the exact chunked backward's chunk size.
+    Chunk(crate::cmd_bench_chunk::ChunkBenchArgs),
+    /// The child process of `bench chunk`: a few training steps at one chunk size, then
+    /// one JSON line.
+    #[command(hide = true)]
+    ChunkStep(crate::cmd_bench_chunk::ChunkStepArgs),
     /// The GPU check (`make gpu-check`): CUDA parity of every encoder, training on CUDA,
     /// tch against PyTorch on CUDA, CoIn's latency, evaluation scaling; says so without a GPU.
     Gpu(crate::cmd_bench_gpu::GpuArgs),
@@ -66,6 +72,8 @@ impl BenchCommand {
             BenchCommand::Gpu(a) => a.run(),
             BenchCommand::Model(a) => a.run(),
             BenchCommand::TrainMemory(a) => a.run(),
+            BenchCommand::Chunk(a) => a.run(&coinbench_train::trainer::device_name(coinbench_run::job::default_device())),
+            BenchCommand::ChunkStep(a) => a.run(),
         }
     }
 }
@@ -112,6 +120,10 @@ pub struct PerfBenchArgs {
     /// Samples per forward/backward piece in the micro-batched memory run.
     #[arg(long, default_value_t = 8)]
     memory_micro_batch: usize,
+    /// Chunk sizes of the exact chunked backward's memory measurement (`bench chunk`,
+    /// batches of `--train-batch`): `whole`, `auto` or frames per chunk.
+    #[arg(long, value_delimiter = ',', default_value = "whole,8,16,24", value_parser = crate::cmd_bench_chunk::parse_chunk)]
+    chunks: Vec<Option<usize>>,
 }
 
 impl PerfBenchArgs {
@@ -160,6 +172,11 @@ impl PerfBenchArgs {
             memory.train_peak_rss_gb_micro,
             memory.rss_gb_per_store_gb
         );
+        let device = coinbench_train::trainer::device_name(coinbench_run::job::default_device());
+        let strategy = coinbench_core::Strategy::Finetune;
+        let chunks =
+            coinbench_train::bench_chunk::bench_chunks(&spec, &self.model, strategy, self.train_batch, &self.chunks, 4, &scratch, &device)?;
+        crate::cmd_bench_chunk::print_chunks(&chunks);
         let out = paths::bench_file("perf");
         let json = serde_json::json!({
             "eval_vector_vs_sequential": eval.eval_vector_vs_sequential,
@@ -173,6 +190,7 @@ impl PerfBenchArgs {
             // The C allocators of the two training sides (crates/cli/src/malloc.rs).
             "train_malloc": { "tch": crate::malloc::this_process(), "torch": self.torch_malloc.name() },
             "memory": memory,
+            "chunks": chunks,
         });
         write_atomic(&out, serde_json::to_string_pretty(&json)?.as_bytes())?;
         println!("wrote {}", out.display());

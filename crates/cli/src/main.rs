@@ -6,6 +6,7 @@ use coinbench_core::progress;
 
 mod cmd_analyze;
 mod cmd_bench;
+mod cmd_bench_chunk;
 mod cmd_bench_gpu;
 mod cmd_bench_model;
 mod cmd_doctor;
@@ -124,6 +125,9 @@ fn exit_quietly_on_a_closed_stdout() {
 }
 
 fn main() {
+    // Before anything touches CUDA (choose_device below counts the GPUs), while one thread
+    // runs: cuBLAS reads it once, at its first handle, and deterministic runs need it.
+    coinbench_sim::torch_state::require_cublas_workspace();
     malloc::keep_freed_memory();
     exit_quietly_on_a_closed_stdout();
     let cli = Cli::parse();

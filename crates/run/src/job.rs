@@ -642,6 +642,11 @@ fn epoch_line(report: &coinbench_train::trainer::EpochReport) -> String {
     )
 }
 
+/// The numerics a run's preset chooses on its device, as its provenance records them.
+fn numerics_of(req: &RunRequest) -> coinbench_train::numerics::Numerics {
+    coinbench_train::numerics::Numerics::chosen(req.device, req.preset.recipe.tf32, req.preset.recipe.deterministic)
+}
+
 /// The config a run records before it trains (its best epoch and score are added as it goes).
 fn run_config(req: &RunRequest, task: &TaskSpec, store: &DemoStore, models: &Models) -> RunConfig {
     RunConfig {
@@ -663,7 +668,7 @@ fn run_config(req: &RunRequest, task: &TaskSpec, store: &DemoStore, models: &Mod
         best_epoch: None,
         best_score: None,
         saved_epoch: None,
-        provenance: crate::provenance::Provenance::now(req.device),
+        provenance: crate::provenance::Provenance::now(req.device, numerics_of(req)),
     }
 }
 
@@ -843,6 +848,32 @@ mod tests {
         );
         result.finish(Status::Complete, 1.0);
         result.save(runs).unwrap()
+    }
+
+    /// The provenance records the device kind, the fp32 precision and deterministic
+    /// mode the preset chose: the CPU computes in IEEE fp32 whatever `tf32` says, CUDA
+    /// follows the settings (TF32 off and deterministic by default).
+    #[test]
+    fn the_provenance_records_the_numerics_of_the_device_and_settings() {
+        let mut req = request(Preset::tiny(), "none");
+        let numerics = |req: &RunRequest| {
+            let n = crate::provenance::Provenance::now(req.device, numerics_of(req)).numerics;
+            (n.device_kind, n.fp32_precision, n.deterministic)
+        };
+        let text = |k: &str, p: &str, d: bool| (k.to_string(), p.to_string(), d);
+        assert_eq!(numerics(&req), text("cpu", "ieee", true));
+        req.preset.recipe.tf32 = Some(true);
+        assert_eq!(numerics(&req), text("cpu", "ieee", true), "the CPU has no TF32");
+        req.device = Device::Cuda(0);
+        assert_eq!(numerics(&req), text("cuda", "tf32", true));
+        req.preset.recipe = Preset::tiny().recipe;
+        assert_eq!(numerics(&req), text("cuda", "ieee", true));
+        req.preset.recipe.deterministic = Some(false);
+        assert_eq!(numerics(&req), text("cuda", "ieee", false));
+        // Recorded in the result's JSON, under provenance.numerics.
+        let json = serde_json::to_value(crate::provenance::Provenance::now(req.device, numerics_of(&req))).unwrap();
+        assert_eq!(json["numerics"]["fp32_precision"], "ieee");
+        assert_eq!(json["numerics"]["device_kind"], "cuda");
     }
 
     #[test]

@@ -25,6 +25,10 @@ pub struct Provenance {
     pub device: String,
     /// libtorch's intra-op threads.
     pub torch_threads: i32,
+    /// The device kind, fp32 precision (TF32 or not) and deterministic mode the run's
+    /// settings chose ([`coinbench_train::numerics`]); empty in results made before.
+    #[serde(default)]
+    pub numerics: coinbench_train::numerics::Numerics,
 }
 
 /// The tch crate's version, as the checkout's Cargo.lock pins it (the binary links the
@@ -41,8 +45,8 @@ pub fn tch_version() -> Option<String> {
 }
 
 impl Provenance {
-    /// This process, now, running on `device`.
-    pub fn now(device: tch::Device) -> Provenance {
+    /// This process, now, running on `device` with `numerics`.
+    pub fn now(device: tch::Device, numerics: coinbench_train::numerics::Numerics) -> Provenance {
         let root = coinbench_core::paths::root();
         let git = |args: &[&str]| {
             let out = Command::new("git").arg("-C").arg(root).args(args).output().ok()?;
@@ -65,6 +69,7 @@ impl Provenance {
                 .unwrap_or_default(),
             device: format!("{device:?}"),
             torch_threads: tch::get_num_threads(),
+            numerics,
         }
     }
 }

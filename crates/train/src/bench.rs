@@ -33,11 +33,11 @@ fn timm_name(model: &str) -> Result<&'static str> {
 
 /// A randomly initialised encoder and BC policy for `model` (seed 0), on the CPU: what
 /// the benchmarks time (speed and memory do not depend on the weights' values).
-struct BenchModel {
-    encoder_vs: VarStore,
-    encoder: Box<dyn coinbench_models::Encoder>,
-    policy_vs: VarStore,
-    policy: Policy,
+pub(crate) struct BenchModel {
+    pub(crate) encoder_vs: VarStore,
+    pub(crate) encoder: Box<dyn coinbench_models::Encoder>,
+    pub(crate) policy_vs: VarStore,
+    pub(crate) policy: Policy,
 }
 
 impl BenchModel {
@@ -45,7 +45,7 @@ impl BenchModel {
         BenchModel::on(model, proprio_dim, action_dim, Device::Cpu)
     }
 
-    fn on(model: &str, proprio_dim: usize, action_dim: usize, device: Device) -> Result<BenchModel> {
+    pub(crate) fn on(model: &str, proprio_dim: usize, action_dim: usize, device: Device) -> Result<BenchModel> {
         let id = ModelId::parse(model)?;
         tch::manual_seed(0);
         let (encoder_vs, encoder) = coinbench_models::build_on(device, |vs| build_encoder(&id, vs.root() / "encoder"))?;
@@ -55,7 +55,7 @@ impl BenchModel {
         Ok(BenchModel { encoder_vs, encoder, policy_vs, policy })
     }
 
-    fn parameters(&self) -> i64 {
+    pub(crate) fn parameters(&self) -> i64 {
         self.encoder_vs.variables().values().chain(self.policy_vs.variables().values()).map(|t| t.numel() as i64).sum()
     }
 }

@@ -3,6 +3,7 @@
 //! Reads demo stores and builds models; presets and whole runs sit above it (`run`).
 
 pub mod bench;
+pub mod bench_chunk;
 pub mod chunked;
 pub mod evaluate;
 pub mod guard;

@@ -405,6 +405,16 @@ fn cache_identity(cfg: &TrainConfig, encoder: &dyn Encoder, vs: &VarStore, store
     })
 }
 
+fn cache_key(identity: &serde_json::Value) -> String {
+    coinbench_core::files::sha256_hex(identity.to_string().as_bytes())
+}
+
+/// The frozen-feature cache key of (encoder, weights, store, crop, device kind, precision)
+/// under `cfg`: the name of its directory under the cache root.
+pub fn feature_cache_key(cfg: &TrainConfig, encoder: &dyn Encoder, vs: &VarStore, store: &DemoStore) -> String {
+    cache_key(&cache_identity(cfg, encoder, vs, store))[..32].to_string()
+}
+
 fn read_features(path: &Path, rows: usize, dim: usize) -> Option<Tensor> {
     let bytes = std::fs::read(path).ok()?;
     if bytes.len() != rows * dim * 4 {
@@ -424,7 +434,7 @@ pub fn frozen_features(
     store: &DemoStore,
 ) -> Result<FeatureCache> {
     let identity = cache_identity(cfg, encoder, enc_vs, store);
-    let key = coinbench_core::files::sha256_hex(identity.to_string().as_bytes());
+    let key = cache_key(&identity);
     let dir = cfg.cache_root().join(&key[..32]);
     let features_path = dir.join("features.f32");
     let rows = store.num_frames();
@@ -677,13 +687,13 @@ fn backward_batch(
                 let grads = optimizer.gradients(&loss);
                 (loss, grads)
             }
-            (None, Some(chunk)) => {
+            (None, Some(chunk)) if chunk < HISTORY * piece.len() => {
                 let (frames, inverse) = distinct_frames(store, piece, cfg.device);
                 let encode = |f: &Tensor| encode_frames(encoder, f, cfg.crop, encoder_train);
                 let distinct_loss = |features: &Tensor| loss_of(&histories_from(features, &inverse, piece.len()));
                 crate::chunked::backward_in_chunks(&encode, &frames, chunk, distinct_loss, optimizer)
             }
-            (None, None) => {
+            (None, _) => {
                 let loss = loss_of(&encoded_histories(encoder, store, piece, cfg.crop, cfg.device, encoder_train));
                 let grads = optimizer.gradients(&loss);
                 (loss, grads)
@@ -812,17 +822,23 @@ pub fn train(
 /// Frames per encoder chunk of this run's steps, None for whole pieces: the recipe's
 /// `encoder_chunk`, else on CUDA the chunk that fits the free memory (whole pieces when
 /// they fit), else none. Only where the encoder trains and is chunked exactly.
-fn encoder_chunk(cfg: &TrainConfig, encoder: &dyn Encoder, enc_vs: &VarStore, store: &DemoStore) -> Result<Option<usize>> {
+pub fn encoder_chunk(
+    cfg: &TrainConfig,
+    encoder: &dyn Encoder,
+    enc_vs: &VarStore,
+    store: &DemoStore,
+) -> Result<Option<usize>> {
     if !cfg.strategy.trains_encoder() {
         return Ok(None);
     }
     let batch_norm = cfg.recipe.encoder_batch_norm.unwrap_or(EncoderBatchNorm::Batch);
     crate::chunked::check_chunk(cfg.recipe.encoder_chunk, enc_vs, batch_norm)?;
-    if cfg.recipe.encoder_chunk.is_some() || !cfg.device.is_cuda() || crate::chunked::crosses_frames(enc_vs, batch_norm) {
-        return Ok(cfg.recipe.encoder_chunk);
-    }
     let piece = cfg.recipe.micro_batch.unwrap_or(cfg.recipe.batch_size).min(cfg.recipe.batch_size);
     let frames_per_piece = HISTORY * piece;
+    if cfg.recipe.encoder_chunk.is_some() || !cfg.device.is_cuda() || crate::chunked::crosses_frames(enc_vs, batch_norm) {
+        // A chunk that holds a piece's every frame is the whole piece.
+        return Ok(cfg.recipe.encoder_chunk.filter(|&c| c < frames_per_piece));
+    }
     // The step's other tensors: the trainable parameters' gradients, their running sum
     // and one chunk's, and a GB for the allocator's rounding and cuBLAS/cuDNN workspaces.
     let trainable: i64 = enc_vs.variables().values().filter(|t| t.requires_grad()).map(|t| t.numel() as i64).sum();

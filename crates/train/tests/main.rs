@@ -2,6 +2,7 @@
 //! crate graph are linked once (each module was a binary of its own).
 
 mod chunked_backward;
+mod feature_cache_key;
 mod optim_groups;
 mod policy_flare;
 #[path = "../../models/tests/support/torch_rng.rs"]
