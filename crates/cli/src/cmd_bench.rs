@@ -72,7 +72,9 @@ impl BenchCommand {
             BenchCommand::Gpu(a) => a.run(),
             BenchCommand::Model(a) => a.run(),
             BenchCommand::TrainMemory(a) => a.run(),
-            BenchCommand::Chunk(a) => a.run(&coinbench_train::trainer::device_name(coinbench_run::job::default_device())),
+            BenchCommand::Chunk(a) => {
+                a.run(&coinbench_train::trainer::device_name(coinbench_run::job::default_device()))
+            }
             BenchCommand::ChunkStep(a) => a.run(),
         }
     }
@@ -122,8 +124,8 @@ pub struct PerfBenchArgs {
     memory_micro_batch: usize,
     /// Chunk sizes of the exact chunked backward's memory measurement (`bench chunk`,
     /// batches of `--train-batch`): `whole`, `auto` or frames per chunk.
-    #[arg(long, value_delimiter = ',', default_value = "whole,8,16,24", value_parser = crate::cmd_bench_chunk::parse_chunk)]
-    chunks: Vec<Option<usize>>,
+    #[arg(long, value_delimiter = ',', default_value = "whole,8,16,24")]
+    chunks: Vec<String>,
 }
 
 impl PerfBenchArgs {
@@ -174,8 +176,17 @@ impl PerfBenchArgs {
         );
         let device = coinbench_train::trainer::device_name(coinbench_run::job::default_device());
         let strategy = coinbench_core::Strategy::Finetune;
-        let chunks =
-            coinbench_train::bench_chunk::bench_chunks(&spec, &self.model, strategy, self.train_batch, &self.chunks, 4, &scratch, &device)?;
+        let chunk_sizes = crate::cmd_bench_chunk::parse_chunks(&self.chunks)?;
+        let chunks = coinbench_train::bench_chunk::bench_chunks(
+            &spec,
+            &self.model,
+            strategy,
+            self.train_batch,
+            &chunk_sizes,
+            4,
+            &scratch,
+            &device,
+        )?;
         crate::cmd_bench_chunk::print_chunks(&chunks);
         let out = paths::bench_file("perf");
         let json = serde_json::json!({

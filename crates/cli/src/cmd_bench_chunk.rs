@@ -12,14 +12,22 @@ use coinbench_train::trainer::Strategy;
 
 /// A chunk setting on the command line: `auto` (the recipe's default: the fitting chunk
 /// on CUDA, whole batches on the CPU), `whole` (never chunked) or frames per chunk.
-pub fn parse_chunk(text: &str) -> Result<Option<usize>, String> {
+fn parse_chunk(text: &str) -> Result<Option<usize>, String> {
     match text {
         "auto" => Ok(None),
         "whole" => Ok(Some(usize::MAX)),
-        n => n.parse().ok().filter(|&n| n > 0).map(Some).ok_or_else(|| {
-            format!("`{n}` is not a chunk: give `auto`, `whole` or a number of frames (at least 1)")
-        }),
+        n => n
+            .parse()
+            .ok()
+            .filter(|&n| n > 0)
+            .map(Some)
+            .ok_or_else(|| format!("`{n}` is not a chunk: give `auto`, `whole` or a number of frames (at least 1)")),
     }
+}
+
+/// Every chunk setting of a `--chunks` list.
+pub fn parse_chunks(texts: &[String]) -> Result<Vec<Option<usize>>> {
+    texts.iter().map(|t| parse_chunk(t).map_err(anyhow::Error::msg)).collect()
 }
 
 #[derive(Args)]
@@ -37,8 +45,8 @@ pub struct ChunkBenchArgs {
     #[arg(long, default_value_t = 16)]
     batch: usize,
     /// Chunk settings, one child process each: `whole`, `auto` or frames per chunk.
-    #[arg(long, value_delimiter = ',', default_value = "whole,8,16,24", value_parser = parse_chunk)]
-    chunks: Vec<Option<usize>>,
+    #[arg(long, value_delimiter = ',', default_value = "whole,8,16,24")]
+    chunks: Vec<String>,
     /// Training steps per child (the median leaves the first out).
     #[arg(long, default_value_t = 4)]
     steps: usize,
@@ -48,8 +56,9 @@ impl ChunkBenchArgs {
     pub fn run(self, device: &str) -> Result<()> {
         let spec = TaskSpec::load(&self.task)?;
         let scratch = paths::results_dir().join("cache");
+        let chunks = parse_chunks(&self.chunks)?;
         let bench =
-            bench_chunks(&spec, &self.model, self.strategy, self.batch, &self.chunks, self.steps.max(1), &scratch, device)?;
+            bench_chunks(&spec, &self.model, self.strategy, self.batch, &chunks, self.steps.max(1), &scratch, device)?;
         print_chunks(&bench);
         let out = paths::bench_file("chunk");
         write_atomic(&out, serde_json::to_string_pretty(&bench)?.as_bytes())?;
@@ -88,9 +97,9 @@ pub struct ChunkStepArgs {
     strategy: Strategy,
     #[arg(long)]
     batch: usize,
-    /// Frames per chunk (`whole`, or a number); absent: automatic.
-    #[arg(long, value_parser = parse_chunk)]
-    chunk: Option<Option<usize>>,
+    /// Frames per chunk: `auto`, `whole` or a number.
+    #[arg(long, default_value = "auto")]
+    chunk: String,
     #[arg(long)]
     steps: usize,
 }
@@ -98,7 +107,7 @@ pub struct ChunkStepArgs {
 impl ChunkStepArgs {
     pub fn run(self) -> Result<()> {
         let device = coinbench_run::job::default_device();
-        let chunk = self.chunk.flatten();
+        let chunk = parse_chunk(&self.chunk).map_err(anyhow::Error::msg)?;
         let point = chunk_step_run(&self.store, &self.model, self.strategy, self.batch, chunk, self.steps, device)?;
         println!("{}", serde_json::to_string(&point)?);
         Ok(())

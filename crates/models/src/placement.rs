@@ -87,6 +87,9 @@ mod tests {
                 }
             }
         }
-        assert!(offenders.is_empty(), "model stores made on a device other than the CPU (use build_on): {offenders:#?}");
+        assert!(
+            offenders.is_empty(),
+            "model stores made on a device other than the CPU (use build_on): {offenders:#?}"
+        );
     }
 }

@@ -124,7 +124,8 @@ fn one_step_gradients_on_cuda_match_the_cpu() {
         let frames = Tensor::randint(256, [4, 256, 256, 3], (Kind::Uint8, Device::Cpu));
         let readout = Tensor::randn([cpu.feature_dim(), 2], (Kind::Float, Device::Cpu));
         let grads = |encoder: &dyn Encoder, vs: &VarStore, device: Device| {
-            let mut vars: Vec<(String, Tensor)> = vs.variables().into_iter().filter(|(_, t)| t.requires_grad()).collect();
+            let mut vars: Vec<(String, Tensor)> =
+                vs.variables().into_iter().filter(|(_, t)| t.requires_grad()).collect();
             vars.sort_by(|a, b| a.0.cmp(&b.0));
             let features = encode_u8(encoder, &frames.to_device(device), true);
             let loss = features.matmul(&readout.to_device(device)).square().mean(Kind::Float);
@@ -149,7 +150,10 @@ fn one_step_gradients_on_cuda_match_the_cpu() {
                 worst = (err, name.clone());
             }
         }
-        eprintln!("{model}: one step's gradients, CUDA against CPU, worst relative error {:.2e} ({})", worst.0, worst.1);
+        eprintln!(
+            "{model}: one step's gradients, CUDA against CPU, worst relative error {:.2e} ({})",
+            worst.0, worst.1
+        );
         assert!(worst.0 <= GRAD_TOLERANCE, "{model}: {} differs by {:.2e}", worst.1, worst.0);
     }
 }

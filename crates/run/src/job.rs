@@ -398,9 +398,8 @@ impl Models {
         })?;
         let policy_cfg = PolicyConfig::new(encoder.feature_dim(), spec.proprio.dim as i64, spec.action_dim as i64)
             .with_init(req.preset.policy_init);
-        let (policy_vs, policy) = coinbench_models::build_on(req.device, |vs| {
-            Ok(Policy::new(&(vs.root() / "policy"), policy_cfg.clone()))
-        })?;
+        let (policy_vs, policy) =
+            coinbench_models::build_on(req.device, |vs| Ok(Policy::new(&(vs.root() / "policy"), policy_cfg.clone())))?;
         Ok(Models { id, encoder_vs, encoder, policy_vs, policy, policy_cfg })
     }
 }

@@ -125,8 +125,11 @@ fn record_actions(dir: &Path, io: &Path) {
     let p = ckpt.config.policy.proprio_dim;
     let proprio = (p > 0).then(|| Tensor::randn([SAMPLES, p], (Kind::Float, Device::Cpu)));
     let flat = frames.reshape([SAMPLES * HISTORY as i64, size, size, 3]);
-    let features =
-        coinbench_models::no_grad(|| encode_frames(&*ckpt.encoder, &flat, CROP as i64, false)).view([SAMPLES, HISTORY as i64, -1]);
+    let features = coinbench_models::no_grad(|| encode_frames(&*ckpt.encoder, &flat, CROP as i64, false)).view([
+        SAMPLES,
+        HISTORY as i64,
+        -1,
+    ]);
     let actions = act_on_features(&ckpt.policy, &features, proprio.as_ref());
     // The histories with their two oldest frames swapped: what a wrong frame order gives.
     let swapped = features.index_select(1, &Tensor::from_slice(&[1i64, 0, 2]));

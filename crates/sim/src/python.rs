@@ -106,4 +106,31 @@ pub fn torch_cuda() -> Result<(Option<String>, Vec<String>), PyBridgeError> {
     })
 }
 
-pub use crate::torch_state::set_torch_tf32;
+/// TF32 in CUDA matrix products and in cuDNN's convolutions, through the `fp32_precision`
+/// API that PyTorch ≥ 2.9 honours (`"tf32"` or `"ieee"`). The legacy `allow_tf32` setters
+/// are deprecated there, and mixing the two APIs makes a later read of the legacy flag
+/// raise; PyTorch's defaults are matmul off and convolutions on. Each flag is read back,
+/// and one that did not take is an error.
+pub fn set_torch_tf32(matmul: bool, cudnn: bool) -> Result<(), PyBridgeError> {
+    let name = |tf32: bool| if tf32 { "tf32" } else { "ieee" };
+    with_python(|py| {
+        let backends = py.import("torch")?.getattr("backends")?;
+        let targets = [
+            (backends.getattr("cuda")?.getattr("matmul")?, "torch.backends.cuda.matmul", matmul),
+            (backends.getattr("cudnn")?.getattr("conv")?, "torch.backends.cudnn.conv", cudnn),
+        ];
+        for (module, path, tf32) in targets {
+            module.setattr("fp32_precision", name(tf32))?;
+            let now: String = module.getattr("fp32_precision")?.extract()?;
+            if now != name(tf32) {
+                return Ok(Err(PyBridgeError::Setup(format!(
+                    "{path}.fp32_precision reads `{now}` after it was set to `{}`: this PyTorch does not honour \
+                     the setting",
+                    name(tf32)
+                ))));
+            }
+        }
+        Ok(Ok(()))
+    })?
+}
+

@@ -74,7 +74,8 @@ pub fn chunk_step_run(
         &m.policy_vs,
         &OptimConfig::paper(),
     )?;
-    let learner = Learner { encoder: m.encoder.as_ref(), encoder_vs: &m.encoder_vs, policy: &m.policy, policy_vs: &m.policy_vs };
+    let learner =
+        Learner { encoder: m.encoder.as_ref(), encoder_vs: &m.encoder_vs, policy: &m.policy, policy_vs: &m.policy_vs };
     if let Device::Cuda(i) = device {
         coinbench_sim::torch_state::reset_cuda_peak(i)?;
     }
@@ -85,10 +86,8 @@ pub fn chunk_step_run(
     for step in 0..steps {
         let samples: Vec<usize> = (0..batch).map(|i| (i * stride + step) % store.num_frames()).collect();
         if step == 0 {
-            let mut rows: Vec<usize> = samples
-                .iter()
-                .flat_map(|&t| crate::policy::history_indices(store.episode_start_of(t), t))
-                .collect();
+            let mut rows: Vec<usize> =
+                samples.iter().flat_map(|&t| crate::policy::history_indices(store.episode_start_of(t), t)).collect();
             rows.sort_unstable();
             rows.dedup();
             frames_per_step = rows.len();
@@ -186,10 +185,7 @@ pub fn bench_chunks(
         batch,
         device: device_arg.into(),
         activation_mb_per_frame: slope(&chunked),
-        step_time_vs_whole: points
-            .iter()
-            .map(|p| p.chunk.and_then(|_| whole.map(|w| p.median_step_s / w)))
-            .collect(),
+        step_time_vs_whole: points.iter().map(|p| p.chunk.and_then(|_| whole.map(|w| p.median_step_s / w))).collect(),
         points,
     })
 }

@@ -70,7 +70,10 @@ mod tests {
     #[test]
     fn defaults_are_ieee_and_deterministic_and_the_cpu_ignores_the_settings() {
         let cuda = Numerics::chosen(Device::Cuda(1), None, None);
-        assert_eq!((cuda.device_kind.as_str(), cuda.fp32_precision.as_str(), cuda.deterministic), ("cuda", "ieee", true));
+        assert_eq!(
+            (cuda.device_kind.as_str(), cuda.fp32_precision.as_str(), cuda.deterministic),
+            ("cuda", "ieee", true)
+        );
         let asked = Numerics::chosen(Device::Cuda(0), Some(true), Some(false));
         assert_eq!((asked.fp32_precision.as_str(), asked.deterministic), ("tf32", false));
         let cpu = Numerics::chosen(Device::Cpu, Some(true), Some(false));

@@ -835,7 +835,8 @@ pub fn encoder_chunk(
     crate::chunked::check_chunk(cfg.recipe.encoder_chunk, enc_vs, batch_norm)?;
     let piece = cfg.recipe.micro_batch.unwrap_or(cfg.recipe.batch_size).min(cfg.recipe.batch_size);
     let frames_per_piece = HISTORY * piece;
-    if cfg.recipe.encoder_chunk.is_some() || !cfg.device.is_cuda() || crate::chunked::crosses_frames(enc_vs, batch_norm) {
+    if cfg.recipe.encoder_chunk.is_some() || !cfg.device.is_cuda() || crate::chunked::crosses_frames(enc_vs, batch_norm)
+    {
         // A chunk that holds a piece's every frame is the whole piece.
         return Ok(cfg.recipe.encoder_chunk.filter(|&c| c < frames_per_piece));
     }
@@ -888,10 +889,10 @@ impl EpochPass<'_> {
             let lower = match (self.chunk, cfg.recipe.micro_batch) {
                 (Some(c), _) => format!("lower the preset's `encoder_chunk` ({c} frames)"),
                 (None, micro_batch) => match micro_batch {
-                Some(m) => {
-                    format!("lower the preset's `micro_batch` ({m}) or `batch_size` ({})", cfg.recipe.batch_size)
-                }
-                None => format!(
+                    Some(m) => {
+                        format!("lower the preset's `micro_batch` ({m}) or `batch_size` ({})", cfg.recipe.batch_size)
+                    }
+                    None => format!(
                     "set the preset's `encoder_chunk` (frames per encoder chunk, exact) or `micro_batch`, or lower \
                      `batch_size` ({})",
                     cfg.recipe.batch_size

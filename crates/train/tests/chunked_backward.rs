@@ -87,12 +87,20 @@ fn chunked_equals_whole(id: &str, strategy: Strategy, batch_norm: Option<Encoder
     let tmp = tempfile::tempdir().unwrap();
     let store = synthetic_store(&tmp.path().join("demos"));
     let recipe = TrainRecipe { batch_size: BATCH.len(), encoder_batch_norm: batch_norm, ..TrainRecipe::paper() };
-    let cfg = TrainConfig { crop: 32, show_progress: false, ..TrainConfig::with_recipe(recipe, strategy, Device::Cpu, 0, id) };
+    let cfg = TrainConfig {
+        crop: 32,
+        show_progress: false,
+        ..TrainConfig::with_recipe(recipe, strategy, Device::Cpu, 0, id)
+    };
     let (whole_grads, whole_params) = step(&model(id, strategy), &cfg, &store, None);
     let (chunk_grads, chunk_params) = step(&model(id, strategy), &cfg, &store, Some(CHUNK));
     let largest = whole_grads.iter().filter(|g| g.defined()).map(|g| g.norm().double_value(&[])).fold(0.0, f64::max);
     let reached = whole_grads.iter().filter(|g| g.defined()).count();
-    assert!(reached * 2 > whole_grads.len(), "{id}: most parameters get a gradient ({reached} of {})", whole_grads.len());
+    assert!(
+        reached * 2 > whole_grads.len(),
+        "{id}: most parameters get a gradient ({reached} of {})",
+        whole_grads.len()
+    );
     for (i, (w, c)) in whole_grads.iter().zip(&chunk_grads).enumerate() {
         assert_eq!(w.defined(), c.defined(), "{id}: gradient {i} defined on one side only");
         assert!(
@@ -126,4 +134,24 @@ fn chunked_vit_coin_peft_equals_the_whole_batch() {
 fn chunked_resnet_finetune_equals_the_whole_batch() {
     let _rng = crate::torch_rng();
     chunked_equals_whole("resnet50", Strategy::Finetune, Some(EncoderBatchNorm::Running));
+}
+
+/// An encoder whose BatchNorms use batch statistics (CoIn's CNN, by default) cannot be
+/// chunked exactly: an explicit `encoder_chunk` is refused with the fix before training.
+#[test]
+fn a_chunk_of_an_encoder_with_batch_statistics_is_refused() {
+    let _rng = crate::torch_rng();
+    let tmp = tempfile::tempdir().unwrap();
+    let store = synthetic_store(&tmp.path().join("demos"));
+    let m = model("vit-ti16+coin", Strategy::Peft);
+    let recipe = TrainRecipe { batch_size: 4, encoder_chunk: Some(CHUNK), ..TrainRecipe::paper() };
+    let cfg = TrainConfig {
+        crop: 32,
+        show_progress: false,
+        ..TrainConfig::with_recipe(recipe, Strategy::Peft, Device::Cpu, 0, "vit-ti16+coin")
+    };
+    let learner =
+        Learner { encoder: m.encoder.as_ref(), encoder_vs: &m.enc_vs, policy: &m.policy, policy_vs: &m.pol_vs };
+    let err = coinbench_train::trainer::train(&cfg, learner, &store, &mut |_, _| Ok(0.0), &mut |_| {}).unwrap_err();
+    assert!(err.to_string().contains("set `encoder_batch_norm` to `running`"), "{err}");
 }
