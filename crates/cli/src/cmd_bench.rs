@@ -177,16 +177,14 @@ impl PerfBenchArgs {
         let device = coinbench_train::trainer::device_name(coinbench_run::job::default_device());
         let strategy = coinbench_core::Strategy::Finetune;
         let chunk_sizes = crate::cmd_bench_chunk::parse_chunks(&self.chunks)?;
-        let chunks = coinbench_train::bench_chunk::bench_chunks(
-            &spec,
-            &self.model,
+        let setup = coinbench_train::bench_chunk::ChunkSetup {
+            model: &self.model,
             strategy,
-            self.train_batch,
-            &chunk_sizes,
-            4,
-            &scratch,
-            &device,
-        )?;
+            batch: self.train_batch,
+            steps: 4,
+            device: &device,
+        };
+        let chunks = coinbench_train::bench_chunk::bench_chunks(&spec, &setup, &chunk_sizes, &scratch)?;
         crate::cmd_bench_chunk::print_chunks(&chunks);
         let out = paths::bench_file("perf");
         let json = serde_json::json!({

@@ -7,7 +7,7 @@
 use anyhow::Result;
 use clap::Args;
 use coinbench_core::{paths, write_atomic, TaskSpec};
-use coinbench_train::bench_chunk::{bench_chunks, chunk_step_run, ChunkBench};
+use coinbench_train::bench_chunk::{bench_chunks, chunk_step_run, ChunkBench, ChunkSetup};
 use coinbench_train::trainer::Strategy;
 
 /// A chunk setting on the command line: `auto` (the recipe's default: the fitting chunk
@@ -57,8 +57,14 @@ impl ChunkBenchArgs {
         let spec = TaskSpec::load(&self.task)?;
         let scratch = paths::results_dir().join("cache");
         let chunks = parse_chunks(&self.chunks)?;
-        let bench =
-            bench_chunks(&spec, &self.model, self.strategy, self.batch, &chunks, self.steps.max(1), &scratch, device)?;
+        let setup = ChunkSetup {
+            model: &self.model,
+            strategy: self.strategy,
+            batch: self.batch,
+            steps: self.steps.max(1),
+            device,
+        };
+        let bench = bench_chunks(&spec, &setup, &chunks, &scratch)?;
         print_chunks(&bench);
         let out = paths::bench_file("chunk");
         write_atomic(&out, serde_json::to_string_pretty(&bench)?.as_bytes())?;

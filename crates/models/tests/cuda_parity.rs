@@ -71,8 +71,11 @@ fn tf32_off() {
     coinbench_sim::torch_state::set_torch_tf32(false, false).unwrap();
 }
 
+/// A model's store and encoder.
+type Built = (VarStore, Box<dyn Encoder>);
+
 /// A CPU model of `model` with its constants perturbed (seed 0), and the same on CUDA.
-fn cpu_and_cuda(model: &str) -> ((VarStore, Box<dyn Encoder>), (VarStore, Box<dyn Encoder>)) {
+fn cpu_and_cuda(model: &str) -> (Built, Built) {
     let id = ModelId::parse(model).unwrap();
     tch::manual_seed(0);
     let cpu = build_on(Device::Cpu, |vs| build_encoder(&id, vs.root() / "encoder")).unwrap();

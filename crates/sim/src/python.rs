@@ -133,4 +133,3 @@ pub fn set_torch_tf32(matmul: bool, cudnn: bool) -> Result<(), PyBridgeError> {
         Ok(Ok(()))
     })?
 }
-

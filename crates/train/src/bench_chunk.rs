@@ -140,19 +140,27 @@ fn peak_gb(p: &ChunkPoint) -> f64 {
     p.cuda_peak_gb.unwrap_or(p.peak_rss_gb)
 }
 
+/// What `bench chunk` trains: `steps` steps of `strategy` on `model` in batches of `batch`,
+/// on `device` (its `--device` text).
+#[derive(Clone, Copy)]
+pub struct ChunkSetup<'a> {
+    pub model: &'a str,
+    pub strategy: Strategy,
+    pub batch: usize,
+    pub steps: usize,
+    pub device: &'a str,
+}
+
 /// Runs one child per entry of `chunks` (`None`: no chunking asked, i.e. automatic: whole
 /// batches on the CPU, the fitting chunk on CUDA) on a synthetic store of `spec`'s shapes
-/// under `scratch`, `steps` steps each, through this binary's hidden `bench chunk-step`.
+/// under `scratch`, through this binary's hidden `bench chunk-step`.
 pub fn bench_chunks(
     spec: &TaskSpec,
-    model: &str,
-    strategy: Strategy,
-    batch: usize,
+    setup: &ChunkSetup,
     chunks: &[Option<usize>],
-    steps: usize,
     scratch: &std::path::Path,
-    device_arg: &str,
 ) -> Result<ChunkBench> {
+    let ChunkSetup { model, strategy, batch, steps, device: device_arg } = *setup;
     std::fs::create_dir_all(scratch)?;
     let tmp = tempfile::Builder::new().prefix("bench-chunk-").tempdir_in(scratch)?;
     let store_dir = tmp.path().join("store");

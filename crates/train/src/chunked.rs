@@ -89,6 +89,9 @@ pub fn backward_in_chunks(
     (loss, grads)
 }
 
+/// The peak of a chunk's backward over its saved activations, allowed for in the chunk.
+pub const BACKWARD_MARGIN: f64 = 1.15;
+
 /// The activation bytes one frame holds in the encoder's training forward on CUDA device
 /// `index`, measured on `probe` frames with the caching allocator's peak.
 fn bytes_per_frame(encode: &dyn Fn(&Tensor) -> Tensor, probe: &Tensor, index: usize) -> Result<u64> {
@@ -103,7 +106,7 @@ fn bytes_per_frame(encode: &dyn Fn(&Tensor) -> Tensor, probe: &Tensor, index: us
 
 /// The chunk that fits CUDA device `index`'s free memory (what the driver reports free,
 /// less `reserve` bytes for the step's gradients and workspace), from one frame's
-/// activation bytes measured on `probe`. None where `frames` fit in one chunk.
+/// activation bytes measured on `probe` (times [`BACKWARD_MARGIN`]).
 pub fn fitting_chunk(
     encode: &dyn Fn(&Tensor) -> Tensor,
     probe: &Tensor,
@@ -117,7 +120,9 @@ pub fn fitting_chunk(
     // What the caching allocator holds but does not use is free to this process too.
     let reserved = coinbench_sim::torch_state::cuda_reserved(index)?;
     let budget = (free + reserved.saturating_sub(allocated)).saturating_sub(reserve);
-    let chunk = (budget / per_frame) as usize;
+    // The backward holds a few of a block's activation gradients per frame on top of the
+    // saved activations (each tokens × 4·width, ~3% of them for ViT-B): a margin of 15%.
+    let chunk = (budget as f64 / (per_frame as f64 * BACKWARD_MARGIN)) as usize;
     anyhow::ensure!(
         chunk >= 1,
         "CUDA device {index} has {:.2} GB free beyond the step's {:.2} GB of gradients, less than one frame's \
