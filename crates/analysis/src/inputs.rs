@@ -40,7 +40,7 @@ pub struct AnalysedModel {
 impl AnalysedModel {
     /// The block trace of already-normalised images, or an error for encoders without blocks.
     pub fn trace(&self, images: &Tensor) -> Result<BlockTrace> {
-        tch::no_grad(|| self.encoder.trace(&images.to_device(self.device))).with_context(|| {
+        coinbench_models::no_grad(|| self.encoder.trace(&images.to_device(self.device))).with_context(|| {
             format!(
                 "{} has no transformer blocks: this analysis is for ViTs (compute works for every model)",
                 self.label
@@ -86,10 +86,12 @@ pub fn load_model(model: &str, weights: &str, device: Device) -> Result<Analysed
     }
     let parsed = Weights::parse(weights)?;
     let id = ModelId::parse(model)?.with_weights(&parsed);
-    let mut vs = VarStore::new(device);
     tch::manual_seed(INIT_SEED);
-    let encoder = build_encoder(&id, vs.root() / "encoder")?;
-    load_weights(&mut vs, &id, &parsed)?;
+    let (mut vs, encoder) = coinbench_models::build_on(device, |vs| {
+        let encoder = build_encoder(&id, vs.root() / "encoder")?;
+        load_weights(vs, &id, &parsed)?;
+        Ok(encoder)
+    })?;
     vs.freeze();
     Ok(AnalysedModel {
         label: id.to_string(),

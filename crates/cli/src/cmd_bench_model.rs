@@ -113,8 +113,7 @@ struct TchModel {
 impl TchModel {
     fn new(id: &ModelId, round: &Round, device: Device) -> Result<TchModel> {
         tch::manual_seed(0);
-        let vs = nn::VarStore::new(device);
-        let encoder = build_encoder(id, vs.root())?;
+        let (vs, encoder) = coinbench_models::build_on(device, |vs| build_encoder(id, vs.root()))?;
         let grads = nn::Sgd::default().build(&vs, 0.0)?;
         let opts = (Kind::Float, device);
         Ok(TchModel {
@@ -135,13 +134,13 @@ impl TchModel {
                 self.encoder.forward_t(&self.train_batch, true).square().mean(Kind::Float).backward();
                 sync(device);
             }),
-            Measure::Latency => tch::no_grad(|| {
+            Measure::Latency => coinbench_models::no_grad(|| {
                 timed(device, round.latency_runs, 1, || {
                     let _ = self.encoder.forward_t(&self.single, false);
                     sync(device);
                 })
             }),
-            Measure::Throughput => tch::no_grad(|| {
+            Measure::Throughput => coinbench_models::no_grad(|| {
                 timed(device, 1, 0, || {
                     let _ = self.encoder.forward_t(&self.batch, false);
                     sync(device);

@@ -59,7 +59,8 @@ pub fn this_device() -> String {
 
 /// Where this process's numbers come from, with the renderer it draws through.
 fn eval_provenance() -> EvalProvenance {
-    let p = Provenance::now(default_device());
+    // The defaults an evaluation runs with (no preset sets TF32 or determinism for it).
+    let p = Provenance::now(default_device(), coinbench_train::numerics::Numerics::chosen(default_device(), None, None));
     EvalProvenance {
         harness_commit: p.git_commit,
         git_dirty: p.git_dirty,

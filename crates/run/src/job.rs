@@ -485,13 +485,15 @@ impl Models {
 
     fn build(req: &RunRequest, id: ModelId, spec: &TaskSpec, weights: &Weights) -> Result<Models> {
         tch::manual_seed(req.seed as i64);
-        let mut encoder_vs = VarStore::new(req.device);
-        let encoder = build_encoder(&id, encoder_vs.root() / "encoder")?;
-        load_weights(&mut encoder_vs, &id, weights)?;
-        let policy_vs = VarStore::new(req.device);
+        let (encoder_vs, encoder) = coinbench_models::build_on(req.device, |vs| {
+            let encoder = build_encoder(&id, vs.root() / "encoder")?;
+            load_weights(vs, &id, weights)?;
+            Ok(encoder)
+        })?;
         let policy_cfg = PolicyConfig::new(encoder.feature_dim(), spec.proprio.dim as i64, spec.action_dim as i64)
             .with_init(req.preset.policy_init);
-        let policy = Policy::new(&(policy_vs.root() / "policy"), policy_cfg.clone());
+        let (policy_vs, policy) =
+            coinbench_models::build_on(req.device, |vs| Ok(Policy::new(&(vs.root() / "policy"), policy_cfg.clone())))?;
         Ok(Models { id, encoder_vs, encoder, policy_vs, policy, policy_cfg })
     }
 }
@@ -733,6 +735,11 @@ fn epoch_line(report: &coinbench_train::trainer::EpochReport) -> String {
     )
 }
 
+/// The numerics a run's preset chooses on its device, as its provenance records them.
+fn numerics_of(req: &RunRequest) -> coinbench_train::numerics::Numerics {
+    coinbench_train::numerics::Numerics::chosen(req.device, req.preset.recipe.tf32, req.preset.recipe.deterministic)
+}
+
 /// The config a run records before it trains (its best epoch and score are added as it goes).
 fn run_config(req: &RunRequest, task: &TaskSpec, store: &DemoStore, models: &Models) -> RunConfig {
     RunConfig {
@@ -754,7 +761,7 @@ fn run_config(req: &RunRequest, task: &TaskSpec, store: &DemoStore, models: &Mod
         best_epoch: None,
         best_score: None,
         saved_epoch: None,
-        provenance: crate::provenance::Provenance::now(req.device),
+        provenance: crate::provenance::Provenance::now(req.device, numerics_of(req)),
     }
 }
 
@@ -934,6 +941,32 @@ mod tests {
         );
         result.finish(Status::Complete, 1.0);
         result.save(runs).unwrap()
+    }
+
+    /// The provenance records the device kind, the fp32 precision and deterministic
+    /// mode the preset chose: the CPU computes in IEEE fp32 whatever `tf32` says, CUDA
+    /// follows the settings (TF32 off and deterministic by default).
+    #[test]
+    fn the_provenance_records_the_numerics_of_the_device_and_settings() {
+        let mut req = request(Preset::tiny(), "none");
+        let numerics = |req: &RunRequest| {
+            let n = crate::provenance::Provenance::now(req.device, numerics_of(req)).numerics;
+            (n.device_kind, n.fp32_precision, n.deterministic)
+        };
+        let text = |k: &str, p: &str, d: bool| (k.to_string(), p.to_string(), d);
+        assert_eq!(numerics(&req), text("cpu", "ieee", true));
+        req.preset.recipe.tf32 = Some(true);
+        assert_eq!(numerics(&req), text("cpu", "ieee", true), "the CPU has no TF32");
+        req.device = Device::Cuda(0);
+        assert_eq!(numerics(&req), text("cuda", "tf32", true));
+        req.preset.recipe = Preset::tiny().recipe;
+        assert_eq!(numerics(&req), text("cuda", "ieee", true));
+        req.preset.recipe.deterministic = Some(false);
+        assert_eq!(numerics(&req), text("cuda", "ieee", false));
+        // Recorded in the result's JSON, under provenance.numerics.
+        let json = serde_json::to_value(crate::provenance::Provenance::now(req.device, numerics_of(&req))).unwrap();
+        assert_eq!(json["numerics"]["fp32_precision"], "ieee");
+        assert_eq!(json["numerics"]["device_kind"], "cuda");
     }
 
     #[test]

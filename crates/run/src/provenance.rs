@@ -25,6 +25,10 @@ pub struct Provenance {
     pub device: String,
     /// libtorch's intra-op threads.
     pub torch_threads: i32,
+    /// The device kind, fp32 precision (TF32 or not) and deterministic mode the run's
+    /// settings chose ([`coinbench_train::numerics`]); empty in results made before.
+    #[serde(default)]
+    pub numerics: coinbench_train::numerics::Numerics,
 }
 
 /// The tch crate's version, as the checkout's Cargo.lock pins it (the binary links the
@@ -54,8 +58,8 @@ pub fn git_state() -> (Option<String>, Option<bool>) {
 }
 
 impl Provenance {
-    /// This process, now, running on `device`.
-    pub fn now(device: tch::Device) -> Provenance {
+    /// This process, now, running on `device` with `numerics`.
+    pub fn now(device: tch::Device, numerics: coinbench_train::numerics::Numerics) -> Provenance {
         let (git_commit, git_dirty) = git_state();
         Provenance {
             command: std::env::args().collect(),
@@ -72,6 +76,7 @@ impl Provenance {
                 .unwrap_or_default(),
             device: format!("{device:?}"),
             torch_threads: tch::get_num_threads(),
+            numerics,
         }
     }
 }
