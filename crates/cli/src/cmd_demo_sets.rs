@@ -3,10 +3,11 @@
 
 use std::path::{Path, PathBuf};
 
-use anyhow::{bail, Result};
+use anyhow::{anyhow, bail, Result};
 use clap::Args;
-use coinbench_core::{progress, DemoSet, Domain};
+use coinbench_core::{paths, progress, DemoSet, Domain};
 use coinbench_demos::demo_set::{import_cortexbench_set, locate, DemoSetFile, ImportedTask, SetImport};
+use coinbench_fetch::{fetch, record as record_fetch, FetchOptions, Record, Source};
 
 /// Fetches a public demo set and imports every task of it (CortexBench's: one zip per suite).
 #[derive(Args)]
@@ -41,17 +42,7 @@ impl FetchArgs {
             None => None,
         };
         let Some(from) = &self.from else {
-            let urls: Vec<String> = file
-                .suites
-                .iter()
-                .filter(|(d, _)| suite.is_none_or(|s| s == **d))
-                .map(|(d, facts)| format!("{d}: {}", facts.url))
-                .collect();
-            bail!(
-                "this build does not download the sets yet: download {} and import with `coinbench demos fetch {set} \
-                 --from DIR` (DIR holding the zips, or one zip with --suite)",
-                urls.join(", ")
-            );
+            return self.download_and_import(set, suite, &file);
         };
         let suites = suites_at(from, suite, &file)?;
         let options = SetImport {
@@ -88,6 +79,59 @@ fn suites_at(from: &Path, suite: Option<Domain>, file: &DemoSetFile) -> Result<V
         bail!("{}: none of {} (or their unpacked folders) is there", from.display(), archives.join(", "));
     }
     Ok(found)
+}
+
+impl FetchArgs {
+    /// Each suite's zip downloaded into the cache (mirror first, resumed, one download
+    /// under a lock, its sha256 recorded: CortexBench publishes none), then imported.
+    fn download_and_import(&self, set: DemoSet, suite: Option<Domain>, file: &DemoSetFile) -> Result<()> {
+        if coinbench_core::weights::offline() {
+            bail!(
+                "{set}'s demo sets are not downloaded while fetching is off (--offline or COINBENCH_OFFLINE=1); \
+                 import zips got by hand with `coinbench demos fetch {set} --from DIR`"
+            );
+        }
+        let dir = paths::cache_dir().join("demo-sets").join(set.to_string());
+        let lock_file = dir.join("demo-sets.lock.json");
+        for (domain, facts) in file.suites.iter().filter(|(d, _)| suite.is_none_or(|s| s == **d)) {
+            let opts = FetchOptions::from_env(&format!("{set} {domain}"))?;
+            let fetched = fetch(&[Source::plain(&facts.url)], &dir.join(&facts.archive), &opts).map_err(|e| {
+                anyhow!(
+                    "cannot fetch {set}'s {domain} set: {e}\n  if you have {} from elsewhere: `coinbench demos fetch \
+                     {set} --suite {domain} --from FILE`",
+                    facts.archive
+                )
+            })?;
+            let source = fetched.url.clone().unwrap_or_else(|| format!("file:{}", fetched.path.display()));
+            if fetched.url.is_some() {
+                let record = Record {
+                    source,
+                    sha256: fetched.sha256.clone(),
+                    size: fetched.size,
+                    pinned: false,
+                    fetched_at: coinbench_core::utc_timestamp(),
+                    derived: Default::default(),
+                };
+                record_fetch(&lock_file, &format!("{set}/{domain}"), &record)?;
+                println!(
+                    "{set} {domain}: {} ({} bytes), sha256 {} (recorded in {})",
+                    record.source,
+                    record.size,
+                    record.sha256,
+                    lock_file.display()
+                );
+            }
+            let options = SetImport {
+                demos: self.demos,
+                force: self.force,
+                archive_sha256: Some(fetched.sha256),
+                show_progress: progress::show_bars(),
+            };
+            let imported = import_cortexbench_set(&fetched.path, *domain, &options)?;
+            print_imported(set, *domain, &imported);
+        }
+        Ok(())
+    }
 }
 
 fn print_imported(set: DemoSet, suite: Domain, imported: &[ImportedTask]) {

@@ -13,12 +13,12 @@ use coinbench_core::{progress, utc_timestamp, write_atomic, Metric};
 use coinbench_report::history::{CheckpointEvaluation, EvalProvenance};
 use coinbench_report::regress::{device_kind, Baseline, BaselineEntry};
 use coinbench_run::job::{default_device, evaluate_checkpoint};
-use coinbench_train::trainer::device_name;
 use coinbench_run::provenance::Provenance;
 use coinbench_sim::renderer::RendererInfo;
 use coinbench_sweep::local::{run_tasks, PoolTask};
 use coinbench_sweep::slurm::{array_script, submit, wait_for_array, ScriptInput};
 use coinbench_sweep::spec::Resources;
+use coinbench_train::trainer::device_name;
 
 /// What an evaluation of a checkpoint over seeds gave: task, metric, episodes per seed,
 /// per-episode scores (seed-major) and the checkpoint's demo set.
@@ -60,7 +60,8 @@ pub fn this_device() -> String {
 /// Where this process's numbers come from, with the renderer it draws through.
 fn eval_provenance() -> EvalProvenance {
     // The defaults an evaluation runs with (no preset sets TF32 or determinism for it).
-    let p = Provenance::now(default_device(), coinbench_train::numerics::Numerics::chosen(default_device(), None, None));
+    let p =
+        Provenance::now(default_device(), coinbench_train::numerics::Numerics::chosen(default_device(), None, None));
     EvalProvenance {
         harness_commit: p.git_commit,
         git_dirty: p.git_dirty,

@@ -1,4 +1,4 @@
-//! `coinbench demos fetch cortexbench --from PATH`: CortexBench's zips, made here in their
+//! `coinbench demos fetch cortexbench` (from a mirror on 127.0.0.1, or `--from PATH`): CortexBench's zips, made here in their
 //! layout (`<folder>/<env>.pickle`, real pickles), imported task by task; damaged
 //! archives named with nothing lost; a paper-preset run with `demo_set: cortexbench`
 //! training on the imported stores, and refusing to start without them.
@@ -8,6 +8,7 @@ use std::path::{Path, PathBuf};
 
 use crate::common::cortexbench_pickles::{write_pickles, Pickle};
 use crate::common::{coinbench, ok, refused};
+use crate::server::{Route, Server};
 
 /// (task, CortexBench env, action size, proprio key) of the suites the tests zip.
 const ADROIT: [(&str, &str, usize, &str); 2] =
@@ -88,26 +89,51 @@ fn tiny_paper_run(results: &Path, task: &str, extra: &[&str]) -> std::process::O
     coinbench(results).args(args).arg("--quiet").output().unwrap()
 }
 
-/// Both suites' zips imported from one directory: every task, its first 2 paths, the
-/// zip's sha256 recorded in each store; then a paper-preset run trains on the imported store (its result
-/// names that store's frames), and one whose settings disagree with the store is refused.
+/// Both suites' zips downloaded from a mirror on 127.0.0.1 and imported: every task, its
+/// first 2 paths, the zip's sha256 recorded in each store and in the cache's lock file; a
+/// second fetch downloads nothing; then a paper-preset run trains on the imported store (its
+/// result names that store's frames), and one whose settings disagree with the store is refused.
 #[test]
-fn fetch_from_a_directory_imports_every_task_and_a_paper_run_trains_on_them() {
+fn fetch_downloads_and_imports_every_task_and_a_paper_run_trains_on_them() {
     let tmp = tempfile::tempdir().unwrap();
     let downloads = cortexbench_zips(tmp.path());
     let results = &tmp.path().join("results");
+    let cache = tmp.path().join("cache");
     let missing = refused(tiny_paper_run(results, "dmc-reacher-easy", &[]), "a run before the import");
     assert!(missing.contains("get it with `coinbench demos fetch cortexbench --suite dmc`"), "{missing}");
 
-    let out =
-        coinbench(results).args(["demos", "fetch", "cortexbench", "--demos", "2", "--from"]).arg(&downloads).output();
-    let printed = ok(out.unwrap(), "demos fetch");
+    let server = Server::start();
+    let mirror_path = |suite: &str| {
+        let dir = if suite == "adroit" { "" } else { "mujoco_vil_datasets/" };
+        format!("/dl.fbaipublicfiles.com/eai-vc/{dir}{suite}-expert-v1.0.zip")
+    };
+    for suite in ["adroit", "dmc"] {
+        let zip = std::fs::read(downloads.join(format!("{suite}-expert-v1.0.zip"))).unwrap();
+        server.route(&mirror_path(suite), Route::File(zip));
+    }
+    let fetch = |suite: &str| {
+        let mut cmd = coinbench(results);
+        cmd.env("COINBENCH_CACHE", &cache).env("COINBENCH_MIRROR", server.url()).env("NO_PROXY", "127.0.0.1");
+        cmd.env_remove("COINBENCH_OFFLINE").args(["demos", "fetch", "cortexbench", "--suite", suite, "--demos", "2"]);
+        ok(cmd.output().unwrap(), "demos fetch")
+    };
+    let printed = fetch("adroit") + &fetch("dmc");
     assert!(
         printed.contains("cortexbench adroit: 2 tasks") && printed.contains("cortexbench dmc: 5 tasks"),
         "{printed}"
     );
+    assert!(fetch("dmc").contains("kept"), "a second fetch keeps the imported tasks");
+    let lock: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(cache.join("demo-sets/cortexbench/demo-sets.lock.json")).unwrap(),
+    )
+    .unwrap();
+    for suite in ["adroit", "dmc"] {
+        assert_eq!(server.count(&mirror_path(suite)), 1, "{suite}: downloaded once");
+        let sha = coinbench_core::sha256_of_file(&downloads.join(format!("{suite}-expert-v1.0.zip"))).unwrap();
+        assert_eq!(lock[format!("cortexbench/{suite}")]["sha256"], sha, "{lock}");
+    }
     for (suite, tasks) in [("adroit", &ADROIT[..]), ("dmc", &DMC[..])] {
-        let zip = downloads.join(format!("{suite}-expert-v1.0.zip"));
+        let zip = cache.join("demo-sets/cortexbench").join(format!("{suite}-expert-v1.0.zip"));
         let zip_sha = coinbench_core::sha256_of_file(&zip).unwrap();
         for (task, env, action_dim, _) in tasks {
             let meta = meta(results, task);

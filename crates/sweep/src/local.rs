@@ -132,7 +132,12 @@ pub fn run_pool(
         .iter()
         .map(|run| {
             let mut command = Command::new(exe);
-            command.args(["sweep", "run-one"]).arg(submission_dir).args(["--index", &run.index.to_string(), "--device", device]);
+            command.args(["sweep", "run-one"]).arg(submission_dir).args([
+                "--index",
+                &run.index.to_string(),
+                "--device",
+                device,
+            ]);
             PoolTask { command, label: format!("run {} ({}): {}", run.index, run.id, run.describe()), log: log_of(run) }
         })
         .collect();

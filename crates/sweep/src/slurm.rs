@@ -244,7 +244,10 @@ mod tests {
         };
         let gpu = script("cuda:0");
         assert!(gpu.contains("#SBATCH --gres=gpu:1\n"), "{gpu}");
-        assert!(gpu.contains("exec /bin/coinbench --device cuda:0 sweep run-one /s --index \"$SLURM_ARRAY_TASK_ID\"\n"), "{gpu}");
+        assert!(
+            gpu.contains("exec /bin/coinbench --device cuda:0 sweep run-one /s --index \"$SLURM_ARRAY_TASK_ID\"\n"),
+            "{gpu}"
+        );
         let cpu = script("cpu");
         assert!(!cpu.contains("#SBATCH --gres") && cpu.contains("--device cpu sweep run-one"), "{cpu}");
         assert!(!slurm_gets_gpus(&Resources { gpus: 0, ..resources.clone() }));
