@@ -53,7 +53,9 @@ build: .cargo/config.toml
 doctor: build
 	$(BIN) doctor
 
-## gpu-check: the checks that need a GPU (under 10 minutes on one) -> results/bench/gpu.json; the CUDA parity test fails, not skips, without one
+## gpu-check: the checks that need a GPU (under 10 minutes on one) -> results/bench/gpu.json: the CUDA parity tests (failing, not
+## skipping, without a GPU), then `bench gpu`: encoder parity, a tiny finetune twice (same bytes) and a PEFT run,
+## `bench model` against PyTorch, evaluation scaling, and one paper-preset ViT-B/16 step at batch 256 on the chunked path
 gpu-check: build
 	COINBENCH_REQUIRE_CUDA=1 cargo test --release -p coinbench-models --test models cuda_parity:: -- --nocapture
 	$(BIN) bench gpu

@@ -95,17 +95,22 @@ pub fn print_chunks(bench: &ChunkBench) {
 
 #[derive(Args)]
 pub struct ChunkStepArgs {
+    /// The demo store the steps draw their batches from.
     #[arg(long, value_name = "DIR")]
     store: std::path::PathBuf,
+    /// Model id trained.
     #[arg(long)]
     model: String,
+    /// `finetune` or `peft`.
     #[arg(long)]
     strategy: Strategy,
+    /// Samples per step.
     #[arg(long)]
     batch: usize,
     /// Frames per chunk: `auto`, `whole` or a number.
     #[arg(long, default_value = "auto")]
     chunk: String,
+    /// Training steps.
     #[arg(long)]
     steps: usize,
 }

@@ -6,8 +6,12 @@
 //!    convolutions, reported; the weights' constants (γ = 0, zero up-projections and
 //!    biases, unit norms) moved off their values first, and each add-on checked to
 //!    change the output by far more than the tolerance, so that its kernels are compared;
-//! 2. one finetune and one PEFT training on the GPU (the tiny preset: a few steps) with an
-//!    evaluation of 4 envs, the policy on the GPU (`coinbench --device cuda:N train`);
+//! 2. one finetune, twice, and one PEFT training on the GPU (the tiny preset: a few
+//!    steps) with an evaluation of 4 envs, the policy on the GPU (`coinbench --device
+//!    cuda:N train`): the two finetunes must write the same weights bytes and scores
+//!    (`deterministic`, on by default on CUDA); then one paper-preset ViT-B/16 finetune
+//!    step at batch 256 on the exact chunked path (`bench chunk --chunks auto`), with its
+//!    chunk and peak CUDA memory;
 //! 3. `bench model` on the GPU against PyTorch eager on the same GPU (tch's time over PyTorch's),
 //!    with CoIn's batch-1 latency overhead over ViT-B beside the paper's RTX-3090
 //!    figures (6.04 ms → 8.78 ms, +45%);
@@ -82,26 +86,37 @@ impl GpuArgs {
         // back before anything else is measured, and read back to say what was certified.
         let parity: Vec<Value> =
             with_tf32_restored(|| PARITY_MODELS.iter().map(|m| parity(m, device)).collect::<Result<_>>())?;
-        let precision = precision_certified(coinbench_sim::python::torch_tf32()?, &parity);
+        let precision = precision_certified(coinbench_sim::torch_state::torch_tf32()?, &parity);
         eprintln!(
             "gpu-check: a finetune and a PEFT training on {} (tiny preset, 4 evaluation envs)",
             device_name(device)
         );
-        let training = [("finetune", "vit-ti16"), ("peft", "vit-ti16+coin")]
+        // The finetune twice, in two result trees: the same seed must give the same bytes.
+        let training = [("finetune", "vit-ti16", "a"), ("finetune", "vit-ti16", "b"), ("peft", "vit-ti16+coin", "a")]
             .iter()
-            .map(|(strategy, model)| training_run(&work, model, strategy, device))
+            .map(|(strategy, model, copy)| {
+                training_run(&work.join(format!("{strategy}-{copy}")), model, strategy, device)
+            })
             .collect::<Result<Vec<_>>>()?;
+        let repeat = repeat_check(&training[0], &training[1]);
+        eprintln!("gpu-check: one paper-preset ViT-B/16 finetune step at batch 256 on the exact chunked path");
+        let chunked = paper_chunked_step(&work, device)?;
         eprintln!("gpu-check: bench model on {} against PyTorch eager on the same GPU", device_name(device));
         let models = bench_model(&work, device)?;
         eprintln!("gpu-check: evaluation scaling with workers, the policy on the GPU");
         let scaling = scaling(device)?;
-        let failures = failures(&parity, &training, &models, device);
+        let mut failures = failures(&parity, &training, &models, device);
+        if repeat["identical"] != true {
+            failures.push(format!("the repeated tiny finetune differs: {repeat}"));
+        }
         let report = json!({
             "device": device_name(device),
             "gpu": gpu_name(device),
             "precision": precision,
             "parity": {"tolerance": PARITY_TOLERANCE, "models": parity},
             "training": training,
+            "repeated_finetune": repeat,
+            "paper_chunked_step": chunked,
             "bench_model": models,
             "coin_latency": coin_latency(&models),
             "eval_scaling": scaling,
@@ -148,9 +163,9 @@ fn device_args(device: Device) -> [String; 2] {
 /// Runs `f` and puts TF32 back as it was before (matrix products, convolutions), also
 /// when `f` fails, so that what follows runs in the mode the runs use.
 fn with_tf32_restored<T>(f: impl FnOnce() -> Result<T>) -> Result<T> {
-    let (matmul, cudnn) = coinbench_sim::python::torch_tf32()?;
+    let (matmul, cudnn) = coinbench_sim::torch_state::torch_tf32()?;
     let result = f();
-    coinbench_sim::python::set_torch_tf32(matmul, cudnn)?;
+    coinbench_sim::torch_state::set_torch_tf32(matmul, cudnn)?;
     result
 }
 
@@ -200,7 +215,7 @@ fn parity(model: &str, device: Device) -> Result<Value> {
         Some(rel_diff(&want, &coinbench_models::no_grad(|| plain.forward_t(&images, false))))
     };
     let on_gpu = |matmul_tf32: bool, cudnn_tf32: bool| -> Result<f64> {
-        coinbench_sim::python::set_torch_tf32(matmul_tf32, cudnn_tf32)?;
+        coinbench_sim::torch_state::set_torch_tf32(matmul_tf32, cudnn_tf32)?;
         let got = coinbench_models::no_grad(|| gpu.forward_t(&images.to_device(device), false)).to_device(Device::Cpu);
         Ok(rel_diff(&got, &want))
     };
@@ -230,7 +245,53 @@ fn training_run(work: &Path, model: &str, strategy: &str, device: Device) -> Res
     let result: Value = serde_json::from_slice(&out.stdout).context("train prints its result")?;
     Ok(json!({"model": model, "strategy": strategy,
               "device": result["config"]["provenance"]["device"],
-              "best": result["best"], "wall_s": result["wall_s"]}))
+              "best": result["best"], "wall_s": result["wall_s"],
+              "checkpoint_sha256": checkpoints_sha256(work)?}))
+}
+
+/// Whether two trainings of one seed gave the same checkpoint bytes and scores.
+fn repeat_check(a: &Value, b: &Value) -> Value {
+    let identical = a["checkpoint_sha256"].is_string()
+        && a["checkpoint_sha256"] == b["checkpoint_sha256"]
+        && a["best"] == b["best"];
+    json!({"identical": identical, "checkpoint_sha256": [a["checkpoint_sha256"], b["checkpoint_sha256"]]})
+}
+
+/// One sha256 over every weights file (`.safetensors`: encoder, policy, optimiser) a
+/// training wrote under `work`'s checkpoints, sorted by path, so that two trainings
+/// compare byte for byte; the JSON beside them holds wall times, which differ.
+fn checkpoints_sha256(work: &Path) -> Result<String> {
+    let mut files = Vec::new();
+    let mut dirs = vec![work.join("checkpoints")];
+    while let Some(dir) = dirs.pop() {
+        for entry in std::fs::read_dir(&dir).with_context(|| format!("reading {}", dir.display()))? {
+            let path = entry?.path();
+            if path.is_dir() {
+                dirs.push(path)
+            } else if path.extension().is_some_and(|e| e == "safetensors") {
+                files.push(path)
+            }
+        }
+    }
+    files.sort();
+    let mut listing = String::new();
+    for file in &files {
+        let sha = coinbench_core::sha256_of_file(file)?;
+        listing.push_str(&format!("{sha}  {}\n", file.strip_prefix(work).unwrap_or(file).display()));
+    }
+    Ok(coinbench_core::files::sha256_hex(listing.as_bytes()))
+}
+
+/// `bench chunk` at the paper's batch on ViT-B/16 with the automatic chunk: one step,
+/// its chunk, time and peak CUDA memory (the 100 GB step that must fit one GPU).
+fn paper_chunked_step(work: &Path, device: Device) -> Result<Value> {
+    let out = coinbench(work)?
+        .args(device_args(device))
+        .args(["bench", "chunk", "--model", "vit-b16", "--batch", "256", "--steps", "1", "--chunks", "auto", "--quiet"])
+        .output()?;
+    anyhow::ensure!(out.status.success(), "bench chunk: {}", String::from_utf8_lossy(&out.stderr));
+    let file = work.join("bench").join("chunk.json");
+    Ok(serde_json::from_str(&std::fs::read_to_string(&file).with_context(|| format!("reading {}", file.display()))?)?)
 }
 
 /// `bench model` (its default models: ViT-B, + CoIn, + ViT-Adapter) on `device`, PyTorch eager on the same GPU.
@@ -325,7 +386,7 @@ mod tests {
 
     #[test]
     fn the_parity_puts_tf32_back_as_it_found_it_and_says_what_it_certified() {
-        use coinbench_sim::python::{set_torch_tf32, torch_tf32};
+        use coinbench_sim::torch_state::{set_torch_tf32, torch_tf32};
         let before = torch_tf32().unwrap();
         for state in [(true, false), (false, true)] {
             set_torch_tf32(state.0, state.1).unwrap();

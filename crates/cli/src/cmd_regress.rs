@@ -74,6 +74,7 @@ pub struct RegressArgs {
     /// (What a pool slot or array task runs.) Evaluate this baseline entry alone into --evaluations.
     #[arg(long, hide = true, requires = "evaluations")]
     entry: Option<usize>,
+    /// (With --entry.) The directory the entry's evaluation is written into, for the parent to gather.
     #[arg(long, hide = true, value_name = "DIR")]
     evaluations: Option<PathBuf>,
 }

@@ -150,14 +150,3 @@ pub fn set_torch_tf32(matmul: bool, cudnn: bool) -> Result<(), PyBridgeError> {
         Ok(Ok(()))
     })?
 }
-
-/// Whether TF32 is on in (matrix products, cuDNN convolutions) now, read through the API
-/// [`set_torch_tf32`] sets, so that a caller can put back what it found.
-pub fn torch_tf32() -> Result<(bool, bool), PyBridgeError> {
-    with_python(|py| {
-        let backends = py.import("torch")?.getattr("backends")?;
-        let matmul = backends.getattr("cuda")?.getattr("matmul")?.getattr("allow_tf32")?.extract()?;
-        let cudnn = backends.getattr("cudnn")?.getattr("allow_tf32")?.extract()?;
-        Ok((matmul, cudnn))
-    })
-}
