@@ -248,14 +248,20 @@ fn eval_inspect_evaluate_and_regress_a_tiny_run() {
     let named = coinbench(results)
         .args(["train", task, "--preset", "tiny", "--seed", "200", "--verbose", "--demos"])
         .arg(&store)
+        .env("COINBENCH_PROGRESS_INTERVAL_S", "0")
         .output()
         .unwrap();
     let said = String::from_utf8_lossy(&named.stderr).into_owned();
     let trained: serde_json::Value = serde_json::from_str(&ok(named, "train --demos")).unwrap();
     // --verbose: a line per trained epoch and per evaluated episode, besides the result on stdout.
     let epochs = trained["config"]["preset"]["epochs"].as_u64().unwrap() as usize;
-    assert_eq!(said.matches(" loss ").count(), epochs, "{said}");
+    let epoch_lines = said.lines().filter(|l| l.starts_with("epoch ") && l.contains(" loss ")).count();
+    assert_eq!(epoch_lines, epochs, "{said}");
     assert!(said.contains("epoch 1 loss") && said.contains("samples/s"), "{said}");
+    // stderr is not a terminal here: the bars are written as plain lines (every redraw
+    // at an interval of 0), where indicatif alone would hide them.
+    assert!(said.lines().any(|l| l.starts_with("epochs ") && l.contains("/")), "no progress line: {said}");
+    assert!(!said.contains("[====") && !said.contains('\r'), "a terminal's bar in a log: {said}");
     assert!(said.contains(&format!("{task} episode 0 seed ")) && said.contains(" steps"), "{said}");
     assert_eq!(trained["config"]["demos_named"], store.display().to_string(), "{trained}");
     let err = refused(

@@ -774,7 +774,7 @@ pub fn train(
         optimizer.groups().iter().filter(|g| g.owner == Owner::Encoder).map(|g| g.peak_lr).fold(f64::NAN, f64::max);
 
     // The epoch and batch bars are drawn together, one above the other.
-    let bars = indicatif::MultiProgress::new();
+    let bars = coinbench_core::progress::multi();
     let shown = |bar: indicatif::ProgressBar| if cfg.show_progress { bars.add(bar) } else { bar };
     let epochs_bar = shown(coinbench_core::progress::bar(cfg.show_progress, cfg.recipe.epochs, "epochs"));
     let mut reports = Vec::with_capacity(cfg.recipe.epochs);
