@@ -228,7 +228,8 @@ mod tests {
         let out = Shared::default();
         let target = ProgressDrawTarget::term_like(Box::new(LogLines::new(Box::new(out.clone()), interval)));
         work(&MultiProgress::with_draw_target(target));
-        String::from_utf8(out.0.lock().unwrap().clone()).unwrap()
+        let written = out.0.lock().unwrap().clone();
+        String::from_utf8(written).unwrap()
     }
 
     fn plain(len: u64, what: &str) -> ProgressBar {
