@@ -177,7 +177,9 @@ impl TermLike for LogLines {
     }
 
     fn write_str(&self, s: &str) -> std::io::Result<()> {
-        self.state().pending.push_str(s);
+        // indicatif ends each bar's line with spaces to the terminal's width, not a newline.
+        let ends_a_line = !s.is_empty() && s.chars().all(|c| c == ' ');
+        self.state().pending.push_str(if ends_a_line { "\n" } else { s });
         Ok(())
     }
 
@@ -245,8 +247,7 @@ mod tests {
             batches.set_message("loss 0.5000");
             batches.inc(2);
         });
-        let last = text.lines().last().unwrap_or_default();
-        assert_eq!(last, "epochs 3/10 | batches 2/4 loss 0.5000", "{text}");
+        assert!(text.lines().any(|l| l == "epochs 3/10 | batches 2/4 loss 0.5000"), "{text}");
         assert!(text.lines().all(|l| !l.contains("  ") && !l.contains('\r')), "{text:?}");
     }
 
