@@ -255,7 +255,7 @@ fn eval_inspect_evaluate_and_regress_a_tiny_run() {
     let trained: serde_json::Value = serde_json::from_str(&ok(named, "train --demos")).unwrap();
     // --verbose: a line per trained epoch and per evaluated episode, besides the result on stdout.
     let epochs = trained["config"]["preset"]["epochs"].as_u64().unwrap() as usize;
-    let epoch_lines = said.lines().filter(|l| l.starts_with("epoch ") && l.contains(" loss ")).count();
+    let epoch_lines = said.lines().filter(|l| l.contains(": epoch ") && l.contains(" loss ")).count();
     assert_eq!(epoch_lines, epochs, "{said}");
     assert!(said.contains("epoch 1 loss") && said.contains("samples/s"), "{said}");
     // stderr is not a terminal here: the bars are written as plain lines (every redraw
